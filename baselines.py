@@ -1,0 +1,902 @@
+"""baselines.py -- the purely connectionist World Model baseline (WM): a VAE and an MDRNN.
+
+Ha & Schmidhuber's World Models, shrunk to the paper's sizes and written out by hand
+on the layer kit in smawm.py. It is trained in two stages:
+
+  1. VAE. The learner's 10-value observation o_t is encoded to a diagonal Gaussian
+     q(z | o) = N(mu, exp(logvar)) over a 5-dim latent, a sample z = mu + std * eps
+     (the reparameterization trick: the noise eps is an input, so the sample is a
+     differentiable function of mu and logvar) is decoded back to o_t. Loss:
+         MSE(o, dec(z)) + beta * KL(q(z | o) || N(0, I)).
+  2. MDRNN, on the frozen VAE's latents z_t = mu(o_t). An LSTM with a 10-dim hidden
+     state reads [z_t, a_t] (a_t the joint action of all three agents) and a linear
+     head turns h_{t+1} into a 3-component diagonal Gaussian mixture over z_{t+1}
+     (mixture logits, means, log std). The paper trains it with MSE on the latents,
+     here the MSE between the mixture mean sum_k pi_k mu_k and z_{t+1} ("mse", the
+     default); the mixture's negative log-likelihood ("nll") is the usual alternative.
+     Backprop through time is written out step by step (lstm_step_backward) and
+     truncated to windows of the 100-step episodes.
+
+The agent's features are [z_t, h_t] (15 values): z_t the encoder mean of the current
+observation, h_t the LSTM state after reading (z_0, a_0) ... (z_{t-1}, a_{t-1}), stepped
+online as the episode runs (WorldModel.feature_extractor).
+
+Choices the paper leaves open (see also the README):
+  * KL convention. The reconstruction MSE is a mean over the 10 observation dims; the
+    KL is the usual per-sample KL, summed over the 5 latent dims, averaged over the
+    batch. With beta = 1 this is a Gaussian decoder of variance 5 -- wider than the
+    data itself (per-dim variance 1.3 .. 2.1), so the posterior collapses: every latent
+    dim is switched off and z carries no information (measured: 0 active dims). We take
+    beta = VAE_BETA (0.01, an equivalent decoder variance of 0.05): the latent keeps all
+    5 dims active and the KL still keeps q near the prior.
+  * MDRNN inputs and targets are the encoder means mu (deterministic), not samples:
+    the agent's features use mu too, and the noise would only blur the targets.
+  * LSTM: gate order i, f, g, o (PyTorch's), ONE bias vector per gate (PyTorch's two
+    bias vectors b_ih + b_hh are redundant, their sum is the one bias), one
+    (in + hidden) x 4H matmul per step, PyTorch's default init U(+-1/sqrt(H)).
+  * Truncated BPTT: windows of `window` = 20 steps tile each 100-step episode; the
+    windows of one episode are processed in order and (h, c) is CARRIED from one
+    window to the next (detached: no gradient crosses a window boundary), so during
+    training the LSTM sees the same state history it sees online, where it runs
+    through whole episodes. Each window is one Adam step.
+  * Mixture log std is kept above LOG_STD_MIN by a smooth bound,
+    log_std = LOG_STD_MIN + softplus(raw - LOG_STD_MIN), so the NLL stays finite
+    for any head output and its gradient never dies. The NLL is summed over the 5
+    latent dims and averaged over batch and time; the MSE is a mean over all three.
+  * Actions are encoded as in SMAWM: "index" feeds the three action ids as three
+    numbers (the default), "onehot" as 3 x 5 one-hot values.
+
+Parameter count (param_breakdown, param_table): encoder 370 + decoder 320 + LSTM 760 +
+head 363 = 1813 for the default reading, against the paper's 2434 (and SMAWM's 1590).
+No natural reading of the paper reaches 2434 exactly; the nearest is one-hot actions,
+PyTorch's two LSTM biases and a head that also predicts reward and done as in the
+public MDRNN implementations: 2355 (param_readings lists them).
+
+Training runs in float32; the gradient checks in the tests run in float64.
+"""
+import time
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from smawm import (MLP, Adam, Params, check_finite, clip_grad_norm, linear_backward,
+                   linear_forward, load_params, merge_shapes, mse_loss, save_params,
+                   tanh_backward, tanh_forward, torch_uniform)
+
+OBS_DIM = 10                 # the learner's observation
+LEARNER_COLS = slice(8, 18)  # agent_0's columns in the datasets' concatenated (28-value) observation
+N_AGENTS = 3                 # joint action: adversary_0, agent_0, agent_1 (world order)
+N_ACTIONS = 5
+VAE_BETA = 0.01              # see the module docstring: beta = 1 collapses the latent
+LOG_STD_MIN = -7.0           # mixture std >= exp(-7) ~ 1e-3: keeps the NLL finite
+LOG_2PI = float(np.log(2.0 * np.pi))
+ACTIVE_VAR = 0.01            # a latent dim is "active" when Var_o[mu_d(o)] exceeds this (Burda et al.)
+PAPER_WM_PARAMS = 2434
+PAPER_SMAWM_PARAMS = 1590
+ENCODER, DECODER, LSTM, HEAD = "vae.enc", "vae.dec", "mdrnn.lstm", "mdrnn.head"
+STREAM_SPLIT, STREAM_VAE, STREAM_MDRNN, STREAM_VAL = 0, 1, 2, 3   # independent random streams per seed
+
+
+# ----------------------------------------------------------------------------------
+# Configs
+# ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class VAEConfig:
+    obs_dim: int = OBS_DIM
+    latent_dim: int = 5
+    hidden: tuple = (10, 10)          # hidden layers of the encoder and of the decoder (as in SMAWM)
+    beta: float = VAE_BETA            # weight of the KL (summed over latent dims, mean over batch)
+
+    def __post_init__(self):
+        if self.obs_dim < 1 or self.latent_dim < 1 or any(h < 1 for h in self.hidden):
+            raise ValueError(f"VAEConfig: sizes must be positive, got {self}")
+        if not self.beta >= 0:
+            raise ValueError(f"VAEConfig: beta must be >= 0, got {self.beta}")
+
+
+@dataclass(frozen=True)
+class MDRNNConfig:
+    latent_dim: int = 5
+    hidden: int = 10                  # the LSTM's h and c
+    n_components: int = 3             # Gaussians in the mixture
+    n_agents: int = N_AGENTS
+    n_actions: int = N_ACTIONS
+    action_encoding: str = "index"    # "index": the ids as n_agents numbers; "onehot": n_agents * n_actions
+    loss: str = "mse"                 # "mse" (mixture mean vs z_{t+1}, the paper's) | "nll"
+    window: int = 10                  # truncated-BPTT window (10 tiles a 100-step episode)
+    residual: bool = True             # mixture means = z_t + head output (see the module docstring)
+
+    def __post_init__(self):
+        if self.action_encoding not in ("index", "onehot"):
+            raise ValueError(f"MDRNNConfig: action_encoding must be 'index' or 'onehot', got {self.action_encoding!r}")
+        if self.loss not in ("mse", "nll"):
+            raise ValueError(f"MDRNNConfig: loss must be 'mse' or 'nll', got {self.loss!r}")
+        if min(self.latent_dim, self.hidden, self.n_components, self.n_agents, self.n_actions, self.window) < 1:
+            raise ValueError(f"MDRNNConfig: sizes and window must be positive, got {self}")
+
+    @property
+    def action_dim(self):
+        return self.n_agents * (self.n_actions if self.action_encoding == "onehot" else 1)
+
+    @property
+    def input_dim(self):
+        return self.latent_dim + self.action_dim
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int
+    batch_size: int                   # VAE: observations; MDRNN: episodes (each cut into windows)
+    lr: float
+    val_fraction: float = 0.1         # held-out EPISODES (the same split for the VAE and the MDRNN)
+    seed: int = 0
+    max_grad_norm: float = 0.0        # 0: no clipping
+    lr_final: float = 1.0             # lr is annealed linearly to lr * lr_final over the run
+
+    def __post_init__(self):
+        if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
+            raise ValueError(f"TrainConfig: epochs, batch_size and lr must be positive, got {self}")
+        if not 0 < self.val_fraction < 1:
+            raise ValueError(f"TrainConfig: val_fraction must be in (0, 1), got {self.val_fraction}")
+        if not 0 < self.lr_final <= 1:
+            raise ValueError(f"TrainConfig: lr_final must be in (0, 1], got {self.lr_final}")
+
+    def lr_at(self, progress):
+        """The learning rate at `progress` in [0, 1] of the run (linear annealing)."""
+        return self.lr * (1.0 - (1.0 - self.lr_final) * progress)
+
+
+# Measured on 1000 x 100-step random-actions episodes, one core: see the report in the README.
+VAE_TRAIN = TrainConfig(epochs=6, batch_size=512, lr=3e-3, lr_final=0.3)
+MDRNN_TRAIN = TrainConfig(epochs=9, batch_size=64, lr=2e-2, lr_final=0.1, max_grad_norm=1.0)
+
+
+# ----------------------------------------------------------------------------------
+# Input checks
+# ----------------------------------------------------------------------------------
+
+def _check_array(x, what, ndim, last=None, dtype_kind="f"):
+    x = np.asarray(x)
+    if x.ndim != ndim or (last is not None and x.shape[-1] != last):
+        want = f"{ndim}-d" + (f" with last axis {last}" if last is not None else "")
+        raise ValueError(f"{what}: expected a {want} array, got shape {x.shape}")
+    if dtype_kind == "f" and not (np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating)):
+        raise ValueError(f"{what}: expected real numbers, got dtype {x.dtype}")
+    if dtype_kind == "f" and not np.all(np.isfinite(x)):
+        raise ValueError(f"{what}: contains NaN or inf")
+    if dtype_kind == "i" and not np.issubdtype(x.dtype, np.integer):
+        raise ValueError(f"{what}: expected integer action ids, got dtype {x.dtype}")
+    return x
+
+
+def _check_actions(a, what, n_agents=N_AGENTS, n_actions=N_ACTIONS):
+    if np.min(a, initial=0) < 0 or np.max(a, initial=0) >= n_actions:
+        raise ValueError(f"{what}: action ids must be in 0..{n_actions - 1}")
+    return a
+
+
+def encode_actions(actions, cfg, dtype=np.float32):
+    """Joint action ids (..., n_agents) -> the LSTM's action input (..., action_dim), as in SMAWM."""
+    if cfg.action_encoding == "index":
+        centre = (cfg.n_actions - 1) / 2
+        return (actions.astype(dtype) - centre) / centre             # ids 0..4 -> -1..1, as SMAWM does
+    onehot = np.eye(cfg.n_actions, dtype=dtype)[actions]            # (..., n_agents, n_actions)
+    return onehot.reshape(*actions.shape[:-1], cfg.action_dim)
+
+
+# ----------------------------------------------------------------------------------
+# Small pieces the kit does not have
+# ----------------------------------------------------------------------------------
+
+def sigmoid(x):
+    return 0.5 * (1.0 + np.tanh(0.5 * x))        # never overflows, unlike 1 / (1 + exp(-x))
+
+
+def softplus(x):
+    return np.maximum(x, 0) + np.log1p(np.exp(-np.abs(x)))        # log(1 + e^x) without overflow
+
+
+def log_softmax(x):
+    x = x - x.max(axis=-1, keepdims=True)         # the shift makes exp safe for any logits
+    return x - np.log(np.exp(x).sum(axis=-1, keepdims=True))
+
+
+def logsumexp(x):
+    m = x.max(axis=-1, keepdims=True)
+    return (m + np.log(np.exp(x - m).sum(axis=-1, keepdims=True)))[..., 0]
+
+
+def split_episodes(n_episodes, val_fraction, seed):
+    """Shuffle episode indices with the seed and hold out val_fraction of them. -> (train, val)"""
+    n_val = max(1, int(round(n_episodes * val_fraction)))
+    if n_val >= n_episodes:
+        raise ValueError(f"data: {n_episodes} episodes are too few to hold out {val_fraction:.0%} for validation")
+    perm = np.random.default_rng([seed, STREAM_SPLIT]).permutation(n_episodes)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def _get(data, key):
+    if not hasattr(data, "keys") or key not in data:
+        raise ValueError(f"data: expected a dataset dict with {key!r} (see envs.make_dataset)")
+    return data[key]
+
+
+def _learner_obs(data, key):
+    x = _check_array(_get(data, key), f"data[{key!r}]", 3)
+    if x.shape[-1] == OBS_DIM:               # already the learner's columns
+        return x.astype(np.float32)
+    if x.shape[-1] < LEARNER_COLS.stop:
+        raise ValueError(f"data[{key!r}]: expected (E, T, 28) joint or (E, T, 10) learner observations, got {x.shape}")
+    return x[..., LEARNER_COLS].astype(np.float32)
+
+
+class Progress:
+    """One line per epoch: what, epoch / count, figures, ETA."""
+
+    def __init__(self, what, total, verbose):
+        self.what, self.total, self.verbose, self.t0 = what, total, verbose, time.perf_counter()
+
+    def __call__(self, done, **figures):
+        if not self.verbose:
+            return
+        elapsed = time.perf_counter() - self.t0
+        eta = elapsed / done * (self.total - done)
+        figs = "  ".join(f"{k} {v:.4f}" for k, v in figures.items())
+        print(f"{self.what} epoch {done}/{self.total}  {figs}  ({elapsed:.1f}s, ETA {eta:.1f}s)", flush=True)
+
+
+# ----------------------------------------------------------------------------------
+# VAE
+# ----------------------------------------------------------------------------------
+
+def vae_encoder(cfg):
+    # One output layer of 2 * latent_dim values split into (mu, logvar): the same count
+    # as two heads of latent_dim each.
+    return MLP(ENCODER, (cfg.obs_dim, *cfg.hidden, 2 * cfg.latent_dim))
+
+
+def vae_decoder(cfg):
+    return MLP(DECODER, (cfg.latent_dim, *cfg.hidden, cfg.obs_dim))
+
+
+def vae_shapes(cfg):
+    return merge_shapes(vae_encoder(cfg).shapes(), vae_decoder(cfg).shapes())
+
+
+def init_vae(cfg, rng, dtype=np.float32):
+    P = Params(vae_shapes(cfg), dtype)
+    vae_encoder(cfg).init(P, rng)
+    vae_decoder(cfg).init(P, rng)
+    return P
+
+
+def vae_encode(P, obs, cfg):
+    """obs (N, obs_dim) -> mu (N, L), logvar (N, L), cache"""
+    out, cache = vae_encoder(cfg).forward(P, obs)                    # (N, 2L)
+    return out[:, :cfg.latent_dim], out[:, cfg.latent_dim:], cache
+
+
+def vae_loss(P, obs, eps, cfg=VAEConfig(), stats=None):
+    """MSE(obs, dec(mu + std * eps)) + beta * KL, with the noise eps (N, L) given.
+
+    Zeroes P.grad, then fills it. Returns (loss, P.grad). If `stats` is a dict it
+    receives the two terms ("recon", "kl").
+    """
+    L = cfg.latent_dim
+    mu, logvar, enc_cache = vae_encode(P, obs, cfg)                  # (N, L) each
+    std = np.exp(0.5 * logvar)
+    z = mu + std * eps                                               # the reparameterized sample
+    rec, dec_cache = vae_decoder(cfg).forward(P, z)                  # (N, obs_dim)
+    recon, drec = mse_loss(rec, obs)
+    n = obs.shape[0]
+    var = std * std
+    kl = float(-0.5 * (1.0 + logvar - mu * mu - var).sum() / n)     # summed over L, mean over the batch
+    if stats is not None:
+        stats["recon"], stats["kl"] = recon, kl
+
+    P.zero_grad()
+    dz = vae_decoder(cfg).backward(P, drec, dec_cache)               # (N, L)
+    dmu = dz + (cfg.beta / n) * mu
+    dlogvar = dz * eps * (0.5 * std) + (cfg.beta / n) * 0.5 * (var - 1.0)
+    vae_encoder(cfg).backward(P, np.concatenate([dmu, dlogvar], axis=1), enc_cache)
+    return recon + cfg.beta * kl, P.grad
+
+
+class VAE:
+    """A trained VAE: its config and parameters."""
+
+    def __init__(self, cfg, P):
+        self.cfg, self.P = cfg, P
+
+    def encode(self, obs):
+        """obs (..., obs_dim) -> mu (..., L): the deterministic latent the MDRNN and the agent use."""
+        obs = _check_array(obs, "obs", np.ndim(obs), self.cfg.obs_dim)
+        flat = obs.reshape(-1, self.cfg.obs_dim).astype(self.P.dtype, copy=False)
+        mu, _, _ = vae_encode(self.P, flat, self.cfg)
+        return mu.reshape(*obs.shape[:-1], self.cfg.latent_dim)
+
+    def decode(self, z):
+        """z (..., L) -> reconstructed observation (..., obs_dim)"""
+        z = _check_array(z, "z", np.ndim(z), self.cfg.latent_dim)
+        out, _ = vae_decoder(self.cfg).forward(self.P, z.reshape(-1, self.cfg.latent_dim))
+        return out.reshape(*z.shape[:-1], self.cfg.obs_dim)
+
+
+def vae_evaluate(vae, obs, eps):
+    """Validation figures on obs (N, obs_dim) with fixed noise eps: loss, its terms, the
+    reconstruction MSE from the mean (deterministic) and the number of active latent dims."""
+    stats = {}
+    loss, _ = vae_loss(vae.P, obs, eps, vae.cfg, stats)
+    mu = vae.encode(obs)
+    recon_mu, _ = mse_loss(vae.decode(mu), obs)
+    active = int((mu.var(axis=0) > ACTIVE_VAR).sum())
+    return {"loss": loss, "recon": stats["recon"], "kl": stats["kl"], "recon_mu": recon_mu, "active_dims": active}
+
+
+def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm"):
+    """Train the VAE on the learner's observations data["obs"] (E, T, 28 or 10). -> (VAE, history)
+
+    history: per-epoch train_loss / val_loss / val_recon_mu / val_kl / val_active_dims,
+    and trivial_recon: the validation MSE of predicting the training mean observation.
+    """
+    obs = _learner_obs(data, "obs")
+    tr, va = split_episodes(obs.shape[0], train.val_fraction, train.seed)
+    X, Xv = obs[tr].reshape(-1, cfg.obs_dim), obs[va].reshape(-1, cfg.obs_dim)
+    rng = np.random.default_rng([train.seed, STREAM_VAE])
+    eps_val = np.random.default_rng([train.seed, STREAM_VAL]).standard_normal((len(Xv), cfg.latent_dim)).astype(np.float32)
+    vae = VAE(cfg, init_vae(cfg, rng))
+    opt = Adam(vae.P, lr=train.lr)
+    trivial, _ = mse_loss(np.broadcast_to(X.mean(axis=0), Xv.shape), Xv)
+    hist = {"train_loss": [], "val_loss": [], "val_recon_mu": [], "val_kl": [], "val_active_dims": [],
+            "trivial_recon": trivial}
+    progress = Progress(f"[{run_name}] VAE", train.epochs, verbose)
+    step = 0
+    for epoch in range(train.epochs):
+        perm = rng.permutation(len(X))
+        total = 0.0
+        for start in range(0, len(X), train.batch_size):
+            opt.lr = train.lr_at((epoch + start / len(X)) / train.epochs)
+            batch = X[perm[start:start + train.batch_size]]
+            eps = rng.standard_normal((len(batch), cfg.latent_dim)).astype(np.float32)
+            loss, _ = vae_loss(vae.P, batch, eps, cfg)
+            check_finite(loss, f"{run_name}: VAE loss", step)
+            if train.max_grad_norm > 0:
+                clip_grad_norm(vae.P, train.max_grad_norm)
+            opt.step()
+            total += loss * len(batch)
+            step += 1
+        val = vae_evaluate(vae, Xv, eps_val)
+        check_finite(val["loss"], f"{run_name}: VAE validation loss", step)
+        hist["train_loss"].append(total / len(X))
+        for k in ("loss", "recon_mu", "kl", "active_dims"):
+            hist["val_" + k].append(val[k])
+        progress(epoch + 1, train=total / len(X), val=val["loss"], val_recon=val["recon_mu"],
+                 trivial=trivial, kl=val["kl"], active=val["active_dims"])
+    return vae, hist
+
+
+# ----------------------------------------------------------------------------------
+# LSTM, gate by gate
+# ----------------------------------------------------------------------------------
+
+def lstm_shapes(input_dim, hidden, name=LSTM):
+    # rows: [x, h]; columns: the four gates i, f, g, o, each `hidden` wide
+    return {f"{name}.W": (input_dim + hidden, 4 * hidden), f"{name}.b": (4 * hidden,)}
+
+
+def lstm_init(P, rng, name=LSTM):
+    H = P[f"{name}.W"].shape[1] // 4
+    P[f"{name}.W"] = torch_uniform(rng, H, P[f"{name}.W"].shape, P.dtype)   # PyTorch: bound 1/sqrt(hidden)
+    P[f"{name}.b"] = torch_uniform(rng, H, P[f"{name}.b"].shape, P.dtype)
+
+
+def lstm_step_forward(x, h, c, P, name=LSTM):
+    """One LSTM step.  x (B, I), h (B, H), c (B, H) -> h_next (B, H), c_next (B, H), cache
+
+        [i, f, g, o] = [x, h] W + b          one matmul for all four gates
+        i, f, o = sigmoid(.)  g = tanh(.)    input, forget, output gates; candidate cell
+        c_next = f * c + i * g               the cell: a gated running sum, so its gradient
+        h_next = o * tanh(c_next)            flows back through time multiplied only by f
+    """
+    H = h.shape[-1]
+    xh = np.concatenate([x, h], axis=-1)                             # (B, I + H)
+    a, lin_cache = linear_forward(xh, P[f"{name}.W"], P[f"{name}.b"])  # (B, 4H)
+    gates = sigmoid(a)                                               # i, f, o (and g, overwritten:
+    gates[:, 2 * H:3 * H] = np.tanh(a[:, 2 * H:3 * H])               # one call on the block is cheaper)
+    i, f, g, o = gates[:, :H], gates[:, H:2 * H], gates[:, 2 * H:3 * H], gates[:, 3 * H:]
+    c_next = f * c + i * g
+    tc, tc_cache = tanh_forward(c_next)
+    h_next = o * tc
+    return h_next, c_next, (lin_cache, x.shape[-1], gates, c, tc_cache)
+
+
+def lstm_step_backward(dh, dc, cache, P, name=LSTM):
+    """dh, dc (B, H): gradients w.r.t. h_next and c_next -> dx (B, I), dh_prev (B, H), dc_prev (B, H).
+    The gradients of W and b are ADDED into P.grad."""
+    lin_cache, I, gates, c, tc = cache
+    H = c.shape[-1]
+    i, f, g, o = gates[:, :H], gates[:, H:2 * H], gates[:, 2 * H:3 * H], gates[:, 3 * H:]
+    dc = dc + tanh_backward(dh * o, tc)                              # c_next feeds h_next too
+    dgates = np.concatenate([dc * g, dc * c, dc * i, dh * tc], axis=-1)   # d i, d f, d g, d o
+    slope = gates * (1 - gates)                                      # sigmoid' = s (1 - s) ...
+    slope[:, 2 * H:3 * H] = 1 - g * g                                # ... and tanh' = 1 - g^2
+    dxh, dW, db = linear_backward(dgates * slope, lin_cache)
+    P.grad[f"{name}.W"] += dW
+    P.grad[f"{name}.b"] += db
+    return dxh[:, :I], dxh[:, I:], dc * f                            # dc_prev: through the forget gate
+
+
+def lstm_sequence_forward(xs, h0, c0, P, name=LSTM):
+    """xs (B, T, I), h0, c0 (B, H) -> hs (B, T, H) (h after each input), (h_T, c_T), caches.
+    The only Python loop is over time."""
+    B, T, _ = xs.shape
+    hs = np.empty((B, T, h0.shape[-1]), dtype=np.result_type(xs, h0, P.dtype))
+    h, c, caches = h0, c0, []
+    for t in range(T):
+        h, c, cache = lstm_step_forward(xs[:, t], h, c, P, name)
+        hs[:, t] = h
+        caches.append(cache)
+    return hs, (h, c), caches
+
+
+def lstm_sequence_backward(dhs, caches, P, dh_T=None, dc_T=None, name=LSTM):
+    """Backprop through time. dhs (B, T, H): loss gradient w.r.t. every h output; dh_T, dc_T
+    (optional): gradients w.r.t. the final state. -> dxs (B, T, I), dh0 (B, H), dc0 (B, H)."""
+    B, T, H = dhs.shape
+    dh_next = np.zeros((B, H), dhs.dtype) if dh_T is None else dh_T   # from the future: through h_{t+1}
+    dc_next = np.zeros((B, H), dhs.dtype) if dc_T is None else dc_T   # ... and through the carried cell
+    dxs = None
+    for t in reversed(range(T)):
+        dx, dh_next, dc_next = lstm_step_backward(dhs[:, t] + dh_next, dc_next, caches[t], P, name)
+        if dxs is None:
+            dxs = np.empty((B, T, dx.shape[-1]), dx.dtype)
+        dxs[:, t] = dx
+    return dxs, dh_next, dc_next
+
+
+# ----------------------------------------------------------------------------------
+# Mixture density head and its two losses
+# ----------------------------------------------------------------------------------
+
+def mdn_shapes(cfg, name=HEAD):
+    K, D = cfg.n_components, cfg.latent_dim
+    out = K * (1 + 2 * D)                                             # logits, means, log std
+    return {f"{name}.W": (cfg.hidden, out), f"{name}.b": (out,)}
+
+
+def mdn_head_forward(h, P, cfg, base=None, name=HEAD):
+    """h (..., H) -> logits (..., K), mu (..., K, D), log_std (..., K, D), cache.
+    base (..., D), if given, is added to every component's mean (the residual head:
+    the head then predicts the change of z, and d mu / d out is still the identity)."""
+    K, D = cfg.n_components, cfg.latent_dim
+    out, lin_cache = linear_forward(h, P[f"{name}.W"], P[f"{name}.b"])
+    lead = out.shape[:-1]
+    logits = out[..., :K]
+    mu = out[..., K:K + K * D].reshape(*lead, K, D)
+    if base is not None:
+        mu = mu + base[..., None, :]
+    raw = out[..., K + K * D:].reshape(*lead, K, D) - LOG_STD_MIN
+    log_std = LOG_STD_MIN + softplus(raw)                             # smooth floor: finite NLL, live gradient
+    return logits, mu, log_std, (lin_cache, raw)
+
+
+def mdn_head_backward(dlogits, dmu, dlog_std, cache, P, name=HEAD):
+    """-> dh (..., H); the head's W and b gradients are ADDED into P.grad."""
+    lin_cache, raw = cache
+    lead = dlogits.shape[:-1]
+    draw = dlog_std * sigmoid(raw)                                    # softplus' = sigmoid
+    dout = np.concatenate([dlogits, dmu.reshape(*lead, -1), draw.reshape(*lead, -1)], axis=-1)
+    dh, dW, db = linear_backward(dout, lin_cache)
+    P.grad[f"{name}.W"] += dW
+    P.grad[f"{name}.b"] += db
+    return dh
+
+
+def mixture_mean(logits, mu):
+    """sum_k pi_k mu_k: (..., K), (..., K, D) -> (..., D)"""
+    pi = np.exp(log_softmax(logits))
+    return (pi[..., None] * mu).sum(axis=-2)
+
+
+def mdn_loss(logits, mu, log_std, target, kind):
+    """The mixture's loss against target (..., D). -> loss, (dlogits, dmu, dlog_std)
+
+    "mse": MSE(sum_k pi_k mu_k, target), mean over every element; log_std gets no gradient.
+    "nll": -log sum_k pi_k N(target; mu_k, diag(std_k^2)), mean over the leading axes,
+           through log-softmax and log-sum-exp so no probability is ever exponentiated
+           on its own (a tiny std or extreme logits would underflow or overflow it).
+    """
+    log_pi = log_softmax(logits)                                      # (..., K)
+    pi = np.exp(log_pi)
+    if kind == "mse":
+        mean = (pi[..., None] * mu).sum(axis=-2)                      # (..., D)
+        loss, dmean = mse_loss(mean, target)
+        dmu = pi[..., None] * dmean[..., None, :]                     # (..., K, D)
+        dpi = (dmean[..., None, :] * mu).sum(axis=-1)                 # (..., K)
+        dlogits = pi * (dpi - (pi * dpi).sum(axis=-1, keepdims=True)) # softmax backward
+        return loss, (dlogits, dmu, np.zeros_like(log_std))
+    if kind == "nll":
+        inv_std = np.exp(-log_std)
+        u = (target[..., None, :] - mu) * inv_std                     # (..., K, D) standardized error
+        log_n = (-0.5 * u * u - log_std).sum(axis=-1) - 0.5 * LOG_2PI * mu.shape[-1]   # (..., K)
+        s = log_pi + log_n                                            # log pi_k N_k
+        log_p = logsumexp(s)                                          # (...,)
+        n = log_p.size
+        resp = np.exp(s - log_p[..., None])                           # posterior responsibility r_k
+        dlog_n = -resp / n                                            # d loss / d log N_k
+        dlogits = (pi - resp) / n
+        dmu = dlog_n[..., None] * u * inv_std
+        dlog_std = dlog_n[..., None] * (u * u - 1.0)
+        return float(-log_p.mean()), (dlogits, dmu, dlog_std)
+    raise ValueError(f"kind: expected 'mse' or 'nll', got {kind!r}")
+
+
+# ----------------------------------------------------------------------------------
+# MDRNN: LSTM + head
+# ----------------------------------------------------------------------------------
+
+def mdrnn_shapes(cfg):
+    return merge_shapes(lstm_shapes(cfg.input_dim, cfg.hidden), mdn_shapes(cfg))
+
+
+def init_mdrnn(cfg, rng, dtype=np.float32):
+    P = Params(mdrnn_shapes(cfg), dtype)
+    lstm_init(P, rng)
+    P[f"{HEAD}.W"] = torch_uniform(rng, cfg.hidden, P[f"{HEAD}.W"].shape, P.dtype)   # nn.Linear's default
+    P[f"{HEAD}.b"] = torch_uniform(rng, cfg.hidden, P[f"{HEAD}.b"].shape, P.dtype)
+    return P
+
+
+def mdrnn_inputs(z, actions, cfg):
+    """z (B, T, L), actions (B, T, n_agents) ids -> the LSTM's inputs [z_t, a_t] (B, T, input_dim)"""
+    return np.concatenate([z, encode_actions(actions, cfg, z.dtype)], axis=-1)
+
+
+def mdrnn_loss(P, z, actions, z_next, cfg, state=None, kind=None):
+    """The MDRNN's loss over one window, forward and backward through time.
+
+    z, z_next (B, T, L), actions (B, T, n_agents); state = (h0, c0) carried in (zeros if
+    None); kind defaults to cfg.loss. Zeroes P.grad, then fills it.
+    Returns (loss, P.grad, (h_T, c_T)) -- the final state to carry into the next window.
+    """
+    B = z.shape[0]
+    if state is None:
+        state = (np.zeros((B, cfg.hidden), z.dtype), np.zeros((B, cfg.hidden), z.dtype))
+    xs = mdrnn_inputs(z, actions, cfg)
+    hs, final, lstm_caches = lstm_sequence_forward(xs, *state, P)    # (B, T, H): h_{t+1}
+    logits, mu, log_std, head_cache = mdn_head_forward(hs, P, cfg, z if cfg.residual else None)
+    loss, (dlogits, dmu, dlog_std) = mdn_loss(logits, mu, log_std, z_next, kind or cfg.loss)
+    P.zero_grad()
+    dhs = mdn_head_backward(dlogits, dmu, dlog_std, head_cache, P)
+    lstm_sequence_backward(dhs, lstm_caches, P)
+    return loss, P.grad, final
+
+
+class MDRNN:
+    """A trained MDRNN: its config and parameters."""
+
+    def __init__(self, cfg, P):
+        self.cfg, self.P = cfg, P
+
+    def step(self, z, actions, h, c):
+        """One online step: z (B, L), actions (B, n_agents) -> h, c (B, H)."""
+        x = np.concatenate([z, encode_actions(actions, self.cfg, z.dtype)], axis=-1)
+        h, c, _ = lstm_step_forward(x, h, c, self.P)
+        return h, c
+
+    def predict_mean(self, h, z):
+        """h (..., H): the state after reading z_t (..., L) -> the mixture mean of z_{t+1} (..., L)"""
+        logits, mu, _, _ = mdn_head_forward(h, self.P, self.cfg, z if self.cfg.residual else None)
+        return mixture_mean(logits, mu)
+
+
+def mdrnn_evaluate(mdrnn, z, actions, z_next):
+    """Whole episodes from h = c = 0 (the same state history as training with carried
+    windows). -> {"mse": MSE of the mixture mean, "nll": mixture NLL, "loss": the config's}"""
+    cfg = mdrnn.cfg
+    B = z.shape[0]
+    zeros = np.zeros((B, cfg.hidden), z.dtype)
+    hs, _, _ = lstm_sequence_forward(mdrnn_inputs(z, actions, cfg), zeros, zeros, mdrnn.P)
+    logits, mu, log_std, _ = mdn_head_forward(hs, mdrnn.P, cfg, z if cfg.residual else None)
+    out = {kind: mdn_loss(logits, mu, log_std, z_next, kind)[0] for kind in ("mse", "nll")}
+    out["loss"] = out[cfg.loss]
+    return out
+
+
+def persistence_nll(z, z_next, z_val, z_next_val):
+    """The trivial predictor's NLL: N(z_{t+1}; z_t, diag(sd^2)) with sd the per-dim std of
+    z_{t+1} - z_t on the training episodes, scored on the validation episodes."""
+    sd = (z_next - z).reshape(-1, z.shape[-1]).std(axis=0) + 1e-12
+    u = (z_next_val - z_val) / sd
+    return float((0.5 * u * u + np.log(sd) + 0.5 * LOG_2PI).sum(axis=-1).mean())
+
+
+def latent_episodes(data, vae):
+    """The frozen VAE's latents of every episode: z (E, T, L) from obs, z_next from next_obs,
+    and the joint actions (E, T, n_agents)."""
+    z = vae.encode(_learner_obs(data, "obs"))
+    z_next = vae.encode(_learner_obs(data, "next_obs"))
+    actions = _check_array(_get(data, "actions"), "data['actions']", 3, N_AGENTS, dtype_kind="i")
+    if actions.shape[:2] != z.shape[:2]:
+        raise ValueError(f"data['actions']: shape {actions.shape} does not match data['obs'] {z.shape[:2]}")
+    _check_actions(actions, "data['actions']")
+    return z, z_next, actions.astype(np.int64)
+
+
+def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, run_name="wm"):
+    """Train the MDRNN on the frozen VAE's latents of data's episodes. -> (MDRNN, history)
+
+    Each epoch shuffles the training episodes into batches; each batch walks its episodes
+    window by window, carrying (h, c) across windows, one Adam step per window.
+    history: per-epoch train_loss / val_loss / val_mse / val_nll; trivial_mse and trivial_nll:
+    the validation scores of predicting z_{t+1} = z_t (see persistence_nll).
+    """
+    if cfg.latent_dim != vae.cfg.latent_dim:
+        raise ValueError(f"cfg.latent_dim {cfg.latent_dim} does not match the VAE's {vae.cfg.latent_dim}")
+    z, z_next, actions = latent_episodes(data, vae)
+    E, T, _ = z.shape
+    tr, va = split_episodes(E, train.val_fraction, train.seed)
+    rng = np.random.default_rng([train.seed, STREAM_MDRNN])
+    mdrnn = MDRNN(cfg, init_mdrnn(cfg, rng))
+    opt = Adam(mdrnn.P, lr=train.lr)
+    trivial, _ = mse_loss(z[va], z_next[va])
+    hist = {"train_loss": [], "val_loss": [], "val_mse": [], "val_nll": [], "trivial_mse": trivial,
+            "trivial_nll": persistence_nll(z[tr], z_next[tr], z[va], z_next[va])}
+    progress = Progress(f"[{run_name}] MDRNN ({cfg.loss})", train.epochs, verbose)
+    step = 0
+    for epoch in range(train.epochs):
+        perm = rng.permutation(tr)
+        total, count = 0.0, 0
+        for start in range(0, len(perm), train.batch_size):
+            opt.lr = train.lr_at((epoch + start / len(perm)) / train.epochs)
+            ep = perm[start:start + train.batch_size]
+            state = None
+            for t0 in range(0, T, cfg.window):
+                w = slice(t0, t0 + cfg.window)
+                loss, _, state = mdrnn_loss(mdrnn.P, z[ep, w], actions[ep, w], z_next[ep, w], cfg, state)
+                check_finite(loss, f"{run_name}: MDRNN {cfg.loss} loss", step)
+                if train.max_grad_norm > 0:
+                    clip_grad_norm(mdrnn.P, train.max_grad_norm)
+                opt.step()
+                n = len(ep) * z[0, w].shape[0]
+                total, count, step = total + loss * n, count + n, step + 1
+        val = mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va])
+        check_finite(val["loss"], f"{run_name}: MDRNN validation loss", step)
+        hist["train_loss"].append(total / count)
+        for k in ("loss", "mse", "nll"):
+            hist["val_" + k].append(val[k])
+        progress(epoch + 1, train=total / count, val_mse=val["mse"], trivial_mse=trivial,
+                 val_nll=val["nll"], trivial_nll=hist["trivial_nll"])
+    return mdrnn, hist
+
+
+# ----------------------------------------------------------------------------------
+# The world model: features for the agent, open-loop prediction, save / load
+# ----------------------------------------------------------------------------------
+
+class WMFeatures:
+    """The PPO feature extractor: [z_t, h_t] for B worlds, the LSTM stepped online.
+
+    Per environment step: feats = fx(obs) (remembers z_t), the env steps, then
+    fx.observe(joint_action) advances (h, c) with [z_t, a_t], then fx.reset(done).
+    """
+
+    def __init__(self, wm, num_envs):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs: expected a positive int, got {num_envs}")
+        self.wm, self.num_envs = wm, int(num_envs)
+        self.dim = wm.feature_dim
+        H = wm.mdrnn.cfg.hidden
+        self.h = np.zeros((self.num_envs, H), wm.mdrnn.P.dtype)
+        self.c = np.zeros_like(self.h)
+        self.z = None
+
+    def reset(self, mask):
+        """mask (B,) bool: zero h and c of the worlds whose episode ended."""
+        mask = np.asarray(mask)
+        if mask.shape != (self.num_envs,) or mask.dtype != bool:
+            raise ValueError(f"mask: expected a ({self.num_envs},) bool array, got {mask.shape} {mask.dtype}")
+        self.h[mask] = 0
+        self.c[mask] = 0
+        self.z = None if mask.all() else self.z
+
+    def __call__(self, obs):
+        """obs (B, obs_dim) -> features (B, L + H) float32"""
+        obs = _check_array(obs, "obs", 2, self.wm.vae.cfg.obs_dim)
+        if obs.shape[0] != self.num_envs:
+            raise ValueError(f"obs: expected {self.num_envs} worlds, got {obs.shape[0]}")
+        self.z = self.wm.encode(obs)
+        return np.concatenate([self.z, self.h], axis=1).astype(np.float32)
+
+    def observe(self, joint_action):
+        """joint_action (B, n_agents) ids, the actions applied after the last __call__."""
+        if self.z is None:
+            raise ValueError("observe: call the extractor on the observation before observing its action")
+        a = _check_array(joint_action, "joint_action", 2, self.wm.mdrnn.cfg.n_agents, dtype_kind="i")
+        if a.shape[0] != self.num_envs:
+            raise ValueError(f"joint_action: expected {self.num_envs} worlds, got {a.shape[0]}")
+        _check_actions(a, "joint_action")
+        self.h, self.c = self.wm.mdrnn.step(self.z, a, self.h, self.c)
+
+
+class WorldModel:
+    """The VAE and the MDRNN together."""
+
+    KIND = "wm"
+
+    def __init__(self, vae, mdrnn):
+        if vae.cfg.latent_dim != mdrnn.cfg.latent_dim:
+            raise ValueError("vae and mdrnn: latent_dim differs")
+        self.vae, self.mdrnn = vae, mdrnn
+
+    @property
+    def feature_dim(self):
+        return self.vae.cfg.latent_dim + self.mdrnn.cfg.hidden
+
+    def encode(self, obs):
+        return self.vae.encode(obs)
+
+    def feature_extractor(self, num_envs):
+        fx = WMFeatures(self, num_envs)
+        fx.reset(np.ones(num_envs, dtype=bool))
+        return fx
+
+    def predict(self, obs0, actions):
+        """Open-loop rollout: obs0 (B, obs_dim), actions (B, k, n_agents) -> predicted
+        observations (B, k, obs_dim). z_0 = mu(obs0), h = c = 0 (nothing seen before obs0);
+        each step z_{t+1} = the mixture mean, decoded to an observation."""
+        obs0 = _check_array(obs0, "obs0", 2, self.vae.cfg.obs_dim)
+        actions = _check_array(actions, "actions", 3, self.mdrnn.cfg.n_agents, dtype_kind="i")
+        if actions.shape[0] != obs0.shape[0]:
+            raise ValueError(f"actions: expected {obs0.shape[0]} rollouts, got {actions.shape[0]}")
+        _check_actions(actions, "actions")
+        B, k, _ = actions.shape
+        z = self.encode(obs0)
+        h = np.zeros((B, self.mdrnn.cfg.hidden), z.dtype)
+        c = np.zeros_like(h)
+        zs = np.empty((B, k, z.shape[1]), z.dtype)
+        for t in range(k):
+            h, c = self.mdrnn.step(z, actions[:, t], h, c)
+            z = self.mdrnn.predict_mean(h, z)
+            zs[:, t] = z
+        return self.vae.decode(zs)
+
+    def n_params(self):
+        return self.vae.P.size() + self.mdrnn.P.size()
+
+    def param_breakdown(self):
+        return param_breakdown(self.vae.cfg, self.mdrnn.cfg)
+
+    # Save / load: one file of kind "wm" holding both parameter sets and both configs.
+    @staticmethod
+    def _config(vae_cfg, mdrnn_cfg):
+        return {"vae": asdict(vae_cfg), "mdrnn": asdict(mdrnn_cfg)}
+
+    def save(self, path):
+        both = Params(merge_shapes(self.vae.P.shapes, self.mdrnn.P.shapes), self.vae.P.dtype)
+        both.flat[...] = np.concatenate([self.vae.P.flat, self.mdrnn.P.flat])
+        save_params(path, both, self.KIND, self._config(self.vae.cfg, self.mdrnn.cfg))
+
+    @classmethod
+    def load(cls, path, vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
+        """Raises ValueError if the file is not a WM of exactly these configs."""
+        loaded = load_params(path, cls.KIND, cls._config(vae_cfg, mdrnn_cfg))
+        shapes = merge_shapes(vae_shapes(vae_cfg), mdrnn_shapes(mdrnn_cfg))
+        if loaded.shapes != shapes:                   # same names and shapes (dict == ignores order)
+            raise ValueError(f"{path}: parameter shapes do not match the configs")
+        # Rebuild the views in OUR order from the raw vector: load_params lays the views out
+        # in the header's sorted-name order, which is not the order the vector was saved in.
+        both = Params(shapes, loaded.dtype)
+        both.flat[...] = loaded.flat
+        parts = []
+        for part in (vae_shapes(vae_cfg), mdrnn_shapes(mdrnn_cfg)):
+            P = Params(part, both.dtype)
+            for name in part:
+                P[name] = both[name]
+            parts.append(P)
+        return cls(VAE(vae_cfg, parts[0]), MDRNN(mdrnn_cfg, parts[1]))
+
+
+def train_world_model(data, vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig(), vae_train=VAE_TRAIN,
+                      mdrnn_train=MDRNN_TRAIN, seed=None, verbose=True, run_name="wm"):
+    """Both stages: the VAE, then the MDRNN on its frozen latents. `seed` (if given)
+    replaces both train configs' seeds. -> (WorldModel, {"vae": history, "mdrnn": history})"""
+    if seed is not None:
+        vae_train, mdrnn_train = replace(vae_train, seed=seed), replace(mdrnn_train, seed=seed)
+    if verbose:
+        print(param_table(vae_cfg, mdrnn_cfg), flush=True)
+    vae, vae_hist = train_vae(data, vae_cfg, vae_train, verbose, run_name)
+    mdrnn, mdrnn_hist = train_mdrnn(data, vae, mdrnn_cfg, mdrnn_train, verbose, run_name)
+    return WorldModel(vae, mdrnn), {"vae": vae_hist, "mdrnn": mdrnn_hist}
+
+
+# ----------------------------------------------------------------------------------
+# Parameter count
+# ----------------------------------------------------------------------------------
+
+def param_breakdown(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
+    """{part: number of parameters} and the total."""
+    d = {"vae encoder": vae_encoder(vae_cfg).n_params(),
+         "vae decoder": vae_decoder(vae_cfg).n_params(),
+         "mdrnn lstm": Params(lstm_shapes(mdrnn_cfg.input_dim, mdrnn_cfg.hidden)).size(),
+         "mdrnn head": Params(mdn_shapes(mdrnn_cfg)).size()}
+    d["total"] = sum(d.values())
+    return d
+
+
+def param_readings():
+    """Natural readings of the paper's WM and their counts: (reading, count). The extra
+    options are counted, not built: PyTorch's second LSTM bias adds 4H, a head that also
+    predicts reward and done (as in the public MDRNN implementations) adds 2 (H + 1)."""
+    H = MDRNNConfig().hidden
+    rows = []
+    for enc in ("index", "onehot"):
+        base = param_breakdown(mdrnn_cfg=MDRNNConfig(action_encoding=enc))["total"]
+        for biases in (1, 2):
+            for reward_done in (False, True):
+                n = base + (biases - 1) * 4 * H + (2 * (H + 1) if reward_done else 0)
+                name = f"{enc} actions, {biases} LSTM bias{'es' if biases == 2 else ''}" + \
+                       (", head + reward & done" if reward_done else "")
+                rows.append((name, n))
+    return rows
+
+
+def param_table(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
+    d = param_breakdown(vae_cfg, mdrnn_cfg)
+    lines = [f"WM parameters ({mdrnn_cfg.action_encoding} actions, one LSTM bias):"]
+    lines += [f"  {k:<12} {v:5d}" for k, v in d.items()]
+    lines.append(f"  paper's WM   {PAPER_WM_PARAMS:5d}   SMAWM {PAPER_SMAWM_PARAMS}")
+    return "\n".join(lines)
+
+
+def readings_table():
+    lines = ["Readings of the paper's WM count (paper: 2434):"]
+    lines += [f"  {name:<48} {n:5d}  ({n - PAPER_WM_PARAMS:+d})" for name, n in param_readings()]
+    return "\n".join(lines)
+
+
+# --- benchmark (python run_all.py bench) ---
+
+def benchmark(n_episodes=200, seconds=1.0):
+    """Training throughput on random stand-in data with the default configs: VAE
+    observations per second, MDRNN time steps (window samples) per second."""
+    rng = np.random.default_rng(0)
+    data = {"obs": rng.standard_normal((n_episodes, 100, OBS_DIM)).astype(np.float32),
+            "next_obs": rng.standard_normal((n_episodes, 100, OBS_DIM)).astype(np.float32),
+            "actions": rng.integers(0, N_ACTIONS, (n_episodes, 100, N_AGENTS))}
+    vae_cfg, m_cfg = VAEConfig(), MDRNNConfig()
+    P = init_vae(vae_cfg, rng)
+    opt = Adam(P)
+    X = data["obs"].reshape(-1, OBS_DIM)
+    bs = VAE_TRAIN.batch_size
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        batch = X[(n % (len(X) // bs)) * bs:][:bs]
+        vae_loss(P, batch, rng.standard_normal((bs, vae_cfg.latent_dim)).astype(np.float32), vae_cfg)
+        opt.step()
+        n += bs
+    vae_rate = n / (time.perf_counter() - t0)
+
+    z = rng.standard_normal((n_episodes, 100, m_cfg.latent_dim)).astype(np.float32)
+    Pm = init_mdrnn(m_cfg, rng)
+    opt = Adam(Pm)
+    bs, W = MDRNN_TRAIN.batch_size, m_cfg.window
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        ep = rng.integers(0, n_episodes, bs)
+        mdrnn_loss(Pm, z[ep, :W], data["actions"][ep, :W], z[ep, 1:W + 1], m_cfg)
+        clip_grad_norm(Pm, 1.0)
+        opt.step()
+        n += bs * W
+    mdrnn_rate = n / (time.perf_counter() - t0)
+    return [{"what": "WM VAE training", "value": vae_rate, "unit": "samples/s",
+             "note": f"batch {VAE_TRAIN.batch_size} observations, float32, forward+backward+Adam"},
+            {"what": "WM MDRNN training", "value": mdrnn_rate, "unit": "samples/s",
+             "note": f"batch {MDRNN_TRAIN.batch_size} episodes x window {W} steps, {m_cfg.loss} loss, "
+                     f"float32, BPTT+Adam; a sample is one time step of one episode"}]
+
+
+if __name__ == "__main__":
+    print(param_table())
+    print(readings_table())

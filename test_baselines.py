@@ -1,0 +1,394 @@
+"""Tests of the World Model baseline (baselines.py): gradients, stability, training,
+online features, save/load, input checks. Gradient checks in float64, seeded throughout."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+import baselines as bl
+from smawm import Params, grad_check, merge_shapes
+
+TOL = 1e-6                      # relative error of every gradient check
+SUBSET = 60                     # entries checked per large array (a random subset, seeded)
+
+
+def rng(seed=0):
+    return np.random.default_rng(seed)
+
+
+def assert_grads(errors):
+    worst = max(errors, key=errors.get)
+    assert errors[worst] <= TOL, f"gradient of {worst}: relative error {errors[worst]:.2e}"
+
+
+# ----------------------------------------------------------------------------------
+# Gradient checks (float64)
+# ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("beta", [bl.VAE_BETA, 1.0])
+def test_vae_loss_gradients(beta):
+    cfg = bl.VAEConfig(beta=beta)
+    r = rng(1)
+    P = bl.init_vae(cfg, r, np.float64)
+    obs = r.standard_normal((9, cfg.obs_dim))
+    eps = r.standard_normal((9, cfg.latent_dim))           # the noise held fixed
+    assert_grads(grad_check(lambda P: bl.vae_loss(P, obs, eps, cfg), P))
+
+
+def lstm_io_params(B, I, H, T=None, seed=2):
+    """LSTM weights plus the inputs and the incoming state as 'parameters', so grad_check
+    also checks dx, dh_prev and dc_prev."""
+    r = rng(seed)
+    x_shape = (B, I) if T is None else (B, T, I)
+    P = Params(merge_shapes(bl.lstm_shapes(I, H), {"x": x_shape, "h0": (B, H), "c0": (B, H)}), np.float64)
+    bl.lstm_init(P, r)
+    P["x"], P["h0"], P["c0"] = r.standard_normal(x_shape), r.uniform(-1, 1, (B, H)), r.standard_normal((B, H))
+    return P, r
+
+
+def test_lstm_step_gradients():
+    B, I, H = 4, 8, 10
+    P, r = lstm_io_params(B, I, H)
+    wh, wc = r.standard_normal((B, H)), r.standard_normal((B, H))   # loss = <wh, h'> + <wc, c'>
+
+    def f(P):
+        h, c, cache = bl.lstm_step_forward(P["x"], P["h0"], P["c0"], P)
+        P.zero_grad()
+        dx, dh, dc = bl.lstm_step_backward(wh, wc, cache, P)
+        P.grad["x"][...], P.grad["h0"][...], P.grad["c0"][...] = dx, dh, dc
+        return float((wh * h).sum() + (wc * c).sum()), P.grad
+
+    assert_grads(grad_check(f, P, max_per_array=2 * SUBSET))
+
+
+def test_bptt_gradients_through_the_carried_cell():
+    # 7 steps from a non-zero carried (h0, c0); the loss reads some of the h outputs
+    # and the final cell, so gradients must travel back through c across every step.
+    B, I, H, T = 3, 8, 10, 7
+    P, r = lstm_io_params(B, I, H, T, seed=3)
+    wh = r.standard_normal((B, T, H)) * (r.random((1, T, 1)) < 0.6)   # only some time steps
+    wh[:, 0] = 0                                                      # not the first: depth > 1
+    wc = r.standard_normal((B, H))
+
+    def f(P):
+        hs, (_, c_T), caches = bl.lstm_sequence_forward(P["x"], P["h0"], P["c0"], P)
+        P.zero_grad()
+        dxs, dh0, dc0 = bl.lstm_sequence_backward(wh, caches, P, dc_T=wc)
+        P.grad["x"][...], P.grad["h0"][...], P.grad["c0"][...] = dxs, dh0, dc0
+        return float((wh * hs).sum() + (wc * c_T).sum()), P.grad
+
+    assert_grads(grad_check(f, P, max_per_array=SUBSET))
+    # the carried state matters: its gradient is not zero
+    _, grads = f(P)
+    assert np.abs(grads["c0"]).max() > 1e-4 and np.abs(grads["h0"]).max() > 1e-4
+
+
+@pytest.mark.parametrize("kind", ["mse", "nll"])
+@pytest.mark.parametrize("residual", [True, False])
+def test_mixture_head_gradients(kind, residual):
+    cfg = bl.MDRNNConfig(residual=residual)
+    r = rng(4)
+    B, T = 3, 4
+    P = Params(merge_shapes(bl.mdn_shapes(cfg), {"h": (B, T, cfg.hidden)}), np.float64)
+    P[f"{bl.HEAD}.W"] = r.standard_normal(P[f"{bl.HEAD}.W"].shape) * 0.5
+    P[f"{bl.HEAD}.b"] = r.standard_normal(P[f"{bl.HEAD}.b"].shape) * 0.5
+    P["h"] = r.uniform(-1, 1, (B, T, cfg.hidden))
+    base = r.standard_normal((B, T, cfg.latent_dim)) if residual else None
+    target = r.standard_normal((B, T, cfg.latent_dim))
+
+    def f(P):
+        logits, mu, log_std, cache = bl.mdn_head_forward(P["h"], P, cfg, base)
+        loss, (dl, dm, ds) = bl.mdn_loss(logits, mu, log_std, target, kind)
+        P.zero_grad()
+        P.grad["h"][...] = bl.mdn_head_backward(dl, dm, ds, cache, P)
+        return loss, P.grad
+
+    assert_grads(grad_check(f, P))
+
+
+@pytest.mark.parametrize("kind", ["mse", "nll"])
+@pytest.mark.parametrize("encoding", ["index", "onehot"])
+def test_whole_mdrnn_window_gradients(kind, encoding):
+    cfg = bl.MDRNNConfig(loss=kind, action_encoding=encoding)
+    r = rng(5)
+    B, T = 3, 6
+    P = bl.init_mdrnn(cfg, r, np.float64)
+    z = r.standard_normal((B, T, cfg.latent_dim))
+    z_next = z + 0.3 * r.standard_normal(z.shape)
+    actions = r.integers(0, bl.N_ACTIONS, (B, T, bl.N_AGENTS))
+    state = (r.uniform(-0.5, 0.5, (B, cfg.hidden)), r.standard_normal((B, cfg.hidden)))   # carried in
+    assert_grads(grad_check(lambda P: bl.mdrnn_loss(P, z, actions, z_next, cfg, state)[:2], P,
+                            max_per_array=SUBSET))
+
+
+# ----------------------------------------------------------------------------------
+# Numerical stability and the losses' values
+# ----------------------------------------------------------------------------------
+
+def direct_nll(logits, mu, log_std, target):
+    """The mixture NLL the naive way (fine for moderate values), float64."""
+    pi = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+    std = np.exp(log_std)
+    dens = np.prod(np.exp(-0.5 * ((target[..., None, :] - mu) / std) ** 2) / (np.sqrt(2 * np.pi) * std), axis=-1)
+    return float(-np.log((pi * dens).sum(-1)).mean())
+
+
+def test_nll_matches_the_direct_formula():
+    r = rng(6)
+    logits, mu = r.standard_normal((5, 3)), r.standard_normal((5, 3, 5))
+    log_std, target = r.uniform(-1, 0.5, (5, 3, 5)), r.standard_normal((5, 5))
+    loss, _ = bl.mdn_loss(logits, mu, log_std, target, "nll")
+    assert loss == pytest.approx(direct_nll(logits, mu, log_std, target), rel=1e-10)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_nll_finite_for_extreme_logits_and_tiny_sigma(dtype):
+    cfg = bl.MDRNNConfig(residual=False)
+    K, D = cfg.n_components, cfg.latent_dim
+    B = 4
+    P = Params(bl.mdn_shapes(cfg), dtype)
+    P[f"{bl.HEAD}.W"] = 0.0
+    b = np.zeros(K * (1 + 2 * D))
+    b[:K] = [1e4, -1e4, 0.0]                       # extreme mixture logits
+    b[K + K * D:] = -1e4                           # raw log std: sigma would be exp(-1e4) = 0
+    P[f"{bl.HEAD}.b"] = b
+    h = np.zeros((B, cfg.hidden), dtype)
+    target = np.full((B, D), 3.0, dtype)           # far from every mean (0): the worst case
+    logits, mu, log_std, cache = bl.mdn_head_forward(h, P, cfg)
+    assert np.all(log_std >= bl.LOG_STD_MIN)
+    loss, grads = bl.mdn_loss(logits, mu, log_std, target, "nll")
+    dh = bl.mdn_head_backward(*grads, cache, P)
+    assert np.isfinite(loss) and loss > 0
+    assert all(np.all(np.isfinite(g)) for g in grads) and np.all(np.isfinite(dh))
+    assert np.all(np.isfinite(P.grad_flat))
+    # the +1e4 component has all the weight: the loss is its NLL at the floor std
+    s = np.exp(bl.LOG_STD_MIN)
+    expect = D * (0.5 * (3.0 / s) ** 2 + bl.LOG_STD_MIN + 0.5 * bl.LOG_2PI)
+    assert loss == pytest.approx(expect, rel=1e-3)
+    # and the other extreme: logits -1e4 everywhere but one of -1e4 + 1 (all underflow naively)
+    loss2, _ = bl.mdn_loss(np.array([[-1e4, -1e4 + 1.0, -1e4]], dtype), mu[:1], log_std[:1], target[:1], "nll")
+    assert np.isfinite(loss2)
+
+
+def test_mse_loss_uses_the_mixture_mean():
+    logits = np.array([[0.0, np.log(3.0)]])                             # pi = (1/4, 3/4)
+    mu = np.array([[[1.0, 0.0], [5.0, 4.0]]])
+    loss, _ = bl.mdn_loss(logits, mu, np.zeros_like(mu), np.array([[4.0, 3.0]]), "mse")
+    assert loss == pytest.approx(0.0)                                   # mean = (4, 3)
+
+
+# ----------------------------------------------------------------------------------
+# Training beats the trivial predictors; determinism; NaN stops the run
+# ----------------------------------------------------------------------------------
+
+FAST_VAE = bl.TrainConfig(epochs=10, batch_size=256, lr=1e-2, lr_final=0.1)
+FAST_MDRNN = bl.TrainConfig(epochs=25, batch_size=16, lr=2e-2, lr_final=0.1, max_grad_norm=1.0)
+
+
+@pytest.fixture(scope="module")
+def small_data():
+    envs = pytest.importorskip("envs")
+    return envs.make_dataset("random", n_episodes=100, n_steps=100, seed=0)
+
+
+@pytest.fixture(scope="module")
+def trained(small_data):
+    return bl.train_world_model(small_data, vae_train=FAST_VAE, mdrnn_train=FAST_MDRNN,
+                                seed=0, verbose=False, run_name="test")
+
+
+def test_training_beats_the_trivial_predictors(trained):
+    _, hist = trained
+    v, m = hist["vae"], hist["mdrnn"]
+    assert v["val_recon_mu"][-1] < 0.5 * v["trivial_recon"], v
+    assert v["val_active_dims"][-1] >= 2                     # the latent is not collapsed
+    assert m["val_mse"][-1] < 0.5 * m["trivial_mse"], m
+    assert m["val_mse"][-1] < m["val_mse"][0]
+
+
+def test_beta_one_collapses_the_latent(small_data):
+    # why VAE_BETA is not 1: with KL summed over dims and a per-element MSE, the latent dies
+    vae, hist = bl.train_vae(small_data, bl.VAEConfig(beta=1.0), FAST_VAE, verbose=False)
+    assert hist["val_active_dims"][-1] == 0
+    assert hist["val_recon_mu"][-1] > 0.95 * hist["trivial_recon"]
+
+
+def tiny_data(seed=0, E=12, T=20):
+    r = rng(seed)
+    obs = r.standard_normal((E, T + 1, bl.OBS_DIM)).cumsum(axis=1).astype(np.float32) * 0.1
+    return {"obs": obs[:, :-1], "next_obs": obs[:, 1:], "actions": r.integers(0, 5, (E, T, 3)).astype(np.int8)}
+
+
+def test_same_seed_same_model_and_other_seed_differs():
+    tiny = bl.TrainConfig(epochs=1, batch_size=64, lr=1e-2, val_fraction=0.25)
+    cfgs = dict(mdrnn_cfg=bl.MDRNNConfig(window=5), vae_train=tiny, mdrnn_train=tiny, verbose=False)
+    a, ha = bl.train_world_model(tiny_data(), seed=3, **cfgs)
+    b, hb = bl.train_world_model(tiny_data(), seed=3, **cfgs)
+    c, _ = bl.train_world_model(tiny_data(), seed=4, **cfgs)
+    assert np.array_equal(a.vae.P.flat, b.vae.P.flat) and np.array_equal(a.mdrnn.P.flat, b.mdrnn.P.flat)
+    assert ha == hb
+    assert not np.array_equal(a.vae.P.flat, c.vae.P.flat)
+    assert a.vae.P.dtype == np.float32 and a.mdrnn.P.dtype == np.float32
+
+
+def test_non_finite_training_stops_naming_run_and_step():
+    data = tiny_data()
+    data["obs"] = data["obs"] * np.float32(1e30)          # finite input, the loss overflows
+    with np.errstate(all="ignore"), pytest.raises(FloatingPointError, match=r"blowup: VAE loss.*step 0"):
+        bl.train_vae(data, train=bl.TrainConfig(epochs=1, batch_size=64, lr=1e-3, val_fraction=0.25),
+                     verbose=False, run_name="blowup")
+
+
+def test_split_is_by_episode():
+    tr, va = bl.split_episodes(50, 0.2, seed=1)
+    assert len(va) == 10 and len(np.intersect1d(tr, va)) == 0 and len(tr) + len(va) == 50
+    assert np.array_equal(va, bl.split_episodes(50, 0.2, seed=1)[1])
+
+
+# ----------------------------------------------------------------------------------
+# Online features, prediction
+# ----------------------------------------------------------------------------------
+
+def random_wm(seed=0, dtype=np.float32, **mdrnn_kw):
+    r = rng(seed)
+    vcfg, mcfg = bl.VAEConfig(), bl.MDRNNConfig(**mdrnn_kw)
+    return bl.WorldModel(bl.VAE(vcfg, bl.init_vae(vcfg, r, dtype)), bl.MDRNN(mcfg, bl.init_mdrnn(mcfg, r, dtype)))
+
+
+@pytest.mark.parametrize("encoding", ["index", "onehot"])
+def test_online_features_equal_the_sequence_forward(encoding):
+    wm = random_wm(7, action_encoding=encoding)
+    r = rng(8)
+    B, T1, T2 = 5, 9, 6
+    obs = r.standard_normal((B, T1 + T2, bl.OBS_DIM)).astype(np.float32)
+    acts = r.integers(0, 5, (B, T1 + T2, 3))
+    ends = np.array([True, False, True, False, True])   # these worlds start a new episode at T1
+
+    fx = wm.feature_extractor(B)
+    assert fx.dim == 15
+    online = []
+    for t in range(T1 + T2):
+        if t == T1:
+            fx.reset(ends)
+        feats = fx(obs[:, t])
+        assert feats.dtype == np.float32 and feats.shape == (B, 15)
+        online.append(feats)
+        fx.observe(acts[:, t])
+    online = np.stack(online, axis=1)                                  # (B, T, 15)
+
+    def batched(o, a):
+        z = wm.encode(o)                                               # (b, T, 5)
+        zeros = np.zeros((len(o), 10), np.float32)
+        hs, _, _ = bl.lstm_sequence_forward(bl.mdrnn_inputs(z, a, wm.mdrnn.cfg), zeros, zeros, wm.mdrnn.P)
+        h_before = np.concatenate([zeros[:, None], hs[:, :-1]], axis=1)   # h_t: before reading (z_t, a_t)
+        return np.concatenate([z, h_before], axis=-1)
+
+    expect = batched(obs, acts)
+    expect[ends, T1:] = batched(obs[ends, T1:], acts[ends, T1:])      # restarted worlds
+    np.testing.assert_allclose(online, expect, atol=1e-6, rtol=0)
+    assert not np.allclose(expect[~ends, T1, 5:], 0)                   # continuing worlds carry h
+
+
+def test_predict_open_loop():
+    wm = random_wm(9)
+    r = rng(10)
+    obs0 = r.standard_normal((4, 10)).astype(np.float32)
+    acts = r.integers(0, 5, (4, 5, 3))
+    pred = wm.predict(obs0, acts)
+    assert pred.shape == (4, 5, 10)
+    # by hand: z from the encoder mean, next z = mixture mean, decoded
+    z = wm.encode(obs0)
+    h = c = np.zeros((4, 10), np.float32)
+    for t in range(5):
+        h, c = wm.mdrnn.step(z, acts[:, t], h, c)
+        logits, mu, _, _ = bl.mdn_head_forward(h, wm.mdrnn.P, wm.mdrnn.cfg, z)
+        pi = np.exp(logits - logits.max(-1, keepdims=True))
+        z = ((pi / pi.sum(-1, keepdims=True))[..., None] * mu).sum(-2)
+        np.testing.assert_allclose(pred[:, t], wm.vae.decode(z), atol=1e-5)
+    np.testing.assert_allclose(wm.predict(obs0, acts[:, :2]), pred[:, :2], atol=1e-6)   # prefix-consistent
+
+
+# ----------------------------------------------------------------------------------
+# Parameter count
+# ----------------------------------------------------------------------------------
+
+def test_parameter_breakdown():
+    d = bl.param_breakdown()
+    assert d == {"vae encoder": 370, "vae decoder": 320, "mdrnn lstm": 760, "mdrnn head": 363, "total": 1813}
+    assert random_wm().n_params() == 1813
+    assert random_wm(action_encoding="onehot").n_params() == bl.param_breakdown(
+        mdrnn_cfg=bl.MDRNNConfig(action_encoding="onehot"))["total"] == 2293
+    readings = dict(bl.param_readings())
+    assert readings["onehot actions, 2 LSTM biases, head + reward & done"] == 2355
+    table = bl.param_table()
+    assert "1813" in table and "2434" in table and "1590" in table
+
+
+# ----------------------------------------------------------------------------------
+# Save / load, input checks
+# ----------------------------------------------------------------------------------
+
+def test_save_load_round_trip_and_wrong_config(tmp_path):
+    wm = random_wm(11)
+    path = tmp_path / "wm.npz"
+    wm.save(path)
+    back = bl.WorldModel.load(path, bl.VAEConfig(), bl.MDRNNConfig())
+    assert np.array_equal(back.vae.P.flat, wm.vae.P.flat) and np.array_equal(back.mdrnn.P.flat, wm.mdrnn.P.flat)
+    assert back.vae.P.shapes == wm.vae.P.shapes and back.mdrnn.P.dtype == np.float32
+    # identical outputs (up to BLAS rounding, which may depend on memory alignment)
+    r = rng(12)
+    obs0, acts = r.standard_normal((3, 10)).astype(np.float32), r.integers(0, 5, (3, 4, 3))
+    np.testing.assert_allclose(back.predict(obs0, acts), wm.predict(obs0, acts), rtol=1e-6, atol=1e-7)
+    fa, fb = wm.feature_extractor(3), back.feature_extractor(3)
+    np.testing.assert_allclose(fa(obs0), fb(obs0), rtol=1e-6, atol=1e-7)
+    fa.observe(acts[:, 0]), fb.observe(acts[:, 0])
+    np.testing.assert_allclose(fa(obs0), fb(obs0), rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="config"):
+        bl.WorldModel.load(path, bl.VAEConfig(), bl.MDRNNConfig(loss="nll"))
+    with pytest.raises(ValueError, match="config"):
+        bl.WorldModel.load(path, bl.VAEConfig(beta=1.0), bl.MDRNNConfig())
+
+
+def test_bad_inputs_raise_value_error():
+    wm = random_wm(13)
+    fx = wm.feature_extractor(4)
+    with pytest.raises(ValueError, match="observe"):
+        fx.observe(np.zeros((4, 3), int))                   # before any observation
+    with pytest.raises(ValueError, match="obs"):
+        fx(np.zeros((4, 9), np.float32))
+    with pytest.raises(ValueError, match="obs"):
+        fx(np.zeros((3, 10), np.float32))
+    with pytest.raises(ValueError, match="NaN"):
+        fx(np.full((4, 10), np.nan, np.float32))
+    fx(np.zeros((4, 10), np.float32))
+    with pytest.raises(ValueError, match="joint_action"):
+        fx.observe(np.zeros((4, 2), int))
+    with pytest.raises(ValueError, match="joint_action"):
+        fx.observe(np.full((4, 3), 5))
+    with pytest.raises(ValueError, match="joint_action"):
+        fx.observe(np.zeros((4, 3), np.float32))
+    with pytest.raises(ValueError, match="mask"):
+        fx.reset(np.ones(3, bool))
+    with pytest.raises(ValueError, match="mask"):
+        fx.reset(np.ones(4, int))
+    with pytest.raises(ValueError, match="obs0"):
+        wm.predict(np.zeros((2, 10, 1)), np.zeros((2, 3, 3), int))
+    with pytest.raises(ValueError, match="actions"):
+        wm.predict(np.zeros((2, 10)), np.zeros((3, 3, 3), int))
+    with pytest.raises(ValueError, match="actions"):
+        wm.predict(np.zeros((2, 10)), np.zeros((2, 3), int))
+    with pytest.raises(ValueError, match="data"):
+        bl.train_vae({"next_obs": np.zeros((4, 5, 28))}, verbose=False)
+    with pytest.raises(ValueError, match="data\\['obs'\\]"):
+        bl.train_vae({"obs": np.zeros((4, 5, 7))}, verbose=False)
+    bad = tiny_data()
+    bad["actions"] = bad["actions"][:, :, :2]
+    vae = random_wm().vae
+    with pytest.raises(ValueError, match="actions"):
+        bl.train_mdrnn(bad, vae, verbose=False)
+    with pytest.raises(ValueError, match="loss"):
+        bl.MDRNNConfig(loss="l1")
+    with pytest.raises(ValueError, match="action_encoding"):
+        bl.MDRNNConfig(action_encoding="binary")
+    with pytest.raises(ValueError, match="kind"):
+        bl.mdn_loss(np.zeros((1, 3)), np.zeros((1, 3, 5)), np.zeros((1, 3, 5)), np.zeros((1, 5)), "l1")
