@@ -22,35 +22,50 @@ observation, h_t the LSTM state after reading (z_0, a_0) ... (z_{t-1}, a_{t-1}),
 online as the episode runs (WorldModel.feature_extractor).
 
 Choices the paper leaves open (see also the README):
-  * KL convention. The reconstruction MSE is a mean over the 10 observation dims; the
-    KL is the usual per-sample KL, summed over the 5 latent dims, averaged over the
-    batch. With beta = 1 this is a Gaussian decoder of variance 5 -- wider than the
-    data itself (per-dim variance 1.3 .. 2.1), so the posterior collapses: every latent
-    dim is switched off and z carries no information (measured: 0 active dims). We take
-    beta = VAE_BETA (0.01, an equivalent decoder variance of 0.05): the latent keeps all
-    5 dims active and the KL still keeps q near the prior.
+  * KL convention. The reconstruction MSE is a mean over the 10 observation dims (as in
+    SMAWM); the KL is the usual per-sample KL, summed over the 5 latent dims, averaged
+    over the batch. With beta = 1 this is a Gaussian decoder of variance 5 -- wider than
+    the data itself (per-dim variance 1.3 .. 2.1), so the posterior collapses: measured,
+    0 active latent dims and a reconstruction no better than the mean observation. We
+    take beta = VAE_BETA = 0.01 (an equivalent decoder variance of 0.05): 3 to 5 dims stay
+    active, reconstruction MSE 0.33 .. 0.43 against 1.58 for the mean observation
+    (random-actions data); beta = 0.001 reconstructs no better and doubles the KL.
   * MDRNN inputs and targets are the encoder means mu (deterministic), not samples:
     the agent's features use mu too, and the noise would only blur the targets.
+  * Residual mixture means: mu_k = z_t + (head output), the change of z being what the
+    head predicts (as SMAWM's s_{t+1} = s_t + delta_s_t; parameter count unchanged).
+    One step moves z very little (persistence z_{t+1} = z_t already has MSE ~1e-3), and
+    the absolute head of Ha & Schmidhuber spends its budget relearning the identity
+    through a 10-unit LSTM: measured with the default budget, val MSE 9.1e-4 against
+    persistence 10.5e-4, while the residual head reaches 1.1e-4 .. 4.5e-4. The absolute
+    head stays available: MDRNNConfig(residual=False).
   * LSTM: gate order i, f, g, o (PyTorch's), ONE bias vector per gate (PyTorch's two
     bias vectors b_ih + b_hh are redundant, their sum is the one bias), one
     (in + hidden) x 4H matmul per step, PyTorch's default init U(+-1/sqrt(H)).
-  * Truncated BPTT: windows of `window` = 20 steps tile each 100-step episode; the
+  * Truncated BPTT: windows of `window` = 10 steps tile each 100-step episode; the
     windows of one episode are processed in order and (h, c) is CARRIED from one
     window to the next (detached: no gradient crosses a window boundary), so during
     training the LSTM sees the same state history it sees online, where it runs
-    through whole episodes. Each window is one Adam step.
+    through whole episodes. Each window is one Adam step (10 beat 20: more steps in
+    the same time, and the dynamics need only a few steps of memory).
   * Mixture log std is kept above LOG_STD_MIN by a smooth bound,
     log_std = LOG_STD_MIN + softplus(raw - LOG_STD_MIN), so the NLL stays finite
     for any head output and its gradient never dies. The NLL is summed over the 5
     latent dims and averaged over batch and time; the MSE is a mean over all three.
   * Actions are encoded as in SMAWM: "index" feeds the three action ids as three
-    numbers (the default), "onehot" as 3 x 5 one-hot values.
+    numbers scaled from 0..4 to -1..1 (the default), "onehot" as 3 x 5 one-hot values.
+  * Training defaults (VAE_TRAIN, MDRNN_TRAIN) fit the budget of ~6 s per world model
+    on one core for 1000 x 100-step episodes (measured ~1.4 s VAE + ~3.4 s MDRNN):
+    Adam with a linearly annealed learning rate, MDRNN gradients clipped at norm 1.
+    Validation episodes (10 %) are held out by episode, the same for both stages.
 
 Parameter count (param_breakdown, param_table): encoder 370 + decoder 320 + LSTM 760 +
 head 363 = 1813 for the default reading, against the paper's 2434 (and SMAWM's 1590).
-No natural reading of the paper reaches 2434 exactly; the nearest is one-hot actions,
-PyTorch's two LSTM biases and a head that also predicts reward and done as in the
-public MDRNN implementations: 2355 (param_readings lists them).
+No natural reading of the paper reaches 2434 exactly (param_readings lists them); the
+nearest is one-hot actions (15 inputs), PyTorch's two LSTM biases and a head that also
+predicts reward and done as in the public MDRNN implementations: 2355 (-79). Only
+unnatural readings come closer (2433: no LayerNorm and three hidden layers in both VAE
+networks, one-hot actions, one bias), and they contradict "the same architecture as SMAWM".
 
 Training runs in float32; the gradient checks in the tests run in float64.
 """
@@ -64,7 +79,8 @@ from smawm import (MLP, Adam, Params, check_finite, clip_grad_norm, linear_backw
                    tanh_backward, tanh_forward, torch_uniform)
 
 OBS_DIM = 10                 # the learner's observation
-LEARNER_COLS = slice(8, 18)  # agent_0's columns in the datasets' concatenated (28-value) observation
+JOINT_OBS_DIM = 28           # a dataset's observation: adversary_0 (8) | agent_0 (10) | agent_1 (10)
+LEARNER_COLS = slice(8, 18)  # agent_0's columns in it
 N_AGENTS = 3                 # joint action: adversary_0, agent_0, agent_1 (world order)
 N_ACTIONS = 5
 VAE_BETA = 0.01              # see the module docstring: beta = 1 collapses the latent
@@ -89,6 +105,7 @@ class VAEConfig:
     beta: float = VAE_BETA            # weight of the KL (summed over latent dims, mean over batch)
 
     def __post_init__(self):
+        object.__setattr__(self, "hidden", tuple(self.hidden))    # also when given a list
         if self.obs_dim < 1 or self.latent_dim < 1 or any(h < 1 for h in self.hidden):
             raise ValueError(f"VAEConfig: sizes must be positive, got {self}")
         if not self.beta >= 0:
@@ -147,7 +164,7 @@ class TrainConfig:
         return self.lr * (1.0 - (1.0 - self.lr_final) * progress)
 
 
-# Measured on 1000 x 100-step random-actions episodes, one core: see the report in the README.
+# Measured on 1000 x 100-step episodes, one core: ~1.4 s + ~3.4 s (see the module docstring).
 VAE_TRAIN = TrainConfig(epochs=6, batch_size=512, lr=3e-3, lr_final=0.3)
 MDRNN_TRAIN = TrainConfig(epochs=9, batch_size=64, lr=2e-2, lr_final=0.1, max_grad_norm=1.0)
 
@@ -170,7 +187,7 @@ def _check_array(x, what, ndim, last=None, dtype_kind="f"):
     return x
 
 
-def _check_actions(a, what, n_agents=N_AGENTS, n_actions=N_ACTIONS):
+def _check_actions(a, what, n_actions=N_ACTIONS):
     if np.min(a, initial=0) < 0 or np.max(a, initial=0) >= n_actions:
         raise ValueError(f"{what}: action ids must be in 0..{n_actions - 1}")
     return a
@@ -226,7 +243,7 @@ def _learner_obs(data, key):
     x = _check_array(_get(data, key), f"data[{key!r}]", 3)
     if x.shape[-1] == OBS_DIM:               # already the learner's columns
         return x.astype(np.float32)
-    if x.shape[-1] < LEARNER_COLS.stop:
+    if x.shape[-1] != JOINT_OBS_DIM:
         raise ValueError(f"data[{key!r}]: expected (E, T, 28) joint or (E, T, 10) learner observations, got {x.shape}")
     return x[..., LEARNER_COLS].astype(np.float32)
 
@@ -242,7 +259,8 @@ class Progress:
             return
         elapsed = time.perf_counter() - self.t0
         eta = elapsed / done * (self.total - done)
-        figs = "  ".join(f"{k} {v:.4f}" for k, v in figures.items())
+        figs = "  ".join(f"{k} {v}" if isinstance(v, (int, np.integer)) else f"{k} {v:.4g}"
+                         for k, v in figures.items())
         print(f"{self.what} epoch {done}/{self.total}  {figs}  ({elapsed:.1f}s, ETA {eta:.1f}s)", flush=True)
 
 
@@ -890,11 +908,23 @@ def benchmark(n_episodes=200, seconds=1.0):
         opt.step()
         n += bs * W
     mdrnn_rate = n / (time.perf_counter() - t0)
+
+    B = 64
+    fx = WorldModel(VAE(vae_cfg, P), MDRNN(m_cfg, Pm)).feature_extractor(B)
+    obs, acts = X[:B], data["actions"][:B, 0]
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        fx(obs)
+        fx.observe(acts)
+        n += B
+    feat_rate = n / (time.perf_counter() - t0)
     return [{"what": "WM VAE training", "value": vae_rate, "unit": "samples/s",
              "note": f"batch {VAE_TRAIN.batch_size} observations, float32, forward+backward+Adam"},
             {"what": "WM MDRNN training", "value": mdrnn_rate, "unit": "samples/s",
              "note": f"batch {MDRNN_TRAIN.batch_size} episodes x window {W} steps, {m_cfg.loss} loss, "
-                     f"float32, BPTT+Adam; a sample is one time step of one episode"}]
+                     f"float32, BPTT+Adam; a sample is one time step of one episode"},
+            {"what": "WM online features", "value": feat_rate, "unit": "world-steps/s",
+             "note": f"{B} worlds: encode + [z, h] + one LSTM step per call"}]
 
 
 if __name__ == "__main__":

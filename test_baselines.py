@@ -1,7 +1,5 @@
 """Tests of the World Model baseline (baselines.py): gradients, stability, training,
 online features, save/load, input checks. Gradient checks in float64, seeded throughout."""
-import dataclasses
-
 import numpy as np
 import pytest
 
