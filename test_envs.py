@@ -264,21 +264,34 @@ def test_adversarial_expert_targets_landmark_nearest_to_any_good_agent():
 
 
 # --------------------------------------------------------------------------- benchmark
+def same_mean(mean, ci, ref_mean, ref_ci):
+    """Two independent estimates agree at the 5% level: |difference| within 1.96 standard
+    errors of the difference (each 95% half-width is 1.96 of its standard error)."""
+    return abs(mean - ref_mean) <= np.hypot(ci, ref_ci)
+
+
 def test_scripted_learners_reproduce_reference_returns():
-    for name, (ref_mean, ref_ci) in envs.REFERENCE_RETURNS.items():
+    # random and still reproduce MPE2's figures (300 episodes each, as measured there)
+    for name in ("random", "still"):
+        ref_mean, ref_ci = envs.REFERENCE_RETURNS[name]
         mean, ci = envs.mean_ci(envs.evaluate_scripted(name, n_episodes=300, seed=0))
-        assert abs(mean - ref_mean) <= ref_ci + ci, (name, mean, ci, ref_mean, ref_ci)
-    # ordering is robust: random < still < follow_goal
+        assert same_mean(mean, ci, ref_mean, ref_ci), (name, mean, ci, ref_mean, ref_ci)
+    # the reference follow(goal) figure is reproduced by the paper's code's follow(),
+    # which takes a random action with probability 0.5 (its default eps)
+    ref_mean, ref_ci = envs.REFERENCE_RETURNS["follow_goal"]
+    mean, ci = envs.mean_ci(envs.evaluate_scripted("follow_goal", n_episodes=300, seed=0, eps=0.5))
+    assert same_mean(mean, ci, ref_mean, ref_ci), (mean, ci)
+
+
+def test_noiseless_follow_goal_is_below_the_reference():
+    # A finding, pinned: always following the goal exactly earns less than the reference
+    # 41.6 +- 3.6 (the adversary reads the straight path); 36.6 +- 0.4 over 20,000 episodes.
+    mean, ci = envs.mean_ci(envs.evaluate_scripted("follow_goal", n_episodes=2000, seed=0))
+    ref_mean, ref_ci = envs.REFERENCE_RETURNS["follow_goal"]
+    assert not same_mean(mean, ci, ref_mean, ref_ci)
+    assert 35.0 < mean < 38.5
     means = [envs.evaluate_scripted(n, 300, seed=1).mean() for n in ("random", "still", "follow_goal")]
     assert means[0] < means[1] < means[2]
-
-
-def test_noisy_follow_goal_matches_reference_closely():
-    # The reference 41.6 +- 3.6 is best matched by follow_goal with eps = 0.5 (the original
-    # repository's follow() default); the noiseless learner's long-run mean is ~36.8.
-    mean, ci = envs.mean_ci(envs.evaluate_scripted("follow_goal", n_episodes=2000, seed=0, eps=0.5))
-    ref_mean, ref_ci = envs.REFERENCE_RETURNS["follow_goal"]
-    assert abs(mean - ref_mean) <= ref_ci
 
 
 def test_benchmark_auto_reset_and_joint_action():
