@@ -63,22 +63,40 @@ Choices (SPEC is silent on them):
     cut there. truncation="terminal" is the alternative.
   * Rewards are scaled by reward_scale = 0.1 for learning (the logged returns are
     the env's). With bootstrapped truncation and gamma = 0.99 the values are about
-    r / (1 - gamma) ~ 50; at that scale a small tanh critic with a clipped global
-    gradient norm takes most of the run to even reach the targets (explained
-    variance stayed near 0). A fixed scale keeps everything deterministic.
+    r / (1 - gamma) ~ 50; at that scale the small tanh critic, whose gradient shares
+    one clipped global norm with the actor's, lagged far behind its targets
+    (explained variance ~0 for the whole run) and the return at 300k was lower
+    (48.6 against 54.3, one seed). A fixed scale keeps everything deterministic.
   * No feature or observation normalization: raw benchmark observations are
     relative positions of order 1, and the world-model features come out of small
     MLPs / an LSTM with values of order 1. (An extractor that needs scaling scales
     inside __call__.)
   * Advantages are normalized per minibatch (CleanRL); value clipping is off by
-    default (as in SB3; measured slightly worse here); the learning rate anneals
-    linearly to 0 over the run.
+    default (as in SB3); the learning rate anneals linearly to 0 over the run.
   * Float32 everywhere in the networks and the batch; gradient checks use float64.
-  * The defaults (below) were tuned on the benchmark for return at 300k and 1M
-    steps AND for training speed on 2 shared cores: hidden (32, 32) learned as well
-    as (64, 64) at both budgets and is ~2.5x cheaper; 128 worlds x 64 steps, 3 epochs
-    of 4 minibatches of 2048 and lr 2.5e-3 (a bigger step than SB3's 3e-4, since there
-    are ~20x fewer gradient steps per sample than SB3's 10 epochs of 400).
+
+Defaults and measurements (benchmark, raw observations; deterministic = argmax
+actions, as SB3's evaluate_policy; 1000 held-out episodes per policy, reset seed
+EVAL_SEED_BASE + training seed; `python ppo.py --seeds 0,1,2`):
+    budget                  det. return (95% CI)              stochastic     SB3 PPO
+    300k (294,912 steps)    54.3, 54.9, 55.1 (+-2.3) mean 54.8    52.3 52.3 53.4   50 +- 4.6
+    1M   (999,424 steps)    55.3, 56.0, 57.0 (+-2.2) mean 56.1    54.3 54.6 55.8   54 +- 4.8
+Tuning, 1M steps, mean of 3 seeds x 4000 episodes (+-0.7): the defaults 55.1;
+truncation="terminal" 51.7 (explained variance 0.57 against 1.00); clip_vloss 54.2;
+2 epochs 52.4; hidden (64, 64) 54.2 (2 seeds) at 2.5x the cost. At 300k most
+variants (lr 1.5e-3..4e-3, ent_coef 0.003, gamma 0.97, 4..16 minibatches,
+max_grad_norm 2, vf_coef 1) landed within noise of each other (51-54); rollouts of
+32 steps (48-51), gae_lambda 0.9 (49) and ent_coef 0 (50) were worse. Why these defaults: 128 worlds x 64
+steps make a batch of 8192 whose env steps are cheap (the benchmark's per-step
+overhead is shared by 128 worlds); 3 epochs of 4 minibatches of 2048 is the least
+update work that still learns at 1M; lr 2.5e-3 is a bigger step than SB3's 3e-4
+because there are ~17x fewer gradient steps per sample than SB3's 10 epochs of 400;
+hidden (32, 32) learns as well as (64, 64) here and halves the tanh work, the
+largest single cost (tanh of float32 runs at ~6-11 ns per element on this machine).
+Speed (python run_all.py bench, 2 shared cores): ~80,000 env-steps/s on raw
+observations and ~72,000 on the SMAWM encoder's features, rollout and updates
+included (SB3: ~2,700). Multi-threaded OpenBLAS does not help at these sizes and can
+be several times slower when the other core is busy: OPENBLAS_NUM_THREADS=1.
 """
 import json
 import math
@@ -572,11 +590,12 @@ def evaluate(policy, env, extractor, n_episodes=200, seed=12345, deterministic=T
 # ----------------------------------------------------------------------------------
 
 def save_curve(history, path, references=REFERENCES):
-    """Write the learning curve: `path` ending in .json -> the history as JSON;
-    .png -> the plot (x env steps, y mean episode return, reference lines); any other
-    ending -> both, as path + ".json" and path + ".png". Returns the paths written."""
+    """Write learning curves (one history from train(), or a list of them): `path`
+    ending in .json -> the history as JSON; .png -> the plot (x env steps, y mean
+    episode return, reference lines); any other ending -> both, as path + ".json"
+    and path + ".png". Returns the paths written."""
     path = os.fspath(path)
-    root, ext = os.path.splitext(path)
+    ext = os.path.splitext(path)[1]
     paths = [path] if ext in (".json", ".png") else [path + ".json", path + ".png"]
     for p in paths:
         if p.endswith(".json"):
@@ -595,13 +614,15 @@ def _plot_curve(histories, path, references):
         histories = [histories]
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for h in histories:
-        ax.plot(h["env_steps"], h["mean_return"], lw=1.2, label=f"{h['run']} (seed {h['seed']})")
+        x, y = np.array(h["env_steps"], float), np.array(h["mean_return"], float)
+        ok = np.isfinite(y)                  # updates in which no episode ended have no return
+        ax.plot(x[ok], y[ok], lw=1.0, alpha=0.85, label=f"{h['run']} (seed {h['seed']})")
     for (name, y), style in zip(references.items(), (":", "--", "-.", "-")):
-        ax.axhline(y, color="gray", ls=style, lw=1, label=name)
+        ax.axhline(y, color="k", ls=style, lw=1, label=name)
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("mean episode return")
+    ax.set_ylabel("mean return of the episodes ending in the update")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -666,7 +687,7 @@ def main(argv=None):
     ap.add_argument("--seeds", default="0", help="comma-separated training seeds")
     ap.add_argument("--steps", default="300000,1000000", help="comma-separated total_steps")
     ap.add_argument("--episodes", type=int, default=1000, help="held-out evaluation episodes")
-    ap.add_argument("--curve", default="/tmp/ppo_curve.png")
+    ap.add_argument("--curve", default="/tmp/ppo_curve", help="writes CURVE.json and CURVE.png")
     args = ap.parse_args(argv)
     histories = []
     for steps in (int(x) for x in args.steps.split(",")):
@@ -681,8 +702,8 @@ def main(argv=None):
                                seed=EVAL_SEED_BASE + seed, deterministic=det)
                 print(f"{name} seed {seed} {'deterministic' if det else 'stochastic   '}: "
                       f"{res['mean']:.2f} +- {res['ci95']:.2f} (95% CI, {args.episodes} held-out episodes)")
-    _plot_curve(histories, args.curve, REFERENCES)
-    print(f"learning curves -> {args.curve}")
+    paths = save_curve(histories, args.curve)
+    print(f"learning curves -> {', '.join(paths)}")
 
 
 if __name__ == "__main__":
