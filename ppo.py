@@ -93,9 +93,10 @@ update work that still learns at 1M; lr 2.5e-3 is a bigger step than SB3's 3e-4
 because there are ~17x fewer gradient steps per sample than SB3's 10 epochs of 400;
 hidden (32, 32) learns as well as (64, 64) here and halves the tanh work, the
 largest single cost (tanh of float32 runs at ~6-11 ns per element on this machine).
-Speed (python run_all.py bench, 2 shared cores): ~80,000 env-steps/s on raw
-observations and ~72,000 on the SMAWM encoder's features, rollout and updates
-included (SB3: ~2,700). Multi-threaded OpenBLAS does not help at these sizes and can
+Speed (benchmark(), 2 shared cores, load ~1.5): 80,000-90,000 env-steps/s on raw
+observations and 72,000-81,000 on the SMAWM encoder's features, rollout and updates
+included (SB3: ~2,700); the higher figures under run_all.py bench, whose allocator
+warm-up spares fresh-page faults. Multi-threaded OpenBLAS does not help at these sizes and can
 be several times slower when the other core is busy: OPENBLAS_NUM_THREADS=1.
 """
 import json
@@ -660,22 +661,25 @@ def _smawm_extractor():
             "STAND-IN 10-10-10-15 LayerNorm/ReLU MLP features (smawm.SMAWM not found)")
 
 
-def benchmark(total_steps=262_144):
+def benchmark(total_steps=131_072, repeats=2):
     """PPO training throughput: environment steps per second, rollout and updates
-    included, default config, on raw observations and on SMAWM-encoder features."""
+    included, default config, on raw observations and on SMAWM-encoder features.
+    Best of `repeats` short runs: on a shared machine a run can be slowed down by
+    someone else's burst (multi-threaded BLAS suffers most)."""
     import envs
     cfg = PPOConfig(total_steps=total_steps)
-    note = (f"{cfg.num_envs} worlds x {cfg.rollout_len} steps, {cfg.epochs} epochs x {cfg.minibatches} "
-            f"minibatches, hidden {cfg.hidden}, {cfg.num_updates} updates; {os.cpu_count()} cores, "
-            f"{_blas_threads()}")
+    note = (f"best of {repeats} x {cfg.num_updates} updates of {cfg.num_envs} worlds x {cfg.rollout_len} steps, "
+            f"{cfg.epochs} epochs x {cfg.minibatches} minibatches, hidden {cfg.hidden}; "
+            f"{os.cpu_count()} cores, {_blas_threads()}")
     rows = []
     for fx, label in ((RawFeatures(envs.Benchmark.obs_dim), "raw observations (10)"), _smawm_extractor()):
-        env = envs.Benchmark(num_envs=cfg.num_envs)
-        t = time.perf_counter()
-        train(env, fx, cfg, seed=0, verbose=False, run_name="bench")
-        rows.append({"what": f"PPO training, {label}",
-                     "value": cfg.num_updates * cfg.batch_size / (time.perf_counter() - t),
-                     "unit": "env-steps/s", "note": note})
+        best = 0.0
+        for _ in range(repeats):
+            env = envs.Benchmark(num_envs=cfg.num_envs)
+            t = time.perf_counter()
+            train(env, fx, cfg, seed=0, verbose=False, run_name="bench")
+            best = max(best, cfg.num_updates * cfg.batch_size / (time.perf_counter() - t))
+        rows.append({"what": f"PPO training, {label}", "value": best, "unit": "env-steps/s", "note": note})
     return rows
 
 
