@@ -12,81 +12,153 @@ returns the gradients of the input and of the layer's parameters. On top of them
   save_params / load_params   a checked .npz format (version, kind, config, checksum).
   grad_check                  central finite differences in float64.
 
-Part 2, SMAWM (below the kit).
+Part 2, SMAWM (Structured Multi-Agent World Models, below the kit). The learner's
+observation o_t (10 values) is encoded into K = 3 agent slots of D = 5 values each,
+s_t (B, K, D); a one-round graph neural network over all ordered agent pairs predicts
+every slot's change from the joint action, delta_s_t = T(s_t, a_t); a decoder maps a
+state back to an observation. Encoder, transition and decoder are trained jointly on
+
+    MSE(o_t, dec(s_t)) + MSE(o_{t+1}, dec(s_t + delta_s_t)),
+
+with every backward pass written out by hand. The agent's features are the 15 values
+of s_t. SMAWMConfig / SMAWM (loss, encode, transition, decode, predict, save, load),
+TrainConfig / train_smawm, transitions, plot_history; benchmark() at the very end.
 
 Initialization: Linear layers use PyTorch's default, W, b ~ U(-1/sqrt(fan_in), +1/sqrt(fan_in));
 `init="orthogonal"` gives orthogonal weights with a gain and zero biases (what PPO wants).
 LayerNorm starts as the identity (gain 1, bias 0).
 """
+import functools
 import hashlib
 import json
+import math
 import os
+import subprocess
+import sys
 import tempfile
-from dataclasses import dataclass
+import time
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
 LN_EPS = 1e-5          # LayerNorm's epsilon, as in PyTorch
-FORMAT_VERSION = 1     # of the parameter files written by save_params
+FORMAT_VERSION = 2     # of the parameter files written by save_params (2: shapes as an ordered list)
 
 
 # ----------------------------------------------------------------------------------
 # Layers: forward returns (out, cache); backward takes (dout, cache).
 # x may carry any number of leading axes: (B, I), (B, K, I), (B, K, K, I) ...
+#
+# Speed note. Our networks are narrow (10 features) and the batches long (thousands
+# of rows), and NumPy's elementwise loops and reductions run along the LAST memory
+# axis: with a C-ordered (N, 10) array each inner loop is only 10 long and the
+# overhead dominates. So the Linear layer hands back its output "feature-major":
+# the logical shape is still (..., O), but memory holds all N values of feature 0,
+# then all of feature 1, ... (the transpose of a C array). Every layer after it
+# (LayerNorm, ReLU, the next Linear) then loops along N. The means over the 10
+# features and the sums over the N rows are matrix-vector products (BLAS), also
+# several times faster than NumPy's reductions here. None of this changes the math:
+# inputs in any memory order give the same results (up to float rounding).
 # ----------------------------------------------------------------------------------
 
+@functools.lru_cache(maxsize=64)
+def _constant(shape, value, dtype):
+    """A read-only array full of `value`, made once per (shape, value, dtype)."""
+    a = np.full(shape, value, dtype=dtype)
+    a.flags.writeable = False
+    return a
+
+
+def _rows(x):
+    """(..., F) -> (N, F) over all leading axes (a view whenever the memory order allows)"""
+    return x if x.ndim == 2 else x.reshape(-1, x.shape[-1])
+
+
+def _feature_dot(x, v):
+    """(..., F) @ v (F, 1) -> (..., 1): a weighted sum over the last axis, one BLAS call."""
+    out = _rows(x) @ v
+    return out if x.ndim == 2 else out.reshape(*x.shape[:-1], 1)
+
+
+def _feature_mean(x):
+    """(..., F) -> (..., 1): the mean over the last axis."""
+    F = x.shape[-1]
+    return _feature_dot(x, _constant((F, 1), 1.0 / F, x.dtype))
+
+
+def _row_sum(x):
+    """(..., F) -> (F,): the sum over every leading axis (the batch)."""
+    x = _rows(x)
+    return _constant((x.shape[0],), 1.0, x.dtype) @ x
+
+
+def empty_feature_major(shape, dtype):
+    """An uninitialized array of logical shape (..., F) laid out feature-major, i.e. the
+    memory of a C array (F, ...). Fill it by slices; reshaping its leading axes is free."""
+    return np.empty((shape[-1], *shape[:-1]), dtype).transpose(*range(1, len(shape)), 0)
+
+
 def linear_forward(x, W, b):
-    """out = x W + b.   x (..., I), W (I, O), b (O,) -> out (..., O)"""
-    return x @ W + b, (x, W)
+    """out = x W + b.   x (..., I), W (I, O), b (O,) -> out (..., O), feature-major"""
+    out = (W.T @ _rows(x).T).T                # (N, O), computed as (O, I) @ (I, N)
+    out += b
+    return (out if x.ndim == 2 else out.reshape(*x.shape[:-1], W.shape[1])), (x, W)
 
 
-def linear_backward(dout, cache):
-    """dout (..., O) -> dx (..., I), dW (I, O), db (O,)"""
+def linear_backward(dout, cache, need_dx=True):
+    """dout (..., O) -> dx (..., I) (None if not need_dx), dW (I, O), db (O,)"""
     x, W = cache
-    dx = dout @ W.T
-    dW = x.reshape(-1, x.shape[-1]).T @ dout.reshape(-1, dout.shape[-1])
-    db = dout.reshape(-1, dout.shape[-1]).sum(axis=0)
-    return dx, dW, db
+    d2 = _rows(dout)                          # (N, O)
+    dW = _rows(x).T @ d2                      # (I, O)
+    if not need_dx:                           # a network's first layer, when x is data
+        return None, dW, _row_sum(d2)
+    dx = (W @ d2.T).T                         # (N, I), feature-major
+    return (dx if x.ndim == 2 else dx.reshape(x.shape)), dW, _row_sum(d2)
 
 
 def layernorm_forward(x, g, b, eps=LN_EPS):
     """Normalize each feature vector to zero mean and unit variance, then scale and shift.
     x (..., F), g (F,), b (F,) -> out (..., F)"""
-    mu = x.mean(axis=-1, keepdims=True)                      # (..., 1)
-    xc = x - mu
-    rstd = 1.0 / np.sqrt((xc * xc).mean(axis=-1, keepdims=True) + eps)
-    xhat = xc * rstd                                         # (..., F)
-    return xhat * g + b, (xhat, rstd, g)
+    xhat = x - _feature_mean(x)                              # (..., F) centred
+    rstd = 1.0 / np.sqrt(_feature_mean(xhat * xhat) + eps)   # (..., 1)
+    xhat *= rstd                                             # (..., F) normalized
+    out = xhat * g
+    out += b
+    return out, (xhat, rstd, g)
 
 
 def layernorm_backward(dout, cache):
-    """The standard closed form: dx = rstd * (dxhat - mean(dxhat) - xhat * mean(dxhat * xhat))."""
+    """The standard closed form: dx = rstd * (dxhat - mean(dxhat) - xhat * mean(dxhat * xhat)),
+    dxhat = dout * g. Both means are taken as matrix-vector products with g / F, which
+    saves forming dxhat * xhat: mean(dxhat * xhat) = (dout * xhat) @ (g / F)."""
     xhat, rstd, g = cache
-    dxhat = dout * g
-    dx = rstd * (dxhat - dxhat.mean(axis=-1, keepdims=True)
-                 - xhat * (dxhat * xhat).mean(axis=-1, keepdims=True))
     F = dout.shape[-1]
-    dg = (dout * xhat).reshape(-1, F).sum(axis=0)
-    db = dout.reshape(-1, F).sum(axis=0)
-    return dx, dg, db
+    g_mean = (g / F).reshape(F, 1)                           # (F, 1)
+    dout_xhat = dout * xhat                                  # (..., F), also gives dg
+    dx = dout * g                                            # dxhat
+    dx -= _feature_dot(dout, g_mean)
+    dx -= xhat * _feature_dot(dout_xhat, g_mean)
+    dx *= rstd
+    return dx, _row_sum(dout_xhat), _row_sum(dout)
 
 
-def relu_forward(x):
-    out = np.maximum(x, 0)
-    return out, out            # the output is enough to know where the gradient flows
+def relu_forward(x, out=None):
+    """out= may be x itself (the MLP does that: it owns its intermediate arrays)."""
+    mask = x > 0
+    return np.multiply(x, mask, out=out), mask    # as np.maximum(x, 0), twice as fast here
 
 
-def relu_backward(dout, cache):
-    return dout * (cache > 0)
+def relu_backward(dout, cache, out=None):
+    return np.multiply(dout, cache, out=out)      # the gradient flows where the input was positive
 
 
-def tanh_forward(x):
-    out = np.tanh(x)
+def tanh_forward(x, out=None):
+    out = np.tanh(x, out=out)
     return out, out
 
 
-def tanh_backward(dout, cache):
-    return dout * (1.0 - cache * cache)
+def tanh_backward(dout, cache, out=None):
+    return np.multiply(dout, 1.0 - cache * cache, out=out)
 
 
 ACTIVATIONS = {"relu": (relu_forward, relu_backward), "tanh": (tanh_forward, tanh_backward)}
@@ -95,7 +167,8 @@ ACTIVATIONS = {"relu": (relu_forward, relu_backward), "tanh": (tanh_forward, tan
 def mse_loss(pred, target):
     """Mean over every element (batch and dims), as torch.nn.MSELoss. -> loss, dpred"""
     diff = pred - target
-    return float((diff * diff).mean()), (2.0 / diff.size) * diff
+    flat = diff.ravel(order="K")       # a view in whatever memory order diff has
+    return float(flat @ flat) / diff.size, (2.0 / diff.size) * diff
 
 
 # ----------------------------------------------------------------------------------
@@ -206,6 +279,9 @@ class MLP:
             raise ValueError(f"MLP {self.name!r}: sizes must be at least two positive ints, got {self.sizes}")
         if self.act not in ACTIVATIONS:
             raise ValueError(f"MLP {self.name!r}: act must be one of {list(ACTIVATIONS)}, got {self.act!r}")
+        # each layer's parameter names (W, b, g, beta), spelled once: forward and backward run often
+        object.__setattr__(self, "_names", tuple(
+            tuple(f"{self.name}.{i}.{p}" for p in ("W", "b", "g", "beta")) for i in range(len(self.sizes) - 1)))
 
     @property
     def n_layers(self):
@@ -248,32 +324,32 @@ class MLP:
         """x (..., in) -> out (..., out), cache"""
         act_f = ACTIVATIONS[self.act][0]
         caches = []
-        for i in range(self.n_layers):
-            pre = f"{self.name}.{i}"
-            x, c_lin = linear_forward(x, P[pre + ".W"], P[pre + ".b"])
+        for i, (W, b, g, beta) in enumerate(self._names):
+            x, c_lin = linear_forward(x, P[W], P[b])
             c_norm = c_act = None
             if i < self.n_layers - 1:
                 if self.norm:
-                    x, c_norm = layernorm_forward(x, P[pre + ".g"], P[pre + ".beta"])
-                x, c_act = act_f(x)
+                    x, c_norm = layernorm_forward(x, P[g], P[beta])
+                x, c_act = act_f(x, out=x)     # in place: x is a fresh array no cache holds
             caches.append((c_lin, c_norm, c_act))
         return x, caches
 
-    def backward(self, P, dout, caches):
-        """dout (..., out) -> dx (..., in); parameter gradients are ADDED into P.grad."""
+    def backward(self, P, dout, caches, need_dx=True):
+        """dout (..., out) -> dx (..., in) (None if not need_dx: the input was data);
+        parameter gradients are ADDED into P.grad."""
         act_b = ACTIVATIONS[self.act][1]
         for i in reversed(range(self.n_layers)):
-            pre = f"{self.name}.{i}"
+            W, b, g, beta = self._names[i]
             c_lin, c_norm, c_act = caches[i]
-            if c_act is not None:
-                dout = act_b(dout, c_act)
+            if c_act is not None:             # dout came fresh from the Linear above: reuse it
+                dout = act_b(dout, c_act, out=dout)
             if c_norm is not None:
-                dout, dg, db = layernorm_backward(dout, c_norm)
-                P.grad[pre + ".g"] += dg
-                P.grad[pre + ".beta"] += db
-            dout, dW, db = linear_backward(dout, c_lin)
-            P.grad[pre + ".W"] += dW
-            P.grad[pre + ".b"] += db
+                dout, dg, dbeta = layernorm_backward(dout, c_norm)
+                P.grad[g] += dg
+                P.grad[beta] += dbeta
+            dout, dW, db = linear_backward(dout, c_lin, need_dx=need_dx or i > 0)
+            P.grad[W] += dW
+            P.grad[b] += db
         return dout
 
 
@@ -317,9 +393,23 @@ def clip_grad_norm(P, max_norm):
 
 def check_finite(value, what, step=None):
     """Stop a training run that has produced NaN or inf, saying which run and which step."""
-    if not np.all(np.isfinite(value)):
+    if not (math.isfinite(value) if isinstance(value, float) else np.all(np.isfinite(value))):
         at = f" at step {step}" if step is not None else ""
         raise FloatingPointError(f"{what}: non-finite value{at}")
+
+
+def keep_freed_memory():
+    """Make the C allocator keep freed memory for reuse (glibc malloc, i.e. Linux).
+
+    A training step allocates a few MB of fresh arrays and frees them again. At first
+    glibc serves blocks above 128 KB with fresh mmap'ed pages and hands them back on
+    free, so every step page-faults the same megabytes in again: at batch 1024 about
+    1,000 faults, a third of a SMAWM step. Freeing one large mmap'ed block raises
+    glibc's threshold to that block's size (its documented dynamic mmap threshold), and
+    from then on the step's arrays are recycled from the heap. run_all.py's bench does
+    the same. Harmless elsewhere: it allocates and frees 16 MB."""
+    block = np.ones(2_000_000)     # 16 MB: below glibc's 32 MB cap for the dynamic threshold
+    del block
 
 
 # ----------------------------------------------------------------------------------
@@ -334,7 +424,7 @@ def save_params(path, P, kind, config):
     """Write P to an .npz with a header: format version, model kind, its config (a
     JSON-able dict), the parameter shapes and a checksum. Atomic: temp file + rename."""
     meta = {"format_version": FORMAT_VERSION, "kind": kind, "config": config,
-            "dtype": P.dtype.str, "shapes": {k: list(v) for k, v in P.shapes.items()},
+            "dtype": P.dtype.str, "shapes": [[k, list(v)] for k, v in P.shapes.items()],  # a list: keeps the order
             "sha256": _checksum(P)}
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
@@ -364,7 +454,10 @@ def load_params(path, kind, config):
     want = json.loads(json.dumps(config, sort_keys=True))
     if meta.get("config") != want:
         raise ValueError(f"{path}: config {meta.get('config')} does not match the expected {want}")
-    P = Params({k: tuple(v) for k, v in meta["shapes"].items()}, np.dtype(meta["dtype"]))
+    try:      # [[name, shape], ...] in the order of the flat vector (a JSON dict would get sorted)
+        P = Params({str(k): tuple(int(d) for d in v) for k, v in meta["shapes"]}, np.dtype(meta["dtype"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: malformed header, no usable shapes/dtype ({type(e).__name__}: {e})") from None
     if flat.shape != P.flat.shape or flat.dtype != P.dtype:
         raise ValueError(f"{path}: parameter vector of shape {flat.shape} {flat.dtype}, "
                          f"expected {P.flat.shape} {P.dtype}")
@@ -411,3 +504,627 @@ def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
         denom = np.linalg.norm(ana) + np.linalg.norm(num)
         errors[name] = 0.0 if denom == 0 else float(np.linalg.norm(ana - num) / denom)
     return errors
+
+
+# ==================================================================================
+# Part 2: SMAWM, the structured multi-agent world model
+# ==================================================================================
+#
+#   o_t (B, 10) --encoder--> s_t (B, K, D)          one D-vector per agent slot
+#   e_ij      = f_edge([s_i, s_j])                  every ordered pair i != j
+#   delta_s_j = f_node([s_j, a_j, sum_{i != j} e_ij])
+#   s_{t+1}   = s_t + delta_s_t
+#   loss      = MSE(o_t, dec(s_t)) + MSE(o_{t+1}, dec(s_{t+1}))
+#
+# Inside the transition the agent axis comes FIRST: nodes are (K, B, .) and edges
+# (P, B, .) with P = K(K-1) pairs sorted by receiver, so "all edges into node j" is
+# a contiguous block of K-1 rows and the message sum is a reshape + sum, with no
+# Python loop over pairs and no np.add.at. The public API speaks (B, K*D): the
+# 15 features an agent sees.
+
+N_ACTIONS = 5                  # MPE's discrete actions: none, left, right, down, up
+LEARNER_COLS = slice(8, 18)    # agent_0's 10 values in a dataset's 28-value joint observation
+ACTION_ENCODINGS = ("index", "onehot")
+SMAWM_KIND = "smawm"           # the `kind` written into saved parameter files
+
+
+@dataclass(frozen=True)
+class SMAWMConfig:
+    """SMAWM's architecture. The defaults are the paper's 1590-parameter model.
+
+    hidden applies to the encoder and the decoder, gnn_hidden to f_edge and f_node:
+    the paper's 1850-parameter model is SMAWMConfig(hidden=(10, 10, 10)) (our reading:
+    the extra layer goes into encoder and decoder), the 2110 one SMAWMConfig(latent_dim=10).
+    action_encoding "index" feeds each agent's action id as ONE number, scaled from
+    0..4 to -1..1 ((a - 2) / 2, the range of the observations); "onehot" feeds 5.
+    """
+    latent_dim: int = 5            # D, per agent slot
+    hidden: tuple = (10, 10)       # encoder and decoder hidden layers
+    gnn_hidden: tuple = (10, 10)   # f_edge and f_node hidden layers
+    message_dim: int = 10          # size of an edge message e_ij
+    action_encoding: str = "index"
+    n_agents: int = 3              # K: adversary_0, agent_0, agent_1 (world order)
+    obs_dim: int = 10              # the learner's observation
+    n_actions: int = N_ACTIONS
+
+    def __post_init__(self):
+        # tuples, also when the config comes back from JSON as lists
+        object.__setattr__(self, "hidden", tuple(self.hidden))
+        object.__setattr__(self, "gnn_hidden", tuple(self.gnn_hidden))
+        for name in ("latent_dim", "message_dim", "obs_dim", "n_actions"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and v >= 1):
+                raise ValueError(f"SMAWMConfig.{name} must be a positive int, got {v!r}")
+        if not (isinstance(self.n_agents, (int, np.integer)) and self.n_agents >= 2):
+            raise ValueError(f"SMAWMConfig.n_agents must be an int >= 2, got {self.n_agents!r}")
+        for name in ("hidden", "gnn_hidden"):
+            v = getattr(self, name)
+            if not all(isinstance(h, (int, np.integer)) and h >= 1 for h in v):
+                raise ValueError(f"SMAWMConfig.{name} must be a tuple of positive ints, got {v!r}")
+        if self.action_encoding not in ACTION_ENCODINGS:
+            raise ValueError(f"SMAWMConfig.action_encoding must be one of {ACTION_ENCODINGS}, "
+                             f"got {self.action_encoding!r}")
+
+    @property
+    def action_dim(self):
+        """A: what one agent's action takes in f_node's input."""
+        return 1 if self.action_encoding == "index" else self.n_actions
+
+
+# The three sizes the paper studies (Fig. 4), by parameter count.
+PAPER_CONFIGS = {1590: SMAWMConfig(), 1850: SMAWMConfig(hidden=(10, 10, 10)),
+                 2110: SMAWMConfig(latent_dim=10)}
+
+
+def encode_actions(actions, cfg, dtype):
+    """Joint actions (B, K) ints -> (K, B, A): agent axis first, as the transition wants."""
+    a = actions.T                                            # (K, B)
+    if cfg.action_encoding == "index":
+        return ((a.astype(dtype) - 2) / 2)[..., None]        # (K, B, 1) in [-1, 1]
+    return np.eye(cfg.n_actions, dtype=dtype)[a]             # (K, B, n_actions)
+
+
+def _check_obs(x, name, obs_dim, dtype, batch=None):
+    x = np.asarray(x)
+    if x.ndim != 2 or x.shape[1] != obs_dim or (batch is not None and x.shape[0] != batch):
+        want = f"({batch if batch is not None else 'B'}, {obs_dim})"
+        raise ValueError(f"{name}: expected shape {want}, got {x.shape}")
+    if not np.issubdtype(x.dtype, np.number) or np.issubdtype(x.dtype, np.complexfloating):
+        raise ValueError(f"{name}: expected real numbers, got dtype {x.dtype}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"{name}: contains NaN or inf")
+    return x.astype(dtype, copy=False)
+
+
+def _check_actions(a, name, shape, n_actions):
+    a = np.asarray(a)
+    if a.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape} (joint actions, world order), got {a.shape}")
+    if not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"{name}: expected integer action ids, got dtype {a.dtype}")
+    if a.size and (a.min() < 0 or a.max() >= n_actions):
+        raise ValueError(f"{name}: action ids must be in 0..{n_actions - 1}, got {a.min()}..{a.max()}")
+    return a
+
+
+class SMAWM:
+    """The world model: parameters in one Params `P`, the four networks as MLPs.
+
+    model = SMAWM(SMAWMConfig(), seed=0)            float32 for training
+    model = SMAWM(cfg, seed=0, dtype=np.float64)    for gradient checks
+    """
+
+    def __init__(self, cfg=SMAWMConfig(), seed=0, dtype=np.float32):
+        if not isinstance(cfg, SMAWMConfig):
+            raise ValueError(f"cfg: expected an SMAWMConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        K, D, M = cfg.n_agents, cfg.latent_dim, cfg.message_dim
+        self.enc = MLP("enc", (cfg.obs_dim, *cfg.hidden, K * D))
+        self.edge = MLP("edge", (2 * D, *cfg.gnn_hidden, M))
+        self.node = MLP("node", (D + cfg.action_dim + M, *cfg.gnn_hidden, D))
+        self.dec = MLP("dec", (K * D, *cfg.hidden, cfg.obs_dim))
+        self.nets = {"encoder": self.enc, "edge": self.edge, "node": self.node, "decoder": self.dec}
+        self.P = Params(merge_shapes(*(net.shapes() for net in self.nets.values())), dtype)
+        rng = np.random.default_rng(seed)
+        for net in self.nets.values():
+            net.init(self.P, rng)                   # PyTorch's default Linear init
+        # The graph, built once. Pair p = (sender[p] -> receiver[p]), sorted by receiver:
+        # pairs K-1 apart share a receiver, and by_sender reorders them to share a sender.
+        self.receiver = np.repeat(np.arange(K), K - 1)                          # (P,)
+        self.sender = np.array([i for j in range(K) for i in range(K) if i != j])  # (P,)
+        self.by_sender = np.argsort(self.sender, kind="stable")                 # (P,)
+
+    # --- sizes ---------------------------------------------------------------------
+
+    def param_breakdown(self):
+        """{"encoder": 425, "edge": 370, "node": 375, "decoder": 420, "total": 1590}"""
+        counts = {name: net.n_params() for name, net in self.nets.items()}
+        counts["total"] = sum(counts.values())
+        assert counts["total"] == self.P.flat.size
+        return counts
+
+    def describe(self):
+        c = self.param_breakdown()
+        cfg = self.cfg
+        return (f"SMAWM (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}, "
+                f"gnn {cfg.gnn_hidden}, actions {cfg.action_encoding}): encoder {c['encoder']} + "
+                f"edge {c['edge']} + node {c['node']} + decoder {c['decoder']} = {c['total']} parameters")
+
+    # --- the three parts, forward and backward -----------------------------------
+
+    def _to_nodes(self, s_flat):
+        """(B, K*D) -> (K, B, D). Always a view (it only splits one axis): writing into
+        it fills s_flat."""
+        B = s_flat.shape[0]
+        return s_flat.reshape(B, self.cfg.n_agents, self.cfg.latent_dim).transpose(1, 0, 2)
+
+    @staticmethod
+    def _node_rows(x):
+        """(K, B, F) -> (K*B, F): a feature-major copy, the row batch an MLP wants."""
+        K, B, F = x.shape
+        rows = empty_feature_major((K, B, F), x.dtype)
+        rows[...] = x
+        return rows.reshape(K * B, F)
+
+    def _sum_into_nodes(self, x):
+        """(P, B, F), pairs grouped K-1 at a time -> (K, B, F), each group summed."""
+        K = self.cfg.n_agents
+        return x.reshape(K, K - 1, *x.shape[1:]).sum(axis=1)
+
+    def _transition_forward(self, s, a):
+        """s (K, B, D), a (K, B, A) -> delta_s (K, B, D), cache.
+        The MLPs see 2-D row batches: edges (P*B, .) and nodes (K*B, .); their inputs are
+        assembled in feature-major buffers so that the row view costs no copy."""
+        K, B, D = s.shape
+        A, n_pairs = a.shape[-1], len(self.sender)
+        x_edge = empty_feature_major((n_pairs, B, 2 * D), s.dtype)      # (P, B, 2D) [s_i, s_j]
+        x_edge[..., :D] = s[self.sender]
+        x_edge[..., D:] = s[self.receiver]
+        e_ij, c_edge = self.edge.forward(self.P, x_edge.reshape(n_pairs * B, 2 * D))  # (P*B, M)
+        M = e_ij.shape[-1]
+        x_node = empty_feature_major((K, B, D + A + M), s.dtype)       # (K, B, D + A + M)
+        x_node[..., :D] = s
+        x_node[..., D:D + A] = a
+        x_node[..., D + A:] = self._sum_into_nodes(e_ij.reshape(n_pairs, B, M))  # sum_{i != j} e_ij
+        delta_s, c_node = self.node.forward(self.P, x_node.reshape(K * B, D + A + M))  # (K*B, D)
+        return delta_s.reshape(K, B, D), (c_edge, c_node)
+
+    def _transition_backward(self, d_delta_s, cache):
+        """d_delta_s (K, B, D) -> ds (K, B, D); parameter gradients added into P.grad."""
+        c_edge, c_node = cache
+        K, B, D = d_delta_s.shape
+        A, n_pairs = self.cfg.action_dim, len(self.sender)
+        dx_node = self.node.backward(self.P, self._node_rows(d_delta_s), c_node).reshape(K, B, -1)
+        d_messages = dx_node[..., D + A:]                            # (K, B, M)
+        M = d_messages.shape[-1]
+        d_e = empty_feature_major((n_pairs, B, M), d_messages.dtype)  # (P, B, M): every edge into j
+        d_e.reshape(K, K - 1, B, M)[...] = d_messages[:, None]       # gets node j's message gradient
+        dx_edge = self.edge.backward(self.P, d_e.reshape(n_pairs * B, M), c_edge)
+        dx_edge = dx_edge.reshape(n_pairs, B, 2 * D)                 # (P, B, 2D)
+        ds = dx_node[..., :D] + self._sum_into_nodes(dx_edge[..., D:])          # as s_j
+        ds += self._sum_into_nodes(dx_edge[self.by_sender, :, :D])               # as s_i
+        return ds
+
+    def _forward(self, obs, a, next_obs):
+        """The joint loss on checked arrays: obs, next_obs (B, obs_dim), a (K, B, A) encoded.
+        -> (reconstruction term, prediction term, cache)"""
+        B = obs.shape[0]
+        K, D = self.cfg.n_agents, self.cfg.latent_dim
+        s_flat, c_enc = self.enc.forward(self.P, obs)               # (B, K*D)
+        s = self._to_nodes(s_flat)                                   # (K, B, D)
+        delta_s, c_tr = self._transition_forward(s, a)               # (K, B, D)
+        # The decoder is applied to s_t and s_{t+1} = s_t + delta_s in ONE call on the
+        # stacked batch z = [s_t; s_{t+1}]: the same as two calls, half the overhead.
+        z = empty_feature_major((2 * B, K * D), s_flat.dtype)       # (2B, K*D)
+        z[:B] = s_flat
+        np.add(s, delta_s, out=self._to_nodes(z[B:]))
+        o_hat, c_dec = self.dec.forward(self.P, z)                   # (2B, obs_dim)
+        recon, d_recon = mse_loss(o_hat[:B], obs)                    # MSE(o_t, dec(s_t))
+        pred, d_pred = mse_loss(o_hat[B:], next_obs)                 # MSE(o_{t+1}, dec(s_t + delta_s))
+        return recon, pred, (c_enc, c_tr, c_dec, np.concatenate([d_recon, d_pred]))
+
+    def _backward(self, cache):
+        """Add the gradient of the joint loss into P.grad."""
+        c_enc, c_tr, c_dec, d_o_hat = cache
+        B = d_o_hat.shape[0] // 2
+        dz = self.dec.backward(self.P, d_o_hat, c_dec)              # (2B, K*D)
+        # s_t reaches the loss three ways: decoded directly, through s_{t+1} = s_t + ...,
+        # and through delta_s = T(s_t, a_t).
+        ds_flat = dz[:B] + dz[B:]                                    # (B, K*D)
+        self._to_nodes(ds_flat)[...] += self._transition_backward(self._to_nodes(dz[B:]), c_tr)
+        self.enc.backward(self.P, ds_flat, c_enc, need_dx=False)
+
+    def _loss(self, obs, a, next_obs):
+        """Forward and backward on checked arrays; P.grad is overwritten.
+        -> (loss, reconstruction term, prediction term)"""
+        self.P.zero_grad()
+        recon, pred, cache = self._forward(obs, a, next_obs)
+        self._backward(cache)
+        return recon + pred, recon, pred
+
+    def _check_batch(self, obs, actions, next_obs=None):
+        cfg = self.cfg
+        obs = _check_obs(obs, "obs", cfg.obs_dim, self.P.dtype)
+        B = obs.shape[0]
+        actions = _check_actions(actions, "actions", (B, cfg.n_agents), cfg.n_actions)
+        if next_obs is not None:
+            next_obs = _check_obs(next_obs, "next_obs", cfg.obs_dim, self.P.dtype, batch=B)
+        return obs, encode_actions(actions, cfg, self.P.dtype), next_obs
+
+    # --- public API ----------------------------------------------------------------
+
+    def loss(self, obs, actions, next_obs):
+        """obs (B, obs_dim), actions (B, K) ints, next_obs (B, obs_dim) -> (loss, P.grad).
+        Forward AND backward: P.grad holds the gradient afterwards; `self.terms` the two parts."""
+        obs, a, next_obs = self._check_batch(obs, actions, next_obs)
+        total, recon, pred = self._loss(obs, a, next_obs)
+        self.terms = {"recon": recon, "pred": pred}
+        return total, self.P.grad
+
+    def encode(self, obs):
+        """obs (B, obs_dim) -> s (B, K*D): the agent-factored state, the agent's features."""
+        obs = _check_obs(obs, "obs", self.cfg.obs_dim, self.P.dtype)
+        return self.enc.forward(self.P, obs)[0]
+
+    def _check_state(self, s):
+        s = np.asarray(s)
+        KD = self.cfg.n_agents * self.cfg.latent_dim
+        if s.ndim != 2 or s.shape[1] != KD:
+            raise ValueError(f"s: expected shape (B, {KD}), got {s.shape}")
+        return s.astype(self.P.dtype, copy=False)
+
+    def transition(self, s, actions):
+        """s (B, K*D), actions (B, K) ints -> s_{t+1} = s + delta_s, (B, K*D)"""
+        s = self._check_state(s)
+        actions = _check_actions(actions, "actions", (s.shape[0], self.cfg.n_agents), self.cfg.n_actions)
+        delta_s, _ = self._transition_forward(self._to_nodes(s), encode_actions(actions, self.cfg, self.P.dtype))
+        s_next = empty_feature_major(s.shape, s.dtype)
+        np.add(self._to_nodes(s), delta_s, out=self._to_nodes(s_next))
+        return s_next
+
+    def decode(self, s):
+        """s (B, K*D) -> predicted observation (B, obs_dim)"""
+        return self.dec.forward(self.P, self._check_state(s))[0]
+
+    def predict(self, obs0, actions):
+        """Open-loop rollout in latent space: encode o_0 once, step the transition with
+        each joint action, decode every step. obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
+        obs0 = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype)
+        actions = np.asarray(actions)
+        if actions.ndim != 3:
+            raise ValueError(f"actions: expected shape (B, k, {self.cfg.n_agents}), got {actions.shape}")
+        B, k = obs0.shape[0], actions.shape[1]
+        actions = _check_actions(actions, "actions", (B, k, self.cfg.n_agents), self.cfg.n_actions)
+        s = self.encode(obs0)
+        states = []
+        for t in range(k):                                           # a loop over time steps
+            s = self.transition(s, actions[:, t])
+            states.append(s)
+        if k == 0:
+            return np.zeros((B, 0, self.cfg.obs_dim), self.P.dtype)
+        o_hat = self.decode(np.concatenate(states))                  # (k*B, obs_dim), one call
+        return o_hat.reshape(k, B, -1).transpose(1, 0, 2)            # (B, k, obs_dim)
+
+    def feature_extractor(self):
+        """The frozen encoder as PPO's feature extractor (dim, reset, __call__, observe)."""
+        return SMAWMFeatures(self)
+
+    # --- saving --------------------------------------------------------------------
+
+    def save(self, path):
+        save_params(path, self.P, SMAWM_KIND, asdict(self.cfg))
+
+    @classmethod
+    def load(cls, path, cfg=SMAWMConfig()):
+        """A model from a file written by save(); refuses another kind, config or shapes."""
+        P = load_params(path, SMAWM_KIND, asdict(cfg))
+        model = cls(cfg, dtype=P.dtype)
+        if list(P.shapes.items()) != list(model.P.shapes.items()):     # names, shapes AND their order
+            raise ValueError(f"{path}: parameter shapes {P.shapes} do not match the model's {model.P.shapes}")
+        model.P.flat[...] = P.flat
+        return model
+
+
+class SMAWMFeatures:
+    """PPO's feature-extractor protocol over a frozen SMAWM: the encoder output.
+    SMAWM has no memory, so reset() and observe() do nothing."""
+
+    def __init__(self, model):
+        self.model = model
+        self.dim = model.cfg.n_agents * model.cfg.latent_dim
+
+    def reset(self, mask=None):
+        pass
+
+    def __call__(self, obs):
+        """obs (B, obs_dim) -> (B, dim) float32"""
+        return np.asarray(self.model.encode(obs), dtype=np.float32)
+
+    def observe(self, joint_action):
+        pass
+
+
+# ----------------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How one SMAWM is trained: minibatch Adam for a FIXED number of epochs, keeping
+    the parameters of the epoch with the lowest validation loss. Training runs in
+    float32. The validation split is by episode, never by transition."""
+    epochs: int = 8
+    batch_size: int = 256
+    lr: float = 3e-3
+    lr_final: float = 3e-4         # lr decays geometrically from lr to lr_final over training
+    val_fraction: float = 0.1      # of the episodes
+    seed: int = 0                  # the split, the batch order, the init (unless model_seed)
+    max_grad_norm: float = 0.0     # global gradient-norm clipping; 0 = off
+    keep_best: bool = True         # restore the best-validation epoch at the end
+
+    def __post_init__(self):
+        if not (isinstance(self.epochs, (int, np.integer)) and self.epochs >= 1):
+            raise ValueError(f"TrainConfig.epochs must be a positive int, got {self.epochs!r}")
+        if not (isinstance(self.batch_size, (int, np.integer)) and self.batch_size >= 1):
+            raise ValueError(f"TrainConfig.batch_size must be a positive int, got {self.batch_size!r}")
+        if not (self.lr > 0 and self.lr_final > 0):
+            raise ValueError(f"TrainConfig.lr and lr_final must be > 0, got {self.lr}, {self.lr_final}")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.max_grad_norm < 0:
+            raise ValueError(f"TrainConfig.max_grad_norm must be >= 0, got {self.max_grad_norm}")
+
+
+def _dataset_arrays(data, obs_dim=10):
+    """A dataset dict from envs.make_dataset (or a tuple (obs, actions, next_obs)) ->
+    the learner's obs, the joint actions and next obs, leading axes untouched.
+    A 28-value joint observation is cut down to agent_0's 10 values (LEARNER_COLS)."""
+    if isinstance(data, dict):
+        missing = [k for k in ("obs", "actions", "next_obs") if k not in data]
+        if missing:
+            raise ValueError(f"data: the dataset dict lacks {missing}")
+        obs, actions, next_obs = data["obs"], data["actions"], data["next_obs"]
+    elif isinstance(data, (tuple, list)) and len(data) == 3:
+        obs, actions, next_obs = data
+    else:
+        raise ValueError("data: expected a dataset dict (obs, actions, next_obs) or a tuple "
+                         f"(obs, actions, next_obs), got {type(data).__name__}")
+    obs, actions, next_obs = np.asarray(obs), np.asarray(actions), np.asarray(next_obs)
+    if obs.shape[-1] == 28 and obs_dim == 10:
+        obs, next_obs = obs[..., LEARNER_COLS], next_obs[..., LEARNER_COLS]
+    if obs.shape != next_obs.shape or obs.shape[-1] != obs_dim or obs.shape[:-1] != actions.shape[:-1]:
+        raise ValueError(f"data: expected obs and next_obs (..., {obs_dim}) (or the 28-value joint "
+                         f"observation) and actions (..., K) with the same leading axes; got obs "
+                         f"{obs.shape}, actions {actions.shape}, next_obs {next_obs.shape}")
+    return obs, actions, next_obs
+
+
+def transitions(data, obs_dim=10):
+    """Flatten a dataset to transitions: -> obs (N, obs_dim) float32, actions (N, K) int64,
+    next_obs (N, obs_dim) float32."""
+    obs, actions, next_obs = _dataset_arrays(data, obs_dim)
+    return (obs.reshape(-1, obs_dim).astype(np.float32), actions.reshape(-1, actions.shape[-1]).astype(np.int64),
+            next_obs.reshape(-1, obs_dim).astype(np.float32))
+
+
+def split_episodes(n_episodes, val_fraction, rng):
+    """-> (train episode ids, validation episode ids), a random split of whole episodes."""
+    n_val = int(round(val_fraction * n_episodes))
+    if val_fraction > 0:
+        n_val = max(n_val, 1)
+        if n_val >= n_episodes:
+            raise ValueError(f"val_fraction={val_fraction} leaves no training episodes out of {n_episodes}")
+    perm = rng.permutation(n_episodes)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+class _Batches:
+    """Transitions stored feature-major (obs as (obs_dim, N), actions encoded as (A, K, N)),
+    so every minibatch comes out in the memory order the layers are fastest in."""
+
+    def __init__(self, obs, actions, next_obs, cfg, dtype):
+        self.n = len(obs)
+        self.obs_t = np.ascontiguousarray(obs.T, dtype=dtype)                      # (obs_dim, N)
+        self.next_t = np.ascontiguousarray(next_obs.T, dtype=dtype)                # (obs_dim, N)
+        self.a_t = np.ascontiguousarray(encode_actions(actions, cfg, dtype).transpose(2, 0, 1))  # (A, K, N)
+
+    def get(self, idx):
+        """-> obs (b, obs_dim), a (K, b, A), next_obs (b, obs_dim), all views of fresh gathers"""
+        return self.obs_t[:, idx].T, self.a_t[:, :, idx].transpose(1, 2, 0), self.next_t[:, idx].T
+
+    def chunks(self, size):
+        for start in range(0, self.n, size):
+            yield self.get(slice(start, start + size))
+
+
+def evaluate(model, batches, chunk=8192):
+    """Mean loss terms over a _Batches set (forward only). -> (total, recon, pred)"""
+    recon = pred = 0.0
+    for obs, a, next_obs in batches.chunks(chunk):
+        r, p, _ = model._forward(obs, a, next_obs)
+        recon += r * len(obs)
+        pred += p * len(obs)
+    recon, pred = recon / batches.n, pred / batches.n
+    return recon + pred, recon, pred
+
+
+def _baselines(train, val):
+    """Validation losses of two models that learn nothing: predict the training mean
+    observation for o_t and o_{t+1}; predict o_{t+1} = o_t ("nothing moves")."""
+    mean_obs = train.obs_t.mean(axis=1, keepdims=True, dtype=np.float64)       # (obs_dim, 1)
+    mean_total = float(((val.obs_t - mean_obs) ** 2).mean() + ((val.next_t - mean_obs) ** 2).mean())
+    mean_pred = float(((val.next_t - mean_obs) ** 2).mean())
+    still = float(((val.next_t - val.obs_t).astype(np.float64) ** 2).mean())
+    return {"mean_obs_loss": mean_total, "mean_obs_pred": mean_pred, "nothing_moves_pred": still}
+
+
+def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="smawm", model_seed=None):
+    """Train one SMAWM on a dataset (see _dataset_arrays: episode-major (E, T, .) arrays,
+    split into training and validation EPISODES). The model is initialized with
+    model_seed (default tcfg.seed). -> (model, history)
+
+    history: per epoch "train_loss", "train_recon", "train_pred" (means over the epoch's
+    minibatches), "val_loss", "val_recon", "val_pred", "lr", "time" (seconds since start);
+    and "best_epoch" (1-based), "baselines" (validation losses of the no-learning
+    predictors), "n_train" / "n_val" (transitions), "param_breakdown".
+    """
+    if not isinstance(tcfg, TrainConfig):
+        raise ValueError(f"tcfg: expected a TrainConfig, got {type(tcfg).__name__}")
+    obs, actions, next_obs = _dataset_arrays(data, cfg.obs_dim)
+    if obs.ndim != 3:
+        raise ValueError(f"data: expected episode-major arrays (E, T, .) to split by episode, got obs {obs.shape}")
+    E, T = obs.shape[:2]
+    _check_obs(obs.reshape(-1, cfg.obs_dim), "data obs", cfg.obs_dim, np.float32)
+    _check_obs(next_obs.reshape(-1, cfg.obs_dim), "data next_obs", cfg.obs_dim, np.float32)
+    _check_actions(actions, "data actions", (E, T, cfg.n_agents), cfg.n_actions)
+    keep_freed_memory()
+    rng = np.random.default_rng(tcfg.seed)
+    train_ep, val_ep = split_episodes(E, tcfg.val_fraction, rng)
+    model = SMAWM(cfg, seed=tcfg.seed if model_seed is None else model_seed, dtype=np.float32)
+    flat = lambda x, ep: x[ep].reshape(len(ep) * T, -1)
+    train = _Batches(flat(obs, train_ep), flat(actions, train_ep), flat(next_obs, train_ep), cfg, np.float32)
+    val = _Batches(flat(obs, val_ep), flat(actions, val_ep), flat(next_obs, val_ep), cfg, np.float32) \
+        if len(val_ep) else None
+    opt = Adam(model.P, lr=tcfg.lr)
+    steps_per_epoch = -(-train.n // tcfg.batch_size)
+    decay = (tcfg.lr_final / tcfg.lr) ** (1.0 / max(1, tcfg.epochs * steps_per_epoch - 1))
+    keys = ("train_loss", "train_recon", "train_pred", "val_loss", "val_recon", "val_pred", "lr", "time")
+    history = {k: [] for k in keys}
+    history.update(best_epoch=None, n_train=train.n, n_val=0 if val is None else val.n,
+                   baselines=None if val is None else _baselines(train, val),
+                   param_breakdown=model.param_breakdown())
+    if verbose:
+        print(f"{run_name}: {model.describe()}")
+        print(f"{run_name}: {train.n} training / {history['n_val']} validation transitions, "
+              f"{tcfg.epochs} epochs of {steps_per_epoch} steps (batch {tcfg.batch_size})")
+    best_val, best_flat = np.inf, None
+    t0, step = time.perf_counter(), 0
+    for epoch in range(tcfg.epochs):
+        sums = np.zeros(3)
+        perm = rng.permutation(train.n)
+        for start in range(0, train.n, tcfg.batch_size):
+            o, a, o2 = train.get(perm[start:start + tcfg.batch_size])
+            total, recon, pred = model._loss(o, a, o2)
+            check_finite(total, f"{run_name}: SMAWM loss", step)
+            if tcfg.max_grad_norm > 0:
+                clip_grad_norm(model.P, tcfg.max_grad_norm)
+            opt.step()
+            opt.lr *= decay
+            sums += (len(o) * total, len(o) * recon, len(o) * pred)
+            step += 1
+        check_finite(model.P.flat, f"{run_name}: SMAWM parameters", step)
+        tr = sums / train.n
+        va = evaluate(model, val) if val is not None else (np.nan,) * 3
+        elapsed = time.perf_counter() - t0
+        for k, v in zip(keys, (*tr, *va, opt.lr, elapsed)):
+            history[k].append(float(v))
+        if val is not None and va[0] < best_val:
+            best_val, best_flat, history["best_epoch"] = va[0], model.P.flat.copy(), epoch + 1
+        if verbose:
+            eta = elapsed / (epoch + 1) * (tcfg.epochs - epoch - 1)
+            print(f"{run_name}: epoch {epoch + 1}/{tcfg.epochs}  train {tr[0]:.5f} (rec {tr[1]:.5f} "
+                  f"pred {tr[2]:.5f})  val {va[0]:.5f} (rec {va[1]:.5f} pred {va[2]:.5f})  "
+                  f"{elapsed:.1f}s  ETA {eta:.1f}s", flush=True)
+    if tcfg.keep_best and best_flat is not None:
+        model.P.flat[...] = best_flat
+    if verbose and val is not None:
+        b = history["baselines"]
+        print(f"{run_name}: best epoch {history['best_epoch']}, val {best_val:.5f}; mean-observation "
+              f"predictor {b['mean_obs_loss']:.5f}; nothing-moves one-step {b['nothing_moves_pred']:.5f} "
+              f"vs ours {history['val_pred'][history['best_epoch'] - 1]:.5f}")
+    return model, history
+
+
+def plot_history(history, path, title="SMAWM training"):
+    """Loss curves (train, validation, and the two terms) against epoch, with the
+    no-learning baselines, saved as a PNG."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    epochs = np.arange(1, len(history["train_loss"]) + 1)
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    ax.plot(epochs, history["train_loss"], "o-", color="C0", label="train loss")
+    ax.plot(epochs, history["val_loss"], "o-", color="C1", label="validation loss")
+    ax.plot(epochs, history["val_recon"], "--", color="C2", label="val  MSE(o_t, dec(s_t))")
+    ax.plot(epochs, history["val_pred"], "--", color="C3", label="val  MSE(o_t+1, dec(s_t+Δs_t))")
+    b = history.get("baselines")
+    if b:
+        ax.axhline(b["mean_obs_loss"], color="grey", lw=1, label="predict the mean observation")
+        ax.axhline(b["nothing_moves_pred"], color="k", ls=":", lw=1, label="one-step: nothing moves")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("loss (MSE)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --- benchmark (python run_all.py bench) ---
+
+BENCH_BATCH = 1024
+TORCH_EAGER_SAMPLES_PER_S = 140_000    # the same model in PyTorch 2.13 eager, CPU, 2 threads (issue 3)
+
+
+def train_step_rate(batch=BENCH_BATCH, steps=50, repeats=7, seed=0):
+    """SMAWM training throughput, forward + backward + Adam on one float32 batch.
+    -> (best, median) samples per second over `repeats` timings of `steps` steps."""
+    keep_freed_memory()                     # as train_smawm does
+    cfg = SMAWMConfig()
+    model = SMAWM(cfg, seed=seed)
+    rng = np.random.default_rng(seed)
+    data = _Batches(rng.uniform(-2, 2, (batch, cfg.obs_dim)), rng.integers(0, cfg.n_actions, (batch, cfg.n_agents)),
+                    rng.uniform(-2, 2, (batch, cfg.obs_dim)), cfg, np.float32)
+    obs, a, next_obs = data.get(np.arange(batch))
+    opt = Adam(model.P, lr=1e-3)
+    times = []
+    for r in range(repeats + 1):            # the first round warms up
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            model._loss(obs, a, next_obs)
+            opt.step()
+        times.append((time.perf_counter() - t0) / steps)
+    times = np.array(times[1:])
+    return batch / times.min(), batch / np.median(times)
+
+
+def train_time(n_episodes=1000, n_steps=100, seed=0):
+    """Wall seconds to train one SMAWM with the default TrainConfig on n_episodes x n_steps
+    transitions (a synthetic random walk: the timing does not depend on the values)."""
+    rng = np.random.default_rng(seed)
+    obs = np.cumsum(rng.normal(0, 0.05, (n_episodes, n_steps + 1, 10)), axis=1).astype(np.float32)
+    data = {"obs": obs[:, :-1], "next_obs": obs[:, 1:], "actions": rng.integers(0, N_ACTIONS, (n_episodes, n_steps, 3))}
+    t0 = time.perf_counter()
+    train_smawm(data, verbose=False)
+    return time.perf_counter() - t0
+
+
+def _one_thread(expr):
+    """Evaluate `expr` (using this module as smawm) in a fresh Python with 1 BLAS thread."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    code = f"import smawm; print(repr({expr}))"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True,
+                         cwd=os.path.dirname(os.path.abspath(__file__)), timeout=600)
+    return eval(out.stdout.strip().splitlines()[-1], {"np": np, "nan": np.nan})
+
+
+def benchmark():
+    """SMAWM training throughput at batch 1024 (BLAS threads as this process has them,
+    and 1 thread), and the wall time of one default training run on ONE core."""
+    threads = os.environ.get("OPENBLAS_NUM_THREADS") or os.environ.get("OMP_NUM_THREADS") or \
+        f"unset (= {os.cpu_count()} cores)"
+    best, median = train_step_rate()
+    best1, median1 = _one_thread("tuple(float(x) for x in smawm.train_step_rate())")
+    seconds = _one_thread("smawm.train_time()")
+    target = 2 * TORCH_EAGER_SAMPLES_PER_S
+    tcfg = TrainConfig()
+    return [
+        {"what": "SMAWM training samples/s (batch 1024, float32, forward+backward+Adam)", "value": float(best),
+         "unit": "samples/s", "note": f"BLAS threads {threads}; median {median:,.0f}; target >= {target:,} "
+                                      f"(2x PyTorch eager CPU, {TORCH_EAGER_SAMPLES_PER_S:,}/s)"},
+        {"what": "SMAWM training samples/s, 1 BLAS thread", "value": float(best1), "unit": "samples/s",
+         "note": f"subprocess with OPENBLAS_NUM_THREADS=1; median {median1:,.0f}"},
+        {"what": "SMAWM default training run, 1000 x 100 transitions, 1 BLAS thread", "value": float(seconds),
+         "unit": "s", "note": f"{tcfg.epochs} epochs, batch {tcfg.batch_size}, with per-epoch validation"},
+    ]
