@@ -1125,10 +1125,13 @@ def benchmark():
     rows = []
     for threads in sorted({cores, 1}, reverse=True):
         best, median = _in_fresh_python("tuple(float(x) for x in smawm.train_step_rate())", threads)
+        busy = "; OpenBLAS threads on these tiny matrices cost more than they give, and collapse " \
+               "(~30x) while another process holds a core" if threads > 1 else ""
         rows.append({"what": f"SMAWM training samples/s, batch {BENCH_BATCH}, {threads} BLAS thread(s)",
                      "value": best, "unit": "samples/s",
                      "note": f"float32, forward+backward+Adam, best of 7 (median {median:,.0f}); target >= "
-                             f"{target:,} = 2x PyTorch eager CPU ({TORCH_EAGER_SAMPLES_PER_S:,}/s, 2 threads)"})
+                             f"{target:,} = 2x PyTorch eager CPU ({TORCH_EAGER_SAMPLES_PER_S:,}/s, 2 threads)"
+                             + busy})
     tcfg = TrainConfig()
     rows.append({"what": "SMAWM default training, 1000 x 100 transitions, 1 core",
                  "value": _in_fresh_python("smawm.train_time()", 1), "unit": "s",
