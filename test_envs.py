@@ -10,6 +10,7 @@ import pytest
 import envs
 
 FIXTURE = Path(__file__).parent / "fixtures" / "mpe2_simple_adversary.npz"
+TAG_FIXTURE = Path(__file__).parent / "fixtures" / "mpe2_simple_tag.npz"     # dev_record_mpe2.py
 FAR = 50.0  # a coordinate far from everything else (no contact)
 
 
@@ -42,6 +43,18 @@ def test_parity_with_mpe2_fixture(fixture):
     assert np.abs(obs - fixture["obs"]).max() <= 1e-5
     assert np.abs(rew - fixture["rewards"]).max() <= 1e-5
     assert trunc.all()
+
+
+def test_parity_with_mpe2_simple_tag_fixture():
+    with np.load(TAG_FIXTURE) as z:
+        f = {k: z[k] for k in z.files}
+    assert list(f["agents"]) == ["adversary_0", "adversary_1", "adversary_2", "agent_0"]
+    assert (f["rewards"][:, :, 0] > 0).any()          # the recording has touches (contact forces)
+    env = envs.make("simple_tag", num_envs=8, max_steps=100)
+    obs0, obs, rew, trunc = replay(env, f["pos0"], None, f["actions"])
+    assert np.abs(obs0 - f["obs0"]).max() <= 1e-5
+    assert np.abs(obs - f["obs"]).max() <= 1e-5
+    assert np.abs(rew - f["rewards"]).max() <= 1e-5
 
 
 def test_batched_and_single_world_runs_agree_exactly(fixture):
