@@ -74,7 +74,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from smawm import (MLP, Adam, Params, check_finite, clip_grad_norm, linear_backward,
+from smawm import (MLP, Adam, Params, action_code, check_finite, clip_grad_norm, linear_backward,
                    linear_forward, load_params, merge_shapes, mse_loss, save_params,
                    tanh_backward, tanh_forward, torch_uniform)
 
@@ -195,11 +195,8 @@ def _check_actions(a, what, n_actions=N_ACTIONS):
 
 def encode_actions(actions, cfg, dtype=np.float32):
     """Joint action ids (..., n_agents) -> the LSTM's action input (..., action_dim), as in SMAWM."""
-    if cfg.action_encoding == "index":
-        centre = (cfg.n_actions - 1) / 2
-        return (actions.astype(dtype) - centre) / centre             # ids 0..4 -> -1..1, as SMAWM does
-    onehot = np.eye(cfg.n_actions, dtype=dtype)[actions]            # (..., n_agents, n_actions)
-    return onehot.reshape(*actions.shape[:-1], cfg.action_dim)
+    code = action_code(actions, cfg.action_encoding, cfg.n_actions, dtype)    # (..., n_agents, A)
+    return code.reshape(*actions.shape[:-1], cfg.action_dim)
 
 
 # ----------------------------------------------------------------------------------
@@ -800,18 +797,14 @@ class WorldModel:
     def load(cls, path, vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
         """Raises ValueError if the file is not a WM of exactly these configs."""
         loaded = load_params(path, cls.KIND, cls._config(vae_cfg, mdrnn_cfg))
-        shapes = merge_shapes(vae_shapes(vae_cfg), mdrnn_shapes(mdrnn_cfg))
-        if loaded.shapes != shapes:                   # same names and shapes (dict == ignores order)
+        vae_part, mdrnn_part = vae_shapes(vae_cfg), mdrnn_shapes(mdrnn_cfg)
+        if list(loaded.shapes.items()) != list(merge_shapes(vae_part, mdrnn_part).items()):
             raise ValueError(f"{path}: parameter shapes do not match the configs")
-        # Rebuild the views in OUR order from the raw vector: load_params lays the views out
-        # in the header's sorted-name order, which is not the order the vector was saved in.
-        both = Params(shapes, loaded.dtype)
-        both.flat[...] = loaded.flat
-        parts = []
-        for part in (vae_shapes(vae_cfg), mdrnn_shapes(mdrnn_cfg)):
-            P = Params(part, both.dtype)
-            for name in part:
-                P[name] = both[name]
+        parts, start = [], 0
+        for part in (vae_part, mdrnn_part):                  # the vector is the VAE's, then the MDRNN's
+            P = Params(part, loaded.dtype)
+            P.flat[...] = loaded.flat[start:start + P.flat.size]
+            start += P.flat.size
             parts.append(P)
         return cls(VAE(vae_cfg, parts[0]), MDRNN(mdrnn_cfg, parts[1]))
 

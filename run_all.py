@@ -104,7 +104,13 @@ def plan_runs(settings, seeds, budget):
                              vae_train=asdict(replace(baselines.VAE_TRAIN, seed=seed, **budget["vae_train"])),
                              mdrnn_train=asdict(replace(baselines.MDRNN_TRAIN, seed=seed,
                                                         **budget["mdrnn_train"])), **common))
-    return [{"id": f"{c['model']}-{c['setting']}-s{c['seed']}", "config": jsonable(c)} for c in runs]
+    return [{"id": run_id(c), "config": jsonable(c)} for c in runs]
+
+
+def run_id(c):
+    """'smawm-random-s3'; the reference runs have no setting: 'ppo_raw-s3'."""
+    setting = "" if c["setting"] == "-" else c["setting"] + "-"
+    return f"{c['model']}-{setting}s{c['seed']}"
 
 
 # ----------------------------------------------------------------------------------
@@ -222,6 +228,12 @@ def _worker(run, out):
         return run["id"], None, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=6)}"
 
 
+def run_cost(run):
+    """Rough relative cost of a run, for the ETA: training a world model dominates."""
+    model = run["config"]["model"]
+    return 0.02 if model.startswith("scripted_") else 0.35 if model == "ppo_raw" else 1.0
+
+
 def fmt_time(s):
     return f"{s:.0f}s" if s < 90 else f"{s / 60:.1f}min"
 
@@ -246,10 +258,13 @@ def run_sweep(runs, out, workers):
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         futures = [pool.submit(_worker, run, out) for run in todo]
+        left = sum(run_cost(r) for r in todo)
+        cost = {r["id"]: run_cost(r) for r in todo}
         for n, fut in enumerate(as_completed(futures), 1):
             rid, result, err = fut.result()
             el = time.perf_counter() - t0
-            eta = el / n * (len(todo) - n)
+            left -= cost[rid]
+            eta = el / (sum(cost.values()) - left) * left
             if err is None:
                 done[rid] = result
                 what = f"return {result['eval']['mean']:.1f} in {fmt_time(result['times']['total'])}"
@@ -667,25 +682,13 @@ def print_rows(name, rows):
         print(f"  {label:44s} {number:>14s} {unit:12s} {note}")
 
 
-def warm_up_allocator():
-    """Free one large array, as any real run (datasets, training buffers) soon does.
-
-    glibc serves blocks above a threshold (128 KiB at first) with fresh mmap'ed pages,
-    paying page faults on every use; freeing a large mmap'ed block raises the threshold
-    to its size. Until then, batched steps (B=1024) whose temporaries are a few hundred
-    KiB each run about 2x slower. We measure the steady state.
-    """
-    block = np.ones(2_000_000)   # 16 MB, below glibc's 32 MB cap for the dynamic threshold
-    del block
-
-
 def cmd_bench(args):
     names = args.names or list(BENCHES)
     unknown = [n for n in names if n not in BENCHES]
     if unknown:
         print(f"unknown benchmark(s) {unknown}; registered: {list(BENCHES)}", file=sys.stderr)
         return 2
-    warm_up_allocator()
+    smawm.keep_freed_memory()      # measure the steady state (see its docstring)
     for name in names:
         print_rows(name, BENCHES[name]())
     return 0
@@ -710,9 +713,9 @@ def parse_shard(text):
     try:
         i, n = (int(v) for v in text.split("/"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--shard: expected i/n such as 0/4, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected i/n such as 0/4, got {text!r}") from None
     if not (n >= 1 and 0 <= i < n):
-        raise argparse.ArgumentTypeError(f"--shard: need 0 <= i < n, got {text!r}")
+        raise argparse.ArgumentTypeError(f"need 0 <= i < n, got {text!r}")
     return i, n
 
 
@@ -720,7 +723,7 @@ def parse_settings(text):
     names = [s for s in text.split(",") if s]
     bad = [s for s in names if s not in SETTINGS]
     if bad or not names:
-        raise argparse.ArgumentTypeError(f"--settings: expected a comma-separated subset of {','.join(SETTINGS)}, "
+        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {','.join(SETTINGS)}, "
                                          f"got {text!r}")
     return tuple(s for s in SETTINGS if s in names)
 
@@ -730,9 +733,9 @@ def parse_seeds(text):
     try:
         seeds = [int(v) for v in text.split(",")] if "," in text else list(range(int(text)))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--seeds: expected a count (10) or a list (0,3,7), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected a count (10) or a list (0,3,7), got {text!r}") from None
     if not seeds or min(seeds) < 0:
-        raise argparse.ArgumentTypeError(f"--seeds: need at least one seed, all >= 0, got {text!r}")
+        raise argparse.ArgumentTypeError(f"need at least one seed, all >= 0, got {text!r}")
     return seeds
 
 

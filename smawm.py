@@ -412,8 +412,8 @@ def keep_freed_memory():
     free, so every step page-faults the same megabytes in again: at batch 1024 about
     1,000 faults, a third of a SMAWM step. Freeing one large mmap'ed block raises
     glibc's threshold to that block's size (its documented dynamic mmap threshold), and
-    from then on the step's arrays are recycled from the heap. run_all.py's bench does
-    the same. Harmless elsewhere: it allocates and frees 16 MB."""
+    from then on the step's arrays are recycled from the heap. run_all.py's bench calls
+    it too. Harmless elsewhere: it allocates and frees 16 MB."""
     block = np.ones(2_000_000)     # 16 MB: below glibc's 32 MB cap for the dynamic threshold
     del block
 
@@ -582,12 +582,19 @@ PAPER_CONFIGS = {1590: SMAWMConfig(), 1850: SMAWMConfig(hidden=(10, 10, 10)),
                  2110: SMAWMConfig(latent_dim=10)}
 
 
+def action_code(a, encoding, n_actions, dtype):
+    """Action ids (...) -> (..., A). "index": ONE number, the id scaled from 0..4 to
+    -1..1 (the range of the observations); "onehot": n_actions numbers. The WM
+    baseline encodes its actions with this too."""
+    if encoding == "index":
+        centre = (n_actions - 1) / 2
+        return ((a.astype(dtype) - centre) / centre)[..., None]
+    return np.eye(n_actions, dtype=dtype)[a]
+
+
 def encode_actions(actions, cfg, dtype):
     """Joint actions (B, K) ints -> (K, B, A): agent axis first, as the transition wants."""
-    a = actions.T                                            # (K, B)
-    if cfg.action_encoding == "index":
-        return ((a.astype(dtype) - 2) / 2)[..., None]        # (K, B, 1) in [-1, 1]
-    return np.eye(cfg.n_actions, dtype=dtype)[a]             # (K, B, n_actions)
+    return action_code(actions.T, cfg.action_encoding, cfg.n_actions, dtype)
 
 
 def _check_obs(x, name, obs_dim, dtype, batch=None):

@@ -159,3 +159,18 @@ def test_a_corrupted_result_is_recomputed(quick_run, tmp_path):
     assert p.returncode == 0, log
     assert "1 to run" in log
     assert (out / "table.csv").read_text() == (out_full / "table.csv").read_text()
+
+
+def test_a_failing_run_is_reported_and_the_others_kept(tmp_path):
+    out = tmp_path / "failing"
+    victim = "smawm-random-s0"
+    (out / "models" / (victim + ".model.npz")).mkdir(parents=True)   # saving the model will fail
+    p = quick(out, "--seeds", "1", "--settings", "random")          # seed 0 only
+    log, _ = p.communicate(timeout=600)
+    assert p.returncode == 1, log
+    assert f"{victim}: FAILED" in log and "run(s) FAILED" in log
+    assert "IsADirectoryError" in log or "Errno" in log                # and why
+    runs = run_all.plan_runs(("random",), [0], run_all.QUICK)
+    finished = {f.stem for f in (out / "runs").glob("*.json")}
+    assert finished == {r["id"] for r in runs} - {victim}
+    assert (out / "table.md").exists()
