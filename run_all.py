@@ -68,7 +68,7 @@ SMAWM_VARIANTS = {"smawm": smawm.PAPER_CONFIGS[1590], "smawm_1850": smawm.PAPER_
 # ----------------------------------------------------------------------------------
 
 FULL = dict(n_episodes=1000, heldout_episodes=100, horizon=5, eval_episodes=200,
-            ppo=dict(total_steps=300_000), smawm_train={}, vae_train={}, mdrnn_train={})
+            ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={})
 QUICK = dict(n_episodes=100, heldout_episodes=20, horizon=5, eval_episodes=100,
              ppo=dict(total_steps=32_768, num_envs=32, rollout_len=128),
              smawm_train=dict(epochs=2), vae_train=dict(epochs=2), mdrnn_train=dict(epochs=2))
@@ -527,9 +527,11 @@ def fig_curves(results, path):
             if setting != s or "curve" not in g[0]:
                 continue
             x = np.array(g[0]["curve"]["env_steps"])
-            ys = np.array([r["curve"]["mean_return"] for r in g], dtype=float)
-            ax.plot(x, np.nanmean(ys, 0), color=COLORS.get(model), label=MODEL_TITLES[model])
-            ax.fill_between(x, np.nanmin(ys, 0), np.nanmax(ys, 0), color=COLORS.get(model), alpha=0.15)
+            ys = np.array([r["curve"]["mean_return"] for r in g], dtype=float)     # (seeds, updates)
+            ok = np.isfinite(ys).all(0)     # updates in which episodes ended (all worlds end together)
+            x, ys = x[ok], ys[:, ok]
+            ax.plot(x, ys.mean(0), color=COLORS.get(model), label=MODEL_TITLES[model])
+            ax.fill_between(x, ys.min(0), ys.max(0), color=COLORS.get(model), alpha=0.15)
         ax.axhline(41.6, color="green", ls=":", lw=1)
         ax.set_title(title)
         ax.set_xlabel("environment steps")
