@@ -704,6 +704,7 @@ def cmd_params(args):
     print("  " + smawm.SMAWM(replace(smawm.SMAWMConfig(), action_encoding="onehot")).describe())
     print()
     print(baselines.param_table())
+    print(baselines.readings_table())
     print()
     net = ppo.ActorCritic(15, ppo.PPOConfig().hidden)
     print(f"PPO actor-critic on 15 features, hidden {ppo.PPOConfig().hidden}: {net.P.flat.size} parameters "
