@@ -236,12 +236,16 @@ def _get(data, key):
     return data[key]
 
 
-def _learner_obs(data, key):
+def _learner_obs(data, key, obs_dim=OBS_DIM):
+    """The learner's observations: a simple_adversary joint observation is cut to agent_0's
+    columns; arrays that already have obs_dim values (another scenario, the two-frame
+    input) are taken as they are."""
     x = _check_array(_get(data, key), f"data[{key!r}]", 3)
-    if x.shape[-1] == OBS_DIM:               # already the learner's columns
+    if x.shape[-1] == obs_dim:               # already the learner's columns
         return x.astype(np.float32)
-    if x.shape[-1] != JOINT_OBS_DIM:
-        raise ValueError(f"data[{key!r}]: expected (E, T, 28) joint or (E, T, 10) learner observations, got {x.shape}")
+    if x.shape[-1] != JOINT_OBS_DIM or obs_dim != OBS_DIM:
+        raise ValueError(f"data[{key!r}]: expected (E, T, 28) joint or (E, T, {obs_dim}) learner "
+                         f"observations, got {x.shape}")
     return x[..., LEARNER_COLS].astype(np.float32)
 
 
@@ -355,7 +359,7 @@ def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm
     history: per-epoch train_loss / val_loss / val_recon_mu / val_kl / val_active_dims,
     and trivial_recon: the validation MSE of predicting the training mean observation.
     """
-    obs = _learner_obs(data, "obs")
+    obs = _learner_obs(data, "obs", cfg.obs_dim)
     tr, va = split_episodes(obs.shape[0], train.val_fraction, train.seed)
     X, Xv = obs[tr].reshape(-1, cfg.obs_dim), obs[va].reshape(-1, cfg.obs_dim)
     rng = np.random.default_rng([train.seed, STREAM_VAE])
@@ -627,12 +631,12 @@ def persistence_nll(z, z_next, z_val, z_next_val):
     return float((0.5 * u * u + np.log(sd) + 0.5 * LOG_2PI).sum(axis=-1).mean())
 
 
-def latent_episodes(data, vae):
+def latent_episodes(data, vae, n_agents=N_AGENTS):
     """The frozen VAE's latents of every episode: z (E, T, L) from obs, z_next from next_obs,
     and the joint actions (E, T, n_agents)."""
-    z = vae.encode(_learner_obs(data, "obs"))
-    z_next = vae.encode(_learner_obs(data, "next_obs"))
-    actions = _check_array(_get(data, "actions"), "data['actions']", 3, N_AGENTS, dtype_kind="i")
+    z = vae.encode(_learner_obs(data, "obs", vae.cfg.obs_dim))
+    z_next = vae.encode(_learner_obs(data, "next_obs", vae.cfg.obs_dim))
+    actions = _check_array(_get(data, "actions"), "data['actions']", 3, n_agents, dtype_kind="i")
     if actions.shape[:2] != z.shape[:2]:
         raise ValueError(f"data['actions']: shape {actions.shape} does not match data['obs'] {z.shape[:2]}")
     _check_actions(actions, "data['actions']")
@@ -649,7 +653,7 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
     """
     if cfg.latent_dim != vae.cfg.latent_dim:
         raise ValueError(f"cfg.latent_dim {cfg.latent_dim} does not match the VAE's {vae.cfg.latent_dim}")
-    z, z_next, actions = latent_episodes(data, vae)
+    z, z_next, actions = latent_episodes(data, vae, cfg.n_agents)
     E, T, _ = z.shape
     tr, va = split_episodes(E, train.val_fraction, train.seed)
     rng = np.random.default_rng([train.seed, STREAM_MDRNN])

@@ -5,6 +5,7 @@
     python run_all.py bench [NAME]     # every throughput figure of the project
     python run_all.py params           # every model's parameter breakdown
     python run_all.py aggregate --out DIR   # the table and figures from the result files in DIR
+    python run_all.py study NAME [--quick]  # a follow-up study: markov, small_sample, action_encoding, four_agents
 
 The sweep is a list of independent *runs*. A run is one (model, setting, seed):
 train the world model on that setting's dataset, train PPO on its frozen features in
@@ -95,50 +96,88 @@ def plan_runs(settings, seeds, budget):
         for setting in settings:
             variants = list(SMAWM_VARIANTS) if setting == "random" else ["smawm"]
             for name in variants:
-                runs.append(dict(model=name, setting=setting, seed=seed, data=data(setting),
-                                 heldout=heldout, smawm=asdict(SMAWM_VARIANTS[name]),
-                                 train=asdict(replace(smawm.TrainConfig(), seed=seed,
-                                                      **budget["smawm_train"])), **common))
-            runs.append(dict(model="wm", setting=setting, seed=seed, data=data(setting), heldout=heldout,
-                             vae=asdict(baselines.VAEConfig()), mdrnn=asdict(baselines.MDRNNConfig()),
-                             vae_train=asdict(replace(baselines.VAE_TRAIN, seed=seed, **budget["vae_train"])),
-                             mdrnn_train=asdict(replace(baselines.MDRNN_TRAIN, seed=seed,
-                                                        **budget["mdrnn_train"])), **common))
+                runs.append(world_model_run(name, setting, seed, data(setting), heldout, budget,
+                                            smawm_cfg=SMAWM_VARIANTS[name], **common))
+            runs.append(world_model_run("wm", setting, seed, data(setting), heldout, budget, **common))
     return [{"id": run_id(c), "config": jsonable(c)} for c in runs]
 
 
+def world_model_run(model, setting, seed, data, heldout, budget, smawm_cfg=smawm.SMAWMConfig(),
+                    vae_cfg=baselines.VAEConfig(), mdrnn_cfg=baselines.MDRNNConfig(), epochs_scale=1.0,
+                    variant=None, **common):
+    """The config of one world-model run ("wm" or an SMAWM): its data, held-out episodes,
+    model configs and training configs (the budget's epochs times epochs_scale); with
+    `common` (eval_episodes, ppo) also a PPO agent on its features, else prediction only."""
+    c = dict(model=model, setting=setting, seed=seed, data=data, heldout=heldout, **common)
+    if variant:
+        c["variant"] = variant
+    scaled = lambda tc: replace(tc, epochs=max(1, int(round(tc.epochs * epochs_scale))))
+    if model == "wm":
+        c.update(vae=asdict(vae_cfg), mdrnn=asdict(mdrnn_cfg),
+                 vae_train=asdict(scaled(replace(baselines.VAE_TRAIN, seed=seed, **budget["vae_train"]))),
+                 mdrnn_train=asdict(scaled(replace(baselines.MDRNN_TRAIN, seed=seed, **budget["mdrnn_train"]))))
+    else:
+        c.update(smawm=asdict(smawm_cfg),
+                 train=asdict(scaled(replace(smawm.TrainConfig(), seed=seed, **budget["smawm_train"]))))
+    return c
+
+
 def run_id(c):
-    """'smawm-random-s3'; the reference runs have no setting: 'ppo_raw-s3'."""
+    """'smawm-random-s3'; the reference runs have no setting: 'ppo_raw-s3'; a study's
+    runs name their variant: 'smawm-random-frames2-s3'."""
     setting = "" if c["setting"] == "-" else c["setting"] + "-"
-    return f"{c['model']}-{setting}s{c['seed']}"
+    variant = c["variant"] + "-" if c.get("variant") else ""
+    return f"{c['model']}-{setting}{variant}s{c['seed']}"
 
 
 # ----------------------------------------------------------------------------------
 # One run
 # ----------------------------------------------------------------------------------
 
-def dataset_path(out, setting, n_episodes, seed):
-    return os.path.join(out, "data", f"{setting}_{n_episodes}x{envs.BENCH_STEPS}_seed{seed}.npz")
+DEFAULT_SCENARIO = "simple_adversary"
 
 
-def get_dataset(out, setting, n_episodes, seed):
-    return envs.load_or_make_dataset(dataset_path(out, setting, n_episodes, seed), setting,
-                                     n_episodes, envs.BENCH_STEPS, seed)
+def dataset_path(out, setting, n_episodes, seed, scenario=DEFAULT_SCENARIO):
+    prefix = "" if scenario == DEFAULT_SCENARIO else scenario + "_"
+    return os.path.join(out, "data", f"{prefix}{setting}_{n_episodes}x{envs.BENCH_STEPS}_seed{seed}.npz")
 
 
-def prediction_error(predict, heldout, horizon):
+def get_dataset(out, setting, n_episodes, seed, scenario=DEFAULT_SCENARIO):
+    return envs.load_or_make_dataset(dataset_path(out, setting, n_episodes, seed, scenario), setting,
+                                     n_episodes, envs.BENCH_STEPS, seed, scenario)
+
+
+def model_data(data, scenario=DEFAULT_SCENARIO, frames=1, first=None):
+    """What a world model trains on: the learner's columns of a dataset's joint
+    observations (envs.obs_slices), of its first `first` episodes (all if None).
+    frames=2 is the two-frame input of the Markov study, [o_t, o_t - o_{t-1}] (the
+    difference is 0 at t = 0): one frame holds no velocity, the difference does.
+    -> {"obs", "actions", "next_obs"}, episode-major (E, T, .)"""
+    if frames not in (1, 2):
+        raise ValueError(f"frames: expected 1 or 2, got {frames!r}")
+    obs = envs.learner_obs(data["obs"][:first], scenario)        # (E, T, d)
+    nxt = envs.learner_obs(data["next_obs"][:first], scenario)   # (E, T, d); nxt[:, t] = obs[:, t + 1]
+    if frames == 2:
+        prev = np.concatenate([obs[:, :1], obs[:, :-1]], axis=1)  # o_{t-1}, o_0 at t = 0
+        obs, nxt = np.concatenate([obs, obs - prev], -1), np.concatenate([nxt, nxt - obs], -1)  # (E, T, 2d)
+    return {"obs": obs, "actions": data["actions"][:first], "next_obs": nxt}
+
+
+def prediction_error(predict, heldout, horizon, scenario=DEFAULT_SCENARIO, frames=1):
     """Open-loop MSE per step: from o_t and the joint actions a_t..a_{t+h-1} of held-out
     episodes, predict o_{t+1}..o_{t+h} and compare. Windows start every `horizon` steps.
-    predict(obs0 (N, 10), actions (N, h, 3)) -> (N, h, 10).  Returns (h,) MSEs."""
+    predict(obs0 (N, frames*d), actions (N, h, K)) -> (N, h, frames*d); the error is on
+    the d observation values only (d = 10 for simple_adversary). Returns (h,) MSEs."""
     T = heldout["obs"].shape[1]
     starts = np.arange(0, T - horizon + 1, horizon)
-    obs = envs.learner_obs(heldout["obs"])                     # (E, T, 10)
-    nxt = envs.learner_obs(heldout["next_obs"])
-    o0 = obs[:, starts].reshape(-1, obs.shape[-1])             # (E*S, 10)
+    view = model_data(heldout, scenario, frames)
+    obs, nxt = view["obs"], view["next_obs"]                   # (E, T, frames*d)
+    d = nxt.shape[-1] // frames
+    o0 = obs[:, starts].reshape(-1, obs.shape[-1])             # (E*S, frames*d)
     steps = starts[:, None] + np.arange(horizon)               # (S, h)
     acts = heldout["actions"][:, steps].reshape(-1, horizon, heldout["actions"].shape[-1])
-    target = nxt[:, steps].reshape(-1, horizon, nxt.shape[-1])  # (E*S, h, 10)
-    pred = predict(o0, acts.astype(np.int64))
+    target = nxt[:, steps, :d].reshape(-1, horizon, d)         # (E*S, h, d)
+    pred = predict(o0, acts.astype(np.int64))[..., :d]
     return ((pred - target) ** 2).mean(axis=(0, 2)).tolist()
 
 
@@ -161,15 +200,18 @@ def execute_run(run, out):
     else:
         fx, predict, n_params = ppo.RawFeatures(envs.Benchmark.obs_dim), None, 0
         if c["model"] != "ppo_raw":
-            d = c["data"]
-            data = get_dataset(out, d["setting"], d["n_episodes"], d["seed"])
+            # studies may add: data scenario / frames / first (episodes), heldout setting
+            d, h = c["data"], c["heldout"]
+            scenario, frames = d.get("scenario", DEFAULT_SCENARIO), d.get("frames", 1)
+            data = model_data(get_dataset(out, d["setting"], d["n_episodes"], d["seed"], scenario),
+                              scenario, frames, d.get("first"))
             model_path = os.path.join(out, "models", rid + ".model.npz")
             if c["model"] == "wm":
                 vae_cfg, mdrnn_cfg = baselines.VAEConfig(**c["vae"]), baselines.MDRNNConfig(**c["mdrnn"])
                 model, hist = baselines.train_world_model(
                     data, vae_cfg, mdrnn_cfg, baselines.TrainConfig(**c["vae_train"]),
                     baselines.TrainConfig(**c["mdrnn_train"]), verbose=False, run_name=rid)
-                fx = model.feature_extractor(c["ppo"]["num_envs"])
+                fx = model.feature_extractor(c["ppo"]["num_envs"]) if "ppo" in c else None
             else:
                 cfg = smawm.SMAWMConfig(**c["smawm"])
                 model, hist = smawm.train_smawm(data, cfg, smawm.TrainConfig(**c["train"]),
@@ -179,10 +221,14 @@ def execute_run(run, out):
             result["wm_history"] = jsonable(hist)
             n_params = int(model.param_breakdown()["total"])
             result["times"]["world_model"] = time.perf_counter() - t0
-            h = c["heldout"]
-            heldout = get_dataset(out, "expert", h["n_episodes"], h["seed"])
-            result["pred_error"] = prediction_error(model.predict, heldout, h["horizon"])
+            heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"], scenario)
+            result["pred_error"] = prediction_error(model.predict, heldout, h["horizon"], scenario, frames)
         result["n_params"] = n_params
+        if "ppo" not in c:           # a prediction-only study run: no agent
+            result["eval"] = None
+            result["times"]["total"] = time.perf_counter() - t0
+            write_json_atomic(os.path.join(out, "runs", rid + ".json"), result)
+            return result
         t1 = time.perf_counter()
         cfg = ppo.PPOConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c["ppo"].items()})
         env = envs.Benchmark(num_envs=cfg.num_envs)
@@ -231,7 +277,9 @@ def _worker(run, out):
 def run_cost(run):
     """Rough relative cost of a run, for the ETA: training a world model dominates."""
     model = run["config"]["model"]
-    return 0.02 if model.startswith("scripted_") else 0.35 if model == "ppo_raw" else 1.0
+    if model.startswith("scripted_"):
+        return 0.02
+    return 0.35 if model == "ppo_raw" else 1.0 if "ppo" in run["config"] else 0.5
 
 
 def fmt_time(s):
@@ -267,7 +315,8 @@ def run_sweep(runs, out, workers):
             eta = el / (sum(cost.values()) - left) * left
             if err is None:
                 done[rid] = result
-                what = f"return {result['eval']['mean']:.1f} in {fmt_time(result['times']['total'])}"
+                what = (f"return {result['eval']['mean']:.1f}" if result["eval"] is not None else
+                        f"1-step error {result['pred_error'][0]:.3f}") + f" in {fmt_time(result['times']['total'])}"
             else:
                 failures[rid] = err
                 what = "FAILED: " + err.splitlines()[0]
@@ -587,6 +636,423 @@ def aggregate(out, gif=True):
 
 
 # ----------------------------------------------------------------------------------
+# Studies (python run_all.py study NAME)
+# ----------------------------------------------------------------------------------
+#
+# Four follow-up questions the paper raises, each a small sweep of the same resumable
+# runs (world_model_run -> run_sweep -> one JSON file per run), then a table, a CSV, a
+# figure and a one-paragraph finding in out/study_NAME.{md,csv,png}:
+#   markov           one frame vs two ([o_t, o_t - o_{t-1}]): 1-10-step prediction error
+#   small_sample     1000 / 300 / 100 / 30 episodes: return and 1-step error, SMAWM vs WM
+#   action_encoding  the action id as one number ("index") or five ("onehot")
+#   four_agents      simple_tag (K = 4): SMAWM vs WM, 1-5-step error, parameter counts
+
+STUDY_FULL = dict(seeds=10, n_episodes=1000, heldout_episodes=100, eval_episodes=200,
+                  ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={},
+                  markov_seeds=5, markov_horizon=10, small_seeds=5, small_ppo=dict(total_steps=300_000),
+                  small_sizes=(1000, 300, 100, 30), tag_horizon=5)
+STUDY_QUICK = dict(seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20, ppo=QUICK["ppo"],
+                   smawm_train=dict(epochs=1), vae_train=dict(epochs=1), mdrnn_train=dict(epochs=1),
+                   markov_seeds=2, markov_horizon=10, small_seeds=2,
+                   small_ppo=dict(QUICK["ppo"], total_steps=16_384),
+                   small_sizes=(40, 10), tag_horizon=5)
+TAG_SCENARIO, TAG_DATA_SEED = "simple_tag", 0
+STUDY_COLORS = {("smawm", 1): "tab:blue", ("smawm", 2): "tab:cyan", ("wm", 1): "tab:orange",
+                ("wm", 2): "tab:red"}
+
+
+def _study_common(budget, ppo_budget=None):
+    """eval_episodes and the PPO config of a study run that trains an agent."""
+    return dict(eval_episodes=budget["eval_episodes"],
+                ppo=asdict(replace(ppo.PPOConfig(), **(ppo_budget or budget["ppo"]))))
+
+
+def _heldout(budget, horizon, setting="expert", seed=HELDOUT_SEED):
+    h = dict(n_episodes=budget["heldout_episodes"], seed=seed, horizon=horizon)
+    return h if setting == "expert" else dict(h, setting=setting)
+
+
+def _specs(configs):
+    return [{"id": run_id(c), "config": jsonable(c)} for c in configs]
+
+
+def plan_markov(budget):
+    """SMAWM and WM on one frame (10 values) and on two ([o_t, o_t - o_{t-1}], 20 values),
+    trained on each setting, 1-10-step error on held-out expert episodes. No agent."""
+    runs, heldout = [], _heldout(budget, budget["markov_horizon"])
+    for seed in range(budget["markov_seeds"]):
+        for setting in SETTINGS:
+            for frames in (1, 2):
+                data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
+                if frames == 2:
+                    data["frames"] = 2
+                obs_dim = frames * baselines.OBS_DIM
+                variant = f"frames{frames}"
+                runs.append(world_model_run("smawm", setting, seed, data, heldout, budget, variant=variant,
+                                            smawm_cfg=smawm.SMAWMConfig(obs_dim=obs_dim)))
+                runs.append(world_model_run("wm", setting, seed, data, heldout, budget, variant=variant,
+                                            vae_cfg=baselines.VAEConfig(obs_dim=obs_dim)))
+    return _specs(runs)
+
+
+def plan_small_sample(budget):
+    """SMAWM and WM on the first N episodes of the spurious and the random dataset, with
+    the same number of gradient steps for every N (epochs scaled by 1000 / N)."""
+    runs, heldout = [], _heldout(budget, 5)
+    largest = budget["small_sizes"][0]
+    for seed in range(budget["small_seeds"]):
+        for setting in ("spurious", "random"):
+            for n in budget["small_sizes"]:
+                data = dict(setting=setting, n_episodes=largest, seed=DATA_SEEDS[setting], first=n)
+                for model in ("smawm", "wm"):
+                    runs.append(world_model_run(model, setting, seed, data, heldout, budget, variant=f"n{n}",
+                                                epochs_scale=largest / n,
+                                                **_study_common(budget, budget["small_ppo"])))
+    return _specs(runs)
+
+
+def plan_action_encoding(budget):
+    """SMAWM and WM with the action id as one number or one-hot, Random Actions."""
+    runs, heldout = [], _heldout(budget, 5)
+    data = dict(setting="random", n_episodes=budget["n_episodes"], seed=DATA_SEEDS["random"])
+    for seed in range(budget["seeds"]):
+        for enc in smawm.ACTION_ENCODINGS:
+            runs.append(world_model_run("smawm", "random", seed, data, heldout, budget, variant=enc,
+                                        smawm_cfg=smawm.SMAWMConfig(action_encoding=enc), **_study_common(budget)))
+            runs.append(world_model_run("wm", "random", seed, data, heldout, budget, variant=enc,
+                                        mdrnn_cfg=baselines.MDRNNConfig(action_encoding=enc),
+                                        **_study_common(budget)))
+    return _specs(runs)
+
+
+def plan_four_agents(budget):
+    """simple_tag, random dataset: SMAWM with K = 4 slots vs WM, from the good agent's
+    14-value observation; 1-5-step error on held-out random simple_tag episodes."""
+    d = envs.obs_slices(TAG_SCENARIO)[envs.LEARNER]
+    obs_dim, K = d.stop - d.start, len(envs.SCENARIOS[TAG_SCENARIO].agents)
+    data = dict(setting="random", n_episodes=budget["n_episodes"], seed=TAG_DATA_SEED, scenario=TAG_SCENARIO)
+    heldout = _heldout(budget, budget["tag_horizon"], setting="random")
+    runs = []
+    for seed in range(budget["seeds"]):
+        runs.append(world_model_run("smawm", "random", seed, data, heldout, budget, variant="tag",
+                                    smawm_cfg=smawm.SMAWMConfig(n_agents=K, obs_dim=obs_dim)))
+        runs.append(world_model_run("wm", "random", seed, data, heldout, budget, variant="tag",
+                                    vae_cfg=baselines.VAEConfig(obs_dim=obs_dim),
+                                    mdrnn_cfg=baselines.MDRNNConfig(n_agents=K)))
+    return _specs(runs)
+
+
+def study_datasets(runs):
+    """Every (setting, n_episodes, seed, scenario) the runs read, each once."""
+    need = []
+    for r in runs:
+        c = r["config"]
+        scenario = c["data"].get("scenario", DEFAULT_SCENARIO)
+        for d in (c["data"], dict(c["heldout"], setting=c["heldout"].get("setting", "expert"))):
+            key = (d["setting"], d["n_episodes"], d["seed"], scenario)
+            if key not in need:
+                need.append(key)
+    return need
+
+
+def ci_text(x, rng, nd=2):
+    """'mean [lo, hi]' with the 95% bootstrap CI over seeds."""
+    x = np.asarray(x, np.float64)
+    lo, hi = bootstrap_ci(x, rng)
+    return f"{x.mean():.{nd}f} [{fmt(lo, nd)}, {fmt(hi, nd)}]"
+
+
+def write_study_files(out, name, cols, rows, md):
+    """study_NAME.csv (rows: dicts with cols) and study_NAME.md, each written atomically."""
+    lines = [",".join(cols)] + [",".join(fmt(r[c], 5) if isinstance(r[c], float) else str(r[c]) for c in cols)
+                                for r in rows]
+    for ext, text in (("csv", "\n".join(lines)), ("md", "\n".join(md))):
+        path = os.path.join(out, f"study_{name}.{ext}")
+        with open(path + ".tmp", "w") as f:
+            f.write(text + "\n")
+        os.replace(path + ".tmp", path)
+    return "\n".join(md)
+
+
+def study_groups(results, key):
+    """{key(config): [results sorted by seed]}"""
+    groups = {}
+    for r in results:
+        groups.setdefault(key(r["config"]), []).append(r)
+    return {k: sorted(v, key=lambda r: r["config"]["seed"]) for k, v in groups.items()}
+
+
+def pred_errors(group):
+    return np.array([r["pred_error"] for r in group], np.float64)     # (seeds, horizon)
+
+
+def _frames(c):
+    return c["data"].get("frames", 1)
+
+
+def report_markov(results, out):
+    rng = np.random.default_rng(0)
+    g = study_groups(results, lambda c: (c["setting"], c["model"], _frames(c)))
+    settings = [s for s in SETTINGS if any(k[0] == s for k in g)]
+    H = len(results[0]["pred_error"])
+    show = [k for k in (1, 2, 3, 5, H) if k <= H]
+    show = sorted(set(show))
+    rows, md = [], ["# Study: the Markov assumption (one frame vs two)", "",
+                    f"Open-loop MSE on the 10 observation values of held-out expert episodes, mean over "
+                    f"{len(next(iter(g.values())))} seeds [95% bootstrap CI]; 'growth' = error at step {H} / "
+                    f"error at step 3. Two frames: the input [o_t, o_t - o_(t-1)].", "",
+                    "| trained on | model | input | " + " | ".join(f"step {k}" for k in show) + " | growth |",
+                    "|---|---|---|" + "---|" * (len(show) + 1)]
+    for s in settings:
+        for model in ("smawm", "wm"):
+            for frames in (1, 2):
+                e = pred_errors(g.get((s, model, frames), []))
+                if not e.size:
+                    continue
+                growth = e[:, H - 1] / e[:, min(3, H) - 1]
+                rows += [dict(setting=s, model=model, frames=frames, step=k + 1, mse=float(e[:, k].mean()),
+                              ci_lo=bootstrap_ci(e[:, k], rng)[0], ci_hi=bootstrap_ci(e[:, k], rng)[1],
+                              n_seeds=len(e)) for k in range(H)]
+                md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | {frames} frame{'s' * (frames > 1)} | "
+                          + " | ".join(ci_text(e[:, k - 1], rng, 3) for k in show) + f" | {ci_text(growth, rng, 1)} |")
+    md += ["", "Two frames against one, per model: step-1 and step-" + str(H) + " error ratio (two / one), "
+           "p: permutation test over seeds.", "",
+           "| trained on | model | step 1 ratio | p | step " + str(H) + " ratio | p |", "|---|---|---|---|---|---|"]
+    for s in settings:
+        for model in ("smawm", "wm"):
+            one, two = pred_errors(g.get((s, model, 1), [])), pred_errors(g.get((s, model, 2), []))
+            if not (one.size and two.size):
+                continue
+            cells = [f"{two[:, k].mean() / one[:, k].mean():.2f} | {permutation_test(two[:, k], one[:, k], rng):.3f}"
+                     for k in (0, H - 1)]
+            md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | " + " | ".join(cells) + " |")
+    plt = _plt()
+    fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(4.2 * max(1, len(settings)), 3.6),
+                             sharey=True, squeeze=False)
+    for ax, s in zip(axes[0], settings):
+        for model in ("wm", "smawm"):
+            for frames in (1, 2):
+                e = pred_errors(g.get((s, model, frames), []))
+                if not e.size:
+                    continue
+                k = np.arange(1, H + 1)
+                cis = np.array([bootstrap_ci(col, rng, 2000) for col in e.T])
+                ax.plot(k, e.mean(0), "o-" if frames == 1 else "s--", ms=3, color=STUDY_COLORS[(model, frames)],
+                        label=f"{MODEL_TITLES[model]}, {frames} frame{'s' * (frames > 1)}")
+                ax.fill_between(k, cis[:, 0], cis[:, 1], color=STUDY_COLORS[(model, frames)], alpha=0.2)
+        ax.set_yscale("log")
+        ax.set_title(f"trained on {SETTING_TITLES[s]}")
+        ax.set_xlabel("prediction step")
+    axes[0][0].set_ylabel("MSE on held-out expert episodes")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "study_markov.png"), dpi=110)
+    plt.close(fig)
+    return write_study_files(out, "markov", ["setting", "model", "frames", "step", "mse", "ci_lo", "ci_hi",
+                                             "n_seeds"], rows, md)
+
+
+def report_small_sample(results, out):
+    rng = np.random.default_rng(0)
+    g = study_groups(results, lambda c: (c["setting"], c["data"]["first"], c["model"]))
+    sizes = sorted({k[1] for k in g}, reverse=True)
+    rows = []
+    md = ["# Study: small-sample spurious correlations", "",
+          "The first N episodes of the setting's 1000-episode dataset; every N gets the same number of "
+          "gradient steps. Benchmark return and 1-step prediction error (held-out expert episodes), mean over "
+          f"{len(next(iter(g.values())))} seeds [95% bootstrap CI]; p: permutation test SMAWM vs WM over seeds.", "",
+          "| setting | episodes | WM return | SMAWM return | SMAWM - WM | p | WM 1-step MSE | SMAWM 1-step MSE | p |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for s in ("spurious", "random"):
+        for n in sizes:
+            w, m = g.get((s, n, "wm")), g.get((s, n, "smawm"))
+            if not (w and m):
+                continue
+            wr, mr = seed_means(w), seed_means(m)
+            we, me = pred_errors(w)[:, 0], pred_errors(m)[:, 0]
+            for model, ret, err in (("wm", wr, we), ("smawm", mr, me)):
+                lo, hi = bootstrap_ci(ret, rng)
+                elo, ehi = bootstrap_ci(err, rng)
+                rows.append(dict(setting=s, n_episodes=n, model=model, n_seeds=len(ret), return_mean=float(ret.mean()),
+                                 return_lo=lo, return_hi=hi, pred1=float(err.mean()), pred1_lo=elo, pred1_hi=ehi,
+                                 seeds_returns=" ".join(f"{v:.2f}" for v in ret)))
+            md.append(f"| {SETTING_TITLES[s]} | {n} | {ci_text(wr, rng, 1)} | {ci_text(mr, rng, 1)} | "
+                      f"{mr.mean() - wr.mean():+.1f} | {permutation_test(mr, wr, rng):.3f} | {ci_text(we, rng, 3)} | "
+                      f"{ci_text(me, rng, 3)} | {permutation_test(me, we, rng):.3f} |")
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
+    for s, ls in (("spurious", "-"), ("random", ":")):
+        for model in ("wm", "smawm"):
+            ns = [n for n in sizes if (s, n, model) in g]
+            if not ns:
+                continue
+            for ax, vals in ((axes[0][0], [seed_means(g[(s, n, model)]) for n in ns]),
+                             (axes[0][1], [pred_errors(g[(s, n, model)])[:, 0] for n in ns])):
+                cis = np.array([bootstrap_ci(v, rng, 2000) for v in vals])
+                ax.plot(ns, [v.mean() for v in vals], "o" + ls, color=COLORS[model],
+                        label=f"{MODEL_TITLES[model]}, {SETTING_TITLES[s]}")
+                ax.fill_between(ns, cis[:, 0], cis[:, 1], color=COLORS[model], alpha=0.15)
+    for ax, ylabel in ((axes[0][0], "mean benchmark return"), (axes[0][1], "1-step MSE (held-out expert)")):
+        ax.set_xscale("log")
+        ax.set_xlabel("training episodes")
+        ax.set_ylabel(ylabel + "\n(95% CI over seeds)")
+    axes[0][1].set_yscale("log")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "study_small_sample.png"), dpi=110)
+    plt.close(fig)
+    cols = ["setting", "n_episodes", "model", "n_seeds", "return_mean", "return_lo", "return_hi", "pred1",
+            "pred1_lo", "pred1_hi", "seeds_returns"]
+    return write_study_files(out, "small_sample", cols, rows, md)
+
+
+def report_action_encoding(results, out):
+    rng = np.random.default_rng(0)
+    g = study_groups(results, lambda c: (c["model"], c["variant"]))
+    H = len(results[0]["pred_error"])
+    rows = []
+    md = ["# Study: action encoding (index vs one-hot), Random Actions", "",
+          "Mean over seeds [95% bootstrap CI]; return on the benchmark, open-loop MSE on held-out expert episodes; "
+          "p: permutation test one-hot vs index over seeds.", "",
+          "| model | actions | parameters | return | step 1 MSE | step " + str(H) + " MSE |", "|---|---|---|---|---|---|"]
+    for model in ("smawm", "wm"):
+        for enc in smawm.ACTION_ENCODINGS:
+            grp = g.get((model, enc))
+            if not grp:
+                continue
+            ret, e = seed_means(grp), pred_errors(grp)
+            lo, hi = bootstrap_ci(ret, rng)
+            rows.append(dict(model=model, encoding=enc, n_params=int(grp[0]["n_params"]), n_seeds=len(ret),
+                             return_mean=float(ret.mean()), return_lo=lo, return_hi=hi,
+                             **{f"mse_step{k + 1}": float(e[:, k].mean()) for k in range(H)}))
+            md.append(f"| {MODEL_TITLES[model]} | {enc} | {grp[0]['n_params']} | {ci_text(ret, rng, 1)} | "
+                      f"{ci_text(e[:, 0], rng, 3)} | {ci_text(e[:, -1], rng, 3)} |")
+    md += ["", "| model | return, one-hot - index | p | step 1 MSE ratio (one-hot / index) | p | step " + str(H)
+           + " ratio | p |", "|---|---|---|---|---|---|---|"]
+    for model in ("smawm", "wm"):
+        i, o = g.get((model, "index")), g.get((model, "onehot"))
+        if not (i and o):
+            continue
+        ri, ro, ei, eo = seed_means(i), seed_means(o), pred_errors(i), pred_errors(o)
+        md.append(f"| {MODEL_TITLES[model]} | {ro.mean() - ri.mean():+.1f} | {permutation_test(ro, ri, rng):.3f} | "
+                  f"{eo[:, 0].mean() / ei[:, 0].mean():.2f} | {permutation_test(eo[:, 0], ei[:, 0], rng):.3f} | "
+                  f"{eo[:, -1].mean() / ei[:, -1].mean():.2f} | {permutation_test(eo[:, -1], ei[:, -1], rng):.3f} |")
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
+    for k, (model, enc) in enumerate([(m, e) for m in ("smawm", "wm") for e in smawm.ACTION_ENCODINGS]):
+        grp = g.get((model, enc))
+        if not grp:
+            continue
+        color = STUDY_COLORS[(model, 1 if enc == "index" else 2)]
+        label = f"{MODEL_TITLES[model]}, {enc}"
+        ret = seed_means(grp)
+        axes[0][0].scatter(np.full(len(ret), k), ret, s=10, alpha=0.5, color=color)
+        lo, hi = bootstrap_ci(ret, rng)
+        axes[0][0].errorbar([k], [ret.mean()], yerr=[[ret.mean() - lo], [hi - ret.mean()]] if len(ret) > 1 else None,
+                            fmt="o", capsize=3, color=color, label=label)
+        e = pred_errors(grp)
+        cis = np.array([bootstrap_ci(col, rng, 2000) for col in e.T])
+        steps = np.arange(1, H + 1)
+        axes[0][1].plot(steps, e.mean(0), "o-" if enc == "index" else "s--", ms=3, color=color, label=label)
+        axes[0][1].fill_between(steps, cis[:, 0], cis[:, 1], color=color, alpha=0.2)
+    axes[0][0].set_xticks(range(4), [f"{MODEL_TITLES[m]}\n{e}" for m in ("smawm", "wm") for e in smawm.ACTION_ENCODINGS])
+    axes[0][0].set_ylabel("mean benchmark return\n(95% CI over seeds)")
+    axes[0][1].set_yscale("log")
+    axes[0][1].set_xlabel("prediction step")
+    axes[0][1].set_ylabel("MSE on held-out expert episodes")
+    axes[0][1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "study_action_encoding.png"), dpi=110)
+    plt.close(fig)
+    cols = ["model", "encoding", "n_params", "n_seeds", "return_mean", "return_lo", "return_hi"] + \
+        [f"mse_step{k + 1}" for k in range(H)]
+    return write_study_files(out, "action_encoding", cols, rows, md)
+
+
+def report_four_agents(results, out):
+    rng = np.random.default_rng(0)
+    g = study_groups(results, lambda c: c["model"])
+    H = len(results[0]["pred_error"])
+    rows = []
+    md = ["# Study: four agents (simple_tag, random dataset)", "",
+          "Open-loop MSE on the good agent's 14 observation values of held-out random simple_tag episodes, "
+          f"mean over seeds [95% bootstrap CI]; SMAWM with K = 4 slots of 5.", "",
+          "| model | parameters | seeds | " + " | ".join(f"step {k + 1}" for k in range(H)) + " |",
+          "|---|---|---|" + "---|" * H]
+    for model in ("smawm", "wm"):
+        grp = g.get(model)
+        if not grp:
+            continue
+        e = pred_errors(grp)
+        for k in range(H):
+            lo, hi = bootstrap_ci(e[:, k], rng)
+            rows.append(dict(model=model, n_params=int(grp[0]["n_params"]), n_seeds=len(e), step=k + 1,
+                             mse=float(e[:, k].mean()), ci_lo=lo, ci_hi=hi))
+        md.append(f"| {MODEL_TITLES[model]} | {grp[0]['n_params']} | {len(e)} | "
+                  + " | ".join(ci_text(e[:, k], rng, 4) for k in range(H)) + " |")
+    if "smawm" in g and "wm" in g:
+        em, ew = pred_errors(g["smawm"]), pred_errors(g["wm"])
+        md += ["", "| step | SMAWM / WM | p |", "|---|---|---|"]
+        md += [f"| {k + 1} | {em[:, k].mean() / ew[:, k].mean():.2f} | {permutation_test(em[:, k], ew[:, k], rng):.3f} |"
+               for k in range(H)]
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.8, 3.6))
+    for model in ("wm", "smawm"):
+        grp = g.get(model)
+        if not grp:
+            continue
+        e = pred_errors(grp)
+        cis = np.array([bootstrap_ci(col, rng, 2000) for col in e.T])
+        steps = np.arange(1, H + 1)
+        ax.plot(steps, e.mean(0), "o-", color=COLORS[model],
+                label=f"{MODEL_TITLES[model]} ({grp[0]['n_params']} parameters)")
+        ax.fill_between(steps, cis[:, 0], cis[:, 1], color=COLORS[model], alpha=0.25)
+    ax.set_yscale("log")
+    ax.set_xlabel("prediction step")
+    ax.set_ylabel("MSE, good agent's observation")
+    ax.set_title("simple_tag, 4 agents (random data)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "study_four_agents.png"), dpi=110)
+    plt.close(fig)
+    return write_study_files(out, "four_agents", ["model", "n_params", "n_seeds", "step", "mse", "ci_lo", "ci_hi"],
+                             rows, md)
+
+
+STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_sample, report_small_sample),
+           "action_encoding": (plan_action_encoding, report_action_encoding),
+           "four_agents": (plan_four_agents, report_four_agents)}
+
+
+def cmd_study(args):
+    """Plan a study's runs, run what is not finished, write its table, CSV and figure."""
+    plan, report = STUDIES[args.name]
+    out = args.study_out or os.path.join("results", "studies", args.name)
+    if args.fresh and os.path.isdir(out):
+        import shutil
+        shutil.rmtree(out)
+    os.makedirs(os.path.join(out, "models"), exist_ok=True)
+    t_start = time.perf_counter()
+    runs = plan(STUDY_QUICK if args.quick else STUDY_FULL)
+    need = study_datasets(runs)
+    for n, (setting, n_ep, seed, scenario) in enumerate(need, 1):    # made once, before the workers read them
+        get_dataset(out, setting, n_ep, seed, scenario)
+    print(f"[study {args.name}] {len(need)} datasets ready", flush=True)
+    done, failures = run_sweep(runs, out, args.workers)
+    results = [done[r["id"]] for r in runs if r["id"] in done]
+    if results:
+        print(report(results, out))
+    print(f"\n[study {args.name}] wall time {fmt_time(time.perf_counter() - t_start)}; "
+          f"study_{args.name}.md / .csv / .png in {out}/")
+    if failures:
+        print(f"\n{len(failures)} run(s) FAILED (rerun to retry):", file=sys.stderr)
+        for rid, err in failures.items():
+            print(f"--- {rid}\n{err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+# ----------------------------------------------------------------------------------
 # Benchmarks (python run_all.py bench)
 # ----------------------------------------------------------------------------------
 
@@ -818,6 +1284,16 @@ def main(argv=None):
     agg = sub.add_parser("aggregate", help="build the table and figures from the result files in --out")
     agg.add_argument("--out", default=argparse.SUPPRESS, help="the folder holding runs/*.json (default: results)")
     agg.set_defaults(func=cmd_aggregate)
+    study = sub.add_parser("study", help="one of the follow-up studies: " + ", ".join(STUDIES))
+    study.add_argument("name", choices=list(STUDIES))
+    study.add_argument("--quick", action="store_true", default=argparse.SUPPRESS, help="tiny: a smoke run")
+    study.add_argument("--out", dest="study_out", default=None,
+                       help="results folder (default: results/studies/NAME)")
+    study.add_argument("--workers", type=positive_int, default=argparse.SUPPRESS,
+                       help="worker processes (default: all cores)")
+    study.add_argument("--fresh", action="store_true", default=argparse.SUPPRESS,
+                       help="delete the study's folder first")
+    study.set_defaults(func=cmd_study)
     args = parser.parse_args(argv)
     if args.command is None:
         return run_experiment(args)
