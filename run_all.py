@@ -762,6 +762,23 @@ def ci_text(x, rng, nd=2):
     return f"{x.mean():.{nd}f} [{fmt(lo, nd)}, {fmt(hi, nd)}]"
 
 
+def fmt_p(p):
+    return "nan" if math.isnan(p) else "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def p_text(p):
+    return "p < 0.001" if p < 0.001 else f"p = {fmt_p(p)}"
+
+
+def steps_text(steps):
+    return ", ".join(map(str, steps)) if steps else "none"
+
+
+def verdict(significant, total, all_text, none_text, some_text):
+    """The finding's wording from how many comparisons were significant."""
+    return all_text if significant == total else none_text if significant == 0 else some_text
+
+
 def write_study_files(out, name, cols, rows, md):
     """study_NAME.csv (rows: dicts with cols) and study_NAME.md, each written atomically."""
     lines = [",".join(cols)] + [",".join(fmt(r[c], 5) if isinstance(r[c], float) else str(r[c]) for c in cols)
@@ -823,9 +840,10 @@ def report_markov(results, out):
             one, two = pred_errors(g.get((s, model, 1), [])), pred_errors(g.get((s, model, 2), []))
             if not (one.size and two.size):
                 continue
-            cells = [f"{two[:, k].mean() / one[:, k].mean():.2f} | {permutation_test(two[:, k], one[:, k], rng):.3f}"
+            cells = [f"{two[:, k].mean() / one[:, k].mean():.2f} | {fmt_p(permutation_test(two[:, k], one[:, k], rng))}"
                      for k in (0, H - 1)]
             md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | " + " | ".join(cells) + " |")
+    md += ["", "## Finding", "", markov_finding(g, settings, H, rng)]
     plt = _plt()
     fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(4.2 * max(1, len(settings)), 3.6),
                              sharey=True, squeeze=False)
@@ -850,6 +868,35 @@ def report_markov(results, out):
     plt.close(fig)
     return write_study_files(out, "markov", ["setting", "model", "frames", "step", "mse", "ci_lo", "ci_hi",
                                              "n_seeds"], rows, md)
+
+
+def markov_finding(g, settings, H, rng):
+    """One paragraph: does the second frame stop SMAWM's compounding after step 3?"""
+    parts, lower = [], 0
+    for s in settings:
+        one, two = pred_errors(g.get((s, "smawm", 1), [])), pred_errors(g.get((s, "smawm", 2), []))
+        if not (one.size and two.size):
+            continue
+        p = permutation_test(two[:, H - 1], one[:, H - 1], rng)
+        lower += bool(p < 0.05 and two[:, H - 1].mean() < one[:, H - 1].mean())
+        g1, g2 = one[:, H - 1] / one[:, 2], two[:, H - 1] / two[:, 2]
+        p3 = permutation_test(two[:, 2], one[:, 2], rng)
+        parts.append(f"{SETTING_TITLES[s]}: {ci_text(two[:, H - 1], rng)} with two frames against "
+                     f"{ci_text(one[:, H - 1], rng)} with one ({p_text(p)}; at step 3 {two[:, 2].mean():.2f} "
+                     f"against {one[:, 2].mean():.2f}, {p_text(p3)}; growth from step 3 to {H}: "
+                     f"{g2.mean():.1f}x against {g1.mean():.1f}x)")
+    wm = [(pred_errors(g.get((s, "wm", 2), [])), pred_errors(g.get((s, "wm", 1), []))) for s in settings]
+    wm_ratio = [two[:, H - 1].mean() / one[:, H - 1].mean() for two, one in wm if two.size and one.size]
+    answer = verdict(lower, len(parts), "The second frame lowers SMAWM's long-horizon error in every setting",
+                     "No: the second frame does not stop SMAWM's compounding (no significant difference)",
+                     f"The second frame lowers SMAWM's long-horizon error in {lower} of {len(parts)} settings")
+    return (f"{answer}. SMAWM's step-{H} MSE, {'; '.join(parts)}. WM hardly changes (step-{H} ratio two/one "
+            f"frames {min(wm_ratio, default=float('nan')):.2f}-{max(wm_ratio, default=float('nan')):.2f}). "
+            "The second frame does carry what one frame lacks: MPE2 moves each particle with its OLD velocity "
+            "before applying the force, so an action a_t first shows up in o_(t+2) and o_(t+1) depends on v_t, "
+            "which the difference o_t - o_(t-1) contains."
+            + (" That SMAWM compounds all the same suggests its drift comes from training on one-step targets "
+               "only (open-loop rollouts are never trained on), not from the missing velocity." if lower == 0 else ""))
 
 
 def report_small_sample(results, out):
@@ -877,8 +924,9 @@ def report_small_sample(results, out):
                                  return_lo=lo, return_hi=hi, pred1=float(err.mean()), pred1_lo=elo, pred1_hi=ehi,
                                  seeds_returns=" ".join(f"{v:.2f}" for v in ret)))
             md.append(f"| {SETTING_TITLES[s]} | {n} | {ci_text(wr, rng, 1)} | {ci_text(mr, rng, 1)} | "
-                      f"{mr.mean() - wr.mean():+.1f} | {permutation_test(mr, wr, rng):.3f} | {ci_text(we, rng, 3)} | "
-                      f"{ci_text(me, rng, 3)} | {permutation_test(me, we, rng):.3f} |")
+                      f"{mr.mean() - wr.mean():+.1f} | {fmt_p(permutation_test(mr, wr, rng))} | {ci_text(we, rng, 3)} | "
+                      f"{ci_text(me, rng, 3)} | {fmt_p(permutation_test(me, we, rng))} |")
+    md += ["", "## Finding", "", small_sample_finding(g, sizes, rng)]
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
     for s, ls in (("spurious", "-"), ("random", ":")):
@@ -904,6 +952,29 @@ def report_small_sample(results, out):
     cols = ["setting", "n_episodes", "model", "n_seeds", "return_mean", "return_lo", "return_hi", "pred1",
             "pred1_lo", "pred1_hi", "seeds_returns"]
     return write_study_files(out, "small_sample", cols, rows, md)
+
+
+def small_sample_finding(g, sizes, rng):
+    """One paragraph: does SMAWM's advantage over WM grow as the data shrink?"""
+    parts, grows = [], 0
+    for s in ("spurious", "random"):
+        ns = [n for n in sizes if (s, n, "wm") in g and (s, n, "smawm") in g]
+        if not ns:
+            continue
+        adv, cells = {}, []
+        for n in ns:
+            mr, wr = seed_means(g[(s, n, "smawm")]), seed_means(g[(s, n, "wm")])
+            me, we = pred_errors(g[(s, n, "smawm")])[:, 0], pred_errors(g[(s, n, "wm")])[:, 0]
+            adv[n] = (mr.mean() - wr.mean(), permutation_test(mr, wr, rng))
+            cells.append(f"{n}: {adv[n][0]:+.1f} ({p_text(adv[n][1])}; 1-step MSE {me.mean():.3f} vs "
+                         f"{we.mean():.3f}, {p_text(permutation_test(me, we, rng))})")
+        small, large = min(ns), max(ns)
+        grows += bool(adv[small][0] > adv[large][0] and adv[small][1] < 0.05)
+        parts.append(f"{SETTING_TITLES[s]}, SMAWM - WM return by episodes, " + "; ".join(cells))
+    answer = verdict(grows, len(parts), "Yes: SMAWM's advantage is larger on the smallest dataset in both settings",
+                     "No: SMAWM's advantage does not grow significantly as the data shrink",
+                     f"Only in {grows} of {len(parts)} settings does SMAWM's advantage grow as the data shrink")
+    return f"{answer}. " + ". ".join(parts) + "."
 
 
 def report_action_encoding(results, out):
@@ -934,9 +1005,10 @@ def report_action_encoding(results, out):
         if not (i and o):
             continue
         ri, ro, ei, eo = seed_means(i), seed_means(o), pred_errors(i), pred_errors(o)
-        md.append(f"| {MODEL_TITLES[model]} | {ro.mean() - ri.mean():+.1f} | {permutation_test(ro, ri, rng):.3f} | "
-                  f"{eo[:, 0].mean() / ei[:, 0].mean():.2f} | {permutation_test(eo[:, 0], ei[:, 0], rng):.3f} | "
-                  f"{eo[:, -1].mean() / ei[:, -1].mean():.2f} | {permutation_test(eo[:, -1], ei[:, -1], rng):.3f} |")
+        md.append(f"| {MODEL_TITLES[model]} | {ro.mean() - ri.mean():+.1f} | {fmt_p(permutation_test(ro, ri, rng))} | "
+                  f"{eo[:, 0].mean() / ei[:, 0].mean():.2f} | {fmt_p(permutation_test(eo[:, 0], ei[:, 0], rng))} | "
+                  f"{eo[:, -1].mean() / ei[:, -1].mean():.2f} | {fmt_p(permutation_test(eo[:, -1], ei[:, -1], rng))} |")
+    md += ["", "## Finding", "", action_encoding_finding(g, H, rng)]
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
     for k, (model, enc) in enumerate([(m, e) for m in ("smawm", "wm") for e in smawm.ACTION_ENCODINGS]):
@@ -969,6 +1041,41 @@ def report_action_encoding(results, out):
     return write_study_files(out, "action_encoding", cols, rows, md)
 
 
+def action_encoding_finding(g, H, rng):
+    """One paragraph: does feeding the action one-hot instead of as one number matter?"""
+    parts, n_sig, n_tests = [], 0, 0
+    for model in ("smawm", "wm"):
+        i, o = g.get((model, "index")), g.get((model, "onehot"))
+        if not (i and o):
+            continue
+        ri, ro, ei, eo = seed_means(i), seed_means(o), pred_errors(i), pred_errors(o)
+        ps = [permutation_test(ro, ri, rng), permutation_test(eo[:, 0], ei[:, 0], rng),
+              permutation_test(eo[:, -1], ei[:, -1], rng)]
+        n_sig, n_tests = n_sig + sum(p < 0.05 for p in ps), n_tests + len(ps)
+        parts.append(f"{MODEL_TITLES[model]} ({i[0]['n_params']} -> {o[0]['n_params']} parameters): return "
+                     f"{ci_text(ro, rng, 1)} one-hot against {ci_text(ri, rng, 1)} index ({p_text(ps[0])}); "
+                     f"1-step MSE {eo[:, 0].mean():.3f} against {ei[:, 0].mean():.3f} ({p_text(ps[1])}); "
+                     f"step-{H} MSE {eo[:, -1].mean():.3f} against {ei[:, -1].mean():.3f} ({p_text(ps[2])})")
+    answer = verdict(n_sig, n_tests, "One-hot and index differ on every measure",
+                     "No difference: one-hot and index actions give the same return and prediction error within "
+                     "the noise", f"{n_sig} of {n_tests} comparisons differ at p < 0.05")
+    return f"{answer}. " + "; ".join(parts) + "."
+
+
+def four_agents_finding(g, H, rng):
+    """One paragraph: SMAWM (K = 4) against WM on simple_tag, step by step."""
+    em, ew = pred_errors(g["smawm"]), pred_errors(g["wm"])
+    ps = [permutation_test(em[:, k], ew[:, k], rng) for k in range(H)]
+    better = [k + 1 for k in range(H) if em[:, k].mean() < ew[:, k].mean() and ps[k] < 0.05]
+    worse = [k + 1 for k in range(H) if em[:, k].mean() > ew[:, k].mean() and ps[k] < 0.05]
+    return (f"With four agents SMAWM (K = 4, {g['smawm'][0]['n_params']} parameters) against WM "
+            f"({g['wm'][0]['n_params']}): step-1 MSE {ci_text(em[:, 0], rng, 3)} against {ci_text(ew[:, 0], rng, 3)} "
+            f"({p_text(ps[0])}), step {H} {ci_text(em[:, -1], rng, 3)} against {ci_text(ew[:, -1], rng, 3)} "
+            f"({p_text(ps[-1])}). SMAWM is significantly better at steps {steps_text(better)} and worse at steps "
+            f"{steps_text(worse)} (p < 0.05)" + (": the same short-horizon advantage and compounding as with three "
+                                                "agents." if better and worse else "."))
+
+
 def report_four_agents(results, out):
     rng = np.random.default_rng(0)
     g = study_groups(results, lambda c: c["model"])
@@ -993,8 +1100,9 @@ def report_four_agents(results, out):
     if "smawm" in g and "wm" in g:
         em, ew = pred_errors(g["smawm"]), pred_errors(g["wm"])
         md += ["", "| step | SMAWM / WM | p |", "|---|---|---|"]
-        md += [f"| {k + 1} | {em[:, k].mean() / ew[:, k].mean():.2f} | {permutation_test(em[:, k], ew[:, k], rng):.3f} |"
-               for k in range(H)]
+        md += [f"| {k + 1} | {em[:, k].mean() / ew[:, k].mean():.2f} | "
+               f"{fmt_p(permutation_test(em[:, k], ew[:, k], rng))} |" for k in range(H)]
+        md += ["", "## Finding", "", four_agents_finding(g, H, rng)]
     plt = _plt()
     fig, ax = plt.subplots(figsize=(4.8, 3.6))
     for model in ("wm", "smawm"):
