@@ -649,7 +649,7 @@ def aggregate(out, gif=True):
 
 STUDY_FULL = dict(seeds=10, n_episodes=1000, heldout_episodes=100, eval_episodes=200,
                   ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={},
-                  markov_seeds=5, markov_horizon=10, small_seeds=5, small_ppo=dict(total_steps=300_000),
+                  markov_seeds=10, markov_horizon=10, small_seeds=5, small_ppo=dict(total_steps=300_000),
                   small_sizes=(1000, 300, 100, 30), tag_horizon=5)
 STUDY_QUICK = dict(seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20, ppo=QUICK["ppo"],
                    smawm_train=dict(epochs=1), vae_train=dict(epochs=1), mdrnn_train=dict(epochs=1),
@@ -966,11 +966,13 @@ def small_sample_finding(g, sizes, rng):
             mr, wr = seed_means(g[(s, n, "smawm")]), seed_means(g[(s, n, "wm")])
             me, we = pred_errors(g[(s, n, "smawm")])[:, 0], pred_errors(g[(s, n, "wm")])[:, 0]
             adv[n] = (mr.mean() - wr.mean(), permutation_test(mr, wr, rng))
-            cells.append(f"{n}: {adv[n][0]:+.1f} ({p_text(adv[n][1])}; 1-step MSE {me.mean():.3f} vs "
-                         f"{we.mean():.3f}, {p_text(permutation_test(me, we, rng))})")
+            lo, hi = bootstrap_ci(mr - wr, rng)     # seed s of both models: the same evaluation episodes
+            cells.append(f"{n}: {adv[n][0]:+.1f} [{lo:+.1f}, {hi:+.1f}] ({p_text(adv[n][1])}; 1-step MSE "
+                         f"{me.mean():.3f} vs {we.mean():.3f}, {p_text(permutation_test(me, we, rng))})")
         small, large = min(ns), max(ns)
         grows += bool(adv[small][0] > adv[large][0] and adv[small][1] < 0.05)
-        parts.append(f"{SETTING_TITLES[s]}, SMAWM - WM return by episodes, " + "; ".join(cells))
+        parts.append(f"{SETTING_TITLES[s]}, SMAWM - WM return [95% CI of the per-seed difference] by "
+                     "training episodes, " + "; ".join(cells))
     answer = verdict(grows, len(parts), "Yes: SMAWM's advantage is larger on the smallest dataset in both settings",
                      "No: SMAWM's advantage does not grow significantly as the data shrink",
                      f"Only in {grows} of {len(parts)} settings does SMAWM's advantage grow as the data shrink")
@@ -1058,7 +1060,8 @@ def action_encoding_finding(g, H, rng):
                      f"step-{H} MSE {eo[:, -1].mean():.3f} against {ei[:, -1].mean():.3f} ({p_text(ps[2])})")
     answer = verdict(n_sig, n_tests, "One-hot and index differ on every measure",
                      "No difference: one-hot and index actions give the same return and prediction error within "
-                     "the noise", f"{n_sig} of {n_tests} comparisons differ at p < 0.05")
+                     "the noise", f"Mostly no difference: only {n_sig} of {n_tests} comparisons differ at p < 0.05 "
+                     "(uncorrected for the multiple comparisons)")
     return f"{answer}. " + "; ".join(parts) + "."
 
 

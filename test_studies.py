@@ -2,6 +2,7 @@
 four-agent models (shapes and float64 gradient checks, like every other model), the
 study data views, and every study's --quick form end to end (table, CSV, figure)."""
 import csv
+import re
 
 import numpy as np
 import pytest
@@ -182,6 +183,7 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
     assert (out / f"study_{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (out / f"study_{name}.md").read_text()
     assert md.startswith("# Study") and "|---|" in md and "nan [" not in md
+    assert "## Finding" in md and re.search(r"\[[-0-9.]+, [-0-9.]+\].*p [=<] [0-9]", md.split("## Finding")[1])
     with open(out / f"study_{name}.csv") as f:
         rows = list(csv.DictReader(f))
     assert rows and all(v != "" for r in rows for k, v in r.items() if k != "seeds_returns")
