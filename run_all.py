@@ -924,7 +924,8 @@ def report_small_sample(results, out):
                                  return_lo=lo, return_hi=hi, pred1=float(err.mean()), pred1_lo=elo, pred1_hi=ehi,
                                  seeds_returns=" ".join(f"{v:.2f}" for v in ret)))
             md.append(f"| {SETTING_TITLES[s]} | {n} | {ci_text(wr, rng, 1)} | {ci_text(mr, rng, 1)} | "
-                      f"{mr.mean() - wr.mean():+.1f} | {fmt_p(permutation_test(mr, wr, rng))} | {ci_text(we, rng, 3)} | "
+                      f"{mr.mean() - wr.mean():+.1f} | {fmt_p(permutation_test(mr, wr, rng))} | "
+                      f"{ci_text(we, rng, 3)} | "
                       f"{ci_text(me, rng, 3)} | {fmt_p(permutation_test(me, we, rng))} |")
     md += ["", "## Finding", "", small_sample_finding(g, sizes, rng)]
     plt = _plt()
@@ -987,7 +988,8 @@ def report_action_encoding(results, out):
     md = ["# Study: action encoding (index vs one-hot), Random Actions", "",
           "Mean over seeds [95% bootstrap CI]; return on the benchmark, open-loop MSE on held-out expert episodes; "
           "p: permutation test one-hot vs index over seeds.", "",
-          "| model | actions | parameters | return | step 1 MSE | step " + str(H) + " MSE |", "|---|---|---|---|---|---|"]
+          "| model | actions | parameters | return | step 1 MSE | step " + str(H) + " MSE |",
+          "|---|---|---|---|---|---|"]
     for model in ("smawm", "wm"):
         for enc in smawm.ACTION_ENCODINGS:
             grp = g.get((model, enc))
@@ -1029,7 +1031,8 @@ def report_action_encoding(results, out):
         steps = np.arange(1, H + 1)
         axes[0][1].plot(steps, e.mean(0), "o-" if enc == "index" else "s--", ms=3, color=color, label=label)
         axes[0][1].fill_between(steps, cis[:, 0], cis[:, 1], color=color, alpha=0.2)
-    axes[0][0].set_xticks(range(4), [f"{MODEL_TITLES[m]}\n{e}" for m in ("smawm", "wm") for e in smawm.ACTION_ENCODINGS])
+    axes[0][0].set_xticks(range(4), [f"{MODEL_TITLES[m]}\n{e}" for m in ("smawm", "wm")
+                                     for e in smawm.ACTION_ENCODINGS])
     axes[0][0].set_ylabel("mean benchmark return\n(95% CI over seeds)")
     axes[0][1].set_yscale("log")
     axes[0][1].set_xlabel("prediction step")
