@@ -282,6 +282,16 @@ def run_cost(run):
     return 0.35 if model == "ppo_raw" else 1.0 if "ppo" in run["config"] else 0.5
 
 
+def report_failures(failures):
+    """Print the failed runs with their errors; the exit code of the command."""
+    if not failures:
+        return 0
+    print(f"\n{len(failures)} run(s) FAILED (the others' results are kept; rerun to retry):", file=sys.stderr)
+    for rid, err in failures.items():
+        print(f"--- {rid}\n{err}", file=sys.stderr)
+    return 1
+
+
 def fmt_time(s):
     return f"{s:.0f}s" if s < 90 else f"{s / 60:.1f}min"
 
@@ -1158,12 +1168,7 @@ def cmd_study(args):
         print(report(results, out))
     print(f"\n[study {args.name}] wall time {fmt_time(time.perf_counter() - t_start)}; "
           f"study_{args.name}.md / .csv / .png in {out}/")
-    if failures:
-        print(f"\n{len(failures)} run(s) FAILED (rerun to retry):", file=sys.stderr)
-        for rid, err in failures.items():
-            print(f"--- {rid}\n{err}", file=sys.stderr)
-        return 1
-    return 0
+    return report_failures(failures)
 
 
 # ----------------------------------------------------------------------------------
@@ -1362,12 +1367,7 @@ def run_experiment(args):
                   resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
     print(f"\nwall time {fmt_time(time.perf_counter() - t_start)} (runs {fmt_time(t_runs)}); "
           f"peak memory of one process {peak_mb:.0f} MB; results in {out}/")
-    if failures:
-        print(f"\n{len(failures)} run(s) FAILED (the others' results are kept; rerun to retry):", file=sys.stderr)
-        for rid, err in failures.items():
-            print(f"--- {rid}\n{err}", file=sys.stderr)
-        return 1
-    return 0
+    return report_failures(failures)
 
 
 def cmd_aggregate(args):

@@ -312,15 +312,16 @@ def test_load_refuses_corrupted_and_truncated_files(saved, tmp_path):
 # SMAWM: the gradient of the full loss, parameter counts
 # ----------------------------------------------------------------------------------
 
-def random_batch(rng, B=6, K=3):
-    return rng.uniform(-2, 2, (B, 10)), rng.integers(0, 5, (B, K)), rng.uniform(-2, 2, (B, 10))
+def random_batch(rng, B=6, K=3, obs_dim=10):
+    return (rng.uniform(-2, 2, (B, obs_dim)), rng.integers(0, 5, (B, K)),
+            rng.uniform(-2, 2, (B, obs_dim)))
 
 
 def smawm_loss_check(cfg, seed, max_per_array=None):
     """grad_check of the whole SMAWM loss: analytic gradient from model.loss (forward +
     backward), numeric from the same forward."""
     model = SMAWM(cfg, seed=seed, dtype=np.float64)
-    obs, act, nxt = random_batch(np.random.default_rng(seed))
+    obs, act, nxt = random_batch(np.random.default_rng(seed), K=cfg.n_agents, obs_dim=cfg.obs_dim)
     model.loss(obs, act, nxt)
     grads = {k: v.copy() for k, v in model.P.grad.items()}
     checked = model._check_batch(obs, act, nxt)

@@ -12,6 +12,7 @@ import envs
 import run_all
 import smawm
 from smawm import SMAWM, SMAWMConfig, grad_check
+from test_smawm import smawm_loss_check
 
 GRAD_TOL = 1e-6
 SUBSET = 40                     # entries checked per large array (a seeded random subset)
@@ -84,19 +85,8 @@ def test_prediction_error_counts_only_the_observation_values(small_adversary):
 @pytest.mark.parametrize("cfg", [SMAWMConfig(obs_dim=TWO_FRAMES), SMAWMConfig(n_agents=TAG_K, obs_dim=TAG_DIM),
                                  SMAWMConfig(n_agents=TAG_K, obs_dim=TAG_DIM, action_encoding="onehot")])
 def test_smawm_study_configs_full_loss_grad_check(cfg):
-    model = SMAWM(cfg, seed=5, dtype=np.float64)
-    r = np.random.default_rng(5)
-    obs, act, nxt = (r.uniform(-2, 2, (6, cfg.obs_dim)), r.integers(0, 5, (6, cfg.n_agents)),
-                     r.uniform(-2, 2, (6, cfg.obs_dim)))
-    model.loss(obs, act, nxt)
-    grads = {k: v.copy() for k, v in model.P.grad.items()}
-    checked = model._check_batch(obs, act, nxt)
-
-    def f(P):      # P is model.P, perturbed in place by grad_check
-        recon, pred, _ = model._forward(*checked)
-        return recon + pred, grads
-    errors = grad_check(f, model.P, max_per_array=SUBSET)
-    assert len(errors) == len(model.P.names())
+    errors = smawm_loss_check(cfg, seed=5, max_per_array=SUBSET)
+    assert len(errors) == len(SMAWM(cfg).P.names())
     assert_grads(errors)
 
 
