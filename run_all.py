@@ -1087,8 +1087,8 @@ def four_agents_finding(g, H, rng):
     return (f"With four agents SMAWM (K = 4, {g['smawm'][0]['n_params']} parameters) against WM "
             f"({g['wm'][0]['n_params']}): step-1 MSE {ci_text(em[:, 0], rng, 3)} against {ci_text(ew[:, 0], rng, 3)} "
             f"({p_text(ps[0])}), step {H} {ci_text(em[:, -1], rng, 3)} against {ci_text(ew[:, -1], rng, 3)} "
-            f"({p_text(ps[-1])}). SMAWM is significantly better at steps {steps_text(better)} and worse at steps "
-            f"{steps_text(worse)} (p < 0.05)" + (": the same short-horizon advantage and compounding as with three "
+            f"({p_text(ps[-1])}). Steps where SMAWM is significantly better (p < 0.05): {steps_text(better)}; "
+            f"significantly worse: {steps_text(worse)}" + (": the same short-horizon advantage and compounding as with three "
                                                 "agents." if better and worse else "."))
 
 
