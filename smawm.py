@@ -734,17 +734,20 @@ class SMAWM:
         o_hat, c_dec = self.dec.forward(self.P, z)                   # (2B, obs_dim)
         recon, d_recon = mse_loss(o_hat[:B], obs)                    # MSE(o_t, dec(s_t))
         pred, d_pred = mse_loss(o_hat[B:], next_obs)                 # MSE(o_{t+1}, dec(s_t + delta_s))
-        return recon, pred, (c_enc, c_tr, c_dec, np.concatenate([d_recon, d_pred]))
+        return recon, pred, (c_enc, c_tr, c_dec, np.concatenate([d_recon, d_pred]), s_flat)
 
-    def _backward(self, cache):
-        """Add the gradient of the joint loss into P.grad."""
-        c_enc, c_tr, c_dec, d_o_hat = cache
+    def _backward(self, cache, extra_ds=None):
+        """Add the gradient of the joint loss into P.grad. extra_ds (B, K*D): a gradient
+        on s_t from a further head (the opponent model), added before the encoder."""
+        c_enc, c_tr, c_dec, d_o_hat = cache[:4]
         B = d_o_hat.shape[0] // 2
         dz = self.dec.backward(self.P, d_o_hat, c_dec)              # (2B, K*D)
         # s_t reaches the loss three ways: decoded directly, through s_{t+1} = s_t + ...,
         # and through delta_s = T(s_t, a_t).
         ds_flat = dz[:B] + dz[B:]                                    # (B, K*D)
         self._to_nodes(ds_flat)[...] += self._transition_backward(self._to_nodes(dz[B:]), c_tr)
+        if extra_ds is not None:
+            ds_flat += extra_ds
         self.enc.backward(self.P, ds_flat, c_enc, need_dx=False)
 
     def _loss(self, obs, a, next_obs):
@@ -833,6 +836,214 @@ class SMAWM:
         P = load_params(path, SMAWM_KIND, asdict(cfg))
         model = cls(cfg, dtype=P.dtype)
         if list(P.shapes.items()) != list(model.P.shapes.items()):     # names, shapes AND their order
+            raise ValueError(f"{path}: parameter shapes {P.shapes} do not match the model's {model.P.shapes}")
+        model.P.flat[...] = P.flat
+        return model
+
+
+# ----------------------------------------------------------------------------------
+# The opponent model (issue 7): SMAWM that also predicts the other agents' actions
+# ----------------------------------------------------------------------------------
+# The paper's SMAWM needs every agent's action to step forward, so it cannot be rolled
+# out by a learner who only knows its own. The opponent model closes that gap: an MLP
+# over the agent-factored state, a_hat_{2:K} = f(s_t), a categorical over each other
+# agent's 5 actions, trained with SMAWM by cross-entropy. The transition then takes the
+# learner's action and, for every other agent, the model's expected one-hot (the mean
+# of the action code under the predicted distribution), a sample, or "none".
+
+OPPONENT_KIND = "smawm_opponent"
+OTHERS_MODES = ("expected", "sample", "none")
+
+
+@dataclass(frozen=True)
+class OpponentConfig:
+    """The opponent head and its weight in the joint loss
+    recon + pred + weight * CE(f(s_t), a_t of the other agents).
+    Measured on the expert dataset (1000 episodes, 7 epochs, held-out episodes):
+    weight 0.1 / hidden (16,) leaves the head at 0.41 / 0.30 accuracy (adversary /
+    agent_1); weight 1.0 / (32,) reaches 0.43 / 0.81 (the eps-greedy bound is ~0.84)
+    with the world model's validation loss no worse (0.073 against 0.075 alone).
+    learner: the learner's index in world order (agent_0 = 1); the others are every
+    other agent."""
+    hidden: tuple = (32,)
+    weight: float = 1.0
+    learner: int = 1
+
+    def __post_init__(self):
+        object.__setattr__(self, "hidden", tuple(self.hidden))
+        if not all(isinstance(h, (int, np.integer)) and h >= 1 for h in self.hidden):
+            raise ValueError(f"OpponentConfig.hidden must be a tuple of positive ints, got {self.hidden!r}")
+        if not (np.isfinite(self.weight) and self.weight >= 0):
+            raise ValueError(f"OpponentConfig.weight must be a finite number >= 0, got {self.weight!r}")
+        if not (isinstance(self.learner, (int, np.integer)) and self.learner >= 0):
+            raise ValueError(f"OpponentConfig.learner must be an int >= 0, got {self.learner!r}")
+
+
+def action_ids(code, encoding, n_actions):
+    """The inverse of action_code: (..., A) -> action ids (...). Exact for both codes."""
+    if encoding == "index":
+        centre = (n_actions - 1) / 2
+        return np.rint(code[..., 0] * centre + centre).astype(np.int64)
+    return code.argmax(-1)
+
+
+def softmax(logits):
+    """(..., C) -> probabilities (..., C), shifted by the max for stability."""
+    z = np.exp(logits - logits.max(-1, keepdims=True))
+    return z / z.sum(-1, keepdims=True)
+
+
+def cross_entropy(logits, targets):
+    """Mean cross-entropy of logits (N, C) against integer targets (N,). -> (loss, dlogits)"""
+    N = len(targets)
+    z = logits - logits.max(-1, keepdims=True)
+    log_p = z - np.log(np.exp(z).sum(-1, keepdims=True))            # (N, C)
+    loss = float(-log_p[np.arange(N), targets].mean())
+    d = np.exp(log_p)
+    d[np.arange(N), targets] -= 1.0
+    return loss, d / N
+
+
+class SMAWMOpponent(SMAWM):
+    """SMAWM plus the opponent head `opp`: s_t (B, K*D) -> logits (B, K-1, n_actions).
+
+    The world-model networks are initialized exactly as SMAWM(cfg, seed) would be; the
+    head draws its init from its own generator (seed, 1). self.others: the world-order
+    indices the head predicts.
+    """
+
+    def __init__(self, cfg=SMAWMConfig(), ocfg=OpponentConfig(), seed=0, dtype=np.float32):
+        if not isinstance(ocfg, OpponentConfig):
+            raise ValueError(f"ocfg: expected an OpponentConfig, got {type(ocfg).__name__}")
+        super().__init__(cfg, seed=seed, dtype=dtype)
+        K = cfg.n_agents
+        if ocfg.learner >= K:
+            raise ValueError(f"OpponentConfig.learner must be < n_agents={K}, got {ocfg.learner}")
+        self.ocfg = ocfg
+        self.others = np.array([k for k in range(K) if k != ocfg.learner])     # (K-1,)
+        self.opp = MLP("opp", (K * cfg.latent_dim, *ocfg.hidden, (K - 1) * cfg.n_actions))
+        base = self.P
+        self.P = Params(merge_shapes(base.shapes, self.opp.shapes()), dtype)
+        for name in base.names():
+            self.P[name] = base[name]
+        self.opp.init(self.P, np.random.default_rng([seed, 1]))
+        self.nets["opponent"] = self.opp
+
+    def describe(self):
+        return f"{super().describe()} + opponent head {self.opp.n_params()} (weight {self.ocfg.weight})"
+
+    def param_breakdown(self):
+        counts = {name: net.n_params() for name, net in self.nets.items()}
+        counts["total"] = sum(counts.values())
+        assert counts["total"] == self.P.flat.size
+        return counts
+
+    # --- the joint loss -------------------------------------------------------------
+
+    def _opp_forward(self, s_flat):
+        """s (B, K*D) -> logits (B, K-1, n_actions), cache"""
+        logits, cache = self.opp.forward(self.P, s_flat)
+        return logits.reshape(len(s_flat), len(self.others), self.cfg.n_actions), cache
+
+    def _forward(self, obs, a, next_obs):
+        """As SMAWM._forward; the cross-entropy term is left in self._ce (evaluate() and
+        the best-epoch choice keep seeing the world model's two MSEs)."""
+        recon, pred, cache = super()._forward(obs, a, next_obs)
+        s_flat = cache[4]
+        logits, c_opp = self._opp_forward(s_flat)                         # (B, K-1, C)
+        targets = action_ids(a[self.others], self.cfg.action_encoding, self.cfg.n_actions).T  # (B, K-1)
+        ce, d_logits = cross_entropy(logits.reshape(-1, self.cfg.n_actions), targets.reshape(-1))
+        self._ce = ce
+        return recon, pred, (*cache, c_opp, d_logits)
+
+    def _loss(self, obs, a, next_obs):
+        self.P.zero_grad()
+        recon, pred, cache = self._forward(obs, a, next_obs)
+        w = self.ocfg.weight
+        d_logits = (w * cache[-1]).reshape(len(obs), -1)                  # (B, (K-1)*C)
+        extra_ds = self.opp.backward(self.P, d_logits, cache[-2])          # (B, K*D)
+        self._backward(cache, extra_ds=extra_ds)
+        return recon + pred + w * self._ce, recon, pred
+
+    def loss(self, obs, actions, next_obs):
+        """As SMAWM.loss, with the opponent term: loss = recon + pred + weight * CE;
+        self.terms["opponent"] is the CE."""
+        total, grad = super().loss(obs, actions, next_obs)
+        self.terms["opponent"] = self._ce
+        return total, grad
+
+    # --- predicting the others ----------------------------------------------------
+
+    def opponent_probs(self, s):
+        """s (B, K*D) -> (B, K-1, n_actions): the predicted action distribution of each other agent"""
+        return softmax(self._opp_forward(self._check_state(s))[0])
+
+    def predict_actions(self, obs):
+        """obs (B, obs_dim) -> the most likely action of each other agent (B, K-1)"""
+        return self.opponent_probs(self.encode(obs)).argmax(-1)
+
+    def _joint_code(self, s, learner_action, others, rng):
+        """The transition's action input (K, B, A) from the learner's action ids (B,)
+        and the others' predicted (or "none") actions."""
+        cfg, B = self.cfg, len(s)
+        if others not in OTHERS_MODES:
+            raise ValueError(f"others: expected one of {OTHERS_MODES}, got {others!r}")
+        code = np.empty((cfg.n_agents, B, cfg.action_dim), self.P.dtype)
+        code[self.ocfg.learner] = action_code(learner_action, cfg.action_encoding, cfg.n_actions, self.P.dtype)
+        if others == "none":
+            code[self.others] = action_code(np.zeros(B, np.int64), cfg.action_encoding, cfg.n_actions,
+                                            self.P.dtype)
+            return code
+        p = self.opponent_probs(s).transpose(1, 0, 2)                     # (K-1, B, C)
+        if others == "sample":
+            if not isinstance(rng, np.random.Generator):
+                raise ValueError("rng: others='sample' needs an np.random.Generator")
+            u = rng.random(p.shape[:2])[..., None]                          # (K-1, B, 1)
+            a = np.minimum((p.cumsum(-1) < u).sum(-1), cfg.n_actions - 1)   # inverse-CDF draw
+            code[self.others] = action_code(a, cfg.action_encoding, cfg.n_actions, self.P.dtype)
+        else:      # expected one-hot, pushed through the (linear) action code
+            table = action_code(np.arange(cfg.n_actions), cfg.action_encoding, cfg.n_actions, self.P.dtype)
+            code[self.others] = p @ table                                   # (K-1, B, A)
+        return code
+
+    def transition_learner(self, s, learner_action, others="expected", rng=None):
+        """One step knowing only the learner's action: s (B, K*D), learner_action (B,) ints
+        -> s_{t+1} (B, K*D); the others' actions from the opponent model (others="expected"
+        or "sample", with rng) or held at "none"."""
+        s = self._check_state(s)
+        learner_action = _check_actions(learner_action, "learner_action", (len(s),), self.cfg.n_actions)
+        delta_s, _ = self._transition_forward(self._to_nodes(s), self._joint_code(s, learner_action, others, rng))
+        s_next = empty_feature_major(s.shape, s.dtype)
+        np.add(self._to_nodes(s), delta_s, out=self._to_nodes(s_next))
+        return s_next
+
+    def predict_learner(self, obs0, learner_actions, others="expected", rng=None):
+        """Open-loop rollout from the learner's actions alone: obs0 (B, obs_dim),
+        learner_actions (B, k) -> predicted observations (B, k, obs_dim)"""
+        obs0 = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype)
+        B = len(obs0)
+        learner_actions = np.asarray(learner_actions)
+        if learner_actions.ndim != 2 or learner_actions.shape[0] != B:
+            raise ValueError(f"learner_actions: expected shape ({B}, k), got {learner_actions.shape}")
+        k = learner_actions.shape[1]
+        if k == 0:
+            return np.zeros((B, 0, self.cfg.obs_dim), self.P.dtype)
+        s, states = self.encode(obs0), []
+        for t in range(k):                                               # a loop over time steps
+            s = self.transition_learner(s, learner_actions[:, t], others, rng)
+            states.append(s)
+        return self.decode(np.concatenate(states)).reshape(k, B, -1).transpose(1, 0, 2)
+
+    # --- saving ------------------------------------------------------------------
+
+    def save(self, path):
+        save_params(path, self.P, OPPONENT_KIND, {"smawm": asdict(self.cfg), "opponent": asdict(self.ocfg)})
+
+    @classmethod
+    def load(cls, path, cfg=SMAWMConfig(), ocfg=OpponentConfig()):
+        P = load_params(path, OPPONENT_KIND, {"smawm": asdict(cfg), "opponent": asdict(ocfg)})
+        model = cls(cfg, ocfg, dtype=P.dtype)
+        if list(P.shapes.items()) != list(model.P.shapes.items()):
             raise ValueError(f"{path}: parameter shapes {P.shapes} do not match the model's {model.P.shapes}")
         model.P.flat[...] = P.flat
         return model
@@ -971,10 +1182,14 @@ def _baselines(train, val):
     return {"mean_obs_loss": mean_total, "mean_obs_pred": mean_pred, "nothing_moves_pred": still}
 
 
-def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="smawm", model_seed=None):
+def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="smawm", model_seed=None,
+                opponent=None):
     """Train one SMAWM on a dataset (see _dataset_arrays: episode-major (E, T, .) arrays,
     split into training and validation EPISODES). The model is initialized with
-    model_seed (default tcfg.seed). -> (model, history)
+    model_seed (default tcfg.seed). opponent: None (the paper's SMAWM) or an
+    OpponentConfig, to train an SMAWMOpponent jointly (its cross-entropy term is in
+    train_loss; val_loss, which picks the best epoch, stays the world model's two MSEs).
+    -> (model, history)
 
     history: per epoch "train_loss", "train_recon", "train_pred" (means over the epoch's
     minibatches), "val_loss", "val_recon", "val_pred", "lr", "time" (seconds since start);
@@ -993,7 +1208,9 @@ def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_n
     keep_freed_memory()
     rng = np.random.default_rng(tcfg.seed)
     train_ep, val_ep = split_episodes(E, tcfg.val_fraction, rng)
-    model = SMAWM(cfg, seed=tcfg.seed if model_seed is None else model_seed, dtype=np.float32)
+    seed = tcfg.seed if model_seed is None else model_seed
+    model = SMAWM(cfg, seed=seed, dtype=np.float32) if opponent is None else \
+        SMAWMOpponent(cfg, opponent, seed=seed, dtype=np.float32)
     flat = lambda x, ep: x[ep].reshape(len(ep) * T, -1)
     train = _Batches(flat(obs, train_ep), flat(actions, train_ep), flat(next_obs, train_ep), cfg, np.float32)
     val = _Batches(flat(obs, val_ep), flat(actions, val_ep), flat(next_obs, val_ep), cfg, np.float32) \

@@ -1,0 +1,136 @@
+"""Tests of issue 7: the opponent model (smawm.SMAWMOpponent), the observation reward
+and the model-predictive controller (mpc.py). Seeded, small, ~20 s."""
+import numpy as np
+import pytest
+
+import envs
+import smawm
+from smawm import (OpponentConfig, SMAWM, SMAWMConfig, SMAWMOpponent, TrainConfig, grad_check,
+                   train_smawm, transitions)
+
+GRAD_TOL = 1e-6
+
+
+def random_batch(rng, B=7, K=3, obs_dim=10):
+    return (rng.uniform(-2, 2, (B, obs_dim)), rng.integers(0, 5, (B, K)),
+            rng.uniform(-2, 2, (B, obs_dim)))
+
+
+# ----------------------------------------------------------------------------------
+# The opponent model
+# ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("encoding", ["index", "onehot"])
+def test_joint_loss_with_opponent_term_grad_check(encoding):
+    model = SMAWMOpponent(SMAWMConfig(action_encoding=encoding), OpponentConfig(weight=0.7), seed=5,
+                          dtype=np.float64)
+    obs, act, nxt = random_batch(np.random.default_rng(5))
+    total, _ = model.loss(obs, act, nxt)
+    t = model.terms
+    assert total == pytest.approx(t["recon"] + t["pred"] + 0.7 * t["opponent"], rel=1e-12)
+    grads = {k: v.copy() for k, v in model.P.grad.items()}
+    assert np.abs(grads["opp.0.W"]).sum() > 0 and np.abs(grads["enc.0.W"]).sum() > 0
+    checked = model._check_batch(obs, act, nxt)
+
+    def f(P):
+        recon, pred, _ = model._forward(*checked)
+        return recon + pred + 0.7 * model._ce, grads
+    errors = grad_check(f, model.P)
+    assert max(errors.values()) < GRAD_TOL, errors
+
+
+def test_cross_entropy_value_and_gradient():
+    rng = np.random.default_rng(0)
+    logits, y = rng.standard_normal((6, 5)), rng.integers(0, 5, 6)
+    loss, d = smawm.cross_entropy(logits, y)
+    p = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
+    assert loss == pytest.approx(-np.log(p[np.arange(6), y]).mean(), rel=1e-12)
+    P = smawm.Params({"z": (6, 5)}, np.float64)
+    P["z"] = logits
+    errors = grad_check(lambda P: (lambda l, g: (l, {"z": g}))(*smawm.cross_entropy(P["z"], y)), P)
+    assert errors["z"] < GRAD_TOL
+
+
+def test_default_smawm_unchanged_and_world_model_init_shared():
+    assert SMAWM().param_breakdown()["total"] == 1590
+    base, opp = SMAWM(seed=4), SMAWMOpponent(seed=4)
+    for name in base.P.names():
+        np.testing.assert_array_equal(base.P[name], opp.P[name])
+    assert set(opp.P.names()) - set(base.P.names()) == {n for n in opp.P.names() if n.startswith("opp.")}
+    # the plain loss of the same batch is the same number: the head adds to it, changes nothing
+    obs, act, nxt = random_batch(np.random.default_rng(1))
+    b, _ = base.loss(obs, act, nxt)
+    opp.loss(obs, act, nxt)
+    assert b == pytest.approx(opp.terms["recon"] + opp.terms["pred"], rel=1e-6)
+
+
+def test_action_ids_invert_action_code():
+    a = np.arange(5)
+    for enc in smawm.ACTION_ENCODINGS:
+        code = smawm.action_code(a, enc, 5, np.float32)
+        np.testing.assert_array_equal(smawm.action_ids(code, enc, 5), a)
+
+
+def test_transition_modes_and_bad_input():
+    model = SMAWMOpponent(seed=0, dtype=np.float64)
+    rng = np.random.default_rng(2)
+    obs, act, _ = random_batch(rng)
+    s = model.encode(obs)
+    none = model.transition_learner(s, act[:, 1], others="none")
+    np.testing.assert_allclose(none, model.transition(s, np.stack([0 * act[:, 0], act[:, 1], 0 * act[:, 2]], 1)),
+                               rtol=1e-12)
+    # expected one-hot under a point mass = that action: compare with the argmax action
+    # only where the head is confident would be flaky; instead check the expected code is
+    # the probability-weighted mean of the codes
+    code = model._joint_code(s, act[:, 1], "expected", None)
+    p = model.opponent_probs(s)
+    np.testing.assert_allclose(code[model.others][..., 0].T, (p * (np.arange(5) - 2) / 2).sum(-1), rtol=1e-12)
+    s1 = model.transition_learner(s, act[:, 1], "sample", np.random.default_rng(9))
+    s2 = model.transition_learner(s, act[:, 1], "sample", np.random.default_rng(9))
+    np.testing.assert_array_equal(s1, s2)
+    assert model.predict_learner(obs, act[:, :2], "expected").shape == (7, 2, 10)
+    with pytest.raises(ValueError, match="others"):
+        model.transition_learner(s, act[:, 1], others="given")
+    with pytest.raises(ValueError, match="rng"):
+        model.transition_learner(s, act[:, 1], others="sample")
+    with pytest.raises(ValueError, match="learner_action"):
+        model.transition_learner(s, act[:, :2])
+    with pytest.raises(ValueError, match="ocfg"):
+        SMAWMOpponent(ocfg={"weight": 1.0})
+    with pytest.raises(ValueError, match="weight"):
+        OpponentConfig(weight=-1.0)
+
+
+def test_save_load_roundtrip(tmp_path):
+    model = SMAWMOpponent(seed=3)
+    model.save(tmp_path / "m.npz")
+    back = SMAWMOpponent.load(tmp_path / "m.npz")
+    np.testing.assert_array_equal(back.P.flat, model.P.flat)
+    with pytest.raises(ValueError):
+        SMAWM.load(tmp_path / "m.npz")
+
+
+@pytest.fixture(scope="module")
+def expert_model():
+    data = envs.make_dataset("expert", n_episodes=300, seed=0)
+    model, history = train_smawm(data, tcfg=TrainConfig(epochs=4), opponent=OpponentConfig(), verbose=False)
+    return model, data, history
+
+
+def test_trained_opponent_beats_majority_class(expert_model):
+    model, data, history = expert_model
+    assert isinstance(model, SMAWMOpponent)
+    obs, act, _ = transitions(envs.make_dataset("expert", n_episodes=40, seed=1))
+    target = act[:, model.others]                                   # (N, 2)
+    acc = (model.predict_actions(obs) == target).mean(0)
+    majority = [np.bincount(data["actions"][..., k].ravel(), minlength=5).argmax() for k in model.others]
+    base = np.array([(target[:, i] == majority[i]).mean() for i in range(2)])
+    # a small run (300 episodes, 4 epochs) reaches ~0.36 / 0.43 against majority ~0.25;
+    # the full run is measured in `run_all.py study planning`
+    assert np.all(acc > base + 0.08), (acc, base)
+
+
+def test_plain_training_returns_plain_smawm():
+    data = envs.make_dataset("random", n_episodes=20, seed=0)
+    model, _ = train_smawm(data, tcfg=TrainConfig(epochs=1), verbose=False)
+    assert type(model) is SMAWM and model.P.flat.size == 1590
