@@ -134,3 +134,87 @@ def test_plain_training_returns_plain_smawm():
     data = envs.make_dataset("random", n_episodes=20, seed=0)
     model, _ = train_smawm(data, tcfg=TrainConfig(epochs=1), verbose=False)
     assert type(model) is SMAWM and model.P.flat.size == 1590
+
+
+# ----------------------------------------------------------------------------------
+# The observation reward
+# ----------------------------------------------------------------------------------
+import mpc   # noqa: E402
+
+
+def random_states(rng, B):
+    pos = rng.uniform(-1.5, 1.5, (B, 5, 2))
+    vel = np.concatenate([rng.uniform(-1, 1, (B, 3, 2)), np.zeros((B, 2, 2))], 1)
+    return pos, vel, rng.integers(0, 2, B)
+
+
+def test_obs_reward_equals_the_environment_reward_on_random_states():
+    rng = np.random.default_rng(0)
+    env = envs.make("simple_adversary", num_envs=200, max_steps=3)
+    env.set_state(*random_states(rng, 200))
+    for _ in range(3):
+        obs, rew, _ = env.step_joint(rng.integers(0, 5, (200, 3)))
+        got = mpc.obs_reward(envs.learner_obs(obs).astype(np.float64))
+        # float32 observations: ~1e-7 of rounding, far below the rewards' spread (~1)
+        np.testing.assert_allclose(got, rew[:, mpc.LEARNER_INDEX], atol=1e-5)
+    assert rew[:, 1].std() > 0.3
+    # and not merely the learner's own distance: agent_1 nearer the goal changes it
+    assert np.abs(got - (-np.linalg.norm(envs.learner_obs(obs)[:, 0:2], axis=1))).max() > 0.1
+    with pytest.raises(ValueError, match="obs"):
+        mpc.obs_reward(np.zeros((3, 8)))
+
+
+# ----------------------------------------------------------------------------------
+# The controller
+# ----------------------------------------------------------------------------------
+
+def test_sample_sequences_follow_the_probabilities():
+    probs = np.zeros((2, 3, 5))
+    probs[0, :, 4] = 1.0
+    probs[1] = [0.5, 0.5, 0, 0, 0]
+    seqs = mpc.sample_sequences(probs, 4000, np.random.default_rng(0))
+    assert seqs.shape == (2, 4000, 3)
+    assert np.all(seqs[0] == 4)
+    assert set(np.unique(seqs[1])) == {0, 1} and abs((seqs[1] == 0).mean() - 0.5) < 0.03
+
+
+def test_mpc_simulator_beats_random_and_follow_goal():
+    n, seed = 16, 5
+    cfg = mpc.MPCConfig()
+    sim = mpc.evaluate(mpc.MPC(mpc.SimulatorModel(seed=1), cfg), n_episodes=n, seed=seed)
+    again = mpc.evaluate(mpc.MPC(mpc.SimulatorModel(seed=1), cfg), n_episodes=n, seed=seed)
+    np.testing.assert_array_equal(sim, again)                        # seeded
+    follow = envs.evaluate(envs.scripted_policy("follow_goal"), n_episodes=n, seed=seed)
+    rand = envs.evaluate(envs.scripted_policy("random", np.random.default_rng(0)), n_episodes=n, seed=seed)
+    assert sim.mean() > follow.mean() + 5 and sim.mean() > rand.mean() + 15, (sim.mean(), follow.mean(), rand.mean())
+
+
+def test_cem_is_no_worse_than_its_first_draw_on_the_same_state():
+    bench = envs.Benchmark(num_envs=8)
+    obs = bench.reset(3)
+    model = mpc.SimulatorModel(eps=0.0, seed=0)        # deterministic experts: returns comparable
+    _, shoot = mpc.MPC(model, mpc.MPCConfig(horizon=5, candidates=16, iterations=1, seed=2)).plan(bench, 8)
+    _, cem = mpc.MPC(model, mpc.MPCConfig(horizon=5, candidates=16, iterations=4, seed=2)).plan(bench, 8)
+    assert np.all(cem >= shoot - 1e-12)
+
+
+def test_smawm_model_shapes_and_bad_input():
+    opp, plain = SMAWMOpponent(seed=0), SMAWM(seed=0)
+    obs = envs.Benchmark(num_envs=3).reset(0)
+    seqs = np.random.default_rng(0).integers(0, 5, (3, 4, 6))
+    for model in (mpc.SMAWMModel(opp, "expected"), mpc.SMAWMModel(opp, "none"), mpc.SMAWMModel(plain, "none")):
+        assert model.returns(model.context(obs), seqs).shape == (3, 4)
+    # the opponent model's "none" is the plain transition with the others' actions at 0
+    a = mpc.SMAWMModel(opp, "none")
+    s = opp.encode(obs)
+    joint = np.zeros((3, 3), np.int64)
+    joint[:, 1] = seqs[:, 0, 0]
+    np.testing.assert_allclose(a._step(s, seqs[:, 0, 0]), opp.transition(s, joint), rtol=1e-6)
+    with pytest.raises(ValueError, match="SMAWMOpponent"):
+        mpc.SMAWMModel(plain, "expected")
+    with pytest.raises(ValueError, match="others"):
+        mpc.SMAWMModel(opp, "given")
+    with pytest.raises(ValueError, match="horizon"):
+        mpc.MPCConfig(horizon=0)
+    with pytest.raises(ValueError, match="bench"):
+        mpc.SimulatorModel().context(obs, None)

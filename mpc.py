@@ -1,0 +1,252 @@
+"""Model-predictive control for the benchmark's learner (issue 7: the planning the paper left out).
+
+The idea: at every benchmark step, imagine many short futures and act on the best.
+A controller proposes C sequences of the learner's actions over a horizon of H steps,
+a MODEL rolls each one forward and scores it with the benchmark reward, and the first
+action of the best sequence is taken. Then the world moves, and the controller
+re-plans from the new observation (receding horizon). Random shooting draws the C
+sequences uniformly; the cross-entropy method (CEM) repeats the draw `iterations`
+times from a per-step categorical refitted to the best `elite_frac` of the last draw.
+
+Two models plug into the same controller:
+  SimulatorModel   the true simple_adversary (copied state through envs set_state, the
+                   other agents' actions sampled from the experts' policies): the upper
+                   bound for planning at this horizon.
+  SMAWMModel       the learned world model alone: encode o_t, step the latent state with
+                   the learner's candidate action and the opponent model's prediction of
+                   the others' (or "none"), decode, score the decoded observation with
+                   obs_reward.
+
+Everything is batched over worlds W and candidates C: a model rolls W*C futures in one
+array; the only Python loop is over the H steps of the horizon.
+
+Why a module of its own: the controller is neither a world model (smawm.py), a baseline
+(baselines.py) nor an RL learner (ppo.py): it is a policy that USES a model, any model
+with `returns(context, seqs)`. The SMAWM-specific pieces (the opponent model and the
+latent rollouts it needs) live in smawm.py beside SMAWM.
+"""
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+import envs
+import smawm
+
+N_ACTIONS = envs.N_ACTIONS
+LEARNER_INDEX = envs.SimpleAdversary.agents.index(envs.LEARNER)     # 1: agent_0 in world order
+
+
+# ----------------------------------------------------------------------------------
+# The benchmark reward as a function of the learner's observation
+# ----------------------------------------------------------------------------------
+# The good agents' reward is  -min(|goal - p_0|, |goal - p_1|) + |goal - p_adv|.
+# agent_0's 10 values are [goal, lm0, lm1, adversary, agent_1] - self, so
+#   goal - self = o[0:2], adversary - self = o[6:8], other - self = o[8:10], and
+#   goal - other = (goal - self) - (other - self), goal - adversary = (goal - self) - (adversary - self).
+
+def obs_reward(obs):
+    """The benchmark reward of the learner from its observation: (..., 10) -> (...)"""
+    obs = np.asarray(obs)
+    if obs.shape[-1] != 10:
+        raise ValueError(f"obs: expected the learner's 10-value observation (..., 10), got {obs.shape}")
+    goal_self = obs[..., 0:2]
+    goal_other = goal_self - obs[..., 8:10]
+    goal_adv = goal_self - obs[..., 6:8]
+    norm = lambda v: np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2)
+    return -np.minimum(norm(goal_self), norm(goal_other)) + norm(goal_adv)
+
+
+# ----------------------------------------------------------------------------------
+# The controller
+# ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """horizon H, candidates C per world, iterations (1 = random shooting, > 1 = CEM),
+    elite_frac of the candidates refitted on, smoothing: the refitted per-step categorical
+    is mixed with this much of the uniform one, so no action becomes impossible."""
+    horizon: int = 12              # measured with the simulator, 100 episodes: H 4 / 8 / 12
+    candidates: int = 32           # (64 candidates, shooting) return 18 / 39 / 53; CEM with
+    iterations: int = 3            # 32 x 3 at H 12: 61 (follow(goal) 37) in the same time
+    elite_frac: float = 0.125
+    smoothing: float = 0.1
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("horizon", "candidates", "iterations"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and v >= 1):
+                raise ValueError(f"MPCConfig.{name} must be a positive int, got {v!r}")
+        if not 0 < self.elite_frac <= 1:
+            raise ValueError(f"MPCConfig.elite_frac must be in (0, 1], got {self.elite_frac}")
+        if not 0 <= self.smoothing <= 1:
+            raise ValueError(f"MPCConfig.smoothing must be in [0, 1], got {self.smoothing}")
+
+
+def sample_sequences(probs, n, rng):
+    """probs (W, H, 5) per-step categoricals -> n action sequences per world (W, n, H),
+    by inverse-CDF draws."""
+    W, H, A = probs.shape
+    u = rng.random((W, n, H, 1))
+    cdf = np.cumsum(probs, -1)[:, None]                              # (W, 1, H, A)
+    return np.minimum((cdf < u).sum(-1), A - 1)                      # (W, n, H)
+
+
+class MPC:
+    """A receding-horizon controller. act(obs, bench) -> the learner's actions (W,).
+
+    model.returns(context, seqs (W, C, H)) -> predicted returns (W, C); the context is
+    what the model needs to start from (SimulatorModel: the Benchmark; SMAWMModel: the
+    observation), given by model.context(obs, bench).
+    """
+
+    def __init__(self, model, cfg=MPCConfig()):
+        if not isinstance(cfg, MPCConfig):
+            raise ValueError(f"cfg: expected an MPCConfig, got {type(cfg).__name__}")
+        self.model, self.cfg = model, cfg
+        self.rng = np.random.default_rng([cfg.seed, 7])
+
+    def plan(self, context, W):
+        """-> (first actions (W,), best predicted returns (W,))"""
+        cfg = self.cfg
+        probs = np.full((W, cfg.horizon, N_ACTIONS), 1.0 / N_ACTIONS)
+        n_elite = max(1, int(round(cfg.elite_frac * cfg.candidates)))
+        best_ret = np.full(W, -np.inf)
+        best_first = np.zeros(W, dtype=np.int64)
+        rows = np.arange(W)
+        for _ in range(cfg.iterations):
+            seqs = sample_sequences(probs, cfg.candidates, self.rng)         # (W, C, H)
+            ret = self.model.returns(context, seqs)                          # (W, C)
+            top = ret.argmax(1)
+            better = ret[rows, top] > best_ret
+            best_ret = np.where(better, ret[rows, top], best_ret)
+            best_first = np.where(better, seqs[rows, top, 0], best_first)
+            if cfg.iterations > 1:                                            # CEM refit
+                elite = np.argsort(-ret, axis=1)[:, :n_elite]                # (W, n_elite)
+                e = seqs[rows[:, None], elite]                               # (W, n_elite, H)
+                counts = (e[..., None] == np.arange(N_ACTIONS)).mean(1)       # (W, H, 5)
+                probs = (1 - cfg.smoothing) * counts + cfg.smoothing / N_ACTIONS
+        return best_first, best_ret
+
+    def act(self, obs, bench):
+        return self.plan(self.model.context(obs, bench), len(obs))[0]
+
+
+# ----------------------------------------------------------------------------------
+# Models
+# ----------------------------------------------------------------------------------
+
+class SimulatorModel:
+    """The true simple_adversary as the planner's model: each world's state is copied
+    into C worlds of a scratch environment (set_state), the candidate sequence is the
+    learner's, the adversary and agent_1 act by their experts (eps-greedy, own generator),
+    and the return is the sum of the benchmark rewards."""
+
+    def __init__(self, eps=envs.EPS, seed=0):
+        self.eps = eps
+        self.rng = np.random.default_rng([seed, 11])
+        self.env = None
+
+    def context(self, obs, bench):
+        if not isinstance(bench, envs.Benchmark):
+            raise ValueError(f"bench: the simulator model needs the envs.Benchmark, got {type(bench).__name__}")
+        return bench
+
+    def returns(self, bench, seqs):
+        W, C, H = seqs.shape
+        if self.env is None or self.env.num_envs != W * C or self.env.max_steps < H:
+            self.env = envs.make("simple_adversary", num_envs=W * C, max_steps=H)
+        env, src = self.env, bench.env
+        env.set_state(np.repeat(src.p_pos, C, 0), np.repeat(src.p_vel, C, 0), np.repeat(src.goal, C))
+        learner = seqs.reshape(W * C, H)
+        total = np.zeros(W * C)
+        for t in range(H):                                               # a loop over time steps
+            adv = envs.adversarial_expert(env.p_pos, self.rng, self.eps)
+            other = envs.cooperative_expert(env.p_pos, 2, 1 - env.goal, self.rng, self.eps)
+            _, rew, _ = env.step_joint(np.stack([adv, learner[:, t], other], 1))
+            total += rew[:, LEARNER_INDEX]
+        return total.reshape(W, C)
+
+
+class SMAWMModel:
+    """A trained SMAWM as the planner's model: s = enc(o_t), then H latent steps with the
+    learner's candidate actions; the others' actions come from the opponent model
+    (others="expected" or "sample", an SMAWMOpponent) or are held at "none" (any SMAWM);
+    each step's decoded observation is scored with obs_reward."""
+
+    def __init__(self, model, others="expected", seed=0):
+        if not isinstance(model, smawm.SMAWM):
+            raise ValueError(f"model: expected a trained smawm.SMAWM, got {type(model).__name__}")
+        if others not in smawm.OTHERS_MODES:
+            raise ValueError(f"others: expected one of {smawm.OTHERS_MODES}, got {others!r}")
+        if others != "none" and not isinstance(model, smawm.SMAWMOpponent):
+            raise ValueError(f"others={others!r} needs an SMAWMOpponent (a model with an opponent head)")
+        self.model, self.others = model, others
+        self.rng = np.random.default_rng([seed, 13])
+
+    def context(self, obs, bench=None):
+        return self.model.encode(obs)                                   # (W, K*D)
+
+    def _step(self, s, a):
+        m = self.model
+        if isinstance(m, smawm.SMAWMOpponent):
+            return m.transition_learner(s, a, self.others, self.rng)
+        joint = np.zeros((len(a), m.cfg.n_agents), np.int64)             # others: "none"
+        joint[:, LEARNER_INDEX] = a
+        return m.transition(s, joint)
+
+    def returns(self, s0, seqs):
+        W, C, H = seqs.shape
+        s = np.repeat(s0, C, 0)                                          # (W*C, K*D)
+        learner = seqs.reshape(W * C, H)
+        total = np.zeros(W * C)
+        for t in range(H):                                               # a loop over time steps
+            s = self._step(s, learner[:, t])
+            total += obs_reward(self.model.decode(s).astype(np.float64))
+        return total.reshape(W, C)
+
+
+# ----------------------------------------------------------------------------------
+# Evaluation, as every other learner: held-out benchmark episodes
+# ----------------------------------------------------------------------------------
+
+def evaluate(controller, n_episodes=100, seed=0, max_steps=envs.BENCH_STEPS, eps=envs.EPS):
+    """Per-episode returns (n_episodes,) of an MPC controller, the episodes run in
+    parallel as envs.evaluate runs them (same seed -> same episodes and expert draws:
+    the controller's own draws come from its own generators)."""
+    bench = envs.Benchmark(num_envs=n_episodes, max_steps=max_steps, eps=eps)
+    obs = bench.reset(seed)
+    returns = np.zeros(n_episodes)
+    for _ in range(max_steps):
+        obs, reward, _, _ = bench.step(controller.act(obs, bench))
+        returns += reward
+    return returns
+
+
+# --- benchmark (python run_all.py bench) ---
+
+def planning_time(model, cfg=MPCConfig(), n_worlds=100, n_steps=10, seed=0):
+    """Milliseconds per benchmark step (all n_worlds planned) of MPC with a model."""
+    bench = envs.Benchmark(num_envs=n_worlds)
+    obs = bench.reset(seed)
+    ctrl = MPC(model, cfg)
+    ctrl.act(obs, bench)                                                 # warm-up: allocations
+    t0 = time.perf_counter()
+    for _ in range(n_steps):
+        obs, _, _, _ = bench.step(ctrl.act(obs, bench))
+    return 1000 * (time.perf_counter() - t0) / n_steps
+
+
+def benchmark():
+    cfg = MPCConfig()
+    opp = smawm.SMAWMOpponent(seed=0)                # untrained: the cost does not depend on the weights
+    rows = []
+    for what, model in [("MPC-simulator", SimulatorModel()),
+                        ("MPC-SMAWM (opponent model)", SMAWMModel(opp, "expected")),
+                        ("MPC-SMAWM (others none)", SMAWMModel(smawm.SMAWM(seed=0), "none"))]:
+        ms = planning_time(model, cfg)
+        rows.append({"what": f"{what}: planning time per benchmark step", "value": ms, "unit": "ms",
+                     "note": f"100 worlds, horizon {cfg.horizon}, {cfg.candidates} candidates, "
+                             f"{cfg.iterations} iteration(s); a 100-step episode = {ms / 10:.1f} s"})
+    return rows
