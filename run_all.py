@@ -45,6 +45,7 @@ import numpy as np
 
 import baselines
 import envs
+import mpc
 import ppo
 import smawm
 
@@ -192,6 +193,8 @@ def execute_run(run, out):
     t0 = time.perf_counter()
     result = {"version": RESULT_VERSION, "id": rid, "config": c, "times": {}}
     eval_seed = EVAL_SEED_BASE + c["seed"]
+    if c["model"].startswith("mpc_"):                   # the planning study: no PPO agent
+        return execute_planning_run(run, out, result, eval_seed)
     if c["model"].startswith("scripted_"):
         policy = scripted_fn(c["model"], c["eps"], np.random.default_rng([eval_seed, 7]))
         returns = envs.evaluate(policy, c["eval_episodes"], seed=eval_seed)
@@ -660,12 +663,12 @@ def aggregate(out, gif=True):
 STUDY_FULL = dict(seeds=10, n_episodes=1000, heldout_episodes=100, eval_episodes=200,
                   ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={},
                   markov_seeds=10, markov_horizon=10, small_seeds=5, small_ppo=dict(total_steps=300_000),
-                  small_sizes=(1000, 300, 100, 30), tag_horizon=5)
+                  small_sizes=(1000, 300, 100, 30), tag_horizon=5, planning_mpc={})
 STUDY_QUICK = dict(seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20, ppo=QUICK["ppo"],
                    smawm_train=dict(epochs=1), vae_train=dict(epochs=1), mdrnn_train=dict(epochs=1),
                    markov_seeds=2, markov_horizon=10, small_seeds=2,
                    small_ppo=dict(QUICK["ppo"], total_steps=16_384),
-                   small_sizes=(40, 10), tag_horizon=5)
+                   small_sizes=(40, 10), tag_horizon=5, planning_mpc=dict(horizon=6, candidates=16, iterations=2))
 TAG_SCENARIO, TAG_DATA_SEED = "simple_tag", 0
 STUDY_COLORS = {("smawm", 1): "tab:blue", ("smawm", 2): "tab:cyan", ("wm", 1): "tab:orange",
                 ("wm", 2): "tab:red"}
@@ -757,6 +760,8 @@ def study_datasets(runs):
     need = []
     for r in runs:
         c = r["config"]
+        if "data" not in c:          # a run that reads no dataset (mpc_sim)
+            continue
         scenario = c["data"].get("scenario", DEFAULT_SCENARIO)
         for d in (c["data"], dict(c["heldout"], setting=c["heldout"].get("setting", "expert"))):
             key = (d["setting"], d["n_episodes"], d["seed"], scenario)
@@ -1143,9 +1148,198 @@ def report_four_agents(results, out):
                              rows, md)
 
 
+# --- planning (issue 7): the opponent model and MPC with SMAWM or the simulator ---
+# mpc_sim          MPC with the true simulator as its model (the upper bound at that horizon)
+# mpc_smawm        MPC with an SMAWM trained with its opponent model (others' actions predicted)
+# mpc_smawm_none   the same model, the others' actions held at "none"
+# Every SMAWM run also measures its opponent model on held-out episodes of its setting
+# (per-agent accuracy against the majority class of the training data) and the k-step
+# error with the others' actions given, predicted (expected one-hot), or "none".
+
+PLANNING_MODELS = ("mpc_smawm", "mpc_smawm_none")
+PLANNING_HORIZON = 10        # steps of the k-step prediction error
+
+
+def plan_planning(budget):
+    mpc_cfg = asdict(mpc.MPCConfig(**budget.get("planning_mpc", {})))
+    runs = []
+    for seed in range(budget["seeds"]):
+        runs.append(dict(model="mpc_sim", setting="-", seed=seed, mpc=mpc_cfg,
+                         eval_episodes=budget["eval_episodes"]))
+        for setting in SETTINGS:
+            data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
+            heldout = _heldout(budget, PLANNING_HORIZON, setting=setting)
+            for model in PLANNING_MODELS:
+                c = world_model_run("smawm", setting, seed, data, heldout, budget,
+                                    eval_episodes=budget["eval_episodes"])
+                c.update(model=model, opponent=asdict(smawm.OpponentConfig()), mpc=mpc_cfg)
+                runs.append(c)
+    return _specs(runs)
+
+
+def opponent_accuracy(model, train_actions, heldout):
+    """Per other agent: accuracy of the opponent model's most likely action on held-out
+    transitions, and of always guessing the training data's most frequent action."""
+    obs, actions, _ = smawm.transitions(model_data(heldout))
+    target = actions[:, model.others]                                    # (N, K-1)
+    acc = (model.predict_actions(obs) == target).mean(0)
+    majority = [np.bincount(train_actions[..., k].ravel(), minlength=smawm.N_ACTIONS).argmax()
+                for k in model.others]
+    base = [(target[:, i] == m).mean() for i, m in enumerate(majority)]
+    return {"agents": [envs.SimpleAdversary.agents[k] for k in model.others],
+            "accuracy": np.asarray(acc).tolist(), "majority": np.asarray(base, np.float64).tolist()}
+
+
+def execute_planning_run(run, out, result, eval_seed):
+    c, rid = run["config"], run["id"]
+    t0 = time.perf_counter()
+    ctrl_cfg = mpc.MPCConfig(**{**c["mpc"], "seed": c["seed"]})
+    if c["model"] == "mpc_sim":
+        controller = mpc.MPC(mpc.SimulatorModel(seed=c["seed"]), ctrl_cfg)
+    else:
+        raw = get_dataset(out, c["data"]["setting"], c["data"]["n_episodes"], c["data"]["seed"])
+        model, hist = smawm.train_smawm(model_data(raw), smawm.SMAWMConfig(**c["smawm"]),
+                                        smawm.TrainConfig(**c["train"]), verbose=False, run_name=rid,
+                                        opponent=smawm.OpponentConfig(**c["opponent"]))
+        model.save(os.path.join(out, "models", rid + ".model.npz"))
+        result["wm_history"] = jsonable(hist)
+        result["n_params"] = int(model.param_breakdown()["total"])
+        h = c["heldout"]
+        heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"])
+        result["opponent"] = opponent_accuracy(model, raw["actions"], heldout)
+        result["pred_error"] = prediction_error(model.predict, heldout, h["horizon"])
+        for mode in smawm.OTHERS_MODES[::2]:                                # expected, none
+            learner_only = lambda o, a: model.predict_learner(o, a[..., mpc.LEARNER_INDEX], mode)
+            result[f"pred_error_{mode}"] = prediction_error(learner_only, heldout, h["horizon"])
+        result["times"]["world_model"] = time.perf_counter() - t0
+        others = "expected" if c["model"] == "mpc_smawm" else "none"
+        controller = mpc.MPC(mpc.SMAWMModel(model, others, seed=c["seed"]), ctrl_cfg)
+    t1 = time.perf_counter()
+    returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed)
+    result["times"]["planning"] = time.perf_counter() - t1
+    mean, ci = envs.mean_ci(returns)
+    result["eval"] = {"mean": mean, "ci95": ci, "returns": returns.tolist()}
+    result.setdefault("n_params", 0)
+    result["times"]["total"] = time.perf_counter() - t0
+    write_json_atomic(os.path.join(out, "runs", rid + ".json"), result)
+    return result
+
+
+PLANNING_TITLES = {"mpc_sim": "MPC-simulator", "mpc_smawm": "MPC-SMAWM (opponent model)",
+                   "mpc_smawm_none": "MPC-SMAWM, others 'none'"}
+
+
+def report_planning(results, out):
+    rng = np.random.default_rng(0)
+    g = study_groups(results, lambda c: (c["model"], c["setting"]))
+    cfg = results[0]["config"]["mpc"]
+    md = ["# Study: planning with the learned world model (MPC)", "",
+          f"MPC: horizon {cfg['horizon']}, {cfg['candidates']} candidates, {cfg['iterations']} CEM iteration(s), "
+          f"re-planned every step. Mean benchmark return over seeds [95% bootstrap CI], each seed "
+          f"evaluated on {results[0]['config']['eval_episodes']} held-out episodes (the sweep's evaluation "
+          "seeds). Compare with Table 1 (PPO-SMAWM, PPO-WM) and the reference learners.", "",
+          "| controller | setting | seeds | return | planning s / run |", "|---|---|---|---|---|"]
+    rows = []
+    for (model, setting), grp in sorted(g.items()):
+        x = np.array([r["eval"]["mean"] for r in grp])
+        lo, hi = bootstrap_ci(x, rng)
+        t = np.mean([r["times"]["planning"] for r in grp])
+        rows.append(dict(kind="return", model=model, setting=setting, n_seeds=len(x), what="return",
+                         mean=float(x.mean()), ci_lo=lo, ci_hi=hi))
+        md.append(f"| {PLANNING_TITLES[model]} | {setting} | {len(x)} | {ci_text(x, rng, 1)} | {t:.1f} |")
+    md += ["", "## The opponent model: held-out accuracy against the majority class", "",
+           "| setting | agent | accuracy | majority class |", "|---|---|---|---|"]
+    for setting in SETTINGS:
+        grp = g.get(("mpc_smawm", setting))
+        if not grp:
+            continue
+        for i, agent in enumerate(grp[0]["opponent"]["agents"]):
+            acc = np.array([r["opponent"]["accuracy"][i] for r in grp])
+            base = np.array([r["opponent"]["majority"][i] for r in grp])
+            rows.append(dict(kind="opponent", model="mpc_smawm", setting=setting, n_seeds=len(acc),
+                             what=f"accuracy {agent}", mean=float(acc.mean()), ci_lo=np.nan, ci_hi=np.nan))
+            md.append(f"| {setting} | {agent} | {ci_text(acc, rng, 3)} | {base.mean():.3f} |")
+    md += ["", "On the expert data the experts' eps-greedy policies bound the accuracy at about 0.84.", "",
+           "## k-step prediction error: the others' actions given, predicted, or 'none'", ""]
+    H = len(results[-1].get("pred_error", [])) or PLANNING_HORIZON
+    md += ["| setting | others' actions | " + " | ".join(f"step {k}" for k in (1, 2, 5, H)) + " |",
+           "|---|---|" + "---|" * 4]
+    for setting in SETTINGS:
+        grp = g.get(("mpc_smawm", setting))
+        if not grp:
+            continue
+        for key, title in (("pred_error", "given"), ("pred_error_expected", "predicted (expected)"),
+                           ("pred_error_none", "none")):
+            e = np.array([r[key] for r in grp])
+            md.append(f"| {setting} | {title} | " + " | ".join(ci_text(e[:, k - 1], rng, 4) for k in (1, 2, 5, H))
+                      + " |")
+            for k in range(e.shape[1]):
+                rows.append(dict(kind=key, model="mpc_smawm", setting=setting, n_seeds=len(e), what=f"step {k + 1}",
+                                 mean=float(e[:, k].mean()), ci_lo=np.nan, ci_hi=np.nan))
+    md += ["", "## Finding", "", planning_finding(g, rng)]
+    planning_figure(g, out, rng)
+    return write_study_files(out, "planning", ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"],
+                             rows, md)
+
+
+def planning_finding(g, rng):
+    """Per setting: MPC-SMAWM with against without the opponent model, and against the simulator."""
+    sim = g.get(("mpc_sim", "-"))
+    ret = lambda grp: np.array([r["eval"]["mean"] for r in grp])
+    parts = []
+    for setting in SETTINGS:
+        a, b = g.get(("mpc_smawm", setting)), g.get(("mpc_smawm_none", setting))
+        if not (a and b):
+            continue
+        xa, xb = ret(a), ret(b)
+        lo, hi = bootstrap_ci(xa - xb, rng)
+        text = (f"{setting}: MPC-SMAWM {xa.mean():.1f} with the opponent model, {xb.mean():.1f} with the "
+                f"others at 'none' (difference {xa.mean() - xb.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}], "
+                f"{p_text(permutation_test(xa, xb, rng))})")
+        if sim:
+            xs = ret(sim)
+            text += f"; MPC-simulator {xs.mean():.1f} ({p_text(permutation_test(xa, xs, rng))} against it)"
+        parts.append(text + ".")
+    return " ".join(parts) + (" Planning with the simulator is the upper bound at this horizon; the gap to it "
+                              "is what the learned model's errors cost.")
+
+
+def planning_figure(g, out, rng):
+    plt = _plt()
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9.6, 3.6))
+    keys = sorted(g, key=lambda k: (k[0] != "mpc_sim", k[1], k[0]))
+    for i, k in enumerate(keys):
+        x = np.array([r["eval"]["mean"] for r in g[k]])
+        lo, hi = bootstrap_ci(x, rng, 2000)
+        ax1.bar(i, x.mean(), color={"mpc_sim": "tab:green", "mpc_smawm": "tab:blue",
+                                    "mpc_smawm_none": "tab:cyan"}[k[0]])
+        if np.isfinite(lo):
+            ax1.errorbar(i, x.mean(), [[x.mean() - lo], [hi - x.mean()]], color="k", capsize=3)
+    ax1.set_xticks(range(len(keys)))
+    ax1.set_xticklabels([f"{PLANNING_TITLES[m].replace(' (opponent model)', '')}\n{s}" for m, s in keys],
+                        fontsize=6, rotation=30)
+    ax1.set_ylabel("benchmark return")
+    ax1.set_title("MPC returns")
+    for setting, color in zip(SETTINGS, ("tab:blue", "tab:orange", "tab:red")):
+        grp = g.get(("mpc_smawm", setting))
+        if not grp:
+            continue
+        for key, style in (("pred_error", "-"), ("pred_error_expected", "--"), ("pred_error_none", ":")):
+            e = np.array([r[key] for r in grp]).mean(0)
+            ax2.plot(np.arange(1, len(e) + 1), e, style, color=color,
+                     label=f"{setting}, {key.replace('pred_error', 'given').replace('given_', '')}")
+    ax2.set_xlabel("prediction step")
+    ax2.set_ylabel("MSE, learner's observation")
+    ax2.set_title("others' actions given / predicted / none")
+    ax2.legend(fontsize=5)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "study_planning.png"), dpi=110)
+    plt.close(fig)
+
+
 STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_sample, report_small_sample),
            "action_encoding": (plan_action_encoding, report_action_encoding),
-           "four_agents": (plan_four_agents, report_four_agents)}
+           "four_agents": (plan_four_agents, report_four_agents), "planning": (plan_planning, report_planning)}
 
 
 def cmd_study(args):
@@ -1257,7 +1451,7 @@ def module_bench(module):
 
 
 BENCHES = {"envs": bench_envs, "smawm": module_bench(smawm), "baselines": module_bench(baselines),
-           "ppo": module_bench(ppo)}
+           "ppo": module_bench(ppo), "mpc": module_bench(mpc)}
 
 
 def print_rows(name, rows):
