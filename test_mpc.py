@@ -218,3 +218,23 @@ def test_smawm_model_shapes_and_bad_input():
         mpc.MPCConfig(horizon=0)
     with pytest.raises(ValueError, match="bench"):
         mpc.SimulatorModel().context(obs, None)
+
+
+# ----------------------------------------------------------------------------------
+# The planning study's plan (its --quick run end to end is in test_studies.py)
+# ----------------------------------------------------------------------------------
+
+def test_planning_study_plan():
+    import run_all
+    runs = run_all.plan_planning(run_all.STUDY_FULL)
+    models = [r["config"]["model"] for r in runs]
+    assert len(runs) == 70 and models.count("mpc_sim") == 10
+    assert {m for m in models} == {"mpc_sim", "mpc_smawm", "mpc_smawm_none"}
+    for r in runs:
+        c = r["config"]
+        assert mpc.MPCConfig(**c["mpc"]) == mpc.MPCConfig()
+        if c["model"] != "mpc_sim":
+            assert OpponentConfig(**c["opponent"]) == OpponentConfig()
+            assert SMAWMConfig(**c["smawm"]) == SMAWMConfig()          # the paper's 1590-parameter model
+            assert c["heldout"].get("setting", "expert") == c["setting"]
+            assert "ppo" not in c
