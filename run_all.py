@@ -482,6 +482,13 @@ def write_tables(rows, pred, out):
     return "\n".join(md)
 
 
+def save_figure(fig, path):
+    """Lay out, write as PNG and close: the last three lines of every figure here."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+
+
 def _plt():
     import matplotlib
     matplotlib.use("Agg")
@@ -518,9 +525,7 @@ def fig3_returns(results, path):
         ax.set_xticks(sorted({r["config"]["seed"] for m in ("wm", "smawm") for r in groups.get((m, s), [])}))
     axes[0][0].set_ylabel("mean benchmark return (95% CI)")
     axes[0][0].legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def fig4_params(results, path):
@@ -547,9 +552,7 @@ def fig4_params(results, path):
     ax.set_ylabel("mean return (95% bootstrap CI over seeds)")
     ax.set_title("Parameter count (Random Actions)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def fig5_prediction_error(pred, path):
@@ -571,9 +574,7 @@ def fig5_prediction_error(pred, path):
         ax.set_xlabel("prediction step")
     axes[0][0].set_ylabel("MSE on held-out expert episodes")
     axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def fig_curves(results, path):
@@ -599,9 +600,7 @@ def fig_curves(results, path):
         ax.set_xlabel("environment steps")
         ax.legend(fontsize=7)
     axes[0][0].set_ylabel("episode return\n(mean; band: min-max over seeds)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def best_smawm_gif(results, out, path):
@@ -878,9 +877,7 @@ def report_markov(results, out):
         ax.set_xlabel("prediction step")
     axes[0][0].set_ylabel("MSE on held-out expert episodes")
     axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "study_markov.png"), dpi=110)
-    plt.close(fig)
+    save_figure(fig, os.path.join(out, "study_markov.png"))
     return write_study_files(out, "markov", ["setting", "model", "frames", "step", "mse", "ci_lo", "ci_hi",
                                              "n_seeds"], rows, md)
 
@@ -962,9 +959,7 @@ def report_small_sample(results, out):
         ax.set_ylabel(ylabel + "\n(95% CI over seeds)")
     axes[0][1].set_yscale("log")
     axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "study_small_sample.png"), dpi=110)
-    plt.close(fig)
+    save_figure(fig, os.path.join(out, "study_small_sample.png"))
     cols = ["setting", "n_episodes", "model", "n_seeds", "return_mean", "return_lo", "return_hi", "pred1",
             "pred1_lo", "pred1_hi", "seeds_returns"]
     return write_study_files(out, "small_sample", cols, rows, md)
@@ -1053,9 +1048,7 @@ def report_action_encoding(results, out):
     axes[0][1].set_xlabel("prediction step")
     axes[0][1].set_ylabel("MSE on held-out expert episodes")
     axes[0][1].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "study_action_encoding.png"), dpi=110)
-    plt.close(fig)
+    save_figure(fig, os.path.join(out, "study_action_encoding.png"))
     cols = ["model", "encoding", "n_params", "n_seeds", "return_mean", "return_lo", "return_hi"] + \
         [f"mse_step{k + 1}" for k in range(H)]
     return write_study_files(out, "action_encoding", cols, rows, md)
@@ -1141,9 +1134,7 @@ def report_four_agents(results, out):
     ax.set_ylabel("MSE, good agent's observation")
     ax.set_title("simple_tag, 4 agents (random data)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "study_four_agents.png"), dpi=110)
-    plt.close(fig)
+    save_figure(fig, os.path.join(out, "study_four_agents.png"))
     return write_study_files(out, "four_agents", ["model", "n_params", "n_seeds", "step", "mse", "ci_lo", "ci_hi"],
                              rows, md)
 
@@ -1332,9 +1323,7 @@ def planning_figure(g, out, rng):
     ax2.set_ylabel("MSE, learner's observation")
     ax2.set_title("others' actions given / predicted / none")
     ax2.legend(fontsize=5)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "study_planning.png"), dpi=110)
-    plt.close(fig)
+    save_figure(fig, os.path.join(out, "study_planning.png"))
 
 
 STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_sample, report_small_sample),
