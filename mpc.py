@@ -208,6 +208,33 @@ class SMAWMModel:
 
 
 # ----------------------------------------------------------------------------------
+# Why a model plans well or badly: does its predicted return respond to the actions?
+# ----------------------------------------------------------------------------------
+# A planner can only choose among sequences its model tells apart. From benchmark
+# states, score the same random action sequences with the model and with the true
+# simulator (the experts' greedy actions): the spread over sequences says how much the
+# model's return responds to the learner's actions at all, the per-state correlation
+# whether it responds the right way.
+
+def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed=0):
+    """-> {"spread_model", "spread_sim": mean over states of the std over sequences of
+    the predicted / true return; "corr": mean over states of their correlation}.
+    The states: n_worlds benchmark worlds after `warmup` follow-goal steps."""
+    bench = envs.Benchmark(num_envs=n_worlds)
+    obs = bench.reset(seed)
+    for _ in range(warmup):
+        obs, *_ = bench.step(envs.follow(obs[:, :2]))
+    seqs = np.random.default_rng([seed, 17]).integers(0, N_ACTIONS, (n_worlds, n_seqs, horizon))
+    true = SimulatorModel(eps=0.0).returns(bench, seqs)                   # (W, C)
+    pred = model.returns(model.context(obs, bench), seqs)                 # (W, C)
+    dt, dp = true - true.mean(1, keepdims=True), pred - pred.mean(1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):                  # a flat model: corr undefined
+        corr = (dt * dp).sum(1) / np.sqrt((dt ** 2).sum(1) * (dp ** 2).sum(1))
+    return {"spread_model": float(pred.std(1).mean()), "spread_sim": float(true.std(1).mean()),
+            "corr": float(np.nanmean(corr)) if np.isfinite(corr).any() else float("nan")}
+
+
+# ----------------------------------------------------------------------------------
 # Evaluation, as every other learner: held-out benchmark episodes
 # ----------------------------------------------------------------------------------
 

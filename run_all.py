@@ -136,6 +136,7 @@ def run_id(c):
 # ----------------------------------------------------------------------------------
 
 DEFAULT_SCENARIO = "simple_adversary"
+MAIN_OUT = "results"          # the main sweep's folder; the studies' are MAIN_OUT/studies/NAME
 
 
 def dataset_path(out, setting, n_episodes, seed, scenario=DEFAULT_SCENARIO):
@@ -193,7 +194,7 @@ def execute_run(run, out):
     t0 = time.perf_counter()
     result = {"version": RESULT_VERSION, "id": rid, "config": c, "times": {}}
     eval_seed = EVAL_SEED_BASE + c["seed"]
-    if c["model"].startswith("mpc_"):                   # the planning study: no PPO agent
+    if c["model"].startswith("mpc_") or c["model"] == "others_kstep":   # the planning study: no PPO
         return execute_planning_run(run, out, result, eval_seed)
     if c["model"].startswith("scripted_"):
         policy = scripted_fn(c["model"], c["eps"], np.random.default_rng([eval_seed, 7]))
@@ -201,7 +202,7 @@ def execute_run(run, out):
         mean, ci = envs.mean_ci(returns)
         result["eval"] = {"mean": mean, "ci95": ci, "returns": returns.tolist()}
     else:
-        fx, predict, n_params = ppo.RawFeatures(envs.Benchmark.obs_dim), None, 0
+        fx, n_params = ppo.RawFeatures(envs.Benchmark.obs_dim), 0
         if c["model"] != "ppo_raw":
             # studies may add: data scenario / frames / first (episodes), heldout setting
             d, h = c["data"], c["heldout"]
@@ -210,15 +211,10 @@ def execute_run(run, out):
                               scenario, frames, d.get("first"))
             model_path = os.path.join(out, "models", rid + ".model.npz")
             if c["model"] == "wm":
-                vae_cfg, mdrnn_cfg = baselines.VAEConfig(**c["vae"]), baselines.MDRNNConfig(**c["mdrnn"])
-                model, hist = baselines.train_world_model(
-                    data, vae_cfg, mdrnn_cfg, baselines.TrainConfig(**c["vae_train"]),
-                    baselines.TrainConfig(**c["mdrnn_train"]), verbose=False, run_name=rid)
+                model, hist = train_wm(c, data, rid)
                 fx = model.feature_extractor(c["ppo"]["num_envs"]) if "ppo" in c else None
             else:
-                cfg = smawm.SMAWMConfig(**c["smawm"])
-                model, hist = smawm.train_smawm(data, cfg, smawm.TrainConfig(**c["train"]),
-                                                verbose=False, run_name=rid)
+                model, hist = train_smawm_run(c, data, rid)
                 fx = model.feature_extractor()
             model.save(model_path)
             result["wm_history"] = jsonable(hist)
@@ -229,9 +225,7 @@ def execute_run(run, out):
         result["n_params"] = n_params
         if "ppo" not in c:           # a prediction-only study run: no agent
             result["eval"] = None
-            result["times"]["total"] = time.perf_counter() - t0
-            write_json_atomic(os.path.join(out, "runs", rid + ".json"), result)
-            return result
+            return finish_run(out, result, t0)
         t1 = time.perf_counter()
         cfg = ppo.PPOConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c["ppo"].items()})
         env = envs.Benchmark(num_envs=cfg.num_envs)
@@ -241,8 +235,27 @@ def execute_run(run, out):
         result["curve"] = {k: curve[k] for k in ("env_steps", "mean_return", "entropy", "approx_kl")}
         ev = ppo.evaluate(policy, envs.Benchmark, fx, n_episodes=c["eval_episodes"], seed=eval_seed)
         result["eval"] = {"mean": ev["mean"], "ci95": ev["ci95"], "returns": np.asarray(ev["returns"]).tolist()}
+    return finish_run(out, result, t0)
+
+
+def train_wm(c, data, rid):
+    """The WM baseline of a run config (its vae, mdrnn and training configs) -> (model, history)"""
+    return baselines.train_world_model(data, baselines.VAEConfig(**c["vae"]), baselines.MDRNNConfig(**c["mdrnn"]),
+                                       baselines.TrainConfig(**c["vae_train"]),
+                                       baselines.TrainConfig(**c["mdrnn_train"]), verbose=False, run_name=rid)
+
+
+def train_smawm_run(c, data, rid):
+    """The SMAWM of a run config, with its opponent head when the config has one -> (model, history)"""
+    opponent = smawm.OpponentConfig(**c["opponent"]) if "opponent" in c else None
+    return smawm.train_smawm(data, smawm.SMAWMConfig(**c["smawm"]), smawm.TrainConfig(**c["train"]),
+                             verbose=False, run_name=rid, opponent=opponent)
+
+
+def finish_run(out, result, t0):
+    """Stamp the total time and write the result file (atomically): the end of every run."""
     result["times"]["total"] = time.perf_counter() - t0
-    write_json_atomic(os.path.join(out, "runs", rid + ".json"), result)
+    write_json_atomic(os.path.join(out, "runs", result["id"] + ".json"), result)
     return result
 
 
@@ -277,11 +290,22 @@ def _worker(run, out):
         return run["id"], None, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=6)}"
 
 
+def run_summary(result):
+    """One number to print as a run finishes: its return, else its 1-step error."""
+    if result["eval"] is not None:
+        return f"return {result['eval']['mean']:.1f}"
+    if "kstep" in result:
+        return f"1-step error {result['kstep']['smawm']['given'][0]:.3f} (WM {result['kstep']['wm']['given'][0]:.3f})"
+    return f"1-step error {result['pred_error'][0]:.3f}"
+
+
 def run_cost(run):
     """Rough relative cost of a run, for the ETA: training a world model dominates."""
     model = run["config"]["model"]
     if model.startswith("scripted_"):
         return 0.02
+    if model.startswith("mpc_"):          # measured: ~10 s (simulator), ~35 s (SMAWM) per 200 episodes
+        return 1.0 if model == "mpc_sim" else 4.0
     return 0.35 if model == "ppo_raw" else 1.0 if "ppo" in run["config"] else 0.5
 
 
@@ -328,8 +352,7 @@ def run_sweep(runs, out, workers):
             eta = el / (sum(cost.values()) - left) * left
             if err is None:
                 done[rid] = result
-                what = (f"return {result['eval']['mean']:.1f}" if result["eval"] is not None else
-                        f"1-step error {result['pred_error'][0]:.3f}") + f" in {fmt_time(result['times']['total'])}"
+                what = f"{run_summary(result)} in {fmt_time(result['times']['total'])}"
             else:
                 failures[rid] = err
                 what = "FAILED: " + err.splitlines()[0]
@@ -395,7 +418,9 @@ def seed_means(group):
 MODEL_TITLES = {"wm": "WM", "smawm": "SMAWM", "smawm_1850": "SMAWM-1850", "smawm_2110": "SMAWM-2110",
                 "ppo_raw": "PPO on raw observations", "scripted_random": "scripted: random",
                 "scripted_still": "scripted: still", "scripted_follow_goal": "scripted: follow(goal)",
-                "scripted_follow_goal_eps0.5": "scripted: follow(goal), eps 0.5"}
+                "scripted_follow_goal_eps0.5": "scripted: follow(goal), eps 0.5",
+                "mpc_sim": "MPC-simulator", "mpc_smawm": "MPC-SMAWM (opponent model)",
+                "mpc_smawm_none": "MPC-SMAWM, others 'none'"}
 
 
 def summarize(results):
@@ -463,6 +488,7 @@ def write_tables(rows, pred, out):
         if (model, "-") in get:
             r = get[(model, "-")]
             md.append(f"| {MODEL_TITLES[model]} | {ci(r)} | {r['n_seeds']} |")
+    md += planning_table(get, ci)
     study = [get[(m, "random")] for m in ("smawm", "smawm_1850", "smawm_2110", "wm") if (m, "random") in get]
     if study:
         md += ["", "## Parameter count (Random Actions)", "", "| model | parameters | return | seeds |",
@@ -480,6 +506,31 @@ def write_tables(rows, pred, out):
         f.write("\n".join(md) + "\n")
     os.replace(os.path.join(out, "table.md.tmp"), os.path.join(out, "table.md"))
     return "\n".join(md)
+
+
+def planning_table(get, ci):
+    """Issue 7's rows: MPC with SMAWM (with and without its opponent model) and with the
+    simulator, beside Table 1's PPO agents, from the planning study's runs."""
+    md = ["", "## Planning with the world model (MPC) beside the PPO agents", ""]
+    if not any(m.startswith("mpc_") for m, _ in get):
+        return md + ["No planning runs beside this sweep: `python run_all.py study planning` (about 23 minutes "
+                     "at full size; add `--out OUT/studies/planning` for a sweep not in results/), then "
+                     "`python run_all.py aggregate`, adds the MPC-SMAWM, MPC-SMAWM-none and MPC-simulator rows here."]
+    cols = ["wm", "smawm", "mpc_smawm", "mpc_smawm_none"]
+    md += ["| setting | PPO-WM | PPO-SMAWM | MPC-SMAWM | MPC-SMAWM, others 'none' | seeds (MPC) |",
+           "|---|---|---|---|---|---|"]
+    for s in SETTINGS:
+        cells = [ci(get[(m, s)]) if (m, s) in get else "" for m in cols]
+        n = get[("mpc_smawm", s)]["n_seeds"] if ("mpc_smawm", s) in get else ""
+        md.append(f"| {SETTING_TITLES[s]} | " + " | ".join(cells) + f" | {n} |")
+    for m in ("mpc_sim", "ppo_raw"):
+        if (m, "-") in get:
+            r = get[(m, "-")]
+            md += ["", f"{MODEL_TITLES[m]} (no world model to learn): {ci(r)} over {r['n_seeds']} seeds."]
+    md += ["", "MPC re-plans every step with the study's MPCConfig; the others' actions come from SMAWM's "
+               "opponent model (or are held at 'none'); MPC-simulator plans with the true environment, the "
+               "upper bound at that horizon. Details: studies/planning/study_planning.md."]
+    return md
 
 
 def save_figure(fig, path):
@@ -627,13 +678,25 @@ def best_smawm_gif(results, out, path):
     return best["id"], total
 
 
+def study_folder(out, name):
+    """Where `python run_all.py study NAME` keeps its runs: beside the main sweep's."""
+    return os.path.join(out, "studies", name)
+
+
+def planning_results(out):
+    """The planning study's MPC runs, if it has been run beside this sweep: their rows
+    join the main table (Table 1's PPO agents beside the MPC controllers)."""
+    return [r for r in load_results(study_folder(out, "planning")) if r["config"]["model"].startswith("mpc_")]
+
+
 def aggregate(out, gif=True):
     """Table and figures from every result file in out/runs. Returns the markdown table."""
     results = load_results(out)
     if not results:
         raise SystemExit(f"no result files in {os.path.join(out, 'runs')}")
     t0 = time.perf_counter()
-    rows, pred = summarize(results), prediction_summary(results)
+    # the planning rows summarized apart: the sweep's CIs and p-values never depend on them
+    rows, pred = summarize(results) + summarize(planning_results(out)), prediction_summary(results)
     md = write_tables(rows, pred, out)
     steps = [("fig3_returns.png", lambda p: fig3_returns(results, p)),
              ("fig4_params.png", lambda p: fig4_params(results, p)),
@@ -667,7 +730,8 @@ STUDY_QUICK = dict(seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20
                    smawm_train=dict(epochs=1), vae_train=dict(epochs=1), mdrnn_train=dict(epochs=1),
                    markov_seeds=2, markov_horizon=10, small_seeds=2,
                    small_ppo=dict(QUICK["ppo"], total_steps=16_384),
-                   small_sizes=(40, 10), tag_horizon=5, planning_mpc=dict(horizon=6, candidates=16, iterations=2))
+                   small_sizes=(40, 10), tag_horizon=5, planning_mpc=dict(horizon=6, candidates=16, iterations=2),
+                   planning_sensitivity=dict(n_worlds=8, n_seqs=16))
 TAG_SCENARIO, TAG_DATA_SEED = "simple_tag", 0
 STUDY_COLORS = {("smawm", 1): "tab:blue", ("smawm", 2): "tab:cyan", ("wm", 1): "tab:orange",
                 ("wm", 2): "tab:red"}
@@ -1143,16 +1207,26 @@ def report_four_agents(results, out):
 # mpc_sim          MPC with the true simulator as its model (the upper bound at that horizon)
 # mpc_smawm        MPC with an SMAWM trained with its opponent model (others' actions predicted)
 # mpc_smawm_none   the same model, the others' actions held at "none"
-# Every SMAWM run also measures its opponent model on held-out episodes of its setting
-# (per-agent accuracy against the majority class of the training data) and the k-step
-# error with the others' actions given, predicted (expected one-hot), or "none".
+# others_kstep     no planning: the same SMAWM and the WM baseline, trained on the same
+#                  data, measured on held-out episodes of their setting: the opponent
+#                  model's per-agent accuracy (against the majority class of the training
+#                  data), the k-step error with the others' actions given, predicted or
+#                  "none" for BOTH models, and how much SMAWM's predicted return responds
+#                  to the learner's actions (mpc.action_sensitivity).
+# "Predicted" is one condition for both models: the learner's true actions, and for every
+# other agent the opponent model's most likely action along SMAWM's own learner-only
+# rollout (SMAWMOpponent.predicted_actions). WM has no opponent model of its own, so it is
+# handed the same guesses; SMAWM is also measured with the expected one-hot ("expected").
 
 PLANNING_MODELS = ("mpc_smawm", "mpc_smawm_none")
 PLANNING_HORIZON = 10        # steps of the k-step prediction error
+OTHERS_CONDITIONS = {"smawm": ("given", "predicted", "expected", "none"), "wm": ("given", "predicted", "none")}
+WM_KEYS = ("vae", "mdrnn", "vae_train", "mdrnn_train")
 
 
 def plan_planning(budget):
     mpc_cfg = asdict(mpc.MPCConfig(**budget.get("planning_mpc", {})))
+    sensitivity = dict(budget.get("planning_sensitivity", dict(n_worlds=50, n_seqs=64)), horizon=mpc_cfg["horizon"])
     runs = []
     for seed in range(budget["seeds"]):
         runs.append(dict(model="mpc_sim", setting="-", seed=seed, mpc=mpc_cfg,
@@ -1160,11 +1234,13 @@ def plan_planning(budget):
         for setting in SETTINGS:
             data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
             heldout = _heldout(budget, PLANNING_HORIZON, setting=setting)
+            smawm_run = lambda: dict(world_model_run("smawm", setting, seed, data, heldout, budget),
+                                     opponent=asdict(smawm.OpponentConfig()))
             for model in PLANNING_MODELS:
-                c = world_model_run("smawm", setting, seed, data, heldout, budget,
-                                    eval_episodes=budget["eval_episodes"])
-                c.update(model=model, opponent=asdict(smawm.OpponentConfig()), mpc=mpc_cfg)
-                runs.append(c)
+                runs.append(dict(smawm_run(), model=model, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"]))
+            wm = world_model_run("wm", setting, seed, data, heldout, budget)
+            runs.append(dict(smawm_run(), model="others_kstep", sensitivity=sensitivity,
+                             **{k: wm[k] for k in WM_KEYS}))
     return _specs(runs)
 
 
@@ -1181,102 +1257,169 @@ def opponent_accuracy(model, train_actions, heldout):
             "accuracy": np.asarray(acc).tolist(), "majority": np.asarray(base, np.float64).tolist()}
 
 
+def others_predictors(opp, model):
+    """{condition: predict(obs0, joint actions)} for `model` (the SMAWMOpponent itself or
+    a WM) under each condition on the other agents' actions (see the section comment)."""
+    L = opp.ocfg.learner
+
+    def none(a):
+        a = a.copy()
+        a[..., opp.others] = 0
+        return a
+    predictors = {"given": model.predict,
+                  "predicted": lambda o, a: model.predict(o, opp.predicted_actions(o, a[..., L])),
+                  "none": lambda o, a: model.predict(o, none(a))}
+    if model is opp:
+        predictors["expected"] = lambda o, a: opp.predict_learner(o, a[..., L], "expected")
+    return predictors
+
+
 def execute_planning_run(run, out, result, eval_seed):
     c, rid = run["config"], run["id"]
     t0 = time.perf_counter()
-    ctrl_cfg = mpc.MPCConfig(**{**c["mpc"], "seed": c["seed"]})
     if c["model"] == "mpc_sim":
-        controller = mpc.MPC(mpc.SimulatorModel(seed=c["seed"]), ctrl_cfg)
+        model_for_mpc = mpc.SimulatorModel(seed=c["seed"])
     else:
         raw = get_dataset(out, c["data"]["setting"], c["data"]["n_episodes"], c["data"]["seed"])
-        model, hist = smawm.train_smawm(model_data(raw), smawm.SMAWMConfig(**c["smawm"]),
-                                        smawm.TrainConfig(**c["train"]), verbose=False, run_name=rid,
-                                        opponent=smawm.OpponentConfig(**c["opponent"]))
+        model, hist = train_smawm_run(c, model_data(raw), rid)
         model.save(os.path.join(out, "models", rid + ".model.npz"))
         result["wm_history"] = jsonable(hist)
         result["n_params"] = int(model.param_breakdown()["total"])
-        h = c["heldout"]
-        heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"])
-        result["opponent"] = opponent_accuracy(model, raw["actions"], heldout)
-        result["pred_error"] = prediction_error(model.predict, heldout, h["horizon"])
-        for mode in smawm.OTHERS_MODES[::2]:                                # expected, none
-            learner_only = lambda o, a: model.predict_learner(o, a[..., mpc.LEARNER_INDEX], mode)
-            result[f"pred_error_{mode}"] = prediction_error(learner_only, heldout, h["horizon"])
         result["times"]["world_model"] = time.perf_counter() - t0
-        others = "expected" if c["model"] == "mpc_smawm" else "none"
-        controller = mpc.MPC(mpc.SMAWMModel(model, others, seed=c["seed"]), ctrl_cfg)
+        if c["model"] == "others_kstep":
+            return measure_others(c, out, result, model, raw, t0)
+        model_for_mpc = mpc.SMAWMModel(model, "expected" if c["model"] == "mpc_smawm" else "none", seed=c["seed"])
     t1 = time.perf_counter()
+    controller = mpc.MPC(model_for_mpc, mpc.MPCConfig(**{**c["mpc"], "seed": c["seed"]}))
     returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed)
     result["times"]["planning"] = time.perf_counter() - t1
     mean, ci = envs.mean_ci(returns)
     result["eval"] = {"mean": mean, "ci95": ci, "returns": returns.tolist()}
     result.setdefault("n_params", 0)
-    result["times"]["total"] = time.perf_counter() - t0
-    write_json_atomic(os.path.join(out, "runs", rid + ".json"), result)
-    return result
+    return finish_run(out, result, t0)
 
 
-PLANNING_TITLES = {"mpc_sim": "MPC-simulator", "mpc_smawm": "MPC-SMAWM (opponent model)",
-                   "mpc_smawm_none": "MPC-SMAWM, others 'none'"}
+def measure_others(c, out, result, opp, raw, t0):
+    """The others_kstep run: train the WM too, then measure both (see the section comment)."""
+    wm, wm_hist = train_wm(c, model_data(raw), result["id"])
+    result["wm_baseline_history"] = jsonable(wm_hist)
+    result["n_params_wm"] = int(wm.param_breakdown()["total"])
+    h = c["heldout"]
+    heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"])
+    result["opponent"] = opponent_accuracy(opp, raw["actions"], heldout)
+    result["kstep"] = {name: {cond: prediction_error(fn, heldout, h["horizon"])
+                              for cond, fn in others_predictors(opp, model).items()}
+                       for name, model in (("smawm", opp), ("wm", wm))}
+    result["sensitivity"] = mpc.action_sensitivity(mpc.SMAWMModel(opp, "expected"), seed=c["seed"],
+                                                   **c["sensitivity"])
+    result["eval"] = None
+    return finish_run(out, result, t0)
+
+
+def paired_permutation_test(d, rng, n_perm=100_000):
+    """Two-sided p-value of mean(d) != 0 for paired differences d (one per seed): the
+    signs are exchangeable under the null. Exact (every sign pattern) for up to
+    log2(n_perm) pairs, else Monte Carlo."""
+    d = np.asarray(d, np.float64)
+    if d.size < 1:
+        return float("nan")
+    observed = abs(d.mean()) - 1e-9 * (1 + abs(d.mean()))               # ties count as extreme
+    if 2 ** d.size <= n_perm:
+        signs = 1 - 2 * ((np.arange(2 ** d.size)[:, None] >> np.arange(d.size)) & 1)   # (2^n, n)
+        return float(np.mean(np.abs(signs @ d / d.size) >= observed))
+    signs = rng.choice([-1.0, 1.0], size=(n_perm, d.size))
+    return float((1 + np.sum(np.abs(signs @ d / d.size) >= observed)) / (n_perm + 1))
+
+
+PLANNING_TITLES = {m: MODEL_TITLES[m] for m in ("mpc_sim", *PLANNING_MODELS)}
+CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's most likely)",
+                    "expected": "predicted (expected one-hot, SMAWM only)", "none": "none"}
 
 
 def report_planning(results, out):
     rng = np.random.default_rng(0)
     g = study_groups(results, lambda c: (c["model"], c["setting"]))
-    cfg = results[0]["config"]["mpc"]
-    md = ["# Study: planning with the learned world model (MPC)", "",
-          f"MPC: horizon {cfg['horizon']}, {cfg['candidates']} candidates, {cfg['iterations']} CEM iteration(s), "
-          f"re-planned every step. Mean benchmark return over seeds [95% bootstrap CI], each seed "
-          f"evaluated on {results[0]['config']['eval_episodes']} held-out episodes (the sweep's evaluation "
-          "seeds). Compare with Table 1 (PPO-SMAWM, PPO-WM) and the reference learners.", "",
-          "| controller | setting | seeds | return | planning s / run |", "|---|---|---|---|---|"]
+    mpc_runs = [r for r in results if r["config"]["model"] in PLANNING_TITLES]
+    md = ["# Study: planning with the learned world model (MPC)", ""]
+    if mpc_runs:                   # (a report of a partly failed study shows what finished)
+        cfg, n_eval = mpc_runs[0]["config"]["mpc"], mpc_runs[0]["config"]["eval_episodes"]
+        md += [f"MPC: horizon {cfg['horizon']}, {cfg['candidates']} candidates, {cfg['iterations']} CEM "
+               f"iteration(s), re-planned every step. Mean benchmark return over seeds [95% bootstrap CI], each "
+               f"seed evaluated on {n_eval} held-out episodes (the sweep's evaluation seeds). Compare with "
+               "Table 1 (PPO-SMAWM, PPO-WM) and the reference learners.", ""]
+    md += ["| controller | setting | seeds | return | planning s / run |", "|---|---|---|---|---|"]
     rows = []
     for (model, setting), grp in sorted(g.items()):
+        if model not in PLANNING_TITLES:
+            continue
         x = np.array([r["eval"]["mean"] for r in grp])
         lo, hi = bootstrap_ci(x, rng)
         t = np.mean([r["times"]["planning"] for r in grp])
         rows.append(dict(kind="return", model=model, setting=setting, n_seeds=len(x), what="return",
                          mean=float(x.mean()), ci_lo=lo, ci_hi=hi))
         md.append(f"| {PLANNING_TITLES[model]} | {setting} | {len(x)} | {ci_text(x, rng, 1)} | {t:.1f} |")
+    measured = {s: g[("others_kstep", s)] for s in SETTINGS if ("others_kstep", s) in g}
+    sens = next(iter(measured.values()))[0]["config"]["sensitivity"] if measured else dict.fromkeys(
+        ("n_worlds", "n_seqs", "horizon"), 0)
     md += ["", "## The opponent model: held-out accuracy against the majority class", "",
            "| setting | agent | accuracy | majority class |", "|---|---|---|---|"]
-    for setting in SETTINGS:
-        grp = g.get(("mpc_smawm", setting))
-        if not grp:
-            continue
+    for setting, grp in measured.items():
         for i, agent in enumerate(grp[0]["opponent"]["agents"]):
             acc = np.array([r["opponent"]["accuracy"][i] for r in grp])
             base = np.array([r["opponent"]["majority"][i] for r in grp])
-            rows.append(dict(kind="opponent", model="mpc_smawm", setting=setting, n_seeds=len(acc),
-                             what=f"accuracy {agent}", mean=float(acc.mean()), ci_lo=np.nan, ci_hi=np.nan))
+            lo, hi = bootstrap_ci(acc, rng)
+            rows.append(dict(kind="opponent", model="smawm", setting=setting, n_seeds=len(acc),
+                             what=f"accuracy {agent}", mean=float(acc.mean()), ci_lo=lo, ci_hi=hi))
             md.append(f"| {setting} | {agent} | {ci_text(acc, rng, 3)} | {base.mean():.3f} |")
     md += ["", "On the expert data the experts' eps-greedy policies bound the accuracy at about 0.84.", "",
-           "## k-step prediction error: the others' actions given, predicted, or 'none'", ""]
-    H = len(results[-1].get("pred_error", [])) or PLANNING_HORIZON
-    md += ["| setting | others' actions | " + " | ".join(f"step {k}" for k in (1, 2, 5, H)) + " |",
-           "|---|---|" + "---|" * 4]
-    for setting in SETTINGS:
-        grp = g.get(("mpc_smawm", setting))
-        if not grp:
-            continue
-        for key, title in (("pred_error", "given"), ("pred_error_expected", "predicted (expected)"),
-                           ("pred_error_none", "none")):
-            e = np.array([r[key] for r in grp])
-            md.append(f"| {setting} | {title} | " + " | ".join(ci_text(e[:, k - 1], rng, 4) for k in (1, 2, 5, H))
-                      + " |")
-            for k in range(e.shape[1]):
-                rows.append(dict(kind=key, model="mpc_smawm", setting=setting, n_seeds=len(e), what=f"step {k + 1}",
-                                 mean=float(e[:, k].mean()), ci_lo=np.nan, ci_hi=np.nan))
+           "## k-step prediction error: the others' actions given, predicted, or 'none' (SMAWM and WM)", "",
+           "MSE of the learner's 10 observation values on held-out episodes of the model's own setting; "
+           "'predicted' hands both models the same guesses (see run_all.py, the planning section).", ""]
+    H = PLANNING_HORIZON
+    show = sorted({1, 2, min(5, H), H})
+    md += ["| setting | others' actions | model | " + " | ".join(f"step {k}" for k in show) + " |",
+           "|---|---|---|" + "---|" * len(show)]
+    for setting, grp in measured.items():
+        for cond in OTHERS_CONDITIONS["smawm"]:
+            for name in ("smawm", "wm"):
+                if cond not in OTHERS_CONDITIONS[name]:
+                    continue
+                e = kstep(grp, name, cond)
+                md.append(f"| {setting} | {CONDITION_TITLES[cond]} | {MODEL_TITLES[name]} | "
+                          + " | ".join(ci_text(e[:, k - 1], rng, 4) for k in show) + " |")
+                for k in range(e.shape[1]):
+                    lo, hi = bootstrap_ci(e[:, k], rng, 2000)
+                    rows.append(dict(kind=f"kstep_{cond}", model=name, setting=setting, n_seeds=len(e),
+                                     what=f"step {k + 1}", mean=float(e[:, k].mean()), ci_lo=lo, ci_hi=hi))
+    md += ["", "## Does SMAWM's predicted return respond to the learner's actions?", "",
+           f"From {sens['n_worlds']} benchmark states (after 5 follow-goal steps), the same {sens['n_seqs']} random "
+           f"sequences of {sens['horizon']} learner actions scored by SMAWM (others 'expected') and by the "
+           "simulator (experts greedy): std of the return over sequences, and their correlation per state "
+           "(mpc.action_sensitivity).", "",
+           "| setting | spread, SMAWM | spread, simulator | correlation |", "|---|---|---|---|"]
+    for setting, grp in measured.items():
+        vals = {k: np.array([r["sensitivity"][k] for r in grp]) for k in ("spread_model", "spread_sim", "corr")}
+        md.append(f"| {setting} | " + " | ".join(ci_text(vals[k], rng, 3) for k in vals) + " |")
+        for k, v in vals.items():
+            lo, hi = bootstrap_ci(v, rng)
+            rows.append(dict(kind="sensitivity", model="smawm", setting=setting, n_seeds=len(v), what=k,
+                             mean=float(v.mean()), ci_lo=lo, ci_hi=hi))
     md += ["", "## Finding", "", planning_finding(g, rng)]
     planning_figure(g, out, rng)
     return write_study_files(out, "planning", ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"],
                              rows, md)
 
 
+def kstep(group, name, cond):
+    return np.array([r["kstep"][name][cond] for r in group], np.float64)     # (seeds, horizon)
+
+
 def planning_finding(g, rng):
-    """Per setting: MPC-SMAWM with against without the opponent model, and against the simulator."""
-    sim = g.get(("mpc_sim", "-"))
+    """Paragraph 1: the returns (with against without the opponent model, paired by seed;
+    against the simulator). Then per setting, why: the action sensitivity and the
+    k-step errors of SMAWM and WM with the others' actions predicted."""
     ret = lambda grp: np.array([r["eval"]["mean"] for r in grp])
+    sim = g.get(("mpc_sim", "-"))
     parts = []
     for setting in SETTINGS:
         a, b = g.get(("mpc_smawm", setting)), g.get(("mpc_smawm_none", setting))
@@ -1285,20 +1428,49 @@ def planning_finding(g, rng):
         xa, xb = ret(a), ret(b)
         lo, hi = bootstrap_ci(xa - xb, rng)
         text = (f"{setting}: MPC-SMAWM {xa.mean():.1f} with the opponent model, {xb.mean():.1f} with the "
-                f"others at 'none' (difference {xa.mean() - xb.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}], "
-                f"{p_text(permutation_test(xa, xb, rng))})")
+                f"others at 'none' (paired difference {xa.mean() - xb.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}], "
+                f"{p_text(paired_permutation_test(xa - xb, rng))})")
         if sim:
-            xs = ret(sim)
-            text += f"; MPC-simulator {xs.mean():.1f} ({p_text(permutation_test(xa, xs, rng))} against it)"
+            text += f"; MPC-simulator {ret(sim).mean():.1f} ({p_text(permutation_test(xa, ret(sim), rng))} against it)"
         parts.append(text + ".")
-    return " ".join(parts) + (" Planning with the simulator is the upper bound at this horizon; the gap to it "
-                              "is what the learned model's errors cost.")
+    paragraphs = [" ".join(parts + ["Planning with the simulator is the upper bound at this horizon; the gap "
+                                    "to it is what the learned model's errors cost."])]
+    for setting in SETTINGS:
+        grp = g.get(("others_kstep", setting))
+        if grp:
+            paragraphs.append(sensitivity_text(setting, grp) + " " + others_kstep_text(grp, rng))
+    return "\n\n".join(paragraphs)
+
+
+def sensitivity_text(setting, grp):
+    s = {k: np.mean([r["sensitivity"][k] for r in grp]) for k in ("spread_model", "spread_sim", "corr")}
+    ratio = s["spread_model"] / s["spread_sim"]
+    if ratio < 0.2 and abs(s["corr"]) < 0.3:
+        verdict = "barely responds to the learner's actions"
+    else:
+        verdict = "responds to the learner's actions" + (" the right way" if s["corr"] >= 0.3 else
+                                                         ", but not the way the true return does")
+    return (f"{setting}: SMAWM's predicted return spreads {s['spread_model']:.3f} over candidate sequences "
+            f"against the simulator's {s['spread_sim']:.3f} ({ratio:.2f}x), correlation {s['corr']:.2f} with "
+            f"the true return: the model {verdict}.")
+
+
+def others_kstep_text(grp, rng):
+    (sm_p, wm_p), (sm_g, wm_g) = [[kstep(grp, m, cond) for m in ("smawm", "wm")] for cond in ("predicted", "given")]
+    H = sm_p.shape[1]
+    p1, pH = (p_text(permutation_test(sm_p[:, k], wm_p[:, k], rng)) for k in (0, -1))
+    return (f"With the others' actions predicted, SMAWM's error is {sm_p[:, 0].mean():.4f} at step 1 and "
+            f"{sm_p[:, -1].mean():.3f} at step {H} against WM's {wm_p[:, 0].mean():.4f} and "
+            f"{wm_p[:, -1].mean():.3f} ({p1}; {pH}); predicting rather than being given the others' actions "
+            f"changes the step-{H} error by {sm_p[:, -1].mean() / sm_g[:, -1].mean() - 1:+.1%} for SMAWM and "
+            f"{wm_p[:, -1].mean() / wm_g[:, -1].mean() - 1:+.1%} for WM.")
 
 
 def planning_figure(g, out, rng):
     plt = _plt()
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9.6, 3.6))
-    keys = sorted(g, key=lambda k: (k[0] != "mpc_sim", k[1], k[0]))
+    fig, axes = plt.subplots(2, 2, figsize=(9.6, 7.0))
+    ax1 = axes[0, 0]
+    keys = sorted((k for k in g if k[0] in PLANNING_TITLES), key=lambda k: (k[0] != "mpc_sim", k[1], k[0]))
     for i, k in enumerate(keys):
         x = np.array([r["eval"]["mean"] for r in g[k]])
         lo, hi = bootstrap_ci(x, rng, 2000)
@@ -1311,18 +1483,19 @@ def planning_figure(g, out, rng):
                         fontsize=6, rotation=30)
     ax1.set_ylabel("benchmark return")
     ax1.set_title("MPC returns")
-    for setting, color in zip(SETTINGS, ("tab:blue", "tab:orange", "tab:red")):
-        grp = g.get(("mpc_smawm", setting))
+    for ax, setting in zip(axes.ravel()[1:], SETTINGS):
+        grp = g.get(("others_kstep", setting))
         if not grp:
+            ax.set_visible(False)
             continue
-        for key, style in (("pred_error", "-"), ("pred_error_expected", "--"), ("pred_error_none", ":")):
-            e = np.array([r[key] for r in grp]).mean(0)
-            ax2.plot(np.arange(1, len(e) + 1), e, style, color=color,
-                     label=f"{setting}, {key.replace('pred_error', 'given').replace('given_', '')}")
-    ax2.set_xlabel("prediction step")
-    ax2.set_ylabel("MSE, learner's observation")
-    ax2.set_title("others' actions given / predicted / none")
-    ax2.legend(fontsize=5)
+        for name, color in (("smawm", COLORS["smawm"]), ("wm", COLORS["wm"])):
+            for cond, style in (("given", "-"), ("predicted", "--"), ("none", ":")):
+                e = kstep(grp, name, cond).mean(0)
+                ax.plot(np.arange(1, len(e) + 1), e, style, color=color, label=f"{MODEL_TITLES[name]}, {cond}")
+        ax.set_xlabel("prediction step")
+        ax.set_ylabel("MSE, learner's observation")
+        ax.set_title(f"{SETTING_TITLES[setting]}: others' actions given / predicted / none", fontsize=8)
+        ax.legend(fontsize=6)
     save_figure(fig, os.path.join(out, "study_planning.png"))
 
 
@@ -1334,7 +1507,7 @@ STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_s
 def cmd_study(args):
     """Plan a study's runs, run what is not finished, write its table, CSV and figure."""
     plan, report = STUDIES[args.name]
-    out = args.study_out or os.path.join("results", "studies", args.name)
+    out = args.study_out or study_folder(MAIN_OUT, args.name)
     if args.fresh and os.path.isdir(out):
         import shutil
         shutil.rmtree(out)
@@ -1351,6 +1524,9 @@ def cmd_study(args):
         print(report(results, out))
     print(f"\n[study {args.name}] wall time {fmt_time(time.perf_counter() - t_start)}; "
           f"study_{args.name}.md / .csv / .png in {out}/")
+    if args.name == "planning" and args.study_out is None and load_results(MAIN_OUT):
+        aggregate(MAIN_OUT, gif=False)                      # the MPC rows join the main table
+        print(f"[study planning] MPC rows added to {os.path.join(MAIN_OUT, 'table.md')}")
     return report_failures(failures)
 
 
@@ -1520,11 +1696,19 @@ def positive_int(text):
     return v
 
 
+def clear_sweep(out):
+    """--fresh: delete the sweep's files in out, but keep out/studies (hours of other runs)."""
+    import shutil
+    for name in os.listdir(out) if os.path.isdir(out) else []:
+        if name != "studies":
+            path = os.path.join(out, name)
+            shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+
+
 def run_experiment(args):
     out = args.out
-    if args.fresh and os.path.isdir(out):
-        import shutil
-        shutil.rmtree(out)
+    if args.fresh:
+        clear_sweep(out)
     os.makedirs(os.path.join(out, "models"), exist_ok=True)
     budget = QUICK if args.quick else FULL
     seeds = args.seeds if args.seeds is not None else ([0, 1] if args.quick else list(range(10)))
@@ -1568,8 +1752,8 @@ def main(argv=None):
                         help="comma-separated dataset settings to run (default: random,spurious,expert)")
     parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1,
                         help="worker processes, each with one BLAS thread (default: all cores)")
-    parser.add_argument("--out", default="results", help="results folder (default: results)")
-    parser.add_argument("--fresh", action="store_true", help="delete the results folder first")
+    parser.add_argument("--out", default=MAIN_OUT, help=f"results folder (default: {MAIN_OUT})")
+    parser.add_argument("--fresh", action="store_true", help="delete the sweep's results first (OUT/studies is kept)")
     parser.add_argument("--shard", type=parse_shard, default=(0, 1),
                         help="i/n: run only every n-th run of the sweep, starting at i (SLURM arrays)")
     sub = parser.add_subparsers(dest="command")

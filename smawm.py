@@ -930,7 +930,10 @@ class SMAWMOpponent(SMAWM):
         self.nets["opponent"] = self.opp
 
     def describe(self):
-        return f"{super().describe()} + opponent head {self.opp.n_params()} (weight {self.ocfg.weight})"
+        c = self.param_breakdown()
+        head = SMAWM.describe(self).rsplit(" = ", 1)[0]           # the world model's four parts
+        return (f"{head} = {c['total'] - c['opponent']} + opponent head {c['opponent']} "
+                f"(weight {self.ocfg.weight}) = {c['total']} parameters")
 
     def param_breakdown(self):
         counts = {name: net.n_params() for name, net in self.nets.items()}
@@ -1017,15 +1020,18 @@ class SMAWMOpponent(SMAWM):
         np.add(self._to_nodes(s), delta_s, out=self._to_nodes(s_next))
         return s_next
 
+    def _check_rollout(self, obs0, learner_actions):
+        obs0 = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype)
+        learner_actions = np.asarray(learner_actions)
+        if learner_actions.ndim != 2 or learner_actions.shape[0] != len(obs0):
+            raise ValueError(f"learner_actions: expected shape ({len(obs0)}, k), got {learner_actions.shape}")
+        return obs0, learner_actions
+
     def predict_learner(self, obs0, learner_actions, others="expected", rng=None):
         """Open-loop rollout from the learner's actions alone: obs0 (B, obs_dim),
         learner_actions (B, k) -> predicted observations (B, k, obs_dim)"""
-        obs0 = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype)
-        B = len(obs0)
-        learner_actions = np.asarray(learner_actions)
-        if learner_actions.ndim != 2 or learner_actions.shape[0] != B:
-            raise ValueError(f"learner_actions: expected shape ({B}, k), got {learner_actions.shape}")
-        k = learner_actions.shape[1]
+        obs0, learner_actions = self._check_rollout(obs0, learner_actions)
+        B, k = learner_actions.shape
         if k == 0:
             return np.zeros((B, 0, self.cfg.obs_dim), self.P.dtype)
         s, states = self.encode(obs0), []
@@ -1033,6 +1039,22 @@ class SMAWMOpponent(SMAWM):
             s = self.transition_learner(s, learner_actions[:, t], others, rng)
             states.append(s)
         return self.decode(np.concatenate(states)).reshape(k, B, -1).transpose(1, 0, 2)
+
+    def predicted_actions(self, obs0, learner_actions):
+        """The joint actions the model expects along its own learner-only rollout (others
+        "expected"): obs0 (B, obs_dim), learner_actions (B, k) -> (B, k, K) action ids,
+        the learner's as given and every other agent's most likely action at each
+        predicted s_t. Fed to any world model's predict (SMAWM's, WM's), they put it
+        under one condition: the others' actions predicted from the state, not given."""
+        obs0, learner_actions = self._check_rollout(obs0, learner_actions)
+        B, k = learner_actions.shape
+        joint = np.empty((B, k, self.cfg.n_agents), np.int64)
+        joint[:, :, self.ocfg.learner] = learner_actions
+        s = self.encode(obs0)
+        for t in range(k):                                               # a loop over time steps
+            joint[:, t, self.others] = self.opponent_probs(s).argmax(-1)
+            s = self.transition_learner(s, learner_actions[:, t], "expected")
+        return joint
 
     # --- saving ------------------------------------------------------------------
 

@@ -3,6 +3,7 @@ and the model-predictive controller (mpc.py). Seeded, small, ~20 s."""
 import numpy as np
 import pytest
 
+import baselines as bl
 import envs
 import smawm
 from smawm import (OpponentConfig, SMAWM, SMAWMConfig, SMAWMOpponent, TrainConfig, grad_check,
@@ -53,6 +54,7 @@ def test_cross_entropy_value_and_gradient():
 
 def test_default_smawm_unchanged_and_world_model_init_shared():
     assert SMAWM().param_breakdown()["total"] == 1590
+    assert "= 1590 + opponent head 906 (weight 1.0) = 2496 parameters" in SMAWMOpponent().describe()
     base, opp = SMAWM(seed=4), SMAWMOpponent(seed=4)
     for name in base.P.names():
         np.testing.assert_array_equal(base.P[name], opp.P[name])
@@ -99,6 +101,21 @@ def test_transition_modes_and_bad_input():
         SMAWMOpponent(ocfg={"weight": 1.0})
     with pytest.raises(ValueError, match="weight"):
         OpponentConfig(weight=-1.0)
+
+
+def test_predicted_actions_follow_the_models_own_rollout():
+    model = SMAWMOpponent(seed=1, dtype=np.float64)
+    obs, act, _ = random_batch(np.random.default_rng(4))
+    learner = np.random.default_rng(5).integers(0, 5, (7, 3))
+    joint = model.predicted_actions(obs, learner)
+    assert joint.shape == (7, 3, 3) and joint.dtype == np.int64
+    np.testing.assert_array_equal(joint[:, :, 1], learner)
+    s = model.encode(obs)
+    for t in range(3):       # each step's others = the head's argmax at the state rolled so far
+        np.testing.assert_array_equal(joint[:, t, model.others], model.opponent_probs(s).argmax(-1))
+        s = model.transition_learner(s, learner[:, t], "expected")
+    with pytest.raises(ValueError, match="learner_actions"):
+        model.predicted_actions(obs, learner[:3])
 
 
 def test_save_load_roundtrip(tmp_path):
@@ -198,6 +215,24 @@ def test_cem_is_no_worse_than_its_first_draw_on_the_same_state():
     assert np.all(cem >= shoot - 1e-12)
 
 
+class _Flat:
+    """A model whose predicted return ignores the actions."""
+    def context(self, obs, bench):
+        return len(obs)
+
+    def returns(self, W, seqs):
+        return np.zeros(seqs.shape[:2])
+
+
+def test_action_sensitivity_tells_a_responsive_model_from_a_flat_one():
+    true = mpc.action_sensitivity(mpc.SimulatorModel(eps=0.0), n_worlds=6, n_seqs=16, horizon=4)
+    assert true["corr"] == pytest.approx(1.0, abs=1e-9)                # the simulator against itself
+    assert true["spread_model"] == pytest.approx(true["spread_sim"], rel=1e-9) and true["spread_sim"] > 0.05
+    flat = mpc.action_sensitivity(_Flat(), n_worlds=6, n_seqs=16, horizon=4)
+    assert flat["spread_model"] == 0.0 and np.isnan(flat["corr"])
+    assert flat["spread_sim"] == pytest.approx(true["spread_sim"], rel=1e-12)    # same states and sequences
+
+
 def test_smawm_model_shapes_and_bad_input():
     opp, plain = SMAWMOpponent(seed=0), SMAWM(seed=0)
     obs = envs.Benchmark(num_envs=3).reset(0)
@@ -228,11 +263,27 @@ def test_planning_study_plan():
     import run_all
     runs = run_all.plan_planning(run_all.STUDY_FULL)
     models = [r["config"]["model"] for r in runs]
-    assert len(runs) == 70 and models.count("mpc_sim") == 10
-    assert {m for m in models} == {"mpc_sim", "mpc_smawm", "mpc_smawm_none"}
+    assert len(runs) == 100 and models.count("mpc_sim") == 10 and models.count("others_kstep") == 30
+    assert {m for m in models} == {"mpc_sim", "mpc_smawm", "mpc_smawm_none", "others_kstep"}
+    assert len({r["id"] for r in runs}) == len(runs)
+    main = {(r["config"]["model"], r["config"]["setting"], r["config"]["seed"]): r["config"]
+            for r in run_all.plan_runs(run_all.SETTINGS, range(10), run_all.FULL)}
     for r in runs:
         c = r["config"]
-        assert mpc.MPCConfig(**c["mpc"]) == mpc.MPCConfig()
+        if c["model"] != "mpc_sim":   # the same data and world models as Table 1's runs of that seed
+            sweep = main[("smawm", c["setting"], c["seed"])]
+            assert c["data"] == sweep["data"] and c["smawm"] == sweep["smawm"] and c["train"] == sweep["train"]
+        if c["model"] == "others_kstep":
+            sweep = main[("wm", c["setting"], c["seed"])]
+            assert all(c[k] == sweep[k] for k in run_all.WM_KEYS)
+    for r in runs:
+        c = r["config"]
+        if c["model"] == "others_kstep":         # the measurements: SMAWM and the WM on the same data, no MPC
+            assert "mpc" not in c and "eval_episodes" not in c
+            assert c["sensitivity"] == dict(n_worlds=50, n_seqs=64, horizon=mpc.MPCConfig().horizon)
+            assert bl.VAEConfig(**c["vae"]) == bl.VAEConfig() and bl.MDRNNConfig(**c["mdrnn"]) == bl.MDRNNConfig()
+        else:
+            assert mpc.MPCConfig(**c["mpc"]) == mpc.MPCConfig()
         if c["model"] != "mpc_sim":
             assert OpponentConfig(**c["opponent"]) == OpponentConfig()
             assert SMAWMConfig(**c["smawm"]) == SMAWMConfig()          # the paper's 1590-parameter model

@@ -50,6 +50,19 @@ def test_bootstrap_ci_known_answers():
     assert 2.5 < (hi1 - lo1) / (hi2 - lo2) < 6.0
 
 
+def test_paired_permutation_test_exact_known_answers():
+    rng = np.random.default_rng(3)
+    # 5 positive differences: only all-plus and all-minus of the 32 sign patterns are as extreme
+    assert run_all.paired_permutation_test([1, 2, 3, 4, 5], rng) == pytest.approx(2 / 32)
+    assert run_all.paired_permutation_test([0, 0, 0], rng) == 1.0
+    d = rng.normal(0.5, 1, 12)                                   # 4096 patterns: exact
+    assert abs(run_all.paired_permutation_test(d, rng) - run_all.paired_permutation_test(d, rng, n_perm=3000)) < 0.03
+    # pairing matters: a shared per-seed offset hides the difference from the unpaired test
+    base = rng.normal(0, 10, 8)
+    a, b = base + 1.0 + rng.normal(0, 0.1, 8), base
+    assert run_all.paired_permutation_test(a - b, rng) < 0.01 < run_all.permutation_test(a, b, rng)
+
+
 def test_prediction_error_of_a_perfect_and_a_still_predictor():
     import envs
     held = envs.make_dataset("expert", 4, 20, seed=5)
@@ -65,6 +78,44 @@ def test_prediction_error_of_a_perfect_and_a_still_predictor():
     assert np.allclose(run_all.prediction_error(perfect, held, 5), 0)
     still = run_all.prediction_error(lambda o0, a: np.repeat(o0[:, None], a.shape[1], 1), held, 5)
     assert np.all(np.diff(still) > 0)          # things move: the error of "nothing moves" grows
+
+
+def fake_result(model, setting, seed, mean):
+    return {"version": run_all.RESULT_VERSION, "id": f"{model}-{setting}-s{seed}", "times": {},
+            "config": {"model": model, "setting": setting, "seed": seed}, "eval": {"mean": mean}, "n_params": 0}
+
+
+def test_planning_rows_join_the_main_table(tmp_path):
+    main = [fake_result(m, s, k, base + k) for m, base in (("wm", 30.0), ("smawm", 40.0))
+            for s in run_all.SETTINGS for k in range(3)]
+    md = run_all.write_tables(run_all.summarize(main), {}, str(tmp_path))
+    assert "No planning runs beside this sweep" in md and "mpc_" not in (tmp_path / "table.csv").read_text()
+    planning = [fake_result(m, s, k, base + k) for m, base in (("mpc_smawm", 5.0), ("mpc_smawm_none", 6.0))
+                for s in run_all.SETTINGS for k in range(3)] + [fake_result("mpc_sim", "-", k, 60.0 + k) for k in range(3)]
+    for r in planning:                           # where `study planning` keeps its runs, beside the sweep's
+        run_all.write_json_atomic(os.path.join(run_all.study_folder(str(tmp_path), "planning"), "runs",
+                                               r["id"] + ".json"), r)
+    got = run_all.planning_results(str(tmp_path))
+    assert sorted(r["id"] for r in got) == sorted(r["id"] for r in planning)
+    md = run_all.write_tables(run_all.summarize(main + got), {}, str(tmp_path))
+    section = md[md.index("## Planning"):]
+    for s in run_all.SETTINGS:                   # PPO-WM, PPO-SMAWM, MPC-SMAWM, MPC-SMAWM-none: the seed means
+        cells = next(l for l in section.splitlines() if l.startswith(f"| {run_all.SETTING_TITLES[s]} |")).split(" | ")
+        assert [c.split(" [")[0] for c in cells[1:5]] == ["31.0", "41.0", "6.0", "7.0"] and cells[5] == "3 |"
+    assert "MPC-simulator (no world model to learn): 61.0" in md
+    rows = list(csv.DictReader(open(tmp_path / "table.csv")))
+    assert {(r["model"], r["setting"]) for r in rows if r["model"].startswith("mpc_")} == \
+        {(m, s) for m in ("mpc_smawm", "mpc_smawm_none") for s in run_all.SETTINGS} | {("mpc_sim", "-")}
+
+
+def test_fresh_clears_the_sweep_but_keeps_the_studies(tmp_path):
+    for rel in ("runs/a.json", "models/a.npz", "table.md", "studies/planning/runs/b.json"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("x")
+    run_all.clear_sweep(str(tmp_path))
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file()) == \
+        ["studies/planning/runs/b.json"]
+    run_all.clear_sweep(str(tmp_path / "missing"))            # nothing there: nothing to do
 
 
 # ---------------------------------------------------------------- CLI
