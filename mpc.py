@@ -220,6 +220,10 @@ def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed
     """-> {"spread_model", "spread_sim": mean over states of the std over sequences of
     the predicted / true return; "corr": mean over states of their correlation}.
     The states: n_worlds benchmark worlds after `warmup` follow-goal steps."""
+    for name, value, least in (("n_worlds", n_worlds, 1), ("n_seqs", n_seqs, 2), ("horizon", horizon, 1),
+                               ("warmup", warmup, 0)):
+        if not (isinstance(value, (int, np.integer)) and value >= least):
+            raise ValueError(f"{name}: expected an int >= {least}, got {value!r}")
     bench = envs.Benchmark(num_envs=n_worlds)
     obs = bench.reset(seed)
     for _ in range(warmup):

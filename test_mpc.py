@@ -231,6 +231,9 @@ def test_action_sensitivity_tells_a_responsive_model_from_a_flat_one():
     flat = mpc.action_sensitivity(_Flat(), n_worlds=6, n_seqs=16, horizon=4)
     assert flat["spread_model"] == 0.0 and np.isnan(flat["corr"])
     assert flat["spread_sim"] == pytest.approx(true["spread_sim"], rel=1e-12)    # same states and sequences
+    for bad in (dict(n_seqs=1), dict(horizon=0), dict(n_worlds=2.5)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            mpc.action_sensitivity(_Flat(), **bad)
 
 
 def test_smawm_model_shapes_and_bad_input():
