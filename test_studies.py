@@ -177,6 +177,13 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
     with open(out / f"study_{name}.csv") as f:
         rows = list(csv.DictReader(f))
     assert rows and all(v != "" for r in rows for k, v in r.items() if k != "seeds_returns")
+    if name == "planning":          # both models under every condition, and the finding explains itself
+        for cond in ("given", "predicted (opponent", "none"):
+            for model in ("SMAWM", "WM"):
+                assert sum(f"| {cond}" in l and f"| {model} |" in l for l in md.splitlines()) == 3, (cond, model)
+        finding = md.split("## Finding")[1]
+        assert "spreads" in finding and "against WM's" in finding
+        assert {r["kind"] for r in rows} >= {"return", "opponent", "sensitivity", "kstep_predicted"}
     if name == "four_agents":       # resumable: a rerun finds every run finished
         capsys.readouterr()
         assert run_all.main(["study", name, "--quick", "--out", str(out), "--workers", "1"]) == 0
