@@ -657,11 +657,13 @@ class SMAWM:
         return counts
 
     def describe(self):
-        c = self.param_breakdown()
-        cfg = self.cfg
+        return f"{self._describe_parts()} = {self.param_breakdown()['total']} parameters"
+
+    def _describe_parts(self):
+        c, cfg = self.param_breakdown(), self.cfg
         return (f"SMAWM (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}, "
                 f"gnn {cfg.gnn_hidden}, actions {cfg.action_encoding}): encoder {c['encoder']} + "
-                f"edge {c['edge']} + node {c['node']} + decoder {c['decoder']} = {c['total']} parameters")
+                f"edge {c['edge']} + node {c['node']} + decoder {c['decoder']}")
 
     # --- the three parts, forward and backward -----------------------------------
 
@@ -931,8 +933,7 @@ class SMAWMOpponent(SMAWM):
 
     def describe(self):
         c = self.param_breakdown()
-        head = SMAWM.describe(self).rsplit(" = ", 1)[0]           # the world model's four parts
-        return (f"{head} = {c['total'] - c['opponent']} + opponent head {c['opponent']} "
+        return (f"{self._describe_parts()} = {c['total'] - c['opponent']} + opponent head {c['opponent']} "
                 f"(weight {self.ocfg.weight}) = {c['total']} parameters")
 
     def param_breakdown(self):
