@@ -395,6 +395,21 @@ def permutation_test(a, b, rng, n_perm=100_000):
     return float((1 + np.sum(diffs >= observed)) / (n_perm + 1))
 
 
+def paired_permutation_test(d, rng, n_perm=100_000):
+    """Two-sided p-value of mean(d) != 0 for paired differences d (one per seed): the
+    signs are exchangeable under the null. Exact (every sign pattern) for up to
+    log2(n_perm) pairs, else Monte Carlo."""
+    d = np.asarray(d, np.float64)
+    if d.size < 1:
+        return float("nan")
+    observed = abs(d.mean()) - 1e-9 * (1 + abs(d.mean()))               # ties count as extreme
+    if 2 ** d.size <= n_perm:
+        signs = 1 - 2 * ((np.arange(2 ** d.size)[:, None] >> np.arange(d.size)) & 1)   # (2^n, n)
+        return float(np.mean(np.abs(signs @ d / d.size) >= observed))
+    signs = rng.choice([-1.0, 1.0], size=(n_perm, d.size))
+    return float((1 + np.sum(np.abs(signs @ d / d.size) >= observed)) / (n_perm + 1))
+
+
 def load_results(out):
     folder = os.path.join(out, "runs")
     names = sorted(f for f in os.listdir(folder) if f.endswith(".json")) if os.path.isdir(folder) else []
@@ -1314,21 +1329,6 @@ def measure_others(c, out, result, opp, raw, t0):
                                                    **c["sensitivity"])
     result["eval"] = None
     return finish_run(out, result, t0)
-
-
-def paired_permutation_test(d, rng, n_perm=100_000):
-    """Two-sided p-value of mean(d) != 0 for paired differences d (one per seed): the
-    signs are exchangeable under the null. Exact (every sign pattern) for up to
-    log2(n_perm) pairs, else Monte Carlo."""
-    d = np.asarray(d, np.float64)
-    if d.size < 1:
-        return float("nan")
-    observed = abs(d.mean()) - 1e-9 * (1 + abs(d.mean()))               # ties count as extreme
-    if 2 ** d.size <= n_perm:
-        signs = 1 - 2 * ((np.arange(2 ** d.size)[:, None] >> np.arange(d.size)) & 1)   # (2^n, n)
-        return float(np.mean(np.abs(signs @ d / d.size) >= observed))
-    signs = rng.choice([-1.0, 1.0], size=(n_perm, d.size))
-    return float((1 + np.sum(np.abs(signs @ d / d.size) >= observed)) / (n_perm + 1))
 
 
 PLANNING_TITLES = {m: MODEL_TITLES[m] for m in ("mpc_sim", *PLANNING_MODELS)}
