@@ -8,7 +8,7 @@ re-plans from the new observation (receding horizon). Random shooting draws the 
 sequences uniformly; the cross-entropy method (CEM) repeats the draw `iterations`
 times from a per-step categorical refitted to the best `elite_frac` of the last draw.
 
-Two models plug into the same controller:
+Two models plug into the same controller (and, for comparison, the WM baseline: WMModel):
   SimulatorModel   the true simple_adversary (copied state through envs set_state, the
                    other agents' actions sampled from the experts' policies): the upper
                    bound for planning at this horizon.
@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import baselines
 import envs
 import smawm
 
@@ -207,6 +208,37 @@ class SMAWMModel:
         return total.reshape(W, C)
 
 
+class WMModel:
+    """The WM baseline (baselines.WorldModel) as the planner's model, for comparison:
+    z = mu(o_t) and h = c = 0, as in WorldModel.predict (nothing seen before o_t); then
+    H LSTM steps with the learner's candidate action and the others' actions at "none"
+    (WM has no opponent model), each mixture mean decoded and scored with obs_reward."""
+
+    def __init__(self, model):
+        if not isinstance(model, baselines.WorldModel):
+            raise ValueError(f"model: expected a trained baselines.WorldModel, got {type(model).__name__}")
+        self.model = model
+
+    def context(self, obs, bench=None):
+        return self.model.encode(obs)                                   # (W, L)
+
+    def returns(self, z0, seqs):
+        W, C, H = seqs.shape
+        mdrnn = self.model.mdrnn
+        z = np.repeat(z0, C, 0)                                          # (W*C, L)
+        h = np.zeros((W * C, mdrnn.cfg.hidden), z.dtype)
+        c = np.zeros_like(h)
+        joint = np.zeros((W * C, mdrnn.cfg.n_agents), np.int64)         # others: "none"
+        learner = seqs.reshape(W * C, H)
+        total = np.zeros(W * C)
+        for t in range(H):                                               # a loop over time steps
+            joint[:, LEARNER_INDEX] = learner[:, t]
+            h, c = mdrnn.step(z, joint, h, c)
+            z = mdrnn.predict_mean(h, z)
+            total += obs_reward(self.model.vae.decode(z).astype(np.float64))
+        return total.reshape(W, C)
+
+
 # ----------------------------------------------------------------------------------
 # Why a model plans well or badly: does its predicted return respond to the actions?
 # ----------------------------------------------------------------------------------
@@ -272,10 +304,14 @@ def planning_time(model, cfg=MPCConfig(), n_worlds=100, n_steps=10, seed=0):
 def benchmark():
     cfg = MPCConfig()
     opp = smawm.SMAWMOpponent(seed=0)                # untrained: the cost does not depend on the weights
+    rng, vcfg, mcfg = np.random.default_rng(0), baselines.VAEConfig(), baselines.MDRNNConfig()
+    wm = baselines.WorldModel(baselines.VAE(vcfg, baselines.init_vae(vcfg, rng)),
+                              baselines.MDRNN(mcfg, baselines.init_mdrnn(mcfg, rng)))
     rows = []
     for what, model in [("MPC-simulator", SimulatorModel()),
                         ("MPC-SMAWM (opponent model)", SMAWMModel(opp, "expected")),
-                        ("MPC-SMAWM (others none)", SMAWMModel(smawm.SMAWM(seed=0), "none"))]:
+                        ("MPC-SMAWM (others none)", SMAWMModel(smawm.SMAWM(seed=0), "none")),
+                        ("MPC-WM (others none)", WMModel(wm))]:
         ms = planning_time(model, cfg)
         rows.append({"what": f"{what}: planning time per benchmark step", "value": ms, "unit": "ms",
                      "note": f"100 worlds, horizon {cfg.horizon}, {cfg.candidates} candidates, "

@@ -435,7 +435,7 @@ MODEL_TITLES = {"wm": "WM", "smawm": "SMAWM", "smawm_1850": "SMAWM-1850", "smawm
                 "scripted_still": "scripted: still", "scripted_follow_goal": "scripted: follow(goal)",
                 "scripted_follow_goal_eps0.5": "scripted: follow(goal), eps 0.5",
                 "mpc_sim": "MPC-simulator", "mpc_smawm": "MPC-SMAWM (opponent model)",
-                "mpc_smawm_none": "MPC-SMAWM, others 'none'"}
+                "mpc_smawm_none": "MPC-SMAWM, others 'none'", "mpc_wm": "MPC-WM, others 'none'"}
 
 
 def summarize(results):
@@ -530,10 +530,10 @@ def planning_table(get, ci):
     if not any(m.startswith("mpc_") for m, _ in get):
         return md + ["No planning runs beside this sweep: `python run_all.py study planning` (about 23 minutes "
                      "at full size; add `--out OUT/studies/planning` for a sweep not in results/), then "
-                     "`python run_all.py aggregate`, adds the MPC-SMAWM, MPC-SMAWM-none and MPC-simulator rows here."]
-    cols = ["wm", "smawm", "mpc_smawm", "mpc_smawm_none"]
-    md += ["| setting | PPO-WM | PPO-SMAWM | MPC-SMAWM | MPC-SMAWM, others 'none' | seeds (MPC) |",
-           "|---|---|---|---|---|---|"]
+                     "`python run_all.py aggregate`, adds the MPC-SMAWM, MPC-SMAWM-none, MPC-WM and MPC-simulator rows here."]
+    cols = ["wm", "smawm", *PLANNING_MODELS]
+    md += ["| setting | PPO-WM | PPO-SMAWM | " + " | ".join(MODEL_TITLES[m] for m in PLANNING_MODELS) + " | seeds (MPC) |",
+           "|---|---|---|" + "---|" * len(PLANNING_MODELS) + "---|"]
     for s in SETTINGS:
         cells = [ci(get[(m, s)]) if (m, s) in get else "" for m in cols]
         n = get[("mpc_smawm", s)]["n_seeds"] if ("mpc_smawm", s) in get else ""
@@ -543,8 +543,8 @@ def planning_table(get, ci):
             r = get[(m, "-")]
             md += ["", f"{MODEL_TITLES[m]} (no world model to learn): {ci(r)} over {r['n_seeds']} seeds."]
     md += ["", "MPC re-plans every step with the study's MPCConfig; the others' actions come from SMAWM's "
-               "opponent model (or are held at 'none'); MPC-simulator plans with the true environment, the "
-               "upper bound at that horizon. Details: studies/planning/study_planning.md."]
+               "opponent model (or are held at 'none'; WM has no opponent model); MPC-simulator plans with the "
+               "true environment, the upper bound at that horizon. Details: studies/planning/study_planning.md."]
     return md
 
 
@@ -1222,18 +1222,20 @@ def report_four_agents(results, out):
 # mpc_sim          MPC with the true simulator as its model (the upper bound at that horizon)
 # mpc_smawm        MPC with an SMAWM trained with its opponent model (others' actions predicted)
 # mpc_smawm_none   the same model, the others' actions held at "none"
+# mpc_wm           MPC with the WM baseline as its model (others "none"): is a failure
+#                  SMAWM's own, or any learned model's here?
 # others_kstep     no planning: the same SMAWM and the WM baseline, trained on the same
 #                  data, measured on held-out episodes of their setting: the opponent
 #                  model's per-agent accuracy (against the majority class of the training
 #                  data), the k-step error with the others' actions given, predicted or
-#                  "none" for BOTH models, and how much SMAWM's predicted return responds
-#                  to the learner's actions (mpc.action_sensitivity).
+#                  "none" for BOTH models, and how much each model's predicted return
+#                  responds to the learner's actions (mpc.action_sensitivity).
 # "Predicted" is one condition for both models: the learner's true actions, and for every
 # other agent the opponent model's most likely action along SMAWM's own learner-only
 # rollout (SMAWMOpponent.predicted_actions). WM has no opponent model of its own, so it is
 # handed the same guesses; SMAWM is also measured with the expected one-hot ("expected").
 
-PLANNING_MODELS = ("mpc_smawm", "mpc_smawm_none")
+PLANNING_MODELS = ("mpc_smawm", "mpc_smawm_none", "mpc_wm")
 PLANNING_HORIZON = 10        # steps of the k-step prediction error
 OTHERS_CONDITIONS = {"smawm": ("given", "predicted", "expected", "none"), "wm": ("given", "predicted", "none")}
 WM_KEYS = ("vae", "mdrnn", "vae_train", "mdrnn_train")
@@ -1241,7 +1243,8 @@ WM_KEYS = ("vae", "mdrnn", "vae_train", "mdrnn_train")
 
 def plan_planning(budget):
     mpc_cfg = asdict(mpc.MPCConfig(**budget.get("planning_mpc", {})))
-    sensitivity = dict(budget.get("planning_sensitivity", dict(n_worlds=50, n_seqs=64)), horizon=mpc_cfg["horizon"])
+    sensitivity = dict(budget.get("planning_sensitivity", dict(n_worlds=50, n_seqs=64)), horizon=mpc_cfg["horizon"],
+                       models=["smawm", "wm"])
     runs = []
     for seed in range(budget["seeds"]):
         runs.append(dict(model="mpc_sim", setting="-", seed=seed, mpc=mpc_cfg,
@@ -1251,9 +1254,10 @@ def plan_planning(budget):
             heldout = _heldout(budget, PLANNING_HORIZON, setting=setting)
             smawm_run = lambda: dict(world_model_run("smawm", setting, seed, data, heldout, budget),
                                      opponent=asdict(smawm.OpponentConfig()))
-            for model in PLANNING_MODELS:
-                runs.append(dict(smawm_run(), model=model, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"]))
             wm = world_model_run("wm", setting, seed, data, heldout, budget)
+            for model in PLANNING_MODELS:
+                base = wm if model == "mpc_wm" else smawm_run()
+                runs.append(dict(base, model=model, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"]))
             runs.append(dict(smawm_run(), model="others_kstep", sensitivity=sensitivity,
                              **{k: wm[k] for k in WM_KEYS}))
     return _specs(runs)
@@ -1294,6 +1298,13 @@ def execute_planning_run(run, out, result, eval_seed):
     t0 = time.perf_counter()
     if c["model"] == "mpc_sim":
         model_for_mpc = mpc.SimulatorModel(seed=c["seed"])
+    elif c["model"] == "mpc_wm":
+        raw = get_dataset(out, c["data"]["setting"], c["data"]["n_episodes"], c["data"]["seed"])
+        model, hist = train_wm(c, model_data(raw), rid)
+        result["wm_history"] = jsonable(hist)
+        result["n_params"] = int(model.param_breakdown()["total"])
+        result["times"]["world_model"] = time.perf_counter() - t0
+        model_for_mpc = mpc.WMModel(model)
     else:
         raw = get_dataset(out, c["data"]["setting"], c["data"]["n_episodes"], c["data"]["seed"])
         model, hist = train_smawm_run(c, model_data(raw), rid)
@@ -1325,8 +1336,10 @@ def measure_others(c, out, result, opp, raw, t0):
     result["kstep"] = {name: {cond: prediction_error(fn, heldout, h["horizon"])
                               for cond, fn in others_predictors(opp, model).items()}
                        for name, model in (("smawm", opp), ("wm", wm))}
-    result["sensitivity"] = mpc.action_sensitivity(mpc.SMAWMModel(opp, "expected"), seed=c["seed"],
-                                                   **c["sensitivity"])
+    sens = {k: v for k, v in c["sensitivity"].items() if k != "models"}
+    planners = {"smawm": mpc.SMAWMModel(opp, "expected"), "wm": mpc.WMModel(wm)}
+    result["sensitivity"] = {name: mpc.action_sensitivity(planners[name], seed=c["seed"], **sens)
+                             for name in c["sensitivity"]["models"]}
     result["eval"] = None
     return finish_run(out, result, t0)
 
@@ -1391,19 +1404,21 @@ def report_planning(results, out):
                     lo, hi = bootstrap_ci(e[:, k], rng, 2000)
                     rows.append(dict(kind=f"kstep_{cond}", model=name, setting=setting, n_seeds=len(e),
                                      what=f"step {k + 1}", mean=float(e[:, k].mean()), ci_lo=lo, ci_hi=hi))
-    md += ["", "## Does SMAWM's predicted return respond to the learner's actions?", "",
+    md += ["", "## Does a model's predicted return respond to the learner's actions?", "",
            f"From {sens['n_worlds']} benchmark states (after 5 follow-goal steps), the same {sens['n_seqs']} random "
-           f"sequences of {sens['horizon']} learner actions scored by SMAWM (others 'expected') and by the "
-           "simulator (experts greedy): std of the return over sequences, and their correlation per state "
-           "(mpc.action_sensitivity).", "",
-           "| setting | spread, SMAWM | spread, simulator | correlation |", "|---|---|---|---|"]
+           f"sequences of {sens['horizon']} learner actions scored by the model (SMAWM: others 'expected'; WM: "
+           "others 'none') and by the simulator (experts greedy): std of the return over sequences, and their "
+           "correlation per state (mpc.action_sensitivity).", "",
+           "| setting | model | spread, model | spread, simulator | correlation |", "|---|---|---|---|---|"]
     for setting, grp in measured.items():
-        vals = {k: np.array([r["sensitivity"][k] for r in grp]) for k in ("spread_model", "spread_sim", "corr")}
-        md.append(f"| {setting} | " + " | ".join(ci_text(vals[k], rng, 3) for k in vals) + " |")
-        for k, v in vals.items():
-            lo, hi = bootstrap_ci(v, rng)
-            rows.append(dict(kind="sensitivity", model="smawm", setting=setting, n_seeds=len(v), what=k,
-                             mean=float(v.mean()), ci_lo=lo, ci_hi=hi))
+        for name in grp[0]["config"]["sensitivity"]["models"]:
+            vals = sensitivity_values(grp, name)
+            md.append(f"| {setting} | {MODEL_TITLES[name]} | " + " | ".join(ci_text(v, rng, 3) for v in vals.values())
+                      + " |")
+            for k, v in vals.items():
+                lo, hi = bootstrap_ci(v, rng)
+                rows.append(dict(kind="sensitivity", model=name, setting=setting, n_seeds=len(v), what=k,
+                                 mean=float(v.mean()), ci_lo=lo, ci_hi=hi))
     md += ["", "## Finding", "", planning_finding(g, rng)]
     planning_figure(g, out, rng)
     return write_study_files(out, "planning", ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"],
@@ -1414,6 +1429,11 @@ def kstep(group, name, cond):
     return np.array([r["kstep"][name][cond] for r in group], np.float64)     # (seeds, horizon)
 
 
+def sensitivity_values(group, name):
+    """{"spread_model", "spread_sim", "corr"}: one value per seed each"""
+    return {k: np.array([r["sensitivity"][name][k] for r in group]) for k in ("spread_model", "spread_sim", "corr")}
+
+
 def planning_finding(g, rng):
     """Paragraph 1: the returns (with against without the opponent model, paired by seed;
     against the simulator). Then per setting, why: the action sensitivity and the
@@ -1422,7 +1442,7 @@ def planning_finding(g, rng):
     sim = g.get(("mpc_sim", "-"))
     parts = []
     for setting in SETTINGS:
-        a, b = g.get(("mpc_smawm", setting)), g.get(("mpc_smawm_none", setting))
+        a, b, w = (g.get((m, setting)) for m in PLANNING_MODELS)
         if not (a and b):
             continue
         xa, xb = ret(a), ret(b)
@@ -1430,6 +1450,8 @@ def planning_finding(g, rng):
         text = (f"{setting}: MPC-SMAWM {xa.mean():.1f} with the opponent model, {xb.mean():.1f} with the "
                 f"others at 'none' (paired difference {xa.mean() - xb.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}], "
                 f"{p_text(paired_permutation_test(xa - xb, rng))})")
+        if w:
+            text += f"; MPC-WM {ret(w).mean():.1f} ({p_text(permutation_test(xa, ret(w), rng))} against MPC-SMAWM)"
         if sim:
             text += f"; MPC-simulator {ret(sim).mean():.1f} ({p_text(permutation_test(xa, ret(sim), rng))} against it)"
         parts.append(text + ".")
@@ -1438,20 +1460,46 @@ def planning_finding(g, rng):
     for setting in SETTINGS:
         grp = g.get(("others_kstep", setting))
         if grp:
-            paragraphs.append(sensitivity_text(setting, grp) + " " + others_kstep_text(grp, rng))
-    return "\n\n".join(paragraphs)
+            texts = [sensitivity_text(grp, name) for name in grp[0]["config"]["sensitivity"]["models"]]
+            paragraphs.append(f"{setting}: " + " ".join(texts + [others_kstep_text(grp, rng)]))
+    paragraphs.append(ranking_text(g))
+    return "\n\n".join(p for p in paragraphs if p)
 
 
-def sensitivity_text(setting, grp):
-    s = {k: np.mean([r["sensitivity"][k] for r in grp]) for k in ("spread_model", "spread_sim", "corr")}
+def ranking_text(g):
+    """MPC's return beside its model's correlation with the true return, every (model, data)."""
+    cells = []
+    for setting in SETTINGS:
+        grp = g.get(("others_kstep", setting))
+        for name, mpc_model in (("smawm", "mpc_smawm"), ("wm", "mpc_wm")):
+            if grp and (mpc_model, setting) in g:
+                corr = sensitivity_values(grp, name)["corr"].mean()
+                ret = np.mean([r["eval"]["mean"] for r in g[(mpc_model, setting)]])
+                cells.append((corr, ret, f"{MODEL_TITLES[name]} on {setting}"))
+    if len(cells) < 3:
+        return ""
+    cells.sort()
+    c, r = np.array([x[0] for x in cells]), np.array([x[1] for x in cells])
+    rank_corr = np.corrcoef(np.argsort(np.argsort(c)), np.argsort(np.argsort(r)))[0, 1]
+    listed = "; ".join(f"{what}: correlation {x:+.2f}, MPC return {y:.1f}" for x, y, what in cells)
+    return (f"Across models and data, MPC's return follows how well the model ranks the candidates "
+            f"(Spearman {rank_corr:+.2f} over {len(cells)} cells): {listed}.")
+
+
+def sensitivity_text(grp, name):
+    s = {k: v.mean() for k, v in sensitivity_values(grp, name).items()}
     ratio = s["spread_model"] / s["spread_sim"]
-    if ratio < 0.2 and abs(s["corr"]) < 0.3:
+    # A planner needs only the ranking (the scale does not matter): the correlation decides.
+    if ratio < 0.2 and abs(s["corr"]) < 0.2:
         verdict = "barely responds to the learner's actions"
+    elif s["corr"] >= 0.2:
+        verdict = "ranks the candidates partly as the true return does"
+    elif s["corr"] <= -0.2:
+        verdict = "ranks the candidates AGAINST the true return"
     else:
-        verdict = "responds to the learner's actions" + (" the right way" if s["corr"] >= 0.3 else
-                                                         ", but not the way the true return does")
-    return (f"{setting}: SMAWM's predicted return spreads {s['spread_model']:.3f} over candidate sequences "
-            f"against the simulator's {s['spread_sim']:.3f} ({ratio:.2f}x), correlation {s['corr']:.2f} with "
+        verdict = "responds to the learner's actions, but its ranking is unrelated to the true return's"
+    return (f"{MODEL_TITLES[name]}'s predicted return spreads {s['spread_model']:.3f} over candidate "
+            f"sequences against the simulator's {s['spread_sim']:.3f} ({ratio:.2f}x), correlation {s['corr']:.2f} with "
             f"the true return: the model {verdict}.")
 
 
@@ -1469,20 +1517,26 @@ def others_kstep_text(grp, rng):
 def planning_figure(g, out, rng):
     plt = _plt()
     fig, axes = plt.subplots(2, 2, figsize=(9.6, 7.0))
-    ax1 = axes[0, 0]
-    keys = sorted((k for k in g if k[0] in PLANNING_TITLES), key=lambda k: (k[0] != "mpc_sim", k[1], k[0]))
-    for i, k in enumerate(keys):
-        x = np.array([r["eval"]["mean"] for r in g[k]])
-        lo, hi = bootstrap_ci(x, rng, 2000)
-        ax1.bar(i, x.mean(), color={"mpc_sim": "tab:green", "mpc_smawm": "tab:blue",
-                                    "mpc_smawm_none": "tab:cyan"}[k[0]])
-        if np.isfinite(lo):
-            ax1.errorbar(i, x.mean(), [[x.mean() - lo], [hi - x.mean()]], color="k", capsize=3)
-    ax1.set_xticks(range(len(keys)))
-    ax1.set_xticklabels([f"{PLANNING_TITLES[m].replace(' (opponent model)', '')}\n{s}" for m, s in keys],
-                        fontsize=6, rotation=30)
+    ax1, width = axes[0, 0], 0.8 / len(PLANNING_MODELS)
+    colors = {"mpc_smawm": "tab:blue", "mpc_smawm_none": "tab:cyan", "mpc_wm": "tab:orange"}
+    for k, model in enumerate(PLANNING_MODELS):                 # bars: controllers, grouped by data
+        for i, setting in enumerate(SETTINGS):
+            if (model, setting) not in g:
+                continue
+            x = np.array([r["eval"]["mean"] for r in g[(model, setting)]])
+            lo, hi = bootstrap_ci(x, rng, 2000)
+            pos = i + (k - (len(PLANNING_MODELS) - 1) / 2) * width
+            ax1.bar(pos, x.mean(), width, color=colors[model], label=MODEL_TITLES[model] if i == 0 else None)
+            if np.isfinite(lo):
+                ax1.errorbar(pos, x.mean(), [[x.mean() - lo], [hi - x.mean()]], color="k", capsize=2)
+    if ("mpc_sim", "-") in g:
+        ax1.axhline(np.mean([r["eval"]["mean"] for r in g[("mpc_sim", "-")]]), color="tab:green", ls="--",
+                    label=MODEL_TITLES["mpc_sim"])
+    ax1.set_xticks(range(len(SETTINGS)))
+    ax1.set_xticklabels([SETTING_TITLES[s] for s in SETTINGS], fontsize=7)
     ax1.set_ylabel("benchmark return")
-    ax1.set_title("MPC returns")
+    ax1.set_title("MPC returns (trained on)")
+    ax1.legend(fontsize=6)
     for ax, setting in zip(axes.ravel()[1:], SETTINGS):
         grp = g.get(("others_kstep", setting))
         if not grp:

@@ -236,6 +236,22 @@ def test_action_sensitivity_tells_a_responsive_model_from_a_flat_one():
             mpc.action_sensitivity(_Flat(), **bad)
 
 
+def test_wm_model_scores_what_the_wm_predicts():
+    r = np.random.default_rng(0)
+    vcfg, mcfg = bl.VAEConfig(), bl.MDRNNConfig()
+    wm = bl.WorldModel(bl.VAE(vcfg, bl.init_vae(vcfg, r, np.float64)), bl.MDRNN(mcfg, bl.init_mdrnn(mcfg, r, np.float64)))
+    model = mpc.WMModel(wm)
+    obs = envs.Benchmark(num_envs=3).reset(0)
+    seqs = r.integers(0, 5, (3, 4, 6))
+    got = model.returns(model.context(obs), seqs)                       # (3, 4)
+    joint = np.zeros((3, 4, 6, 3), np.int64)                             # the others at "none"
+    joint[..., 1] = seqs
+    pred = wm.predict(np.repeat(obs, 4, 0), joint.reshape(12, 6, 3))      # (12, 6, 10)
+    np.testing.assert_allclose(got, mpc.obs_reward(pred).sum(1).reshape(3, 4), rtol=1e-10)
+    with pytest.raises(ValueError, match="WorldModel"):
+        mpc.WMModel(SMAWM(seed=0))
+
+
 def test_smawm_model_shapes_and_bad_input():
     opp, plain = SMAWMOpponent(seed=0), SMAWM(seed=0)
     obs = envs.Benchmark(num_envs=3).reset(0)
@@ -266,28 +282,29 @@ def test_planning_study_plan():
     import run_all
     runs = run_all.plan_planning(run_all.STUDY_FULL)
     models = [r["config"]["model"] for r in runs]
-    assert len(runs) == 100 and models.count("mpc_sim") == 10 and models.count("others_kstep") == 30
-    assert {m for m in models} == {"mpc_sim", "mpc_smawm", "mpc_smawm_none", "others_kstep"}
+    assert len(runs) == 130 and models.count("mpc_sim") == 10 and models.count("others_kstep") == 30
+    assert {m for m in models} == {"mpc_sim", "mpc_smawm", "mpc_smawm_none", "mpc_wm", "others_kstep"}
     assert len({r["id"] for r in runs}) == len(runs)
     main = {(r["config"]["model"], r["config"]["setting"], r["config"]["seed"]): r["config"]
             for r in run_all.plan_runs(run_all.SETTINGS, range(10), run_all.FULL)}
     for r in runs:
         c = r["config"]
-        if c["model"] != "mpc_sim":   # the same data and world models as Table 1's runs of that seed
+        if c["model"] not in ("mpc_sim", "mpc_wm"):   # the same data and models as Table 1's runs of that seed
             sweep = main[("smawm", c["setting"], c["seed"])]
             assert c["data"] == sweep["data"] and c["smawm"] == sweep["smawm"] and c["train"] == sweep["train"]
-        if c["model"] == "others_kstep":
+        if c["model"] in ("others_kstep", "mpc_wm"):
             sweep = main[("wm", c["setting"], c["seed"])]
-            assert all(c[k] == sweep[k] for k in run_all.WM_KEYS)
+            assert c["data"] == sweep["data"] and all(c[k] == sweep[k] for k in run_all.WM_KEYS)
     for r in runs:
         c = r["config"]
         if c["model"] == "others_kstep":         # the measurements: SMAWM and the WM on the same data, no MPC
             assert "mpc" not in c and "eval_episodes" not in c
-            assert c["sensitivity"] == dict(n_worlds=50, n_seqs=64, horizon=mpc.MPCConfig().horizon)
+            assert c["sensitivity"] == dict(n_worlds=50, n_seqs=64, horizon=mpc.MPCConfig().horizon,
+                                            models=["smawm", "wm"])
             assert bl.VAEConfig(**c["vae"]) == bl.VAEConfig() and bl.MDRNNConfig(**c["mdrnn"]) == bl.MDRNNConfig()
         else:
             assert mpc.MPCConfig(**c["mpc"]) == mpc.MPCConfig()
-        if c["model"] != "mpc_sim":
+        if c["model"] not in ("mpc_sim", "mpc_wm"):
             assert OpponentConfig(**c["opponent"]) == OpponentConfig()
             assert SMAWMConfig(**c["smawm"]) == SMAWMConfig()          # the paper's 1590-parameter model
             assert c["heldout"].get("setting", "expert") == c["setting"]

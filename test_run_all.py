@@ -90,7 +90,8 @@ def test_planning_rows_join_the_main_table(tmp_path):
             for s in run_all.SETTINGS for k in range(3)]
     md = run_all.write_tables(run_all.summarize(main), {}, str(tmp_path))
     assert "No planning runs beside this sweep" in md and "mpc_" not in (tmp_path / "table.csv").read_text()
-    planning = [fake_result(m, s, k, base + k) for m, base in (("mpc_smawm", 5.0), ("mpc_smawm_none", 6.0))
+    planning = [fake_result(m, s, k, base + k) for m, base in (("mpc_smawm", 5.0), ("mpc_smawm_none", 6.0),
+                                                                 ("mpc_wm", 8.0))
                 for s in run_all.SETTINGS for k in range(3)] + [fake_result("mpc_sim", "-", k, 60.0 + k) for k in range(3)]
     for r in planning:                           # where `study planning` keeps its runs, beside the sweep's
         run_all.write_json_atomic(os.path.join(run_all.study_folder(str(tmp_path), "planning"), "runs",
@@ -99,13 +100,13 @@ def test_planning_rows_join_the_main_table(tmp_path):
     assert sorted(r["id"] for r in got) == sorted(r["id"] for r in planning)
     md = run_all.write_tables(run_all.summarize(main + got), {}, str(tmp_path))
     section = md[md.index("## Planning"):]
-    for s in run_all.SETTINGS:                   # PPO-WM, PPO-SMAWM, MPC-SMAWM, MPC-SMAWM-none: the seed means
+    for s in run_all.SETTINGS:      # PPO-WM, PPO-SMAWM, MPC-SMAWM, MPC-SMAWM-none, MPC-WM: seed means
         cells = next(l for l in section.splitlines() if l.startswith(f"| {run_all.SETTING_TITLES[s]} |")).split(" | ")
-        assert [c.split(" [")[0] for c in cells[1:5]] == ["31.0", "41.0", "6.0", "7.0"] and cells[5] == "3 |"
+        assert [c.split(" [")[0] for c in cells[1:6]] == ["31.0", "41.0", "6.0", "7.0", "9.0"] and cells[6] == "3 |"
     assert "MPC-simulator (no world model to learn): 61.0" in md
     rows = list(csv.DictReader(open(tmp_path / "table.csv")))
     assert {(r["model"], r["setting"]) for r in rows if r["model"].startswith("mpc_")} == \
-        {(m, s) for m in ("mpc_smawm", "mpc_smawm_none") for s in run_all.SETTINGS} | {("mpc_sim", "-")}
+        {(m, s) for m in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS} | {("mpc_sim", "-")}
 
 
 def test_fresh_clears_the_sweep_but_keeps_the_studies(tmp_path):
