@@ -1350,10 +1350,25 @@ CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's 
 
 
 def report_planning(results, out):
+    """study_planning.md / .csv / .png: the returns, the opponent model, the k-step
+    errors, the action sensitivity, and the finding (one rng, in that order)."""
     rng = np.random.default_rng(0)
     g = study_groups(results, lambda c: (c["model"], c["setting"]))
-    mpc_runs = [r for r in results if r["config"]["model"] in PLANNING_TITLES]
-    md = ["# Study: planning with the learned world model (MPC)", ""]
+    measured = {s: g[("others_kstep", s)] for s in SETTINGS if ("others_kstep", s) in g}
+    md, rows = ["# Study: planning with the learned world model (MPC)", ""], []
+    for section in (planning_returns_md, opponent_md, others_kstep_md, sensitivity_md):
+        lines, new_rows = section(g, measured, rng)
+        md += lines
+        rows += new_rows
+    md += ["", "## Finding", "", planning_finding(g, rng)]
+    planning_figure(g, out, rng)
+    return write_study_files(out, "planning", ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"],
+                             rows, md)
+
+
+def planning_returns_md(g, measured, rng):
+    md, rows = [], []
+    mpc_runs = [grp[0] for (model, _), grp in g.items() if model in PLANNING_TITLES]
     if mpc_runs:                   # (a report of a partly failed study shows what finished)
         cfg, n_eval = mpc_runs[0]["config"]["mpc"], mpc_runs[0]["config"]["eval_episodes"]
         md += [f"MPC: horizon {cfg['horizon']}, {cfg['candidates']} candidates, {cfg['iterations']} CEM "
@@ -1361,7 +1376,6 @@ def report_planning(results, out):
                f"seed evaluated on {n_eval} held-out episodes (the sweep's evaluation seeds). Compare with "
                "Table 1 (PPO-SMAWM, PPO-WM) and the reference learners.", ""]
     md += ["| controller | setting | seeds | return | planning s / run |", "|---|---|---|---|---|"]
-    rows = []
     for (model, setting), grp in sorted(g.items()):
         if model not in PLANNING_TITLES:
             continue
@@ -1371,11 +1385,13 @@ def report_planning(results, out):
         rows.append(dict(kind="return", model=model, setting=setting, n_seeds=len(x), what="return",
                          mean=float(x.mean()), ci_lo=lo, ci_hi=hi))
         md.append(f"| {PLANNING_TITLES[model]} | {setting} | {len(x)} | {ci_text(x, rng, 1)} | {t:.1f} |")
-    measured = {s: g[("others_kstep", s)] for s in SETTINGS if ("others_kstep", s) in g}
-    sens = next(iter(measured.values()))[0]["config"]["sensitivity"] if measured else dict.fromkeys(
-        ("n_worlds", "n_seqs", "horizon"), 0)
-    md += ["", "## The opponent model: held-out accuracy against the majority class", "",
-           "| setting | agent | accuracy | majority class |", "|---|---|---|---|"]
+    return md, rows
+
+
+def opponent_md(g, measured, rng):
+    md = ["", "## The opponent model: held-out accuracy against the majority class", "",
+          "| setting | agent | accuracy | majority class |", "|---|---|---|---|"]
+    rows = []
     for setting, grp in measured.items():
         for i, agent in enumerate(grp[0]["opponent"]["agents"]):
             acc = np.array([r["opponent"]["accuracy"][i] for r in grp])
@@ -1384,14 +1400,18 @@ def report_planning(results, out):
             rows.append(dict(kind="opponent", model="smawm", setting=setting, n_seeds=len(acc),
                              what=f"accuracy {agent}", mean=float(acc.mean()), ci_lo=lo, ci_hi=hi))
             md.append(f"| {setting} | {agent} | {ci_text(acc, rng, 3)} | {base.mean():.3f} |")
-    md += ["", "On the expert data the experts' eps-greedy policies bound the accuracy at about 0.84.", "",
-           "## k-step prediction error: the others' actions given, predicted, or 'none' (SMAWM and WM)", "",
-           "MSE of the learner's 10 observation values on held-out episodes of the model's own setting; "
-           "'predicted' hands both models the same guesses (see run_all.py, the planning section).", ""]
+    return md + ["", "On the expert data the experts' eps-greedy policies bound the accuracy at about 0.84."], rows
+
+
+def others_kstep_md(g, measured, rng):
     H = PLANNING_HORIZON
     show = sorted({1, 2, min(5, H), H})
-    md += ["| setting | others' actions | model | " + " | ".join(f"step {k}" for k in show) + " |",
-           "|---|---|---|" + "---|" * len(show)]
+    md = ["", "## k-step prediction error: the others' actions given, predicted, or 'none' (SMAWM and WM)", "",
+          "MSE of the learner's 10 observation values on held-out episodes of the model's own setting; "
+          "'predicted' hands both models the same guesses (see run_all.py, the planning section).", "",
+          "| setting | others' actions | model | " + " | ".join(f"step {k}" for k in show) + " |",
+          "|---|---|---|" + "---|" * len(show)]
+    rows = []
     for setting, grp in measured.items():
         for cond in OTHERS_CONDITIONS["smawm"]:
             for name in ("smawm", "wm"):
@@ -1404,14 +1424,22 @@ def report_planning(results, out):
                     lo, hi = bootstrap_ci(e[:, k], rng, 2000)
                     rows.append(dict(kind=f"kstep_{cond}", model=name, setting=setting, n_seeds=len(e),
                                      what=f"step {k + 1}", mean=float(e[:, k].mean()), ci_lo=lo, ci_hi=hi))
-    md += ["", "## Does a model's predicted return respond to the learner's actions?", "",
-           f"From {sens['n_worlds']} benchmark states (after 5 follow-goal steps), the same {sens['n_seqs']} random "
-           f"sequences of {sens['horizon']} learner actions scored by the model (SMAWM: others 'expected'; WM: "
-           "others 'none') and by the simulator (experts greedy): std of the return over sequences, and their "
-           "correlation per state (mpc.action_sensitivity).", "",
-           "| setting | model | spread, model | spread, simulator | correlation |", "|---|---|---|---|---|"]
+    return md, rows
+
+
+def sensitivity_md(g, measured, rng):
+    if not measured:
+        return [], []
+    sens = next(iter(measured.values()))[0]["config"]["sensitivity"]
+    md = ["", "## Does a model's predicted return respond to the learner's actions?", "",
+          f"From {sens['n_worlds']} benchmark states (after 5 follow-goal steps), the same {sens['n_seqs']} random "
+          f"sequences of {sens['horizon']} learner actions scored by the model (SMAWM: others 'expected'; WM: "
+          "others 'none') and by the simulator (experts greedy): std of the return over sequences, and their "
+          "correlation per state (mpc.action_sensitivity).", "",
+          "| setting | model | spread, model | spread, simulator | correlation |", "|---|---|---|---|---|"]
+    rows = []
     for setting, grp in measured.items():
-        for name in grp[0]["config"]["sensitivity"]["models"]:
+        for name in sens["models"]:
             vals = sensitivity_values(grp, name)
             md.append(f"| {setting} | {MODEL_TITLES[name]} | " + " | ".join(ci_text(v, rng, 3) for v in vals.values())
                       + " |")
@@ -1419,10 +1447,7 @@ def report_planning(results, out):
                 lo, hi = bootstrap_ci(v, rng)
                 rows.append(dict(kind="sensitivity", model=name, setting=setting, n_seeds=len(v), what=k,
                                  mean=float(v.mean()), ci_lo=lo, ci_hi=hi))
-    md += ["", "## Finding", "", planning_finding(g, rng)]
-    planning_figure(g, out, rng)
-    return write_study_files(out, "planning", ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"],
-                             rows, md)
+    return md, rows
 
 
 def kstep(group, name, cond):
@@ -1536,7 +1561,8 @@ def planning_figure(g, out, rng):
     ax1.set_xticklabels([SETTING_TITLES[s] for s in SETTINGS], fontsize=7)
     ax1.set_ylabel("benchmark return")
     ax1.set_title("MPC returns (trained on)")
-    ax1.legend(fontsize=6)
+    if ax1.get_legend_handles_labels()[0]:
+        ax1.legend(fontsize=6)
     for ax, setting in zip(axes.ravel()[1:], SETTINGS):
         grp = g.get(("others_kstep", setting))
         if not grp:
