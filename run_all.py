@@ -1298,23 +1298,18 @@ def execute_planning_run(run, out, result, eval_seed):
     t0 = time.perf_counter()
     if c["model"] == "mpc_sim":
         model_for_mpc = mpc.SimulatorModel(seed=c["seed"])
-    elif c["model"] == "mpc_wm":
+    else:                          # train the run's world model (the WM or an SMAWM with its opponent head)
         raw = get_dataset(out, c["data"]["setting"], c["data"]["n_episodes"], c["data"]["seed"])
-        model, hist = train_wm(c, model_data(raw), rid)
-        result["wm_history"] = jsonable(hist)
-        result["n_params"] = int(model.param_breakdown()["total"])
-        result["times"]["world_model"] = time.perf_counter() - t0
-        model_for_mpc = mpc.WMModel(model)
-    else:
-        raw = get_dataset(out, c["data"]["setting"], c["data"]["n_episodes"], c["data"]["seed"])
-        model, hist = train_smawm_run(c, model_data(raw), rid)
-        model.save(os.path.join(out, "models", rid + ".model.npz"))
+        model, hist = (train_wm if c["model"] == "mpc_wm" else train_smawm_run)(c, model_data(raw), rid)
+        if c["model"] != "mpc_wm":
+            model.save(os.path.join(out, "models", rid + ".model.npz"))
         result["wm_history"] = jsonable(hist)
         result["n_params"] = int(model.param_breakdown()["total"])
         result["times"]["world_model"] = time.perf_counter() - t0
         if c["model"] == "others_kstep":
             return measure_others(c, out, result, model, raw, t0)
-        model_for_mpc = mpc.SMAWMModel(model, "expected" if c["model"] == "mpc_smawm" else "none", seed=c["seed"])
+        model_for_mpc = (mpc.WMModel(model) if c["model"] == "mpc_wm" else
+                         mpc.SMAWMModel(model, "expected" if c["model"] == "mpc_smawm" else "none", seed=c["seed"]))
     t1 = time.perf_counter()
     controller = mpc.MPC(model_for_mpc, mpc.MPCConfig(**{**c["mpc"], "seed": c["seed"]}))
     returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed)
@@ -1507,7 +1502,8 @@ def ranking_text(g):
     c, r = np.array([x[0] for x in cells]), np.array([x[1] for x in cells])
     rank_corr = np.corrcoef(np.argsort(np.argsort(c)), np.argsort(np.argsort(r)))[0, 1]
     listed = "; ".join(f"{what}: correlation {x:+.2f}, MPC return {y:.1f}" for x, y, what in cells)
-    return (f"Across models and data, MPC's return follows how well the model ranks the candidates "
+    how = ("follows" if rank_corr >= 0.5 else "runs against" if rank_corr <= -0.5 else "does not clearly follow")
+    return (f"Across models and data, MPC's return {how} how well the model ranks the candidates "
             f"(Spearman {rank_corr:+.2f} over {len(cells)} cells): {listed}.")
 
 
