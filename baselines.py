@@ -19,7 +19,8 @@ on the layer kit in smawm.py. It is trained in two stages:
 
 The agent's features are [z_t, h_t] (15 values): z_t the encoder mean of the current
 observation, h_t the LSTM state after reading (z_0, a_0) ... (z_{t-1}, a_{t-1}), stepped
-online as the episode runs (WorldModel.feature_extractor).
+online as the episode runs (WorldModel.feature_extractor). The wm_z15 control gives z
+15 values instead of 5 (wm_configs(15)), so its features have 25.
 
 Choices the paper leaves open (see also the README):
   * KL convention. The reconstruction MSE is a mean over the 10 observation dims (as in
@@ -162,6 +163,23 @@ class TrainConfig:
     def lr_at(self, progress):
         """The learning rate at `progress` in [0, 1] of the run (linear annealing)."""
         return self.lr * (1.0 - (1.0 - self.lr_final) * progress)
+
+
+def wm_configs(latent_dim=5):
+    """The VAE and MDRNN configs of a WM whose latent z has latent_dim values, everything
+    else at its default: wm_configs(15) is the `wm_z15` control, whose features [z, h]
+    have 15 + 10 = 25 values. -> (VAEConfig, MDRNNConfig)"""
+    return VAEConfig(latent_dim=latent_dim), MDRNNConfig(latent_dim=latent_dim)
+
+
+def check_latent_dims(vae_cfg, mdrnn_cfg):
+    """The MDRNN models the VAE's latent: both configs must give it the same size."""
+    if not isinstance(vae_cfg, VAEConfig) or not isinstance(mdrnn_cfg, MDRNNConfig):
+        raise ValueError(f"vae_cfg, mdrnn_cfg: expected a VAEConfig and an MDRNNConfig, got "
+                         f"{type(vae_cfg).__name__} and {type(mdrnn_cfg).__name__}")
+    if vae_cfg.latent_dim != mdrnn_cfg.latent_dim:
+        raise ValueError(f"mdrnn_cfg.latent_dim = {mdrnn_cfg.latent_dim} differs from vae_cfg.latent_dim = "
+                         f"{vae_cfg.latent_dim}: the MDRNN models the VAE's latent (see wm_configs)")
 
 
 # Measured on 1000 x 100-step episodes, one core: ~1.4 s + ~3.4 s (see the module docstring).
@@ -745,8 +763,7 @@ class WorldModel:
     KIND = "wm"
 
     def __init__(self, vae, mdrnn):
-        if vae.cfg.latent_dim != mdrnn.cfg.latent_dim:
-            raise ValueError("vae and mdrnn: latent_dim differs")
+        check_latent_dims(vae.cfg, mdrnn.cfg)
         self.vae, self.mdrnn = vae, mdrnn
 
     @property
@@ -800,6 +817,7 @@ class WorldModel:
     @classmethod
     def load(cls, path, vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
         """Raises ValueError if the file is not a WM of exactly these configs."""
+        check_latent_dims(vae_cfg, mdrnn_cfg)
         loaded = load_params(path, cls.KIND, cls._config(vae_cfg, mdrnn_cfg))
         vae_part, mdrnn_part = vae_shapes(vae_cfg), mdrnn_shapes(mdrnn_cfg)
         if list(loaded.shapes.items()) != list(merge_shapes(vae_part, mdrnn_part).items()):
@@ -817,6 +835,7 @@ def train_world_model(data, vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig(), vae_tr
                       mdrnn_train=MDRNN_TRAIN, seed=None, verbose=True, run_name="wm"):
     """Both stages: the VAE, then the MDRNN on its frozen latents. `seed` (if given)
     replaces both train configs' seeds. -> (WorldModel, {"vae": history, "mdrnn": history})"""
+    check_latent_dims(vae_cfg, mdrnn_cfg)          # before the VAE's training, not after it
     if seed is not None:
         vae_train, mdrnn_train = replace(vae_train, seed=seed), replace(mdrnn_train, seed=seed)
     if verbose:
@@ -831,7 +850,9 @@ def train_world_model(data, vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig(), vae_tr
 # ----------------------------------------------------------------------------------
 
 def param_breakdown(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
-    """{part: number of parameters} and the total."""
+    """{part: number of parameters} and the total. The default WM: 370 + 320 + 760 + 363
+    = 1813; wm_configs(15): 590 + 420 + 1160 + 1023 = 3193."""
+    check_latent_dims(vae_cfg, mdrnn_cfg)
     d = {"vae encoder": vae_encoder(vae_cfg).n_params(),
          "vae decoder": vae_decoder(vae_cfg).n_params(),
          "mdrnn lstm": Params(lstm_shapes(mdrnn_cfg.input_dim, mdrnn_cfg.hidden)).size(),

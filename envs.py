@@ -3,7 +3,7 @@
 The Multi-Agent Particle Environment (MPE, now PettingZoo / MPE2) moves round
 particles on a plane. Every step each movable particle feels a force (its action
 times its acceleration, plus soft contact forces from particles it overlaps) and
-is integrated with semi-implicit Euler and linear damping. This file holds:
+is integrated with Euler steps and linear damping. This file holds:
 
   * the physics (``integrate``, ``contact_forces``) -- a few lines of array code;
   * the two scenarios, batched over B independent worlds (``make("simple_adversary"
@@ -16,6 +16,16 @@ is integrated with semi-implicit Euler and linear damping. This file holds:
   * rendering (``render_world``, ``save_episode_gif``).
   * its speed (``benchmark``: ``python run_all.py bench envs``).
 
+Two physics worlds, chosen with ``physics=`` wherever a world is made. They differ
+only in the order of the integration step (see ``integrate``):
+  "paper" (the default)  PettingZoo <= 1.22, the paper's simple_adversary_v2: the
+                         velocity is updated first and the position moves with the
+                         NEW velocity (semi-implicit Euler), so an action already
+                         moves the next observation;
+  "mpe2"                 PettingZoo >= 1.23 and MPE2 today: the position moves with the
+                         OLD velocity first (explicit Euler), so an action first shows
+                         one step later.
+
 Entities are always in MPE's world order: agents first (adversaries before good
 agents), then landmarks. The state is exposed as (B, entities, 2) arrays
 (``env.p_pos``, ``env.p_vel``) but kept "world-last", (entities, 2, B), so that
@@ -23,9 +33,11 @@ each operation of a step is one long contiguous vector operation over the worlds
 State is float64 (as in MPE), observations float32 (MPE casts them). Every random
 draw goes through an explicit ``np.random.Generator``.
 
-Parity: replaying MPE2's own recorded episodes (fixtures/mpe2_simple_adversary.npz)
-gives identical observations and rewards; simple_tag agrees to 1e-23 (we skip the
-softplus of pairs far from contact, see ``softplus``).
+Parity: replaying recorded episodes reproduces their observations and rewards to
+float32 precision -- "paper" those recorded from pettingzoo==1.22.3
+(fixtures/pz122_*.npz), "mpe2" those recorded from MPE2 (fixtures/mpe2_*.npz).
+(simple_tag agrees to 1e-23 rather than exactly: we skip the softplus of pairs far
+from contact, see ``softplus``.)
 """
 import os
 import tempfile
@@ -58,7 +70,11 @@ COPY_PROB = 0.95       # spurious dataset: agent_1 copies agent_0's action this 
 BENCH_STEPS = 100      # benchmark / dataset episode length
 LEARNER = "agent_0"    # the agent whose observation the world models and PPO see
 DATASET_SETTINGS = ("random", "spurious", "expert")
-DATASET_FORMAT_VERSION = 1
+DATASET_FORMAT_VERSION = 2   # 2: datasets record the physics that made them
+
+# The two integration orders (see integrate); "paper" is the world the paper ran in.
+PHYSICS = ("paper", "mpe2")
+DEFAULT_PHYSICS = "paper"
 
 
 # --------------------------------------------------------------------------
@@ -102,15 +118,40 @@ def contact_forces(delta, dist, dmin, signs):
     return np.einsum("mp,pcb->mcb", signs, f)                          # +f on a, -f on b
 
 
-def integrate(pos, vel, force, max_speed=None):
-    """One MPE2 integration step of the movable entities, in place.
+def check_physics(physics):
+    """physics if it names one of the two worlds; ValueError otherwise."""
+    if not isinstance(physics, str) or physics not in PHYSICS:
+        raise ValueError(f"physics: expected one of {', '.join(map(repr, PHYSICS))}, got {physics!r}")
+    return physics
+
+
+def integrate(pos, vel, force, max_speed=None, physics=DEFAULT_PHYSICS):
+    """One integration step of the movable entities, in place.
 
     pos, vel, force (M, 2, B); max_speed (M, 1, 1) (np.inf: no limit), or None.
-    The order is MPE2's core.py (position first, with the old velocity); the
-    fixture recorded from MPE2 matches it exactly -- MPE's older order (damping,
-    force, clamp, then position) is off by 0.2 within 100 steps.
+    The two worlds run the same four updates in a different order:
+
+        "paper" (PettingZoo <= 1.22)      "mpe2" (PettingZoo >= 1.23, MPE2)
+                                          p += v * dt       (old velocity)
+        v *= 1 - damping                  v *= 1 - damping
+        v += F / m * dt                   v += F / m * dt
+        clamp |v| to max_speed            clamp |v| to max_speed
+        p += v * dt       (new velocity)
+
+    So in the paper's world the action a_t already moves o_{t+1}; in MPE2's it
+    first shows in o_{t+2}.
     """
-    pos += vel * DT
+    check_physics(physics)
+    if physics == "paper":
+        _update_velocity(vel, force, max_speed)
+        pos += vel * DT
+    else:
+        pos += vel * DT
+        _update_velocity(vel, force, max_speed)
+
+
+def _update_velocity(vel, force, max_speed):
+    """Damping, then the force, then the speed limit: vel (M, 2, B) in place."""
     vel *= 1.0 - DAMPING
     vel += force * (DT / MASS)                                         # = (force / mass) * dt, as MASS = 1
     if max_speed is not None:
@@ -166,6 +207,7 @@ def _check_state(x, shape, what):
 class ParticleEnv:
     """B independent worlds of one scenario (the subclasses are the scenarios).
 
+    physics ("paper" | "mpe2") chooses the integration order, see integrate.
     Readable state, world order, landmarks included (read-only views; change it
     with reset or set_state):
       p_pos (B, E, 2), p_vel (B, E, 2) float64; goal (B,) (simple_adversary);
@@ -184,13 +226,14 @@ class ParticleEnv:
     collide = None       # (E,) bool
     n_actions = N_ACTIONS
 
-    def __init__(self, num_envs=1, max_steps=25):
+    def __init__(self, num_envs=1, max_steps=25, physics=DEFAULT_PHYSICS):
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs: expected an integer >= 1, got {num_envs!r}")
         if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
             raise ValueError(f"max_steps: expected an integer >= 1, got {max_steps!r}")
         self.num_envs = B = int(num_envs)
         self.max_steps = int(max_steps)
+        self.physics = check_physics(physics)                            # "paper" | "mpe2"
         self.n_agents = N = len(self.agents)
         self.entities = tuple(self.agents) + tuple(f"landmark_{i}" for i in range(self.n_landmarks))
         self.n_entities = E = len(self.entities)
@@ -327,7 +370,7 @@ class ParticleEnv:
         force[:, 1] = self._fy.take(ids)
         if len(self._pair_a):
             force += contact_forces(*self._pair_geometry(), self._dmin, self._signs)
-        integrate(self._pos[:N], self._vel[:N], force, self._max_speed)  # landmarks are not integrated
+        integrate(self._pos[:N], self._vel[:N], force, self._max_speed, self.physics)  # landmarks stay
         self._geometry = None                                             # positions changed
         self.t += 1
         truncated = np.full(self.num_envs, self.t >= self.max_steps)
@@ -443,8 +486,8 @@ class SimpleTag(ParticleEnv):
     max_speed = np.array([1.0, 1.0, 1.0, 1.3])
     collide = np.ones(6, dtype=bool)
 
-    def __init__(self, num_envs=1, max_steps=25):
-        super().__init__(num_envs, max_steps)
+    def __init__(self, num_envs=1, max_steps=25, physics=DEFAULT_PHYSICS):
+        super().__init__(num_envs, max_steps, physics)
         A, N = self.n_adversaries, self.n_agents
         # _touch_pairs[g, a]: index in the pair list of (adversary a, good agent A + g).
         index = {(a, b): p for p, (a, b) in enumerate(zip(self._pair_a, self._pair_b))}
@@ -479,11 +522,12 @@ class SimpleTag(ParticleEnv):
 SCENARIOS = {"simple_adversary": SimpleAdversary, "simple_tag": SimpleTag}
 
 
-def make(name, num_envs=1, max_steps=25):
-    """A batch of num_envs worlds of scenario ``name`` ("simple_adversary" | "simple_tag")."""
+def make(name, num_envs=1, max_steps=25, physics=DEFAULT_PHYSICS):
+    """A batch of num_envs worlds of scenario ``name`` ("simple_adversary" | "simple_tag")
+    in the physics world ``physics`` ("paper" | "mpe2")."""
     if name not in SCENARIOS:
         raise ValueError(f"name: unknown environment {name!r}; expected one of {list(SCENARIOS)}")
-    return SCENARIOS[name](num_envs=num_envs, max_steps=max_steps)
+    return SCENARIOS[name](num_envs=num_envs, max_steps=max_steps, physics=physics)
 
 
 def obs_slices(scenario):
@@ -501,7 +545,7 @@ def learner_obs(joint_obs, scenario="simple_adversary"):
 
 
 # --------------------------------------------------------------------------
-# Scripted experts
+# Scripted experts (pure functions of the positions: the same in both physics worlds)
 # --------------------------------------------------------------------------
 def follow(delta):
     """The action that reduces the larger-magnitude axis of delta = target - self.  (..., 2) -> (...,)
@@ -556,13 +600,15 @@ class Benchmark:
     The learner sees its 10-value observation and gets the good-agent reward.
     Episodes have a fixed length, so all worlds end together and are auto-reset.
     One generator (self.env.rng) drives resets and the experts' random actions.
+    physics ("paper" | "mpe2") is the world's integration order (see integrate).
     """
     obs_dim = 10
     n_actions = N_ACTIONS
 
-    def __init__(self, num_envs=1, max_steps=BENCH_STEPS, eps=EPS):
-        self.env = make("simple_adversary", num_envs=num_envs, max_steps=max_steps)
+    def __init__(self, num_envs=1, max_steps=BENCH_STEPS, eps=EPS, physics=DEFAULT_PHYSICS):
+        self.env = make("simple_adversary", num_envs=num_envs, max_steps=max_steps, physics=physics)
         self.num_envs, self.max_steps, self.eps = self.env.num_envs, max_steps, eps
+        self.physics = self.env.physics
         self._learner = obs_slices("simple_adversary")[LEARNER]
 
     def reset(self, seed=None):
@@ -589,7 +635,8 @@ class Benchmark:
         return obs, rew[:, 1].copy(), done, info
 
 
-# Mean return +- 95% CI of scripted learners over 300 episodes, measured on MPE2 (SPEC).
+# Mean return +- 95% CI of scripted learners over 300 episodes, measured on MPE2 itself:
+# they hold for physics="mpe2" (the paper's world has no measured reference).
 REFERENCE_RETURNS = {"random": (12.1, 2.4), "still": (20.4, 3.3), "follow_goal": (41.6, 3.6)}
 
 
@@ -612,10 +659,10 @@ def scripted_policy(name, rng=None, eps=0.0):
     raise ValueError(f"name: unknown scripted policy {name!r}; expected one of {list(REFERENCE_RETURNS)}")
 
 
-def evaluate(policy_fn, n_episodes=300, seed=0, max_steps=BENCH_STEPS, eps=EPS):
+def evaluate(policy_fn, n_episodes=300, seed=0, max_steps=BENCH_STEPS, eps=EPS, physics=DEFAULT_PHYSICS):
     """Run n_episodes benchmark worlds in parallel for one episode; per-episode returns (n_episodes,).
     policy_fn maps the learner's observations (B, 10) to actions (B,)."""
-    bench = Benchmark(num_envs=n_episodes, max_steps=max_steps, eps=eps)
+    bench = Benchmark(num_envs=n_episodes, max_steps=max_steps, eps=eps, physics=physics)
     obs = bench.reset(seed)
     returns = np.zeros(n_episodes)
     for _ in range(max_steps):
@@ -624,10 +671,10 @@ def evaluate(policy_fn, n_episodes=300, seed=0, max_steps=BENCH_STEPS, eps=EPS):
     return returns
 
 
-def evaluate_scripted(name, n_episodes=300, seed=0, eps=0.0):
+def evaluate_scripted(name, n_episodes=300, seed=0, eps=0.0, physics=DEFAULT_PHYSICS):
     """evaluate() of a scripted learner; the learner's random draws use their own generator."""
     rng = np.random.default_rng([seed, 1])
-    return evaluate(scripted_policy(name, rng, eps), n_episodes, seed)
+    return evaluate(scripted_policy(name, rng, eps), n_episodes, seed, physics=physics)
 
 
 def mean_ci(x):
@@ -659,20 +706,21 @@ def _dataset_actions(setting, scenario, env, rng):
     raise ValueError(f"setting: unknown dataset setting {setting!r}; expected one of {list(DATASET_SETTINGS)}")
 
 
-def make_dataset(setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0, scenario="simple_adversary"):
+def make_dataset(setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0, scenario="simple_adversary",
+                 physics=DEFAULT_PHYSICS):
     """Generate n_episodes episodes of n_steps steps, all episodes at once.
 
     Returns a dict, episode-major: obs / next_obs (E, T, obs_total) float32 (every
     agent's observation before / after each step, world order), actions (E, T, N)
     int8, rewards (E, T, N) float32, episode (E,) int32, goal (E,) int8 (-1 when
     the scenario has none), positions (E, T+1, entities, 2) float32 (for rendering),
-    plus metadata: format_version, scenario, setting, seed, agents, obs_dims.
+    plus metadata: format_version, scenario, setting, seed, physics, agents, obs_dims.
     """
     if scenario not in SCENARIOS:
         raise ValueError(f"scenario: unknown environment {scenario!r}; expected one of {list(SCENARIOS)}")
     if setting not in DATASET_SETTINGS:
         raise ValueError(f"setting: unknown dataset setting {setting!r}; expected one of {list(DATASET_SETTINGS)}")
-    env = make(scenario, num_envs=n_episodes, max_steps=n_steps)
+    env = make(scenario, num_envs=n_episodes, max_steps=n_steps, physics=physics)
     o = env.reset_joint(seed)
     rng = env.rng
     E, T, N, D = n_episodes, n_steps, env.n_agents, env.obs_total
@@ -692,13 +740,13 @@ def make_dataset(setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0, scenario
     return {"obs": obs, "next_obs": next_obs, "actions": actions, "rewards": rewards,
             "episode": np.arange(E, dtype=np.int32), "goal": goal, "positions": positions,
             "format_version": DATASET_FORMAT_VERSION, "scenario": scenario, "setting": setting,
-            "seed": int(seed), "agents": tuple(env.agents),
+            "seed": int(seed), "physics": env.physics, "agents": tuple(env.agents),
             "obs_dims": tuple(env.observation_dims[a] for a in env.agents)}
 
 
 _ARRAY_KEYS = {"obs": np.float32, "next_obs": np.float32, "actions": np.int8, "rewards": np.float32,
                "episode": np.int32, "goal": np.int8, "positions": np.float32}
-_META_KEYS = ("format_version", "scenario", "setting", "seed", "agents", "obs_dims")
+_META_KEYS = ("format_version", "scenario", "setting", "seed", "physics", "agents", "obs_dims")
 
 
 def save_dataset(path, data):
@@ -740,14 +788,15 @@ def load_dataset(path):
     version = raw["format_version"]
     if version.shape != () or version.dtype.kind not in "iu" or int(version) != DATASET_FORMAT_VERSION:
         raise ValueError(f"{path}: dataset format version {version} is not the supported "
-                         f"version {DATASET_FORMAT_VERSION}; regenerate the dataset")
+                         f"version {DATASET_FORMAT_VERSION} (which records the physics world that "
+                         f"made the data); regenerate the dataset")
     missing = [k for k in (*_ARRAY_KEYS, *_META_KEYS) if k not in raw]
     if missing:
         raise ValueError(f"{path}: dataset lacks keys {missing}")
     data = {k: raw[k] for k in _ARRAY_KEYS}
     data.update(format_version=int(version), scenario=str(raw["scenario"]), setting=str(raw["setting"]),
-                seed=int(raw["seed"]), agents=tuple(str(a) for a in raw["agents"]),
-                obs_dims=tuple(int(d) for d in raw["obs_dims"]))
+                seed=int(raw["seed"]), physics=str(raw["physics"]),
+                agents=tuple(str(a) for a in raw["agents"]), obs_dims=tuple(int(d) for d in raw["obs_dims"]))
     _check_dataset(data, path)
     return data
 
@@ -759,6 +808,8 @@ def _check_dataset(data, where):
     scenario = data.get("scenario")
     if scenario not in SCENARIOS:
         bad(f"unknown scenario {scenario!r}")
+    if data.get("physics") not in PHYSICS:
+        bad(f"physics {data.get('physics')!r} is not one of {PHYSICS}")
     cls = SCENARIOS[scenario]
     N, D = len(cls.agents), sum(obs_slices(scenario)[a].stop - obs_slices(scenario)[a].start for a in cls.agents)
     E_ent = N + cls.n_landmarks
@@ -780,18 +831,24 @@ def _check_dataset(data, where):
 
 
 def load_or_make_dataset(path, setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0,
-                         scenario="simple_adversary"):
-    """Load the dataset at path if it is valid and was made with these arguments; else make and save it."""
+                         scenario="simple_adversary", physics=DEFAULT_PHYSICS):
+    """Load the dataset at path if it is valid and was made with these arguments (the same
+    physics world included); else make and save it."""
+    check_physics(physics)
     if os.path.exists(path):
         try:
             data = load_dataset(path)
-            if (data["setting"], data["seed"], data["scenario"], data["obs"].shape[:2]) == \
-                    (setting, int(seed), scenario, (n_episodes, n_steps)):
+            wanted = {"setting": setting, "seed": int(seed), "scenario": scenario, "physics": physics,
+                      "size": (n_episodes, n_steps)}
+            found = {"setting": data["setting"], "seed": data["seed"], "scenario": data["scenario"],
+                     "physics": data["physics"], "size": data["obs"].shape[:2]}
+            differ = [f"{k} {found[k]!r}, not {wanted[k]!r}" for k in wanted if found[k] != wanted[k]]
+            if not differ:
                 return data
-            warnings.warn(f"{path}: made with other arguments; regenerating")
+            warnings.warn(f"{path}: made with other arguments ({'; '.join(differ)}); regenerating")
         except ValueError as e:
             warnings.warn(f"{e}; regenerating")
-    data = make_dataset(setting, n_episodes, n_steps, seed, scenario)
+    data = make_dataset(setting, n_episodes, n_steps, seed, scenario, physics)
     save_dataset(path, data)
     return data
 
@@ -828,19 +885,22 @@ def render_world(ax, p_pos, goal=None, scenario="simple_adversary", lim=1.5, tit
         ax.set_title(title)
 
 
-def save_episode_gif(path, positions, goal=None, scenario="simple_adversary", fps=10, lim=1.5, size=3.0):
-    """Write an episode, positions (T, E, 2), as an animated GIF (matplotlib + Pillow, no display)."""
+def save_episode_gif(path, positions, goal=None, scenario="simple_adversary", fps=10, lim=1.5, size=3.0,
+                     physics=None):
+    """Write an episode, positions (T, E, 2), as an animated GIF (matplotlib + Pillow, no display).
+    physics ("paper" | "mpe2" | None): when given, each frame's title names the world."""
     from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     positions = np.asarray(positions)
+    world = scenario if physics is None else f"{scenario} ({check_physics(physics)} physics)"
     fig = Figure(figsize=(size, size))
     FigureCanvasAgg(fig)                 # off-screen canvas: no pyplot, no display needed
     ax = fig.add_subplot(1, 1, 1)
 
     def draw(t):
         ax.clear()
-        render_world(ax, positions[t], goal, scenario, lim, title=f"{scenario}  t={t}")
+        render_world(ax, positions[t], goal, scenario, lim, title=f"{world} t={t}")
         return []
 
     anim = FuncAnimation(fig, draw, frames=len(positions), blit=False)

@@ -1,4 +1,4 @@
-"""Model-predictive control for the benchmark's learner (issue 7: the planning the paper left out).
+"""Model-predictive control for the benchmark's learner (the planning the paper left out).
 
 The idea: at every benchmark step, imagine many short futures and act on the best.
 A controller proposes C sequences of the learner's actions over a horizon of H steps,
@@ -10,8 +10,9 @@ times from a per-step categorical refitted to the best `elite_frac` of the last 
 
 Two models plug into the same controller (and, for comparison, the WM baseline: WMModel):
   SimulatorModel   the true simple_adversary (copied state through envs set_state, the
-                   other agents' actions sampled from the experts' policies): the upper
-                   bound for planning at this horizon.
+                   other agents' actions sampled from the experts' policies, the same
+                   physics world as the Benchmark it plans in): the upper bound for
+                   planning at this horizon.
   SMAWMModel       the learned world model alone: encode o_t, step the latent state with
                    the learner's candidate action and the opponent model's prediction of
                    the others' (or "none"), decode, score the decoded observation with
@@ -67,9 +68,13 @@ class MPCConfig:
     """horizon H, candidates C per world, iterations (1 = random shooting, > 1 = CEM),
     elite_frac of the candidates refitted on, smoothing: the refitted per-step categorical
     is mixed with this much of the uniform one, so no action becomes impossible."""
-    horizon: int = 12              # measured with the simulator, 100 episodes: H 4 / 8 / 12
-    candidates: int = 32           # (64 candidates, shooting) return 18 / 39 / 53; CEM with
-    iterations: int = 3            # 32 x 3 at H 12: 61 (follow(goal) 37) in the same time
+    # Measured with the simulator, 100 episodes, in the paper's world (MPE2's in brackets):
+    # random shooting with 64 candidates at H 4 / 8 / 12 returns 50 / 62 / 65 (17 / 37 / 51);
+    # CEM with 32 x 3 at H 12, in about the same time, 66 (56); follow(goal) 26 (33). Short
+    # horizons do far better in the paper's world: there an action already pays next step.
+    horizon: int = 12
+    candidates: int = 32
+    iterations: int = 3
     elite_frac: float = 0.125
     smoothing: float = 0.1
     seed: int = 0
@@ -142,7 +147,9 @@ class SimulatorModel:
     """The true simple_adversary as the planner's model: each world's state is copied
     into C worlds of a scratch environment (set_state), the candidate sequence is the
     learner's, the adversary and agent_1 act by their experts (eps-greedy, own generator),
-    and the return is the sum of the benchmark rewards."""
+    and the return is the sum of the benchmark rewards. The scratch environment is made
+    in the Benchmark's own physics world (bench.physics): planning in the other world
+    would be planning with a subtly wrong model."""
 
     def __init__(self, eps=envs.EPS, seed=0):
         self.eps = eps
@@ -156,8 +163,9 @@ class SimulatorModel:
 
     def returns(self, bench, seqs):
         W, C, H = seqs.shape
-        if self.env is None or self.env.num_envs != W * C or self.env.max_steps < H:
-            self.env = envs.make("simple_adversary", num_envs=W * C, max_steps=H)
+        if (self.env is None or self.env.num_envs != W * C or self.env.max_steps < H
+                or self.env.physics != bench.physics):
+            self.env = envs.make("simple_adversary", num_envs=W * C, max_steps=H, physics=bench.physics)
         env, src = self.env, bench.env
         env.set_state(np.repeat(src.p_pos, C, 0), np.repeat(src.p_vel, C, 0), np.repeat(src.goal, C))
         learner = seqs.reshape(W * C, H)
@@ -248,15 +256,17 @@ class WMModel:
 # model's return responds to the learner's actions at all, the per-state correlation
 # whether it responds the right way.
 
-def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed=0):
+def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed=0,
+                       physics=envs.DEFAULT_PHYSICS):
     """-> {"spread_model", "spread_sim": mean over states of the std over sequences of
     the predicted / true return; "corr": mean over states of their correlation}.
-    The states: n_worlds benchmark worlds after `warmup` follow-goal steps."""
+    The states: n_worlds benchmark worlds (of the given physics) after `warmup`
+    follow-goal steps."""
     for name, value, least in (("n_worlds", n_worlds, 1), ("n_seqs", n_seqs, 2), ("horizon", horizon, 1),
                                ("warmup", warmup, 0)):
         if not (isinstance(value, (int, np.integer)) and value >= least):
             raise ValueError(f"{name}: expected an int >= {least}, got {value!r}")
-    bench = envs.Benchmark(num_envs=n_worlds)
+    bench = envs.Benchmark(num_envs=n_worlds, physics=physics)
     obs = bench.reset(seed)
     for _ in range(warmup):
         obs, *_ = bench.step(envs.follow(obs[:, :2]))
@@ -274,11 +284,12 @@ def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed
 # Evaluation, as every other learner: held-out benchmark episodes
 # ----------------------------------------------------------------------------------
 
-def evaluate(controller, n_episodes=100, seed=0, max_steps=envs.BENCH_STEPS, eps=envs.EPS):
+def evaluate(controller, n_episodes=100, seed=0, max_steps=envs.BENCH_STEPS, eps=envs.EPS,
+             physics=envs.DEFAULT_PHYSICS):
     """Per-episode returns (n_episodes,) of an MPC controller, the episodes run in
     parallel as envs.evaluate runs them (same seed -> same episodes and expert draws:
     the controller's own draws come from its own generators)."""
-    bench = envs.Benchmark(num_envs=n_episodes, max_steps=max_steps, eps=eps)
+    bench = envs.Benchmark(num_envs=n_episodes, max_steps=max_steps, eps=eps, physics=physics)
     obs = bench.reset(seed)
     returns = np.zeros(n_episodes)
     for _ in range(max_steps):
@@ -289,9 +300,9 @@ def evaluate(controller, n_episodes=100, seed=0, max_steps=envs.BENCH_STEPS, eps
 
 # --- benchmark (python run_all.py bench) ---
 
-def planning_time(model, cfg=MPCConfig(), n_worlds=100, n_steps=10, seed=0):
+def planning_time(model, cfg=MPCConfig(), n_worlds=100, n_steps=10, seed=0, physics=envs.DEFAULT_PHYSICS):
     """Milliseconds per benchmark step (all n_worlds planned) of MPC with a model."""
-    bench = envs.Benchmark(num_envs=n_worlds)
+    bench = envs.Benchmark(num_envs=n_worlds, physics=physics)
     obs = bench.reset(seed)
     ctrl = MPC(model, cfg)
     ctrl.act(obs, bench)                                                 # warm-up: allocations

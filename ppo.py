@@ -53,7 +53,7 @@ One step of every loop in this file is
 and features are always computed for all B worlds at once, never per world. The
 extractor is frozen, so the PPO batch stores features, not observations.
 
-Choices (SPEC is silent on them):
+Choices the paper leaves open:
   * Time-limit truncation is bootstrapped (truncation="bootstrap"): the benchmark
     ends every episode at step 100 but the time is not in the observation, so to the
     agent the process is stationary and "the episode ended" is not a property of
@@ -109,7 +109,8 @@ import numpy as np
 
 from smawm import MLP, Adam, Params, check_finite, clip_grad_norm, load_params, merge_shapes, save_params
 
-# Reference returns on the benchmark (SPEC; SB3 measured on this exact benchmark).
+# Reference returns on the benchmark: the scripted follow(goal) policy and SB3's PPO,
+# both measured on this exact benchmark.
 REFERENCES = {"follow(goal) scripted 41.6": 41.6, "SB3 PPO @300k 50": 50.0, "SB3 PPO @1M 54": 54.0}
 ACTOR_OUT_GAIN = 0.01      # near-uniform initial policy (CleanRL / "37 details")
 CRITIC_OUT_GAIN = 1.0

@@ -1,11 +1,13 @@
 """run_all.py -- the paper's whole experiment in one command, and the speed report.
 
     python run_all.py                  # datasets -> world models -> PPO -> evaluation -> table, figures
+    python run_all.py --physics mpe2   # the same in MPE2's world (default: the paper's, PettingZoo <= 1.22)
     python run_all.py --quick          # the same pipeline, tiny: a smoke run of every stage
     python run_all.py bench [NAME]     # every throughput figure of the project
     python run_all.py params           # every model's parameter breakdown
     python run_all.py aggregate --out DIR   # the table and figures from the result files in DIR
-    python run_all.py study NAME [--quick]  # a follow-up study: markov, small_sample, action_encoding, four_agents
+    python run_all.py study NAME [--quick]  # a follow-up study: markov, small_sample, action_encoding,
+                                            # four_agents, planning
 
 The sweep is a list of independent *runs*. A run is one (model, setting, seed):
 train the world model on that setting's dataset, train PPO on its frozen features in
@@ -17,9 +19,10 @@ Each run writes one JSON file the moment it finishes (temp file + rename), so a 
 skips what is done and `--shard i/n` lets several machines split the sweep:
 
     #SBATCH --array=0-7
-    python run_all.py --shard $SLURM_ARRAY_TASK_ID/8 --out results   # then: run_all.py aggregate
+    python run_all.py --shard $SLURM_ARRAY_TASK_ID/8 --out results/paper   # then: run_all.py aggregate
 
-Nothing imports this file; it imports everything else.
+A folder holds one sweep (OUT/sweep.json names its budget and world; another is refused),
+and the table holds only the runs that sweep plans. Nothing imports this file.
 """
 import os
 
@@ -29,10 +32,13 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse
+import functools
+import hashlib
 import itertools
 import json
 import math
 import resource
+import shutil
 import sys
 import tempfile
 import time
@@ -40,6 +46,7 @@ import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, replace
 import multiprocessing
+import platform
 
 import numpy as np
 
@@ -60,20 +67,33 @@ DATA_SEEDS = {"random": 0, "spurious": 1, "expert": 2}   # one fixed dataset per
 HELDOUT_SEED = 99          # the held-out expert episodes of the prediction-error study
 EVAL_SEED_BASE = 1_000_000  # evaluation episodes of seed s: EVAL_SEED_BASE + s, never trained on
 SCRIPTED = {"random": 0.0, "still": 0.0, "follow_goal": 0.0, "follow_goal_eps0.5": 0.5}
-# model name -> SMAWM config (the parameter-count study) or the kind of features
+# model name -> SMAWM config (the parameter-count study)
 SMAWM_VARIANTS = {"smawm": smawm.PAPER_CONFIGS[1590], "smawm_1850": smawm.PAPER_CONFIGS[1850],
                   "smawm_2110": smawm.PAPER_CONFIGS[2110]}
+# The controls of Table 1: is it SMAWM's structure or its size? "ae": SMAWM's encoder and
+# decoder trained on reconstruction alone; "wm_z15": the WM baseline with 15 latents, as
+# many values as SMAWM's state.
+WM_LATENTS = {"wm": 5, "wm_z15": 15}
+TABLE1_MODELS = ("wm", "wm_z15", "ae", "smawm")
+# The two integration orders of envs.integrate, and the packages each one reproduces.
+PHYSICS_SOURCES = {"paper": "PettingZoo <= 1.22 (simple_adversary_v2; checked against pettingzoo==1.22.3)",
+                   "mpe2": "PettingZoo >= 1.23 and MPE2 (simple_adversary_v3; checked against mpe2)"}
 
 
 # ----------------------------------------------------------------------------------
 # Budgets: how big each stage is (the full protocol, and --quick)
 # ----------------------------------------------------------------------------------
 
-FULL = dict(n_episodes=1000, heldout_episodes=100, horizon=5, eval_episodes=200,
+FULL = dict(name="full", n_episodes=1000, heldout_episodes=100, horizon=5, eval_episodes=200,
             ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={})
-QUICK = dict(n_episodes=100, heldout_episodes=20, horizon=5, eval_episodes=100,
+QUICK = dict(name="quick", n_episodes=100, heldout_episodes=20, horizon=5, eval_episodes=100,
              ppo=dict(total_steps=32_768, num_envs=32, rollout_len=128),
              smawm_train=dict(epochs=2), vae_train=dict(epochs=2), mdrnn_train=dict(epochs=2))
+
+
+def in_world(budget, physics):
+    """A budget for one world: every run it plans carries `physics` (and the budget's name)."""
+    return dict(budget, physics=envs.check_physics(physics))
 
 
 def jsonable(x):
@@ -83,37 +103,43 @@ def jsonable(x):
 
 def plan_runs(settings, seeds, budget):
     """Every run of the sweep as a spec: {"id", "config"}; the config is all a run needs
-    and is what a result file must match to be reused."""
+    and is what a result file must match to be reused. budget: from in_world()."""
     ppo_cfg = asdict(replace(ppo.PPOConfig(), **budget["ppo"]))
     common = dict(eval_episodes=budget["eval_episodes"], ppo=ppo_cfg)
     data = lambda s: dict(setting=s, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[s])
     heldout = dict(n_episodes=budget["heldout_episodes"], seed=HELDOUT_SEED, horizon=budget["horizon"])
+    tag = dict(budget=budget["name"], physics=budget["physics"])
     runs = []
     for seed in seeds:
         for name, eps in SCRIPTED.items():
             runs.append(dict(model="scripted_" + name, setting="-", seed=seed, eps=eps,
-                             eval_episodes=budget["eval_episodes"]))
-        runs.append(dict(model="ppo_raw", setting="-", seed=seed, **common))
+                             eval_episodes=budget["eval_episodes"], **tag))
+        runs.append(dict(model="ppo_raw", setting="-", seed=seed, **common, **tag))
         for setting in settings:
             variants = list(SMAWM_VARIANTS) if setting == "random" else ["smawm"]
-            for name in variants:
+            for name in variants + ["ae"]:
                 runs.append(world_model_run(name, setting, seed, data(setting), heldout, budget,
-                                            smawm_cfg=SMAWM_VARIANTS[name], **common))
-            runs.append(world_model_run("wm", setting, seed, data(setting), heldout, budget, **common))
+                                            smawm_cfg=SMAWM_VARIANTS.get(name, smawm.SMAWMConfig()), **common))
+            for name, z in WM_LATENTS.items():
+                vae_cfg, mdrnn_cfg = baselines.wm_configs(z)
+                runs.append(world_model_run(name, setting, seed, data(setting), heldout, budget,
+                                            vae_cfg=vae_cfg, mdrnn_cfg=mdrnn_cfg, **common))
     return [{"id": run_id(c), "config": jsonable(c)} for c in runs]
 
 
 def world_model_run(model, setting, seed, data, heldout, budget, smawm_cfg=smawm.SMAWMConfig(),
                     vae_cfg=baselines.VAEConfig(), mdrnn_cfg=baselines.MDRNNConfig(), epochs_scale=1.0,
                     variant=None, **common):
-    """The config of one world-model run ("wm" or an SMAWM): its data, held-out episodes,
-    model configs and training configs (the budget's epochs times epochs_scale); with
-    `common` (eval_episodes, ppo) also a PPO agent on its features, else prediction only."""
-    c = dict(model=model, setting=setting, seed=seed, data=data, heldout=heldout, **common)
+    """The config of one world-model run (a WM, an SMAWM or the autoencoder "ae"): its data,
+    held-out episodes, model configs and training configs (the budget's epochs times
+    epochs_scale); with `common` (eval_episodes, ppo) also a PPO agent on its features,
+    else prediction only."""
+    c = dict(model=model, setting=setting, seed=seed, data=data, heldout=heldout, **common,
+             budget=budget["name"], physics=budget["physics"])
     if variant:
         c["variant"] = variant
     scaled = lambda tc: replace(tc, epochs=max(1, int(round(tc.epochs * epochs_scale))))
-    if model == "wm":
+    if model in WM_LATENTS:
         c.update(vae=asdict(vae_cfg), mdrnn=asdict(mdrnn_cfg),
                  vae_train=asdict(scaled(replace(baselines.VAE_TRAIN, seed=seed, **budget["vae_train"]))),
                  mdrnn_train=asdict(scaled(replace(baselines.MDRNN_TRAIN, seed=seed, **budget["mdrnn_train"]))))
@@ -136,17 +162,24 @@ def run_id(c):
 # ----------------------------------------------------------------------------------
 
 DEFAULT_SCENARIO = "simple_adversary"
-MAIN_OUT = "results"          # the main sweep's folder; the studies' are MAIN_OUT/studies/NAME
+RESULTS = "results"
 
 
-def dataset_path(out, setting, n_episodes, seed, scenario=DEFAULT_SCENARIO):
+def default_out(physics, quick=False):
+    """results/paper, results/mpe2; a quick run never shares a folder with a full one:
+    results/quick/paper, results/quick/mpe2. A study's runs go in OUT/studies/NAME."""
+    return os.path.join(RESULTS, "quick", physics) if quick else os.path.join(RESULTS, physics)
+
+
+def dataset_path(out, setting, n_episodes, seed, physics, scenario=DEFAULT_SCENARIO):
+    """The cache file of one dataset, keyed by everything that makes it: OUT/data/paper_random_1000x100_seed0.npz"""
     prefix = "" if scenario == DEFAULT_SCENARIO else scenario + "_"
-    return os.path.join(out, "data", f"{prefix}{setting}_{n_episodes}x{envs.BENCH_STEPS}_seed{seed}.npz")
+    return os.path.join(out, "data", f"{physics}_{prefix}{setting}_{n_episodes}x{envs.BENCH_STEPS}_seed{seed}.npz")
 
 
-def get_dataset(out, setting, n_episodes, seed, scenario=DEFAULT_SCENARIO):
-    return envs.load_or_make_dataset(dataset_path(out, setting, n_episodes, seed, scenario), setting,
-                                     n_episodes, envs.BENCH_STEPS, seed, scenario)
+def get_dataset(out, setting, n_episodes, seed, physics, scenario=DEFAULT_SCENARIO):
+    return envs.load_or_make_dataset(dataset_path(out, setting, n_episodes, seed, physics, scenario), setting,
+                                     n_episodes, envs.BENCH_STEPS, seed, scenario, physics=physics)
 
 
 def model_data(data, scenario=DEFAULT_SCENARIO, frames=1, first=None):
@@ -188,53 +221,66 @@ def scripted_fn(name, eps, rng):
     return envs.scripted_policy(base, rng, eps)
 
 
+def episodes_fingerprint(n_worlds, seed, physics):
+    """A hash of the initial states and goals of the held-out episodes that an evaluation of
+    n_worlds worlds reset with `seed` plays. Every policy of a seed must play the same ones."""
+    bench = envs.Benchmark(num_envs=n_worlds, physics=physics)
+    bench.reset(seed)
+    return hashlib.sha256(bench.env.p_pos.tobytes() + bench.env.goal.tobytes()).hexdigest()[:16]
+
+
+def eval_result(returns, n_worlds, eval_seed, physics):
+    """result["eval"] of a run: mean, normal 95% CI over its episodes, the returns, and which episodes."""
+    mean, ci = envs.mean_ci(returns)
+    return {"mean": mean, "ci95": ci, "returns": np.asarray(returns).tolist(), "seed": eval_seed,
+            "episodes": episodes_fingerprint(n_worlds, eval_seed, physics)}
+
+
 def execute_run(run, out):
     """Run one spec and write its result file. Runs in a worker process."""
     c, rid = run["config"], run["id"]
     t0 = time.perf_counter()
     result = {"version": RESULT_VERSION, "id": rid, "config": c, "times": {}}
-    eval_seed = EVAL_SEED_BASE + c["seed"]
+    eval_seed, physics = EVAL_SEED_BASE + c["seed"], c["physics"]
     if c["model"].startswith("mpc_") or c["model"] == "others_kstep":   # the planning study: no PPO
         return execute_planning_run(run, out, result, eval_seed)
     if c["model"].startswith("scripted_"):
         policy = scripted_fn(c["model"], c["eps"], np.random.default_rng([eval_seed, 7]))
-        returns = envs.evaluate(policy, c["eval_episodes"], seed=eval_seed)
-        mean, ci = envs.mean_ci(returns)
-        result["eval"] = {"mean": mean, "ci95": ci, "returns": returns.tolist()}
-    else:
-        fx, n_params = ppo.RawFeatures(envs.Benchmark.obs_dim), 0
-        if c["model"] != "ppo_raw":
-            # studies may add: data scenario / frames / first (episodes), heldout setting
-            d, h = c["data"], c["heldout"]
-            scenario, frames = d.get("scenario", DEFAULT_SCENARIO), d.get("frames", 1)
-            data = model_data(get_dataset(out, d["setting"], d["n_episodes"], d["seed"], scenario),
-                              scenario, frames, d.get("first"))
-            model_path = os.path.join(out, "models", rid + ".model.npz")
-            if c["model"] == "wm":
-                model, hist = train_wm(c, data, rid)
-                fx = model.feature_extractor(c["ppo"]["num_envs"]) if "ppo" in c else None
-            else:
-                model, hist = train_smawm_run(c, data, rid)
-                fx = model.feature_extractor()
-            model.save(model_path)
-            result["wm_history"] = jsonable(hist)
-            n_params = int(model.param_breakdown()["total"])
-            result["times"]["world_model"] = time.perf_counter() - t0
-            heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"], scenario)
-            result["pred_error"] = prediction_error(model.predict, heldout, h["horizon"], scenario, frames)
-        result["n_params"] = n_params
-        if "ppo" not in c:           # a prediction-only study run: no agent
-            result["eval"] = None
-            return finish_run(out, result, t0)
-        t1 = time.perf_counter()
-        cfg = ppo.PPOConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c["ppo"].items()})
-        env = envs.Benchmark(num_envs=cfg.num_envs)
-        policy, curve = ppo.train(env, fx, cfg, seed=c["seed"], verbose=False, run_name=rid)
-        policy.save(os.path.join(out, "models", rid + ".policy.npz"))
-        result["times"]["ppo"] = time.perf_counter() - t1
-        result["curve"] = {k: curve[k] for k in ("env_steps", "mean_return", "entropy", "approx_kl")}
-        ev = ppo.evaluate(policy, envs.Benchmark, fx, n_episodes=c["eval_episodes"], seed=eval_seed)
-        result["eval"] = {"mean": ev["mean"], "ci95": ev["ci95"], "returns": np.asarray(ev["returns"]).tolist()}
+        returns = envs.evaluate(policy, c["eval_episodes"], seed=eval_seed, physics=physics)
+        result["eval"] = eval_result(returns, c["eval_episodes"], eval_seed, physics)
+        return finish_run(out, result, t0)
+    model, features = None, lambda n_worlds: ppo.RawFeatures(envs.Benchmark.obs_dim)
+    if c["model"] != "ppo_raw":
+        # studies may add: data scenario / frames / first (episodes), heldout setting
+        d, h = c["data"], c["heldout"]
+        scenario, frames = d.get("scenario", DEFAULT_SCENARIO), d.get("frames", 1)
+        data = model_data(get_dataset(out, d["setting"], d["n_episodes"], d["seed"], physics, scenario),
+                          scenario, frames, d.get("first"))
+        model, hist = train_wm(c, data, rid) if c["model"] in WM_LATENTS else train_smawm_run(c, data, rid)
+        # the WM's features carry an LSTM state per world: one extractor per number of worlds
+        features = (lambda n_worlds: model.feature_extractor(n_worlds)) if c["model"] in WM_LATENTS else \
+            (lambda n_worlds: model.feature_extractor())
+        model.save(os.path.join(out, "models", rid + ".model.npz"))
+        result["wm_history"] = jsonable(hist)
+        result["times"]["world_model"] = time.perf_counter() - t0
+        heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"], physics, scenario)
+        result["pred_error"] = prediction_error(model.predict, heldout, h["horizon"], scenario, frames)
+    result["n_params"] = 0 if model is None else int(model.param_breakdown()["total"])
+    if "ppo" not in c:           # a prediction-only study run: no agent
+        result["eval"] = None
+        return finish_run(out, result, t0)
+    t1 = time.perf_counter()
+    cfg = ppo.PPOConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c["ppo"].items()})
+    env = envs.Benchmark(num_envs=cfg.num_envs, physics=physics)
+    policy, curve = ppo.train(env, features(cfg.num_envs), cfg, seed=c["seed"], verbose=False, run_name=rid)
+    policy.save(os.path.join(out, "models", rid + ".policy.npz"))
+    result["times"]["ppo"] = time.perf_counter() - t1
+    result["curve"] = {k: curve[k] for k in ("env_steps", "mean_return", "entropy", "approx_kl")}
+    fx = features(c["eval_episodes"])                # one world per held-out episode, all at once
+    n_worlds = getattr(fx, "num_envs", c["eval_episodes"])
+    ev = ppo.evaluate(policy, functools.partial(envs.Benchmark, physics=physics), fx,
+                      n_episodes=c["eval_episodes"], seed=eval_seed)
+    result["eval"] = eval_result(ev["returns"], n_worlds, eval_seed, physics)
     return finish_run(out, result, t0)
 
 
@@ -246,10 +292,13 @@ def train_wm(c, data, rid):
 
 
 def train_smawm_run(c, data, rid):
-    """The SMAWM of a run config, with its opponent head when the config has one -> (model, history)"""
+    """The SMAWM of a run config, with its opponent head when the config has one, or the
+    autoencoder control "ae" (SMAWM's encoder and decoder, reconstruction only) -> (model, history)"""
+    cfg, tcfg = smawm.SMAWMConfig(**c["smawm"]), smawm.TrainConfig(**c["train"])
+    if c["model"] == "ae":
+        return smawm.train_autoencoder(data, cfg, tcfg, verbose=False, run_name=rid)
     opponent = smawm.OpponentConfig(**c["opponent"]) if "opponent" in c else None
-    return smawm.train_smawm(data, smawm.SMAWMConfig(**c["smawm"]), smawm.TrainConfig(**c["train"]),
-                             verbose=False, run_name=rid, opponent=opponent)
+    return smawm.train_smawm(data, cfg, tcfg, verbose=False, run_name=rid, opponent=opponent)
 
 
 def finish_run(out, result, t0):
@@ -260,8 +309,10 @@ def finish_run(out, result, t0):
 
 
 def write_json_atomic(path, obj):
+    """Write JSON through a temp file beside it (PATH.XXXX.tmp) and a rename: a reader sees
+    the old file or the new one, never half of one."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=os.path.basename(path) + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(obj, f, allow_nan=True)
@@ -271,15 +322,68 @@ def write_json_atomic(path, obj):
             os.remove(tmp)
 
 
-def load_result(path, config=None):
-    """The result at path if it parses and (when given) matches config; else None."""
+def read_json(path):
+    """The parsed file, or None if it is missing or not JSON."""
     try:
         with open(path) as f:
-            r = json.load(f)
-        ok = r.get("version") == RESULT_VERSION and "eval" in r
-        return r if ok and (config is None or r.get("config") == config) else None
+            return json.load(f)
     except (OSError, ValueError):
         return None
+
+
+def load_result(path, config=None):
+    """The result at path if it is a result file of this version (and, when given, of this
+    config); else None, whatever the file holds."""
+    r = read_json(path)
+    if not (isinstance(r, dict) and r.get("version") == RESULT_VERSION and isinstance(r.get("config"), dict)
+            and "eval" in r and isinstance(r.get("id"), str)):
+        return None
+    return r if config is None or r["config"] == config else None
+
+
+def remove_stale_temps(out, runs):
+    """Delete the temp files a killed run of these runs left (PATH.XXXX.tmp beside its
+    result and model files). Only these runs' own: another shard may share the folder."""
+    for run in runs:
+        for folder in ("runs", "models"):
+            prefix = run["id"] + "."
+            for name in os.listdir(os.path.join(out, folder)) if os.path.isdir(os.path.join(out, folder)) else []:
+                if name.startswith(prefix) and name.endswith(".tmp"):
+                    os.remove(os.path.join(out, folder, name))
+
+
+class SweepMismatch(ValueError):
+    """A folder already holds another sweep (budget or world): refused, nothing touched."""
+
+
+def claim_folder(out, sweep):
+    """OUT/sweep.json names the sweep a folder holds ({"kind", "budget", "physics", ...});
+    a sweep of another kind, budget or world is refused. The rest (seeds, settings) is
+    the latest invocation's plan, which `aggregate` re-plans from."""
+    path = os.path.join(out, "sweep.json")
+    held = read_json(path)
+    key = ("kind", "budget", "physics")
+    if isinstance(held, dict) and any(held.get(k) != sweep[k] for k in key):
+        raise SweepMismatch(f"{out} holds the {describe_sweep(held)}, not the {describe_sweep(sweep)}: "
+                            f"give another --out, or --fresh to replace it")
+    write_json_atomic(path, sweep)
+
+
+def describe_sweep(sweep):
+    return f"{sweep.get('budget')} {sweep.get('kind')} in the {sweep.get('physics')} world"
+
+
+def split_done(runs, out):
+    """(finished results by id, runs still to do): a result file is reused only if it
+    holds exactly the run's config; any other file in its place is redone."""
+    done, todo = {}, []
+    for run in runs:
+        r = load_result(os.path.join(out, "runs", run["id"] + ".json"), run["config"])
+        if r is None:
+            todo.append(run)
+        else:
+            done[run["id"]] = r
+    return done, todo
 
 
 def _worker(run, out):
@@ -326,13 +430,8 @@ def fmt_time(s):
 def run_sweep(runs, out, workers):
     """Run the specs not finished yet, `workers` processes at a time (BLAS pinned to one
     thread in each). Returns (results by id, failures {id: message})."""
-    done, todo = {}, []
-    for run in runs:
-        r = load_result(os.path.join(out, "runs", run["id"] + ".json"), run["config"])
-        if r is None:
-            todo.append(run)
-        else:
-            done[run["id"]] = r
+    done, todo = split_done(runs, out)
+    remove_stale_temps(out, todo)
     print(f"[runs] {len(runs)} in the sweep: {len(done)} already finished, {len(todo)} to run "
           f"on {workers} worker(s)", flush=True)
     failures, t0 = {}, time.perf_counter()
@@ -365,29 +464,54 @@ def run_sweep(runs, out, workers):
 # Aggregation: table and figures from whatever result files a folder holds
 # ----------------------------------------------------------------------------------
 
-def bootstrap_ci(x, rng, n_boot=10_000, level=0.95):
-    """Percentile bootstrap CI of the mean of x (NaN for fewer than two values)."""
+MAX_EXACT = 200_000    # enumerate every split / sign pattern up to this many (C(20, 10) = 184,756)
+N_MONTE_CARLO = 100_000
+
+
+def t_quantile(p, df):
+    """The p-quantile of Student's t with df degrees of freedom, by bisection on its CDF
+    (the density integrated with Simpson's rule): no SciPy needed."""
+    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+
+    def cdf(x):                                          # P(T <= x) for x >= 0
+        u = np.linspace(0.0, x, 4001)
+        f = np.exp(log_c - (df + 1) / 2 * np.log1p(u ** 2 / df))
+        return 0.5 + (u[1] - u[0]) / 3 * (f[0] + 4 * f[1:-1:2].sum() + 2 * f[2:-1:2].sum() + f[-1])
+    lo, hi = 0.0, 1.0
+    while cdf(hi) < p:
+        hi *= 2
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if cdf(mid) < p else (lo, mid)
+    return (lo + hi) / 2
+
+
+def t_interval(x, level=0.95):
+    """(lo, hi): the t-interval of the mean of x, mean +- t_{(1+level)/2, n-1} * s / sqrt(n).
+    It covers 95% at n = 10 seeds, where a percentile bootstrap covers about 91%
+    (test_run_all measures both). NaN for fewer than two values."""
     x = np.asarray(x, dtype=np.float64)
     if x.size < 2:
         return float("nan"), float("nan")
-    means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
-    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
-    return float(lo), float(hi)
+    half = t_quantile((1 + level) / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
+    return float(x.mean() - half), float(x.mean() + half)
 
 
-def permutation_test(a, b, rng, n_perm=100_000):
+def permutation_is_exact(n_a, n_b):
+    return math.comb(n_a + n_b, n_a) <= MAX_EXACT
+
+
+def permutation_test(a, b, rng, n_perm=N_MONTE_CARLO):
     """Two-sided p-value of mean(a) != mean(b) when the labels are exchangeable.
-    Exact (every split) when there are at most n_perm splits, else Monte Carlo."""
+    Exact (every split enumerated) up to MAX_EXACT splits, else Monte Carlo with n_perm."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.size < 1 or b.size < 1:
         return float("nan")
     pooled, na = np.concatenate([a, b]), a.size
     observed = abs(a.mean() - b.mean()) - 1e-9 * (1 + abs(a.mean()))   # ties count as extreme
-    if math.comb(pooled.size, na) <= n_perm:
-        idx = np.array(list(itertools.combinations(range(pooled.size), na)))   # (S, na)
-        in_a = np.zeros((len(idx), pooled.size), bool)
-        np.put_along_axis(in_a, idx, True, axis=1)
-        sum_a = in_a @ pooled
+    if permutation_is_exact(a.size, b.size):
+        idx = np.array(list(itertools.combinations(range(pooled.size), na)))   # (S, na) who is in a
+        sum_a = pooled[idx].sum(1)                                               # (S,)
         diffs = np.abs(sum_a / na - (pooled.sum() - sum_a) / b.size)
         return float(np.mean(diffs >= observed))
     perms = rng.permuted(np.broadcast_to(pooled, (n_perm, pooled.size)), axis=1)
@@ -395,15 +519,15 @@ def permutation_test(a, b, rng, n_perm=100_000):
     return float((1 + np.sum(diffs >= observed)) / (n_perm + 1))
 
 
-def paired_permutation_test(d, rng, n_perm=100_000):
+def paired_permutation_test(d, rng, n_perm=N_MONTE_CARLO):
     """Two-sided p-value of mean(d) != 0 for paired differences d (one per seed): the
-    signs are exchangeable under the null. Exact (every sign pattern) for up to
-    log2(n_perm) pairs, else Monte Carlo."""
+    signs are exchangeable under the null. Exact (every sign pattern) up to MAX_EXACT
+    patterns, else Monte Carlo."""
     d = np.asarray(d, np.float64)
     if d.size < 1:
         return float("nan")
     observed = abs(d.mean()) - 1e-9 * (1 + abs(d.mean()))               # ties count as extreme
-    if 2 ** d.size <= n_perm:
+    if 2 ** d.size <= MAX_EXACT:
         signs = 1 - 2 * ((np.arange(2 ** d.size)[:, None] >> np.arange(d.size)) & 1)   # (2^n, n)
         return float(np.mean(np.abs(signs @ d / d.size) >= observed))
     signs = rng.choice([-1.0, 1.0], size=(n_perm, d.size))
@@ -411,10 +535,45 @@ def paired_permutation_test(d, rng, n_perm=100_000):
 
 
 def load_results(out):
+    """Every result file in OUT/runs that loads (a study's report reads them all)."""
     folder = os.path.join(out, "runs")
     names = sorted(f for f in os.listdir(folder) if f.endswith(".json")) if os.path.isdir(folder) else []
     results = [load_result(os.path.join(folder, f)) for f in names]
     return [r for r in results if r is not None]
+
+
+BUDGETS = {"full": FULL, "quick": QUICK}
+
+
+def sweep_plan(out):
+    """The runs of the main sweep OUT holds, re-planned from OUT/sweep.json. A folder
+    without one (copied together from several machines) is re-planned from its result
+    files' budget, world, seeds and settings; one that mixes budgets or worlds is refused."""
+    m = read_json(os.path.join(out, "sweep.json"))
+    if not (isinstance(m, dict) and m.get("kind") == "sweep" and m.get("budget") in BUDGETS):
+        results = load_results(out)
+        kinds = {}
+        for r in results:
+            kinds.setdefault((r["config"].get("budget"), r["config"].get("physics")), []).append(r)
+        if len(kinds) > 1:
+            mix = ", ".join(f"{b} budget in the {p} world ({len(g)} files)" for (b, p), g in sorted(kinds.items(), key=str))
+            raise SweepMismatch(f"{out}/runs mixes {len(kinds)} sweeps: {mix}; aggregate each in a folder of its own")
+        if not results or next(iter(kinds))[0] not in BUDGETS:
+            raise SweepMismatch(f"{out}: no sweep.json and no result files of a known sweep in {out}/runs")
+        (budget, physics), = kinds
+        m = dict(kind="sweep", budget=budget, physics=physics, seeds=sorted({r["config"]["seed"] for r in results}),
+                 settings=[s for s in SETTINGS if any(r["config"]["setting"] == s for r in results)])
+    return plan_runs(m["settings"], m["seeds"], in_world(BUDGETS[m["budget"]], m["physics"]))
+
+
+def planned_results(out, runs):
+    """(the results of exactly these runs, in plan order; the names of the other files in OUT/runs)"""
+    folder = os.path.join(out, "runs")
+    want = {r["id"] + ".json": r["config"] for r in runs}
+    names = sorted(f for f in os.listdir(folder) if f.endswith(".json")) if os.path.isdir(folder) else []
+    got = {f: load_result(os.path.join(folder, f), want[f]) for f in names if f in want}
+    results = [got[f] for f in want if got.get(f) is not None]
+    return results, [f for f in names if got.get(f) is None]
 
 
 def by_model(results):
@@ -430,7 +589,8 @@ def seed_means(group):
     return np.array([r["eval"]["mean"] for r in group])
 
 
-MODEL_TITLES = {"wm": "WM", "smawm": "SMAWM", "smawm_1850": "SMAWM-1850", "smawm_2110": "SMAWM-2110",
+MODEL_TITLES = {"wm": "WM", "wm_z15": "WM-z15", "ae": "AE", "smawm": "SMAWM", "smawm_1850": "SMAWM-1850",
+                "smawm_2110": "SMAWM-2110", "persistence": "persistence (o_{t+k} = o_t)",
                 "ppo_raw": "PPO on raw observations", "scripted_random": "scripted: random",
                 "scripted_still": "scripted: still", "scripted_follow_goal": "scripted: follow(goal)",
                 "scripted_follow_goal_eps0.5": "scripted: follow(goal), eps 0.5",
@@ -438,65 +598,156 @@ MODEL_TITLES = {"wm": "WM", "smawm": "SMAWM", "smawm_1850": "SMAWM-1850", "smawm
                 "mpc_smawm_none": "MPC-SMAWM, others 'none'", "mpc_wm": "MPC-WM, others 'none'"}
 
 
+def check_same_episodes(results):
+    """Every policy of a seed must have played the same held-out episodes (the fingerprint
+    each run records); ValueError naming the runs otherwise."""
+    seen = {}
+    for r in results:
+        if r.get("eval") and "episodes" in r["eval"]:
+            seen.setdefault(r["config"]["seed"], {}).setdefault(r["eval"]["episodes"], []).append(r["id"])
+    for seed, prints in seen.items():
+        if len(prints) > 1:
+            groups = "; ".join(", ".join(ids[:3]) + (" ..." if len(ids) > 3 else "") for ids in prints.values())
+            raise ValueError(f"seed {seed}: the runs played different held-out episodes ({groups})")
+
+
+def compare(a, b, rng):
+    """SMAWM's advantage over another model: mean(a) - mean(b) over seeds, the permutation
+    p-value over seeds, and the paired (sign-flip) p-value over the seeds both have."""
+    xa, xb = seed_means(a), seed_means(b)
+    pa = {r["config"]["seed"]: r["eval"]["mean"] for r in a}
+    d = [pa[r["config"]["seed"]] - r["eval"]["mean"] for r in b if r["config"]["seed"] in pa]
+    return dict(improvement=float(xa.mean() - xb.mean()), p_value=permutation_test(xa, xb, rng),
+                p_paired=paired_permutation_test(d, rng))
+
+
 def summarize(results):
-    """Rows for the table: one per (model, setting), with the Table 1 comparison."""
+    """Rows for the table: one per (model, setting). On the rows of WM and the controls,
+    `improvement` is SMAWM's mean minus the row's, with its p-values."""
     rng = np.random.default_rng(0)
+    check_same_episodes(results)
     groups = by_model(results)
     rows = []
     for (model, setting), group in groups.items():
         x = seed_means(group)
-        lo, hi = bootstrap_ci(x, rng)
-        row = dict(model=model, setting=setting, n_seeds=len(x), mean=float(x.mean()), ci_lo=lo, ci_hi=hi,
-                   n_params=int(group[0].get("n_params", 0)), improvement="", p_value="", paper="")
+        lo, hi = t_interval(x)
+        row = dict(physics=group[0]["config"].get("physics", ""), model=model, setting=setting, n_seeds=len(x),
+                   mean=float(x.mean()), ci_lo=lo, ci_hi=hi, n_params=int(group[0].get("n_params", 0)),
+                   improvement="", p_value="", p_paired="", paper="")
         if setting in PAPER_TABLE1 and model in ("wm", "smawm"):
             row["paper"] = PAPER_TABLE1[setting][model == "smawm"]
-            if model == "smawm" and ("wm", setting) in groups:
-                w = seed_means(groups[("wm", setting)])
-                row["improvement"] = float(x.mean() - w.mean())
-                row["p_value"] = permutation_test(x, w, rng)
+        if model in TABLE1_MODELS and model != "smawm" and ("smawm", setting) in groups:
+            row.update(compare(groups[("smawm", setting)], group, rng))
         rows.append(row)
     return rows
 
 
-def prediction_summary(results):
-    """{(model, setting): (mean per step, ci_lo, ci_hi)} over seeds."""
-    rng = np.random.default_rng(1)
-    out = {}
+def persistence_error(heldout, horizon):
+    """The trivial predictor's open-loop error: o_{t+k} = o_t, copying the last frame."""
+    return prediction_error(lambda o0, a: np.repeat(o0[:, None], a.shape[1], 1), heldout, horizon)
+
+
+def prediction_summary(results, out):
+    """{(model, setting): (mean per step, ci_lo, ci_hi)} over seeds, and the persistence
+    predictor's error on the same held-out episodes as ("persistence", "-")."""
+    out_pred, heldout = {}, None
     for (model, setting), group in by_model(results).items():
         errs = np.array([r["pred_error"] for r in group if r.get("pred_error") is not None])
         if errs.size:
-            cis = np.array([bootstrap_ci(e, rng, 2000) for e in errs.T])
-            out[(model, setting)] = (errs.mean(0), cis[:, 0], cis[:, 1])
-    return out
+            cis = np.array([t_interval(e) for e in errs.T])
+            out_pred[(model, setting)] = (errs.mean(0), cis[:, 0], cis[:, 1])
+            heldout = group[0]["config"]["heldout"], group[0]["config"]["physics"]
+    if heldout is not None:
+        h, physics = heldout
+        e = np.array(persistence_error(get_dataset(out, "expert", h["n_episodes"], h["seed"], physics), h["horizon"]))
+        out_pred[("persistence", "-")] = (e, e, e)
+    return out_pred
 
 
 def fmt(x, nd=2):
     return "" if x == "" or x is None else ("nan" if isinstance(x, float) and math.isnan(x) else f"{x:.{nd}f}")
 
 
-def write_tables(rows, pred, out):
-    cols = ["model", "setting", "n_params", "n_seeds", "mean", "ci_lo", "ci_hi", "improvement", "p_value", "paper"]
-    with open(os.path.join(out, "table.csv.tmp"), "w") as f:
-        f.write(",".join(cols) + "\n")
-        for r in rows:
-            f.write(",".join(fmt(r[c], 4) if isinstance(r[c], float) else str(r[c]) for c in cols) + "\n")
-    os.replace(os.path.join(out, "table.csv.tmp"), os.path.join(out, "table.csv"))
+def beats_persistence(mean, persistence):
+    """'1-3' / '1, 4' / 'none': the steps at which a model's mean error is below persistence's."""
+    steps = [k + 1 for k in range(len(mean)) if mean[k] < persistence[k]]
+    return steps_text(steps)
+
+
+def machine_info():
+    """What the numbers were measured on: Python, NumPy and its BLAS, the CPU, the cores."""
+    blas = "unknown"
+    try:
+        deps = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+        blas = f"{deps.get('name', '?')} {deps.get('version', '')}".strip()
+    except Exception:            # older NumPy: no dict form
+        pass
+    cpu = "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+    except (OSError, StopIteration):
+        cpu = platform.processor() or platform.machine()
+    return {"python": platform.python_version(), "numpy": np.__version__, "blas": blas, "cpu": cpu,
+            "cores": os.cpu_count()}
+
+
+def machine_line(info):
+    return (f"Measured with Python {info['python']}, NumPy {info['numpy']} ({info['blas']}) on "
+            f"{info['cpu']}, {info['cores']} cores.")
+
+
+def write_atomic(path, text):
+    """Write a text file through a temp file beside it and a rename."""
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=os.path.basename(path) + ".",
+                               suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+TABLE_COLS = ["physics", "model", "setting", "n_params", "n_seeds", "mean", "ci_lo", "ci_hi", "improvement",
+              "p_value", "p_paired", "paper"]
+
+
+def write_tables(rows, pred, out, physics, info=None):
+    """table.csv and table.md of one world's sweep; returns the markdown."""
+    lines = [",".join(TABLE_COLS)] + [",".join(fmt(r[c], 4) if isinstance(r[c], float) else str(r[c])
+                                               for c in TABLE_COLS) for r in rows]
+    write_atomic(os.path.join(out, "table.csv"), "\n".join(lines) + "\n")
     get = {(r["model"], r["setting"]): r for r in rows}
     ci = lambda r: f"{r['mean']:.1f} [{fmt(r['ci_lo'], 1)}, {fmt(r['ci_hi'], 1)}]"
-    md = ["# Results", "",
-          "Mean benchmark return over seeds, 95% bootstrap CI over seeds in brackets; p: two-sided",
-          "permutation test of SMAWM vs WM over seeds. The paper's Table 1 beside (its first",
-          "improvement is printed as 16.525; 48.504 - 31.529 = 16.975).", "",
+    n = max((r["n_seeds"] for r in rows if r["model"] == "smawm"), default=0)
+    how = "exact: every split enumerated" if permutation_is_exact(n, n) else \
+        f"Monte Carlo, {N_MONTE_CARLO:,} permutations"
+    md = [f"# Results in the {physics} world", "",
+          f"Physics \"{physics}\": {PHYSICS_SOURCES[physics]}.", "",
+          "Mean benchmark return over seeds, 95% t-interval over seed means in brackets. p: two-sided",
+          f"permutation test over seeds ({how}); p paired: sign-flip test over seeds (every policy of a seed",
+          "plays the same held-out episodes). The paper's Table 1 beside (its first improvement is printed",
+          "as 16.525; 48.504 - 31.529 = 16.975).", "",
           "## Table 1", "",
-          "| setting | WM | SMAWM | improvement | p | seeds | paper WM | paper SMAWM | paper improvement |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "| setting | WM | SMAWM | SMAWM - WM | p | p paired | seeds | paper WM | paper SMAWM | paper improvement |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for s in SETTINGS:
         w, m = get.get(("wm", s)), get.get(("smawm", s))
         if w is None or m is None:
             continue
         pw, pm = PAPER_TABLE1[s]
-        md.append(f"| {SETTING_TITLES[s]} | {ci(w)} | {ci(m)} | {m['improvement']:+.1f} | {fmt(m['p_value'], 3)} "
-                  f"| {m['n_seeds']} | {pw:.3f} | {pm:.3f} | {pm - pw:+.3f} |")
+        md.append(f"| {SETTING_TITLES[s]} | {ci(w)} | {ci(m)} | {w['improvement']:+.1f} | {fmt(w['p_value'], 3)} "
+                  f"| {fmt(w['p_paired'], 3)} | {m['n_seeds']} | {pw:.3f} | {pm:.3f} | {pm - pw:+.3f} |")
+    md += ["", "## Controls: structure or size?", "",
+           "AE: SMAWM's encoder and decoder trained on reconstruction alone (no transition, no prediction",
+           "term), features s_t. WM-z15: the WM baseline with 15 latents, as many values as SMAWM's state.", "",
+           "| setting | AE | WM-z15 | SMAWM - AE | p | p paired | SMAWM - WM-z15 | p | p paired |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for s in SETTINGS:
+        a, z = get.get(("ae", s)), get.get(("wm_z15", s))
+        if a is None or z is None or a["improvement"] == "" or z["improvement"] == "":
+            continue
+        md.append(f"| {SETTING_TITLES[s]} | {ci(a)} | {ci(z)} | {a['improvement']:+.1f} | {fmt(a['p_value'], 3)} | "
+                  f"{fmt(a['p_paired'], 3)} | {z['improvement']:+.1f} | {fmt(z['p_value'], 3)} | "
+                  f"{fmt(z['p_paired'], 3)} |")
     md += ["", "## Reference learners (same evaluation)", "", "| learner | return | seeds |", "|---|---|---|"]
     for model in ["scripted_random", "scripted_still", "scripted_follow_goal", "scripted_follow_goal_eps0.5",
                   "ppo_raw"]:
@@ -504,32 +755,43 @@ def write_tables(rows, pred, out):
             r = get[(model, "-")]
             md.append(f"| {MODEL_TITLES[model]} | {ci(r)} | {r['n_seeds']} |")
     md += planning_table(get, ci)
-    study = [get[(m, "random")] for m in ("smawm", "smawm_1850", "smawm_2110", "wm") if (m, "random") in get]
+    study = [get[(m, "random")] for m in ("smawm", "smawm_1850", "smawm_2110", "ae", "wm", "wm_z15")
+             if (m, "random") in get]
     if study:
         md += ["", "## Parameter count (Random Actions)", "", "| model | parameters | return | seeds |",
                "|---|---|---|---|"]
         md += [f"| {MODEL_TITLES[r['model']]} | {r['n_params']} | {ci(r)} | {r['n_seeds']} |" for r in study]
-    if pred:
-        horizon = len(next(iter(pred.values()))[0])
-        md += ["", "## Open-loop prediction error on held-out expert episodes (MSE per step)", "",
-               "| model | trained on | " + " | ".join(f"step {k + 1}" for k in range(horizon)) + " |",
-               "|---|---|" + "---|" * horizon]
-        for (model, setting), (mean, lo, hi) in pred.items():
-            md.append(f"| {MODEL_TITLES[model]} | {SETTING_TITLES[setting]} | "
-                      + " | ".join(f"{v:.4f}" for v in mean) + " |")
-    with open(os.path.join(out, "table.md.tmp"), "w") as f:
-        f.write("\n".join(md) + "\n")
-    os.replace(os.path.join(out, "table.md.tmp"), os.path.join(out, "table.md"))
-    return "\n".join(md)
+    md += prediction_table(pred)
+    if info:
+        md += ["", machine_line(info)]
+    text = "\n".join(md)
+    write_atomic(os.path.join(out, "table.md"), text + "\n")
+    return text
+
+
+def prediction_table(pred):
+    """The open-loop prediction errors, persistence's among them, and where each model beats it."""
+    if not pred:
+        return []
+    horizon = len(next(iter(pred.values()))[0])
+    persistence = pred.get(("persistence", "-"), (None,))[0]
+    md = ["", "## Open-loop prediction error on held-out expert episodes (MSE per step)", "",
+          "| model | trained on | " + " | ".join(f"step {k + 1}" for k in range(horizon)) + " | beats persistence at steps |",
+          "|---|---|" + "---|" * (horizon + 1)]
+    for (model, setting), (mean, lo, hi) in pred.items():
+        trained = SETTING_TITLES.get(setting, "-")
+        beats = "" if persistence is None or model == "persistence" else beats_persistence(mean, persistence)
+        md.append(f"| {MODEL_TITLES[model]} | {trained} | " + " | ".join(f"{v:.4f}" for v in mean) + f" | {beats} |")
+    return md
 
 
 def planning_table(get, ci):
-    """Issue 7's rows: MPC with SMAWM (with and without its opponent model) and with the
+    """The planning study's rows: MPC with SMAWM (with and without its opponent model) and with the
     simulator, beside Table 1's PPO agents, from the planning study's runs."""
     md = ["", "## Planning with the world model (MPC) beside the PPO agents", ""]
     if not any(m.startswith("mpc_") for m, _ in get):
         return md + ["No planning runs beside this sweep: `python run_all.py study planning` (about 23 minutes "
-                     "at full size; add `--out OUT/studies/planning` for a sweep not in results/), then "
+                     "at full size, in OUT/studies/planning), then "
                      "`python run_all.py aggregate`, adds the MPC-SMAWM, MPC-SMAWM-none, MPC-WM and MPC-simulator rows here."]
     cols = ["wm", "smawm", *PLANNING_MODELS]
     md += ["| setting | PPO-WM | PPO-SMAWM | " + " | ".join(MODEL_TITLES[m] for m in PLANNING_MODELS) + " | seeds (MPC) |",
@@ -548,8 +810,10 @@ def planning_table(get, ci):
     return md
 
 
-def save_figure(fig, path):
-    """Lay out, write as PNG and close: the last three lines of every figure here."""
+def save_figure(fig, path, world=None):
+    """Name the world it holds, lay out, write as PNG and close: the end of every figure here."""
+    if world:
+        fig.suptitle(f"{world} physics", fontsize=9, x=0.99, ha="right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     _plt().close(fig)
@@ -562,11 +826,11 @@ def _plt():
     return plt
 
 
-COLORS = {"wm": "tab:orange", "smawm": "tab:blue", "smawm_1850": "tab:cyan", "smawm_2110": "tab:purple",
+COLORS = {"wm": "tab:orange", "wm_z15": "tab:red", "ae": "tab:green", "smawm": "tab:blue", "smawm_1850": "tab:cyan", "smawm_2110": "tab:purple",
           "ppo_raw": "tab:gray"}
 
 
-def fig3_returns(results, path):
+def fig3_returns(results, path, world=None):
     """Per setting: every seed's mean return with its 95% CI over episodes, WM beside SMAWM."""
     plt = _plt()
     groups = by_model(results)
@@ -591,22 +855,21 @@ def fig3_returns(results, path):
         ax.set_xticks(sorted({r["config"]["seed"] for m in ("wm", "smawm") for r in groups.get((m, s), [])}))
     axes[0][0].set_ylabel("mean benchmark return (95% CI)")
     axes[0][0].legend(fontsize=7, loc="lower left")
-    save_figure(fig, path)
+    save_figure(fig, path, world)
 
 
-def fig4_params(results, path):
-    """Return against parameter count on Random Actions: SMAWM 1590/1850/2110 and WM."""
+def fig4_params(results, path, world=None):
+    """Return against parameter count on Random Actions: SMAWM 1590/1850/2110, the WMs and the AE."""
     plt = _plt()
-    rng = np.random.default_rng(2)
     groups = by_model(results)
     fig, ax = plt.subplots(figsize=(4.8, 3.6))
     pts = []
-    for model in ("smawm", "smawm_1850", "smawm_2110", "wm"):
+    for model in ("smawm", "smawm_1850", "smawm_2110", "ae", "wm", "wm_z15"):
         g = groups.get((model, "random"))
         if not g:
             continue
         x, m = g[0]["n_params"], seed_means(g)
-        lo, hi = bootstrap_ci(m, rng)
+        lo, hi = t_interval(m)
         ax.errorbar([x], [m.mean()], yerr=[[m.mean() - lo], [hi - m.mean()]] if len(m) > 1 else None,
                     fmt="o", capsize=3, color=COLORS[model], label=MODEL_TITLES[model])
         ax.scatter(np.full(len(m), x), m, s=8, alpha=0.35, color=COLORS[model])
@@ -615,35 +878,38 @@ def fig4_params(results, path):
     if pts:
         ax.plot(*zip(*sorted(pts)), color=COLORS["smawm"], lw=1, alpha=0.6)
     ax.set_xlabel("world-model parameters")
-    ax.set_ylabel("mean return (95% bootstrap CI over seeds)")
+    ax.set_ylabel("mean return (95% t-interval over seeds)")
     ax.set_title("Parameter count (Random Actions)")
     ax.legend(fontsize=7)
-    save_figure(fig, path)
+    save_figure(fig, path, world)
 
 
-def fig5_prediction_error(pred, path):
+def fig5_prediction_error(pred, path, world=None):
     """Open-loop MSE against rollout step, per training setting, SMAWM vs WM."""
     plt = _plt()
     settings = [s for s in SETTINGS if any(k[1] == s for k in pred)]
     fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(4.2 * max(1, len(settings)), 3.6),
                              sharey=True, squeeze=False)
     for ax, s in zip(axes[0], settings):
-        for model in ("wm", "smawm"):
+        for model in ("wm", "wm_z15", "smawm"):
             if (model, s) not in pred:
                 continue
             mean, lo, hi = pred[(model, s)]
             k = np.arange(1, len(mean) + 1)
             ax.plot(k, mean, "o-", color=COLORS[model], label=MODEL_TITLES[model])
             ax.fill_between(k, lo, hi, color=COLORS[model], alpha=0.25)
+        if ("persistence", "-") in pred:
+            mean = pred[("persistence", "-")][0]
+            ax.plot(np.arange(1, len(mean) + 1), mean, "k--", lw=1.2, label="persistence (o_t+k = o_t)")
         ax.set_yscale("log")
         ax.set_title(f"trained on {SETTING_TITLES[s]}")
         ax.set_xlabel("prediction step")
     axes[0][0].set_ylabel("MSE on held-out expert episodes")
     axes[0][0].legend(fontsize=7)
-    save_figure(fig, path)
+    save_figure(fig, path, world)
 
 
-def fig_curves(results, path):
+def fig_curves(results, path, world=None):
     """PPO learning curves: mean over seeds of the mean return of finished episodes."""
     plt = _plt()
     groups = by_model(results)
@@ -666,7 +932,7 @@ def fig_curves(results, path):
         ax.set_xlabel("environment steps")
         ax.legend(fontsize=7)
     axes[0][0].set_ylabel("episode return\n(mean; band: min-max over seeds)")
-    save_figure(fig, path)
+    save_figure(fig, path, world)
 
 
 def best_smawm_gif(results, out, path):
@@ -681,7 +947,8 @@ def best_smawm_gif(results, out, path):
     policy = ppo.ActorCritic.load(os.path.join(out, "models", best["id"] + ".policy.npz"),
                                   model.feature_extractor().dim, tuple(c["ppo"]["hidden"]))
     # one step more than an episode, so the benchmark does not auto-reset at its end
-    fx, bench = model.feature_extractor(), envs.Benchmark(num_envs=1, max_steps=envs.BENCH_STEPS + 1)
+    fx = model.feature_extractor()
+    bench = envs.Benchmark(num_envs=1, max_steps=envs.BENCH_STEPS + 1, physics=c["physics"])
     obs = bench.reset(seed=EVAL_SEED_BASE + c["seed"])
     positions, total = [bench.env.p_pos[0].copy()], 0.0
     for t in range(envs.BENCH_STEPS):
@@ -689,7 +956,7 @@ def best_smawm_gif(results, out, path):
         obs, r, done, info = bench.step(a)
         total += float(r[0])
         positions.append(bench.env.p_pos[0].copy())
-    envs.save_episode_gif(path, np.array(positions), goal=int(bench.env.goal[0]))
+    envs.save_episode_gif(path, np.array(positions), goal=int(bench.env.goal[0]), physics=c["physics"])
     return best["id"], total
 
 
@@ -698,25 +965,35 @@ def study_folder(out, name):
     return os.path.join(out, "studies", name)
 
 
-def planning_results(out):
-    """The planning study's MPC runs, if it has been run beside this sweep: their rows
-    join the main table (Table 1's PPO agents beside the MPC controllers)."""
-    return [r for r in load_results(study_folder(out, "planning")) if r["config"]["model"].startswith("mpc_")]
+def planning_results(out, physics):
+    """The planning study's MPC runs of this world, if it has been run beside this sweep:
+    their rows join the main table (Table 1's PPO agents beside the MPC controllers)."""
+    return [r for r in load_results(study_folder(out, "planning"))
+            if r["config"]["model"].startswith("mpc_") and r["config"].get("physics") == physics]
 
 
-def aggregate(out, gif=True):
-    """Table and figures from every result file in out/runs. Returns the markdown table."""
-    results = load_results(out)
+def aggregate(out, runs=None, gif=True):
+    """Table and figures from the result files of `runs` (default: the sweep OUT holds,
+    see sweep_plan); files in OUT/runs that the sweep did not plan are named and left out.
+    Returns the markdown table."""
+    runs = sweep_plan(out) if runs is None else runs
+    results, strays = planned_results(out, runs)
+    if strays:
+        print(f"[aggregate] left out {len(strays)} file(s) in {os.path.join(out, 'runs')} that this sweep did not "
+              f"plan or that do not match its config: {', '.join(strays[:6])}{' ...' if len(strays) > 6 else ''}",
+              flush=True)
     if not results:
-        raise SystemExit(f"no result files in {os.path.join(out, 'runs')}")
+        raise SweepMismatch(f"no result files of this sweep in {os.path.join(out, 'runs')}")
     t0 = time.perf_counter()
+    physics = results[0]["config"]["physics"]
     # the planning rows summarized apart: the sweep's CIs and p-values never depend on them
-    rows, pred = summarize(results) + summarize(planning_results(out)), prediction_summary(results)
-    md = write_tables(rows, pred, out)
-    steps = [("fig3_returns.png", lambda p: fig3_returns(results, p)),
-             ("fig4_params.png", lambda p: fig4_params(results, p)),
-             ("fig5_prediction_error.png", lambda p: fig5_prediction_error(pred, p)),
-             ("ppo_curves.png", lambda p: fig_curves(results, p))]
+    rows = summarize(results) + summarize(planning_results(out, physics))
+    pred = prediction_summary(results, out)
+    md = write_tables(rows, pred, out, physics, read_json(os.path.join(out, "environment.json")))
+    steps = [("fig3_returns.png", lambda p: fig3_returns(results, p, physics)),
+             ("fig4_params.png", lambda p: fig4_params(results, p, physics)),
+             ("fig5_prediction_error.png", lambda p: fig5_prediction_error(pred, p, physics)),
+             ("ppo_curves.png", lambda p: fig_curves(results, p, physics))]
     if gif:
         steps.append(("best_smawm_episode.gif", lambda p: best_smawm_gif(results, out, p)))
     for n, (name, draw) in enumerate(steps, 1):
@@ -737,11 +1014,11 @@ def aggregate(out, gif=True):
 #   action_encoding  the action id as one number ("index") or five ("onehot")
 #   four_agents      simple_tag (K = 4): SMAWM vs WM, 1-5-step error, parameter counts
 
-STUDY_FULL = dict(seeds=10, n_episodes=1000, heldout_episodes=100, eval_episodes=200,
+STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, eval_episodes=200,
                   ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={},
                   markov_seeds=10, markov_horizon=10, small_seeds=5, small_ppo=dict(total_steps=300_000),
                   small_sizes=(1000, 300, 100, 30), tag_horizon=5, planning_mpc={})
-STUDY_QUICK = dict(seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20, ppo=QUICK["ppo"],
+STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20, ppo=QUICK["ppo"],
                    smawm_train=dict(epochs=1), vae_train=dict(epochs=1), mdrnn_train=dict(epochs=1),
                    markov_seeds=2, markov_horizon=10, small_seeds=2,
                    small_ppo=dict(QUICK["ppo"], total_steps=16_384),
@@ -851,7 +1128,7 @@ def study_datasets(runs):
 def ci_text(x, rng, nd=2):
     """'mean [lo, hi]' with the 95% bootstrap CI over seeds."""
     x = np.asarray(x, np.float64)
-    lo, hi = bootstrap_ci(x, rng)
+    lo, hi = t_interval(x)
     return f"{x.mean():.{nd}f} [{fmt(lo, nd)}, {fmt(hi, nd)}]"
 
 
@@ -877,10 +1154,7 @@ def write_study_files(out, name, cols, rows, md):
     lines = [",".join(cols)] + [",".join(fmt(r[c], 5) if isinstance(r[c], float) else str(r[c]) for c in cols)
                                 for r in rows]
     for ext, text in (("csv", "\n".join(lines)), ("md", "\n".join(md))):
-        path = os.path.join(out, f"study_{name}.{ext}")
-        with open(path + ".tmp", "w") as f:
-            f.write(text + "\n")
-        os.replace(path + ".tmp", path)
+        write_atomic(os.path.join(out, f"study_{name}.{ext}"), text + "\n")
     return "\n".join(md)
 
 
@@ -921,7 +1195,7 @@ def report_markov(results, out):
                     continue
                 growth = e[:, H - 1] / e[:, min(3, H) - 1]
                 rows += [dict(setting=s, model=model, frames=frames, step=k + 1, mse=float(e[:, k].mean()),
-                              ci_lo=bootstrap_ci(e[:, k], rng)[0], ci_hi=bootstrap_ci(e[:, k], rng)[1],
+                              ci_lo=t_interval(e[:, k])[0], ci_hi=t_interval(e[:, k])[1],
                               n_seeds=len(e)) for k in range(H)]
                 md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | {frames} frame{'s' * (frames > 1)} | "
                           + " | ".join(ci_text(e[:, k - 1], rng, 3) for k in show) + f" | {ci_text(growth, rng, 1)} |")
@@ -947,7 +1221,7 @@ def report_markov(results, out):
                 if not e.size:
                     continue
                 k = np.arange(1, H + 1)
-                cis = np.array([bootstrap_ci(col, rng, 2000) for col in e.T])
+                cis = np.array([t_interval(col) for col in e.T])
                 ax.plot(k, e.mean(0), "o-" if frames == 1 else "s--", ms=3, color=STUDY_COLORS[(model, frames)],
                         label=f"{MODEL_TITLES[model]}, {frames} frame{'s' * (frames > 1)}")
                 ax.fill_between(k, cis[:, 0], cis[:, 1], color=STUDY_COLORS[(model, frames)], alpha=0.2)
@@ -1009,8 +1283,8 @@ def report_small_sample(results, out):
             wr, mr = seed_means(w), seed_means(m)
             we, me = pred_errors(w)[:, 0], pred_errors(m)[:, 0]
             for model, ret, err in (("wm", wr, we), ("smawm", mr, me)):
-                lo, hi = bootstrap_ci(ret, rng)
-                elo, ehi = bootstrap_ci(err, rng)
+                lo, hi = t_interval(ret)
+                elo, ehi = t_interval(err)
                 rows.append(dict(setting=s, n_episodes=n, model=model, n_seeds=len(ret), return_mean=float(ret.mean()),
                                  return_lo=lo, return_hi=hi, pred1=float(err.mean()), pred1_lo=elo, pred1_hi=ehi,
                                  seeds_returns=" ".join(f"{v:.2f}" for v in ret)))
@@ -1028,7 +1302,7 @@ def report_small_sample(results, out):
                 continue
             for ax, vals in ((axes[0][0], [seed_means(g[(s, n, model)]) for n in ns]),
                              (axes[0][1], [pred_errors(g[(s, n, model)])[:, 0] for n in ns])):
-                cis = np.array([bootstrap_ci(v, rng, 2000) for v in vals])
+                cis = np.array([t_interval(v) for v in vals])
                 ax.plot(ns, [v.mean() for v in vals], "o" + ls, color=COLORS[model],
                         label=f"{MODEL_TITLES[model]}, {SETTING_TITLES[s]}")
                 ax.fill_between(ns, cis[:, 0], cis[:, 1], color=COLORS[model], alpha=0.15)
@@ -1056,7 +1330,7 @@ def small_sample_finding(g, sizes, rng):
             mr, wr = seed_means(g[(s, n, "smawm")]), seed_means(g[(s, n, "wm")])
             me, we = pred_errors(g[(s, n, "smawm")])[:, 0], pred_errors(g[(s, n, "wm")])[:, 0]
             adv[n] = (mr.mean() - wr.mean(), permutation_test(mr, wr, rng))
-            lo, hi = bootstrap_ci(mr - wr, rng)     # seed s of both models: the same evaluation episodes
+            lo, hi = t_interval(mr - wr)     # seed s of both models: the same evaluation episodes
             cells.append(f"{n}: {adv[n][0]:+.1f} [{lo:+.1f}, {hi:+.1f}] ({p_text(adv[n][1])}; 1-step MSE "
                          f"{me.mean():.3f} vs {we.mean():.3f}, {p_text(permutation_test(me, we, rng))})")
         small, large = min(ns), max(ns)
@@ -1085,7 +1359,7 @@ def report_action_encoding(results, out):
             if not grp:
                 continue
             ret, e = seed_means(grp), pred_errors(grp)
-            lo, hi = bootstrap_ci(ret, rng)
+            lo, hi = t_interval(ret)
             rows.append(dict(model=model, encoding=enc, n_params=int(grp[0]["n_params"]), n_seeds=len(ret),
                              return_mean=float(ret.mean()), return_lo=lo, return_hi=hi,
                              **{f"mse_step{k + 1}": float(e[:, k].mean()) for k in range(H)}))
@@ -1112,11 +1386,11 @@ def report_action_encoding(results, out):
         label = f"{MODEL_TITLES[model]}, {enc}"
         ret = seed_means(grp)
         axes[0][0].scatter(np.full(len(ret), k), ret, s=10, alpha=0.5, color=color)
-        lo, hi = bootstrap_ci(ret, rng)
+        lo, hi = t_interval(ret)
         axes[0][0].errorbar([k], [ret.mean()], yerr=[[ret.mean() - lo], [hi - ret.mean()]] if len(ret) > 1 else None,
                             fmt="o", capsize=3, color=color, label=label)
         e = pred_errors(grp)
-        cis = np.array([bootstrap_ci(col, rng, 2000) for col in e.T])
+        cis = np.array([t_interval(col) for col in e.T])
         steps = np.arange(1, H + 1)
         axes[0][1].plot(steps, e.mean(0), "o-" if enc == "index" else "s--", ms=3, color=color, label=label)
         axes[0][1].fill_between(steps, cis[:, 0], cis[:, 1], color=color, alpha=0.2)
@@ -1185,7 +1459,7 @@ def report_four_agents(results, out):
             continue
         e = pred_errors(grp)
         for k in range(H):
-            lo, hi = bootstrap_ci(e[:, k], rng)
+            lo, hi = t_interval(e[:, k])
             rows.append(dict(model=model, n_params=int(grp[0]["n_params"]), n_seeds=len(e), step=k + 1,
                              mse=float(e[:, k].mean()), ci_lo=lo, ci_hi=hi))
         md.append(f"| {MODEL_TITLES[model]} | {grp[0]['n_params']} | {len(e)} | "
@@ -1203,7 +1477,7 @@ def report_four_agents(results, out):
         if not grp:
             continue
         e = pred_errors(grp)
-        cis = np.array([bootstrap_ci(col, rng, 2000) for col in e.T])
+        cis = np.array([t_interval(col) for col in e.T])
         steps = np.arange(1, H + 1)
         ax.plot(steps, e.mean(0), "o-", color=COLORS[model],
                 label=f"{MODEL_TITLES[model]} ({grp[0]['n_params']} parameters)")
@@ -1218,7 +1492,7 @@ def report_four_agents(results, out):
                              rows, md)
 
 
-# --- planning (issue 7): the opponent model and MPC with SMAWM or the simulator ---
+# --- planning: the opponent model and MPC with SMAWM or the simulator ---
 # mpc_sim          MPC with the true simulator as its model (the upper bound at that horizon)
 # mpc_smawm        MPC with an SMAWM trained with its opponent model (others' actions predicted)
 # mpc_smawm_none   the same model, the others' actions held at "none"
@@ -1248,7 +1522,7 @@ def plan_planning(budget):
     runs = []
     for seed in range(budget["seeds"]):
         runs.append(dict(model="mpc_sim", setting="-", seed=seed, mpc=mpc_cfg,
-                         eval_episodes=budget["eval_episodes"]))
+                         eval_episodes=budget["eval_episodes"], budget=budget["name"], physics=budget["physics"]))
         for setting in SETTINGS:
             data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
             heldout = _heldout(budget, PLANNING_HORIZON, setting=setting)
@@ -1297,9 +1571,9 @@ def execute_planning_run(run, out, result, eval_seed):
     c, rid = run["config"], run["id"]
     t0 = time.perf_counter()
     if c["model"] == "mpc_sim":
-        model_for_mpc = mpc.SimulatorModel(seed=c["seed"])
+        model_for_mpc = mpc.SimulatorModel(seed=c["seed"])            # plans in the benchmark's own world
     else:                          # train the run's world model (the WM or an SMAWM with its opponent head)
-        raw = get_dataset(out, c["data"]["setting"], c["data"]["n_episodes"], c["data"]["seed"])
+        raw = get_dataset(out, c["data"]["setting"], c["data"]["n_episodes"], c["data"]["seed"], c["physics"])
         model, hist = (train_wm if c["model"] == "mpc_wm" else train_smawm_run)(c, model_data(raw), rid)
         if c["model"] != "mpc_wm":
             model.save(os.path.join(out, "models", rid + ".model.npz"))
@@ -1312,10 +1586,9 @@ def execute_planning_run(run, out, result, eval_seed):
                          mpc.SMAWMModel(model, "expected" if c["model"] == "mpc_smawm" else "none", seed=c["seed"]))
     t1 = time.perf_counter()
     controller = mpc.MPC(model_for_mpc, mpc.MPCConfig(**{**c["mpc"], "seed": c["seed"]}))
-    returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed)
+    returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed, physics=c["physics"])
     result["times"]["planning"] = time.perf_counter() - t1
-    mean, ci = envs.mean_ci(returns)
-    result["eval"] = {"mean": mean, "ci95": ci, "returns": returns.tolist()}
+    result["eval"] = eval_result(returns, c["eval_episodes"], eval_seed, c["physics"])
     result.setdefault("n_params", 0)
     return finish_run(out, result, t0)
 
@@ -1326,14 +1599,14 @@ def measure_others(c, out, result, opp, raw, t0):
     result["wm_baseline_history"] = jsonable(wm_hist)
     result["n_params_wm"] = int(wm.param_breakdown()["total"])
     h = c["heldout"]
-    heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"])
+    heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"], c["physics"])
     result["opponent"] = opponent_accuracy(opp, raw["actions"], heldout)
     result["kstep"] = {name: {cond: prediction_error(fn, heldout, h["horizon"])
                               for cond, fn in others_predictors(opp, model).items()}
                        for name, model in (("smawm", opp), ("wm", wm))}
     sens = {k: v for k, v in c["sensitivity"].items() if k != "models"}
     planners = {"smawm": mpc.SMAWMModel(opp, "expected"), "wm": mpc.WMModel(wm)}
-    result["sensitivity"] = {name: mpc.action_sensitivity(planners[name], seed=c["seed"], **sens)
+    result["sensitivity"] = {name: mpc.action_sensitivity(planners[name], seed=c["seed"], physics=c["physics"], **sens)
                              for name in c["sensitivity"]["models"]}
     result["eval"] = None
     return finish_run(out, result, t0)
@@ -1375,7 +1648,7 @@ def planning_returns_md(g, measured, rng):
         if model not in PLANNING_TITLES:
             continue
         x = np.array([r["eval"]["mean"] for r in grp])
-        lo, hi = bootstrap_ci(x, rng)
+        lo, hi = t_interval(x)
         t = np.mean([r["times"]["planning"] for r in grp])
         rows.append(dict(kind="return", model=model, setting=setting, n_seeds=len(x), what="return",
                          mean=float(x.mean()), ci_lo=lo, ci_hi=hi))
@@ -1391,7 +1664,7 @@ def opponent_md(g, measured, rng):
         for i, agent in enumerate(grp[0]["opponent"]["agents"]):
             acc = np.array([r["opponent"]["accuracy"][i] for r in grp])
             base = np.array([r["opponent"]["majority"][i] for r in grp])
-            lo, hi = bootstrap_ci(acc, rng)
+            lo, hi = t_interval(acc)
             rows.append(dict(kind="opponent", model="smawm", setting=setting, n_seeds=len(acc),
                              what=f"accuracy {agent}", mean=float(acc.mean()), ci_lo=lo, ci_hi=hi))
             md.append(f"| {setting} | {agent} | {ci_text(acc, rng, 3)} | {base.mean():.3f} |")
@@ -1416,7 +1689,7 @@ def others_kstep_md(g, measured, rng):
                 md.append(f"| {setting} | {CONDITION_TITLES[cond]} | {MODEL_TITLES[name]} | "
                           + " | ".join(ci_text(e[:, k - 1], rng, 4) for k in show) + " |")
                 for k in range(e.shape[1]):
-                    lo, hi = bootstrap_ci(e[:, k], rng, 2000)
+                    lo, hi = t_interval(e[:, k])
                     rows.append(dict(kind=f"kstep_{cond}", model=name, setting=setting, n_seeds=len(e),
                                      what=f"step {k + 1}", mean=float(e[:, k].mean()), ci_lo=lo, ci_hi=hi))
     return md, rows
@@ -1439,7 +1712,7 @@ def sensitivity_md(g, measured, rng):
             md.append(f"| {setting} | {MODEL_TITLES[name]} | " + " | ".join(ci_text(v, rng, 3) for v in vals.values())
                       + " |")
             for k, v in vals.items():
-                lo, hi = bootstrap_ci(v, rng)
+                lo, hi = t_interval(v)
                 rows.append(dict(kind="sensitivity", model=name, setting=setting, n_seeds=len(v), what=k,
                                  mean=float(v.mean()), ci_lo=lo, ci_hi=hi))
     return md, rows
@@ -1466,7 +1739,7 @@ def planning_finding(g, rng):
         if not (a and b):
             continue
         xa, xb = ret(a), ret(b)
-        lo, hi = bootstrap_ci(xa - xb, rng)
+        lo, hi = t_interval(xa - xb)
         text = (f"{setting}: MPC-SMAWM {xa.mean():.1f} with the opponent model, {xb.mean():.1f} with the "
                 f"others at 'none' (paired difference {xa.mean() - xb.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}], "
                 f"{p_text(paired_permutation_test(xa - xb, rng))})")
@@ -1545,7 +1818,7 @@ def planning_figure(g, out, rng):
             if (model, setting) not in g:
                 continue
             x = np.array([r["eval"]["mean"] for r in g[(model, setting)]])
-            lo, hi = bootstrap_ci(x, rng, 2000)
+            lo, hi = t_interval(x)
             pos = i + (k - (len(PLANNING_MODELS) - 1) / 2) * width
             ax1.bar(pos, x.mean(), width, color=colors[model], label=MODEL_TITLES[model] if i == 0 else None)
             if np.isfinite(lo):
@@ -1583,27 +1856,45 @@ STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_s
 def cmd_study(args):
     """Plan a study's runs, run what is not finished, write its table, CSV and figure."""
     plan, report = STUDIES[args.name]
-    out = args.study_out or study_folder(MAIN_OUT, args.name)
-    if args.fresh and os.path.isdir(out):
-        import shutil
-        shutil.rmtree(out)
-    os.makedirs(os.path.join(out, "models"), exist_ok=True)
+    main_out = args.out or default_out(args.physics, args.quick)
+    out = args.study_out or study_folder(main_out, args.name)
+    budget = in_world(STUDY_QUICK if args.quick else STUDY_FULL, args.physics)
     t_start = time.perf_counter()
-    runs = plan(STUDY_QUICK if args.quick else STUDY_FULL)
+    runs = plan(budget)
+    code = prepare_folder(out, dict(kind=f"study {args.name}", budget=budget["name"], physics=args.physics),
+                          args.fresh, lambda: shutil.rmtree(out))
+    if code:
+        return code
     need = study_datasets(runs)
     for n, (setting, n_ep, seed, scenario) in enumerate(need, 1):    # made once, before the workers read them
-        get_dataset(out, setting, n_ep, seed, scenario)
-    print(f"[study {args.name}] {len(need)} datasets ready", flush=True)
+        get_dataset(out, setting, n_ep, seed, args.physics, scenario)
+    print(f"[study {args.name}] {len(need)} datasets ready ({args.physics} physics)", flush=True)
     done, failures = run_sweep(runs, out, args.workers)
     results = [done[r["id"]] for r in runs if r["id"] in done]
     if results:
         print(report(results, out))
     print(f"\n[study {args.name}] wall time {fmt_time(time.perf_counter() - t_start)}; "
           f"study_{args.name}.md / .csv / .png in {out}/")
-    if args.name == "planning" and args.study_out is None and load_results(MAIN_OUT):
-        aggregate(MAIN_OUT, gif=False)                      # the MPC rows join the main table
-        print(f"[study planning] MPC rows added to {os.path.join(MAIN_OUT, 'table.md')}")
+    if args.name == "planning" and args.study_out is None and os.path.exists(os.path.join(main_out, "sweep.json")):
+        aggregate(main_out, gif=False)                      # the MPC rows join the main table
+        print(f"[study planning] MPC rows added to {os.path.join(main_out, 'table.md')}")
     return report_failures(failures)
+
+
+def prepare_folder(out, sweep, fresh, clear):
+    """--fresh, create OUT, claim it for this sweep: 0, or 2 after one clear line on stderr."""
+    try:
+        if fresh and os.path.isdir(out):
+            clear()
+        os.makedirs(os.path.join(out, "models"), exist_ok=True)
+        claim_folder(out, sweep)
+    except SweepMismatch as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"error: --out: cannot use {out!r} as a results folder: {e.strerror or e}", file=sys.stderr)
+        return 2
+    return 0
 
 
 # ----------------------------------------------------------------------------------
@@ -1683,6 +1974,9 @@ def parse_seeds(text):
         raise argparse.ArgumentTypeError(f"expected a count (10) or a list (0,3,7), got {text!r}") from None
     if not seeds or min(seeds) < 0:
         raise argparse.ArgumentTypeError(f"need at least one seed, all >= 0, got {text!r}")
+    if len(set(seeds)) < len(seeds):
+        twice = sorted({s for s in seeds if seeds.count(s) > 1})
+        raise argparse.ArgumentTypeError(f"seeds {twice} given more than once in {text!r}")
     return seeds
 
 
@@ -1698,7 +1992,6 @@ def positive_int(text):
 
 def clear_sweep(out):
     """--fresh: delete the sweep's files in out, but keep out/studies (hours of other runs)."""
-    import shutil
     for name in os.listdir(out) if os.path.isdir(out) else []:
         if name != "studies":
             path = os.path.join(out, name)
@@ -1706,39 +1999,51 @@ def clear_sweep(out):
 
 
 def run_experiment(args):
-    out = args.out
-    if args.fresh:
-        clear_sweep(out)
-    os.makedirs(os.path.join(out, "models"), exist_ok=True)
-    budget = QUICK if args.quick else FULL
+    out = args.out or default_out(args.physics, args.quick)
+    budget = in_world(QUICK if args.quick else FULL, args.physics)
     seeds = args.seeds if args.seeds is not None else ([0, 1] if args.quick else list(range(10)))
+    sweep = dict(kind="sweep", budget=budget["name"], physics=args.physics, seeds=seeds, settings=list(args.settings))
+    code = prepare_folder(out, sweep, args.fresh, lambda: clear_sweep(out))
+    if code:
+        return code
     t_start = time.perf_counter()
+    print(f"[sweep] {budget['name']} budget, {args.physics} physics ({PHYSICS_SOURCES[args.physics]}); "
+          f"results in {out}/", flush=True)
+    write_json_atomic(os.path.join(out, "environment.json"), machine_info())
     # stage 1: datasets, generated once and verified on every later load
     needed = [(s, budget["n_episodes"], DATA_SEEDS[s]) for s in args.settings]
     needed.append(("expert", budget["heldout_episodes"], HELDOUT_SEED))
     for n, (setting, n_ep, seed) in enumerate(needed, 1):
         t0 = time.perf_counter()
-        get_dataset(out, setting, n_ep, seed)
+        get_dataset(out, setting, n_ep, seed, args.physics)
         print(f"[datasets] {n}/{len(needed)} {setting} {n_ep}x{envs.BENCH_STEPS} (seed {seed}) "
               f"ready in {fmt_time(time.perf_counter() - t0)}", flush=True)
     # stage 2: the runs (this shard's share of them)
     runs = plan_runs(args.settings, seeds, budget)
     i, n = args.shard
-    runs = runs[i::n]
-    done, failures = run_sweep(runs, out, args.workers)
+    done, failures = run_sweep(runs[i::n], out, args.workers)
     t_runs = time.perf_counter() - t_start
-    # stage 3: the table and figures from every result in the folder
-    md = aggregate(out)
-    print(md)
+    # stage 3: the table and figures from the planned runs that are finished
+    code = 0
+    try:
+        print(aggregate(out, runs))
+    except Exception as e:                  # reported, and the failed runs below are not hidden by it
+        print(f"error: aggregate failed: {type(e).__name__}: {e}", file=sys.stderr)
+        code = 1
     peak_mb = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                   resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
     print(f"\nwall time {fmt_time(time.perf_counter() - t_start)} (runs {fmt_time(t_runs)}); "
           f"peak memory of one process {peak_mb:.0f} MB; results in {out}/")
-    return report_failures(failures)
+    return max(code, report_failures(failures))
 
 
 def cmd_aggregate(args):
-    print(aggregate(args.out))
+    out = args.out or default_out(args.physics, args.quick)
+    try:
+        print(aggregate(out))
+    except (SweepMismatch, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -1752,7 +2057,11 @@ def main(argv=None):
                         help="comma-separated dataset settings to run (default: random,spurious,expert)")
     parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1,
                         help="worker processes, each with one BLAS thread (default: all cores)")
-    parser.add_argument("--out", default=MAIN_OUT, help=f"results folder (default: {MAIN_OUT})")
+    parser.add_argument("--physics", choices=envs.PHYSICS, default=envs.DEFAULT_PHYSICS,
+                        help="the integration order: 'paper' (PettingZoo <= 1.22, the paper's world; default) "
+                             "or 'mpe2' (PettingZoo >= 1.23 and MPE2)")
+    parser.add_argument("--out", default=None,
+                        help="results folder (default: results/PHYSICS, or results/quick/PHYSICS with --quick)")
     parser.add_argument("--fresh", action="store_true", help="delete the sweep's results first (OUT/studies is kept)")
     parser.add_argument("--shard", type=parse_shard, default=(0, 1),
                         help="i/n: run only every n-th run of the sweep, starting at i (SLURM arrays)")
@@ -1763,13 +2072,16 @@ def main(argv=None):
     params = sub.add_parser("params", help="every model's parameter breakdown")
     params.set_defaults(func=cmd_params)
     agg = sub.add_parser("aggregate", help="build the table and figures from the result files in --out")
-    agg.add_argument("--out", default=argparse.SUPPRESS, help="the folder holding runs/*.json (default: results)")
+    agg.add_argument("--out", default=argparse.SUPPRESS,
+                     help="the folder holding runs/*.json (default: results/PHYSICS)")
+    agg.add_argument("--physics", choices=envs.PHYSICS, default=argparse.SUPPRESS, help="which world's default folder")
     agg.set_defaults(func=cmd_aggregate)
     study = sub.add_parser("study", help="one of the follow-up studies: " + ", ".join(STUDIES))
     study.add_argument("name", choices=list(STUDIES))
     study.add_argument("--quick", action="store_true", default=argparse.SUPPRESS, help="tiny: a smoke run")
     study.add_argument("--out", dest="study_out", default=None,
-                       help="results folder (default: results/studies/NAME)")
+                       help="results folder (default: results/PHYSICS/studies/NAME)")
+    study.add_argument("--physics", choices=envs.PHYSICS, default=argparse.SUPPRESS, help="the world (default: paper)")
     study.add_argument("--workers", type=positive_int, default=argparse.SUPPRESS,
                        help="worker processes (default: all cores)")
     study.add_argument("--fresh", action="store_true", default=argparse.SUPPRESS,

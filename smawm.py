@@ -23,6 +23,8 @@ state back to an observation. Encoder, transition and decoder are trained jointl
 with every backward pass written out by hand. The agent's features are the 15 values
 of s_t. SMAWMConfig / SMAWM (loss, encode, transition, decode, predict, save, load),
 TrainConfig / train_smawm, transitions, plot_history; benchmark() at the very end.
+Autoencoder / train_autoencoder: the control without the transition, the same encoder
+and decoder trained on MSE(o_t, dec(s_t)) alone (SMAWM is built on it).
 
 Initialization: Linear layers use PyTorch's default, W, b ~ U(-1/sqrt(fan_in), +1/sqrt(fan_in));
 `init="orthogonal"` gives orthogonal weights with a gain and zero biases (what PPO wants).
@@ -532,6 +534,7 @@ N_ACTIONS = 5                  # MPE's discrete actions: none, left, right, down
 LEARNER_COLS = slice(8, 18)    # agent_0's 10 values in a dataset's 28-value joint observation
 ACTION_ENCODINGS = ("index", "onehot")
 SMAWM_KIND = "smawm"           # the `kind` written into saved parameter files
+AE_KIND = "smawm_ae"           # ... and for the autoencoder control
 
 
 @dataclass(frozen=True)
@@ -620,37 +623,54 @@ def _check_actions(a, name, shape, n_actions):
     return a
 
 
-class SMAWM:
-    """The world model: parameters in one Params `P`, the four networks as MLPs.
+def smawm_encoder(cfg):
+    """o_t (B, obs_dim) -> s_t (B, K*D): obs_dim -> hidden... -> K*D"""
+    return MLP("enc", (cfg.obs_dim, *cfg.hidden, cfg.n_agents * cfg.latent_dim))
 
-    model = SMAWM(SMAWMConfig(), seed=0)            float32 for training
-    model = SMAWM(cfg, seed=0, dtype=np.float64)    for gradient checks
+
+def smawm_decoder(cfg):
+    """s (B, K*D) -> o_hat (B, obs_dim): K*D -> hidden... -> obs_dim"""
+    return MLP("dec", (cfg.n_agents * cfg.latent_dim, *cfg.hidden, cfg.obs_dim))
+
+
+class Autoencoder:
+    """SMAWM's encoder and decoder on their own, trained on reconstruction alone:
+
+        s_t = enc(o_t)  (B, K*D),    loss = MSE(o_t, dec(s_t))
+
+    A control for SMAWM: the same networks of the same sizes (an SMAWMConfig's obs_dim,
+    hidden, n_agents and latent_dim; its transition fields are unused), by default
+    encoder 425 + decoder 420 = 845 parameters, but no transition and no prediction
+    term. If the agent does as well on its features s_t (15 values) as on SMAWM's, the
+    GNN transition and the prediction loss did nothing for the agent.
+
+    SMAWM below is this class plus the transition; both share encode, decode, the
+    feature extractor and save / load. The encoder's initial weights equal those of an
+    SMAWM with the same seed (it draws first from the same generator).
+    model = Autoencoder(SMAWMConfig(), seed=0)      float32 for training
     """
+    KIND = AE_KIND
+    OBJECTIVE = "recon"           # recorded as history["objective"] by fit()
 
     def __init__(self, cfg=SMAWMConfig(), seed=0, dtype=np.float32):
         if not isinstance(cfg, SMAWMConfig):
             raise ValueError(f"cfg: expected an SMAWMConfig, got {type(cfg).__name__}")
         self.cfg = cfg
-        K, D, M = cfg.n_agents, cfg.latent_dim, cfg.message_dim
-        self.enc = MLP("enc", (cfg.obs_dim, *cfg.hidden, K * D))
-        self.edge = MLP("edge", (2 * D, *cfg.gnn_hidden, M))
-        self.node = MLP("node", (D + cfg.action_dim + M, *cfg.gnn_hidden, D))
-        self.dec = MLP("dec", (K * D, *cfg.hidden, cfg.obs_dim))
-        self.nets = {"encoder": self.enc, "edge": self.edge, "node": self.node, "decoder": self.dec}
+        self.nets = self._networks(cfg)
+        self.enc, self.dec = self.nets["encoder"], self.nets["decoder"]
         self.P = Params(merge_shapes(*(net.shapes() for net in self.nets.values())), dtype)
         rng = np.random.default_rng(seed)
-        for net in self.nets.values():
+        for net in self.nets.values():              # in this order: the init is part of the model
             net.init(self.P, rng)                   # PyTorch's default Linear init
-        # The graph, built once. Pair p = (sender[p] -> receiver[p]), sorted by receiver:
-        # pairs K-1 apart share a receiver, and by_sender reorders them to share a sender.
-        self.receiver = np.repeat(np.arange(K), K - 1)                          # (P,)
-        self.sender = np.array([i for j in range(K) for i in range(K) if i != j])  # (P,)
-        self.by_sender = np.argsort(self.sender, kind="stable")                 # (P,)
+
+    @staticmethod
+    def _networks(cfg):
+        return {"encoder": smawm_encoder(cfg), "decoder": smawm_decoder(cfg)}
 
     # --- sizes ---------------------------------------------------------------------
 
     def param_breakdown(self):
-        """{"encoder": 425, "edge": 370, "node": 375, "decoder": 420, "total": 1590}"""
+        """{network: parameters, ..., "total": their sum}; here {"encoder": 425, "decoder": 420, "total": 845}"""
         counts = {name: net.n_params() for name, net in self.nets.items()}
         counts["total"] = sum(counts.values())
         assert counts["total"] == self.P.flat.size
@@ -661,11 +681,132 @@ class SMAWM:
 
     def _describe_parts(self):
         c, cfg = self.param_breakdown(), self.cfg
+        return (f"Autoencoder (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}; no transition): "
+                f"encoder {c['encoder']} + decoder {c['decoder']}")
+
+    # --- the loss, forward and backward ------------------------------------------
+
+    def _forward(self, obs, a=None, next_obs=None):
+        """MSE(o_t, dec(enc(o_t))) on a checked obs (B, obs_dim). a and next_obs, which
+        the training loop passes to every model, are not used: there is no prediction.
+        -> (reconstruction term, prediction term = 0.0, cache)"""
+        s, c_enc = self.enc.forward(self.P, obs)                     # (B, K*D)
+        o_hat, c_dec = self.dec.forward(self.P, s)                   # (B, obs_dim)
+        recon, d_o_hat = mse_loss(o_hat, obs)
+        return recon, 0.0, (c_enc, c_dec, d_o_hat)
+
+    def _backward(self, cache):
+        """Add the gradient of the reconstruction loss into P.grad."""
+        c_enc, c_dec, d_o_hat = cache
+        ds = self.dec.backward(self.P, d_o_hat, c_dec)               # (B, K*D)
+        self.enc.backward(self.P, ds, c_enc, need_dx=False)
+
+    def _loss(self, obs, a=None, next_obs=None):
+        """Forward and backward on checked arrays; P.grad is overwritten.
+        -> (loss, reconstruction term, prediction term)"""
+        self.P.zero_grad()
+        recon, pred, cache = self._forward(obs, a, next_obs)
+        self._backward(cache)
+        return recon + pred, recon, pred
+
+    # --- public API ----------------------------------------------------------------
+
+    def loss(self, obs):
+        """obs (B, obs_dim) -> (MSE(o_t, dec(enc(o_t))), P.grad). Forward AND backward."""
+        total, recon, _ = self._loss(_check_obs(obs, "obs", self.cfg.obs_dim, self.P.dtype))
+        self.terms = {"recon": recon}
+        return total, self.P.grad
+
+    def encode(self, obs):
+        """obs (B, obs_dim) -> s (B, K*D): the agent-factored state, the agent's features."""
+        obs = _check_obs(obs, "obs", self.cfg.obs_dim, self.P.dtype)
+        return self.enc.forward(self.P, obs)[0]
+
+    def _check_state(self, s):
+        s = np.asarray(s)
+        KD = self.cfg.n_agents * self.cfg.latent_dim
+        if s.ndim != 2 or s.shape[1] != KD:
+            raise ValueError(f"s: expected shape (B, {KD}), got {s.shape}")
+        return s.astype(self.P.dtype, copy=False)
+
+    def decode(self, s):
+        """s (B, K*D) -> predicted observation (B, obs_dim)"""
+        return self.dec.forward(self.P, self._check_state(s))[0]
+
+    def _check_predict(self, obs0, actions):
+        """The arguments of predict: obs0 (B, obs_dim), joint actions (B, k, K) ids."""
+        obs0 = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype)
+        actions = np.asarray(actions)
+        if actions.ndim != 3:
+            raise ValueError(f"actions: expected shape (B, k, {self.cfg.n_agents}), got {actions.shape}")
+        B, k = obs0.shape[0], actions.shape[1]
+        return obs0, _check_actions(actions, "actions", (B, k, self.cfg.n_agents), self.cfg.n_actions)
+
+    def predict(self, obs0, actions):
+        """"Nothing moves", seen through the autoencoder's own reconstruction: it has no
+        transition, so its prediction of every later observation is dec(enc(o_0)).
+        The actions are checked as SMAWM.predict checks them, then ignored.
+        obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
+        obs0, actions = self._check_predict(obs0, actions)
+        o_hat = self.decode(self.encode(obs0))                       # (B, obs_dim)
+        return np.repeat(o_hat[:, None], actions.shape[1], axis=1)   # (B, k, obs_dim)
+
+    def feature_extractor(self):
+        """The frozen encoder as PPO's feature extractor (dim, reset, __call__, observe)."""
+        return SMAWMFeatures(self)
+
+    # --- saving --------------------------------------------------------------------
+
+    def save(self, path):
+        save_params(path, self.P, self.KIND, asdict(self.cfg))
+
+    @classmethod
+    def load(cls, path, cfg=SMAWMConfig()):
+        """A model from a file written by save(); refuses another kind, config or shapes."""
+        P = load_params(path, cls.KIND, asdict(cfg))
+        model = cls(cfg, dtype=P.dtype)
+        if list(P.shapes.items()) != list(model.P.shapes.items()):     # names, shapes AND their order
+            raise ValueError(f"{path}: parameter shapes {P.shapes} do not match the model's {model.P.shapes}")
+        model.P.flat[...] = P.flat
+        return model
+
+
+class SMAWM(Autoencoder):
+    """The world model: the autoencoder above plus the GNN transition, trained on both
+    terms. param_breakdown() of the default config: {"encoder": 425, "edge": 370,
+    "node": 375, "decoder": 420, "total": 1590}.
+
+    model = SMAWM(SMAWMConfig(), seed=0)            float32 for training
+    model = SMAWM(cfg, seed=0, dtype=np.float64)    for gradient checks
+    """
+    KIND = SMAWM_KIND
+    OBJECTIVE = "joint"
+
+    def __init__(self, cfg=SMAWMConfig(), seed=0, dtype=np.float32):
+        super().__init__(cfg, seed, dtype)
+        self.edge, self.node = self.nets["edge"], self.nets["node"]
+        # The graph, built once. Pair p = (sender[p] -> receiver[p]), sorted by receiver:
+        # pairs K-1 apart share a receiver, and by_sender reorders them to share a sender.
+        K = cfg.n_agents
+        self.receiver = np.repeat(np.arange(K), K - 1)                          # (P,)
+        self.sender = np.array([i for j in range(K) for i in range(K) if i != j])  # (P,)
+        self.by_sender = np.argsort(self.sender, kind="stable")                 # (P,)
+
+    @staticmethod
+    def _networks(cfg):
+        D, M = cfg.latent_dim, cfg.message_dim
+        return {"encoder": smawm_encoder(cfg),
+                "edge": MLP("edge", (2 * D, *cfg.gnn_hidden, M)),
+                "node": MLP("node", (D + cfg.action_dim + M, *cfg.gnn_hidden, D)),
+                "decoder": smawm_decoder(cfg)}
+
+    def _describe_parts(self):
+        c, cfg = self.param_breakdown(), self.cfg
         return (f"SMAWM (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}, "
                 f"gnn {cfg.gnn_hidden}, actions {cfg.action_encoding}): encoder {c['encoder']} + "
                 f"edge {c['edge']} + node {c['node']} + decoder {c['decoder']}")
 
-    # --- the three parts, forward and backward -----------------------------------
+    # --- the transition, forward and backward --------------------------------------
 
     def _to_nodes(self, s_flat):
         """(B, K*D) -> (K, B, D). Always a view (it only splits one axis): writing into
@@ -752,14 +893,6 @@ class SMAWM:
             ds_flat += extra_ds
         self.enc.backward(self.P, ds_flat, c_enc, need_dx=False)
 
-    def _loss(self, obs, a, next_obs):
-        """Forward and backward on checked arrays; P.grad is overwritten.
-        -> (loss, reconstruction term, prediction term)"""
-        self.P.zero_grad()
-        recon, pred, cache = self._forward(obs, a, next_obs)
-        self._backward(cache)
-        return recon + pred, recon, pred
-
     def _check_batch(self, obs, actions, next_obs=None):
         cfg = self.cfg
         obs = _check_obs(obs, "obs", cfg.obs_dim, self.P.dtype)
@@ -779,18 +912,6 @@ class SMAWM:
         self.terms = {"recon": recon, "pred": pred}
         return total, self.P.grad
 
-    def encode(self, obs):
-        """obs (B, obs_dim) -> s (B, K*D): the agent-factored state, the agent's features."""
-        obs = _check_obs(obs, "obs", self.cfg.obs_dim, self.P.dtype)
-        return self.enc.forward(self.P, obs)[0]
-
-    def _check_state(self, s):
-        s = np.asarray(s)
-        KD = self.cfg.n_agents * self.cfg.latent_dim
-        if s.ndim != 2 or s.shape[1] != KD:
-            raise ValueError(f"s: expected shape (B, {KD}), got {s.shape}")
-        return s.astype(self.P.dtype, copy=False)
-
     def transition(self, s, actions):
         """s (B, K*D), actions (B, K) ints -> s_{t+1} = s + delta_s, (B, K*D)"""
         s = self._check_state(s)
@@ -800,19 +921,11 @@ class SMAWM:
         np.add(self._to_nodes(s), delta_s, out=self._to_nodes(s_next))
         return s_next
 
-    def decode(self, s):
-        """s (B, K*D) -> predicted observation (B, obs_dim)"""
-        return self.dec.forward(self.P, self._check_state(s))[0]
-
     def predict(self, obs0, actions):
         """Open-loop rollout in latent space: encode o_0 once, step the transition with
         each joint action, decode every step. obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
-        obs0 = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype)
-        actions = np.asarray(actions)
-        if actions.ndim != 3:
-            raise ValueError(f"actions: expected shape (B, k, {self.cfg.n_agents}), got {actions.shape}")
+        obs0, actions = self._check_predict(obs0, actions)
         B, k = obs0.shape[0], actions.shape[1]
-        actions = _check_actions(actions, "actions", (B, k, self.cfg.n_agents), self.cfg.n_actions)
         s = self.encode(obs0)
         states = []
         for t in range(k):                                           # a loop over time steps
@@ -823,28 +936,9 @@ class SMAWM:
         o_hat = self.decode(np.concatenate(states))                  # (k*B, obs_dim), one call
         return o_hat.reshape(k, B, -1).transpose(1, 0, 2)            # (B, k, obs_dim)
 
-    def feature_extractor(self):
-        """The frozen encoder as PPO's feature extractor (dim, reset, __call__, observe)."""
-        return SMAWMFeatures(self)
-
-    # --- saving --------------------------------------------------------------------
-
-    def save(self, path):
-        save_params(path, self.P, SMAWM_KIND, asdict(self.cfg))
-
-    @classmethod
-    def load(cls, path, cfg=SMAWMConfig()):
-        """A model from a file written by save(); refuses another kind, config or shapes."""
-        P = load_params(path, SMAWM_KIND, asdict(cfg))
-        model = cls(cfg, dtype=P.dtype)
-        if list(P.shapes.items()) != list(model.P.shapes.items()):     # names, shapes AND their order
-            raise ValueError(f"{path}: parameter shapes {P.shapes} do not match the model's {model.P.shapes}")
-        model.P.flat[...] = P.flat
-        return model
-
 
 # ----------------------------------------------------------------------------------
-# The opponent model (issue 7): SMAWM that also predicts the other agents' actions
+# The opponent model: SMAWM that also predicts the other agents' actions
 # ----------------------------------------------------------------------------------
 # The paper's SMAWM needs every agent's action to step forward, so it cannot be rolled
 # out by a learner who only knows its own. The opponent model closes that gap: an MLP
@@ -913,6 +1007,7 @@ class SMAWMOpponent(SMAWM):
     head draws its init from its own generator (seed, 1). self.others: the world-order
     indices the head predicts.
     """
+    KIND = OPPONENT_KIND
 
     def __init__(self, cfg=SMAWMConfig(), ocfg=OpponentConfig(), seed=0, dtype=np.float32):
         if not isinstance(ocfg, OpponentConfig):
@@ -935,12 +1030,6 @@ class SMAWMOpponent(SMAWM):
         c = self.param_breakdown()
         return (f"{self._describe_parts()} = {c['total'] - c['opponent']} + opponent head {c['opponent']} "
                 f"(weight {self.ocfg.weight}) = {c['total']} parameters")
-
-    def param_breakdown(self):
-        counts = {name: net.n_params() for name, net in self.nets.items()}
-        counts["total"] = sum(counts.values())
-        assert counts["total"] == self.P.flat.size
-        return counts
 
     # --- the joint loss -------------------------------------------------------------
 
@@ -1073,8 +1162,8 @@ class SMAWMOpponent(SMAWM):
 
 
 class SMAWMFeatures:
-    """PPO's feature-extractor protocol over a frozen SMAWM: the encoder output.
-    SMAWM has no memory, so reset() and observe() do nothing."""
+    """PPO's feature-extractor protocol over a frozen SMAWM (or Autoencoder): the
+    encoder output s_t. The encoder has no memory, so reset() and observe() do nothing."""
 
     def __init__(self, model):
         self.model = model
@@ -1097,7 +1186,7 @@ class SMAWMFeatures:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """How one SMAWM is trained: minibatch Adam for a FIXED number of epochs, keeping
+    """How one SMAWM (or Autoencoder) is trained: minibatch Adam for a FIXED number of epochs, keeping
     the parameters of the epoch with the lowest validation loss. Training runs in
     float32. The validation split is by episode, never by transition."""
     epochs: int = 7                # measured: ~4.8 s for 1000 x 100 transitions on one core
@@ -1196,31 +1285,56 @@ def evaluate(model, batches, chunk=8192):
 
 
 def _baselines(train, val):
-    """Validation losses of two models that learn nothing: predict the training mean
-    observation for o_t and o_{t+1}; predict o_{t+1} = o_t ("nothing moves")."""
+    """Validation losses of models that learn nothing: predict the training mean
+    observation for o_t and o_{t+1} (both terms, and o_t alone: the autoencoder's
+    yardstick); predict o_{t+1} = o_t ("nothing moves")."""
     mean_obs = train.obs_t.mean(axis=1, keepdims=True, dtype=np.float64)       # (obs_dim, 1)
-    mean_total = float(((val.obs_t - mean_obs) ** 2).mean() + ((val.next_t - mean_obs) ** 2).mean())
+    mean_recon = float(((val.obs_t - mean_obs) ** 2).mean())
     mean_pred = float(((val.next_t - mean_obs) ** 2).mean())
     still = float(((val.next_t - val.obs_t).astype(np.float64) ** 2).mean())
-    return {"mean_obs_loss": mean_total, "mean_obs_pred": mean_pred, "nothing_moves_pred": still}
+    return {"mean_obs_loss": mean_recon + mean_pred, "mean_obs_recon": mean_recon, "mean_obs_pred": mean_pred,
+            "nothing_moves_pred": still}
+
+
+def _model_seed(tcfg, model_seed):
+    if not isinstance(tcfg, TrainConfig):
+        raise ValueError(f"tcfg: expected a TrainConfig, got {type(tcfg).__name__}")
+    return tcfg.seed if model_seed is None else model_seed
 
 
 def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="smawm", model_seed=None,
                 opponent=None):
-    """Train one SMAWM on a dataset (see _dataset_arrays: episode-major (E, T, .) arrays,
-    split into training and validation EPISODES). The model is initialized with
-    model_seed (default tcfg.seed). opponent: None (the paper's SMAWM) or an
-    OpponentConfig, to train an SMAWMOpponent jointly (its cross-entropy term is in
-    train_loss; val_loss, which picks the best epoch, stays the world model's two MSEs).
-    -> (model, history)
+    """Train one SMAWM on a dataset (see fit). The model is initialized with model_seed
+    (default tcfg.seed). opponent: None (the paper's SMAWM) or an OpponentConfig, to
+    train an SMAWMOpponent jointly (its cross-entropy term is in train_loss; val_loss,
+    which picks the best epoch, stays the world model's two MSEs). -> (model, history)"""
+    seed = _model_seed(tcfg, model_seed)
+    model = SMAWM(cfg, seed=seed) if opponent is None else SMAWMOpponent(cfg, opponent, seed=seed)
+    return fit(model, data, tcfg, verbose, run_name)
+
+
+def train_autoencoder(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="ae", model_seed=None):
+    """Train the Autoencoder control (SMAWM's encoder and decoder of config cfg, on
+    reconstruction alone) exactly as train_smawm trains SMAWM: the same loop, split,
+    schedule and best-epoch choice. In its history train_pred and val_pred are 0 and
+    val_loss = val_recon. -> (model, history)"""
+    return fit(Autoencoder(cfg, seed=_model_seed(tcfg, model_seed)), data, tcfg, verbose, run_name)
+
+
+def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
+    """Train a freshly built model (SMAWM, SMAWMOpponent or Autoencoder) in place on a
+    dataset (see _dataset_arrays: episode-major (E, T, .) arrays, split into training
+    and validation EPISODES), keeping the best-validation epoch. -> (model, history)
 
     history: per epoch "train_loss", "train_recon", "train_pred" (means over the epoch's
     minibatches), "val_loss", "val_recon", "val_pred", "lr", "time" (seconds since start);
     and "best_epoch" (1-based), "baselines" (validation losses of the no-learning
-    predictors), "n_train" / "n_val" (transitions), "param_breakdown".
+    predictors), "n_train" / "n_val" (transitions), "param_breakdown", "objective"
+    ("joint": recon + pred; "recon": the autoencoder's, whose pred terms are 0).
     """
     if not isinstance(tcfg, TrainConfig):
         raise ValueError(f"tcfg: expected a TrainConfig, got {type(tcfg).__name__}")
+    cfg = model.cfg
     obs, actions, next_obs = _dataset_arrays(data, cfg.obs_dim)
     if obs.ndim != 3:
         raise ValueError(f"data: expected episode-major arrays (E, T, .) to split by episode, got obs {obs.shape}")
@@ -1231,9 +1345,6 @@ def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_n
     keep_freed_memory()
     rng = np.random.default_rng(tcfg.seed)
     train_ep, val_ep = split_episodes(E, tcfg.val_fraction, rng)
-    seed = tcfg.seed if model_seed is None else model_seed
-    model = SMAWM(cfg, seed=seed, dtype=np.float32) if opponent is None else \
-        SMAWMOpponent(cfg, opponent, seed=seed, dtype=np.float32)
     flat = lambda x, ep: x[ep].reshape(len(ep) * T, -1)
     train = _Batches(flat(obs, train_ep), flat(actions, train_ep), flat(next_obs, train_ep), cfg, np.float32)
     val = _Batches(flat(obs, val_ep), flat(actions, val_ep), flat(next_obs, val_ep), cfg, np.float32) \
@@ -1245,7 +1356,8 @@ def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_n
     history = {k: [] for k in keys}
     history.update(best_epoch=None, n_train=train.n, n_val=0 if val is None else val.n,
                    baselines=None if val is None else _baselines(train, val),
-                   param_breakdown=model.param_breakdown())
+                   param_breakdown=model.param_breakdown(), objective=model.OBJECTIVE)
+    what = type(model).__name__
     if verbose:
         print(f"{run_name}: {model.describe()}")
         print(f"{run_name}: {train.n} training / {history['n_val']} validation transitions, "
@@ -1258,14 +1370,14 @@ def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_n
         for start in range(0, train.n, tcfg.batch_size):
             o, a, o2 = train.get(perm[start:start + tcfg.batch_size])
             total, recon, pred = model._loss(o, a, o2)
-            check_finite(total, f"{run_name}: SMAWM loss", step)
+            check_finite(total, f"{run_name}: {what} loss", step)
             if tcfg.max_grad_norm > 0:
                 clip_grad_norm(model.P, tcfg.max_grad_norm)
             opt.step()
             opt.lr *= decay
             sums += (len(o) * total, len(o) * recon, len(o) * pred)
             step += 1
-        check_finite(model.P.flat, f"{run_name}: SMAWM parameters", step)
+        check_finite(model.P.flat, f"{run_name}: {what} parameters", step)
         tr = sums / train.n
         va = evaluate(model, val) if val is not None else (np.nan,) * 3
         elapsed = time.perf_counter() - t0
@@ -1281,29 +1393,42 @@ def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_n
     if tcfg.keep_best and best_flat is not None:
         model.P.flat[...] = best_flat
     if verbose and val is not None:
-        b = history["baselines"]
-        print(f"{run_name}: best epoch {history['best_epoch']}, val {best_val:.5f}; mean-observation "
-              f"predictor {b['mean_obs_loss']:.5f}; nothing-moves one-step {b['nothing_moves_pred']:.5f} "
-              f"vs ours {history['val_pred'][history['best_epoch'] - 1]:.5f}")
+        print(_summary(run_name, history, best_val), flush=True)
     return model, history
 
 
+def _summary(run_name, history, best_val):
+    """The last line of a verbose run: the best epoch against the no-learning predictors."""
+    b, best = history["baselines"], history["best_epoch"] - 1
+    if history["objective"] == "recon":
+        return (f"{run_name}: best epoch {best + 1}, val {best_val:.5f}; mean-observation "
+                f"reconstruction {b['mean_obs_recon']:.5f}")
+    return (f"{run_name}: best epoch {best + 1}, val {best_val:.5f}; mean-observation "
+            f"predictor {b['mean_obs_loss']:.5f}; nothing-moves one-step {b['nothing_moves_pred']:.5f} "
+            f"vs ours {history['val_pred'][best]:.5f}")
+
+
 def plot_history(history, path, title="SMAWM training"):
-    """Loss curves (train, validation, and the two terms) against epoch, with the
-    no-learning baselines, saved as a PNG."""
+    """Loss curves (train, validation, and the loss terms) against epoch, with the
+    no-learning baselines, saved as a PNG. An autoencoder's history (objective
+    "recon") has one term and is compared with the mean observation's reconstruction."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    joint = history.get("objective", "joint") == "joint"
     epochs = np.arange(1, len(history["train_loss"]) + 1)
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     ax.plot(epochs, history["train_loss"], "o-", color="C0", label="train loss")
     ax.plot(epochs, history["val_loss"], "o-", color="C1", label="validation loss")
-    ax.plot(epochs, history["val_recon"], "--", color="C2", label="val  MSE(o_t, dec(s_t))")
-    ax.plot(epochs, history["val_pred"], "--", color="C3", label="val  MSE(o_t+1, dec(s_t+Δs_t))")
+    if joint:           # with one term, val_recon is val_loss again
+        ax.plot(epochs, history["val_recon"], "--", color="C2", label="val  MSE(o_t, dec(s_t))")
+        ax.plot(epochs, history["val_pred"], "--", color="C3", label="val  MSE(o_t+1, dec(s_t+Δs_t))")
     b = history.get("baselines")
-    if b:
+    if b and joint:
         ax.axhline(b["mean_obs_loss"], color="grey", lw=1, label="predict the mean observation")
         ax.axhline(b["nothing_moves_pred"], color="k", ls=":", lw=1, label="one-step: nothing moves")
+    elif b:
+        ax.axhline(b["mean_obs_recon"], color="grey", lw=1, label="reconstruct as the mean observation")
     ax.set_yscale("log")
     ax.set_xlabel("epoch")
     ax.set_ylabel("loss (MSE)")
@@ -1317,7 +1442,7 @@ def plot_history(history, path, title="SMAWM training"):
 # --- benchmark (python run_all.py bench) ---
 
 BENCH_BATCH = 1024
-TORCH_EAGER_SAMPLES_PER_S = 140_000    # the same model in PyTorch 2.13 eager, CPU, 2 threads (issue 3)
+TORCH_EAGER_SAMPLES_PER_S = 140_000    # the same model in PyTorch 2.13 eager, CPU, 2 threads
 
 
 def train_step_rate(batch=BENCH_BATCH, steps=50, repeats=7, seed=0):

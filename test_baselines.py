@@ -390,3 +390,76 @@ def test_bad_inputs_raise_value_error():
         bl.MDRNNConfig(action_encoding="binary")
     with pytest.raises(ValueError, match="kind"):
         bl.mdn_loss(np.zeros((1, 3)), np.zeros((1, 3, 5)), np.zeros((1, 3, 5)), np.zeros((1, 5)), "l1")
+
+
+# ----------------------------------------------------------------------------------
+# The wm_z15 control: the same WM with a 15-value latent
+# ----------------------------------------------------------------------------------
+
+def test_wm_z15_configs_and_parameter_breakdown():
+    vcfg, mcfg = bl.wm_configs(15)
+    assert (vcfg, mcfg) == (bl.VAEConfig(latent_dim=15), bl.MDRNNConfig(latent_dim=15))
+    assert bl.wm_configs() == (bl.VAEConfig(), bl.MDRNNConfig())
+    # encoder 10-10-10-30 (mu, logvar): 130 + 130 + 330; decoder 15-10-10-10: 180 + 130 + 110;
+    # LSTM over [z (15), a (3)]: (18 + 10) * 40 + 40; head: 10 -> 3 * (1 + 2 * 15) = 93 values
+    d = bl.param_breakdown(vcfg, mcfg)
+    assert d == {"vae encoder": 590, "vae decoder": 420, "mdrnn lstm": 1160, "mdrnn head": 1023, "total": 3193}
+    r = rng(20)
+    wm = bl.WorldModel(bl.VAE(vcfg, bl.init_vae(vcfg, r)), bl.MDRNN(mcfg, bl.init_mdrnn(mcfg, r)))
+    assert wm.n_params() == wm.param_breakdown()["total"] == 3193
+    assert wm.feature_dim == 25
+    assert "3193" in bl.param_table(vcfg, mcfg)
+
+
+def test_wm_z15_loss_gradients():
+    vcfg, mcfg = bl.wm_configs(15)
+    r = rng(21)
+    P = bl.init_vae(vcfg, r, np.float64)
+    obs, eps = r.standard_normal((9, vcfg.obs_dim)), r.standard_normal((9, 15))
+    assert_grads(grad_check(lambda P: bl.vae_loss(P, obs, eps, vcfg), P))
+    B, T = 3, 6
+    z = r.standard_normal((B, T, 15))
+    z_next = z + 0.3 * r.standard_normal(z.shape)
+    actions = r.integers(0, bl.N_ACTIONS, (B, T, bl.N_AGENTS))
+    for kind in ("mse", "nll"):
+        P = bl.init_mdrnn(mcfg, r, np.float64)
+        assert_grads(grad_check(lambda P: bl.mdrnn_loss(P, z, actions, z_next, mcfg, kind=kind)[:2], P,
+                                max_per_array=SUBSET))
+
+
+def test_wm_z15_trains_gives_25_features_predicts_and_round_trips(tmp_path):
+    vcfg, mcfg = bl.wm_configs(15)
+    data = tiny_data(seed=22)
+    wm, hist = bl.train_world_model(data, vcfg, mcfg, bl.VAE_TRAIN, bl.MDRNN_TRAIN, verbose=False)
+    assert len(hist["vae"]["val_loss"]) == bl.VAE_TRAIN.epochs and np.isfinite(hist["mdrnn"]["val_mse"][-1])
+    obs = data["obs"][:4, 0]
+    fx = wm.feature_extractor(4)
+    feats = fx(obs)
+    assert fx.dim == 25 and feats.shape == (4, 25) and feats.dtype == np.float32
+    np.testing.assert_array_equal(feats[:, :15], wm.encode(obs))          # z, then h = 0
+    assert np.all(feats[:, 15:] == 0)
+    fx.observe(data["actions"][:4, 0].astype(np.int64))
+    assert np.any(fx(obs)[:, 15:] != 0)                                   # h has moved
+    assert wm.predict(obs, data["actions"][:4, :3].astype(np.int64)).shape == (4, 3, 10)
+    path = tmp_path / "wm_z15.npz"
+    wm.save(path)
+    back = bl.WorldModel.load(path, vcfg, mcfg)
+    assert np.array_equal(back.vae.P.flat, wm.vae.P.flat) and np.array_equal(back.mdrnn.P.flat, wm.mdrnn.P.flat)
+    with pytest.raises(ValueError, match="config"):
+        bl.WorldModel.load(path, *bl.wm_configs(5))
+
+
+def test_disagreeing_latent_dims_raise_value_error_naming_both_configs():
+    vcfg, mcfg = bl.VAEConfig(latent_dim=15), bl.MDRNNConfig()          # 15 against 5
+    match = r"mdrnn_cfg.latent_dim = 5 differs from vae_cfg.latent_dim = 15"
+    with pytest.raises(ValueError, match=match):
+        bl.param_breakdown(vcfg, mcfg)
+    with pytest.raises(ValueError, match=match):      # checked first, not by train_mdrnn after the VAE
+        bl.train_world_model(tiny_data(), vcfg, mcfg, verbose=False)
+    r = rng(23)
+    with pytest.raises(ValueError, match=match):
+        bl.WorldModel(bl.VAE(vcfg, bl.init_vae(vcfg, r)), bl.MDRNN(mcfg, bl.init_mdrnn(mcfg, r)))
+    with pytest.raises(ValueError, match=match):
+        bl.WorldModel.load("never-read.npz", vcfg, mcfg)
+    with pytest.raises(ValueError, match="vae_cfg, mdrnn_cfg: expected"):
+        bl.param_breakdown({"latent_dim": 15}, mcfg)

@@ -1,4 +1,5 @@
-"""Tests of envs.py: MPE2 parity, physics and rewards by hand, experts, the benchmark,
+"""Tests of envs.py: parity with recordings of both physics worlds (pettingzoo 1.22.3 and
+MPE2), physics and rewards by hand in both integration orders, experts, the benchmark,
 datasets, bad input and rendering. Runs in a few seconds."""
 import time
 import zipfile
@@ -9,15 +10,25 @@ import pytest
 
 import envs
 
-FIXTURE = Path(__file__).parent / "fixtures" / "mpe2_simple_adversary.npz"
-TAG_FIXTURE = Path(__file__).parent / "fixtures" / "mpe2_simple_tag.npz"     # dev_record_mpe2.py
+FIXTURES = Path(__file__).parent / "fixtures"
+FIXTURE = FIXTURES / "mpe2_simple_adversary.npz"
 FAR = 50.0  # a coordinate far from everything else (no contact)
+
+# Each recording and the physics world it was recorded in: MPE2's (mpe2_*; simple_tag
+# by dev_record_mpe2.py) and pettingzoo==1.22.3's, the paper's (pz122_*).
+RECORDINGS = [("mpe2", "mpe2_simple_adversary.npz"), ("mpe2", "mpe2_simple_tag.npz"),
+              ("paper", "pz122_simple_adversary.npz"), ("paper", "pz122_simple_tag.npz")]
+OTHER_WORLD = {"paper": "mpe2", "mpe2": "paper"}
+
+
+def load_fixture(name):
+    with np.load(FIXTURES / name) as z:
+        return {k: z[k] for k in z.files}
 
 
 @pytest.fixture(scope="module")
 def fixture():
-    with np.load(FIXTURE) as z:
-        return {k: z[k] for k in z.files}
+    return load_fixture(FIXTURE.name)
 
 
 def replay(env, pos0, goal, actions):
@@ -33,28 +44,47 @@ def replay(env, pos0, goal, actions):
 
 
 # --------------------------------------------------------------------------- parity
-def test_parity_with_mpe2_fixture(fixture):
-    assert list(fixture["agents"]) == ["adversary_0", "agent_0", "agent_1"]
-    env = envs.make("simple_adversary", num_envs=8, max_steps=100)
-    assert [env.observation_dims[a] for a in env.agents] == list(fixture["obs_dims"])
-    obs0, obs, rew, trunc = replay(env, fixture["pos0"], fixture["goal"], fixture["actions"])
-    assert obs.dtype == np.float32 and rew.dtype == np.float64
-    assert np.abs(obs0 - fixture["obs0"]).max() <= 1e-5
-    assert np.abs(obs - fixture["obs"]).max() <= 1e-5
-    assert np.abs(rew - fixture["rewards"]).max() <= 1e-5
-    assert trunc.all()
+def scenario_of(name):
+    return "simple_tag" if "simple_tag" in name else "simple_adversary"
 
 
-def test_parity_with_mpe2_simple_tag_fixture():
-    with np.load(TAG_FIXTURE) as z:
-        f = {k: z[k] for k in z.files}
-    assert list(f["agents"]) == ["adversary_0", "adversary_1", "adversary_2", "agent_0"]
-    assert (f["rewards"][:, :, 0] > 0).any()          # the recording has touches (contact forces)
-    env = envs.make("simple_tag", num_envs=8, max_steps=100)
-    obs0, obs, rew, trunc = replay(env, f["pos0"], None, f["actions"])
+def replay_recording(name, physics):
+    """Replay a recording in a world of the given physics -> (recording, obs0, obs, rewards)."""
+    f = load_fixture(name)
+    scenario = scenario_of(name)
+    assert list(f["agents"]) == list(envs.SCENARIOS[scenario].agents)
+    # pz122_simple_tag.npz has a goal field of -1s: simple_tag has no goal, it is not replayed
+    goal = f["goal"] if scenario == "simple_adversary" else None
+    if scenario == "simple_tag" and "goal" in f:
+        assert np.all(f["goal"] == -1)
+    env = envs.make(scenario, num_envs=8, max_steps=100, physics=physics)
+    obs0, obs, rew, trunc = replay(env, f["pos0"], goal, f["actions"])
+    assert obs.dtype == np.float32 and rew.dtype == np.float64 and trunc.all()
+    return f, obs0, obs, rew
+
+
+@pytest.mark.parametrize("physics, name", RECORDINGS)
+def test_parity_with_recorded_episodes(physics, name):
+    f, obs0, obs, rew = replay_recording(name, physics)
+    if name.startswith("pz122"):                      # these recordings say where they come from
+        assert str(f["source"]).startswith("pettingzoo==1.22.3")
+    if "obs_dims" in f:
+        env = envs.make(scenario_of(name), physics=physics)
+        assert [env.observation_dims[a] for a in env.agents] == list(f["obs_dims"])
+    if scenario_of(name) == "simple_tag":
+        assert (f["rewards"][:, :, 0] > 0).any()      # the recording has touches (contact forces)
     assert np.abs(obs0 - f["obs0"]).max() <= 1e-5
     assert np.abs(obs - f["obs"]).max() <= 1e-5
     assert np.abs(rew - f["rewards"]).max() <= 1e-5
+
+
+@pytest.mark.parametrize("physics, name", RECORDINGS)
+def test_each_world_misses_the_other_worlds_recordings(physics, name):
+    # The flag really selects the order: the other world drifts away within 100 steps
+    # (measured: 0.23 - 1.4 in the observations).
+    f, _, obs, rew = replay_recording(name, OTHER_WORLD[physics])
+    assert np.abs(obs - f["obs"]).max() > 1e-2
+    assert np.abs(rew - f["rewards"]).max() > 1e-2
 
 
 def test_batched_and_single_world_runs_agree_exactly(fixture):
@@ -108,46 +138,62 @@ def test_state_views_are_read_only():
 
 
 # --------------------------------------------------------------------------- physics
-def adversary_world(p_pos, p_vel=None, goal=0):
-    env = envs.make("simple_adversary", num_envs=1)
+def adversary_world(p_pos, p_vel=None, goal=0, physics=envs.DEFAULT_PHYSICS):
+    env = envs.make("simple_adversary", num_envs=1, physics=physics)
     env.set_state(np.asarray(p_pos, float)[None],
                   None if p_vel is None else np.asarray(p_vel, float)[None], np.array([goal]))
     return env
 
 
-def tag_world(p_pos, p_vel=None):
-    env = envs.make("simple_tag", num_envs=1)
+def tag_world(p_pos, p_vel=None, physics=envs.DEFAULT_PHYSICS):
+    env = envs.make("simple_tag", num_envs=1, physics=physics)
     env.set_state(np.asarray(p_pos, float)[None], None if p_vel is None else np.asarray(p_vel, float)[None])
     return env
 
 
-def test_one_force_step_by_hand():
+def test_physics_names():
+    assert envs.PHYSICS == ("paper", "mpe2") and envs.DEFAULT_PHYSICS == "paper"
+    assert envs.check_physics("mpe2") == "mpe2"
+    assert envs.make("simple_tag").physics == "paper" and envs.Benchmark().physics == "paper"
+    assert envs.make("simple_tag", physics="mpe2").physics == "mpe2"
+    assert envs.Benchmark(physics="mpe2").env.physics == "mpe2"
+
+
+@pytest.mark.parametrize("physics", envs.PHYSICS)
+def test_one_force_step_by_hand(physics):
     pos = [[0.0, 0.0], [0.5, -0.5], [-0.5, 0.5], [0.9, 0.9], [-0.9, -0.9]]
     vel = [[0.0, 0.0], [0.2, 0.4], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
-    env = adversary_world(pos, vel)
+    env = adversary_world(pos, vel, physics=physics)
     env.step_joint(np.array([[0, envs.RIGHT, envs.DOWN]]))
-    # p += v dt (old velocity), v = 0.75 v + a * 5 * dt
-    assert np.allclose(env.p_pos[0, 1], [0.5 + 0.02, -0.5 + 0.04], atol=1e-15)
+    # both worlds: v = 0.75 v + a * 5 * dt
     assert np.allclose(env.p_vel[0, 1], [0.75 * 0.2 + 0.5, 0.75 * 0.4], atol=1e-15)
     assert np.allclose(env.p_vel[0, 2], [0.0, -0.5], atol=1e-15)
-    assert np.allclose(env.p_pos[0, 2], pos[2], atol=0)     # moved with the old velocity, 0
+    if physics == "paper":          # p += v dt with the new velocity: the action moves it at once
+        assert np.allclose(env.p_pos[0, 1], [0.5 + 0.065, -0.5 + 0.03], atol=1e-15)
+        assert np.allclose(env.p_pos[0, 2], [-0.5, 0.5 - 0.05], atol=1e-15)
+    else:                           # p += v dt with the old velocity
+        assert np.allclose(env.p_pos[0, 1], [0.5 + 0.02, -0.5 + 0.04], atol=1e-15)
+        assert np.array_equal(env.p_pos[0, 2], pos[2])      # the old velocity was 0
     assert np.array_equal(env.p_pos[0, 0], [0.0, 0.0]) and not env.p_vel[0, 0].any()
 
 
-def test_damping_without_force():
+@pytest.mark.parametrize("physics", envs.PHYSICS)
+def test_damping_without_force(physics):
     vel = [[1.0, -2.0], [0.0, 0.0], [0.0, 0.0], [0, 0], [0, 0]]
-    env = adversary_world(np.zeros((5, 2)) + [[0, 0], [1, 1], [-1, 1], [1, -1], [-1, -1]], vel)
+    env = adversary_world(np.zeros((5, 2)) + [[0, 0], [1, 1], [-1, 1], [1, -1], [-1, -1]], vel, physics=physics)
     for k in range(1, 4):
         env.step_joint(np.zeros((1, 3), int))
         assert np.allclose(env.p_vel[0, 0], np.array([1.0, -2.0]) * 0.75 ** k, atol=1e-15)
-    expected_x = 0.1 * (1 + 0.75 + 0.75 ** 2)                 # positions integrate the old velocities
-    assert np.isclose(env.p_pos[0, 0, 0], expected_x, atol=1e-15)
+    # paper: positions integrate the damped velocities 0.75, 0.75^2, 0.75^3; mpe2: the old ones 1, 0.75, 0.75^2
+    powers = [1, 2, 3] if physics == "paper" else [0, 1, 2]
+    assert np.isclose(env.p_pos[0, 0, 0], 0.1 * sum(0.75 ** k for k in powers), atol=1e-15)
 
 
-def test_max_speed_clamp_in_simple_tag():
+@pytest.mark.parametrize("physics", envs.PHYSICS)
+def test_max_speed_clamp_in_simple_tag(physics):
     pos = [[-FAR, 0], [0, FAR], [FAR, 0], [0, -FAR], [3 * FAR, 0], [-3 * FAR, 0]]
     vel = [[3.0, 4.0], [0.1, 0.0], [0, 0], [6.0, -8.0], [0, 0], [0, 0]]
-    env = tag_world(pos, vel)
+    env = tag_world(pos, vel, physics)
     env.step_joint(np.array([[0, 0, envs.RIGHT, 0]]))
     v = env.p_vel[0]
     assert np.allclose(v[0], [0.6, 0.8], atol=1e-12)           # adversary: speed 3.75 -> 1.0, same direction
@@ -155,17 +201,23 @@ def test_max_speed_clamp_in_simple_tag():
     assert np.allclose(v[2], [0.3, 0.0], atol=1e-15)           # accel 3.0 for adversaries
     assert np.allclose(v[3], [0.78, -1.04], atol=1e-12)        # good agent: max speed 1.3
     assert np.allclose(np.linalg.norm(v[[0, 3]], axis=1), [1.0, 1.3])
+    # paper: the position moves with the clamped new velocity; mpe2: with the unclamped old one
+    moved = v[:4] if physics == "paper" else np.array(vel[:4])
+    assert np.allclose(env.p_pos[0, :4], np.array(pos[:4]) + 0.1 * moved, atol=1e-12)
 
 
-def test_head_on_contact_pushes_apart_symmetrically():
+@pytest.mark.parametrize("physics", envs.PHYSICS)
+def test_head_on_contact_pushes_apart_symmetrically(physics):
     pos = [[-0.05, 0.0], [0.05, 0.0], [FAR, FAR], [-FAR, FAR], [FAR, -FAR], [-FAR, -FAR]]
-    env = tag_world(pos)
+    env = tag_world(pos, physics=physics)
     env.step_joint(np.zeros((1, 4), int))
     v = env.p_vel[0]
     pen = 1e-3 * np.logaddexp(0, -(0.1 - 0.15) / 1e-3)         # dist 0.1, dmin 0.075 + 0.075
     assert np.allclose(v[0], [-100 * pen * 0.1, 0.0], atol=1e-12)  # F dt / m, F = 100 * pen along -x
     assert np.array_equal(v[0], -v[1])                           # equal and opposite
     assert not v[2:].any()
+    moved = v[:2] if physics == "paper" else 0.0                 # mpe2: the old velocity, 0
+    assert np.allclose(env.p_pos[0, :2], np.array(pos[:2]) + 0.1 * moved, atol=1e-15)
 
 
 def test_contact_with_a_landmark_moves_only_the_agent():
@@ -174,6 +226,26 @@ def test_contact_with_a_landmark_moves_only_the_agent():
     env.step_joint(np.zeros((1, 4), int))
     assert env.p_vel[0, 0, 1] > 0 and env.p_vel[0, 0, 0] == 0   # pushed straight up, away from the obstacle
     assert not env.p_vel[0, 4].any()
+
+
+def test_the_learners_action_shows_in_the_next_observation_only_in_the_paper_world():
+    # Two copies of one state, stepped with different learner actions (everything else equal).
+    # paper: a_t moves o_{t+1}; mpe2: o_{t+1} is the same, the difference first shows in o_{t+2}.
+    rng = np.random.default_rng(4)
+    pos = rng.uniform(-1, 1, (1, 5, 2)).repeat(2, 0)
+    vel = np.concatenate([rng.uniform(-0.5, 0.5, (1, 3, 2)), np.zeros((1, 2, 2))], 1).repeat(2, 0)
+    actions = np.array([[envs.UP, envs.LEFT, envs.DOWN], [envs.UP, envs.RIGHT, envs.DOWN]])
+    for physics in envs.PHYSICS:
+        env = envs.make("simple_adversary", num_envs=2, physics=physics)
+        env.set_state(pos, vel, goal=np.array([0, 0]))
+        o1, r1, _ = env.step_joint(actions)
+        o2, _, _ = env.step_joint(np.zeros((2, 3), int))
+        learner1, learner2 = envs.learner_obs(o1), envs.learner_obs(o2)
+        assert not np.array_equal(learner2[0], learner2[1]), physics
+        if physics == "paper":
+            assert not np.array_equal(learner1[0], learner1[1]) and r1[0, 1] != r1[1, 1]
+        else:
+            assert np.array_equal(learner1[0], learner1[1]) and r1[0, 1] == r1[1, 1]
 
 
 def test_coincident_entities_do_not_produce_nan():
@@ -230,14 +302,43 @@ def test_simple_tag_boundary_rewards(good_pos, penalty):
     assert np.allclose(rew[0], [0, 0, 0, -penalty], atol=1e-12)
 
 
-def test_simple_tag_collision_rewards():
-    # adversaries 0 and 1 touch the good agent (dist 0.1, 0.12 < 0.125); adversary 2 is near but not touching
-    pos = [[0.1, 0.0], [0.0, 0.12], [-0.13, 0.0], [0.0, 0.0], [FAR, FAR], [-FAR, FAR]]
-    _, rew, _ = tag_world(pos).step_joint(np.zeros((1, 4), int))
-    assert np.allclose(rew[0], [20.0, 20.0, 20.0, -20.0], atol=1e-12)
-    pos[0] = [0.3, 0.0]
-    _, rew, _ = tag_world(pos).step_joint(np.zeros((1, 4), int))
-    assert np.allclose(rew[0], [10.0, 10.0, 10.0, -10.0], atol=1e-12)
+def contact_push_by_hand(pos, size):
+    """Positions after one paper-world step from rest with no actions: each entity moves by
+    F dt^2 / m, F its summed contact forces (the contact formula, pair by pair; landmarks fixed)."""
+    pos = np.asarray(pos, float)
+    moved = pos.copy()
+    for a in range(4):                                   # the movable entities: the four agents
+        for b in range(len(pos)):
+            if b != a:
+                delta = pos[a] - pos[b]
+                dist = np.linalg.norm(delta)
+                pen = 1e-3 * np.logaddexp(0, -(dist - size[a] - size[b]) / 1e-3)
+                moved[a] += 100 * delta / dist * pen * 0.1 * 0.1
+    return moved
+
+
+def touches_by_hand(pos, size):
+    """(adversaries touching the good agent) of simple_tag positions (6, 2)."""
+    return sum(np.linalg.norm(pos[a] - pos[3]) < size[a] + size[3] for a in range(3))
+
+
+@pytest.mark.parametrize("physics, x0, touching", [("mpe2", 0.1, 2), ("paper", 0.1, 1),
+                                                   ("mpe2", 0.3, 1), ("paper", 0.3, 0)])
+def test_simple_tag_collision_rewards(physics, x0, touching):
+    # At rest: adversary 1 touches the good agent (dist 0.12 < 0.125), adversary 0 too when
+    # x0 = 0.1, adversary 2 is near but not touching (0.13). Rewards are those of the state
+    # after the step: MPE2's world has not moved yet (positions move with the old velocity,
+    # 0); the paper's has already pushed the touching pairs apart -- and the good agent
+    # into adversary 2.
+    size = envs.SimpleTag.size
+    pos = [[x0, 0.0], [0.0, 0.12], [-0.13, 0.0], [0.0, 0.0], [FAR, FAR], [-FAR, FAR]]
+    after = contact_push_by_hand(pos, size) if physics == "paper" else np.array(pos)
+    n = touches_by_hand(after, size)
+    assert n == touching
+    env = tag_world(pos, physics=physics)
+    _, rew, _ = env.step_joint(np.zeros((1, 4), int))
+    assert np.allclose(env.p_pos[0], after, atol=1e-12)
+    assert np.allclose(rew[0], [10.0 * n] * 3 + [-10.0 * n], atol=1e-12)
 
 
 def test_simple_tag_observation_by_hand():
@@ -284,27 +385,41 @@ def same_mean(mean, ci, ref_mean, ref_ci):
 
 
 def test_scripted_learners_reproduce_reference_returns():
-    # random and still reproduce MPE2's figures (300 episodes each, as measured there)
+    # The reference figures were measured on MPE2: they are checked in MPE2's world.
+    # random and still reproduce them (300 episodes each, as measured there)
     for name in ("random", "still"):
         ref_mean, ref_ci = envs.REFERENCE_RETURNS[name]
-        mean, ci = envs.mean_ci(envs.evaluate_scripted(name, n_episodes=300, seed=0))
+        mean, ci = envs.mean_ci(envs.evaluate_scripted(name, n_episodes=300, seed=0, physics="mpe2"))
         assert same_mean(mean, ci, ref_mean, ref_ci), (name, mean, ci, ref_mean, ref_ci)
     # the reference follow(goal) figure is reproduced by the paper's code's follow(),
     # which takes a random action with probability 0.5 (its default eps)
     ref_mean, ref_ci = envs.REFERENCE_RETURNS["follow_goal"]
-    mean, ci = envs.mean_ci(envs.evaluate_scripted("follow_goal", n_episodes=300, seed=0, eps=0.5))
+    mean, ci = envs.mean_ci(envs.evaluate_scripted("follow_goal", n_episodes=300, seed=0, eps=0.5, physics="mpe2"))
     assert same_mean(mean, ci, ref_mean, ref_ci), (mean, ci)
 
 
 def test_noiseless_follow_goal_is_below_the_reference():
-    # A finding, pinned: always following the goal exactly earns less than the reference
-    # 41.6 +- 3.6 (the adversary reads the straight path); 36.6 +- 0.4 over 20,000 episodes.
-    mean, ci = envs.mean_ci(envs.evaluate_scripted("follow_goal", n_episodes=2000, seed=0))
+    # A finding, pinned (in MPE2's world, where the reference was measured): always following
+    # the goal exactly earns less than the reference 41.6 +- 3.6 (the adversary reads the
+    # straight path); 36.6 +- 0.4 over 20,000 episodes.
+    mean, ci = envs.mean_ci(envs.evaluate_scripted("follow_goal", n_episodes=2000, seed=0, physics="mpe2"))
     ref_mean, ref_ci = envs.REFERENCE_RETURNS["follow_goal"]
     assert not same_mean(mean, ci, ref_mean, ref_ci)
     assert 35.0 < mean < 38.5
-    means = [envs.evaluate_scripted(n, 300, seed=1).mean() for n in ("random", "still", "follow_goal")]
+    means = [envs.evaluate_scripted(n, 300, seed=1, physics="mpe2").mean() for n in ("random", "still", "follow_goal")]
     assert means[0] < means[1] < means[2]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_scripted_learners_in_the_paper_world_are_ordered(seed):
+    # No reference was measured in the paper's world; what holds there, 1000 episodes:
+    # random < still < follow_goal, each gap well outside the confidence intervals
+    # (measured, seeds 0-3: random 12.9-13.8 +- 1.5, still 21.0-22.2 +- 2.0, follow_goal
+    # 29.6-32.5 +- 1.6; noiseless follow_goal earns ~6 less than in MPE2's world).
+    stats = [envs.mean_ci(envs.evaluate_scripted(n, 1000, seed=seed, physics="paper"))
+             for n in ("random", "still", "follow_goal")]
+    for (m0, ci0), (m1, ci1) in zip(stats, stats[1:]):
+        assert m1 > m0 and not same_mean(m0, ci0, m1, ci1), stats
 
 
 def test_benchmark_auto_reset_and_joint_action():
@@ -366,12 +481,13 @@ def test_dataset_shapes_and_dtypes():
     assert data["obs"].dtype == np.float32 and data["rewards"].dtype == np.float32
     assert data["actions"].dtype == np.int8
     assert data["agents"] == ("adversary_0", "agent_0", "agent_1") and data["obs_dims"] == (8, 10, 10)
-    assert data["format_version"] == envs.DATASET_FORMAT_VERSION
+    assert data["format_version"] == envs.DATASET_FORMAT_VERSION == 2
+    assert data["physics"] == "paper"
     assert np.array_equal(data["next_obs"][:, :-1], data["obs"][:, 1:])
     assert envs.obs_slices("simple_adversary")["agent_0"] == slice(8, 18)
     assert np.array_equal(envs.learner_obs(data["obs"]), data["obs"][..., 8:18])
-    # rewards agree with a replay of the recorded actions
-    env = envs.make("simple_adversary", 30, 20)
+    # rewards agree with a replay of the recorded actions (in the dataset's world)
+    env = envs.make("simple_adversary", 30, 20, physics=data["physics"])
     env.set_state(data["positions"][:, 0].astype(np.float64), goal=data["goal"].astype(np.int64))
     _, r, _ = env.step_joint(data["actions"][:, 0].astype(np.int64))
     assert np.allclose(r, data["rewards"][:, 0], atol=1e-6)
@@ -435,6 +551,43 @@ def test_load_or_make_dataset(tmp_path):
     assert c["seed"] == 1 and envs.load_dataset(path)["seed"] == 1
 
 
+def test_dataset_records_its_physics(tmp_path):
+    paper = envs.make_dataset("random", n_episodes=6, n_steps=8, seed=3)
+    mpe2 = envs.make_dataset("random", n_episodes=6, n_steps=8, seed=3, physics="mpe2")
+    assert (paper["physics"], mpe2["physics"]) == ("paper", "mpe2")
+    # the same seed draws the same starts and actions; the worlds then move them differently
+    assert np.array_equal(paper["actions"], mpe2["actions"]) and np.array_equal(paper["obs"][:, 0], mpe2["obs"][:, 0])
+    assert not np.allclose(paper["next_obs"], mpe2["next_obs"], atol=1e-3)
+    envs.save_dataset(tmp_path / "m.npz", mpe2)
+    assert envs.load_dataset(tmp_path / "m.npz")["physics"] == "mpe2"
+    with pytest.raises(ValueError, match="physics 'newton' is not one of"):
+        envs.save_dataset(tmp_path / "bad.npz", {**mpe2, "physics": "newton"})
+
+
+def test_load_or_make_dataset_regenerates_for_the_other_world(tmp_path):
+    path = tmp_path / "d.npz"
+    envs.load_or_make_dataset(path, "random", n_episodes=5, n_steps=4, seed=0, physics="mpe2")
+    with pytest.warns(UserWarning, match="physics 'mpe2', not 'paper'.*regenerating"):
+        data = envs.load_or_make_dataset(path, "random", n_episodes=5, n_steps=4, seed=0, physics="paper")
+    assert data["physics"] == "paper" and envs.load_dataset(path)["physics"] == "paper"
+    again = envs.load_or_make_dataset(path, "random", n_episodes=5, n_steps=4, seed=0)   # default: paper
+    assert np.array_equal(again["next_obs"], data["next_obs"])
+
+
+def test_version_1_datasets_are_refused_and_regenerated(tmp_path):
+    # A file as version 1 wrote it: no physics entry (it was made in MPE2's order).
+    data = envs.make_dataset("random", n_episodes=4, n_steps=3, seed=0)
+    old = {k: np.asarray(v) for k, v in data.items() if k != "physics"}
+    old["format_version"] = np.array(1)
+    path = tmp_path / "v1.npz"
+    np.savez(path, **old)
+    with pytest.raises(ValueError, match="format version 1 is not the supported version 2.*physics.*regenerate"):
+        envs.load_dataset(path)
+    with pytest.warns(UserWarning, match="format version 1.*regenerating"):
+        new = envs.load_or_make_dataset(path, "random", n_episodes=4, n_steps=3, seed=0)
+    assert new["format_version"] == 2 and envs.load_dataset(path)["physics"] == "paper"
+
+
 def test_load_refuses_bad_files(tmp_path):
     data = envs.make_dataset("random", n_episodes=4, n_steps=3, seed=0)
     good = tmp_path / "good.npz"
@@ -470,6 +623,10 @@ def test_load_refuses_bad_files(tmp_path):
         envs.load_dataset(write("shape.npz", next_obs=arrays["next_obs"][:, :2]))
     with pytest.raises(ValueError, match="actions has dtype"):
         envs.load_dataset(write("dtype.npz", actions=arrays["actions"].astype(np.float32)))
+    with pytest.raises(ValueError, match="physics 'mpe3' is not one of"):
+        envs.load_dataset(write("physics.npz", physics=np.array("mpe3")))
+    with pytest.raises(ValueError, match="lacks keys.*physics"):
+        envs.load_dataset(_without(tmp_path, arrays, "physics"))
 
 
 def _without(tmp_path, arrays, key):
@@ -530,6 +687,23 @@ def test_bad_input_raises_clear_errors():
         envs.make_dataset("expert", n_episodes=2, n_steps=2, scenario="simple_tag")
 
 
+@pytest.mark.parametrize("call", [
+    lambda p: envs.make("simple_adversary", physics=p),
+    lambda p: envs.make("simple_tag", physics=p),
+    lambda p: envs.Benchmark(num_envs=2, physics=p),
+    lambda p: envs.make_dataset("random", n_episodes=2, n_steps=2, physics=p),
+    lambda p: envs.load_or_make_dataset("never_written.npz", "random", 2, 2, physics=p),
+    lambda p: envs.evaluate(envs.scripted_policy("still"), n_episodes=2, physics=p),
+    lambda p: envs.evaluate_scripted("still", n_episodes=2, physics=p),
+    lambda p: envs.integrate(np.zeros((1, 2, 1)), np.zeros((1, 2, 1)), np.zeros((1, 2, 1)), physics=p),
+], ids=["make", "make_tag", "Benchmark", "make_dataset", "load_or_make_dataset", "evaluate",
+        "evaluate_scripted", "integrate"])
+@pytest.mark.parametrize("bad", ["newton", "MPE2", None, 1])
+def test_bad_physics_names_both_worlds(call, bad):
+    with pytest.raises(ValueError, match=r"physics: expected one of 'paper', 'mpe2', got"):
+        call(bad)
+
+
 # --------------------------------------------------------------------------- rendering
 def test_render_world_and_gif(tmp_path):
     import matplotlib
@@ -546,3 +720,19 @@ def test_render_world_and_gif(tmp_path):
     path = tmp_path / "episode.gif"
     envs.save_episode_gif(path, data["positions"][0], goal=int(data["goal"][0]), fps=5, size=1.5)
     assert path.read_bytes()[:4] == b"GIF8" and path.stat().st_size > 100
+
+
+def test_gif_titles_name_the_physics_world(tmp_path, monkeypatch):
+    import matplotlib
+    matplotlib.use("Agg")
+    titles = []
+    draw = envs.render_world
+    monkeypatch.setattr(envs, "render_world", lambda *a, title=None, **k: (titles.append(title), draw(*a, title=title, **k)))
+    positions = envs.make_dataset("random", n_episodes=1, n_steps=3, seed=0)["positions"][0]
+    envs.save_episode_gif(tmp_path / "a.gif", positions, goal=0, size=1.0, physics="paper")
+    assert "simple_adversary (paper physics) t=3" in titles
+    titles.clear()
+    envs.save_episode_gif(tmp_path / "b.gif", positions, goal=0, size=1.0)       # no physics: not named
+    assert "simple_adversary t=3" in titles and not any("physics" in t for t in titles)
+    with pytest.raises(ValueError, match="physics: expected one of"):
+        envs.save_episode_gif(tmp_path / "c.gif", positions, physics="newton")

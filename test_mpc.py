@@ -1,5 +1,5 @@
-"""Tests of issue 7: the opponent model (smawm.SMAWMOpponent), the observation reward
-and the model-predictive controller (mpc.py). Seeded, small, ~20 s."""
+"""Tests of the planning pieces: the opponent model (smawm.SMAWMOpponent), the observation
+reward and the model-predictive controller (mpc.py). Seeded, small, ~20 s."""
 import numpy as np
 import pytest
 
@@ -127,24 +127,34 @@ def test_save_load_roundtrip(tmp_path):
         SMAWM.load(tmp_path / "m.npz")
 
 
-@pytest.fixture(scope="module")
-def expert_model():
-    data = envs.make_dataset("expert", n_episodes=300, seed=0)
+@pytest.fixture(scope="module", params=envs.PHYSICS)
+def expert_model(request):
+    data = envs.make_dataset("expert", n_episodes=300, seed=0, physics=request.param)
     model, history = train_smawm(data, tcfg=TrainConfig(epochs=4), opponent=OpponentConfig(), verbose=False)
     return model, data, history
+
+
+# How far the head beats the majority class (adversary, agent_1) after a small run (300
+# episodes, 4 epochs); the full run is measured in `run_all.py study planning`.
+#   mpe2:  ~0.36 / 0.43 against majority ~0.25 (3 seeds: margins 0.09-0.15 / 0.15-0.19).
+#   paper: ~0.34 / 0.27 against ~0.23 / 0.25 (3 seeds: 0.05-0.11 / 0.02-0.05, and no more
+#          with 8 or 16 epochs). agent_1 is harder there, not broken: without MPE2's one-step
+#          delay the experts hover ~3x closer to their landmarks (median distance over an
+#          episode's second half 0.06 against 0.20), so its action hinges on deltas of a few
+#          hundredths that the 1590-parameter encoder barely resolves.
+OPPONENT_MARGIN = {"mpe2": (0.08, 0.08), "paper": (0.05, 0.01)}
 
 
 def test_trained_opponent_beats_majority_class(expert_model):
     model, data, history = expert_model
     assert isinstance(model, SMAWMOpponent)
-    obs, act, _ = transitions(envs.make_dataset("expert", n_episodes=40, seed=1))
+    heldout = envs.make_dataset("expert", n_episodes=40, seed=1, physics=data["physics"])
+    obs, act, _ = transitions(heldout)
     target = act[:, model.others]                                   # (N, 2)
     acc = (model.predict_actions(obs) == target).mean(0)
     majority = [np.bincount(data["actions"][..., k].ravel(), minlength=5).argmax() for k in model.others]
     base = np.array([(target[:, i] == majority[i]).mean() for i in range(2)])
-    # a small run (300 episodes, 4 epochs) reaches ~0.36 / 0.43 against majority ~0.25;
-    # the full run is measured in `run_all.py study planning`
-    assert np.all(acc > base + 0.08), (acc, base)
+    assert np.all(acc > base + OPPONENT_MARGIN[data["physics"]]), (acc, base)
 
 
 def test_plain_training_returns_plain_smawm():
@@ -196,6 +206,8 @@ def test_sample_sequences_follow_the_probabilities():
 
 
 def test_mpc_simulator_beats_random_and_follow_goal():
+    # In the default (paper) world, these 16 episodes: MPC 82, follow_goal 33, random 20
+    # (MPE2's world: 72 / 38 / 21); the margins below are far inside both.
     n, seed = 16, 5
     cfg = mpc.MPCConfig()
     sim = mpc.evaluate(mpc.MPC(mpc.SimulatorModel(seed=1), cfg), n_episodes=n, seed=seed)
@@ -213,6 +225,88 @@ def test_cem_is_no_worse_than_its_first_draw_on_the_same_state():
     _, shoot = mpc.MPC(model, mpc.MPCConfig(horizon=5, candidates=16, iterations=1, seed=2)).plan(bench, 8)
     _, cem = mpc.MPC(model, mpc.MPCConfig(horizon=5, candidates=16, iterations=4, seed=2)).plan(bench, 8)
     assert np.all(cem >= shoot - 1e-12)
+
+
+def test_simulator_model_plans_in_the_benchmarks_world():
+    seqs = np.random.default_rng(0).integers(0, 5, (3, 4, 6))
+    model = mpc.SimulatorModel(eps=0.0)
+    returns = {}
+    for physics in ("paper", "mpe2", "paper"):       # the same model, handed one world then the other
+        bench = envs.Benchmark(num_envs=3, physics=physics)
+        bench.reset(0)
+        returns[physics] = model.returns(bench, seqs)
+        assert model.env.physics == physics
+    # the same states and sequences score differently in the two worlds
+    assert not np.allclose(returns["paper"], returns["mpe2"])
+
+
+def test_simulator_returns_are_the_true_returns_in_either_world():
+    # eps = 0: the experts are deterministic, so the simulator's score of a sequence is
+    # what the Benchmark itself pays for playing it
+    seqs = np.random.default_rng(1).integers(0, 5, (4, 1, 5))
+    for physics in envs.PHYSICS:
+        bench = envs.Benchmark(num_envs=4, eps=0.0, physics=physics)
+        bench.reset(2)
+        predicted = mpc.SimulatorModel(eps=0.0).returns(bench, seqs)[:, 0]
+        paid = sum(bench.step(seqs[:, 0, t])[1] for t in range(5))
+        np.testing.assert_allclose(predicted, paid, rtol=1e-12)
+
+
+class _Spy:
+    """A controller and model that records the physics of every Benchmark it is handed."""
+    def __init__(self):
+        self.seen = set()
+
+    def context(self, obs, bench):
+        self.seen.add(bench.physics)
+        return len(obs)
+
+    def returns(self, W, seqs):
+        return np.zeros(seqs.shape[:2])
+
+    def act(self, obs, bench):
+        self.seen.add(bench.physics)
+        return np.zeros(len(obs), np.int64)
+
+
+@pytest.mark.parametrize("physics", envs.PHYSICS)
+def test_mpc_functions_hand_the_physics_on(physics):
+    runs = {"evaluate": lambda spy: mpc.evaluate(spy, n_episodes=2, max_steps=3, physics=physics),
+            "action_sensitivity": lambda spy: mpc.action_sensitivity(spy, n_worlds=2, n_seqs=2, horizon=2,
+                                                                     physics=physics),
+            "planning_time": lambda spy: mpc.planning_time(spy, mpc.MPCConfig(horizon=2, candidates=2),
+                                                           n_worlds=2, n_steps=1, physics=physics)}
+    for name, run in runs.items():
+        spy = _Spy()
+        run(spy)
+        assert spy.seen == {physics}, name
+    with pytest.raises(ValueError, match="physics: expected one of 'paper', 'mpe2'"):
+        mpc.evaluate(_Spy(), n_episodes=2, max_steps=3, physics="newton")
+
+
+class _Target:
+    """A model whose return is the number of steps at which a sequence agrees with one
+    hidden target sequence per world: the best sequence (return H) is known."""
+    def __init__(self, target):
+        self.target = target                                         # (W, H)
+
+    def returns(self, context, seqs):
+        return (seqs == self.target[:, None]).sum(-1).astype(float)    # (W, C)
+
+
+def test_cem_refits_on_the_best_candidates():
+    # 32 uniform draws of a 6-step sequence almost never hit the target (5^-6 each): the
+    # first draw scores ~2-3 of 6. Refitted on the best quarter, CEM closes in on the target
+    # within a few iterations; refitted on anything else it cannot.
+    W, H = 16, 6
+    target = np.random.default_rng(3).integers(0, 5, (W, H))
+    model = _Target(target)
+    first_draw = mpc.MPC(model, mpc.MPCConfig(horizon=H, candidates=32, iterations=1, seed=4)).plan(None, W)[1]
+    first, best = mpc.MPC(model, mpc.MPCConfig(horizon=H, candidates=32, iterations=8, elite_frac=0.25,
+                                               seed=4)).plan(None, W)
+    assert np.all(first_draw < H)
+    assert np.all(best == H)                                         # the target itself, in every world
+    np.testing.assert_array_equal(first, target[:, 0])
 
 
 class _Flat:
@@ -280,13 +374,14 @@ def test_smawm_model_shapes_and_bad_input():
 
 def test_planning_study_plan():
     import run_all
-    runs = run_all.plan_planning(run_all.STUDY_FULL)
+    runs = run_all.plan_planning(run_all.in_world(run_all.STUDY_FULL, "paper"))
     models = [r["config"]["model"] for r in runs]
     assert len(runs) == 130 and models.count("mpc_sim") == 10 and models.count("others_kstep") == 30
     assert {m for m in models} == {"mpc_sim", "mpc_smawm", "mpc_smawm_none", "mpc_wm", "others_kstep"}
     assert len({r["id"] for r in runs}) == len(runs)
+    assert {r["config"]["physics"] for r in runs} == {"paper"}      # every run in the world it was planned for
     main = {(r["config"]["model"], r["config"]["setting"], r["config"]["seed"]): r["config"]
-            for r in run_all.plan_runs(run_all.SETTINGS, range(10), run_all.FULL)}
+            for r in run_all.plan_runs(run_all.SETTINGS, range(10), run_all.in_world(run_all.FULL, "paper"))}
     for r in runs:
         c = r["config"]
         if c["model"] not in ("mpc_sim", "mpc_wm"):   # the same data and models as Table 1's runs of that seed

@@ -144,6 +144,32 @@ def test_ppo_loss_forward_matches_the_textbook_formula():
     assert stats["entropy"] <= np.log(5)
 
 
+def test_advantages_are_normalized_per_minibatch_by_the_exact_formula():
+    """norm_adv: the loss of a minibatch with advantages A is the loss, unnormalized, of
+    (A - mean(A)) / (std(A) + ADV_EPS), std over the minibatch (ddof 0): the same value,
+    stats and gradient. So the update is blind to the scale and offset of A."""
+    rng = np.random.default_rng(30)
+    net = ppo.ActorCritic(6, (7, 5), 5, rng=rng)
+    P = net.P.astype(np.float64)
+    P.flat[...] += rng.normal(0, 0.3, P.flat.size)
+    batch = make_batch(net, P, rng)
+    A = 3.0 * batch["adv"] + 2.0                         # mean and std far from 0 and 1
+    assert ppo.PPOConfig().norm_adv is True
+
+    def run(adv, norm_adv):
+        loss, _, stats = ppo.ppo_loss(net, P, dict(batch, adv=adv), small_cfg(norm_adv=norm_adv))
+        return loss, P.grad_flat.copy(), stats              # a copy: the next call overwrites P.grad
+
+    loss, grad, stats = run(A, True)
+    loss_hand, grad_hand, stats_hand = run((A - A.mean()) / (A.std() + ppo.ADV_EPS), False)
+    assert loss == pytest.approx(loss_hand, rel=1e-12) and stats == pytest.approx(stats_hand, rel=1e-12)
+    np.testing.assert_allclose(grad, grad_hand, rtol=1e-12, atol=1e-15)
+    _, grad_scaled, _ = run(100.0 * A - 7.0, True)
+    np.testing.assert_allclose(grad_scaled, grad, rtol=1e-7, atol=1e-12)
+    _, grad_raw, _ = run(A, False)                        # the formula is not a no-op here
+    assert not np.allclose(grad_raw, grad, rtol=1e-3)
+
+
 def test_sample_categorical_frequencies():
     rng = np.random.default_rng(3)
     p = np.tile(np.array([0.1, 0.2, 0.3, 0.4, 0.0], np.float32), (200_000, 1))
@@ -319,6 +345,41 @@ def test_evaluate_is_reproducible_and_held_out():
     assert made[-1] == 8 and len(r4["returns"]) == 50
     with pytest.raises(ValueError, match="n_episodes"):
         ppo.evaluate(net, factory, ppo.RawFeatures(2), 1, seed=0)
+
+
+class ActionLog(ToyLine):
+    """ToyLine that keeps every action it is given."""
+
+    def __init__(self, num_envs, **kw):
+        super().__init__(num_envs, **kw)
+        self.actions = []
+
+    def step(self, action):
+        self.actions.append(np.array(action))
+        return super().step(action)
+
+
+def test_evaluate_acts_greedily_by_default():
+    """Logits [1, .9, .9, .9, .9] whatever the features: argmax is always action 0,
+    a sample is action 0 only ~22% of the time. evaluate (called as run_all calls it)
+    must play the argmax."""
+    net = ppo.ActorCritic(2, (4,), 5, rng=np.random.default_rng(31))
+    out = f"actor.{net.actor.n_layers - 1}"
+    net.P[out + ".W"], net.P[out + ".b"] = 0.0, [1.0, 0.9, 0.9, 0.9, 0.9]
+    made = []
+
+    def factory(n):
+        made.append(ActionLog(n, max_steps=3))
+        return made[-1]
+
+    res = ppo.evaluate(net, factory, ppo.RawFeatures(2), 40, seed=32)
+    played = np.concatenate(made[-1].actions)
+    assert len(played) == 40 * 3                          # 40 worlds, 3 steps each
+    assert np.all(played == 0), np.bincount(played, minlength=5)
+    again = ppo.evaluate(net, factory, ppo.RawFeatures(2), 40, seed=32)
+    assert np.array_equal(res["returns"], again["returns"])
+    ppo.evaluate(net, factory, ppo.RawFeatures(2), 40, seed=32, deterministic=False)
+    assert np.mean(np.concatenate(made[-1].actions) == 0) < 0.5        # what sampling would have played
 
 
 def test_save_curve_json_and_png(tmp_path):

@@ -14,6 +14,7 @@ import pytest
 import run_all
 
 HERE = Path(__file__).parent
+QUICK_PAPER = run_all.in_world(run_all.QUICK, "paper")
 
 
 # ---------------------------------------------------------------- statistics
@@ -26,28 +27,52 @@ def test_permutation_test_exact_known_answers():
     assert run_all.permutation_test([1, 2, 3], [1, 2, 3], rng) == 1.0
 
 
+def test_permutation_test_is_exact_at_ten_seeds_against_ten():
+    rng = np.random.default_rng(4)
+    # 10 vs 10 fully separated: 2 of the C(20, 10) = 184,756 splits, exactly (Monte Carlo
+    # with 100,000 permutations could only give a multiple of 1/100,001)
+    assert run_all.permutation_is_exact(10, 10) and not run_all.permutation_is_exact(20, 20)
+    p = run_all.permutation_test(np.arange(10.0), np.arange(10.0) + 100, rng)
+    assert p == pytest.approx(2 / 184_756, rel=1e-12)
+
+
 def test_permutation_test_monte_carlo_agrees_with_exact():
     rng = np.random.default_rng(1)
     a, b = rng.normal(0, 1, 8), rng.normal(1, 1, 8)              # C(16, 8) = 12870 splits
     exact = run_all.permutation_test(a, b, rng)
-    mc = run_all.permutation_test(a, b, rng, n_perm=5000)        # forces the Monte Carlo branch
+    mc = run_all.permutation_test(a, b, rng, n_perm=5000)
     assert abs(exact - mc) < 0.02
     assert 0 < exact < 0.2
+    a, b = rng.normal(0, 1, 20), rng.normal(0.5, 1, 20)          # C(40, 20): Monte Carlo only
+    p = run_all.permutation_test(a, b, rng)
+    assert 1 / 100_001 <= p <= 1
 
 
-def test_bootstrap_ci_known_answers():
+def test_t_quantile_known_answers():
+    for df, t in ((1, 12.7062047), (2, 4.3026527), (9, 2.2621572), (19, 2.0930241), (1000, 1.9623391)):
+        assert run_all.t_quantile(0.975, df) == pytest.approx(t, abs=1e-6)
+
+
+def percentile_bootstrap(x, rng, n_boot=2000, level=0.95):
+    means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
+    return np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+
+
+def test_t_interval_covers_95_percent_at_ten_seeds():
     rng = np.random.default_rng(2)
-    assert run_all.bootstrap_ci(np.full(10, 3.0), rng) == (3.0, 3.0)
-    # coverage of the true mean of N(0, 1) samples of 30: close to 95%
-    hits = 0
-    for _ in range(300):
-        lo, hi = run_all.bootstrap_ci(rng.normal(0, 1, 30), rng, n_boot=2000)
-        hits += lo <= 0 <= hi
-    assert 0.88 <= hits / 300 <= 0.99
-    # the width of the CI of a mean shrinks like 1/sqrt(n)
-    lo1, hi1 = run_all.bootstrap_ci(rng.normal(0, 1, 100), rng)
-    lo2, hi2 = run_all.bootstrap_ci(rng.normal(0, 1, 1600), rng)
-    assert 2.5 < (hi1 - lo1) / (hi2 - lo2) < 6.0
+    assert run_all.t_interval(np.full(10, 3.0)) == (3.0, 3.0)
+    assert all(np.isnan(run_all.t_interval([1.0])))
+    n_trials, t_hits, boot_hits = 4000, 0, 0
+    for _ in range(n_trials):
+        x = rng.normal(0, 1, 10)
+        lo, hi = run_all.t_interval(x)
+        t_hits += lo <= 0 <= hi
+        if _ < 1000:
+            blo, bhi = percentile_bootstrap(x, rng)
+            boot_hits += blo <= 0 <= bhi
+    # binomial standard error at 4000 trials: 0.0034; a 90% interval would cover ~0.90
+    assert 0.94 <= t_hits / n_trials <= 0.96
+    assert boot_hits / 1000 < 0.93          # why not the percentile bootstrap: it runs narrow at n = 10
 
 
 def test_paired_permutation_test_exact_known_answers():
@@ -80,15 +105,72 @@ def test_prediction_error_of_a_perfect_and_a_still_predictor():
     assert np.all(np.diff(still) > 0)          # things move: the error of "nothing moves" grows
 
 
-def fake_result(model, setting, seed, mean):
-    return {"version": run_all.RESULT_VERSION, "id": f"{model}-{setting}-s{seed}", "times": {},
-            "config": {"model": model, "setting": setting, "seed": seed}, "eval": {"mean": mean}, "n_params": 0}
+def fake_result(model, setting, seed, mean, physics="paper", episodes="e"):
+    rid = f"{model}-{setting}-s{seed}" if setting != "-" else f"{model}-s{seed}"
+    return {"version": run_all.RESULT_VERSION, "id": rid, "times": {},
+            "config": {"model": model, "setting": setting, "seed": seed, "physics": physics},
+            "eval": {"mean": mean, "episodes": f"{episodes}{seed}"}, "n_params": 0}
+
+
+def table_cells(md, section, first):
+    """The cells of the row starting with `first` in a markdown section of table.md."""
+    part = md[md.index(section):]
+    line = next(l for l in part.splitlines() if l.startswith(f"| {first} |"))
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+def test_table1_from_known_numbers(tmp_path):
+    # SMAWM 40, 41, 42 and WM 30, 31, 32 over seeds 0-2; AE and WM-z15 in between
+    base = {"wm": 30.0, "wm_z15": 33.0, "ae": 35.0, "smawm": 40.0}
+    results = [fake_result(m, s, k, b + k) for m, b in base.items() for s in run_all.SETTINGS for k in range(3)]
+    rows = run_all.summarize(results)
+    md = run_all.write_tables(rows, {}, str(tmp_path), "paper")
+    half = 4.302652729749468 / np.sqrt(3)           # the t-interval of (40, 41, 42): 41 +- t(0.975, 2) / sqrt(3)
+    cells = table_cells(md, "## Table 1", "Random Actions")
+    assert cells[1].startswith("31.0 [") and cells[2] == f"41.0 [{41 - half:.1f}, {41 + half:.1f}]"
+    lo, hi = run_all.t_interval([40.0, 41.0, 42.0])
+    assert (lo, hi) == pytest.approx((41 - half, 41 + half))
+    assert cells[3] == "+10.0"                       # SMAWM - WM, not WM - SMAWM
+    assert cells[4] == f"{2 / 20:.3f}"               # separated 3 vs 3: 2 of C(6, 3) = 20 splits
+    assert cells[5] == f"{2 / 8:.3f}"                # every paired difference +10: 2 of 2^3 sign patterns
+    controls = table_cells(md, "## Controls", "Random Actions")
+    assert controls[3] == "+5.0" and controls[6] == "+7.0"      # SMAWM - AE, SMAWM - WM-z15
+    csv_rows = {(r["model"], r["setting"]): r for r in csv.DictReader(open(tmp_path / "table.csv"))}
+    wm = csv_rows[("wm", "random")]
+    assert wm["physics"] == "paper" and float(wm["improvement"]) == 10.0 and float(wm["p_value"]) == 0.1
+    assert "# Results in the paper world" in md
+
+
+def test_policies_of_a_seed_must_play_the_same_episodes():
+    same = [fake_result(m, "random", k, 1.0) for m in ("wm", "smawm") for k in range(2)]
+    run_all.check_same_episodes(same)
+    other = same + [fake_result("ae", "random", 1, 1.0, episodes="x")]
+    with pytest.raises(ValueError, match="seed 1: the runs played different held-out episodes"):
+        run_all.summarize(other)
+
+
+def test_prediction_table_has_persistence_and_says_where_each_model_beats_it():
+    pred = {("smawm", "random"): (np.array([0.1, 0.5]), None, None),
+            ("wm", "random"): (np.array([0.3, 0.1]), None, None),
+            ("persistence", "-"): (np.array([0.2, 0.4]),) * 3}
+    md = "\n".join(run_all.prediction_table(pred))
+    assert table_cells(md, "## Open-loop", "SMAWM")[-1] == "1"
+    assert table_cells(md, "## Open-loop", "WM")[-1] == "2"
+    assert table_cells(md, "## Open-loop", "persistence (o_{t+k} = o_t)")[2:4] == ["0.2000", "0.4000"]
+
+
+def test_persistence_error_is_copying_the_last_frame():
+    import envs
+    held = envs.make_dataset("expert", 3, 10, seed=1)
+    o, nxt = envs.learner_obs(held["obs"]), envs.learner_obs(held["next_obs"])
+    by_hand = [np.mean([(nxt[e, t0 + k] - o[e, t0]) ** 2 for e in range(3) for t0 in (0, 5)]) for k in range(5)]
+    assert run_all.persistence_error(held, 5) == pytest.approx(by_hand, rel=1e-6)
 
 
 def test_planning_rows_join_the_main_table(tmp_path):
     main = [fake_result(m, s, k, base + k) for m, base in (("wm", 30.0), ("smawm", 40.0))
             for s in run_all.SETTINGS for k in range(3)]
-    md = run_all.write_tables(run_all.summarize(main), {}, str(tmp_path))
+    md = run_all.write_tables(run_all.summarize(main), {}, str(tmp_path), "paper")
     assert "No planning runs beside this sweep" in md and "mpc_" not in (tmp_path / "table.csv").read_text()
     planning = [fake_result(m, s, k, base + k) for m, base in (("mpc_smawm", 5.0), ("mpc_smawm_none", 6.0),
                                                                  ("mpc_wm", 8.0))
@@ -96,9 +178,9 @@ def test_planning_rows_join_the_main_table(tmp_path):
     for r in planning:                           # where `study planning` keeps its runs, beside the sweep's
         run_all.write_json_atomic(os.path.join(run_all.study_folder(str(tmp_path), "planning"), "runs",
                                                r["id"] + ".json"), r)
-    got = run_all.planning_results(str(tmp_path))
+    got = run_all.planning_results(str(tmp_path), "paper")
     assert sorted(r["id"] for r in got) == sorted(r["id"] for r in planning)
-    md = run_all.write_tables(run_all.summarize(main + got), {}, str(tmp_path))
+    md = run_all.write_tables(run_all.summarize(main + got), {}, str(tmp_path), "paper")
     section = md[md.index("## Planning"):]
     for s in run_all.SETTINGS:      # PPO-WM, PPO-SMAWM, MPC-SMAWM, MPC-SMAWM-none, MPC-WM: seed means
         cells = next(l for l in section.splitlines() if l.startswith(f"| {run_all.SETTING_TITLES[s]} |")).split(" | ")
@@ -107,6 +189,112 @@ def test_planning_rows_join_the_main_table(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "table.csv")))
     assert {(r["model"], r["setting"]) for r in rows if r["model"].startswith("mpc_")} == \
         {(m, s) for m in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS} | {("mpc_sim", "-")}
+
+
+# ---------------------------------------------------------------- the results folder
+
+def write_results(out, results):
+    for r in results:
+        run_all.write_json_atomic(os.path.join(out, "runs", r["id"] + ".json"), r)
+
+
+def planned(runs, mean_of):
+    """Result files for planned runs, with known means and the same episodes per seed."""
+    return [{"version": run_all.RESULT_VERSION, "id": r["id"], "config": r["config"], "times": {}, "n_params": 0,
+             "eval": {"mean": mean_of(r["config"]), "ci95": 0.0, "episodes": f"e{r['config']['seed']}"}} for r in runs]
+
+
+def test_the_table_holds_only_the_planned_runs(tmp_path, capsys):
+    out = str(tmp_path)
+    runs = run_all.plan_runs(["random"], [0, 1], run_all.in_world(run_all.QUICK, "paper"))
+    write_results(out, planned(runs, lambda c: 10.0 + c["seed"]))
+    stray = dict(planned(runs, lambda c: -153.0)[0], id="scripted_still-s2")     # another budget's file
+    stray["config"] = dict(stray["config"], seed=2, budget="full")
+    write_results(out, [stray])
+    with open(os.path.join(out, "runs", "junk.json"), "w") as f:
+        f.write("[1, 2, 3]")
+    results, strays = run_all.planned_results(out, runs)
+    assert sorted(r["id"] for r in results) == sorted(r["id"] for r in runs)
+    assert strays == ["junk.json", "scripted_still-s2.json"]
+    rows = {(r["model"], r["setting"]): r for r in run_all.summarize(results)}
+    assert rows[("scripted_still", "-")]["n_seeds"] == 2 and rows[("scripted_still", "-")]["mean"] == 10.5
+    # aggregate re-plans from sweep.json, names the strays in one line, and leaves them out
+    run_all.claim_folder(out, dict(kind="sweep", budget="quick", physics="paper", seeds=[0, 1], settings=["random"]))
+    md = run_all.aggregate(out, gif=False)
+    said = capsys.readouterr().out
+    assert "left out 2 file(s)" in said and "scripted_still-s2.json" in said
+    assert table_cells(md, "## Reference learners", "scripted: still")[1].startswith("10.5 [")
+
+
+@pytest.mark.parametrize("content", ["null", "[1, 2, 3]", "\"text\"", "{}", '{"version": 1}',
+                                     '{"version": 1, "config": null, "eval": {}, "id": "x"}', "{not json"])
+def test_load_result_survives_any_content(tmp_path, content):
+    path = tmp_path / "r.json"
+    path.write_text(content)
+    assert run_all.load_result(str(path)) is None
+
+
+def test_resume_reuses_only_results_of_the_same_config(tmp_path):
+    out = str(tmp_path)
+    runs = run_all.plan_runs(["random"], [0], run_all.in_world(run_all.QUICK, "paper"))
+    results = planned(runs, lambda c: 1.0)
+    results[0]["config"] = dict(results[0]["config"], eval_episodes=7)     # made with another config
+    write_results(out, results)
+    done, todo = run_all.split_done(runs, out)
+    assert [r["id"] for r in todo] == [runs[0]["id"]] and len(done) == len(runs) - 1
+
+
+def test_a_folder_holds_one_sweep(tmp_path):
+    out = str(tmp_path)
+    full = dict(kind="sweep", budget="full", physics="paper", seeds=[0], settings=["random"])
+    run_all.claim_folder(out, full)
+    run_all.claim_folder(out, dict(full, seeds=[0, 1, 2]))             # more seeds: the same sweep
+    for other in (dict(full, budget="quick"), dict(full, physics="mpe2")):
+        with pytest.raises(run_all.SweepMismatch, match="holds the full sweep in the paper world"):
+            run_all.claim_folder(out, other)
+    assert run_all.default_out("paper", quick=True) != run_all.default_out("paper")
+
+
+def test_aggregate_refuses_a_folder_that_mixes_sweeps(tmp_path):
+    out = str(tmp_path)
+    runs = run_all.plan_runs(["random"], [0], run_all.in_world(run_all.QUICK, "paper"))
+    write_results(out, planned(runs, lambda c: 1.0))
+    other = planned(run_all.plan_runs(["random"], [1], run_all.in_world(run_all.FULL, "paper")), lambda c: 2.0)
+    write_results(out, other)                        # copied in from another machine, no sweep.json
+    with pytest.raises(run_all.SweepMismatch, match="mixes 2 sweeps: full budget in the paper world"):
+        run_all.aggregate(out, gif=False)
+
+
+def test_stale_temps_of_the_runs_to_redo_are_removed(tmp_path):
+    out = tmp_path
+    for rel in ("models/smawm-random-s0.model.npz.ab12.tmp", "runs/smawm-random-s0.json.cd34.tmp",
+                "models/wm-random-s0.model.npz.ef56.tmp", "models/smawm-random-s0.model.npz"):
+        (out / rel).parent.mkdir(parents=True, exist_ok=True)
+        (out / rel).write_text("x")
+    run_all.remove_stale_temps(str(out), [{"id": "smawm-random-s0"}])
+    left = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
+    assert left == ["models/smawm-random-s0.model.npz", "models/wm-random-s0.model.npz.ef56.tmp"]
+
+
+def test_a_failing_aggregate_does_not_hide_the_failed_runs(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(run_all, "run_sweep", lambda runs, out, workers: ({}, {"smawm-random-s0": "boom"}))
+    monkeypatch.setattr(run_all, "get_dataset", lambda *a, **k: None)
+
+    def broken(*a, **k):
+        raise RuntimeError("no table")
+    monkeypatch.setattr(run_all, "aggregate", broken)
+    code = run_all.main(["--quick", "--out", str(tmp_path), "--settings", "random", "--seeds", "1"])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "aggregate failed: RuntimeError: no table" in err and "1 run(s) FAILED" in err and "boom" in err
+
+
+def test_environment_is_recorded_and_named_under_the_table(tmp_path):
+    info = run_all.machine_info()
+    assert set(info) == {"python", "numpy", "blas", "cpu", "cores"} and info["numpy"] == np.__version__
+    md = run_all.write_tables(run_all.summarize([fake_result("wm", "random", 0, 1.0)]), {}, str(tmp_path),
+                              "mpe2", info)
+    assert md.splitlines()[-1] == run_all.machine_line(info) and f"NumPy {np.__version__}" in md
 
 
 def test_fresh_clears_the_sweep_but_keeps_the_studies(tmp_path):
@@ -121,19 +309,28 @@ def test_fresh_clears_the_sweep_but_keeps_the_studies(tmp_path):
 
 # ---------------------------------------------------------------- CLI
 
-@pytest.mark.parametrize("flags", [["--seeds", "x"], ["--settings", "nope"], ["--workers", "0"],
-                                   ["--shard", "3/2"], ["--shard", "a"]])
+@pytest.mark.parametrize("flags", [["--seeds", "x"], ["--seeds", "0,0"], ["--settings", "nope"], ["--workers", "0"],
+                                   ["--shard", "3/2"], ["--shard", "a"], ["--physics", "mpe1"]])
 def test_bad_flags_are_argparse_errors(flags):
     p = subprocess.run([sys.executable, "run_all.py", *flags], cwd=HERE, capture_output=True, text=True)
     assert p.returncode == 2
     assert "error:" in p.stderr and "Traceback" not in p.stderr
 
 
+def test_an_unusable_out_is_one_clear_line(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    p = subprocess.run([sys.executable, "run_all.py", "--quick", "--out", str(blocker / "results")], cwd=HERE,
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip().startswith("error: --out: cannot use") and len(p.stderr.strip().splitlines()) == 1
+
+
 def test_plan_shards_partition_the_sweep():
-    runs = run_all.plan_runs(run_all.SETTINGS, [0, 1], run_all.QUICK)
+    runs = run_all.plan_runs(run_all.SETTINGS, [0, 1], QUICK_PAPER)
     ids = [r["id"] for r in runs]
     assert len(ids) == len(set(ids))
-    shards = [run_all.plan_runs(run_all.SETTINGS, [0, 1], run_all.QUICK)[i::3] for i in range(3)]
+    shards = [run_all.plan_runs(run_all.SETTINGS, [0, 1], QUICK_PAPER)[i::3] for i in range(3)]
     assert sorted(r["id"] for s in shards for r in s) == sorted(ids)
     # every model of the protocol is there, for every seed
     models = {r["config"]["model"] for r in runs}
@@ -160,7 +357,7 @@ def quick_run(tmp_path_factory):
 
 def test_quick_writes_every_output(quick_run):
     out, log = quick_run
-    runs = run_all.plan_runs(run_all.SETTINGS, [0, 1], run_all.QUICK)
+    runs = run_all.plan_runs(run_all.SETTINGS, [0, 1], QUICK_PAPER)
     for r in runs:
         result = json.loads((out / "runs" / (r["id"] + ".json")).read_text())
         assert result["config"] == r["config"]
@@ -179,6 +376,25 @@ def test_quick_writes_every_output(quick_run):
     assert (out / "best_smawm_episode.gif").read_bytes()[:4] == b"GIF8"
     for stage in ("[datasets]", "[runs]", "[aggregate]", "ETA"):
         assert stage in log
+    assert {r["physics"] for r in rows} == {"paper"} and "paper physics" in log
+    assert json.loads((out / "environment.json").read_text())["numpy"] == np.__version__
+
+
+def test_quick_policies_play_the_same_unseen_episodes(quick_run):
+    import envs
+    out, _ = quick_run
+    results = [json.loads(p.read_text()) for p in (out / "runs").glob("*.json")]
+    for seed in (0, 1):
+        mine = [r for r in results if r["config"]["seed"] == seed]
+        assert len({r["eval"]["episodes"] for r in mine}) == 1          # WM's included
+        # the held-out episodes are none of the ones PPO trained on (seeded with the run's seed)
+        ev = mine[0]["eval"]
+        assert ev["episodes"] == run_all.episodes_fingerprint(run_all.QUICK["eval_episodes"], ev["seed"], "paper")
+        train = envs.Benchmark(num_envs=run_all.QUICK["ppo"]["num_envs"], physics="paper")
+        train.reset(seed)
+        held = envs.Benchmark(num_envs=run_all.QUICK["eval_episodes"], physics="paper")
+        held.reset(ev["seed"])
+        assert not np.isin(held.env.p_pos[:, 0, 0], train.env.p_pos[:, 0, 0]).any()
 
 
 def test_interrupted_run_resumes_to_the_same_table(quick_run, tmp_path):
@@ -191,7 +407,7 @@ def test_interrupted_run_resumes_to_the_same_table(quick_run, tmp_path):
     os.killpg(p.pid, signal.SIGKILL)              # the parent and its workers, mid-sweep
     p.communicate()
     n_before = len(list((out / "runs").glob("*.json")))
-    assert 1 <= n_before < len(run_all.plan_runs(run_all.SETTINGS, [0, 1], run_all.QUICK))
+    assert 1 <= n_before < len(run_all.plan_runs(run_all.SETTINGS, [0, 1], QUICK_PAPER))
     p = quick(out)
     log, _ = p.communicate(timeout=600)
     assert p.returncode == 0, log
@@ -222,7 +438,7 @@ def test_a_failing_run_is_reported_and_the_others_kept(tmp_path):
     assert p.returncode == 1, log
     assert f"{victim}: FAILED" in log and "run(s) FAILED" in log
     assert "IsADirectoryError" in log or "Errno" in log                # and why
-    runs = run_all.plan_runs(("random",), [0], run_all.QUICK)
+    runs = run_all.plan_runs(("random",), [0], QUICK_PAPER)
     finished = {f.stem for f in (out / "runs").glob("*.json")}
     assert finished == {r["id"] for r in runs} - {victim}
     assert (out / "table.md").exists()

@@ -467,6 +467,28 @@ def test_one_step_prediction_beats_nothing_moves_when_actions_move_things():
     assert ((o_next - nxt) ** 2).mean() < ((o_t - nxt) ** 2).mean()
 
 
+def validation_loss(model, data, tcfg):
+    """The model's validation loss recomputed from scratch on train_smawm's own split."""
+    obs, act, nxt = validation_transitions(data, tcfg)
+    return smawm.evaluate(model, smawm._Batches(obs, act, nxt, model.cfg, np.float32))[0]
+
+
+@pytest.mark.parametrize("train", [smawm.train_smawm, smawm.train_autoencoder])
+def test_training_returns_the_best_validation_epoch_not_the_last(train):
+    """lr grows from 3e-3 to 10 over the run (lr_final > lr), so the last epoch
+    diverges and is far worse than an earlier one: the returned model must be that
+    earlier epoch's (keep_best), and the last one's with keep_best=False."""
+    data = action_driven_dataset(20, 20, seed=3)
+    tcfg = TrainConfig(epochs=4, batch_size=32, lr=3e-3, lr_final=10.0, seed=0)
+    model, h = train(data, tcfg=tcfg, verbose=False)
+    best = min(h["val_loss"])
+    assert h["best_epoch"] < tcfg.epochs and h["val_loss"][-1] > 2 * best     # the schedule did its job
+    assert validation_loss(model, data, tcfg) == pytest.approx(best, rel=1e-6)
+    last, h_last = train(data, tcfg=TrainConfig(**dict(asdict(tcfg), keep_best=False)), verbose=False)
+    assert h_last["val_loss"] == h["val_loss"]
+    assert validation_loss(last, data, tcfg) == pytest.approx(h["val_loss"][-1], rel=1e-6)
+
+
 def test_training_is_deterministic_for_a_seed():
     data = action_driven_dataset(20, 20, seed=3)
     runs = [smawm.train_smawm(data, tcfg=TrainConfig(epochs=2, batch_size=64, seed=s), verbose=False)
@@ -607,3 +629,112 @@ def test_transitions_reads_the_learner_columns_of_an_envs_dataset():
     np.testing.assert_array_equal(obs, envs.learner_obs(data["obs"]).reshape(12, 10))
     np.testing.assert_array_equal(nxt[:3], obs[1:4])                 # next_obs is the next step's obs
     assert smawm.LEARNER_COLS == envs.obs_slices("simple_adversary")["agent_0"]
+
+
+# ----------------------------------------------------------------------------------
+# The Autoencoder control: SMAWM's encoder and decoder on reconstruction alone
+# ----------------------------------------------------------------------------------
+
+def test_autoencoder_parameter_count_and_shared_networks():
+    ae, full = smawm.Autoencoder(SMAWMConfig(), seed=4), SMAWM(SMAWMConfig(), seed=4)
+    assert ae.param_breakdown() == {"encoder": 425, "decoder": 420, "total": 845}
+    assert ae.P.flat.size == 845
+    assert "encoder 425 + decoder 420 = 845 parameters" in ae.describe()
+    # the very networks of SMAWM: same names and shapes, and the same initial encoder
+    for name in ae.P.names():
+        assert ae.P[name].shape == full.P[name].shape
+        if name.startswith("enc."):
+            np.testing.assert_array_equal(ae.P[name], full.P[name])
+    assert smawm.Autoencoder(SMAWMConfig(hidden=(10, 10, 10))).param_breakdown()["total"] == 555 + 550
+
+
+def test_autoencoder_loss_grad_check_and_value():
+    ae = smawm.Autoencoder(SMAWMConfig(), seed=13, dtype=np.float64)
+    obs = np.random.default_rng(13).uniform(-2, 2, (7, 10))
+    total, _ = ae.loss(obs)
+    assert total == pytest.approx(((ae.decode(ae.encode(obs)) - obs) ** 2).mean(), rel=1e-12)
+    assert ae.terms == {"recon": total}
+    grads = {k: v.copy() for k, v in ae.P.grad.items()}
+    errors = grad_check(lambda P: (ae._forward(obs)[0], grads), ae.P)
+    assert set(errors) == set(ae.P.names())
+    assert max(errors.values()) < GRAD_TOL, sorted(errors.items(), key=lambda kv: -kv[1])[:3]
+
+
+@pytest.fixture(scope="module")
+def trained_ae():
+    data = action_driven_dataset(200, 50, seed=0)
+    return smawm.train_autoencoder(data, tcfg=TrainConfig(epochs=8, batch_size=64), verbose=False)
+
+
+def test_trained_autoencoder_reconstructs_far_better_than_the_mean_observation(trained_ae):
+    ae, h = trained_ae
+    assert isinstance(ae, smawm.Autoencoder) and not isinstance(ae, SMAWM)
+    best = h["val_recon"][h["best_epoch"] - 1]
+    assert best < h["baselines"]["mean_obs_recon"] / 4                # measured: 0.23 vs 1.23
+    # reconstruction only: the same history keys as SMAWM's, with no prediction term
+    assert h["objective"] == "recon" and h["param_breakdown"]["total"] == 845
+    assert h["val_pred"] == [0.0] * 8 and h["train_pred"] == [0.0] * 8
+    assert h["val_loss"] == h["val_recon"]
+
+
+def test_autoencoder_features_are_exactly_the_encoder_output(trained_ae):
+    ae, _ = trained_ae
+    obs = np.random.default_rng(14).uniform(-2, 2, (6, 10)).astype(np.float32)
+    fx = ae.feature_extractor()
+    fx.reset(np.ones(6, bool))
+    feats = fx(obs)
+    fx.observe(np.zeros((6, 3), int))
+    assert fx.dim == 15 and feats.shape == (6, 15) and feats.dtype == np.float32
+    np.testing.assert_array_equal(feats, ae.enc.forward(ae.P, obs)[0])
+    np.testing.assert_array_equal(fx(obs), feats)
+
+
+def test_autoencoder_predicts_its_own_reconstruction_at_every_step(trained_ae):
+    ae, _ = trained_ae
+    rng = np.random.default_rng(15)
+    obs, act = rng.uniform(-2, 2, (5, 10)), rng.integers(0, 5, (5, 4, 3))
+    rollout = ae.predict(obs, act)
+    assert rollout.shape == (5, 4, 10)
+    for t in range(4):
+        np.testing.assert_array_equal(rollout[:, t], ae.decode(ae.encode(obs)))
+    assert ae.predict(obs, act[:, :0]).shape == (5, 0, 10)
+    with pytest.raises(ValueError, match=r"actions: action ids must be in 0\.\.4"):
+        ae.predict(obs, np.full((5, 2, 3), 5))
+    with pytest.raises(ValueError, match=r"actions: expected shape \(B, k, 3\)"):
+        ae.predict(obs, act[:, 0])
+
+
+def test_autoencoder_save_load_round_trip_and_refuses_other_kinds(trained_ae, tmp_path):
+    ae, _ = trained_ae
+    path = tmp_path / "ae.npz"
+    ae.save(path)
+    back = smawm.Autoencoder.load(path, SMAWMConfig())
+    assert type(back) is smawm.Autoencoder
+    np.testing.assert_array_equal(back.P.flat, ae.P.flat)
+    obs = np.random.default_rng(16).uniform(-2, 2, (4, 10))
+    np.testing.assert_array_equal(back.encode(obs), ae.encode(obs))
+    with pytest.raises(ValueError, match="holds a 'smawm_ae' model, expected 'smawm'"):
+        SMAWM.load(path, SMAWMConfig())
+    SMAWM(SMAWMConfig()).save(tmp_path / "smawm.npz")
+    with pytest.raises(ValueError, match="holds a 'smawm' model, expected 'smawm_ae'"):
+        smawm.Autoencoder.load(tmp_path / "smawm.npz", SMAWMConfig())
+    with pytest.raises(ValueError, match="config"):
+        smawm.Autoencoder.load(path, SMAWMConfig(latent_dim=10))
+
+
+def test_autoencoder_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="cfg: expected an SMAWMConfig"):
+        smawm.Autoencoder({"latent_dim": 5})
+    with pytest.raises(ValueError, match=r"obs: expected shape \(B, 10\)"):
+        smawm.Autoencoder().loss(np.zeros((3, 9)))
+    with pytest.raises(ValueError, match="tcfg: expected a TrainConfig"):
+        smawm.train_autoencoder(action_driven_dataset(4, 5, seed=0), tcfg={"epochs": 1}, verbose=False)
+
+
+def test_autoencoder_training_prints_and_plots(tmp_path, capsys):
+    _, h = smawm.train_autoencoder(action_driven_dataset(10, 10, seed=0), tcfg=TrainConfig(epochs=2, batch_size=32),
+                                   verbose=True, run_name="aeX")
+    out = capsys.readouterr().out
+    assert "aeX: Autoencoder" in out and "= 845 parameters" in out and "mean-observation reconstruction" in out
+    smawm.plot_history(h, tmp_path / "ae.png", title="ae")
+    assert (tmp_path / "ae.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -145,7 +145,7 @@ def test_wm_trains_and_predicts_on_two_frames_and_on_four_agents(small_adversary
 # ---------------------------------------------------------------- the plans
 
 def test_study_plans_have_unique_ids_and_the_asked_for_variants():
-    full = run_all.STUDY_FULL
+    full = run_all.in_world(run_all.STUDY_FULL, "paper")
     for name, (plan, _) in run_all.STUDIES.items():
         runs = plan(full)
         assert len({r["id"] for r in runs}) == len(runs), name
