@@ -436,10 +436,11 @@ def save_params(path, P, kind, config):
             "sha256": _checksum(P)}
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp.npz")
-    os.close(fd)
+    # the temp file is PATH.XXXX.tmp, so a sweep can tell whose it is after a kill
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
     try:
-        np.savez(tmp, __meta__=np.array(json.dumps(meta, sort_keys=True)), flat=P.flat)
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, __meta__=np.array(json.dumps(meta, sort_keys=True)), flat=P.flat)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
