@@ -99,6 +99,7 @@ included (SB3: ~2,700); the higher figures under run_all.py bench, whose allocat
 warm-up spares fresh-page faults. Multi-threaded OpenBLAS does not help at these sizes and can
 be several times slower when the other core is busy: OPENBLAS_NUM_THREADS=1.
 """
+import functools
 import json
 import math
 import os
@@ -599,6 +600,7 @@ def save_curve(history, path, references=REFERENCES):
     path = os.fspath(path)
     ext = os.path.splitext(path)[1]
     paths = [path] if ext in (".json", ".png") else [path + ".json", path + ".png"]
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     for p in paths:
         if p.endswith(".json"):
             with open(p, "w") as fh:
@@ -692,18 +694,21 @@ def main(argv=None):
     ap.add_argument("--seeds", default="0", help="comma-separated training seeds")
     ap.add_argument("--steps", default="300000,1000000", help="comma-separated total_steps")
     ap.add_argument("--episodes", type=int, default=1000, help="held-out evaluation episodes")
-    ap.add_argument("--curve", default="/tmp/ppo_curve", help="writes CURVE.json and CURVE.png")
+    ap.add_argument("--physics", choices=envs.PHYSICS, default=envs.DEFAULT_PHYSICS,
+                    help="the integration order: 'paper' (PettingZoo <= 1.22) or 'mpe2'")
+    ap.add_argument("--curve", default="results/ppo_raw_curve", help="writes CURVE.json and CURVE.png")
     args = ap.parse_args(argv)
+    bench = functools.partial(envs.Benchmark, physics=args.physics)
     histories = []
     for steps in (int(x) for x in args.steps.split(",")):
         for seed in (int(x) for x in args.seeds.split(",")):
             cfg = PPOConfig(total_steps=steps)
-            name = f"ppo raw {steps // 1000}k"
-            net, hist = train(envs.Benchmark(num_envs=cfg.num_envs), RawFeatures(envs.Benchmark.obs_dim),
+            name = f"ppo raw {steps // 1000}k ({args.physics} physics)"
+            net, hist = train(bench(num_envs=cfg.num_envs), RawFeatures(envs.Benchmark.obs_dim),
                               cfg, seed=seed, run_name=name)
             histories.append(hist)
             for det in (True, False):
-                res = evaluate(net, envs.Benchmark, RawFeatures(envs.Benchmark.obs_dim), args.episodes,
+                res = evaluate(net, bench, RawFeatures(envs.Benchmark.obs_dim), args.episodes,
                                seed=EVAL_SEED_BASE + seed, deterministic=det)
                 print(f"{name} seed {seed} {'deterministic' if det else 'stochastic   '}: "
                       f"{res['mean']:.2f} +- {res['ci95']:.2f} (95% CI, {args.episodes} held-out episodes)")

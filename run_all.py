@@ -648,14 +648,14 @@ def persistence_error(heldout, horizon):
 
 
 def prediction_summary(results, out):
-    """{(model, setting): (mean per step, ci_lo, ci_hi)} over seeds, and the persistence
-    predictor's error on the same held-out episodes as ("persistence", "-")."""
+    """{(model, setting): (mean per step, min, max over seeds)}, and the persistence
+    predictor's error on the same held-out episodes as ("persistence", "-"). (The errors
+    are heavy-tailed over seeds, so the figure shows their range, not a symmetric interval.)"""
     out_pred, heldout = {}, None
     for (model, setting), group in by_model(results).items():
         errs = np.array([r["pred_error"] for r in group if r.get("pred_error") is not None])
         if errs.size:
-            cis = np.array([t_interval(e) for e in errs.T])
-            out_pred[(model, setting)] = (errs.mean(0), cis[:, 0], cis[:, 1])
+            out_pred[(model, setting)] = (errs.mean(0), errs.min(0), errs.max(0))
             heldout = group[0]["config"]["heldout"], group[0]["config"]["physics"]
     if heldout is not None:
         h, physics = heldout
@@ -722,10 +722,10 @@ def write_tables(rows, pred, out, physics, info=None):
         f"Monte Carlo, {N_MONTE_CARLO:,} permutations"
     md = [f"# Results in the {physics} world", "",
           f"Physics \"{physics}\": {PHYSICS_SOURCES[physics]}.", "",
-          "Mean benchmark return over seeds, 95% t-interval over seed means in brackets. p: two-sided",
-          f"permutation test over seeds ({how}); p paired: sign-flip test over seeds (every policy of a seed",
-          "plays the same held-out episodes). The paper's Table 1 beside (its first improvement is printed",
-          "as 16.525; 48.504 - 31.529 = 16.975).", "",
+          "Mean benchmark return over seeds, with the 95% t-interval over seed means in brackets.",
+          f"p: two-sided permutation test over seeds ({how}). p paired: sign-flip test over",
+          "seeds (every policy of a seed plays the same held-out episodes). The paper's Table 1 is",
+          "beside (its first improvement is printed as 16.525; 48.504 - 31.529 = 16.975).", "",
           "## Table 1", "",
           "| setting | WM | SMAWM | SMAWM - WM | p | p paired | seeds | paper WM | paper SMAWM | paper improvement |",
           "|---|---|---|---|---|---|---|---|---|---|"]
@@ -734,8 +734,8 @@ def write_tables(rows, pred, out, physics, info=None):
         if w is None or m is None:
             continue
         pw, pm = PAPER_TABLE1[s]
-        md.append(f"| {SETTING_TITLES[s]} | {ci(w)} | {ci(m)} | {w['improvement']:+.1f} | {fmt(w['p_value'], 3)} "
-                  f"| {fmt(w['p_paired'], 3)} | {m['n_seeds']} | {pw:.3f} | {pm:.3f} | {pm - pw:+.3f} |")
+        md.append(f"| {SETTING_TITLES[s]} | {ci(w)} | {ci(m)} | {w['improvement']:+.1f} | {fmt_p(w['p_value'])} "
+                  f"| {fmt_p(w['p_paired'])} | {m['n_seeds']} | {pw:.3f} | {pm:.3f} | {pm - pw:+.3f} |")
     md += ["", "## Controls: structure or size?", "",
            "AE: SMAWM's encoder and decoder trained on reconstruction alone (no transition, no prediction",
            "term), features s_t. WM-z15: the WM baseline with 15 latents, as many values as SMAWM's state.", "",
@@ -745,9 +745,9 @@ def write_tables(rows, pred, out, physics, info=None):
         a, z = get.get(("ae", s)), get.get(("wm_z15", s))
         if a is None or z is None or a["improvement"] == "" or z["improvement"] == "":
             continue
-        md.append(f"| {SETTING_TITLES[s]} | {ci(a)} | {ci(z)} | {a['improvement']:+.1f} | {fmt(a['p_value'], 3)} | "
-                  f"{fmt(a['p_paired'], 3)} | {z['improvement']:+.1f} | {fmt(z['p_value'], 3)} | "
-                  f"{fmt(z['p_paired'], 3)} |")
+        md.append(f"| {SETTING_TITLES[s]} | {ci(a)} | {ci(z)} | {a['improvement']:+.1f} | {fmt_p(a['p_value'])} | "
+                  f"{fmt_p(a['p_paired'])} | {z['improvement']:+.1f} | {fmt_p(z['p_value'])} | "
+                  f"{fmt_p(z['p_paired'])} |")
     md += ["", "## Reference learners (same evaluation)", "", "| learner | return | seeds |", "|---|---|---|"]
     for model in ["scripted_random", "scripted_still", "scripted_follow_goal", "scripted_follow_goal_eps0.5",
                   "ppo_raw"]:
@@ -904,7 +904,8 @@ def fig5_prediction_error(pred, path, world=None):
         ax.set_yscale("log")
         ax.set_title(f"trained on {SETTING_TITLES[s]}")
         ax.set_xlabel("prediction step")
-    axes[0][0].set_ylabel("MSE on held-out expert episodes")
+        ax.set_xticks(np.arange(1, len(mean) + 1))
+    axes[0][0].set_ylabel("MSE on held-out expert episodes\n(mean; band: min-max over seeds)")
     axes[0][0].legend(fontsize=7)
     save_figure(fig, path, world)
 
@@ -927,7 +928,9 @@ def fig_curves(results, path, world=None):
             x, ys = x[ok], ys[:, ok]
             ax.plot(x, ys.mean(0), color=COLORS.get(model), label=MODEL_TITLES[model])
             ax.fill_between(x, ys.min(0), ys.max(0), color=COLORS.get(model), alpha=0.15)
-        ax.axhline(41.6, color="green", ls=":", lw=1)
+        if ("scripted_follow_goal", "-") in groups:       # this world's scripted follow(goal), for scale
+            ax.axhline(seed_means(groups[("scripted_follow_goal", "-")]).mean(), color="green", ls=":", lw=1,
+                       label="scripted follow(goal)")
         ax.set_title(title)
         ax.set_xlabel("environment steps")
         ax.legend(fontsize=7)
