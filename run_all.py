@@ -810,8 +810,16 @@ def planning_table(get, ci):
     return md
 
 
+def sweep_world(out):
+    """The physics of the sweep a folder holds (its sweep.json), or None."""
+    held = read_json(os.path.join(out, "sweep.json"))
+    return held.get("physics") if isinstance(held, dict) else None
+
+
 def save_figure(fig, path, world=None):
-    """Name the world it holds, lay out, write as PNG and close: the end of every figure here."""
+    """Name the world it holds (by default the world of the sweep in the figure's folder),
+    lay out, write as PNG and close: the end of every figure here."""
+    world = world or sweep_world(os.path.dirname(os.path.abspath(path)))
     if world:
         fig.suptitle(f"{world} physics", fontsize=9, x=0.99, ha="right")
     fig.tight_layout()
@@ -1129,7 +1137,7 @@ def study_datasets(runs):
 
 
 def ci_text(x, rng, nd=2):
-    """'mean [lo, hi]' with the 95% bootstrap CI over seeds."""
+    """'mean [lo, hi]' with the 95% t-interval over seeds."""
     x = np.asarray(x, np.float64)
     lo, hi = t_interval(x)
     return f"{x.mean():.{nd}f} [{fmt(lo, nd)}, {fmt(hi, nd)}]"
@@ -1153,7 +1161,11 @@ def verdict(significant, total, all_text, none_text, some_text):
 
 
 def write_study_files(out, name, cols, rows, md):
-    """study_NAME.csv (rows: dicts with cols) and study_NAME.md, each written atomically."""
+    """study_NAME.csv (rows: dicts with cols) and study_NAME.md, each written atomically;
+    the markdown says under its title which world the study ran in."""
+    world = sweep_world(out)
+    if world and md and not any("physics" in line for line in md[1:3]):
+        md = md[:1] + ["", f"In the {world} world (physics \"{world}\": {PHYSICS_SOURCES[world]})."] + md[1:]
     lines = [",".join(cols)] + [",".join(fmt(r[c], 5) if isinstance(r[c], float) else str(r[c]) for c in cols)
                                 for r in rows]
     for ext, text in (("csv", "\n".join(lines)), ("md", "\n".join(md))):
@@ -1186,7 +1198,7 @@ def report_markov(results, out):
     show = sorted(set(show))
     rows, md = [], ["# Study: the Markov assumption (one frame vs two)", "",
                     f"Open-loop MSE on the 10 observation values of held-out expert episodes, mean over "
-                    f"{len(next(iter(g.values())))} seeds [95% bootstrap CI]; 'growth' = error at step {H} / "
+                    f"{len(next(iter(g.values())))} seeds [95% t-interval]; 'growth' = error at step {H} / "
                     f"error at step 3. Two frames: the input [o_t, o_t - o_(t-1)].", "",
                     "| trained on | model | input | " + " | ".join(f"step {k}" for k in show) + " | growth |",
                     "|---|---|---|" + "---|" * (len(show) + 1)]
@@ -1275,7 +1287,7 @@ def report_small_sample(results, out):
     md = ["# Study: small-sample spurious correlations", "",
           "The first N episodes of the setting's 1000-episode dataset; every N gets the same number of "
           "gradient steps. Benchmark return and 1-step prediction error (held-out expert episodes), mean over "
-          f"{len(next(iter(g.values())))} seeds [95% bootstrap CI]; p: permutation test SMAWM vs WM over seeds.", "",
+          f"{len(next(iter(g.values())))} seeds [95% t-interval]; p: permutation test SMAWM vs WM over seeds.", "",
           "| setting | episodes | WM return | SMAWM return | SMAWM - WM | p | WM 1-step MSE | SMAWM 1-step MSE | p |",
           "|---|---|---|---|---|---|---|---|---|"]
     for s in ("spurious", "random"):
@@ -1352,7 +1364,7 @@ def report_action_encoding(results, out):
     H = len(results[0]["pred_error"])
     rows = []
     md = ["# Study: action encoding (index vs one-hot), Random Actions", "",
-          "Mean over seeds [95% bootstrap CI]; return on the benchmark, open-loop MSE on held-out expert episodes; "
+          "Mean over seeds [95% t-interval]; return on the benchmark, open-loop MSE on held-out expert episodes; "
           "p: permutation test one-hot vs index over seeds.", "",
           "| model | actions | parameters | return | step 1 MSE | step " + str(H) + " MSE |",
           "|---|---|---|---|---|---|"]
@@ -1453,7 +1465,7 @@ def report_four_agents(results, out):
     rows = []
     md = ["# Study: four agents (simple_tag, random dataset)", "",
           "Open-loop MSE on the good agent's 14 observation values of held-out random simple_tag episodes, "
-          f"mean over seeds [95% bootstrap CI]; SMAWM with K = 4 slots of 5.", "",
+          f"mean over seeds [95% t-interval]; SMAWM with K = 4 slots of 5.", "",
           "| model | parameters | seeds | " + " | ".join(f"step {k + 1}" for k in range(H)) + " |",
           "|---|---|---|" + "---|" * H]
     for model in ("smawm", "wm"):
@@ -1643,7 +1655,7 @@ def planning_returns_md(g, measured, rng):
     if mpc_runs:                   # (a report of a partly failed study shows what finished)
         cfg, n_eval = mpc_runs[0]["config"]["mpc"], mpc_runs[0]["config"]["eval_episodes"]
         md += [f"MPC: horizon {cfg['horizon']}, {cfg['candidates']} candidates, {cfg['iterations']} CEM "
-               f"iteration(s), re-planned every step. Mean benchmark return over seeds [95% bootstrap CI], each "
+               f"iteration(s), re-planned every step. Mean benchmark return over seeds [95% t-interval], each "
                f"seed evaluated on {n_eval} held-out episodes (the sweep's evaluation seeds). Compare with "
                "Table 1 (PPO-SMAWM, PPO-WM) and the reference learners.", ""]
     md += ["| controller | setting | seeds | return | planning s / run |", "|---|---|---|---|---|"]
