@@ -1164,8 +1164,9 @@ def write_study_files(out, name, cols, rows, md):
     """study_NAME.csv (rows: dicts with cols) and study_NAME.md, each written atomically;
     the markdown says under its title which world the study ran in."""
     world = sweep_world(out)
-    if world and md and not any("physics" in line for line in md[1:3]):
+    if world:
         md = md[:1] + ["", f"In the {world} world (physics \"{world}\": {PHYSICS_SOURCES[world]})."] + md[1:]
+        cols, rows = ["physics", *cols], [dict(r, physics=world) for r in rows]
     lines = [",".join(cols)] + [",".join(fmt(r[c], 5) if isinstance(r[c], float) else str(r[c]) for c in cols)
                                 for r in rows]
     for ext, text in (("csv", "\n".join(lines)), ("md", "\n".join(md))):

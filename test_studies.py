@@ -177,6 +177,7 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
     with open(out / f"study_{name}.csv") as f:
         rows = list(csv.DictReader(f))
     assert rows and all(v != "" for r in rows for k, v in r.items() if k != "seeds_returns")
+    assert {r["physics"] for r in rows} == {"paper"} and "In the paper world" in md.splitlines()[2]
     if name == "planning":          # both models under every condition, and the finding explains itself
         for cond in ("given", "predicted (opponent", "none"):
             for model in ("SMAWM", "WM"):
