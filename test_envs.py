@@ -14,8 +14,8 @@ FIXTURES = Path(__file__).parent / "fixtures"
 FIXTURE = FIXTURES / "mpe2_simple_adversary.npz"
 FAR = 50.0  # a coordinate far from everything else (no contact)
 
-# Each recording and the physics world it was recorded in: MPE2's (mpe2_*; simple_tag
-# by dev_record_mpe2.py) and pettingzoo==1.22.3's, the paper's (pz122_*).
+# Each recording and the physics world it was recorded in (tools/record_fixtures.py):
+# mpe2==1.2.0's (mpe2_*) and pettingzoo==1.22.3's, the paper's (pz122_*).
 RECORDINGS = [("mpe2", "mpe2_simple_adversary.npz"), ("mpe2", "mpe2_simple_tag.npz"),
               ("paper", "pz122_simple_adversary.npz"), ("paper", "pz122_simple_tag.npz")]
 OTHER_WORLD = {"paper": "mpe2", "mpe2": "paper"}

@@ -1,7 +1,7 @@
-"""dev_compare_torch.py -- dev only: the same SMAWM training step in PyTorch eager,
+"""tools/compare_torch.py -- dev only: the same SMAWM training step in PyTorch eager,
 timed beside smawm.py's NumPy one (batch 1024, float32, forward + backward + Adam).
 
-    python dev_compare_torch.py [threads]      # default 2, the machine's cores
+    python tools/compare_torch.py [threads]      # default 2, the machine's cores
 
 Prints a note and exits 0 when torch is not installed: the project never needs it
 and nothing imports this file. Measured on the 2-core dev machine (torch 2.13.0 CPU
@@ -50,8 +50,9 @@ def main():
     try:
         import torch
     except ImportError:
-        print("dev_compare_torch: torch is not installed; nothing to compare (skipped)")
+        print("compare_torch: torch is not installed; nothing to compare (skipped)")
         return 0
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))   # the project's root
     import smawm
 
     torch.manual_seed(0)
