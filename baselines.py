@@ -892,59 +892,6 @@ def readings_table():
     return "\n".join(lines)
 
 
-# --- benchmark (python run_all.py bench) ---
-
-def benchmark(n_episodes=200, seconds=1.0):
-    """Training throughput on random stand-in data with the default configs: VAE
-    observations per second, MDRNN time steps (window samples) per second."""
-    rng = np.random.default_rng(0)
-    data = {"obs": rng.standard_normal((n_episodes, 100, OBS_DIM)).astype(np.float32),
-            "next_obs": rng.standard_normal((n_episodes, 100, OBS_DIM)).astype(np.float32),
-            "actions": rng.integers(0, N_ACTIONS, (n_episodes, 100, N_AGENTS))}
-    vae_cfg, m_cfg = VAEConfig(), MDRNNConfig()
-    P = init_vae(vae_cfg, rng)
-    opt = Adam(P)
-    X = data["obs"].reshape(-1, OBS_DIM)
-    bs = VAE_TRAIN.batch_size
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        batch = X[(n % (len(X) // bs)) * bs:][:bs]
-        vae_loss(P, batch, rng.standard_normal((bs, vae_cfg.latent_dim)).astype(np.float32), vae_cfg)
-        opt.step()
-        n += bs
-    vae_rate = n / (time.perf_counter() - t0)
-
-    z = rng.standard_normal((n_episodes, 100, m_cfg.latent_dim)).astype(np.float32)
-    Pm = init_mdrnn(m_cfg, rng)
-    opt = Adam(Pm)
-    bs, W = MDRNN_TRAIN.batch_size, m_cfg.window
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        ep = rng.integers(0, n_episodes, bs)
-        mdrnn_loss(Pm, z[ep, :W], data["actions"][ep, :W], z[ep, 1:W + 1], m_cfg)
-        clip_grad_norm(Pm, 1.0)
-        opt.step()
-        n += bs * W
-    mdrnn_rate = n / (time.perf_counter() - t0)
-
-    B = 64
-    fx = WorldModel(VAE(vae_cfg, P), MDRNN(m_cfg, Pm)).feature_extractor(B)
-    obs, acts = X[:B], data["actions"][:B, 0]
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        fx(obs)
-        fx.observe(acts)
-        n += B
-    feat_rate = n / (time.perf_counter() - t0)
-    return [{"what": "WM VAE training", "value": vae_rate, "unit": "samples/s",
-             "note": f"batch {VAE_TRAIN.batch_size} observations, float32, forward+backward+Adam"},
-            {"what": "WM MDRNN training", "value": mdrnn_rate, "unit": "samples/s",
-             "note": f"batch {MDRNN_TRAIN.batch_size} episodes x window {W} steps, {m_cfg.loss} loss, "
-                     f"float32, BPTT+Adam; a sample is one time step of one episode"},
-            {"what": "WM online features", "value": feat_rate, "unit": "world-steps/s",
-             "note": f"{B} worlds: encode + [z, h] + one LSTM step per call"}]
-
-
 if __name__ == "__main__":
     print(param_table())
     print(readings_table())

@@ -14,7 +14,6 @@ is integrated with Euler steps and linear damping. This file holds:
     two agents run the experts -- the single-agent environment PPO is trained on;
   * the offline datasets (``make_dataset``, ``save_dataset``, ``load_dataset``);
   * rendering (``render_world``, ``save_episode_gif``).
-  * its speed (``benchmark``: ``python run_all.py bench envs``).
 
 Two physics worlds, chosen with ``physics=`` wherever a world is made. They differ
 only in the order of the integration step (see ``integrate``):
@@ -41,7 +40,6 @@ from contact, see ``softplus``.)
 """
 import os
 import tempfile
-import time
 import warnings
 import zipfile
 
@@ -905,85 +903,3 @@ def save_episode_gif(path, positions, goal=None, scenario="simple_adversary", fp
 
     anim = FuncAnimation(fig, draw, frames=len(positions), blit=False)
     anim.save(os.fspath(path), writer=PillowWriter(fps=fps))
-
-
-# ----------------------------------------------------------------------------------
-# Benchmark (python run_all.py bench envs)
-# ----------------------------------------------------------------------------------
-
-# MPE2's own parallel_env on this machine, env-steps per second (one world per env).
-MPE2_STEPS_PER_S = {"simple_adversary": 5_000, "simple_tag": 2_500}
-# Our targets, as multiples of MPE2's speed, by number of worlds B.
-TARGET_SPEEDUP = {1: 2, 1024: 500}
-
-
-def best_time(fn, repeats=5, warmup=0.2):
-    """The shortest of `repeats` timings of fn() in seconds (the machine is shared: the
-    minimum is the least noisy estimate of what the code costs), after at least `warmup`
-    seconds of untimed runs (a process's first few hundred large steps run ~2x slower
-    while the memory allocator settles)."""
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < warmup:
-        fn()
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
-def env_steps_per_second(scenario, num_envs, interface="joint", repeats=5):
-    """Worlds x steps per second of the raw environment with uniform random actions."""
-    n_steps = 400 if num_envs == 1 else 40
-    env = make(scenario, num_envs=num_envs, max_steps=10 ** 9)
-    env.reset(seed=0)
-    actions = np.random.default_rng(0).integers(0, env.n_actions, (n_steps, num_envs, env.n_agents))
-    if interface == "joint":
-        def run():
-            for a in actions:
-                env.step_joint(a)
-    else:
-        dicts = [{name: a[:, i] for i, name in enumerate(env.agents)} for a in actions]
-
-        def run():
-            for a in dicts:
-                env.step(a)
-    return num_envs * n_steps / best_time(run, repeats)
-
-
-def benchmark_steps_per_second(num_envs, repeats=3):
-    """Learner steps per second of the Benchmark (experts included, auto-reset)."""
-    bench = Benchmark(num_envs=num_envs)
-    bench.reset(seed=0)
-    n_steps = 100 if num_envs > 1 else 300
-    actions = np.random.default_rng(0).integers(0, 5, (n_steps, num_envs))
-
-    def run():
-        for a in actions:
-            bench.step(a)
-    return num_envs * n_steps / best_time(run, repeats)
-
-
-def benchmark():
-    """python run_all.py bench envs: the raw environments (both interfaces), the Benchmark,
-    and making each dataset; -> rows {"what", "value", "unit", "note"}"""
-    rows = []
-    for scenario in ("simple_adversary", "simple_tag"):
-        for num_envs, speedup in TARGET_SPEEDUP.items():
-            target = speedup * MPE2_STEPS_PER_S[scenario]
-            for interface in ("joint", "dict"):
-                sps = env_steps_per_second(scenario, num_envs, interface)
-                ratio = sps / MPE2_STEPS_PER_S[scenario]
-                verdict = "ok" if sps >= target else "BELOW TARGET"
-                shown = f"{ratio:.1f}" if ratio < 10 else f"{ratio:,.0f}"
-                rows.append({"what": f"{scenario} B={num_envs} {interface}", "value": sps, "unit": "env-steps/s",
-                             "note": f"{shown}x MPE2 (target {speedup}x = {target:,}): {verdict}"})
-    for num_envs in (1, 1024):
-        rows.append({"what": f"Benchmark B={num_envs} (experts + learner)",
-                     "value": benchmark_steps_per_second(num_envs), "unit": "steps/s"})
-    for scenario, setting in [("simple_adversary", s) for s in DATASET_SETTINGS] + [("simple_tag", "random")]:
-        seconds = best_time(lambda: make_dataset(setting, 1000, 100, seed=0, scenario=scenario), repeats=1)
-        rows.append({"what": f"dataset {scenario}/{setting} 1000x100", "value": seconds, "unit": "s",
-                     "note": "ok" if seconds < 2.0 else "BELOW TARGET (< 2 s)"})
-    return rows

@@ -26,7 +26,6 @@ Why a module of its own: the controller is neither a world model (smawm.py), a b
 with `returns(context, seqs)`. The SMAWM-specific pieces (the opponent model and the
 latent rollouts it needs) live in smawm.py beside SMAWM.
 """
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -296,35 +295,3 @@ def evaluate(controller, n_episodes=100, seed=0, max_steps=envs.BENCH_STEPS, eps
         obs, reward, _, _ = bench.step(controller.act(obs, bench))
         returns += reward
     return returns
-
-
-# --- benchmark (python run_all.py bench) ---
-
-def planning_time(model, cfg=MPCConfig(), n_worlds=100, n_steps=10, seed=0, physics=envs.DEFAULT_PHYSICS):
-    """Milliseconds per benchmark step (all n_worlds planned) of MPC with a model."""
-    bench = envs.Benchmark(num_envs=n_worlds, physics=physics)
-    obs = bench.reset(seed)
-    ctrl = MPC(model, cfg)
-    ctrl.act(obs, bench)                                                 # warm-up: allocations
-    t0 = time.perf_counter()
-    for _ in range(n_steps):
-        obs, _, _, _ = bench.step(ctrl.act(obs, bench))
-    return 1000 * (time.perf_counter() - t0) / n_steps
-
-
-def benchmark():
-    cfg = MPCConfig()
-    opp = smawm.SMAWMOpponent(seed=0)                # untrained: the cost does not depend on the weights
-    rng, vcfg, mcfg = np.random.default_rng(0), baselines.VAEConfig(), baselines.MDRNNConfig()
-    wm = baselines.WorldModel(baselines.VAE(vcfg, baselines.init_vae(vcfg, rng)),
-                              baselines.MDRNN(mcfg, baselines.init_mdrnn(mcfg, rng)))
-    rows = []
-    for what, model in [("MPC-simulator", SimulatorModel()),
-                        ("MPC-SMAWM (opponent model)", SMAWMModel(opp, "expected")),
-                        ("MPC-SMAWM (others none)", SMAWMModel(smawm.SMAWM(seed=0), "none")),
-                        ("MPC-WM (others none)", WMModel(wm))]:
-        ms = planning_time(model, cfg)
-        rows.append({"what": f"{what}: planning time per benchmark step", "value": ms, "unit": "ms",
-                     "note": f"100 worlds, horizon {cfg.horizon}, {cfg.candidates} candidates, "
-                             f"{cfg.iterations} iteration(s); a 100-step episode = {ms / 10:.1f} s"})
-    return rows

@@ -12,7 +12,6 @@ implementation details of PPO"). Top to bottom:
   train           rollout -> GAE -> epochs of minibatch Adam steps, logged per update
   evaluate        mean return and 95% CI over held-out, separately seeded episodes
   save_curve      the learning curve as JSON and PNG
-  benchmark       training throughput (python run_all.py bench)
 
 The idea of PPO: collect a batch with the current policy pi_old, then take several
 gradient steps on it, but keep the new policy close to the old one by clipping the
@@ -630,60 +629,6 @@ def _plot_curve(histories, path, references):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-# --- benchmark (python run_all.py bench) ---
-
-def _blas_threads():
-    """How many threads NumPy's OpenBLAS uses, if it can be asked; else the env vars."""
-    try:
-        import ctypes
-        import glob
-        for lib in glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*")):
-            lib = ctypes.CDLL(lib)
-            for name in ("scipy_openblas_get_num_threads64_", "openblas_get_num_threads64_",
-                         "openblas_get_num_threads"):
-                if hasattr(lib, name):
-                    return f"OpenBLAS threads {getattr(lib, name)()}"
-    except OSError:
-        pass
-    env = {k: os.environ[k] for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") if k in os.environ}
-    return f"BLAS threads {env or 'library default'}"
-
-
-def _smawm_extractor():
-    """The SMAWM encoder (untrained weights: only the cost matters here) if smawm.SMAWM
-    exists, else a stand-in of the same shape built from the kit."""
-    import smawm
-    if hasattr(smawm, "SMAWM"):
-        return smawm.SMAWM(seed=0).feature_extractor(), "SMAWM encoder features (15)"
-    enc = MLP("enc", (10, 10, 10, 15), norm=True, act="relu")
-    P = Params(enc.shapes())
-    enc.init(P, np.random.default_rng(0))
-    return (StatelessFeatures(lambda obs: enc.forward(P, obs)[0], 15),
-            "STAND-IN 10-10-10-15 LayerNorm/ReLU MLP features (smawm.SMAWM not found)")
-
-
-def benchmark(total_steps=131_072, repeats=2):
-    """PPO training throughput: environment steps per second, rollout and updates
-    included, default config, on raw observations and on SMAWM-encoder features.
-    Best of `repeats` short runs: on a shared machine a run can be slowed down by
-    someone else's burst (multi-threaded BLAS suffers most)."""
-    import envs
-    cfg = PPOConfig(total_steps=total_steps)
-    note = (f"best of {repeats} x {cfg.num_updates} updates of {cfg.num_envs} worlds x {cfg.rollout_len} steps, "
-            f"{cfg.epochs} epochs x {cfg.minibatches} minibatches, hidden {cfg.hidden}; "
-            f"{os.cpu_count()} cores, {_blas_threads()}")
-    rows = []
-    for fx, label in ((RawFeatures(envs.Benchmark.obs_dim), "raw observations (10)"), _smawm_extractor()):
-        best = 0.0
-        for _ in range(repeats):
-            env = envs.Benchmark(num_envs=cfg.num_envs)
-            t = time.perf_counter()
-            train(env, fx, cfg, seed=0, verbose=False, run_name="bench")
-            best = max(best, cfg.num_updates * cfg.batch_size / (time.perf_counter() - t))
-        rows.append({"what": f"PPO training, {label}", "value": best, "unit": "env-steps/s", "note": note})
-    return rows
 
 
 def main(argv=None):

@@ -1913,38 +1913,9 @@ def prepare_folder(out, sweep, fresh, clear):
     return 0
 
 
-# ----------------------------------------------------------------------------------
-# Benchmarks (python run_all.py bench)
-# ----------------------------------------------------------------------------------
-
-def module_bench(module):
-    """A module's own benchmark(): a list of {"what", "value", "unit", "note"} dicts."""
-    return lambda: [(r["what"], r["value"], r["unit"], r.get("note", "")) for r in module.benchmark()]
-
-
-BENCHES = {"envs": module_bench(envs), "smawm": module_bench(smawm), "baselines": module_bench(baselines),
-           "ppo": module_bench(ppo), "mpc": module_bench(mpc)}
-
-
-def print_rows(name, rows):
-    print(f"== {name}")
-    for row in rows:
-        label, value, unit = row[:3]
-        note = row[3] if len(row) > 3 else ""
-        number = f"{value:,.0f}" if abs(value) >= 100 else f"{value:.3f}"
-        print(f"  {label:44s} {number:>14s} {unit:12s} {note}")
-
-
 def cmd_bench(args):
-    names = args.names or list(BENCHES)
-    unknown = [n for n in names if n not in BENCHES]
-    if unknown:
-        print(f"unknown benchmark(s) {unknown}; registered: {list(BENCHES)}", file=sys.stderr)
-        return 2
-    smawm.keep_freed_memory()      # measure the steady state (see its docstring)
-    for name in names:
-        print_rows(name, BENCHES[name]())
-    return 0
+    import bench                     # only here: it times every module
+    return bench.main(args.names)
 
 
 def cmd_params(args):
@@ -2083,7 +2054,7 @@ def main(argv=None):
                         help="i/n: run only every n-th run of the sweep, starting at i (SLURM arrays)")
     sub = parser.add_subparsers(dest="command")
     bench = sub.add_parser("bench", help="every throughput figure of the project, in one report")
-    bench.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {list(BENCHES)})")
+    bench.add_argument("names", nargs="*", help="benchmarks to run: envs, smawm, baselines, ppo, mpc (default: all)")
     bench.set_defaults(func=cmd_bench)
     params = sub.add_parser("params", help="every model's parameter breakdown")
     params.set_defaults(func=cmd_params)

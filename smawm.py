@@ -22,7 +22,7 @@ state back to an observation. Encoder, transition and decoder are trained jointl
 
 with every backward pass written out by hand. The agent's features are the 15 values
 of s_t. SMAWMConfig / SMAWM (loss, encode, transition, decode, predict, save, load),
-TrainConfig / train_smawm, transitions, plot_history; benchmark() at the very end.
+TrainConfig / train_smawm, transitions, plot_history.
 Autoencoder / train_autoencoder: the control without the transition, the same encoder
 and decoder trained on MSE(o_t, dec(s_t)) alone (SMAWM is built on it).
 
@@ -30,14 +30,11 @@ Initialization: Linear layers use PyTorch's default, W, b ~ U(-1/sqrt(fan_in), +
 `init="orthogonal"` gives orthogonal weights with a gain and zero biases (what PPO wants).
 LayerNorm starts as the identity (gain 1, bias 0).
 """
-import ast
 import functools
 import hashlib
 import json
 import math
 import os
-import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass
@@ -414,7 +411,7 @@ def keep_freed_memory():
     free, so every step page-faults the same megabytes in again: at batch 1024 about
     1,000 faults, a third of a SMAWM step. Freeing one large mmap'ed block raises
     glibc's threshold to that block's size (its documented dynamic mmap threshold), and
-    from then on the step's arrays are recycled from the heap. run_all.py's bench calls
+    from then on the step's arrays are recycled from the heap. bench.py calls
     it too. Harmless elsewhere: it allocates and frees 16 MB."""
     block = np.ones(2_000_000)     # 16 MB: below glibc's 32 MB cap for the dynamic threshold
     del block
@@ -1438,75 +1435,3 @@ def plot_history(history, path, title="SMAWM training"):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-
-
-# --- benchmark (python run_all.py bench) ---
-
-BENCH_BATCH = 1024
-TORCH_EAGER_SAMPLES_PER_S = 140_000    # the same model in PyTorch 2.13 eager, CPU, 2 threads
-
-
-def train_step_rate(batch=BENCH_BATCH, steps=50, repeats=7, seed=0):
-    """SMAWM training throughput, forward + backward + Adam on one float32 batch.
-    -> (best, median) samples per second over `repeats` timings of `steps` steps."""
-    keep_freed_memory()                     # as train_smawm does
-    cfg = SMAWMConfig()
-    model = SMAWM(cfg, seed=seed)
-    rng = np.random.default_rng(seed)
-    data = _Batches(rng.uniform(-2, 2, (batch, cfg.obs_dim)), rng.integers(0, cfg.n_actions, (batch, cfg.n_agents)),
-                    rng.uniform(-2, 2, (batch, cfg.obs_dim)), cfg, np.float32)
-    obs, a, next_obs = data.get(np.arange(batch))
-    opt = Adam(model.P, lr=1e-3)
-    times = []
-    for r in range(repeats + 1):            # the first round warms up
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            model._loss(obs, a, next_obs)
-            opt.step()
-        times.append((time.perf_counter() - t0) / steps)
-    times = np.array(times[1:])
-    return batch / times.min(), batch / np.median(times)
-
-
-def train_time(n_episodes=1000, n_steps=100, seed=0):
-    """Wall seconds to train one SMAWM with the default TrainConfig on n_episodes x n_steps
-    transitions (a synthetic random walk: the timing does not depend on the values)."""
-    rng = np.random.default_rng(seed)
-    obs = np.cumsum(rng.normal(0, 0.05, (n_episodes, n_steps + 1, 10)), axis=1).astype(np.float32)
-    data = {"obs": obs[:, :-1], "next_obs": obs[:, 1:], "actions": rng.integers(0, N_ACTIONS, (n_episodes, n_steps, 3))}
-    t0 = time.perf_counter()
-    train_smawm(data, verbose=False)
-    return time.perf_counter() - t0
-
-
-def _in_fresh_python(expr, blas_threads):
-    """Evaluate `expr` (with this module imported as smawm) in a fresh Python whose BLAS
-    uses `blas_threads` threads: the thread count is fixed when NumPy loads."""
-    n = str(blas_threads)
-    env = dict(os.environ, OPENBLAS_NUM_THREADS=n, OMP_NUM_THREADS=n, MKL_NUM_THREADS=n)
-    code = f"import smawm; print(repr({expr}))"
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True,
-                         cwd=os.path.dirname(os.path.abspath(__file__)), timeout=600)
-    return ast.literal_eval(out.stdout.strip().splitlines()[-1])
-
-
-def benchmark():
-    """SMAWM training throughput at batch 1024 with the machine's BLAS threads and with
-    one, and the wall time of one default training run on ONE core."""
-    target = 2 * TORCH_EAGER_SAMPLES_PER_S
-    cores = os.cpu_count() or 1
-    rows = []
-    for threads in sorted({cores, 1}, reverse=True):
-        best, median = _in_fresh_python("tuple(float(x) for x in smawm.train_step_rate())", threads)
-        busy = "; OpenBLAS threads on these tiny matrices cost more than they give, and collapse " \
-               "(~30x) while another process holds a core" if threads > 1 else ""
-        rows.append({"what": f"SMAWM training samples/s, batch {BENCH_BATCH}, {threads} BLAS thread(s)",
-                     "value": best, "unit": "samples/s",
-                     "note": f"float32, forward+backward+Adam, best of 7 (median {median:,.0f}); target >= "
-                             f"{target:,} = 2x PyTorch eager CPU ({TORCH_EAGER_SAMPLES_PER_S:,}/s, 2 threads)"
-                             + busy})
-    tcfg = TrainConfig()
-    rows.append({"what": "SMAWM default training, 1000 x 100 transitions, 1 core",
-                 "value": _in_fresh_python("smawm.train_time()", 1), "unit": "s",
-                 "note": f"{tcfg.epochs} epochs, batch {tcfg.batch_size}, with per-epoch validation; target ~5 s"})
-    return rows

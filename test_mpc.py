@@ -271,11 +271,12 @@ class _Spy:
 
 @pytest.mark.parametrize("physics", envs.PHYSICS)
 def test_mpc_functions_hand_the_physics_on(physics):
+    import bench as bench_py        # the timing harness (its name would shadow the tests' `bench` envs)
     runs = {"evaluate": lambda spy: mpc.evaluate(spy, n_episodes=2, max_steps=3, physics=physics),
             "action_sensitivity": lambda spy: mpc.action_sensitivity(spy, n_worlds=2, n_seqs=2, horizon=2,
                                                                      physics=physics),
-            "planning_time": lambda spy: mpc.planning_time(spy, mpc.MPCConfig(horizon=2, candidates=2),
-                                                           n_worlds=2, n_steps=1, physics=physics)}
+            "planning_time": lambda spy: bench_py.planning_time(spy, mpc.MPCConfig(horizon=2, candidates=2),
+                                                              n_worlds=2, n_steps=1, physics=physics)}
     for name, run in runs.items():
         spy = _Spy()
         run(spy)

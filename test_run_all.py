@@ -442,3 +442,10 @@ def test_a_failing_run_is_reported_and_the_others_kept(tmp_path):
     finished = {f.stem for f in (out / "runs").glob("*.json")}
     assert finished == {r["id"] for r in runs} - {victim}
     assert (out / "table.md").exists()
+
+
+def test_bench_names_its_sections_and_refuses_unknown_ones(capsys):
+    import bench
+    assert set(bench.BENCHES) == {"envs", "smawm", "baselines", "ppo", "mpc"}
+    assert run_all.main(["bench", "nope"]) == 2
+    assert "unknown benchmark(s) ['nope']" in capsys.readouterr().err

@@ -1,0 +1,321 @@
+"""bench.py -- every speed figure of the project, one section per module.
+
+    python run_all.py bench [envs|smawm|baselines|ppo|mpc]
+
+Each section returns rows {"what", "value", "unit", "note"}. Timings take the best of a
+few repeats: on a shared machine the minimum is the least noisy estimate of the cost.
+The anchors (MPE2's environment, PyTorch eager) are figures recorded on a 2-core
+machine; `tools/compare_torch.py` measures SMAWM against PyTorch in one run.
+"""
+import ast
+import ctypes
+import glob
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+import baselines
+import envs
+import mpc
+import ppo
+import smawm
+
+
+def best_time(fn, repeats=5, warmup=0.2):
+    """The shortest of `repeats` timings of fn() in seconds, after at least `warmup`
+    seconds of untimed runs (a process's first large steps run slower while the memory
+    allocator settles)."""
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < warmup:
+        fn()
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+# ----------------------------------------------------------------------------------
+# envs: the raw environments, the Benchmark, the datasets
+# ----------------------------------------------------------------------------------
+
+MPE2_STEPS_PER_S = {"simple_adversary": 5_000, "simple_tag": 2_500}   # MPE2's parallel_env, one world
+TARGET_SPEEDUP = {1: 2, 1024: 500}                                      # ours / MPE2's, by number of worlds
+
+
+def env_steps_per_second(scenario, num_envs, interface="joint", repeats=5):
+    """Worlds x steps per second of the raw environment with uniform random actions."""
+    n_steps = 400 if num_envs == 1 else 40
+    env = envs.make(scenario, num_envs=num_envs, max_steps=10 ** 9)
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).integers(0, env.n_actions, (n_steps, num_envs, env.n_agents))
+    if interface == "joint":
+        def run():
+            for a in actions:
+                env.step_joint(a)
+    else:
+        dicts = [{name: a[:, i] for i, name in enumerate(env.agents)} for a in actions]
+
+        def run():
+            for a in dicts:
+                env.step(a)
+    return num_envs * n_steps / best_time(run, repeats)
+
+
+def benchmark_steps_per_second(num_envs, repeats=3):
+    """Learner steps per second of the Benchmark (experts included, auto-reset)."""
+    bench = envs.Benchmark(num_envs=num_envs)
+    bench.reset(seed=0)
+    n_steps = 100 if num_envs > 1 else 300
+    actions = np.random.default_rng(0).integers(0, 5, (n_steps, num_envs))
+
+    def run():
+        for a in actions:
+            bench.step(a)
+    return num_envs * n_steps / best_time(run, repeats)
+
+
+def bench_envs():
+    rows = []
+    for scenario in ("simple_adversary", "simple_tag"):
+        for num_envs, speedup in TARGET_SPEEDUP.items():
+            target = speedup * MPE2_STEPS_PER_S[scenario]
+            for interface in ("joint", "dict"):
+                sps = env_steps_per_second(scenario, num_envs, interface)
+                ratio = sps / MPE2_STEPS_PER_S[scenario]
+                shown = f"{ratio:.1f}" if ratio < 10 else f"{ratio:,.0f}"
+                rows.append({"what": f"{scenario} B={num_envs} {interface}", "value": sps, "unit": "env-steps/s",
+                             "note": f"{shown}x MPE2 (target {speedup}x = {target:,}): "
+                                     f"{'ok' if sps >= target else 'BELOW TARGET'}"})
+    for num_envs in (1, 1024):
+        rows.append({"what": f"Benchmark B={num_envs} (experts + learner)",
+                     "value": benchmark_steps_per_second(num_envs), "unit": "steps/s"})
+    for scenario, setting in [("simple_adversary", s) for s in envs.DATASET_SETTINGS] + [("simple_tag", "random")]:
+        seconds = best_time(lambda: envs.make_dataset(setting, 1000, 100, seed=0, scenario=scenario), repeats=1)
+        rows.append({"what": f"dataset {scenario}/{setting} 1000x100", "value": seconds, "unit": "s",
+                     "note": "ok" if seconds < 2.0 else "BELOW TARGET (< 2 s)"})
+    return rows
+
+
+# ----------------------------------------------------------------------------------
+# smawm: training throughput, in a fresh Python per BLAS thread count
+# ----------------------------------------------------------------------------------
+
+BENCH_BATCH = 1024
+TORCH_EAGER_SAMPLES_PER_S = 140_000    # the same model in PyTorch 2.13 eager, CPU, 2 threads
+
+
+def train_step_rate(batch=BENCH_BATCH, steps=50, repeats=7, seed=0):
+    """SMAWM training throughput, forward + backward + Adam on one float32 batch.
+    -> (best, median) samples per second over `repeats` timings of `steps` steps."""
+    smawm.keep_freed_memory()               # as train_smawm does
+    cfg = smawm.SMAWMConfig()
+    model = smawm.SMAWM(cfg, seed=seed)
+    rng = np.random.default_rng(seed)
+    data = smawm._Batches(rng.uniform(-2, 2, (batch, cfg.obs_dim)),
+                          rng.integers(0, cfg.n_actions, (batch, cfg.n_agents)),
+                          rng.uniform(-2, 2, (batch, cfg.obs_dim)), cfg, np.float32)
+    obs, a, next_obs = data.get(np.arange(batch))
+    opt = smawm.Adam(model.P, lr=1e-3)
+    times = []
+    for r in range(repeats + 1):            # the first round warms up
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            model._loss(obs, a, next_obs)
+            opt.step()
+        times.append((time.perf_counter() - t0) / steps)
+    times = np.array(times[1:])
+    return batch / times.min(), batch / np.median(times)
+
+
+def train_time(n_episodes=1000, n_steps=100, seed=0):
+    """Wall seconds to train one SMAWM with the default TrainConfig on n_episodes x n_steps
+    transitions (a synthetic random walk: the timing does not depend on the values)."""
+    rng = np.random.default_rng(seed)
+    obs = np.cumsum(rng.normal(0, 0.05, (n_episodes, n_steps + 1, 10)), axis=1).astype(np.float32)
+    data = {"obs": obs[:, :-1], "next_obs": obs[:, 1:],
+            "actions": rng.integers(0, smawm.N_ACTIONS, (n_episodes, n_steps, 3))}
+    t0 = time.perf_counter()
+    smawm.train_smawm(data, verbose=False)
+    return time.perf_counter() - t0
+
+
+def in_fresh_python(expr, blas_threads):
+    """Evaluate `expr` (with this module imported as bench) in a fresh Python whose BLAS
+    uses `blas_threads` threads: the thread count is fixed when NumPy loads."""
+    n = str(blas_threads)
+    env = dict(os.environ, OPENBLAS_NUM_THREADS=n, OMP_NUM_THREADS=n, MKL_NUM_THREADS=n)
+    out = subprocess.run([sys.executable, "-c", f"import bench; print(repr({expr}))"], env=env,
+                         capture_output=True, text=True, check=True,
+                         cwd=os.path.dirname(os.path.abspath(__file__)), timeout=600)
+    return ast.literal_eval(out.stdout.strip().splitlines()[-1])
+
+
+def bench_smawm():
+    target = 2 * TORCH_EAGER_SAMPLES_PER_S
+    rows = []
+    for threads in sorted({os.cpu_count() or 1, 1}, reverse=True):
+        best, median = in_fresh_python("tuple(float(x) for x in bench.train_step_rate())", threads)
+        rows.append({"what": f"SMAWM training samples/s, batch {BENCH_BATCH}, {threads} BLAS thread(s)",
+                     "value": best, "unit": "samples/s",
+                     "note": f"float32, forward+backward+Adam, best of 7 (median {median:,.0f}); target >= "
+                             f"{target:,} = 2x PyTorch eager CPU ({TORCH_EAGER_SAMPLES_PER_S:,}/s, 2 threads)"})
+    tcfg = smawm.TrainConfig()
+    rows.append({"what": "SMAWM default training, 1000 x 100 transitions, 1 core",
+                 "value": in_fresh_python("bench.train_time()", 1), "unit": "s",
+                 "note": f"{tcfg.epochs} epochs, batch {tcfg.batch_size}, with per-epoch validation; target ~5 s"})
+    return rows
+
+
+# ----------------------------------------------------------------------------------
+# baselines: the VAE, the MDRNN and the online features
+# ----------------------------------------------------------------------------------
+
+def rate(step, per_call, seconds):
+    """Calls of step() for `seconds`, as items per second (per_call items each call)."""
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        step(n)
+        n += per_call
+    return n / (time.perf_counter() - t0)
+
+
+def bench_baselines(n_episodes=200, seconds=1.0):
+    bl = baselines
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((n_episodes * 100, bl.OBS_DIM)).astype(np.float32)
+    actions = rng.integers(0, bl.N_ACTIONS, (n_episodes, 100, bl.N_AGENTS))
+    vae_cfg, m_cfg = bl.VAEConfig(), bl.MDRNNConfig()
+    P, bs = bl.init_vae(vae_cfg, rng), bl.VAE_TRAIN.batch_size
+    opt = smawm.Adam(P)
+
+    def vae_step(n):
+        batch = X[(n % (len(X) // bs)) * bs:][:bs]
+        bl.vae_loss(P, batch, rng.standard_normal((bs, vae_cfg.latent_dim)).astype(np.float32), vae_cfg)
+        opt.step()
+    vae_rate = rate(vae_step, bs, seconds)
+
+    z = rng.standard_normal((n_episodes, 100, m_cfg.latent_dim)).astype(np.float32)
+    Pm, mbs, W = bl.init_mdrnn(m_cfg, rng), bl.MDRNN_TRAIN.batch_size, m_cfg.window
+    opt_m = smawm.Adam(Pm)
+
+    def mdrnn_step(n):
+        ep = rng.integers(0, n_episodes, mbs)
+        bl.mdrnn_loss(Pm, z[ep, :W], actions[ep, :W], z[ep, 1:W + 1], m_cfg)
+        smawm.clip_grad_norm(Pm, 1.0)
+        opt_m.step()
+    mdrnn_rate = rate(mdrnn_step, mbs * W, seconds)
+
+    B = 64
+    fx = bl.WorldModel(bl.VAE(vae_cfg, P), bl.MDRNN(m_cfg, Pm)).feature_extractor(B)
+
+    def feature_step(n):
+        fx(X[:B])
+        fx.observe(actions[:B, 0])
+    feat_rate = rate(feature_step, B, seconds)
+    return [{"what": "WM VAE training", "value": vae_rate, "unit": "samples/s",
+             "note": f"batch {bs} observations, float32, forward+backward+Adam"},
+            {"what": "WM MDRNN training", "value": mdrnn_rate, "unit": "samples/s",
+             "note": f"batch {mbs} episodes x window {W} steps, {m_cfg.loss} loss, float32, BPTT+Adam; "
+                     f"a sample is one time step of one episode"},
+            {"what": "WM online features", "value": feat_rate, "unit": "world-steps/s",
+             "note": f"{B} worlds: encode + [z, h] + one LSTM step per call"}]
+
+
+# ----------------------------------------------------------------------------------
+# ppo: training throughput on raw observations and on SMAWM features
+# ----------------------------------------------------------------------------------
+
+def blas_threads():
+    """How many threads NumPy's OpenBLAS uses, if it can be asked; else the env vars."""
+    try:
+        for lib in glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*")):
+            lib = ctypes.CDLL(lib)
+            for name in ("scipy_openblas_get_num_threads64_", "openblas_get_num_threads64_",
+                         "openblas_get_num_threads"):
+                if hasattr(lib, name):
+                    return f"OpenBLAS threads {getattr(lib, name)()}"
+    except OSError:
+        pass
+    env = {k: os.environ[k] for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") if k in os.environ}
+    return f"BLAS threads {env or 'library default'}"
+
+
+def bench_ppo(total_steps=131_072, repeats=2):
+    cfg = ppo.PPOConfig(total_steps=total_steps)
+    note = (f"best of {repeats} x {cfg.num_updates} updates of {cfg.num_envs} worlds x {cfg.rollout_len} steps, "
+            f"{cfg.epochs} epochs x {cfg.minibatches} minibatches, hidden {cfg.hidden}; "
+            f"{os.cpu_count()} cores, {blas_threads()}")
+    extractors = [(ppo.RawFeatures(envs.Benchmark.obs_dim), "raw observations (10)"),
+                  (smawm.SMAWM(seed=0).feature_extractor(), "SMAWM encoder features (15)")]  # untrained: cost only
+    rows = []
+    for fx, label in extractors:
+        best = 0.0
+        for _ in range(repeats):
+            t = time.perf_counter()
+            ppo.train(envs.Benchmark(num_envs=cfg.num_envs), fx, cfg, seed=0, verbose=False, run_name="bench")
+            best = max(best, cfg.num_updates * cfg.batch_size / (time.perf_counter() - t))
+        rows.append({"what": f"PPO training, {label}", "value": best, "unit": "env-steps/s", "note": note})
+    return rows
+
+
+# ----------------------------------------------------------------------------------
+# mpc: planning time per benchmark step
+# ----------------------------------------------------------------------------------
+
+def planning_time(model, cfg=mpc.MPCConfig(), n_worlds=100, n_steps=10, seed=0, physics=envs.DEFAULT_PHYSICS):
+    """Milliseconds per benchmark step (all n_worlds planned) of MPC with a model."""
+    bench = envs.Benchmark(num_envs=n_worlds, physics=physics)
+    obs = bench.reset(seed)
+    ctrl = mpc.MPC(model, cfg)
+    ctrl.act(obs, bench)                                                 # warm-up: allocations
+    t0 = time.perf_counter()
+    for _ in range(n_steps):
+        obs, _, _, _ = bench.step(ctrl.act(obs, bench))
+    return 1000 * (time.perf_counter() - t0) / n_steps
+
+
+def bench_mpc():
+    cfg = mpc.MPCConfig()
+    rng, vcfg, mcfg = np.random.default_rng(0), baselines.VAEConfig(), baselines.MDRNNConfig()
+    wm = baselines.WorldModel(baselines.VAE(vcfg, baselines.init_vae(vcfg, rng)),
+                              baselines.MDRNN(mcfg, baselines.init_mdrnn(mcfg, rng)))
+    rows = []                                       # untrained models: the cost does not depend on the weights
+    for what, model in [("MPC-simulator", mpc.SimulatorModel()),
+                        ("MPC-SMAWM (opponent model)", mpc.SMAWMModel(smawm.SMAWMOpponent(seed=0), "expected")),
+                        ("MPC-SMAWM (others none)", mpc.SMAWMModel(smawm.SMAWM(seed=0), "none")),
+                        ("MPC-WM (others none)", mpc.WMModel(wm))]:
+        ms = planning_time(model, cfg)
+        rows.append({"what": f"{what}: planning time per benchmark step", "value": ms, "unit": "ms",
+                     "note": f"100 worlds, horizon {cfg.horizon}, {cfg.candidates} candidates, "
+                             f"{cfg.iterations} iteration(s); a 100-step episode = {ms / 10:.1f} s"})
+    return rows
+
+
+BENCHES = {"envs": bench_envs, "smawm": bench_smawm, "baselines": bench_baselines, "ppo": bench_ppo,
+           "mpc": bench_mpc}
+
+
+def main(names=None):
+    """Print the named sections (all by default); 2 for an unknown name."""
+    names = names or list(BENCHES)
+    unknown = [n for n in names if n not in BENCHES]
+    if unknown:
+        print(f"unknown benchmark(s) {unknown}; registered: {list(BENCHES)}", file=sys.stderr)
+        return 2
+    smawm.keep_freed_memory()      # measure the steady state (see its docstring)
+    for name in names:
+        print(f"== {name}")
+        for row in BENCHES[name]():
+            value = row["value"]
+            number = f"{value:,.0f}" if abs(value) >= 100 else f"{value:.3f}"
+            print(f"  {row['what']:44s} {number:>14s} {row['unit']:12s} {row.get('note', '')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
