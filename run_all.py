@@ -6,8 +6,6 @@
     python run_all.py bench [NAME]     # every throughput figure of the project
     python run_all.py params           # every model's parameter breakdown
     python run_all.py aggregate --out DIR   # the table and figures from the result files in DIR
-    python run_all.py study NAME [--quick]  # a follow-up study: markov, small_sample, action_encoding,
-                                            # four_agents, planning
 
 The sweep is a list of independent *runs*. A run is one (model, setting, seed):
 train the world model on that setting's dataset, train PPO on its frozen features in
@@ -52,7 +50,6 @@ import numpy as np
 
 import baselines
 import envs
-import mpc
 import ppo
 import smawm
 
@@ -236,14 +233,17 @@ def eval_result(returns, n_worlds, eval_seed, physics):
             "episodes": episodes_fingerprint(n_worlds, eval_seed, physics)}
 
 
+def new_result(run):
+    """The result file of a run as it starts: what it is, and room for its timings."""
+    return {"version": RESULT_VERSION, "id": run["id"], "config": run["config"], "times": {}}
+
+
 def execute_run(run, out):
     """Run one spec and write its result file. Runs in a worker process."""
     c, rid = run["config"], run["id"]
     t0 = time.perf_counter()
-    result = {"version": RESULT_VERSION, "id": rid, "config": c, "times": {}}
+    result = new_result(run)
     eval_seed, physics = EVAL_SEED_BASE + c["seed"], c["physics"]
-    if c["model"].startswith("mpc_") or c["model"] == "others_kstep":   # the planning study: no PPO
-        return execute_planning_run(run, out, result, eval_seed)
     if c["model"].startswith("scripted_"):
         policy = scripted_fn(c["model"], c["eps"], np.random.default_rng([eval_seed, 7]))
         returns = envs.evaluate(policy, c["eval_episodes"], seed=eval_seed, physics=physics)
@@ -386,10 +386,10 @@ def split_done(runs, out):
     return done, todo
 
 
-def _worker(run, out):
+def _worker(run, out, execute):
     """Pool entry point: never raises, so one failed run cannot take the others down."""
     try:
-        return run["id"], execute_run(run, out), None
+        return run["id"], execute(run, out), None
     except Exception as e:
         return run["id"], None, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=6)}"
 
@@ -427,9 +427,11 @@ def fmt_time(s):
     return f"{s:.0f}s" if s < 90 else f"{s / 60:.1f}min"
 
 
-def run_sweep(runs, out, workers):
+def run_sweep(runs, out, workers, execute=None):
     """Run the specs not finished yet, `workers` processes at a time (BLAS pinned to one
-    thread in each). Returns (results by id, failures {id: message})."""
+    thread in each), each with execute(run, out) (default execute_run; a study passes its
+    own). Returns (results by id, failures {id: message})."""
+    execute = execute or execute_run
     done, todo = split_done(runs, out)
     remove_stale_temps(out, todo)
     print(f"[runs] {len(runs)} in the sweep: {len(done)} already finished, {len(todo)} to run "
@@ -441,7 +443,7 @@ def run_sweep(runs, out, workers):
         os.environ[var] = "1"     # inherited by the spawned workers before they import numpy
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = [pool.submit(_worker, run, out) for run in todo]
+        futures = [pool.submit(_worker, run, out, execute) for run in todo]
         left = sum(run_cost(r) for r in todo)
         cost = {r["id"]: run_cost(r) for r in todo}
         for n, fut in enumerate(as_completed(futures), 1):
@@ -664,6 +666,14 @@ def prediction_summary(results, out):
     return out_pred
 
 
+def fmt_p(p):
+    return "nan" if math.isnan(p) else "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def steps_text(steps):
+    return ", ".join(map(str, steps)) if steps else "none"
+
+
 def fmt(x, nd=2):
     return "" if x == "" or x is None else ("nan" if isinstance(x, float) and math.isnan(x) else f"{x:.{nd}f}")
 
@@ -785,12 +795,15 @@ def prediction_table(pred):
     return md
 
 
+PLANNING_MODELS = ("mpc_smawm", "mpc_smawm_none", "mpc_wm")
+
+
 def planning_table(get, ci):
     """The planning study's rows: MPC with SMAWM (with and without its opponent model) and with the
     simulator, beside Table 1's PPO agents, from the planning study's runs."""
     md = ["", "## Planning with the world model (MPC) beside the PPO agents", ""]
     if not any(m.startswith("mpc_") for m, _ in get):
-        return md + ["No planning runs beside this sweep: `python run_all.py study planning` (about 23 minutes "
+        return md + ["No planning runs beside this sweep: `python studies.py planning` (about 23 minutes "
                      "at full size, in OUT/studies/planning), then "
                      "`python run_all.py aggregate`, adds the MPC-SMAWM, MPC-SMAWM-none, MPC-WM and MPC-simulator rows here."]
     cols = ["wm", "smawm", *PLANNING_MODELS]
@@ -972,7 +985,7 @@ def best_smawm_gif(results, out, path):
 
 
 def study_folder(out, name):
-    """Where `python run_all.py study NAME` keeps its runs: beside the main sweep's."""
+    """Where `python studies.py NAME` keeps its runs: beside the main sweep's."""
     return os.path.join(out, "studies", name)
 
 
@@ -1011,890 +1024,6 @@ def aggregate(out, runs=None, gif=True):
         draw(os.path.join(out, name))
         print(f"[aggregate] {n}/{len(steps)} {name} ({fmt_time(time.perf_counter() - t0)})", flush=True)
     return md
-
-
-# ----------------------------------------------------------------------------------
-# Studies (python run_all.py study NAME)
-# ----------------------------------------------------------------------------------
-#
-# Four follow-up questions the paper raises, each a small sweep of the same resumable
-# runs (world_model_run -> run_sweep -> one JSON file per run), then a table, a CSV, a
-# figure and a one-paragraph finding in out/study_NAME.{md,csv,png}:
-#   markov           one frame vs two ([o_t, o_t - o_{t-1}]): 1-10-step prediction error
-#   small_sample     1000 / 300 / 100 / 30 episodes: return and 1-step error, SMAWM vs WM
-#   action_encoding  the action id as one number ("index") or five ("onehot")
-#   four_agents      simple_tag (K = 4): SMAWM vs WM, 1-5-step error, parameter counts
-
-STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, eval_episodes=200,
-                  ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={},
-                  markov_seeds=10, markov_horizon=10, small_seeds=5, small_ppo=dict(total_steps=300_000),
-                  small_sizes=(1000, 300, 100, 30), tag_horizon=5, planning_mpc={})
-STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20, ppo=QUICK["ppo"],
-                   smawm_train=dict(epochs=1), vae_train=dict(epochs=1), mdrnn_train=dict(epochs=1),
-                   markov_seeds=2, markov_horizon=10, small_seeds=2,
-                   small_ppo=dict(QUICK["ppo"], total_steps=16_384),
-                   small_sizes=(40, 10), tag_horizon=5, planning_mpc=dict(horizon=6, candidates=16, iterations=2),
-                   planning_sensitivity=dict(n_worlds=8, n_seqs=16))
-TAG_SCENARIO, TAG_DATA_SEED = "simple_tag", 0
-STUDY_COLORS = {("smawm", 1): "tab:blue", ("smawm", 2): "tab:cyan", ("wm", 1): "tab:orange",
-                ("wm", 2): "tab:red"}
-
-
-def _study_common(budget, ppo_budget=None):
-    """eval_episodes and the PPO config of a study run that trains an agent."""
-    return dict(eval_episodes=budget["eval_episodes"],
-                ppo=asdict(replace(ppo.PPOConfig(), **(ppo_budget or budget["ppo"]))))
-
-
-def _heldout(budget, horizon, setting="expert", seed=HELDOUT_SEED):
-    h = dict(n_episodes=budget["heldout_episodes"], seed=seed, horizon=horizon)
-    return h if setting == "expert" else dict(h, setting=setting)
-
-
-def _specs(configs):
-    return [{"id": run_id(c), "config": jsonable(c)} for c in configs]
-
-
-def plan_markov(budget):
-    """SMAWM and WM on one frame (10 values) and on two ([o_t, o_t - o_{t-1}], 20 values),
-    trained on each setting, 1-10-step error on held-out expert episodes. No agent."""
-    runs, heldout = [], _heldout(budget, budget["markov_horizon"])
-    for seed in range(budget["markov_seeds"]):
-        for setting in SETTINGS:
-            for frames in (1, 2):
-                data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
-                if frames == 2:
-                    data["frames"] = 2
-                obs_dim = frames * baselines.OBS_DIM
-                variant = f"frames{frames}"
-                runs.append(world_model_run("smawm", setting, seed, data, heldout, budget, variant=variant,
-                                            smawm_cfg=smawm.SMAWMConfig(obs_dim=obs_dim)))
-                runs.append(world_model_run("wm", setting, seed, data, heldout, budget, variant=variant,
-                                            vae_cfg=baselines.VAEConfig(obs_dim=obs_dim)))
-    return _specs(runs)
-
-
-def plan_small_sample(budget):
-    """SMAWM and WM on the first N episodes of the spurious and the random dataset, with
-    the same number of gradient steps for every N (epochs scaled by 1000 / N)."""
-    runs, heldout = [], _heldout(budget, 5)
-    largest = budget["small_sizes"][0]
-    for seed in range(budget["small_seeds"]):
-        for setting in ("spurious", "random"):
-            for n in budget["small_sizes"]:
-                data = dict(setting=setting, n_episodes=largest, seed=DATA_SEEDS[setting], first=n)
-                for model in ("smawm", "wm"):
-                    runs.append(world_model_run(model, setting, seed, data, heldout, budget, variant=f"n{n}",
-                                                epochs_scale=largest / n,
-                                                **_study_common(budget, budget["small_ppo"])))
-    return _specs(runs)
-
-
-def plan_action_encoding(budget):
-    """SMAWM and WM with the action id as one number or one-hot, Random Actions."""
-    runs, heldout = [], _heldout(budget, 5)
-    data = dict(setting="random", n_episodes=budget["n_episodes"], seed=DATA_SEEDS["random"])
-    for seed in range(budget["seeds"]):
-        for enc in smawm.ACTION_ENCODINGS:
-            runs.append(world_model_run("smawm", "random", seed, data, heldout, budget, variant=enc,
-                                        smawm_cfg=smawm.SMAWMConfig(action_encoding=enc), **_study_common(budget)))
-            runs.append(world_model_run("wm", "random", seed, data, heldout, budget, variant=enc,
-                                        mdrnn_cfg=baselines.MDRNNConfig(action_encoding=enc),
-                                        **_study_common(budget)))
-    return _specs(runs)
-
-
-def plan_four_agents(budget):
-    """simple_tag, random dataset: SMAWM with K = 4 slots vs WM, from the good agent's
-    14-value observation; 1-5-step error on held-out random simple_tag episodes."""
-    d = envs.obs_slices(TAG_SCENARIO)[envs.LEARNER]
-    obs_dim, K = d.stop - d.start, len(envs.SCENARIOS[TAG_SCENARIO].agents)
-    data = dict(setting="random", n_episodes=budget["n_episodes"], seed=TAG_DATA_SEED, scenario=TAG_SCENARIO)
-    heldout = _heldout(budget, budget["tag_horizon"], setting="random")
-    runs = []
-    for seed in range(budget["seeds"]):
-        runs.append(world_model_run("smawm", "random", seed, data, heldout, budget, variant="tag",
-                                    smawm_cfg=smawm.SMAWMConfig(n_agents=K, obs_dim=obs_dim)))
-        runs.append(world_model_run("wm", "random", seed, data, heldout, budget, variant="tag",
-                                    vae_cfg=baselines.VAEConfig(obs_dim=obs_dim),
-                                    mdrnn_cfg=baselines.MDRNNConfig(n_agents=K)))
-    return _specs(runs)
-
-
-def study_datasets(runs):
-    """Every (setting, n_episodes, seed, scenario) the runs read, each once."""
-    need = []
-    for r in runs:
-        c = r["config"]
-        if "data" not in c:          # a run that reads no dataset (mpc_sim)
-            continue
-        scenario = c["data"].get("scenario", DEFAULT_SCENARIO)
-        for d in (c["data"], dict(c["heldout"], setting=c["heldout"].get("setting", "expert"))):
-            key = (d["setting"], d["n_episodes"], d["seed"], scenario)
-            if key not in need:
-                need.append(key)
-    return need
-
-
-def ci_text(x, rng, nd=2):
-    """'mean [lo, hi]' with the 95% t-interval over seeds."""
-    x = np.asarray(x, np.float64)
-    lo, hi = t_interval(x)
-    return f"{x.mean():.{nd}f} [{fmt(lo, nd)}, {fmt(hi, nd)}]"
-
-
-def fmt_p(p):
-    return "nan" if math.isnan(p) else "< 0.001" if p < 0.001 else f"{p:.3f}"
-
-
-def p_text(p):
-    return "p < 0.001" if p < 0.001 else f"p = {fmt_p(p)}"
-
-
-def steps_text(steps):
-    return ", ".join(map(str, steps)) if steps else "none"
-
-
-def verdict(significant, total, all_text, none_text, some_text):
-    """The finding's wording from how many comparisons were significant."""
-    return all_text if significant == total else none_text if significant == 0 else some_text
-
-
-def write_study_files(out, name, cols, rows, md):
-    """study_NAME.csv (rows: dicts with cols) and study_NAME.md, each written atomically;
-    the markdown says under its title which world the study ran in."""
-    world = sweep_world(out)
-    if world:
-        md = md[:1] + ["", f"In the {world} world (physics \"{world}\": {PHYSICS_SOURCES[world]})."] + md[1:]
-        cols, rows = ["physics", *cols], [dict(r, physics=world) for r in rows]
-    lines = [",".join(cols)] + [",".join(fmt(r[c], 5) if isinstance(r[c], float) else str(r[c]) for c in cols)
-                                for r in rows]
-    for ext, text in (("csv", "\n".join(lines)), ("md", "\n".join(md))):
-        write_atomic(os.path.join(out, f"study_{name}.{ext}"), text + "\n")
-    return "\n".join(md)
-
-
-def study_groups(results, key):
-    """{key(config): [results sorted by seed]}"""
-    groups = {}
-    for r in results:
-        groups.setdefault(key(r["config"]), []).append(r)
-    return {k: sorted(v, key=lambda r: r["config"]["seed"]) for k, v in groups.items()}
-
-
-def pred_errors(group):
-    return np.array([r["pred_error"] for r in group], np.float64)     # (seeds, horizon)
-
-
-def _frames(c):
-    return c["data"].get("frames", 1)
-
-
-def report_markov(results, out):
-    rng = np.random.default_rng(0)
-    g = study_groups(results, lambda c: (c["setting"], c["model"], _frames(c)))
-    settings = [s for s in SETTINGS if any(k[0] == s for k in g)]
-    H = len(results[0]["pred_error"])
-    show = [k for k in (1, 2, 3, 5, H) if k <= H]
-    show = sorted(set(show))
-    rows, md = [], ["# Study: the Markov assumption (one frame vs two)", "",
-                    f"Open-loop MSE on the 10 observation values of held-out expert episodes, mean over "
-                    f"{len(next(iter(g.values())))} seeds [95% t-interval]; 'growth' = error at step {H} / "
-                    f"error at step 3. Two frames: the input [o_t, o_t - o_(t-1)].", "",
-                    "| trained on | model | input | " + " | ".join(f"step {k}" for k in show) + " | growth |",
-                    "|---|---|---|" + "---|" * (len(show) + 1)]
-    for s in settings:
-        for model in ("smawm", "wm"):
-            for frames in (1, 2):
-                e = pred_errors(g.get((s, model, frames), []))
-                if not e.size:
-                    continue
-                growth = e[:, H - 1] / e[:, min(3, H) - 1]
-                rows += [dict(setting=s, model=model, frames=frames, step=k + 1, mse=float(e[:, k].mean()),
-                              ci_lo=t_interval(e[:, k])[0], ci_hi=t_interval(e[:, k])[1],
-                              n_seeds=len(e)) for k in range(H)]
-                md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | {frames} frame{'s' * (frames > 1)} | "
-                          + " | ".join(ci_text(e[:, k - 1], rng, 3) for k in show) + f" | {ci_text(growth, rng, 1)} |")
-    md += ["", "Two frames against one, per model: step-1 and step-" + str(H) + " error ratio (two / one), "
-           "p: permutation test over seeds.", "",
-           "| trained on | model | step 1 ratio | p | step " + str(H) + " ratio | p |", "|---|---|---|---|---|---|"]
-    for s in settings:
-        for model in ("smawm", "wm"):
-            one, two = pred_errors(g.get((s, model, 1), [])), pred_errors(g.get((s, model, 2), []))
-            if not (one.size and two.size):
-                continue
-            cells = [f"{two[:, k].mean() / one[:, k].mean():.2f} | {fmt_p(permutation_test(two[:, k], one[:, k], rng))}"
-                     for k in (0, H - 1)]
-            md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | " + " | ".join(cells) + " |")
-    md += ["", "## Finding", "", markov_finding(g, settings, H, rng)]
-    plt = _plt()
-    fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(4.2 * max(1, len(settings)), 3.6),
-                             sharey=True, squeeze=False)
-    for ax, s in zip(axes[0], settings):
-        for model in ("wm", "smawm"):
-            for frames in (1, 2):
-                e = pred_errors(g.get((s, model, frames), []))
-                if not e.size:
-                    continue
-                k = np.arange(1, H + 1)
-                cis = np.array([t_interval(col) for col in e.T])
-                ax.plot(k, e.mean(0), "o-" if frames == 1 else "s--", ms=3, color=STUDY_COLORS[(model, frames)],
-                        label=f"{MODEL_TITLES[model]}, {frames} frame{'s' * (frames > 1)}")
-                ax.fill_between(k, cis[:, 0], cis[:, 1], color=STUDY_COLORS[(model, frames)], alpha=0.2)
-        ax.set_yscale("log")
-        ax.set_title(f"trained on {SETTING_TITLES[s]}")
-        ax.set_xlabel("prediction step")
-    axes[0][0].set_ylabel("MSE on held-out expert episodes")
-    axes[0][0].legend(fontsize=7)
-    save_figure(fig, os.path.join(out, "study_markov.png"))
-    return write_study_files(out, "markov", ["setting", "model", "frames", "step", "mse", "ci_lo", "ci_hi",
-                                             "n_seeds"], rows, md)
-
-
-def markov_finding(g, settings, H, rng):
-    """One paragraph: does the second frame stop SMAWM's compounding after step 3?"""
-    parts, lower = [], 0
-    for s in settings:
-        one, two = pred_errors(g.get((s, "smawm", 1), [])), pred_errors(g.get((s, "smawm", 2), []))
-        if not (one.size and two.size):
-            continue
-        p = permutation_test(two[:, H - 1], one[:, H - 1], rng)
-        lower += bool(p < 0.05 and two[:, H - 1].mean() < one[:, H - 1].mean())
-        g1, g2 = one[:, H - 1] / one[:, 2], two[:, H - 1] / two[:, 2]
-        p3 = permutation_test(two[:, 2], one[:, 2], rng)
-        parts.append(f"{SETTING_TITLES[s]}: {ci_text(two[:, H - 1], rng)} with two frames against "
-                     f"{ci_text(one[:, H - 1], rng)} with one ({p_text(p)}; at step 3 {two[:, 2].mean():.2f} "
-                     f"against {one[:, 2].mean():.2f}, {p_text(p3)}; growth from step 3 to {H}: "
-                     f"{g2.mean():.1f}x against {g1.mean():.1f}x)")
-    wm = [(pred_errors(g.get((s, "wm", 2), [])), pred_errors(g.get((s, "wm", 1), []))) for s in settings]
-    wm_ratio = [two[:, H - 1].mean() / one[:, H - 1].mean() for two, one in wm if two.size and one.size]
-    answer = verdict(lower, len(parts), "The second frame lowers SMAWM's long-horizon error in every setting",
-                     "No: the second frame does not stop SMAWM's compounding (no significant difference)",
-                     f"The second frame lowers SMAWM's long-horizon error in {lower} of {len(parts)} settings")
-    return (f"{answer}. SMAWM's step-{H} MSE, {'; '.join(parts)}. WM hardly changes (step-{H} ratio two/one "
-            f"frames {min(wm_ratio, default=float('nan')):.2f}-{max(wm_ratio, default=float('nan')):.2f}). "
-            "The second frame does carry what one frame lacks: MPE2 moves each particle with its OLD velocity "
-            "before applying the force, so an action a_t first shows up in o_(t+2) and o_(t+1) depends on v_t, "
-            "which the difference o_t - o_(t-1) contains."
-            + (" That SMAWM compounds all the same suggests its drift comes from training on one-step targets "
-               "only (open-loop rollouts are never trained on), not from the missing velocity." if lower == 0 else ""))
-
-
-def report_small_sample(results, out):
-    rng = np.random.default_rng(0)
-    g = study_groups(results, lambda c: (c["setting"], c["data"]["first"], c["model"]))
-    sizes = sorted({k[1] for k in g}, reverse=True)
-    rows = []
-    md = ["# Study: small-sample spurious correlations", "",
-          "The first N episodes of the setting's 1000-episode dataset; every N gets the same number of "
-          "gradient steps. Benchmark return and 1-step prediction error (held-out expert episodes), mean over "
-          f"{len(next(iter(g.values())))} seeds [95% t-interval]; p: permutation test SMAWM vs WM over seeds.", "",
-          "| setting | episodes | WM return | SMAWM return | SMAWM - WM | p | WM 1-step MSE | SMAWM 1-step MSE | p |",
-          "|---|---|---|---|---|---|---|---|---|"]
-    for s in ("spurious", "random"):
-        for n in sizes:
-            w, m = g.get((s, n, "wm")), g.get((s, n, "smawm"))
-            if not (w and m):
-                continue
-            wr, mr = seed_means(w), seed_means(m)
-            we, me = pred_errors(w)[:, 0], pred_errors(m)[:, 0]
-            for model, ret, err in (("wm", wr, we), ("smawm", mr, me)):
-                lo, hi = t_interval(ret)
-                elo, ehi = t_interval(err)
-                rows.append(dict(setting=s, n_episodes=n, model=model, n_seeds=len(ret), return_mean=float(ret.mean()),
-                                 return_lo=lo, return_hi=hi, pred1=float(err.mean()), pred1_lo=elo, pred1_hi=ehi,
-                                 seeds_returns=" ".join(f"{v:.2f}" for v in ret)))
-            md.append(f"| {SETTING_TITLES[s]} | {n} | {ci_text(wr, rng, 1)} | {ci_text(mr, rng, 1)} | "
-                      f"{mr.mean() - wr.mean():+.1f} | {fmt_p(permutation_test(mr, wr, rng))} | "
-                      f"{ci_text(we, rng, 3)} | "
-                      f"{ci_text(me, rng, 3)} | {fmt_p(permutation_test(me, we, rng))} |")
-    md += ["", "## Finding", "", small_sample_finding(g, sizes, rng)]
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
-    for s, ls in (("spurious", "-"), ("random", ":")):
-        for model in ("wm", "smawm"):
-            ns = [n for n in sizes if (s, n, model) in g]
-            if not ns:
-                continue
-            for ax, vals in ((axes[0][0], [seed_means(g[(s, n, model)]) for n in ns]),
-                             (axes[0][1], [pred_errors(g[(s, n, model)])[:, 0] for n in ns])):
-                cis = np.array([t_interval(v) for v in vals])
-                ax.plot(ns, [v.mean() for v in vals], "o" + ls, color=COLORS[model],
-                        label=f"{MODEL_TITLES[model]}, {SETTING_TITLES[s]}")
-                ax.fill_between(ns, cis[:, 0], cis[:, 1], color=COLORS[model], alpha=0.15)
-    for ax, ylabel in ((axes[0][0], "mean benchmark return"), (axes[0][1], "1-step MSE (held-out expert)")):
-        ax.set_xscale("log")
-        ax.set_xlabel("training episodes")
-        ax.set_ylabel(ylabel + "\n(95% CI over seeds)")
-    axes[0][1].set_yscale("log")
-    axes[0][0].legend(fontsize=7)
-    save_figure(fig, os.path.join(out, "study_small_sample.png"))
-    cols = ["setting", "n_episodes", "model", "n_seeds", "return_mean", "return_lo", "return_hi", "pred1",
-            "pred1_lo", "pred1_hi", "seeds_returns"]
-    return write_study_files(out, "small_sample", cols, rows, md)
-
-
-def small_sample_finding(g, sizes, rng):
-    """One paragraph: does SMAWM's advantage over WM grow as the data shrink?"""
-    parts, grows = [], 0
-    for s in ("spurious", "random"):
-        ns = [n for n in sizes if (s, n, "wm") in g and (s, n, "smawm") in g]
-        if not ns:
-            continue
-        adv, cells = {}, []
-        for n in ns:
-            mr, wr = seed_means(g[(s, n, "smawm")]), seed_means(g[(s, n, "wm")])
-            me, we = pred_errors(g[(s, n, "smawm")])[:, 0], pred_errors(g[(s, n, "wm")])[:, 0]
-            adv[n] = (mr.mean() - wr.mean(), permutation_test(mr, wr, rng))
-            lo, hi = t_interval(mr - wr)     # seed s of both models: the same evaluation episodes
-            cells.append(f"{n}: {adv[n][0]:+.1f} [{lo:+.1f}, {hi:+.1f}] ({p_text(adv[n][1])}; 1-step MSE "
-                         f"{me.mean():.3f} vs {we.mean():.3f}, {p_text(permutation_test(me, we, rng))})")
-        small, large = min(ns), max(ns)
-        grows += bool(adv[small][0] > adv[large][0] and adv[small][1] < 0.05)
-        parts.append(f"{SETTING_TITLES[s]}, SMAWM - WM return [95% CI of the per-seed difference] by "
-                     "training episodes, " + "; ".join(cells))
-    answer = verdict(grows, len(parts), "Yes: SMAWM's advantage is larger on the smallest dataset in both settings",
-                     "No: SMAWM's advantage does not grow significantly as the data shrink",
-                     f"Only in {grows} of {len(parts)} settings does SMAWM's advantage grow as the data shrink")
-    return f"{answer}. " + ". ".join(parts) + "."
-
-
-def report_action_encoding(results, out):
-    rng = np.random.default_rng(0)
-    g = study_groups(results, lambda c: (c["model"], c["variant"]))
-    H = len(results[0]["pred_error"])
-    rows = []
-    md = ["# Study: action encoding (index vs one-hot), Random Actions", "",
-          "Mean over seeds [95% t-interval]; return on the benchmark, open-loop MSE on held-out expert episodes; "
-          "p: permutation test one-hot vs index over seeds.", "",
-          "| model | actions | parameters | return | step 1 MSE | step " + str(H) + " MSE |",
-          "|---|---|---|---|---|---|"]
-    for model in ("smawm", "wm"):
-        for enc in smawm.ACTION_ENCODINGS:
-            grp = g.get((model, enc))
-            if not grp:
-                continue
-            ret, e = seed_means(grp), pred_errors(grp)
-            lo, hi = t_interval(ret)
-            rows.append(dict(model=model, encoding=enc, n_params=int(grp[0]["n_params"]), n_seeds=len(ret),
-                             return_mean=float(ret.mean()), return_lo=lo, return_hi=hi,
-                             **{f"mse_step{k + 1}": float(e[:, k].mean()) for k in range(H)}))
-            md.append(f"| {MODEL_TITLES[model]} | {enc} | {grp[0]['n_params']} | {ci_text(ret, rng, 1)} | "
-                      f"{ci_text(e[:, 0], rng, 3)} | {ci_text(e[:, -1], rng, 3)} |")
-    md += ["", "| model | return, one-hot - index | p | step 1 MSE ratio (one-hot / index) | p | step " + str(H)
-           + " ratio | p |", "|---|---|---|---|---|---|---|"]
-    for model in ("smawm", "wm"):
-        i, o = g.get((model, "index")), g.get((model, "onehot"))
-        if not (i and o):
-            continue
-        ri, ro, ei, eo = seed_means(i), seed_means(o), pred_errors(i), pred_errors(o)
-        md.append(f"| {MODEL_TITLES[model]} | {ro.mean() - ri.mean():+.1f} | {fmt_p(permutation_test(ro, ri, rng))} | "
-                  f"{eo[:, 0].mean() / ei[:, 0].mean():.2f} | {fmt_p(permutation_test(eo[:, 0], ei[:, 0], rng))} | "
-                  f"{eo[:, -1].mean() / ei[:, -1].mean():.2f} | {fmt_p(permutation_test(eo[:, -1], ei[:, -1], rng))} |")
-    md += ["", "## Finding", "", action_encoding_finding(g, H, rng)]
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
-    for k, (model, enc) in enumerate([(m, e) for m in ("smawm", "wm") for e in smawm.ACTION_ENCODINGS]):
-        grp = g.get((model, enc))
-        if not grp:
-            continue
-        color = STUDY_COLORS[(model, 1 if enc == "index" else 2)]
-        label = f"{MODEL_TITLES[model]}, {enc}"
-        ret = seed_means(grp)
-        axes[0][0].scatter(np.full(len(ret), k), ret, s=10, alpha=0.5, color=color)
-        lo, hi = t_interval(ret)
-        axes[0][0].errorbar([k], [ret.mean()], yerr=[[ret.mean() - lo], [hi - ret.mean()]] if len(ret) > 1 else None,
-                            fmt="o", capsize=3, color=color, label=label)
-        e = pred_errors(grp)
-        cis = np.array([t_interval(col) for col in e.T])
-        steps = np.arange(1, H + 1)
-        axes[0][1].plot(steps, e.mean(0), "o-" if enc == "index" else "s--", ms=3, color=color, label=label)
-        axes[0][1].fill_between(steps, cis[:, 0], cis[:, 1], color=color, alpha=0.2)
-    axes[0][0].set_xticks(range(4), [f"{MODEL_TITLES[m]}\n{e}" for m in ("smawm", "wm")
-                                     for e in smawm.ACTION_ENCODINGS])
-    axes[0][0].set_ylabel("mean benchmark return\n(95% CI over seeds)")
-    axes[0][1].set_yscale("log")
-    axes[0][1].set_xlabel("prediction step")
-    axes[0][1].set_ylabel("MSE on held-out expert episodes")
-    axes[0][1].legend(fontsize=7)
-    save_figure(fig, os.path.join(out, "study_action_encoding.png"))
-    cols = ["model", "encoding", "n_params", "n_seeds", "return_mean", "return_lo", "return_hi"] + \
-        [f"mse_step{k + 1}" for k in range(H)]
-    return write_study_files(out, "action_encoding", cols, rows, md)
-
-
-def action_encoding_finding(g, H, rng):
-    """One paragraph: does feeding the action one-hot instead of as one number matter?"""
-    parts, n_sig, n_tests = [], 0, 0
-    for model in ("smawm", "wm"):
-        i, o = g.get((model, "index")), g.get((model, "onehot"))
-        if not (i and o):
-            continue
-        ri, ro, ei, eo = seed_means(i), seed_means(o), pred_errors(i), pred_errors(o)
-        ps = [permutation_test(ro, ri, rng), permutation_test(eo[:, 0], ei[:, 0], rng),
-              permutation_test(eo[:, -1], ei[:, -1], rng)]
-        n_sig, n_tests = n_sig + sum(p < 0.05 for p in ps), n_tests + len(ps)
-        parts.append(f"{MODEL_TITLES[model]} ({i[0]['n_params']} -> {o[0]['n_params']} parameters): return "
-                     f"{ci_text(ro, rng, 1)} one-hot against {ci_text(ri, rng, 1)} index ({p_text(ps[0])}); "
-                     f"1-step MSE {eo[:, 0].mean():.3f} against {ei[:, 0].mean():.3f} ({p_text(ps[1])}); "
-                     f"step-{H} MSE {eo[:, -1].mean():.3f} against {ei[:, -1].mean():.3f} ({p_text(ps[2])})")
-    answer = verdict(n_sig, n_tests, "One-hot and index differ on every measure",
-                     "No difference: one-hot and index actions give the same return and prediction error within "
-                     "the noise", f"Mostly no difference: only {n_sig} of {n_tests} comparisons differ at p < 0.05 "
-                     "(uncorrected for the multiple comparisons)")
-    return f"{answer}. " + "; ".join(parts) + "."
-
-
-def four_agents_finding(g, H, rng):
-    """One paragraph: SMAWM (K = 4) against WM on simple_tag, step by step."""
-    em, ew = pred_errors(g["smawm"]), pred_errors(g["wm"])
-    ps = [permutation_test(em[:, k], ew[:, k], rng) for k in range(H)]
-    better = [k + 1 for k in range(H) if em[:, k].mean() < ew[:, k].mean() and ps[k] < 0.05]
-    worse = [k + 1 for k in range(H) if em[:, k].mean() > ew[:, k].mean() and ps[k] < 0.05]
-    return (f"With four agents SMAWM (K = 4, {g['smawm'][0]['n_params']} parameters) against WM "
-            f"({g['wm'][0]['n_params']}): step-1 MSE {ci_text(em[:, 0], rng, 3)} against {ci_text(ew[:, 0], rng, 3)} "
-            f"({p_text(ps[0])}), step {H} {ci_text(em[:, -1], rng, 3)} against {ci_text(ew[:, -1], rng, 3)} "
-            f"({p_text(ps[-1])}). Steps where SMAWM is significantly better (p < 0.05): {steps_text(better)}; "
-            f"significantly worse: {steps_text(worse)}" + (": the same short-horizon advantage and compounding as with three "
-                                                "agents." if better and worse else "."))
-
-
-def report_four_agents(results, out):
-    rng = np.random.default_rng(0)
-    g = study_groups(results, lambda c: c["model"])
-    H = len(results[0]["pred_error"])
-    rows = []
-    md = ["# Study: four agents (simple_tag, random dataset)", "",
-          "Open-loop MSE on the good agent's 14 observation values of held-out random simple_tag episodes, "
-          f"mean over seeds [95% t-interval]; SMAWM with K = 4 slots of 5.", "",
-          "| model | parameters | seeds | " + " | ".join(f"step {k + 1}" for k in range(H)) + " |",
-          "|---|---|---|" + "---|" * H]
-    for model in ("smawm", "wm"):
-        grp = g.get(model)
-        if not grp:
-            continue
-        e = pred_errors(grp)
-        for k in range(H):
-            lo, hi = t_interval(e[:, k])
-            rows.append(dict(model=model, n_params=int(grp[0]["n_params"]), n_seeds=len(e), step=k + 1,
-                             mse=float(e[:, k].mean()), ci_lo=lo, ci_hi=hi))
-        md.append(f"| {MODEL_TITLES[model]} | {grp[0]['n_params']} | {len(e)} | "
-                  + " | ".join(ci_text(e[:, k], rng, 4) for k in range(H)) + " |")
-    if "smawm" in g and "wm" in g:
-        em, ew = pred_errors(g["smawm"]), pred_errors(g["wm"])
-        md += ["", "| step | SMAWM / WM | p |", "|---|---|---|"]
-        md += [f"| {k + 1} | {em[:, k].mean() / ew[:, k].mean():.2f} | "
-               f"{fmt_p(permutation_test(em[:, k], ew[:, k], rng))} |" for k in range(H)]
-        md += ["", "## Finding", "", four_agents_finding(g, H, rng)]
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(4.8, 3.6))
-    for model in ("wm", "smawm"):
-        grp = g.get(model)
-        if not grp:
-            continue
-        e = pred_errors(grp)
-        cis = np.array([t_interval(col) for col in e.T])
-        steps = np.arange(1, H + 1)
-        ax.plot(steps, e.mean(0), "o-", color=COLORS[model],
-                label=f"{MODEL_TITLES[model]} ({grp[0]['n_params']} parameters)")
-        ax.fill_between(steps, cis[:, 0], cis[:, 1], color=COLORS[model], alpha=0.25)
-    ax.set_yscale("log")
-    ax.set_xlabel("prediction step")
-    ax.set_ylabel("MSE, good agent's observation")
-    ax.set_title("simple_tag, 4 agents (random data)")
-    ax.legend(fontsize=7)
-    save_figure(fig, os.path.join(out, "study_four_agents.png"))
-    return write_study_files(out, "four_agents", ["model", "n_params", "n_seeds", "step", "mse", "ci_lo", "ci_hi"],
-                             rows, md)
-
-
-# --- planning: the opponent model and MPC with SMAWM or the simulator ---
-# mpc_sim          MPC with the true simulator as its model (the upper bound at that horizon)
-# mpc_smawm        MPC with an SMAWM trained with its opponent model (others' actions predicted)
-# mpc_smawm_none   the same model, the others' actions held at "none"
-# mpc_wm           MPC with the WM baseline as its model (others "none"): is a failure
-#                  SMAWM's own, or any learned model's here?
-# others_kstep     no planning: the same SMAWM and the WM baseline, trained on the same
-#                  data, measured on held-out episodes of their setting: the opponent
-#                  model's per-agent accuracy (against the majority class of the training
-#                  data), the k-step error with the others' actions given, predicted or
-#                  "none" for BOTH models, and how much each model's predicted return
-#                  responds to the learner's actions (mpc.action_sensitivity).
-# "Predicted" is one condition for both models: the learner's true actions, and for every
-# other agent the opponent model's most likely action along SMAWM's own learner-only
-# rollout (SMAWMOpponent.predicted_actions). WM has no opponent model of its own, so it is
-# handed the same guesses; SMAWM is also measured with the expected one-hot ("expected").
-
-PLANNING_MODELS = ("mpc_smawm", "mpc_smawm_none", "mpc_wm")
-PLANNING_HORIZON = 10        # steps of the k-step prediction error
-OTHERS_CONDITIONS = {"smawm": ("given", "predicted", "expected", "none"), "wm": ("given", "predicted", "none")}
-WM_KEYS = ("vae", "mdrnn", "vae_train", "mdrnn_train")
-
-
-def plan_planning(budget):
-    mpc_cfg = asdict(mpc.MPCConfig(**budget.get("planning_mpc", {})))
-    sensitivity = dict(budget.get("planning_sensitivity", dict(n_worlds=50, n_seqs=64)), horizon=mpc_cfg["horizon"],
-                       models=["smawm", "wm"])
-    runs = []
-    for seed in range(budget["seeds"]):
-        runs.append(dict(model="mpc_sim", setting="-", seed=seed, mpc=mpc_cfg,
-                         eval_episodes=budget["eval_episodes"], budget=budget["name"], physics=budget["physics"]))
-        for setting in SETTINGS:
-            data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
-            heldout = _heldout(budget, PLANNING_HORIZON, setting=setting)
-            smawm_run = lambda: dict(world_model_run("smawm", setting, seed, data, heldout, budget),
-                                     opponent=asdict(smawm.OpponentConfig()))
-            wm = world_model_run("wm", setting, seed, data, heldout, budget)
-            for model in PLANNING_MODELS:
-                base = wm if model == "mpc_wm" else smawm_run()
-                runs.append(dict(base, model=model, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"]))
-            runs.append(dict(smawm_run(), model="others_kstep", sensitivity=sensitivity,
-                             **{k: wm[k] for k in WM_KEYS}))
-    return _specs(runs)
-
-
-def opponent_accuracy(model, train_actions, heldout):
-    """Per other agent: accuracy of the opponent model's most likely action on held-out
-    transitions, and of always guessing the training data's most frequent action."""
-    obs, actions, _ = smawm.transitions(model_data(heldout))
-    target = actions[:, model.others]                                    # (N, K-1)
-    acc = (model.predict_actions(obs) == target).mean(0)
-    majority = [np.bincount(train_actions[..., k].ravel(), minlength=smawm.N_ACTIONS).argmax()
-                for k in model.others]
-    base = [(target[:, i] == m).mean() for i, m in enumerate(majority)]
-    return {"agents": [envs.SimpleAdversary.agents[k] for k in model.others],
-            "accuracy": np.asarray(acc).tolist(), "majority": np.asarray(base, np.float64).tolist()}
-
-
-def others_predictors(opp, model):
-    """{condition: predict(obs0, joint actions)} for `model` (the SMAWMOpponent itself or
-    a WM) under each condition on the other agents' actions (see the section comment)."""
-    L = opp.ocfg.learner
-
-    def none(a):
-        a = a.copy()
-        a[..., opp.others] = 0
-        return a
-    predictors = {"given": model.predict,
-                  "predicted": lambda o, a: model.predict(o, opp.predicted_actions(o, a[..., L])),
-                  "none": lambda o, a: model.predict(o, none(a))}
-    if model is opp:
-        predictors["expected"] = lambda o, a: opp.predict_learner(o, a[..., L], "expected")
-    return predictors
-
-
-def execute_planning_run(run, out, result, eval_seed):
-    c, rid = run["config"], run["id"]
-    t0 = time.perf_counter()
-    if c["model"] == "mpc_sim":
-        model_for_mpc = mpc.SimulatorModel(seed=c["seed"])            # plans in the benchmark's own world
-    else:                          # train the run's world model (the WM or an SMAWM with its opponent head)
-        raw = get_dataset(out, c["data"]["setting"], c["data"]["n_episodes"], c["data"]["seed"], c["physics"])
-        model, hist = (train_wm if c["model"] == "mpc_wm" else train_smawm_run)(c, model_data(raw), rid)
-        if c["model"] != "mpc_wm":
-            model.save(os.path.join(out, "models", rid + ".model.npz"))
-        result["wm_history"] = jsonable(hist)
-        result["n_params"] = int(model.param_breakdown()["total"])
-        result["times"]["world_model"] = time.perf_counter() - t0
-        if c["model"] == "others_kstep":
-            return measure_others(c, out, result, model, raw, t0)
-        model_for_mpc = (mpc.WMModel(model) if c["model"] == "mpc_wm" else
-                         mpc.SMAWMModel(model, "expected" if c["model"] == "mpc_smawm" else "none", seed=c["seed"]))
-    t1 = time.perf_counter()
-    controller = mpc.MPC(model_for_mpc, mpc.MPCConfig(**{**c["mpc"], "seed": c["seed"]}))
-    returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed, physics=c["physics"])
-    result["times"]["planning"] = time.perf_counter() - t1
-    result["eval"] = eval_result(returns, c["eval_episodes"], eval_seed, c["physics"])
-    result.setdefault("n_params", 0)
-    return finish_run(out, result, t0)
-
-
-def measure_others(c, out, result, opp, raw, t0):
-    """The others_kstep run: train the WM too, then measure both (see the section comment)."""
-    wm, wm_hist = train_wm(c, model_data(raw), result["id"])
-    result["wm_baseline_history"] = jsonable(wm_hist)
-    result["n_params_wm"] = int(wm.param_breakdown()["total"])
-    h = c["heldout"]
-    heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"], c["physics"])
-    result["opponent"] = opponent_accuracy(opp, raw["actions"], heldout)
-    result["kstep"] = {name: {cond: prediction_error(fn, heldout, h["horizon"])
-                              for cond, fn in others_predictors(opp, model).items()}
-                       for name, model in (("smawm", opp), ("wm", wm))}
-    sens = {k: v for k, v in c["sensitivity"].items() if k != "models"}
-    planners = {"smawm": mpc.SMAWMModel(opp, "expected"), "wm": mpc.WMModel(wm)}
-    result["sensitivity"] = {name: mpc.action_sensitivity(planners[name], seed=c["seed"], physics=c["physics"], **sens)
-                             for name in c["sensitivity"]["models"]}
-    result["eval"] = None
-    return finish_run(out, result, t0)
-
-
-PLANNING_TITLES = {m: MODEL_TITLES[m] for m in ("mpc_sim", *PLANNING_MODELS)}
-CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's most likely)",
-                    "expected": "predicted (expected one-hot, SMAWM only)", "none": "none"}
-
-
-def report_planning(results, out):
-    """study_planning.md / .csv / .png: the returns, the opponent model, the k-step
-    errors, the action sensitivity, and the finding (one rng, in that order)."""
-    rng = np.random.default_rng(0)
-    g = study_groups(results, lambda c: (c["model"], c["setting"]))
-    measured = {s: g[("others_kstep", s)] for s in SETTINGS if ("others_kstep", s) in g}
-    md, rows = ["# Study: planning with the learned world model (MPC)", ""], []
-    for section in (planning_returns_md, opponent_md, others_kstep_md, sensitivity_md):
-        lines, new_rows = section(g, measured, rng)
-        md += lines
-        rows += new_rows
-    md += ["", "## Finding", "", planning_finding(g, rng)]
-    planning_figure(g, out, rng)
-    return write_study_files(out, "planning", ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"],
-                             rows, md)
-
-
-def planning_returns_md(g, measured, rng):
-    md, rows = [], []
-    mpc_runs = [grp[0] for (model, _), grp in g.items() if model in PLANNING_TITLES]
-    if mpc_runs:                   # (a report of a partly failed study shows what finished)
-        cfg, n_eval = mpc_runs[0]["config"]["mpc"], mpc_runs[0]["config"]["eval_episodes"]
-        md += [f"MPC: horizon {cfg['horizon']}, {cfg['candidates']} candidates, {cfg['iterations']} CEM "
-               f"iteration(s), re-planned every step. Mean benchmark return over seeds [95% t-interval], each "
-               f"seed evaluated on {n_eval} held-out episodes (the sweep's evaluation seeds). Compare with "
-               "Table 1 (PPO-SMAWM, PPO-WM) and the reference learners.", ""]
-    md += ["| controller | setting | seeds | return | planning s / run |", "|---|---|---|---|---|"]
-    for (model, setting), grp in sorted(g.items()):
-        if model not in PLANNING_TITLES:
-            continue
-        x = np.array([r["eval"]["mean"] for r in grp])
-        lo, hi = t_interval(x)
-        t = np.mean([r["times"]["planning"] for r in grp])
-        rows.append(dict(kind="return", model=model, setting=setting, n_seeds=len(x), what="return",
-                         mean=float(x.mean()), ci_lo=lo, ci_hi=hi))
-        md.append(f"| {PLANNING_TITLES[model]} | {setting} | {len(x)} | {ci_text(x, rng, 1)} | {t:.1f} |")
-    return md, rows
-
-
-def opponent_md(g, measured, rng):
-    md = ["", "## The opponent model: held-out accuracy against the majority class", "",
-          "| setting | agent | accuracy | majority class |", "|---|---|---|---|"]
-    rows = []
-    for setting, grp in measured.items():
-        for i, agent in enumerate(grp[0]["opponent"]["agents"]):
-            acc = np.array([r["opponent"]["accuracy"][i] for r in grp])
-            base = np.array([r["opponent"]["majority"][i] for r in grp])
-            lo, hi = t_interval(acc)
-            rows.append(dict(kind="opponent", model="smawm", setting=setting, n_seeds=len(acc),
-                             what=f"accuracy {agent}", mean=float(acc.mean()), ci_lo=lo, ci_hi=hi))
-            md.append(f"| {setting} | {agent} | {ci_text(acc, rng, 3)} | {base.mean():.3f} |")
-    return md + ["", "On the expert data the experts' eps-greedy policies bound the accuracy at about 0.84."], rows
-
-
-def others_kstep_md(g, measured, rng):
-    H = PLANNING_HORIZON
-    show = sorted({1, 2, min(5, H), H})
-    md = ["", "## k-step prediction error: the others' actions given, predicted, or 'none' (SMAWM and WM)", "",
-          "MSE of the learner's 10 observation values on held-out episodes of the model's own setting; "
-          "'predicted' hands both models the same guesses (see run_all.py, the planning section).", "",
-          "| setting | others' actions | model | " + " | ".join(f"step {k}" for k in show) + " |",
-          "|---|---|---|" + "---|" * len(show)]
-    rows = []
-    for setting, grp in measured.items():
-        for cond in OTHERS_CONDITIONS["smawm"]:
-            for name in ("smawm", "wm"):
-                if cond not in OTHERS_CONDITIONS[name]:
-                    continue
-                e = kstep(grp, name, cond)
-                md.append(f"| {setting} | {CONDITION_TITLES[cond]} | {MODEL_TITLES[name]} | "
-                          + " | ".join(ci_text(e[:, k - 1], rng, 4) for k in show) + " |")
-                for k in range(e.shape[1]):
-                    lo, hi = t_interval(e[:, k])
-                    rows.append(dict(kind=f"kstep_{cond}", model=name, setting=setting, n_seeds=len(e),
-                                     what=f"step {k + 1}", mean=float(e[:, k].mean()), ci_lo=lo, ci_hi=hi))
-    return md, rows
-
-
-def sensitivity_md(g, measured, rng):
-    if not measured:
-        return [], []
-    sens = next(iter(measured.values()))[0]["config"]["sensitivity"]
-    md = ["", "## Does a model's predicted return respond to the learner's actions?", "",
-          f"From {sens['n_worlds']} benchmark states (after 5 follow-goal steps), the same {sens['n_seqs']} random "
-          f"sequences of {sens['horizon']} learner actions scored by the model (SMAWM: others 'expected'; WM: "
-          "others 'none') and by the simulator (experts greedy): std of the return over sequences, and their "
-          "correlation per state (mpc.action_sensitivity).", "",
-          "| setting | model | spread, model | spread, simulator | correlation |", "|---|---|---|---|---|"]
-    rows = []
-    for setting, grp in measured.items():
-        for name in sens["models"]:
-            vals = sensitivity_values(grp, name)
-            md.append(f"| {setting} | {MODEL_TITLES[name]} | " + " | ".join(ci_text(v, rng, 3) for v in vals.values())
-                      + " |")
-            for k, v in vals.items():
-                lo, hi = t_interval(v)
-                rows.append(dict(kind="sensitivity", model=name, setting=setting, n_seeds=len(v), what=k,
-                                 mean=float(v.mean()), ci_lo=lo, ci_hi=hi))
-    return md, rows
-
-
-def kstep(group, name, cond):
-    return np.array([r["kstep"][name][cond] for r in group], np.float64)     # (seeds, horizon)
-
-
-def sensitivity_values(group, name):
-    """{"spread_model", "spread_sim", "corr"}: one value per seed each"""
-    return {k: np.array([r["sensitivity"][name][k] for r in group]) for k in ("spread_model", "spread_sim", "corr")}
-
-
-def planning_finding(g, rng):
-    """Paragraph 1: the returns (with against without the opponent model, paired by seed;
-    against the simulator). Then per setting, why: the action sensitivity and the
-    k-step errors of SMAWM and WM with the others' actions predicted."""
-    ret = lambda grp: np.array([r["eval"]["mean"] for r in grp])
-    sim = g.get(("mpc_sim", "-"))
-    parts = []
-    for setting in SETTINGS:
-        a, b, w = (g.get((m, setting)) for m in PLANNING_MODELS)
-        if not (a and b):
-            continue
-        xa, xb = ret(a), ret(b)
-        lo, hi = t_interval(xa - xb)
-        text = (f"{setting}: MPC-SMAWM {xa.mean():.1f} with the opponent model, {xb.mean():.1f} with the "
-                f"others at 'none' (paired difference {xa.mean() - xb.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}], "
-                f"{p_text(paired_permutation_test(xa - xb, rng))})")
-        if w:
-            text += f"; MPC-WM {ret(w).mean():.1f} ({p_text(permutation_test(xa, ret(w), rng))} against MPC-SMAWM)"
-        if sim:
-            text += f"; MPC-simulator {ret(sim).mean():.1f} ({p_text(permutation_test(xa, ret(sim), rng))} against it)"
-        parts.append(text + ".")
-    paragraphs = [" ".join(parts + ["Planning with the simulator is the upper bound at this horizon; the gap "
-                                    "to it is what the learned model's errors cost."])]
-    for setting in SETTINGS:
-        grp = g.get(("others_kstep", setting))
-        if grp:
-            texts = [sensitivity_text(grp, name) for name in grp[0]["config"]["sensitivity"]["models"]]
-            paragraphs.append(f"{setting}: " + " ".join(texts + [others_kstep_text(grp, rng)]))
-    paragraphs.append(ranking_text(g))
-    return "\n\n".join(p for p in paragraphs if p)
-
-
-def ranking_text(g):
-    """MPC's return beside its model's correlation with the true return, every (model, data)."""
-    cells = []
-    for setting in SETTINGS:
-        grp = g.get(("others_kstep", setting))
-        for name, mpc_model in (("smawm", "mpc_smawm"), ("wm", "mpc_wm")):
-            if grp and (mpc_model, setting) in g:
-                corr = sensitivity_values(grp, name)["corr"].mean()
-                ret = np.mean([r["eval"]["mean"] for r in g[(mpc_model, setting)]])
-                cells.append((corr, ret, f"{MODEL_TITLES[name]} on {setting}"))
-    if len(cells) < 3:
-        return ""
-    cells.sort()
-    c, r = np.array([x[0] for x in cells]), np.array([x[1] for x in cells])
-    rank_corr = np.corrcoef(np.argsort(np.argsort(c)), np.argsort(np.argsort(r)))[0, 1]
-    listed = "; ".join(f"{what}: correlation {x:+.2f}, MPC return {y:.1f}" for x, y, what in cells)
-    how = ("follows" if rank_corr >= 0.5 else "runs against" if rank_corr <= -0.5 else "does not clearly follow")
-    return (f"Across models and data, MPC's return {how} how well the model ranks the candidates "
-            f"(Spearman {rank_corr:+.2f} over {len(cells)} cells): {listed}.")
-
-
-def sensitivity_text(grp, name):
-    s = {k: v.mean() for k, v in sensitivity_values(grp, name).items()}
-    ratio = s["spread_model"] / s["spread_sim"]
-    # A planner needs only the ranking (the scale does not matter): the correlation decides.
-    if ratio < 0.2 and abs(s["corr"]) < 0.2:
-        verdict = "barely responds to the learner's actions"
-    elif s["corr"] >= 0.2:
-        verdict = "ranks the candidates partly as the true return does"
-    elif s["corr"] <= -0.2:
-        verdict = "ranks the candidates AGAINST the true return"
-    else:
-        verdict = "responds to the learner's actions, but its ranking is unrelated to the true return's"
-    return (f"{MODEL_TITLES[name]}'s predicted return spreads {s['spread_model']:.3f} over candidate "
-            f"sequences against the simulator's {s['spread_sim']:.3f} ({ratio:.2f}x), correlation {s['corr']:.2f} with "
-            f"the true return: the model {verdict}.")
-
-
-def others_kstep_text(grp, rng):
-    (sm_p, wm_p), (sm_g, wm_g) = [[kstep(grp, m, cond) for m in ("smawm", "wm")] for cond in ("predicted", "given")]
-    H = sm_p.shape[1]
-    p1, pH = (p_text(permutation_test(sm_p[:, k], wm_p[:, k], rng)) for k in (0, -1))
-    return (f"With the others' actions predicted, SMAWM's error is {sm_p[:, 0].mean():.4f} at step 1 and "
-            f"{sm_p[:, -1].mean():.3f} at step {H} against WM's {wm_p[:, 0].mean():.4f} and "
-            f"{wm_p[:, -1].mean():.3f} ({p1}; {pH}); predicting rather than being given the others' actions "
-            f"changes the step-{H} error by {sm_p[:, -1].mean() / sm_g[:, -1].mean() - 1:+.1%} for SMAWM and "
-            f"{wm_p[:, -1].mean() / wm_g[:, -1].mean() - 1:+.1%} for WM.")
-
-
-def planning_figure(g, out, rng):
-    plt = _plt()
-    fig, axes = plt.subplots(2, 2, figsize=(9.6, 7.0))
-    ax1, width = axes[0, 0], 0.8 / len(PLANNING_MODELS)
-    colors = {"mpc_smawm": "tab:blue", "mpc_smawm_none": "tab:cyan", "mpc_wm": "tab:orange"}
-    for k, model in enumerate(PLANNING_MODELS):                 # bars: controllers, grouped by data
-        for i, setting in enumerate(SETTINGS):
-            if (model, setting) not in g:
-                continue
-            x = np.array([r["eval"]["mean"] for r in g[(model, setting)]])
-            lo, hi = t_interval(x)
-            pos = i + (k - (len(PLANNING_MODELS) - 1) / 2) * width
-            ax1.bar(pos, x.mean(), width, color=colors[model], label=MODEL_TITLES[model] if i == 0 else None)
-            if np.isfinite(lo):
-                ax1.errorbar(pos, x.mean(), [[x.mean() - lo], [hi - x.mean()]], color="k", capsize=2)
-    if ("mpc_sim", "-") in g:
-        ax1.axhline(np.mean([r["eval"]["mean"] for r in g[("mpc_sim", "-")]]), color="tab:green", ls="--",
-                    label=MODEL_TITLES["mpc_sim"])
-    ax1.set_xticks(range(len(SETTINGS)))
-    ax1.set_xticklabels([SETTING_TITLES[s] for s in SETTINGS], fontsize=7)
-    ax1.set_ylabel("benchmark return")
-    ax1.set_title("MPC returns (trained on)")
-    if ax1.get_legend_handles_labels()[0]:
-        ax1.legend(fontsize=6)
-    for ax, setting in zip(axes.ravel()[1:], SETTINGS):
-        grp = g.get(("others_kstep", setting))
-        if not grp:
-            ax.set_visible(False)
-            continue
-        for name, color in (("smawm", COLORS["smawm"]), ("wm", COLORS["wm"])):
-            for cond, style in (("given", "-"), ("predicted", "--"), ("none", ":")):
-                e = kstep(grp, name, cond).mean(0)
-                ax.plot(np.arange(1, len(e) + 1), e, style, color=color, label=f"{MODEL_TITLES[name]}, {cond}")
-        ax.set_xlabel("prediction step")
-        ax.set_ylabel("MSE, learner's observation")
-        ax.set_title(f"{SETTING_TITLES[setting]}: others' actions given / predicted / none", fontsize=8)
-        ax.legend(fontsize=6)
-    save_figure(fig, os.path.join(out, "study_planning.png"))
-
-
-STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_sample, report_small_sample),
-           "action_encoding": (plan_action_encoding, report_action_encoding),
-           "four_agents": (plan_four_agents, report_four_agents), "planning": (plan_planning, report_planning)}
-
-
-def cmd_study(args):
-    """Plan a study's runs, run what is not finished, write its table, CSV and figure."""
-    plan, report = STUDIES[args.name]
-    main_out = args.out or default_out(args.physics, args.quick)
-    out = args.study_out or study_folder(main_out, args.name)
-    budget = in_world(STUDY_QUICK if args.quick else STUDY_FULL, args.physics)
-    t_start = time.perf_counter()
-    runs = plan(budget)
-    code = prepare_folder(out, dict(kind=f"study {args.name}", budget=budget["name"], physics=args.physics),
-                          args.fresh, lambda: shutil.rmtree(out))
-    if code:
-        return code
-    need = study_datasets(runs)
-    for n, (setting, n_ep, seed, scenario) in enumerate(need, 1):    # made once, before the workers read them
-        get_dataset(out, setting, n_ep, seed, args.physics, scenario)
-    print(f"[study {args.name}] {len(need)} datasets ready ({args.physics} physics)", flush=True)
-    done, failures = run_sweep(runs, out, args.workers)
-    results = [done[r["id"]] for r in runs if r["id"] in done]
-    if results:
-        print(report(results, out))
-    print(f"\n[study {args.name}] wall time {fmt_time(time.perf_counter() - t_start)}; "
-          f"study_{args.name}.md / .csv / .png in {out}/")
-    if args.name == "planning" and args.study_out is None and os.path.exists(os.path.join(main_out, "sweep.json")):
-        aggregate(main_out, gif=False)                      # the MPC rows join the main table
-        print(f"[study planning] MPC rows added to {os.path.join(main_out, 'table.md')}")
-    return report_failures(failures)
 
 
 def prepare_folder(out, sweep, fresh, clear):
@@ -2063,17 +1192,6 @@ def main(argv=None):
                      help="the folder holding runs/*.json (default: results/PHYSICS)")
     agg.add_argument("--physics", choices=envs.PHYSICS, default=argparse.SUPPRESS, help="which world's default folder")
     agg.set_defaults(func=cmd_aggregate)
-    study = sub.add_parser("study", help="one of the follow-up studies: " + ", ".join(STUDIES))
-    study.add_argument("name", choices=list(STUDIES))
-    study.add_argument("--quick", action="store_true", default=argparse.SUPPRESS, help="tiny: a smoke run")
-    study.add_argument("--out", dest="study_out", default=None,
-                       help="results folder (default: results/PHYSICS/studies/NAME)")
-    study.add_argument("--physics", choices=envs.PHYSICS, default=argparse.SUPPRESS, help="the world (default: paper)")
-    study.add_argument("--workers", type=positive_int, default=argparse.SUPPRESS,
-                       help="worker processes (default: all cores)")
-    study.add_argument("--fresh", action="store_true", default=argparse.SUPPRESS,
-                       help="delete the study's folder first")
-    study.set_defaults(func=cmd_study)
     args = parser.parse_args(argv)
     if args.command is None:
         return run_experiment(args)

@@ -135,7 +135,7 @@ def expert_model(request):
 
 
 # How far the head beats the majority class (adversary, agent_1) after a small run (300
-# episodes, 4 epochs); the full run is measured in `run_all.py study planning`.
+# episodes, 4 epochs); the full run is measured in `studies.py planning`.
 #   mpe2:  ~0.36 / 0.43 against majority ~0.25 (3 seeds: margins 0.09-0.15 / 0.15-0.19).
 #   paper: ~0.34 / 0.27 against ~0.23 / 0.25 (3 seeds: 0.05-0.11 / 0.02-0.05, and no more
 #          with 8 or 16 epochs). agent_1 is harder there, not broken: without MPE2's one-step
@@ -375,7 +375,8 @@ def test_smawm_model_shapes_and_bad_input():
 
 def test_planning_study_plan():
     import run_all
-    runs = run_all.plan_planning(run_all.in_world(run_all.STUDY_FULL, "paper"))
+    import studies
+    runs = studies.plan_planning(run_all.in_world(studies.STUDY_FULL, "paper"))
     models = [r["config"]["model"] for r in runs]
     assert len(runs) == 130 and models.count("mpc_sim") == 10 and models.count("others_kstep") == 30
     assert {m for m in models} == {"mpc_sim", "mpc_smawm", "mpc_smawm_none", "mpc_wm", "others_kstep"}
@@ -390,7 +391,7 @@ def test_planning_study_plan():
             assert c["data"] == sweep["data"] and c["smawm"] == sweep["smawm"] and c["train"] == sweep["train"]
         if c["model"] in ("others_kstep", "mpc_wm"):
             sweep = main[("wm", c["setting"], c["seed"])]
-            assert c["data"] == sweep["data"] and all(c[k] == sweep[k] for k in run_all.WM_KEYS)
+            assert c["data"] == sweep["data"] and all(c[k] == sweep[k] for k in studies.WM_KEYS)
     for r in runs:
         c = r["config"]
         if c["model"] == "others_kstep":         # the measurements: SMAWM and the WM on the same data, no MPC

@@ -1,4 +1,4 @@
-"""Tests of the studies (python run_all.py study NAME): the two-frame input and the
+"""Tests of the studies (python studies.py NAME): the two-frame input and the
 four-agent models (shapes and float64 gradient checks, like every other model), the
 study data views, and every study's --quick form end to end (table, CSV, figure)."""
 import csv
@@ -10,6 +10,7 @@ import pytest
 import baselines as bl
 import envs
 import run_all
+import studies
 import smawm
 from smawm import SMAWM, SMAWMConfig, grad_check
 from test_smawm import smawm_loss_check
@@ -145,29 +146,29 @@ def test_wm_trains_and_predicts_on_two_frames_and_on_four_agents(small_adversary
 # ---------------------------------------------------------------- the plans
 
 def test_study_plans_have_unique_ids_and_the_asked_for_variants():
-    full = run_all.in_world(run_all.STUDY_FULL, "paper")
-    for name, (plan, _) in run_all.STUDIES.items():
+    full = run_all.in_world(studies.STUDY_FULL, "paper")
+    for name, (plan, _) in studies.STUDIES.items():
         runs = plan(full)
         assert len({r["id"] for r in runs}) == len(runs), name
-    markov = run_all.plan_markov(full)
+    markov = studies.plan_markov(full)
     assert {(r["config"]["model"], r["config"]["data"].get("frames", 1)) for r in markov} == \
         {("smawm", 1), ("smawm", 2), ("wm", 1), ("wm", 2)}
     assert all(r["config"]["heldout"]["horizon"] == 10 and "ppo" not in r["config"] for r in markov)
-    small = run_all.plan_small_sample(full)
+    small = studies.plan_small_sample(full)
     assert sorted({r["config"]["data"]["first"] for r in small}) == [30, 100, 300, 1000]
     n30 = next(r["config"] for r in small if r["config"]["data"]["first"] == 30 and r["config"]["model"] == "smawm")
     assert n30["train"]["epochs"] == round(smawm.TrainConfig().epochs * 1000 / 30)   # equal gradient steps
-    tag = run_all.plan_four_agents(full)
+    tag = studies.plan_four_agents(full)
     assert {r["config"]["smawm"]["n_agents"] for r in tag if r["config"]["model"] == "smawm"} == {4}
     assert len({r["config"]["seed"] for r in tag}) == 10
 
 
 # ---------------------------------------------------------------- every study's --quick form, end to end
 
-@pytest.mark.parametrize("name", list(run_all.STUDIES))
+@pytest.mark.parametrize("name", list(studies.STUDIES))
 def test_study_quick_end_to_end(name, tmp_path, capsys):
     out = tmp_path / name
-    assert run_all.main(["study", name, "--quick", "--out", str(out), "--workers", "2"]) == 0
+    assert studies.main([name, "--quick", "--out", str(out), "--workers", "2"]) == 0
     for ext in ("md", "csv", "png"):
         assert (out / f"study_{name}.{ext}").stat().st_size > 0, ext
     assert (out / f"study_{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -187,5 +188,5 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         assert {r["kind"] for r in rows} >= {"return", "opponent", "sensitivity", "kstep_predicted"}
     if name == "four_agents":       # resumable: a rerun finds every run finished
         capsys.readouterr()
-        assert run_all.main(["study", name, "--quick", "--out", str(out), "--workers", "1"]) == 0
+        assert studies.main([name, "--quick", "--out", str(out), "--workers", "1"]) == 0
         assert "0 to run" in capsys.readouterr().out
