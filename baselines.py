@@ -22,51 +22,8 @@ observation, h_t the LSTM state after reading (z_0, a_0) ... (z_{t-1}, a_{t-1}),
 online as the episode runs (WorldModel.feature_extractor). The wm_z15 control gives z
 15 values instead of 5 (wm_configs(15)), so its features have 25.
 
-Choices the paper leaves open (see also the README):
-  * KL convention. The reconstruction MSE is a mean over the 10 observation dims (as in
-    SMAWM); the KL is the usual per-sample KL, summed over the 5 latent dims, averaged
-    over the batch. With beta = 1 this is a Gaussian decoder of variance 5 -- wider than
-    the data itself (per-dim variance 1.3 .. 2.1), so the posterior collapses: measured,
-    0 active latent dims and a reconstruction no better than the mean observation. We
-    take beta = VAE_BETA = 0.01 (an equivalent decoder variance of 0.05): 3 to 5 dims stay
-    active, reconstruction MSE 0.33 .. 0.43 against 1.58 for the mean observation
-    (random-actions data); beta = 0.001 reconstructs no better and doubles the KL.
-  * MDRNN inputs and targets are the encoder means mu (deterministic), not samples:
-    the agent's features use mu too, and the noise would only blur the targets.
-  * Residual mixture means: mu_k = z_t + (head output), the change of z being what the
-    head predicts (as SMAWM's s_{t+1} = s_t + delta_s_t; parameter count unchanged).
-    One step moves z very little (persistence z_{t+1} = z_t already has MSE ~1e-3), and
-    the absolute head of Ha & Schmidhuber spends its budget relearning the identity
-    through a 10-unit LSTM: measured with the default budget, val MSE 9.1e-4 against
-    persistence 10.5e-4, while the residual head reaches 1.1e-4 .. 4.5e-4. The absolute
-    head stays available: MDRNNConfig(residual=False).
-  * LSTM: gate order i, f, g, o (PyTorch's), ONE bias vector per gate (PyTorch's two
-    bias vectors b_ih + b_hh are redundant, their sum is the one bias), one
-    (in + hidden) x 4H matmul per step, PyTorch's default init U(+-1/sqrt(H)).
-  * Truncated BPTT: windows of `window` = 10 steps tile each 100-step episode; the
-    windows of one episode are processed in order and (h, c) is CARRIED from one
-    window to the next (detached: no gradient crosses a window boundary), so during
-    training the LSTM sees the same state history it sees online, where it runs
-    through whole episodes. Each window is one Adam step (10 beat 20: more steps in
-    the same time, and the dynamics need only a few steps of memory).
-  * Mixture log std is kept above LOG_STD_MIN by a smooth bound,
-    log_std = LOG_STD_MIN + softplus(raw - LOG_STD_MIN), so the NLL stays finite
-    for any head output and its gradient never dies. The NLL is summed over the 5
-    latent dims and averaged over batch and time; the MSE is a mean over all three.
-  * Actions are encoded as in SMAWM: "index" feeds the three action ids as three
-    numbers scaled from 0..4 to -1..1 (the default), "onehot" as 3 x 5 one-hot values.
-  * Training defaults (VAE_TRAIN, MDRNN_TRAIN) fit the budget of ~6 s per world model
-    on one core for 1000 x 100-step episodes (measured ~1.4 s VAE + ~3.4 s MDRNN):
-    Adam with a linearly annealed learning rate, MDRNN gradients clipped at norm 1.
-    Validation episodes (10 %) are held out by episode, the same for both stages.
-
-Parameter count (param_breakdown, param_table): encoder 370 + decoder 320 + LSTM 760 +
-head 363 = 1813 for the default reading, against the paper's 2434 (and SMAWM's 1590).
-No natural reading of the paper reaches 2434 exactly (param_readings lists them); the
-nearest is one-hot actions (15 inputs), PyTorch's two LSTM biases and a head that also
-predicts reward and done as in the public MDRNN implementations: 2355 (-79). Only
-unnatural readings come closer (2433: no LayerNorm and three hidden layers in both VAE
-networks, one-hot actions, one bias), and they contradict "the same architecture as SMAWM".
+Choices and their measurements (beta, residual means, the LSTM, truncated BPTT, the
+parameter count against the paper's 2434): README (one line each) and docs/choices.md.
 
 Training runs in float32; the gradient checks in the tests run in float64.
 """
@@ -75,16 +32,14 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from smawm import (MLP, Adam, Params, action_code, check_finite, clip_grad_norm, linear_backward,
-                   linear_forward, load_params, merge_shapes, mse_loss, save_params,
+from smawm import (LEARNER_COLS, MLP, N_ACTIONS, Adam, Params, action_code, check_finite, clip_grad_norm,
+                   linear_backward, linear_forward, load_params, merge_shapes, mse_loss, save_params,
                    tanh_backward, tanh_forward, torch_uniform)
 
 OBS_DIM = 10                 # the learner's observation
 JOINT_OBS_DIM = 28           # a dataset's observation: adversary_0 (8) | agent_0 (10) | agent_1 (10)
-LEARNER_COLS = slice(8, 18)  # agent_0's columns in it
 N_AGENTS = 3                 # joint action: adversary_0, agent_0, agent_1 (world order)
-N_ACTIONS = 5
-VAE_BETA = 0.01              # see the module docstring: beta = 1 collapses the latent
+VAE_BETA = 0.01              # beta = 1 collapses the latent (docs/choices.md)
 LOG_STD_MIN = -7.0           # mixture std >= exp(-7) ~ 1e-3: keeps the NLL finite
 LOG_2PI = float(np.log(2.0 * np.pi))
 ACTIVE_VAR = 0.01            # a latent dim is "active" when Var_o[mu_d(o)] exceeds this (Burda et al.)
@@ -320,8 +275,7 @@ def vae_loss(P, obs, eps, cfg=VAEConfig(), stats=None):
     Zeroes P.grad, then fills it. Returns (loss, P.grad). If `stats` is a dict it
     receives the two terms ("recon", "kl").
     """
-    L = cfg.latent_dim
-    mu, logvar, enc_cache = vae_encode(P, obs, cfg)                  # (N, L) each
+    mu, logvar, enc_cache = vae_encode(P, obs, cfg)                  # (N, L) each, L = cfg.latent_dim
     std = np.exp(0.5 * logvar)
     z = mu + std * eps                                               # the reparameterized sample
     rec, dec_cache = vae_decoder(cfg).forward(P, z)                  # (N, obs_dim)

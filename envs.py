@@ -255,8 +255,8 @@ class ParticleEnv:
         a, b = np.triu_indices(E, k=1)
         keep = self.collide[a] & self.collide[b] & (self.movable[a] | self.movable[b])
         self._pair_a, self._pair_b = a[keep], b[keep]
-        P = len(self._pair_a)
-        self._signs = np.zeros((N, P))                                    # (N, P)
+        n_pairs = len(self._pair_a)
+        self._signs = np.zeros((N, n_pairs))                              # (N, pairs)
         self._signs[self._pair_a[self._pair_a < N], np.flatnonzero(self._pair_a < N)] = 1.0
         self._signs[self._pair_b[self._pair_b < N], np.flatnonzero(self._pair_b < N)] = -1.0
         self._dmin = (self.size[self._pair_a] + self.size[self._pair_b])[:, None]   # (P, 1)

@@ -34,7 +34,6 @@ import baselines
 import envs
 import smawm
 
-N_ACTIONS = envs.N_ACTIONS
 LEARNER_INDEX = envs.SimpleAdversary.agents.index(envs.LEARNER)     # 1: agent_0 in world order
 
 
@@ -115,7 +114,7 @@ class MPC:
     def plan(self, context, W):
         """-> (first actions (W,), best predicted returns (W,))"""
         cfg = self.cfg
-        probs = np.full((W, cfg.horizon, N_ACTIONS), 1.0 / N_ACTIONS)
+        probs = np.full((W, cfg.horizon, envs.N_ACTIONS), 1.0 / envs.N_ACTIONS)
         n_elite = max(1, int(round(cfg.elite_frac * cfg.candidates)))
         best_ret = np.full(W, -np.inf)
         best_first = np.zeros(W, dtype=np.int64)
@@ -130,8 +129,8 @@ class MPC:
             if cfg.iterations > 1:                                            # CEM refit
                 elite = np.argsort(-ret, axis=1)[:, :n_elite]                # (W, n_elite)
                 e = seqs[rows[:, None], elite]                               # (W, n_elite, H)
-                counts = (e[..., None] == np.arange(N_ACTIONS)).mean(1)       # (W, H, 5)
-                probs = (1 - cfg.smoothing) * counts + cfg.smoothing / N_ACTIONS
+                counts = (e[..., None] == np.arange(envs.N_ACTIONS)).mean(1)       # (W, H, 5)
+                probs = (1 - cfg.smoothing) * counts + cfg.smoothing / envs.N_ACTIONS
         return best_first, best_ret
 
     def act(self, obs, bench):
@@ -269,7 +268,7 @@ def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed
     obs = bench.reset(seed)
     for _ in range(warmup):
         obs, *_ = bench.step(envs.follow(obs[:, :2]))
-    seqs = np.random.default_rng([seed, 17]).integers(0, N_ACTIONS, (n_worlds, n_seqs, horizon))
+    seqs = np.random.default_rng([seed, 17]).integers(0, envs.N_ACTIONS, (n_worlds, n_seqs, horizon))
     true = SimulatorModel(eps=0.0).returns(bench, seqs)                   # (W, C)
     pred = model.returns(model.context(obs, bench), seqs)                 # (W, C)
     dt, dp = true - true.mean(1, keepdims=True), pred - pred.mean(1, keepdims=True)

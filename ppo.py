@@ -20,7 +20,7 @@ probability ratio r = pi(a|f) / pi_old(a|f) to [1 - clip, 1 + clip] in the objec
 so that once a step has moved r out of the trust region for a sample, that sample
 stops pulling. A is the advantage (GAE), normalized per minibatch.
 
-Environment interface (envs.Benchmark has it; this file does not import envs.py):
+Environment interface (envs.Benchmark has it; training needs nothing else of envs.py):
     obs = env.reset(seed)                       # (B, obs_dim) float32
     obs, reward, done, info = env.step(action)  # action (B,) int; reward, done (B,)
     info["joint_action"]  (B, n_agents) ints, the joint action that was applied
@@ -52,51 +52,7 @@ One step of every loop in this file is
 and features are always computed for all B worlds at once, never per world. The
 extractor is frozen, so the PPO batch stores features, not observations.
 
-Choices the paper leaves open:
-  * Time-limit truncation is bootstrapped (truncation="bootstrap"): the benchmark
-    ends every episode at step 100 but the time is not in the observation, so to the
-    agent the process is stationary and "the episode ended" is not a property of
-    the state. Treating it as terminal would teach the critic that identical states
-    are worth 0 or a lot depending on an invisible clock (Pardo et al. 2018). The
-    TD target of a truncated step is r + gamma * V(f(final_obs)); the GAE chain is
-    cut there. truncation="terminal" is the alternative.
-  * Rewards are scaled by reward_scale = 0.1 for learning (the logged returns are
-    the env's). With bootstrapped truncation and gamma = 0.99 the values are about
-    r / (1 - gamma) ~ 50; at that scale the small tanh critic, whose gradient shares
-    one clipped global norm with the actor's, lagged far behind its targets
-    (explained variance ~0 for the whole run) and the return at 300k was lower
-    (48.6 against 54.3, one seed). A fixed scale keeps everything deterministic.
-  * No feature or observation normalization: raw benchmark observations are
-    relative positions of order 1, and the world-model features come out of small
-    MLPs / an LSTM with values of order 1. (An extractor that needs scaling scales
-    inside __call__.)
-  * Advantages are normalized per minibatch (CleanRL); value clipping is off by
-    default (as in SB3); the learning rate anneals linearly to 0 over the run.
-  * Float32 everywhere in the networks and the batch; gradient checks use float64.
-
-Defaults and measurements (benchmark, raw observations; deterministic = argmax
-actions, as SB3's evaluate_policy; 1000 held-out episodes per policy, reset seed
-EVAL_SEED_BASE + training seed; `python ppo.py --seeds 0,1,2`):
-    budget                  det. return (95% CI)              stochastic     SB3 PPO
-    300k (294,912 steps)    54.3, 54.9, 55.1 (+-2.3) mean 54.8    52.3 52.3 53.4   50 +- 4.6
-    1M   (999,424 steps)    55.3, 56.0, 57.0 (+-2.2) mean 56.1    54.3 54.6 55.8   54 +- 4.8
-Tuning, 1M steps, mean of 3 seeds x 4000 episodes (+-0.7): the defaults 55.1;
-truncation="terminal" 51.7 (explained variance 0.57 against 1.00); clip_vloss 54.2;
-2 epochs 52.4; hidden (64, 64) 54.2 (2 seeds) at 2.5x the cost. At 300k most
-variants (lr 1.5e-3..4e-3, ent_coef 0.003, gamma 0.97, 4..16 minibatches,
-max_grad_norm 2, vf_coef 1) landed within noise of each other (51-54); rollouts of
-32 steps (48-51), gae_lambda 0.9 (49) and ent_coef 0 (50) were worse. Why these defaults: 128 worlds x 64
-steps make a batch of 8192 whose env steps are cheap (the benchmark's per-step
-overhead is shared by 128 worlds); 3 epochs of 4 minibatches of 2048 is the least
-update work that still learns at 1M; lr 2.5e-3 is a bigger step than SB3's 3e-4
-because there are ~17x fewer gradient steps per sample than SB3's 10 epochs of 400;
-hidden (32, 32) learns as well as (64, 64) here and halves the tanh work, the
-largest single cost (tanh of float32 runs at ~6-11 ns per element on this machine).
-Speed (benchmark(), 2 shared cores, load ~1.5): 80,000-90,000 env-steps/s on raw
-observations and 72,000-81,000 on the SMAWM encoder's features, rollout and updates
-included (SB3: ~2,700); the higher figures under run_all.py bench, whose allocator
-warm-up spares fresh-page faults. Multi-threaded OpenBLAS does not help at these sizes and can
-be several times slower when the other core is busy: OPENBLAS_NUM_THREADS=1.
+Choices and their measurements: README (one line each) and docs/choices.md.
 """
 import functools
 import json

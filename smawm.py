@@ -1258,13 +1258,13 @@ class _Batches:
 
     def __init__(self, obs, actions, next_obs, cfg, dtype):
         self.n = len(obs)
-        self.obs_t = np.ascontiguousarray(obs.T, dtype=dtype)                      # (obs_dim, N)
-        self.next_t = np.ascontiguousarray(next_obs.T, dtype=dtype)                # (obs_dim, N)
-        self.a_t = np.ascontiguousarray(encode_actions(actions, cfg, dtype).transpose(2, 0, 1))  # (A, K, N)
+        self.obs_cols = np.ascontiguousarray(obs.T, dtype=dtype)                      # (obs_dim, N)
+        self.next_cols = np.ascontiguousarray(next_obs.T, dtype=dtype)                # (obs_dim, N)
+        self.a_cols = np.ascontiguousarray(encode_actions(actions, cfg, dtype).transpose(2, 0, 1))  # (A, K, N)
 
     def get(self, idx):
         """-> obs (b, obs_dim), a (K, b, A), next_obs (b, obs_dim), all views of fresh gathers"""
-        return self.obs_t[:, idx].T, self.a_t[:, :, idx].transpose(1, 2, 0), self.next_t[:, idx].T
+        return self.obs_cols[:, idx].T, self.a_cols[:, :, idx].transpose(1, 2, 0), self.next_cols[:, idx].T
 
     def chunks(self, size):
         for start in range(0, self.n, size):
@@ -1282,14 +1282,14 @@ def evaluate(model, batches, chunk=8192):
     return recon + pred, recon, pred
 
 
-def _baselines(train, val):
+def trivial_predictors(train, val):
     """Validation losses of models that learn nothing: predict the training mean
     observation for o_t and o_{t+1} (both terms, and o_t alone: the autoencoder's
     yardstick); predict o_{t+1} = o_t ("nothing moves")."""
-    mean_obs = train.obs_t.mean(axis=1, keepdims=True, dtype=np.float64)       # (obs_dim, 1)
-    mean_recon = float(((val.obs_t - mean_obs) ** 2).mean())
-    mean_pred = float(((val.next_t - mean_obs) ** 2).mean())
-    still = float(((val.next_t - val.obs_t).astype(np.float64) ** 2).mean())
+    mean_obs = train.obs_cols.mean(axis=1, keepdims=True, dtype=np.float64)       # (obs_dim, 1)
+    mean_recon = float(((val.obs_cols - mean_obs) ** 2).mean())
+    mean_pred = float(((val.next_cols - mean_obs) ** 2).mean())
+    still = float(((val.next_cols - val.obs_cols).astype(np.float64) ** 2).mean())
     return {"mean_obs_loss": mean_recon + mean_pred, "mean_obs_recon": mean_recon, "mean_obs_pred": mean_pred,
             "nothing_moves_pred": still}
 
@@ -1353,7 +1353,7 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
     keys = ("train_loss", "train_recon", "train_pred", "val_loss", "val_recon", "val_pred", "lr", "time")
     history = {k: [] for k in keys}
     history.update(best_epoch=None, n_train=train.n, n_val=0 if val is None else val.n,
-                   baselines=None if val is None else _baselines(train, val),
+                   baselines=None if val is None else trivial_predictors(train, val),
                    param_breakdown=model.param_breakdown(), objective=model.OBJECTIVE)
     what = type(model).__name__
     if verbose:
