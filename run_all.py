@@ -650,20 +650,19 @@ def persistence_error(heldout, horizon):
 
 
 def prediction_summary(results, out):
-    """{(model, setting): (mean per step, min, max over seeds)}, and the persistence
-    predictor's error on the same held-out episodes as ("persistence", "-"). (The errors
-    are heavy-tailed over seeds, so the figure shows their range, not a symmetric interval.)"""
-    out_pred, heldout = {}, None
+    """{(model, setting): errors (seeds, steps)}, and the persistence predictor's error on
+    the same held-out episodes as ("persistence", "-"): (1, steps)."""
+    pred, heldout = {}, None
     for (model, setting), group in by_model(results).items():
         errs = np.array([r["pred_error"] for r in group if r.get("pred_error") is not None])
         if errs.size:
-            out_pred[(model, setting)] = (errs.mean(0), errs.min(0), errs.max(0))
+            pred[(model, setting)] = errs
             heldout = group[0]["config"]["heldout"], group[0]["config"]["physics"]
     if heldout is not None:
         h, physics = heldout
-        e = np.array(persistence_error(get_dataset(out, "expert", h["n_episodes"], h["seed"], physics), h["horizon"]))
-        out_pred[("persistence", "-")] = (e, e, e)
-    return out_pred
+        held = get_dataset(out, "expert", h["n_episodes"], h["seed"], physics)
+        pred[("persistence", "-")] = np.array([persistence_error(held, h["horizon"])])
+    return pred
 
 
 def fmt_p(p):
@@ -783,12 +782,13 @@ def prediction_table(pred):
     """The open-loop prediction errors, persistence's among them, and where each model beats it."""
     if not pred:
         return []
-    horizon = len(next(iter(pred.values()))[0])
-    persistence = pred.get(("persistence", "-"), (None,))[0]
+    horizon = next(iter(pred.values())).shape[1]
+    persistence = pred[("persistence", "-")].mean(0) if ("persistence", "-") in pred else None
     md = ["", "## Open-loop prediction error on held-out expert episodes (MSE per step)", "",
           "| model | trained on | " + " | ".join(f"step {k + 1}" for k in range(horizon)) + " | beats persistence at steps |",
           "|---|---|" + "---|" * (horizon + 1)]
-    for (model, setting), (mean, lo, hi) in pred.items():
+    for (model, setting), errs in pred.items():
+        mean = errs.mean(0)
         trained = SETTING_TITLES.get(setting, "-")
         beats = "" if persistence is None or model == "persistence" else beats_persistence(mean, persistence)
         md.append(f"| {MODEL_TITLES[model]} | {trained} | " + " | ".join(f"{v:.4f}" for v in mean) + f" | {beats} |")
@@ -905,27 +905,32 @@ def fig4_params(results, path, world=None):
     save_figure(fig, path, world)
 
 
+def plot_kstep(ax, errors, color, label, style="o-"):
+    """One model's open-loop error against the prediction step on a log axis: the mean
+    over seeds, and a band from the best to the worst seed (the errors are heavy-tailed
+    over seeds, so a symmetric interval would cross zero). errors (seeds, steps)."""
+    k = np.arange(1, errors.shape[1] + 1)
+    ax.plot(k, errors.mean(0), style, ms=4, color=color, label=label)
+    if len(errors) > 1:
+        ax.fill_between(k, errors.min(0), errors.max(0), color=color, alpha=0.2)
+    ax.set_yscale("log")
+    ax.set_xticks(k)
+    ax.set_xlabel("prediction step")
+
+
 def fig5_prediction_error(pred, path, world=None):
-    """Open-loop MSE against rollout step, per training setting, SMAWM vs WM."""
+    """Open-loop MSE against rollout step, per training setting: WM, WM-z15, SMAWM and persistence."""
     plt = _plt()
     settings = [s for s in SETTINGS if any(k[1] == s for k in pred)]
     fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(4.2 * max(1, len(settings)), 3.6),
                              sharey=True, squeeze=False)
     for ax, s in zip(axes[0], settings):
         for model in ("wm", "wm_z15", "smawm"):
-            if (model, s) not in pred:
-                continue
-            mean, lo, hi = pred[(model, s)]
-            k = np.arange(1, len(mean) + 1)
-            ax.plot(k, mean, "o-", color=COLORS[model], label=MODEL_TITLES[model])
-            ax.fill_between(k, lo, hi, color=COLORS[model], alpha=0.25)
+            if (model, s) in pred:
+                plot_kstep(ax, pred[(model, s)], COLORS[model], MODEL_TITLES[model])
         if ("persistence", "-") in pred:
-            mean = pred[("persistence", "-")][0]
-            ax.plot(np.arange(1, len(mean) + 1), mean, "k--", lw=1.2, label="persistence (o_t+k = o_t)")
-        ax.set_yscale("log")
+            plot_kstep(ax, pred[("persistence", "-")], "k", "persistence (o_t+k = o_t)", style="--")
         ax.set_title(f"trained on {SETTING_TITLES[s]}")
-        ax.set_xlabel("prediction step")
-        ax.set_xticks(np.arange(1, len(mean) + 1))
     axes[0][0].set_ylabel("MSE on held-out expert episodes\n(mean; band: min-max over seeds)")
     axes[0][0].legend(fontsize=7)
     save_figure(fig, path, world)

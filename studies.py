@@ -28,12 +28,12 @@ import ppo
 import run_all
 import smawm
 from run_all import (COLORS, DATA_SEEDS, DEFAULT_SCENARIO, EVAL_SEED_BASE, HELDOUT_SEED, MODEL_TITLES,
-                     PLANNING_MODELS, QUICK, SETTING_TITLES, SETTINGS, _plt, aggregate, default_out,
-                     eval_result, finish_run, fmt, fmt_p, fmt_time, get_dataset, in_world, jsonable,
-                     model_data, new_result, paired_permutation_test, permutation_test, prediction_error,
-                     prepare_folder, report_failures, run_id, run_sweep, save_figure, seed_means, steps_text,
-                     study_folder, sweep_world, t_interval, train_smawm_run, train_wm, world_model_run, write_atomic,
-                     PHYSICS_SOURCES)
+                     PHYSICS_SOURCES, PLANNING_MODELS, QUICK, SETTING_TITLES, SETTINGS, _plt, aggregate,
+                     default_out, eval_result, finish_run, fmt, fmt_p, fmt_time, get_dataset, in_world, jsonable,
+                     model_data, new_result, paired_permutation_test, permutation_test, plot_kstep,
+                     prediction_error, prepare_folder, report_failures, run_id, run_sweep, save_figure, seed_means,
+                     steps_text, study_folder, sweep_world, t_interval, train_smawm_run, train_wm,
+                     world_model_run, write_atomic)
 
 STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, eval_episodes=200,
                   ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={},
@@ -236,16 +236,10 @@ def report_markov(results, out):
         for model in ("wm", "smawm"):
             for frames in (1, 2):
                 e = pred_errors(g.get((s, model, frames), []))
-                if not e.size:
-                    continue
-                k = np.arange(1, H + 1)
-                cis = np.array([t_interval(col) for col in e.T])
-                ax.plot(k, e.mean(0), "o-" if frames == 1 else "s--", ms=3, color=STUDY_COLORS[(model, frames)],
-                        label=f"{MODEL_TITLES[model]}, {frames} frame{'s' * (frames > 1)}")
-                ax.fill_between(k, cis[:, 0], cis[:, 1], color=STUDY_COLORS[(model, frames)], alpha=0.2)
-        ax.set_yscale("log")
+                if e.size:
+                    label = f"{MODEL_TITLES[model]}, {frames} frame{'s' * (frames > 1)}"
+                    plot_kstep(ax, e, STUDY_COLORS[(model, frames)], label, "o-" if frames == 1 else "s--")
         ax.set_title(f"trained on {SETTING_TITLES[s]}")
-        ax.set_xlabel("prediction step")
     axes[0][0].set_ylabel("MSE on held-out expert episodes")
     axes[0][0].legend(fontsize=7)
     save_figure(fig, os.path.join(out, "study_markov.png"))
@@ -407,16 +401,10 @@ def report_action_encoding(results, out):
         lo, hi = t_interval(ret)
         axes[0][0].errorbar([k], [ret.mean()], yerr=[[ret.mean() - lo], [hi - ret.mean()]] if len(ret) > 1 else None,
                             fmt="o", capsize=3, color=color, label=label)
-        e = pred_errors(grp)
-        cis = np.array([t_interval(col) for col in e.T])
-        steps = np.arange(1, H + 1)
-        axes[0][1].plot(steps, e.mean(0), "o-" if enc == "index" else "s--", ms=3, color=color, label=label)
-        axes[0][1].fill_between(steps, cis[:, 0], cis[:, 1], color=color, alpha=0.2)
+        plot_kstep(axes[0][1], pred_errors(grp), color, label, "o-" if enc == "index" else "s--")
     axes[0][0].set_xticks(range(4), [f"{MODEL_TITLES[m]}\n{e}" for m in ("smawm", "wm")
                                      for e in smawm.ACTION_ENCODINGS])
     axes[0][0].set_ylabel("mean benchmark return\n(95% CI over seeds)")
-    axes[0][1].set_yscale("log")
-    axes[0][1].set_xlabel("prediction step")
     axes[0][1].set_ylabel("MSE on held-out expert episodes")
     axes[0][1].legend(fontsize=7)
     save_figure(fig, os.path.join(out, "study_action_encoding.png"))
@@ -494,14 +482,7 @@ def report_four_agents(results, out):
         grp = g.get(model)
         if not grp:
             continue
-        e = pred_errors(grp)
-        cis = np.array([t_interval(col) for col in e.T])
-        steps = np.arange(1, H + 1)
-        ax.plot(steps, e.mean(0), "o-", color=COLORS[model],
-                label=f"{MODEL_TITLES[model]} ({grp[0]['n_params']} parameters)")
-        ax.fill_between(steps, cis[:, 0], cis[:, 1], color=COLORS[model], alpha=0.25)
-    ax.set_yscale("log")
-    ax.set_xlabel("prediction step")
+        plot_kstep(ax, pred_errors(grp), COLORS[model], f"{MODEL_TITLES[model]} ({grp[0]['n_params']} parameters)")
     ax.set_ylabel("MSE, good agent's observation")
     ax.set_title("simple_tag, 4 agents (random data)")
     ax.legend(fontsize=7)
@@ -859,9 +840,7 @@ def planning_figure(g, out, rng):
             continue
         for name, color in (("smawm", COLORS["smawm"]), ("wm", COLORS["wm"])):
             for cond, style in (("given", "-"), ("predicted", "--"), ("none", ":")):
-                e = kstep(grp, name, cond).mean(0)
-                ax.plot(np.arange(1, len(e) + 1), e, style, color=color, label=f"{MODEL_TITLES[name]}, {cond}")
-        ax.set_xlabel("prediction step")
+                plot_kstep(ax, kstep(grp, name, cond), color, f"{MODEL_TITLES[name]}, {cond}", style)
         ax.set_ylabel("MSE, learner's observation")
         ax.set_title(f"{SETTING_TITLES[setting]}: others' actions given / predicted / none", fontsize=8)
         ax.legend(fontsize=6)

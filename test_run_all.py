@@ -150,9 +150,8 @@ def test_policies_of_a_seed_must_play_the_same_episodes():
 
 
 def test_prediction_table_has_persistence_and_says_where_each_model_beats_it():
-    pred = {("smawm", "random"): (np.array([0.1, 0.5]), None, None),
-            ("wm", "random"): (np.array([0.3, 0.1]), None, None),
-            ("persistence", "-"): (np.array([0.2, 0.4]),) * 3}
+    pred = {("smawm", "random"): np.array([[0.1, 0.5]]), ("wm", "random"): np.array([[0.2, 0.1], [0.4, 0.1]]),
+            ("persistence", "-"): np.array([[0.2, 0.4]])}
     md = "\n".join(run_all.prediction_table(pred))
     assert table_cells(md, "## Open-loop", "SMAWM")[-1] == "1"
     assert table_cells(md, "## Open-loop", "WM")[-1] == "2"
