@@ -308,18 +308,24 @@ def finish_run(out, result, t0):
     return result
 
 
-def write_json_atomic(path, obj):
-    """Write JSON through a temp file beside it (PATH.XXXX.tmp) and a rename: a reader sees
-    the old file or the new one, never half of one."""
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=os.path.basename(path) + ".", suffix=".tmp")
+def write_atomic(path, text):
+    """Write a text file through a temp file beside it (PATH.XXXX.tmp) and a rename: a
+    reader sees the old file or the new one, never half of one. The one writer of every
+    result, table and report here."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, allow_nan=True)
+            f.write(text)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def write_json_atomic(path, obj):
+    write_atomic(path, json.dumps(obj, allow_nan=True))
 
 
 def read_json(path):
@@ -704,15 +710,6 @@ def machine_info():
 def machine_line(info):
     return (f"Measured with Python {info['python']}, NumPy {info['numpy']} ({info['blas']}) on "
             f"{info['cpu']}, {info['cores']} cores.")
-
-
-def write_atomic(path, text):
-    """Write a text file through a temp file beside it and a rename."""
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=os.path.basename(path) + ".",
-                               suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 TABLE_COLS = ["physics", "model", "setting", "n_params", "n_seeds", "mean", "ci_lo", "ci_hi", "improvement",
