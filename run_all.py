@@ -554,24 +554,29 @@ BUDGETS = {"full": FULL, "quick": QUICK}
 
 
 def sweep_plan(out):
-    """The runs of the main sweep OUT holds, re-planned from OUT/sweep.json. A folder
-    without one (copied together from several machines) is re-planned from its result
-    files' budget, world, seeds and settings; one that mixes budgets or worlds is refused."""
+    """The runs of the main sweep OUT holds, re-planned from OUT/sweep.json (or, for a folder
+    without one, from what its result files say: infer_sweep)."""
     m = read_json(os.path.join(out, "sweep.json"))
     if not (isinstance(m, dict) and m.get("kind") == "sweep" and m.get("budget") in BUDGETS):
-        results = load_results(out)
-        kinds = {}
-        for r in results:
-            kinds.setdefault((r["config"].get("budget"), r["config"].get("physics")), []).append(r)
-        if len(kinds) > 1:
-            mix = ", ".join(f"{b} budget in the {p} world ({len(g)} files)" for (b, p), g in sorted(kinds.items(), key=str))
-            raise SweepMismatch(f"{out}/runs mixes {len(kinds)} sweeps: {mix}; aggregate each in a folder of its own")
-        if not results or next(iter(kinds))[0] not in BUDGETS:
-            raise SweepMismatch(f"{out}: no sweep.json and no result files of a known sweep in {out}/runs")
-        (budget, physics), = kinds
-        m = dict(kind="sweep", budget=budget, physics=physics, seeds=sorted({r["config"]["seed"] for r in results}),
-                 settings=[s for s in SETTINGS if any(r["config"]["setting"] == s for r in results)])
+        m = infer_sweep(out)
     return plan_runs(m["settings"], m["seeds"], in_world(BUDGETS[m["budget"]], m["physics"]))
+
+
+def infer_sweep(out):
+    """The sweep of a folder copied together from several machines, from its result files'
+    budget, world, seeds and settings; a folder that mixes budgets or worlds is refused."""
+    results = load_results(out)
+    kinds = {}
+    for r in results:
+        kinds.setdefault((r["config"].get("budget"), r["config"].get("physics")), []).append(r)
+    if len(kinds) > 1:
+        mix = ", ".join(f"{b} budget in the {p} world ({len(g)} files)" for (b, p), g in sorted(kinds.items(), key=str))
+        raise SweepMismatch(f"{out}/runs mixes {len(kinds)} sweeps: {mix}; aggregate each in a folder of its own")
+    if not results or next(iter(kinds))[0] not in BUDGETS:
+        raise SweepMismatch(f"{out}: no sweep.json and no result files of a known sweep in {out}/runs")
+    (budget, physics), = kinds
+    return dict(kind="sweep", budget=budget, physics=physics, seeds=sorted({r["config"]["seed"] for r in results}),
+                settings=[s for s in SETTINGS if any(r["config"]["setting"] == s for r in results)])
 
 
 def planned_results(out, runs):
