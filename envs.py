@@ -657,14 +657,16 @@ def scripted_policy(name, rng=None, eps=0.0):
     raise ValueError(f"name: unknown scripted policy {name!r}; expected one of {list(REFERENCE_RETURNS)}")
 
 
-def evaluate(policy_fn, n_episodes=300, seed=0, max_steps=BENCH_STEPS, eps=EPS, physics=DEFAULT_PHYSICS):
+def evaluate(policy_fn, n_episodes=300, seed=0, max_steps=BENCH_STEPS, eps=EPS, physics=DEFAULT_PHYSICS,
+             pass_bench=False):
     """Run n_episodes benchmark worlds in parallel for one episode; per-episode returns (n_episodes,).
-    policy_fn maps the learner's observations (B, 10) to actions (B,)."""
+    policy_fn maps the learner's observations (B, 10) to actions (B,); with pass_bench it is
+    called as policy_fn(obs, bench), for a planner that reads the worlds' true state."""
     bench = Benchmark(num_envs=n_episodes, max_steps=max_steps, eps=eps, physics=physics)
     obs = bench.reset(seed)
     returns = np.zeros(n_episodes)
     for _ in range(max_steps):
-        obs, reward, done, _ = bench.step(policy_fn(obs))
+        obs, reward, done, _ = bench.step(policy_fn(obs, bench) if pass_bench else policy_fn(obs))
         returns += reward
     return returns
 

@@ -284,13 +284,6 @@ def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed
 
 def evaluate(controller, n_episodes=100, seed=0, max_steps=envs.BENCH_STEPS, eps=envs.EPS,
              physics=envs.DEFAULT_PHYSICS):
-    """Per-episode returns (n_episodes,) of an MPC controller, the episodes run in
-    parallel as envs.evaluate runs them (same seed -> same episodes and expert draws:
-    the controller's own draws come from its own generators)."""
-    bench = envs.Benchmark(num_envs=n_episodes, max_steps=max_steps, eps=eps, physics=physics)
-    obs = bench.reset(seed)
-    returns = np.zeros(n_episodes)
-    for _ in range(max_steps):
-        obs, reward, _, _ = bench.step(controller.act(obs, bench))
-        returns += reward
-    return returns
+    """Per-episode returns (n_episodes,) of an MPC controller: envs.evaluate's episodes and
+    expert draws for the same seed (the controller's own draws come from its own generators)."""
+    return envs.evaluate(controller.act, n_episodes, seed, max_steps, eps, physics, pass_bench=True)
