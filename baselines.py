@@ -28,6 +28,7 @@ parameter count against the paper's 2434): README (one line each) and docs/choic
 Training runs in float32; the gradient checks in the tests run in float64.
 """
 import time
+from collections import namedtuple
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
@@ -264,33 +265,35 @@ def init_vae(cfg, rng, dtype=np.float32):
 
 
 def vae_encode(P, obs, cfg):
-    """obs (N, obs_dim) -> mu (N, L), logvar (N, L), cache"""
-    out, cache = vae_encoder(cfg).forward(P, obs)                    # (N, 2L)
-    return out[:, :cfg.latent_dim], out[:, cfg.latent_dim:], cache
+    """obs (obs_dim, N) -> mu (L, N), logvar (L, N), cache"""
+    out, cache = vae_encoder(cfg).forward(P, obs)                    # (2L, N)
+    return out[:cfg.latent_dim], out[cfg.latent_dim:], cache
 
 
 def vae_loss(P, obs, eps, cfg=VAEConfig(), stats=None):
     """MSE(obs, dec(mu + std * eps)) + beta * KL, with the noise eps (N, L) given.
 
+    obs (N, obs_dim), eps (N, L): batch-first, as every public function here takes them.
     Zeroes P.grad, then fills it. Returns (loss, P.grad). If `stats` is a dict it
     receives the two terms ("recon", "kl").
     """
-    mu, logvar, enc_cache = vae_encode(P, obs, cfg)                  # (N, L) each, L = cfg.latent_dim
+    obs, eps = obs.T, eps.T                                          # columns: (obs_dim, N), (L, N)
+    mu, logvar, enc_cache = vae_encode(P, obs, cfg)                  # (L, N) each, L = cfg.latent_dim
     std = np.exp(0.5 * logvar)
     z = mu + std * eps                                               # the reparameterized sample
-    rec, dec_cache = vae_decoder(cfg).forward(P, z)                  # (N, obs_dim)
+    rec, dec_cache = vae_decoder(cfg).forward(P, z)                  # (obs_dim, N)
     recon, drec = mse_loss(rec, obs)
-    n = obs.shape[0]
+    n = obs.shape[1]
     var = std * std
     kl = float(-0.5 * (1.0 + logvar - mu * mu - var).sum() / n)     # summed over L, mean over the batch
     if stats is not None:
         stats["recon"], stats["kl"] = recon, kl
 
     P.zero_grad()
-    dz = vae_decoder(cfg).backward(P, drec, dec_cache)               # (N, L)
+    dz = vae_decoder(cfg).backward(P, drec, dec_cache)               # (L, N)
     dmu = dz + (cfg.beta / n) * mu
     dlogvar = dz * eps * (0.5 * std) + (cfg.beta / n) * 0.5 * (var - 1.0)
-    vae_encoder(cfg).backward(P, np.concatenate([dmu, dlogvar], axis=1), enc_cache)
+    vae_encoder(cfg).backward(P, np.concatenate([dmu, dlogvar]), enc_cache)
     return recon + cfg.beta * kl, P.grad
 
 
@@ -304,14 +307,14 @@ class VAE:
         """obs (..., obs_dim) -> mu (..., L): the deterministic latent the MDRNN and the agent use."""
         obs = _check_array(obs, "obs", np.ndim(obs), self.cfg.obs_dim)
         flat = obs.reshape(-1, self.cfg.obs_dim).astype(self.P.dtype, copy=False)
-        mu, _, _ = vae_encode(self.P, flat, self.cfg)
-        return mu.reshape(*obs.shape[:-1], self.cfg.latent_dim)
+        mu, _, _ = vae_encode(self.P, flat.T, self.cfg)
+        return mu.T.reshape(*obs.shape[:-1], self.cfg.latent_dim)
 
     def decode(self, z):
         """z (..., L) -> reconstructed observation (..., obs_dim)"""
         z = _check_array(z, "z", np.ndim(z), self.cfg.latent_dim)
-        out, _ = vae_decoder(self.cfg).forward(self.P, z.reshape(-1, self.cfg.latent_dim))
-        return out.reshape(*z.shape[:-1], self.cfg.obs_dim)
+        out, _ = vae_decoder(self.cfg).forward(self.P, z.reshape(-1, self.cfg.latent_dim).T)
+        return out.T.reshape(*z.shape[:-1], self.cfg.obs_dim)
 
 
 def vae_evaluate(vae, obs, eps):
@@ -371,58 +374,60 @@ def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm
 # LSTM, gate by gate
 # ----------------------------------------------------------------------------------
 
+LSTMCache = namedtuple("LSTMCache", "linear gates c tanh_c")
+
+
 def lstm_shapes(input_dim, hidden, name=LSTM):
-    # rows: [x, h]; columns: the four gates i, f, g, o, each `hidden` wide
-    return {f"{name}.W": (input_dim + hidden, 4 * hidden), f"{name}.b": (4 * hidden,)}
+    # rows: the four gates i, f, g, o, each `hidden` tall; columns: [x, h]
+    return {f"{name}.W": (4 * hidden, input_dim + hidden), f"{name}.b": (4 * hidden, 1)}
 
 
 def lstm_init(P, rng, name=LSTM):
-    H = P[f"{name}.W"].shape[1] // 4
-    P[f"{name}.W"] = torch_uniform(rng, H, P[f"{name}.W"].shape, P.dtype)   # PyTorch: bound 1/sqrt(hidden)
-    P[f"{name}.b"] = torch_uniform(rng, H, P[f"{name}.b"].shape, P.dtype)
+    H4, IH = P[f"{name}.W"].shape
+    H = H4 // 4                                # PyTorch: bound 1/sqrt(hidden); drawn as (in, out), transposed
+    P[f"{name}.W"] = torch_uniform(rng, H, (IH, H4), P.dtype).T
+    P[f"{name}.b"] = torch_uniform(rng, H, (H4,), P.dtype)[:, None]
 
 
 def lstm_step_forward(x, h, c, P, name=LSTM):
-    """One LSTM step.  x (B, I), h (B, H), c (B, H) -> h_next (B, H), c_next (B, H), cache
+    """One LSTM step.  x (I, B), h (H, B), c (H, B) -> h_next (H, B), c_next (H, B), cache
 
-        [i, f, g, o] = [x, h] W + b          one matmul for all four gates
+        [i; f; g; o] = W [x; h] + b          one matmul for all four gates
         i, f, o = sigmoid(.)  g = tanh(.)    input, forget, output gates; candidate cell
         c_next = f * c + i * g               the cell: a gated running sum, so its gradient
         h_next = o * tanh(c_next)            flows back through time multiplied only by f
     """
-    H = h.shape[-1]
-    xh = np.concatenate([x, h], axis=-1)                             # (B, I + H)
-    a, lin_cache = linear_forward(xh, P[f"{name}.W"], P[f"{name}.b"])  # (B, 4H)
+    H = len(h)
+    a, lin_cache = linear_forward(np.concatenate([x, h]), P[f"{name}.W"], P[f"{name}.b"])   # (4H, B)
     gates = sigmoid(a)                                               # i, f, o (and g, overwritten:
-    gates[:, 2 * H:3 * H] = np.tanh(a[:, 2 * H:3 * H])               # one call on the block is cheaper)
-    i, f, g, o = gates[:, :H], gates[:, H:2 * H], gates[:, 2 * H:3 * H], gates[:, 3 * H:]
+    gates[2 * H:3 * H] = np.tanh(a[2 * H:3 * H])                     # one call on the block is cheaper)
+    i, f, g, o = gates[:H], gates[H:2 * H], gates[2 * H:3 * H], gates[3 * H:]
     c_next = f * c + i * g
-    tc, tc_cache = tanh_forward(c_next)
-    h_next = o * tc
-    return h_next, c_next, (lin_cache, x.shape[-1], gates, c, tc_cache)
+    tanh_c, _ = tanh_forward(c_next)
+    h_next = o * tanh_c
+    return h_next, c_next, LSTMCache(lin_cache, gates, c, tanh_c)
 
 
 def lstm_step_backward(dh, dc, cache, P, name=LSTM):
-    """dh, dc (B, H): gradients w.r.t. h_next and c_next -> dx (B, I), dh_prev (B, H), dc_prev (B, H).
+    """dh, dc (H, B): gradients w.r.t. h_next and c_next -> dx (I, B), dh_prev (H, B), dc_prev (H, B).
     The gradients of W and b are ADDED into P.grad."""
-    lin_cache, I, gates, c, tc = cache
-    H = c.shape[-1]
-    i, f, g, o = gates[:, :H], gates[:, H:2 * H], gates[:, 2 * H:3 * H], gates[:, 3 * H:]
-    dc = dc + tanh_backward(dh * o, tc)                              # c_next feeds h_next too
-    dgates = np.concatenate([dc * g, dc * c, dc * i, dh * tc], axis=-1)   # d i, d f, d g, d o
-    slope = gates * (1 - gates)                                      # sigmoid' = s (1 - s) ...
-    slope[:, 2 * H:3 * H] = 1 - g * g                                # ... and tanh' = 1 - g^2
-    dxh, dW, db = linear_backward(dgates * slope, lin_cache)
+    H = len(cache.c)
+    i, f, g, o = (cache.gates[k * H:(k + 1) * H] for k in range(4))
+    dc = dc + tanh_backward(dh * o, cache.tanh_c)                    # c_next feeds h_next too
+    dgates = np.concatenate([dc * g, dc * cache.c, dc * i, dh * cache.tanh_c])   # d i, d f, d g, d o
+    slope = cache.gates * (1 - cache.gates)                          # sigmoid' = s (1 - s) ...
+    slope[2 * H:3 * H] = 1 - g * g                                   # ... and tanh' = 1 - g^2
+    dxh, dW, db = linear_backward(dgates * slope, cache.linear)
     P.grad[f"{name}.W"] += dW
     P.grad[f"{name}.b"] += db
-    return dxh[:, :I], dxh[:, I:], dc * f                            # dc_prev: through the forget gate
+    return dxh[:-H], dxh[-H:], dc * f                                # dc_prev: through the forget gate
 
 
 def lstm_sequence_forward(xs, h0, c0, P, name=LSTM):
-    """xs (B, T, I), h0, c0 (B, H) -> hs (B, T, H) (h after each input), (h_T, c_T), caches.
+    """xs (I, T, B), h0, c0 (H, B) -> hs (H, T, B) (h after each input), (h_T, c_T), caches.
     The only Python loop is over time."""
-    B, T, _ = xs.shape
-    hs = np.empty((B, T, h0.shape[-1]), dtype=np.result_type(xs, h0, P.dtype))
+    _, T, B = xs.shape
+    hs = np.empty((len(h0), T, B), dtype=np.result_type(xs, h0, P.dtype))
     h, c, caches = h0, c0, []
     for t in range(T):
         h, c, cache = lstm_step_forward(xs[:, t], h, c, P, name)
@@ -432,16 +437,16 @@ def lstm_sequence_forward(xs, h0, c0, P, name=LSTM):
 
 
 def lstm_sequence_backward(dhs, caches, P, dh_T=None, dc_T=None, name=LSTM):
-    """Backprop through time. dhs (B, T, H): loss gradient w.r.t. every h output; dh_T, dc_T
-    (optional): gradients w.r.t. the final state. -> dxs (B, T, I), dh0 (B, H), dc0 (B, H)."""
-    B, T, H = dhs.shape
-    dh_next = np.zeros((B, H), dhs.dtype) if dh_T is None else dh_T   # from the future: through h_{t+1}
-    dc_next = np.zeros((B, H), dhs.dtype) if dc_T is None else dc_T   # ... and through the carried cell
+    """Backprop through time. dhs (H, T, B): loss gradient w.r.t. every h output; dh_T, dc_T
+    (optional): gradients w.r.t. the final state. -> dxs (I, T, B), dh0 (H, B), dc0 (H, B)."""
+    H, T, B = dhs.shape
+    dh_next = np.zeros((H, B), dhs.dtype) if dh_T is None else dh_T   # from the future: through h_{t+1}
+    dc_next = np.zeros((H, B), dhs.dtype) if dc_T is None else dc_T   # ... and through the carried cell
     dxs = None
     for t in reversed(range(T)):
         dx, dh_next, dc_next = lstm_step_backward(dhs[:, t] + dh_next, dc_next, caches[t], P, name)
         if dxs is None:
-            dxs = np.empty((B, T, dx.shape[-1]), dx.dtype)
+            dxs = np.empty((len(dx), T, B), dx.dtype)
         dxs[:, t] = dx
     return dxs, dh_next, dc_next
 
@@ -453,7 +458,7 @@ def lstm_sequence_backward(dhs, caches, P, dh_T=None, dc_T=None, name=LSTM):
 def mdn_shapes(cfg, name=HEAD):
     K, D = cfg.n_components, cfg.latent_dim
     out = K * (1 + 2 * D)                                             # logits, means, log std
-    return {f"{name}.W": (cfg.hidden, out), f"{name}.b": (out,)}
+    return {f"{name}.W": (out, cfg.hidden), f"{name}.b": (out, 1)}
 
 
 def mdn_head_forward(h, P, cfg, base=None, name=HEAD):
@@ -461,8 +466,9 @@ def mdn_head_forward(h, P, cfg, base=None, name=HEAD):
     base (..., D), if given, is added to every component's mean (the residual head:
     the head then predicts the change of z, and d mu / d out is still the identity)."""
     K, D = cfg.n_components, cfg.latent_dim
-    out, lin_cache = linear_forward(h, P[f"{name}.W"], P[f"{name}.b"])
-    lead = out.shape[:-1]
+    lead = h.shape[:-1]
+    out, lin_cache = linear_forward(h.reshape(-1, h.shape[-1]).T, P[f"{name}.W"], P[f"{name}.b"])
+    out = out.T.reshape(*lead, -1)                                    # the kit's columns, back to (..., out)
     logits = out[..., :K]
     mu = out[..., K:K + K * D].reshape(*lead, K, D)
     if base is not None:
@@ -478,10 +484,10 @@ def mdn_head_backward(dlogits, dmu, dlog_std, cache, P, name=HEAD):
     lead = dlogits.shape[:-1]
     draw = dlog_std * sigmoid(raw)                                    # softplus' = sigmoid
     dout = np.concatenate([dlogits, dmu.reshape(*lead, -1), draw.reshape(*lead, -1)], axis=-1)
-    dh, dW, db = linear_backward(dout, lin_cache)
+    dh, dW, db = linear_backward(dout.reshape(-1, dout.shape[-1]).T, lin_cache)
     P.grad[f"{name}.W"] += dW
     P.grad[f"{name}.b"] += db
-    return dh
+    return dh.T.reshape(*lead, -1)
 
 
 def mixture_mean(logits, mu):
@@ -534,8 +540,9 @@ def mdrnn_shapes(cfg):
 def init_mdrnn(cfg, rng, dtype=np.float32):
     P = Params(mdrnn_shapes(cfg), dtype)
     lstm_init(P, rng)
-    P[f"{HEAD}.W"] = torch_uniform(rng, cfg.hidden, P[f"{HEAD}.W"].shape, P.dtype)   # nn.Linear's default
-    P[f"{HEAD}.b"] = torch_uniform(rng, cfg.hidden, P[f"{HEAD}.b"].shape, P.dtype)
+    out = P[f"{HEAD}.W"].shape[0]                    # nn.Linear's default, drawn as (in, out) and transposed
+    P[f"{HEAD}.W"] = torch_uniform(rng, cfg.hidden, (cfg.hidden, out), P.dtype).T
+    P[f"{HEAD}.b"] = torch_uniform(rng, cfg.hidden, (out,), P.dtype)[:, None]
     return P
 
 
@@ -554,14 +561,16 @@ def mdrnn_loss(P, z, actions, z_next, cfg, state=None, kind=None):
     B = z.shape[0]
     if state is None:
         state = (np.zeros((B, cfg.hidden), z.dtype), np.zeros((B, cfg.hidden), z.dtype))
-    xs = mdrnn_inputs(z, actions, cfg)
-    hs, final, lstm_caches = lstm_sequence_forward(xs, *state, P)    # (B, T, H): h_{t+1}
+    xs = mdrnn_inputs(z, actions, cfg).transpose(2, 1, 0)           # (I, T, B), the LSTM's columns
+    h0, c0 = state[0].T, state[1].T                                  # (H, B)
+    hs, (h, c), lstm_caches = lstm_sequence_forward(xs, h0, c0, P)   # (H, T, B): h_{t+1}
+    hs = hs.transpose(2, 1, 0)                                       # (B, T, H)
     logits, mu, log_std, head_cache = mdn_head_forward(hs, P, cfg, z if cfg.residual else None)
     loss, (dlogits, dmu, dlog_std) = mdn_loss(logits, mu, log_std, z_next, kind or cfg.loss)
     P.zero_grad()
-    dhs = mdn_head_backward(dlogits, dmu, dlog_std, head_cache, P)
-    lstm_sequence_backward(dhs, lstm_caches, P)
-    return loss, P.grad, final
+    dhs = mdn_head_backward(dlogits, dmu, dlog_std, head_cache, P)   # (B, T, H)
+    lstm_sequence_backward(dhs.transpose(2, 1, 0), lstm_caches, P)
+    return loss, P.grad, (h.T, c.T)
 
 
 class MDRNN:
@@ -573,8 +582,8 @@ class MDRNN:
     def step(self, z, actions, h, c):
         """One online step: z (B, L), actions (B, n_agents) -> h, c (B, H)."""
         x = np.concatenate([z, encode_actions(actions, self.cfg, z.dtype)], axis=-1)
-        h, c, _ = lstm_step_forward(x, h, c, self.P)
-        return h, c
+        h, c, _ = lstm_step_forward(x.T, h.T, c.T, self.P)
+        return h.T, c.T
 
     def predict_mean(self, h, z):
         """h (..., H): the state after reading z_t (..., L) -> the mixture mean of z_{t+1} (..., L)"""
@@ -587,8 +596,9 @@ def mdrnn_evaluate(mdrnn, z, actions, z_next):
     windows). -> {"mse": MSE of the mixture mean, "nll": mixture NLL, "loss": the config's}"""
     cfg = mdrnn.cfg
     B = z.shape[0]
-    zeros = np.zeros((B, cfg.hidden), z.dtype)
-    hs, _, _ = lstm_sequence_forward(mdrnn_inputs(z, actions, cfg), zeros, zeros, mdrnn.P)
+    zeros = np.zeros((cfg.hidden, B), z.dtype)
+    hs, _, _ = lstm_sequence_forward(mdrnn_inputs(z, actions, cfg).transpose(2, 1, 0), zeros, zeros, mdrnn.P)
+    hs = hs.transpose(2, 1, 0)                                       # (B, T, H)
     logits, mu, log_std, _ = mdn_head_forward(hs, mdrnn.P, cfg, z if cfg.residual else None)
     out = {kind: mdn_loss(logits, mu, log_std, z_next, kind)[0] for kind in ("mse", "nll")}
     out["loss"] = out[cfg.loss]

@@ -186,17 +186,17 @@ class RawFeatures(StatelessFeatures):
 # ----------------------------------------------------------------------------------
 
 def log_softmax(logits):
-    """logits (N, A) -> log-probabilities (N, A), probabilities (N, A)."""
-    z = logits - logits.max(axis=1, keepdims=True)           # shift for exp's sake
-    logp = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+    """logits (A, N), one column per sample -> log-probabilities (A, N), probabilities (A, N)."""
+    z = logits - logits.max(axis=0)                          # shift for exp's sake
+    logp = z - np.log(np.exp(z).sum(axis=0))
     return logp, np.exp(logp)
 
 
 def sample_categorical(p, rng):
-    """One draw per row of p (N, A) by inverting the CDF with a single uniform per row."""
-    u = rng.random((len(p), 1), dtype=p.dtype)                # p is float32 or float64
-    a = (np.cumsum(p, axis=1) < u).sum(axis=1)
-    return np.minimum(a, p.shape[1] - 1)                      # rounding: cumsum may end below u
+    """One draw per column of p (A, N) by inverting the CDF with a single uniform per column."""
+    u = rng.random(p.shape[1], dtype=p.dtype)                 # p is float32 or float64
+    a = (np.cumsum(p, axis=0) < u).sum(axis=0)
+    return np.minimum(a, len(p) - 1)                          # rounding: cumsum may end below u
 
 
 class ActorCritic:
@@ -225,33 +225,33 @@ class ActorCritic:
     def config(self):
         return {"obs_dim": self.obs_dim, "hidden": list(self.hidden), "n_actions": self.n_actions}
 
-    def forward(self, P, f):
-        """f (N, dim) -> logits (N, A), value (N,), cache"""
-        logits, c_actor = self.actor.forward(P, f)
-        value, c_critic = self.critic.forward(P, f)
-        return logits, value[:, 0], (c_actor, c_critic)
+    def forward(self, P, F):
+        """F (dim, N), one column per sample -> logits (A, N), value (N,), cache"""
+        logits, c_actor = self.actor.forward(P, F)
+        value, c_critic = self.critic.forward(P, F)              # (1, N)
+        return logits, value[0], {"actor": c_actor, "critic": c_critic}
 
     def backward(self, P, dlogits, dvalue, cache):
-        """Adds the parameter gradients into P.grad."""
-        c_actor, c_critic = cache
-        self.actor.backward(P, dlogits, c_actor)
-        self.critic.backward(P, dvalue[:, None], c_critic)
+        """dlogits (A, N), dvalue (N,); adds the parameter gradients into P.grad."""
+        self.actor.backward(P, dlogits, cache["actor"])
+        self.critic.backward(P, dvalue[None], cache["critic"])
 
     def value(self, f):
-        return self.critic.forward(self.P, f)[0][:, 0]
+        """f (B, dim) -> V(f) (B,)"""
+        return self.critic.forward(self.P, f.T)[0][0]
 
     def act(self, f, rng=None, deterministic=False):
         """f (B, dim) -> action (B,) int, log pi(action) (B,), V(f) (B,).
         deterministic: the most probable action (argmax); else a sample drawn with rng."""
-        logits, value, _ = self.forward(self.P, f)
+        logits, value, _ = self.forward(self.P, f.T)              # (A, B), (B,)
         logp, p = log_softmax(logits)
         if deterministic:
-            a = logits.argmax(axis=1)
+            a = logits.argmax(axis=0)
         else:
             if rng is None:
                 raise ValueError("act: a stochastic policy needs rng (an np.random.Generator)")
             a = sample_categorical(p, rng)
-        return a, logp[np.arange(len(a)), a], value
+        return a, logp[a, np.arange(len(a))], value
 
     def save(self, path):
         save_params(path, self.P, self.KIND, self.config())
@@ -280,14 +280,14 @@ def ppo_loss(net, P, batch, cfg):
       entropy = mean(-sum_a p log p)
     Returns (loss, P.grad, stats); the gradients are written into P.grad (zeroed first).
     """
-    f, a = batch["feat"], batch["action"]
+    F, a = batch["feat"].T, batch["action"]                   # F (dim, N): columns
     N, c = len(a), cfg.clip_coef
-    rows = np.arange(N)
-    logits, v, cache = net.forward(P, f)                       # (N, A), (N,)
+    cols = np.arange(N)
+    logits, v, cache = net.forward(P, F)                       # (A, N), (N,)
 
     # --- forward
-    logp_all, p = log_softmax(logits)                          # (N, A)
-    logratio = logp_all[rows, a] - batch["logp"]               # (N,)
+    logp_all, p = log_softmax(logits)                          # (A, N)
+    logratio = logp_all[a, cols] - batch["logp"]               # (N,)
     ratio = np.exp(logratio)
     adv = batch["adv"]
     if cfg.norm_adv:
@@ -296,7 +296,7 @@ def ppo_loss(net, P, batch, cfg):
     pg2 = -adv * np.clip(ratio, 1 - c, 1 + c)
     pg_loss = np.maximum(pg1, pg2).mean()
 
-    entropy_i = -(p * logp_all).sum(axis=1)                    # (N,)
+    entropy_i = -(p * logp_all).sum(axis=0)                    # (N,)
     entropy = entropy_i.mean()
 
     ret, v_old = batch["ret"], batch["value"]
@@ -317,10 +317,10 @@ def ppo_loss(net, P, batch, cfg):
     # one is strictly larger, r lies outside [1-c, 1+c] and the sample has no gradient.
     dratio = np.where(pg1 >= pg2, -adv, 0.0) / N               # (N,)
     dlogp_a = dratio * ratio                                   # d r / d logp = r
-    dlogits = -dlogp_a[:, None] * p                            # d logp_a / d z = onehot(a) - p
-    dlogits[rows, a] += dlogp_a
+    dlogits = -dlogp_a * p                                     # d logp_a / d z = onehot(a) - p
+    dlogits[a, cols] += dlogp_a
     # Entropy: dH/dz = -p (log p + H), and the loss has -ent_coef * mean(H).
-    dlogits += (cfg.ent_coef / N) * p * (logp_all + entropy_i[:, None])
+    dlogits += (cfg.ent_coef / N) * p * (logp_all + entropy_i)
     # Value: 0.5 * d(err^2)/dv = err; the clipped branch passes the gradient only
     # while V - V_old is inside the clip range.
     if cfg.clip_vloss:

@@ -30,139 +30,96 @@ Initialization: Linear layers use PyTorch's default, W, b ~ U(-1/sqrt(fan_in), +
 `init="orthogonal"` gives orthogonal weights with a gain and zero biases (what PPO wants).
 LayerNorm starts as the identity (gain 1, bias 0).
 """
-import functools
 import hashlib
 import json
 import math
 import os
 import tempfile
 import time
+from collections import namedtuple
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 LN_EPS = 1e-5          # LayerNorm's epsilon, as in PyTorch
-FORMAT_VERSION = 2     # of the parameter files written by save_params (2: shapes as an ordered list)
+FORMAT_VERSION = 3     # of the parameter files written by save_params (3: W stored as (out, in))
 
 
 # ----------------------------------------------------------------------------------
 # Layers: forward returns (out, cache); backward takes (dout, cache).
-# x may carry any number of leading axes: (B, I), (B, K, I), (B, K, K, I) ...
 #
-# Speed note. Our networks are narrow (10 features) and the batches long (thousands
-# of rows), and NumPy's elementwise loops and reductions run along the LAST memory
-# axis: with a C-ordered (N, 10) array each inner loop is only 10 long and the
-# overhead dominates. So the Linear layer hands back its output "feature-major":
-# the logical shape is still (..., O), but memory holds all N values of feature 0,
-# then all of feature 1, ... (the transpose of a C array). Every layer after it
-# (LayerNorm, ReLU, the next Linear) then loops along N. The means over the 10
-# features and the sums over the N rows are matrix-vector products (BLAS), also
-# several times faster than NumPy's reductions here. None of this changes the math:
-# inputs in any memory order give the same results (up to float rounding).
+# The one array convention of this file (and of baselines.py and ppo.py): an
+# activation is a 2-D array (features, batch), one COLUMN per example, as in the
+# deeplearning.ai course. A Linear layer is then Z = W @ X + b with W (out, in) and
+# b (out, 1), and its backward is three matrix products. The public APIs of the
+# models still take and return (batch, features) arrays: they transpose at the door.
+#
+# The convention also suits NumPy here: our layers are narrow (10 features) and the
+# batches long, and a C-ordered (F, N) array keeps each feature's N values side by
+# side, so elementwise loops and the LayerNorm means (over axis 0) run N long.
 # ----------------------------------------------------------------------------------
 
-@functools.lru_cache(maxsize=64)
-def _constant(shape, value, dtype):
-    """A read-only array full of `value`, made once per (shape, value, dtype)."""
-    a = np.full(shape, value, dtype=dtype)
-    a.flags.writeable = False
-    return a
+LinearCache = namedtuple("LinearCache", "X W")
+LayerNormCache = namedtuple("LayerNormCache", "Zhat rstd g")
 
 
-def _rows(x):
-    """(..., F) -> (N, F) over all leading axes (a view whenever the memory order allows)"""
-    return x if x.ndim == 2 else x.reshape(-1, x.shape[-1])
+def linear_forward(X, W, b):
+    """Z = W X + b.   X (I, N), W (O, I), b (O, 1) -> Z (O, N)"""
+    Z = W @ X + b
+    return Z, LinearCache(X, W)
 
 
-def _feature_dot(x, v):
-    """(..., F) @ v (F, 1) -> (..., 1): a weighted sum over the last axis, one BLAS call."""
-    if x.ndim == 2:
-        return x @ v
-    return (x.reshape(-1, x.shape[-1]) @ v).reshape(*x.shape[:-1], 1)
+def linear_backward(dZ, cache):
+    """dZ (O, N) -> dX (I, N), dW (O, I), db (O, 1)"""
+    X, W = cache
+    dW = dZ @ X.T
+    db = dZ.sum(axis=1, keepdims=True)
+    dX = W.T @ dZ
+    return dX, dW, db
 
 
-def _mean_column(F, dtype):
-    """(F, 1) full of 1/F: x @ it is the mean over x's last axis."""
-    return _constant((F, 1), 1.0 / F, dtype)
-
-
-def _row_sum(x):
-    """(..., F) -> (F,): the sum over every leading axis (the batch)."""
-    x = _rows(x)
-    return _constant((x.shape[0],), 1.0, x.dtype) @ x
-
-
-def empty_feature_major(shape, dtype):
-    """An uninitialized array of logical shape (..., F) laid out feature-major, i.e. the
-    memory of a C array (F, ...). Fill it by slices; reshaping its leading axes is free."""
-    return np.empty((shape[-1], *shape[:-1]), dtype).transpose(*range(1, len(shape)), 0)
-
-
-def linear_forward(x, W, b):
-    """out = x W + b.   x (..., I), W (I, O), b (O,) -> out (..., O), feature-major"""
-    if x.ndim == 2:
-        out = (W.T @ x.T).T                   # (N, O), computed as (O, I) @ (I, N)
-        out += b
-        return out, (x, W)
-    out = (W.T @ _rows(x).T).T
-    out += b
-    return out.reshape(*x.shape[:-1], W.shape[1]), (x, W)
-
-
-def linear_backward(dout, cache, need_dx=True):
-    """dout (..., O) -> dx (..., I) (None if not need_dx), dW (I, O), db (O,)"""
-    x, W = cache
-    d2 = _rows(dout)                          # (N, O)
-    dW = _rows(x).T @ d2                      # (I, O)
-    if not need_dx:                           # a network's first layer, when x is data
-        return None, dW, _row_sum(d2)
-    dx = (W @ d2.T).T                         # (N, I), feature-major
-    return (dx if x.ndim == 2 else dx.reshape(x.shape)), dW, _row_sum(d2)
-
-
-def layernorm_forward(x, g, b, eps=LN_EPS):
-    """Normalize each feature vector to zero mean and unit variance, then scale and shift.
-    x (..., F), g (F,), b (F,) -> out (..., F)"""
-    mean = _mean_column(x.shape[-1], x.dtype)
-    xhat = x - _feature_dot(x, mean)                         # (..., F) centred
-    rstd = 1.0 / np.sqrt(_feature_dot(xhat * xhat, mean) + eps)   # (..., 1)
-    xhat *= rstd                                             # (..., F) normalized
-    out = xhat * g
-    out += b
-    return out, (xhat, rstd, g)
+def layernorm_forward(Z, g, b, eps=LN_EPS):
+    """Normalize each column to zero mean and unit variance over its features, then
+    scale and shift.   Z (F, N), g (F, 1), b (F, 1) -> out (F, N)"""
+    mu = Z.mean(axis=0)                            # (N,)
+    Zc = Z - mu                                    # (F, N) centred
+    rstd = 1.0 / np.sqrt((Zc * Zc).mean(axis=0) + eps)   # (N,) 1 / std
+    Zhat = Zc * rstd                               # (F, N) normalized
+    out = g * Zhat + b
+    return out, LayerNormCache(Zhat, rstd, g)
 
 
 def layernorm_backward(dout, cache):
-    """The standard closed form: dx = rstd * (dxhat - mean(dxhat) - xhat * mean(dxhat * xhat)),
-    dxhat = dout * g. Both means are taken as matrix-vector products with g / F, which
-    saves forming dxhat * xhat: mean(dxhat * xhat) = (dout * xhat) @ (g / F)."""
-    xhat, rstd, g = cache
-    g_mean = g[:, None] * (1.0 / len(g))                     # (F, 1)
-    dout_xhat = dout * xhat                                  # (..., F), also gives dg
-    dx = dout * g                                            # dxhat
-    dx -= _feature_dot(dout, g_mean)
-    dx -= xhat * _feature_dot(dout_xhat, g_mean)
-    dx *= rstd
-    return dx, _row_sum(dout_xhat), _row_sum(dout)
+    """The textbook closed form, with dZhat = g * dout:
+    dZ = rstd * (dZhat - mean(dZhat) - Zhat * mean(dZhat * Zhat)), means over the features.
+    dout (F, N) -> dZ (F, N), dg (F, 1), db (F, 1)"""
+    Zhat, rstd, g = cache
+    dg = (dout * Zhat).sum(axis=1, keepdims=True)
+    db = dout.sum(axis=1, keepdims=True)
+    dZhat = g * dout
+    dZ = rstd * (dZhat - dZhat.mean(axis=0) - Zhat * (dZhat * Zhat).mean(axis=0))
+    return dZ, dg, db
 
 
-def relu_forward(x, out=None):
-    """out= may be x itself (the MLP does that: it owns its intermediate arrays)."""
-    mask = x > 0
-    return np.multiply(x, mask, out=out), mask    # as np.maximum(x, 0), twice as fast here
+def relu_forward(Z, out=None):
+    """out= may be Z itself (the MLP does that: it owns its intermediate arrays).
+    The cache is the mask Z > 0."""
+    mask = Z > 0
+    return np.multiply(Z, mask, out=out), mask    # as np.maximum(Z, 0), twice as fast here
 
 
-def relu_backward(dout, cache, out=None):
-    return np.multiply(dout, cache, out=out)      # the gradient flows where the input was positive
+def relu_backward(dout, mask, out=None):
+    return np.multiply(dout, mask, out=out)       # the gradient flows where the input was positive
 
 
-def tanh_forward(x, out=None):
-    out = np.tanh(x, out=out)
-    return out, out
+def tanh_forward(Z, out=None):
+    """The cache is the output A = tanh(Z)."""
+    A = np.tanh(Z, out=out)
+    return A, A
 
 
-def tanh_backward(dout, cache, out=None):
-    return np.multiply(dout, 1.0 - cache * cache, out=out)
+def tanh_backward(dout, A, out=None):
+    return np.multiply(dout, 1.0 - A * A, out=out)   # tanh' = 1 - tanh^2
 
 
 ACTIVATIONS = {"relu": (relu_forward, relu_backward), "tanh": (tanh_forward, tanh_backward)}
@@ -171,8 +128,7 @@ ACTIVATIONS = {"relu": (relu_forward, relu_backward), "tanh": (tanh_forward, tan
 def mse_loss(pred, target):
     """Mean over every element (batch and dims), as torch.nn.MSELoss. -> loss, dpred"""
     diff = pred - target
-    flat = diff.ravel(order="K")       # a view in whatever memory order diff has
-    return float(flat @ flat) / diff.size, (2.0 / diff.size) * diff
+    return float(np.mean(diff * diff)), (2.0 / diff.size) * diff
 
 
 # ----------------------------------------------------------------------------------
@@ -266,12 +222,16 @@ def orthogonal(rng, shape, gain, dtype):
 # MLP
 # ----------------------------------------------------------------------------------
 
+LayerCache = namedtuple("LayerCache", "linear norm act")     # norm / act: None where the layer has none
+
+
 @dataclass(frozen=True)
 class MLP:
     """Linear -> [LayerNorm] -> act for every hidden layer, then a linear output layer.
 
     sizes = (in, h1, ..., out). The MLP holds no arrays: its parameters live in a
-    Params object under the names f"{name}.{i}.W" / ".b" (and ".g" / ".beta" for LayerNorm).
+    Params object under the names f"{name}.{i}.W" (out, in) / ".b" (out, 1), and
+    ".g" / ".beta" (out, 1) for LayerNorm.
     """
     name: str
     sizes: tuple
@@ -283,22 +243,22 @@ class MLP:
             raise ValueError(f"MLP {self.name!r}: sizes must be at least two positive ints, got {self.sizes}")
         if self.act not in ACTIVATIONS:
             raise ValueError(f"MLP {self.name!r}: act must be one of {list(ACTIVATIONS)}, got {self.act!r}")
-        # each layer's parameter names (W, b, g, beta), spelled once: forward and backward run often
-        object.__setattr__(self, "_names", tuple(
-            tuple(f"{self.name}.{i}.{p}" for p in ("W", "b", "g", "beta")) for i in range(len(self.sizes) - 1)))
 
     @property
     def n_layers(self):
         return len(self.sizes) - 1
 
+    def _names(self, i):
+        """Layer i's parameter names: W, b, g, beta."""
+        return tuple(f"{self.name}.{i}.{p}" for p in ("W", "b", "g", "beta"))
+
     def shapes(self):
         s = {}
         for i, (fan_in, fan_out) in enumerate(zip(self.sizes[:-1], self.sizes[1:])):
-            s[f"{self.name}.{i}.W"] = (fan_in, fan_out)
-            s[f"{self.name}.{i}.b"] = (fan_out,)
+            W, b, g, beta = self._names(i)
+            s[W], s[b] = (fan_out, fan_in), (fan_out, 1)
             if self.norm and i < self.n_layers - 1:
-                s[f"{self.name}.{i}.g"] = (fan_out,)
-                s[f"{self.name}.{i}.beta"] = (fan_out,)
+                s[g], s[beta] = (fan_out, 1), (fan_out, 1)
         return s
 
     def n_params(self):
@@ -306,53 +266,53 @@ class MLP:
 
     def init(self, P, rng, init="torch", gains=None, out_gain=None):
         """Fill this MLP's arrays in P. init="torch" (PyTorch default) or "orthogonal"
-        (hidden gain `gains`, default sqrt(2); output gain `out_gain`, default 1)."""
+        (hidden gain `gains`, default sqrt(2); output gain `out_gain`, default 1).
+        W is drawn as an (in, out) matrix and stored transposed: the random numbers, and
+        their order, are those of the earlier batch-first kit, so trained models stay put."""
         for i, (fan_in, fan_out) in enumerate(zip(self.sizes[:-1], self.sizes[1:])):
-            pre = f"{self.name}.{i}"
+            W, b, g, beta = self._names(i)
             if init == "torch":
-                P[pre + ".W"] = torch_uniform(rng, fan_in, (fan_in, fan_out), P.dtype)
-                P[pre + ".b"] = torch_uniform(rng, fan_in, (fan_out,), P.dtype)
+                P[W] = torch_uniform(rng, fan_in, (fan_in, fan_out), P.dtype).T
+                P[b] = torch_uniform(rng, fan_in, (fan_out,), P.dtype)[:, None]
             elif init == "orthogonal":
                 last = i == self.n_layers - 1
                 gain = (1.0 if out_gain is None else out_gain) if last else \
                     (np.sqrt(2.0) if gains is None else gains)
-                P[pre + ".W"] = orthogonal(rng, (fan_in, fan_out), gain, P.dtype)
-                P[pre + ".b"] = 0.0
+                P[W] = orthogonal(rng, (fan_in, fan_out), gain, P.dtype).T
+                P[b] = 0.0
             else:
                 raise ValueError(f"init must be 'torch' or 'orthogonal', got {init!r}")
-            if pre + ".g" in P:
-                P[pre + ".g"] = 1.0
-                P[pre + ".beta"] = 0.0
+            if g in P:
+                P[g], P[beta] = 1.0, 0.0
 
-    def forward(self, P, x):
-        """x (..., in) -> out (..., out), cache"""
-        act_f = ACTIVATIONS[self.act][0]
+    def forward(self, P, X):
+        """X (in, N) -> out (out, N), caches (one LayerCache per layer)"""
+        act_forward = ACTIVATIONS[self.act][0]
         caches = []
-        last = len(self._names) - 1
-        for i, (W, b, g, beta) in enumerate(self._names):
-            x, c_lin = linear_forward(x, P[W], P[b])
+        for i in range(self.n_layers):
+            W, b, g, beta = self._names(i)
+            X, c_lin = linear_forward(X, P[W], P[b])
             c_norm = c_act = None
-            if i < last:
+            if i < self.n_layers - 1:
                 if self.norm:
-                    x, c_norm = layernorm_forward(x, P[g], P[beta])
-                x, c_act = act_f(x, out=x)     # in place: x is a fresh array no cache holds
-            caches.append((c_lin, c_norm, c_act))
-        return x, caches
+                    X, c_norm = layernorm_forward(X, P[g], P[beta])
+                X, c_act = act_forward(X, out=X)     # in place: X is a fresh array no cache holds
+            caches.append(LayerCache(c_lin, c_norm, c_act))
+        return X, caches
 
-    def backward(self, P, dout, caches, need_dx=True):
-        """dout (..., out) -> dx (..., in) (None if not need_dx: the input was data);
-        parameter gradients are ADDED into P.grad."""
-        act_b = ACTIVATIONS[self.act][1]
+    def backward(self, P, dout, caches):
+        """dout (out, N) -> dX (in, N); parameter gradients are ADDED into P.grad."""
+        act_backward = ACTIVATIONS[self.act][1]
         for i in reversed(range(self.n_layers)):
-            W, b, g, beta = self._names[i]
-            c_lin, c_norm, c_act = caches[i]
-            if c_act is not None:             # dout came fresh from the Linear above: reuse it
-                dout = act_b(dout, c_act, out=dout)
-            if c_norm is not None:
-                dout, dg, dbeta = layernorm_backward(dout, c_norm)
+            W, b, g, beta = self._names(i)
+            c = caches[i]
+            if c.act is not None:             # dout came fresh from the Linear above: reuse it
+                dout = act_backward(dout, c.act, out=dout)
+            if c.norm is not None:
+                dout, dg, dbeta = layernorm_backward(dout, c.norm)
                 P.grad[g] += dg
                 P.grad[beta] += dbeta
-            dout, dW, db = linear_backward(dout, c_lin, need_dx=need_dx or i > 0)
+            dout, dW, db = linear_backward(dout, c.linear)
             P.grad[W] += dW
             P.grad[b] += db
         return dout
@@ -522,11 +482,11 @@ def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
 #   s_{t+1}   = s_t + delta_s_t
 #   loss      = MSE(o_t, dec(s_t)) + MSE(o_{t+1}, dec(s_{t+1}))
 #
-# Inside the transition the agent axis comes FIRST: nodes are (K, B, .) and edges
-# (P, B, .) with P = K(K-1) pairs sorted by receiver, so "all edges into node j" is
-# a contiguous block of K-1 rows and the message sum is a reshape + sum, with no
-# Python loop over pairs and no np.add.at. The public API speaks (B, K*D): the
-# 15 features an agent sees.
+# Inside, every array is (features, ..., batch), as in the kit: the state is s (K*D, B),
+# K agent blocks of D rows, and the transition sees it as nodes (D, K, B) and the edges
+# as (., P, B), P = K(K-1) ordered pairs sorted by receiver, so the K-1 edges into
+# node j are adjacent and the message sum is a reshape + sum. The public API speaks
+# (B, K*D): the 15 features an agent sees.
 
 N_ACTIONS = 5                  # MPE's discrete actions: none, left, right, down, up
 LEARNER_COLS = slice(8, 18)    # agent_0's 10 values in a dataset's 28-value joint observation
@@ -594,8 +554,9 @@ def action_code(a, encoding, n_actions, dtype):
 
 
 def encode_actions(actions, cfg, dtype):
-    """Joint actions (B, K) ints -> (K, B, A): agent axis first, as the transition wants."""
-    return action_code(actions.T, cfg.action_encoding, cfg.n_actions, dtype)
+    """Joint actions (B, K) ints -> (A, K, B): the transition's action input a_j per node."""
+    code = action_code(actions, cfg.action_encoding, cfg.n_actions, dtype)     # (B, K, A)
+    return code.transpose(2, 1, 0)
 
 
 def _check_obs(x, name, obs_dim, dtype, batch=None):
@@ -622,12 +583,12 @@ def _check_actions(a, name, shape, n_actions):
 
 
 def smawm_encoder(cfg):
-    """o_t (B, obs_dim) -> s_t (B, K*D): obs_dim -> hidden... -> K*D"""
+    """o_t (obs_dim, B) -> s_t (K*D, B): obs_dim -> hidden... -> K*D"""
     return MLP("enc", (cfg.obs_dim, *cfg.hidden, cfg.n_agents * cfg.latent_dim))
 
 
 def smawm_decoder(cfg):
-    """s (B, K*D) -> o_hat (B, obs_dim): K*D -> hidden... -> obs_dim"""
+    """s (K*D, B) -> o_hat (obs_dim, B): K*D -> hidden... -> obs_dim"""
     return MLP("dec", (cfg.n_agents * cfg.latent_dim, *cfg.hidden, cfg.obs_dim))
 
 
@@ -685,19 +646,18 @@ class Autoencoder:
     # --- the loss, forward and backward ------------------------------------------
 
     def _forward(self, obs, a=None, next_obs=None):
-        """MSE(o_t, dec(enc(o_t))) on a checked obs (B, obs_dim). a and next_obs, which
+        """MSE(o_t, dec(enc(o_t))) on checked columns obs (obs_dim, B). a and next_obs, which
         the training loop passes to every model, are not used: there is no prediction.
         -> (reconstruction term, prediction term = 0.0, cache)"""
-        s, c_enc = self.enc.forward(self.P, obs)                     # (B, K*D)
-        o_hat, c_dec = self.dec.forward(self.P, s)                   # (B, obs_dim)
+        s, c_enc = self.enc.forward(self.P, obs)                     # (K*D, B)
+        o_hat, c_dec = self.dec.forward(self.P, s)                   # (obs_dim, B)
         recon, d_o_hat = mse_loss(o_hat, obs)
-        return recon, 0.0, (c_enc, c_dec, d_o_hat)
+        return recon, 0.0, {"enc": c_enc, "dec": c_dec, "d_o_hat": d_o_hat}
 
     def _backward(self, cache):
         """Add the gradient of the reconstruction loss into P.grad."""
-        c_enc, c_dec, d_o_hat = cache
-        ds = self.dec.backward(self.P, d_o_hat, c_dec)               # (B, K*D)
-        self.enc.backward(self.P, ds, c_enc, need_dx=False)
+        ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])   # (K*D, B)
+        self.enc.backward(self.P, ds, cache["enc"])
 
     def _loss(self, obs, a=None, next_obs=None):
         """Forward and backward on checked arrays; P.grad is overwritten.
@@ -711,14 +671,14 @@ class Autoencoder:
 
     def loss(self, obs):
         """obs (B, obs_dim) -> (MSE(o_t, dec(enc(o_t))), P.grad). Forward AND backward."""
-        total, recon, _ = self._loss(_check_obs(obs, "obs", self.cfg.obs_dim, self.P.dtype))
+        total, recon, _ = self._loss(_check_obs(obs, "obs", self.cfg.obs_dim, self.P.dtype).T)
         self.terms = {"recon": recon}
         return total, self.P.grad
 
     def encode(self, obs):
         """obs (B, obs_dim) -> s (B, K*D): the agent-factored state, the agent's features."""
         obs = _check_obs(obs, "obs", self.cfg.obs_dim, self.P.dtype)
-        return self.enc.forward(self.P, obs)[0]
+        return self.enc.forward(self.P, obs.T)[0].T
 
     def _check_state(self, s):
         s = np.asarray(s)
@@ -729,7 +689,7 @@ class Autoencoder:
 
     def decode(self, s):
         """s (B, K*D) -> predicted observation (B, obs_dim)"""
-        return self.dec.forward(self.P, self._check_state(s))[0]
+        return self.dec.forward(self.P, self._check_state(s).T)[0].T
 
     def _check_predict(self, obs0, actions):
         """The arguments of predict: obs0 (B, obs_dim), joint actions (B, k, K) ids."""
@@ -783,12 +743,11 @@ class SMAWM(Autoencoder):
     def __init__(self, cfg=SMAWMConfig(), seed=0, dtype=np.float32):
         super().__init__(cfg, seed, dtype)
         self.edge, self.node = self.nets["edge"], self.nets["node"]
-        # The graph, built once. Pair p = (sender[p] -> receiver[p]), sorted by receiver:
-        # pairs K-1 apart share a receiver, and by_sender reorders them to share a sender.
+        # The graph, built once: pair p is the edge sender[p] -> receiver[p], every ordered
+        # pair i != j once, sorted by receiver (the K-1 edges into node j are adjacent).
         K = cfg.n_agents
         self.receiver = np.repeat(np.arange(K), K - 1)                          # (P,)
         self.sender = np.array([i for j in range(K) for i in range(K) if i != j])  # (P,)
-        self.by_sender = np.argsort(self.sender, kind="stable")                 # (P,)
 
     @staticmethod
     def _networks(cfg):
@@ -806,90 +765,71 @@ class SMAWM(Autoencoder):
 
     # --- the transition, forward and backward --------------------------------------
 
-    def _to_nodes(self, s_flat):
-        """(B, K*D) -> (K, B, D). Always a view (it only splits one axis): writing into
-        it fills s_flat."""
-        B = s_flat.shape[0]
-        return s_flat.reshape(B, self.cfg.n_agents, self.cfg.latent_dim).transpose(1, 0, 2)
+    def _nodes(self, s):
+        """(K*D, B) -> nodes (D, K, B), a view: column k of the middle axis is agent k's s_k."""
+        return s.reshape(self.cfg.n_agents, self.cfg.latent_dim, -1).transpose(1, 0, 2)
 
     @staticmethod
-    def _node_rows(x):
-        """(K, B, F) -> (K*B, F): a feature-major copy, the row batch an MLP wants."""
-        K, B, F = x.shape
-        rows = empty_feature_major((K, B, F), x.dtype)
-        rows[...] = x
-        return rows.reshape(K * B, F)
-
-    def _sum_into_nodes(self, x):
-        """(P, B, F), pairs grouped K-1 at a time -> (K, B, F), each group summed."""
-        K = self.cfg.n_agents
-        return np.add.reduce(x.reshape(K, K - 1, *x.shape[1:]), axis=1)
+    def _flat(nodes):
+        """nodes (D, K, B) -> (K*D, B), the inverse of _nodes."""
+        D, K, B = nodes.shape
+        return nodes.transpose(1, 0, 2).reshape(K * D, B)
 
     def _transition_forward(self, s, a):
-        """s (K, B, D), a (K, B, A) -> delta_s (K, B, D), cache.
-        The MLPs see 2-D row batches: edges (P*B, .) and nodes (K*B, .); their inputs are
-        assembled in feature-major buffers so that the row view costs no copy."""
-        K, B, D = s.shape
-        A, n_pairs = a.shape[-1], len(self.sender)
-        x_edge = empty_feature_major((n_pairs, B, 2 * D), s.dtype)      # (P, B, 2D) [s_i, s_j]
-        x_edge[..., :D] = s[self.sender]
-        x_edge[..., D:] = s[self.receiver]
-        e_ij, c_edge = self.edge.forward(self.P, x_edge.reshape(n_pairs * B, 2 * D))  # (P*B, M)
-        M = e_ij.shape[-1]
-        x_node = empty_feature_major((K, B, D + A + M), s.dtype)       # (K, B, D + A + M)
-        x_node[..., :D] = s
-        x_node[..., D:D + A] = a
-        x_node[..., D + A:] = self._sum_into_nodes(e_ij.reshape(n_pairs, B, M))  # sum_{i != j} e_ij
-        delta_s, c_node = self.node.forward(self.P, x_node.reshape(K * B, D + A + M))  # (K*B, D)
-        return delta_s.reshape(K, B, D), (c_edge, c_node)
+        """s (D, K, B), a (A, K, B) -> delta_s (D, K, B), cache
+
+            e_ij      = f_edge([s_i, s_j])                   every ordered pair i != j
+            delta_s_j = f_node([s_j, a_j, sum_{i != j} e_ij])
+        """
+        D, K, B = s.shape
+        x_edge = np.concatenate([s[:, self.sender], s[:, self.receiver]])    # (2D, P, B) [s_i; s_j]
+        e, c_edge = self.edge.forward(self.P, x_edge.reshape(2 * D, -1))     # (M, P*B)
+        messages = e.reshape(len(e), K, K - 1, B).sum(axis=2)                 # (M, K, B) sum_{i != j} e_ij
+        x_node = np.concatenate([s, a, messages])                            # (D + A + M, K, B)
+        delta_s, c_node = self.node.forward(self.P, x_node.reshape(len(x_node), -1))   # (D, K*B)
+        return delta_s.reshape(D, K, B), {"edge": c_edge, "node": c_node}
 
     def _transition_backward(self, d_delta_s, cache):
-        """d_delta_s (K, B, D) -> ds (K, B, D); parameter gradients added into P.grad."""
-        c_edge, c_node = cache
-        K, B, D = d_delta_s.shape
-        A, n_pairs = self.cfg.action_dim, len(self.sender)
-        dx_node = self.node.backward(self.P, self._node_rows(d_delta_s), c_node).reshape(K, B, -1)
-        d_messages = dx_node[..., D + A:]                            # (K, B, M)
-        M = d_messages.shape[-1]
-        d_e = empty_feature_major((n_pairs, B, M), d_messages.dtype)  # (P, B, M): every edge into j
-        d_e.reshape(K, K - 1, B, M)[...] = d_messages[:, None]       # gets node j's message gradient
-        dx_edge = self.edge.backward(self.P, d_e.reshape(n_pairs * B, M), c_edge)
-        dx_edge = dx_edge.reshape(n_pairs, B, 2 * D)                 # (P, B, 2D)
-        ds = dx_node[..., :D] + self._sum_into_nodes(dx_edge[..., D:])          # as s_j
-        ds += self._sum_into_nodes(dx_edge[self.by_sender, :, :D])               # as s_i
+        """d_delta_s (D, K, B) -> ds (D, K, B); parameter gradients added into P.grad."""
+        D, K, B = d_delta_s.shape
+        dx_node = self.node.backward(self.P, d_delta_s.reshape(D, -1), cache["node"]).reshape(-1, K, B)
+        d_messages = dx_node[D + self.cfg.action_dim:]                       # (M, K, B)
+        d_e = np.repeat(d_messages, K - 1, axis=1)                           # (M, P, B): every edge into j
+        dx_edge = self.edge.backward(self.P, d_e.reshape(len(d_e), -1), cache["edge"]).reshape(2 * D, -1, B)
+        ds = dx_node[:D] + dx_edge[D:].reshape(D, K, K - 1, B).sum(axis=2)    # as s_j, the receiver
+        for p, i in enumerate(self.sender):                                  # as s_i, the sender
+            ds[:, i] += dx_edge[:D, p]
         return ds
 
+    def _step(self, s, a):
+        """s_{t+1} = s_t + delta_s_t.   s (K*D, B), a (A, K, B) -> (K*D, B), transition cache"""
+        delta_s, cache = self._transition_forward(self._nodes(s), a)
+        return s + self._flat(delta_s), cache
+
     def _forward(self, obs, a, next_obs):
-        """The joint loss on checked arrays: obs, next_obs (B, obs_dim), a (K, B, A) encoded.
+        """The joint loss on checked columns: obs, next_obs (obs_dim, B), a (A, K, B).
         -> (reconstruction term, prediction term, cache)"""
-        B = obs.shape[0]
-        K, D = self.cfg.n_agents, self.cfg.latent_dim
-        s_flat, c_enc = self.enc.forward(self.P, obs)               # (B, K*D)
-        s = self._to_nodes(s_flat)                                   # (K, B, D)
-        delta_s, c_tr = self._transition_forward(s, a)               # (K, B, D)
-        # The decoder is applied to s_t and s_{t+1} = s_t + delta_s in ONE call on the
-        # stacked batch z = [s_t; s_{t+1}]: the same as two calls, half the overhead.
-        z = empty_feature_major((2 * B, K * D), s_flat.dtype)       # (2B, K*D)
-        z[:B] = s_flat
-        np.add(s, delta_s, out=self._to_nodes(z[B:]))
-        o_hat, c_dec = self.dec.forward(self.P, z)                   # (2B, obs_dim)
-        recon, d_recon = mse_loss(o_hat[:B], obs)                    # MSE(o_t, dec(s_t))
-        pred, d_pred = mse_loss(o_hat[B:], next_obs)                 # MSE(o_{t+1}, dec(s_t + delta_s))
-        return recon, pred, (c_enc, c_tr, c_dec, np.concatenate([d_recon, d_pred]), s_flat)
+        s, c_enc = self.enc.forward(self.P, obs)                     # (K*D, B)
+        s_next, c_tr = self._step(s, a)                              # (K*D, B)
+        o_hat, c_dec = self.dec.forward(self.P, s)                   # (obs_dim, B)
+        o_next_hat, c_dec_next = self.dec.forward(self.P, s_next)    # (obs_dim, B)
+        recon, d_o_hat = mse_loss(o_hat, obs)                        # MSE(o_t, dec(s_t))
+        pred, d_o_next_hat = mse_loss(o_next_hat, next_obs)          # MSE(o_{t+1}, dec(s_t + delta_s))
+        cache = {"s": s, "enc": c_enc, "tr": c_tr, "dec": c_dec, "dec_next": c_dec_next,
+                 "d_o_hat": d_o_hat, "d_o_next_hat": d_o_next_hat}
+        return recon, pred, cache
 
     def _backward(self, cache, extra_ds=None):
-        """Add the gradient of the joint loss into P.grad. extra_ds (B, K*D): a gradient
+        """Add the gradient of the joint loss into P.grad. extra_ds (K*D, B): a gradient
         on s_t from a further head (the opponent model), added before the encoder."""
-        c_enc, c_tr, c_dec, d_o_hat = cache[:4]
-        B = d_o_hat.shape[0] // 2
-        dz = self.dec.backward(self.P, d_o_hat, c_dec)              # (2B, K*D)
+        ds_next = self.dec.backward(self.P, cache["d_o_next_hat"], cache["dec_next"])   # (K*D, B)
+        ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])                  # (K*D, B)
         # s_t reaches the loss three ways: decoded directly, through s_{t+1} = s_t + ...,
         # and through delta_s = T(s_t, a_t).
-        ds_flat = dz[:B] + dz[B:]                                    # (B, K*D)
-        self._to_nodes(ds_flat)[...] += self._transition_backward(self._to_nodes(dz[B:]), c_tr)
+        ds += ds_next + self._flat(self._transition_backward(self._nodes(ds_next), cache["tr"]))
         if extra_ds is not None:
-            ds_flat += extra_ds
-        self.enc.backward(self.P, ds_flat, c_enc, need_dx=False)
+            ds += extra_ds
+        self.enc.backward(self.P, ds, cache["enc"])
 
     def _check_batch(self, obs, actions, next_obs=None):
         cfg = self.cfg
@@ -898,7 +838,8 @@ class SMAWM(Autoencoder):
         actions = _check_actions(actions, "actions", (B, cfg.n_agents), cfg.n_actions)
         if next_obs is not None:
             next_obs = _check_obs(next_obs, "next_obs", cfg.obs_dim, self.P.dtype, batch=B)
-        return obs, encode_actions(actions, cfg, self.P.dtype), next_obs
+        next_obs = None if next_obs is None else next_obs.T
+        return obs.T, encode_actions(actions, cfg, self.P.dtype), next_obs
 
     # --- public API ----------------------------------------------------------------
 
@@ -914,25 +855,19 @@ class SMAWM(Autoencoder):
         """s (B, K*D), actions (B, K) ints -> s_{t+1} = s + delta_s, (B, K*D)"""
         s = self._check_state(s)
         actions = _check_actions(actions, "actions", (s.shape[0], self.cfg.n_agents), self.cfg.n_actions)
-        delta_s, _ = self._transition_forward(self._to_nodes(s), encode_actions(actions, self.cfg, self.P.dtype))
-        s_next = empty_feature_major(s.shape, s.dtype)
-        np.add(self._to_nodes(s), delta_s, out=self._to_nodes(s_next))
-        return s_next
+        return self._step(s.T, encode_actions(actions, self.cfg, self.P.dtype))[0].T
 
     def predict(self, obs0, actions):
         """Open-loop rollout in latent space: encode o_0 once, step the transition with
         each joint action, decode every step. obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
         obs0, actions = self._check_predict(obs0, actions)
-        B, k = obs0.shape[0], actions.shape[1]
-        s = self.encode(obs0)
-        states = []
+        B, k = actions.shape[:2]
+        s = self.enc.forward(self.P, obs0.T)[0]                      # (K*D, B)
+        o_hat = np.empty((B, k, self.cfg.obs_dim), self.P.dtype)
         for t in range(k):                                           # a loop over time steps
-            s = self.transition(s, actions[:, t])
-            states.append(s)
-        if k == 0:
-            return np.zeros((B, 0, self.cfg.obs_dim), self.P.dtype)
-        o_hat = self.decode(np.concatenate(states))                  # (k*B, obs_dim), one call
-        return o_hat.reshape(k, B, -1).transpose(1, 0, 2)            # (B, k, obs_dim)
+            s, _ = self._step(s, encode_actions(actions[:, t], self.cfg, self.P.dtype))
+            o_hat[:, t] = self.dec.forward(self.P, s)[0].T
+        return o_hat
 
 
 # ----------------------------------------------------------------------------------
@@ -982,20 +917,20 @@ def action_ids(code, encoding, n_actions):
 
 
 def softmax(logits):
-    """(..., C) -> probabilities (..., C), shifted by the max for stability."""
-    z = np.exp(logits - logits.max(-1, keepdims=True))
-    return z / z.sum(-1, keepdims=True)
+    """logits (C, ...) -> probabilities (C, ...) over axis 0, shifted by the max for stability."""
+    z = np.exp(logits - logits.max(axis=0))
+    return z / z.sum(axis=0)
 
 
 def cross_entropy(logits, targets):
-    """Mean cross-entropy of logits (N, C) against integer targets (N,). -> (loss, dlogits)"""
-    N = len(targets)
-    z = logits - logits.max(-1, keepdims=True)
-    log_p = z - np.log(np.exp(z).sum(-1, keepdims=True))            # (N, C)
-    loss = float(-log_p[np.arange(N), targets].mean())
-    d = np.exp(log_p)
-    d[np.arange(N), targets] -= 1.0
-    return loss, d / N
+    """Mean cross-entropy of logits (C, N) against integer targets (N,). -> (loss, dlogits (C, N))"""
+    cols = np.arange(len(targets))
+    z = logits - logits.max(axis=0)
+    log_p = z - np.log(np.exp(z).sum(axis=0))                       # (C, N)
+    loss = float(-log_p[targets, cols].mean())
+    d = np.exp(log_p)                                                # softmax - onehot(target)
+    d[targets, cols] -= 1.0
+    return loss, d / len(targets)
 
 
 class SMAWMOpponent(SMAWM):
@@ -1031,28 +966,28 @@ class SMAWMOpponent(SMAWM):
 
     # --- the joint loss -------------------------------------------------------------
 
-    def _opp_forward(self, s_flat):
-        """s (B, K*D) -> logits (B, K-1, n_actions), cache"""
-        logits, cache = self.opp.forward(self.P, s_flat)
-        return logits.reshape(len(s_flat), len(self.others), self.cfg.n_actions), cache
+    def _opp_forward(self, s):
+        """s (K*D, B) -> logits (C, K-1, B), cache"""
+        logits, cache = self.opp.forward(self.P, s)                       # ((K-1)*C, B), other-major
+        return logits.reshape(len(self.others), self.cfg.n_actions, -1).transpose(1, 0, 2), cache
 
     def _forward(self, obs, a, next_obs):
         """As SMAWM._forward; the cross-entropy term is left in self._ce (evaluate() and
         the best-epoch choice keep seeing the world model's two MSEs)."""
         recon, pred, cache = super()._forward(obs, a, next_obs)
-        s_flat = cache[4]
-        logits, c_opp = self._opp_forward(s_flat)                         # (B, K-1, C)
-        targets = action_ids(a[self.others], self.cfg.action_encoding, self.cfg.n_actions).T  # (B, K-1)
-        ce, d_logits = cross_entropy(logits.reshape(-1, self.cfg.n_actions), targets.reshape(-1))
-        self._ce = ce
-        return recon, pred, (*cache, c_opp, d_logits)
+        logits, cache["opp"] = self._opp_forward(cache["s"])              # (C, K-1, B)
+        code = a[:, self.others].transpose(1, 2, 0)                       # (K-1, B, A)
+        targets = action_ids(code, self.cfg.action_encoding, self.cfg.n_actions)   # (K-1, B)
+        C = self.cfg.n_actions
+        self._ce, cache["d_logits"] = cross_entropy(logits.reshape(C, -1), targets.reshape(-1))
+        return recon, pred, cache
 
     def _loss(self, obs, a, next_obs):
         self.P.zero_grad()
         recon, pred, cache = self._forward(obs, a, next_obs)
-        w = self.ocfg.weight
-        d_logits = (w * cache[-1]).reshape(len(obs), -1)                  # (B, (K-1)*C)
-        extra_ds = self.opp.backward(self.P, d_logits, cache[-2])          # (B, K*D)
+        w, C, B = self.ocfg.weight, self.cfg.n_actions, obs.shape[1]
+        d_logits = (w * cache["d_logits"]).reshape(C, -1, B).transpose(1, 0, 2)   # (K-1, C, B)
+        extra_ds = self.opp.backward(self.P, d_logits.reshape(-1, B), cache["opp"])  # (K*D, B)
         self._backward(cache, extra_ds=extra_ds)
         return recon + pred + w * self._ce, recon, pred
 
@@ -1067,15 +1002,16 @@ class SMAWMOpponent(SMAWM):
 
     def opponent_probs(self, s):
         """s (B, K*D) -> (B, K-1, n_actions): the predicted action distribution of each other agent"""
-        return softmax(self._opp_forward(self._check_state(s))[0])
+        logits, _ = self._opp_forward(self._check_state(s).T)            # (C, K-1, B)
+        return softmax(logits).transpose(2, 1, 0)
 
     def predict_actions(self, obs):
         """obs (B, obs_dim) -> the most likely action of each other agent (B, K-1)"""
         return self.opponent_probs(self.encode(obs)).argmax(-1)
 
     def _joint_code(self, s, learner_action, others, rng):
-        """The transition's action input (K, B, A) from the learner's action ids (B,)
-        and the others' predicted (or "none") actions."""
+        """The transition's action input (A, K, B) from s (B, K*D), the learner's action
+        ids (B,) and the others' predicted (or "none") actions."""
         cfg, B = self.cfg, len(s)
         if others not in OTHERS_MODES:
             raise ValueError(f"others: expected one of {OTHERS_MODES}, got {others!r}")
@@ -1084,7 +1020,7 @@ class SMAWMOpponent(SMAWM):
         if others == "none":
             code[self.others] = action_code(np.zeros(B, np.int64), cfg.action_encoding, cfg.n_actions,
                                             self.P.dtype)
-            return code
+            return code.transpose(2, 0, 1)
         p = self.opponent_probs(s).transpose(1, 0, 2)                     # (K-1, B, C)
         if others == "sample":
             if not isinstance(rng, np.random.Generator):
@@ -1095,7 +1031,7 @@ class SMAWMOpponent(SMAWM):
         else:      # expected one-hot, pushed through the (linear) action code
             table = action_code(np.arange(cfg.n_actions), cfg.action_encoding, cfg.n_actions, self.P.dtype)
             code[self.others] = p @ table                                   # (K-1, B, A)
-        return code
+        return code.transpose(2, 0, 1)                                      # (A, K, B)
 
     def transition_learner(self, s, learner_action, others="expected", rng=None):
         """One step knowing only the learner's action: s (B, K*D), learner_action (B,) ints
@@ -1103,10 +1039,7 @@ class SMAWMOpponent(SMAWM):
         or "sample", with rng) or held at "none"."""
         s = self._check_state(s)
         learner_action = _check_actions(learner_action, "learner_action", (len(s),), self.cfg.n_actions)
-        delta_s, _ = self._transition_forward(self._to_nodes(s), self._joint_code(s, learner_action, others, rng))
-        s_next = empty_feature_major(s.shape, s.dtype)
-        np.add(self._to_nodes(s), delta_s, out=self._to_nodes(s_next))
-        return s_next
+        return self._step(s.T, self._joint_code(s, learner_action, others, rng))[0].T
 
     def _check_rollout(self, obs0, learner_actions):
         obs0 = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype)
@@ -1253,18 +1186,18 @@ def split_episodes(n_episodes, val_fraction, rng):
 
 
 class _Batches:
-    """Transitions stored feature-major (obs as (obs_dim, N), actions encoded as (A, K, N)),
-    so every minibatch comes out in the memory order the layers are fastest in."""
+    """Transitions stored as columns, as the models take them: obs (obs_dim, N), the
+    actions encoded (A, K, N), next_obs (obs_dim, N)."""
 
     def __init__(self, obs, actions, next_obs, cfg, dtype):
         self.n = len(obs)
         self.obs_cols = np.ascontiguousarray(obs.T, dtype=dtype)                      # (obs_dim, N)
         self.next_cols = np.ascontiguousarray(next_obs.T, dtype=dtype)                # (obs_dim, N)
-        self.a_cols = np.ascontiguousarray(encode_actions(actions, cfg, dtype).transpose(2, 0, 1))  # (A, K, N)
+        self.a_cols = np.ascontiguousarray(encode_actions(actions, cfg, dtype))      # (A, K, N)
 
     def get(self, idx):
-        """-> obs (b, obs_dim), a (K, b, A), next_obs (b, obs_dim), all views of fresh gathers"""
-        return self.obs_cols[:, idx].T, self.a_cols[:, :, idx].transpose(1, 2, 0), self.next_cols[:, idx].T
+        """-> obs (obs_dim, b), a (A, K, b), next_obs (obs_dim, b)"""
+        return self.obs_cols[:, idx], self.a_cols[:, :, idx], self.next_cols[:, idx]
 
     def chunks(self, size):
         for start in range(0, self.n, size):
@@ -1276,8 +1209,8 @@ def evaluate(model, batches, chunk=8192):
     recon = pred = 0.0
     for obs, a, next_obs in batches.chunks(chunk):
         r, p, _ = model._forward(obs, a, next_obs)
-        recon += r * len(obs)
-        pred += p * len(obs)
+        recon += r * obs.shape[1]
+        pred += p * obs.shape[1]
     recon, pred = recon / batches.n, pred / batches.n
     return recon + pred, recon, pred
 
@@ -1373,7 +1306,8 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
                 clip_grad_norm(model.P, tcfg.max_grad_norm)
             opt.step()
             opt.lr *= decay
-            sums += (len(o) * total, len(o) * recon, len(o) * pred)
+            b = o.shape[1]
+            sums += (b * total, b * recon, b * pred)
             step += 1
         check_finite(model.P.flat, f"{run_name}: {what} parameters", step)
         tr = sums / train.n

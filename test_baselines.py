@@ -37,17 +37,17 @@ def lstm_io_params(B, I, H, T=None, seed=2):
     """LSTM weights plus the inputs and the incoming state as 'parameters', so grad_check
     also checks dx, dh_prev and dc_prev."""
     r = rng(seed)
-    x_shape = (B, I) if T is None else (B, T, I)
-    P = Params(merge_shapes(bl.lstm_shapes(I, H), {"x": x_shape, "h0": (B, H), "c0": (B, H)}), np.float64)
+    x_shape = (I, B) if T is None else (I, T, B)        # columns: one per sequence
+    P = Params(merge_shapes(bl.lstm_shapes(I, H), {"x": x_shape, "h0": (H, B), "c0": (H, B)}), np.float64)
     bl.lstm_init(P, r)
-    P["x"], P["h0"], P["c0"] = r.standard_normal(x_shape), r.uniform(-1, 1, (B, H)), r.standard_normal((B, H))
+    P["x"], P["h0"], P["c0"] = r.standard_normal(x_shape), r.uniform(-1, 1, (H, B)), r.standard_normal((H, B))
     return P, r
 
 
 def test_lstm_step_gradients():
     B, I, H = 4, 8, 10
     P, r = lstm_io_params(B, I, H)
-    wh, wc = r.standard_normal((B, H)), r.standard_normal((B, H))   # loss = <wh, h'> + <wc, c'>
+    wh, wc = r.standard_normal((H, B)), r.standard_normal((H, B))   # loss = <wh, h'> + <wc, c'>
 
     def f(P):
         h, c, cache = bl.lstm_step_forward(P["x"], P["h0"], P["c0"], P)
@@ -64,9 +64,9 @@ def test_bptt_gradients_through_the_carried_cell():
     # and the final cell, so gradients must travel back through c across every step.
     B, I, H, T = 3, 8, 10, 7
     P, r = lstm_io_params(B, I, H, T, seed=3)
-    wh = r.standard_normal((B, T, H)) * (r.random((1, T, 1)) < 0.6)   # only some time steps
+    wh = r.standard_normal((H, T, B)) * (r.random((1, T, 1)) < 0.6)   # only some time steps
     wh[:, 0] = 0                                                      # not the first: depth > 1
-    wc = r.standard_normal((B, H))
+    wc = r.standard_normal((H, B))
 
     def f(P):
         hs, (_, c_T), caches = bl.lstm_sequence_forward(P["x"], P["h0"], P["c0"], P)
@@ -149,7 +149,7 @@ def test_nll_finite_for_extreme_logits_and_tiny_sigma(dtype):
     b = np.zeros(K * (1 + 2 * D))
     b[:K] = [1e4, -1e4, 0.0]                       # extreme mixture logits
     b[K + K * D:] = -1e4                           # raw log std: sigma would be exp(-1e4) = 0
-    P[f"{bl.HEAD}.b"] = b
+    P[f"{bl.HEAD}.b"] = b[:, None]                 # a column (out, 1)
     h = np.zeros((B, cfg.hidden), dtype)
     target = np.full((B, D), 3.0, dtype)           # far from every mean (0): the worst case
     logits, mu, log_std, cache = bl.mdn_head_forward(h, P, cfg)
@@ -277,7 +277,9 @@ def test_online_features_equal_the_sequence_forward(encoding):
     def batched(o, a):
         z = wm.encode(o)                                               # (b, T, 5)
         zeros = np.zeros((len(o), 10), np.float32)
-        hs, _, _ = bl.lstm_sequence_forward(bl.mdrnn_inputs(z, a, wm.mdrnn.cfg), zeros, zeros, wm.mdrnn.P)
+        xs = bl.mdrnn_inputs(z, a, wm.mdrnn.cfg).transpose(2, 1, 0)   # the LSTM's columns (I, T, b)
+        hs, _, _ = bl.lstm_sequence_forward(xs, zeros.T, zeros.T, wm.mdrnn.P)
+        hs = hs.transpose(2, 1, 0)                                     # (b, T, 10)
         h_before = np.concatenate([zeros[:, None], hs[:, :-1]], axis=1)   # h_t: before reading (z_t, a_t)
         return np.concatenate([z, h_before], axis=-1)
 

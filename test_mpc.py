@@ -42,11 +42,11 @@ def test_joint_loss_with_opponent_term_grad_check(encoding):
 
 def test_cross_entropy_value_and_gradient():
     rng = np.random.default_rng(0)
-    logits, y = rng.standard_normal((6, 5)), rng.integers(0, 5, 6)
+    logits, y = rng.standard_normal((5, 6)), rng.integers(0, 5, 6)      # (C, N)
     loss, d = smawm.cross_entropy(logits, y)
-    p = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
-    assert loss == pytest.approx(-np.log(p[np.arange(6), y]).mean(), rel=1e-12)
-    P = smawm.Params({"z": (6, 5)}, np.float64)
+    p = np.exp(logits) / np.exp(logits).sum(0)
+    assert loss == pytest.approx(-np.log(p[y, np.arange(6)]).mean(), rel=1e-12)
+    P = smawm.Params({"z": (5, 6)}, np.float64)
     P["z"] = logits
     errors = grad_check(lambda P: (lambda l, g: (l, {"z": g}))(*smawm.cross_entropy(P["z"], y)), P)
     assert errors["z"] < GRAD_TOL
@@ -86,7 +86,7 @@ def test_transition_modes_and_bad_input():
     # the probability-weighted mean of the codes
     code = model._joint_code(s, act[:, 1], "expected", None)
     p = model.opponent_probs(s)
-    np.testing.assert_allclose(code[model.others][..., 0].T, (p * (np.arange(5) - 2) / 2).sum(-1), rtol=1e-12)
+    np.testing.assert_allclose(code[0, model.others].T, (p * (np.arange(5) - 2) / 2).sum(-1), rtol=1e-12)
     s1 = model.transition_learner(s, act[:, 1], "sample", np.random.default_rng(9))
     s2 = model.transition_learner(s, act[:, 1], "sample", np.random.default_rng(9))
     np.testing.assert_array_equal(s1, s2)

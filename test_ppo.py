@@ -93,10 +93,10 @@ def make_batch(net, P, rng, N=64):
     """A float64 batch whose old policy / old values are offset from the current ones,
     so that both sides of every clip are visited."""
     f = rng.standard_normal((N, net.obs_dim))
-    logits, v, _ = net.forward(P, f)
+    logits, v, _ = net.forward(P, f.T)                         # (A, N), (N,)
     logp, _ = ppo.log_softmax(logits)
     a = rng.integers(0, net.n_actions, N)
-    return {"feat": f, "action": a, "logp": logp[np.arange(N), a] + rng.normal(0, 0.4, N),
+    return {"feat": f, "action": a, "logp": logp[a, np.arange(N)] + rng.normal(0, 0.4, N),
             "value": v + rng.normal(0, 0.4, N), "adv": rng.standard_normal(N) + 0.3,
             "ret": v + rng.standard_normal(N)}
 
@@ -112,7 +112,7 @@ def test_ppo_loss_grad_check(clip_vloss):
     _, _, stats = ppo.ppo_loss(net, P, batch, cfg)
     assert 0.15 < stats["clipfrac"] < 0.85                # both sides of the ratio clip
     if clip_vloss:
-        v = net.forward(P, batch["feat"])[1]
+        v = net.forward(P, batch["feat"].T)[1]
         assert 0.15 < np.mean(np.abs(v - batch["value"]) > cfg.clip_coef) < 0.85
     errors = grad_check(lambda Q: ppo.ppo_loss(net, Q, batch, cfg)[:2], P)
     assert set(errors) == set(P.names())
@@ -128,10 +128,10 @@ def test_ppo_loss_forward_matches_the_textbook_formula():
     batch = make_batch(net, P, rng, N=32)
     loss, _, stats = ppo.ppo_loss(net, P, batch, cfg)
     # One sample at a time, as the paper writes it: L = -min(r A, clip(r) A) ...
-    logits, v, _ = net.forward(P, batch["feat"])
+    logits, v, _ = net.forward(P, batch["feat"].T)
     total, c = 0.0, cfg.clip_coef
     for i in range(32):
-        p = np.exp(logits[i] - logits[i].max())
+        p = np.exp(logits[:, i] - logits[:, i].max())
         p /= p.sum()
         r = p[batch["action"][i]] / np.exp(batch["logp"][i])
         A = batch["adv"][i]
@@ -172,10 +172,10 @@ def test_advantages_are_normalized_per_minibatch_by_the_exact_formula():
 
 def test_sample_categorical_frequencies():
     rng = np.random.default_rng(3)
-    p = np.tile(np.array([0.1, 0.2, 0.3, 0.4, 0.0], np.float32), (200_000, 1))
+    p = np.tile(np.array([[0.1], [0.2], [0.3], [0.4], [0.0]], np.float32), (1, 200_000))   # (A, N)
     a = ppo.sample_categorical(p, rng)
     freq = np.bincount(a, minlength=5) / len(a)
-    assert np.abs(freq - p[0]).max() < 0.004              # ~4 standard errors
+    assert np.abs(freq - p[:, 0]).max() < 0.004           # ~4 standard errors
     assert freq[4] == 0
 
 
@@ -365,7 +365,7 @@ def test_evaluate_acts_greedily_by_default():
     must play the argmax."""
     net = ppo.ActorCritic(2, (4,), 5, rng=np.random.default_rng(31))
     out = f"actor.{net.actor.n_layers - 1}"
-    net.P[out + ".W"], net.P[out + ".b"] = 0.0, [1.0, 0.9, 0.9, 0.9, 0.9]
+    net.P[out + ".W"], net.P[out + ".b"] = 0.0, [[1.0], [0.9], [0.9], [0.9], [0.9]]   # b: a column
     made = []
 
     def factory(n):

@@ -41,19 +41,19 @@ def layer_check(forward, backward, x, params, rng):
     return grad_check(f, P)
 
 
-def test_linear_grad_check_on_3d_input():
+def test_linear_grad_check():
     rng = np.random.default_rng(0)
-    x = rng.standard_normal((4, 3, 6))                    # (B, K, I): extra leading axes
+    x = rng.standard_normal((6, 12))                      # (I, N): one column per example
     errors = layer_check(linear_forward, linear_backward, x,
-                         [rng.standard_normal((6, 5)), rng.standard_normal(5)], rng)
+                         [rng.standard_normal((5, 6)), rng.standard_normal((5, 1))], rng)
     assert max(errors.values()) < GRAD_TOL, errors
 
 
-@pytest.mark.parametrize("shape", [(7, 10), (3, 4, 10)])
+@pytest.mark.parametrize("shape", [(10, 7), (10, 12)])
 def test_layernorm_grad_check(shape):
     rng = np.random.default_rng(1)
     errors = layer_check(layernorm_forward, layernorm_backward, rng.standard_normal(shape),
-                         [rng.uniform(0.5, 1.5, 10), rng.standard_normal(10)], rng)
+                         [rng.uniform(0.5, 1.5, (10, 1)), rng.standard_normal((10, 1))], rng)
     assert max(errors.values()) < GRAD_TOL, errors
 
 
@@ -77,11 +77,11 @@ def test_relu_values():
 def test_mlp_grad_check(norm, act):
     rng = np.random.default_rng(3)
     net = MLP("net", (6, 8, 7, 4), norm=norm, act=act)
-    shapes = dict(net.shapes(), x=(5, 2, 6))
+    shapes = dict(net.shapes(), x=(6, 10))
     P = Params(shapes, np.float64)
     net.init(P, rng)
-    P["x"] = rng.standard_normal((5, 2, 6))
-    R = rng.standard_normal((5, 2, 4))
+    P["x"] = rng.standard_normal((6, 10))                 # (in, N)
+    R = rng.standard_normal((4, 10))
 
     def f(P):
         P.zero_grad()
@@ -104,12 +104,12 @@ def test_mse_loss_grad_check_and_value():
 
 
 def test_layers_give_the_same_values_in_any_memory_order():
-    """The kit stores activations feature-major for speed; C-ordered inputs must give the same numbers."""
+    """Inputs in C or Fortran memory order (a transposed batch-first array) give the same numbers."""
     rng = np.random.default_rng(5)
     net = MLP("m", (10, 10, 10, 7))
     P = Params(net.shapes(), np.float32)
     net.init(P, rng)
-    x = rng.standard_normal((300, 10)).astype(np.float32)
+    x = rng.standard_normal((10, 300)).astype(np.float32)
     out_c, cache_c = net.forward(P, x)
     out_f, cache_f = net.forward(P, np.asfortranarray(x))
     np.testing.assert_allclose(out_c, out_f, rtol=1e-6, atol=1e-6)
@@ -130,14 +130,14 @@ def test_layers_give_the_same_values_in_any_memory_order():
 def test_grad_check_catches_a_broken_backward():
     def broken_linear_backward(dout, cache):           # forgets the factor W in dx
         dx, dW, db = linear_backward(dout, cache)
-        return dout @ np.ones_like(cache[1]).T, dW, db
+        return np.ones_like(cache.W).T @ dout, dW, db
 
     def half_bias_backward(dout, cache):                # db off by a factor 2
         dx, dW, db = linear_backward(dout, cache)
         return dx, dW, 0.5 * db
 
     rng = np.random.default_rng(6)
-    x, W, b = rng.standard_normal((4, 3)), rng.standard_normal((3, 3)), rng.standard_normal(3)
+    x, W, b = rng.standard_normal((3, 4)), rng.standard_normal((3, 3)), rng.standard_normal((3, 1))
     good = layer_check(linear_forward, linear_backward, x, [W, b], rng)
     assert max(good.values()) < GRAD_TOL
     bad = layer_check(linear_forward, broken_linear_backward, x, [W, b], rng)
@@ -206,9 +206,9 @@ def test_orthogonal_init_is_orthogonal():
     net = MLP("pi", (6, 12, 5), norm=False, act="tanh")
     P = Params(net.shapes(), np.float64)
     net.init(P, rng, init="orthogonal", gains=np.sqrt(2.0), out_gain=0.01)
-    W0, W1 = P["pi.0.W"], P["pi.1.W"]                     # (6, 12): orthonormal rows; (12, 5): columns
-    np.testing.assert_allclose(W0 @ W0.T, 2.0 * np.eye(6), atol=1e-12)
-    np.testing.assert_allclose(W1.T @ W1, 1e-4 * np.eye(5), atol=1e-12)
+    W0, W1 = P["pi.0.W"], P["pi.1.W"]                     # (12, 6): orthonormal columns; (5, 12): rows
+    np.testing.assert_allclose(W0.T @ W0, 2.0 * np.eye(6), atol=1e-12)
+    np.testing.assert_allclose(W1 @ W1.T, 1e-4 * np.eye(5), atol=1e-12)
     assert np.all(P["pi.0.b"] == 0) and np.all(P["pi.1.b"] == 0)
 
 
@@ -374,12 +374,12 @@ def test_parameter_counts(total, breakdown, cfg):
 def test_action_encodings():
     actions = np.array([[0, 2, 4], [1, 3, 0]])                      # (B=2, K=3)
     index = smawm.encode_actions(actions, SMAWMConfig(), np.float32)
-    assert index.shape == (3, 2, 1) and index.dtype == np.float32     # agent axis first
-    np.testing.assert_array_equal(index[..., 0], [[-1, -0.5], [0, 0.5], [1, -1]])
+    assert index.shape == (1, 3, 2) and index.dtype == np.float32     # (A, K, B)
+    np.testing.assert_array_equal(index[0], [[-1, -0.5], [0, 0.5], [1, -1]])
     onehot = smawm.encode_actions(actions, SMAWMConfig(action_encoding="onehot"), np.float64)
-    assert onehot.shape == (3, 2, 5)
-    np.testing.assert_array_equal(onehot.argmax(-1), actions.T)
-    np.testing.assert_array_equal(onehot.sum(-1), 1)
+    assert onehot.shape == (5, 3, 2)
+    np.testing.assert_array_equal(onehot.argmax(0), actions.T)
+    np.testing.assert_array_equal(onehot.sum(0), 1)
 
 
 def test_transition_is_equivariant_to_relabelling_the_agents():
@@ -395,7 +395,7 @@ def test_transition_is_equivariant_to_relabelling_the_agents():
     # and the pair list: every ordered pair once, no self-pairs
     pairs = set(zip(model.sender.tolist(), model.receiver.tolist()))
     assert len(pairs) == 6 == len(model.sender) and all(i != j for i, j in pairs)
-    np.testing.assert_array_equal(model.sender[model.by_sender], np.repeat(np.arange(3), 2))
+    np.testing.assert_array_equal(model.receiver, np.repeat(np.arange(3), 2))     # sorted by receiver
 
 
 # ----------------------------------------------------------------------------------
@@ -655,7 +655,7 @@ def test_autoencoder_loss_grad_check_and_value():
     assert total == pytest.approx(((ae.decode(ae.encode(obs)) - obs) ** 2).mean(), rel=1e-12)
     assert ae.terms == {"recon": total}
     grads = {k: v.copy() for k, v in ae.P.grad.items()}
-    errors = grad_check(lambda P: (ae._forward(obs)[0], grads), ae.P)
+    errors = grad_check(lambda P: (ae._forward(obs.T)[0], grads), ae.P)
     assert set(errors) == set(ae.P.names())
     assert max(errors.values()) < GRAD_TOL, sorted(errors.items(), key=lambda kv: -kv[1])[:3]
 
@@ -685,7 +685,7 @@ def test_autoencoder_features_are_exactly_the_encoder_output(trained_ae):
     feats = fx(obs)
     fx.observe(np.zeros((6, 3), int))
     assert fx.dim == 15 and feats.shape == (6, 15) and feats.dtype == np.float32
-    np.testing.assert_array_equal(feats, ae.enc.forward(ae.P, obs)[0])
+    np.testing.assert_array_equal(feats, ae.enc.forward(ae.P, obs.T)[0].T)
     np.testing.assert_array_equal(fx(obs), feats)
 
 
