@@ -186,13 +186,15 @@ def softplus(x):
 
 
 def log_softmax(x):
-    x = x - x.max(axis=-1, keepdims=True)         # the shift makes exp safe for any logits
-    return x - np.log(np.exp(x).sum(axis=-1, keepdims=True))
+    """Over axis 0, the classes of each column."""
+    x = x - x.max(axis=0)                         # the shift makes exp safe for any logits
+    return x - np.log(np.exp(x).sum(axis=0))
 
 
 def logsumexp(x):
-    m = x.max(axis=-1, keepdims=True)
-    return (m + np.log(np.exp(x - m).sum(axis=-1, keepdims=True)))[..., 0]
+    """x (K, N) -> (N,), over axis 0."""
+    m = x.max(axis=0)
+    return m + np.log(np.exp(x - m).sum(axis=0))
 
 
 def split_episodes(n_episodes, val_fraction, seed):
@@ -461,70 +463,71 @@ def mdn_shapes(cfg, name=HEAD):
     return {f"{name}.W": (out, cfg.hidden), f"{name}.b": (out, 1)}
 
 
+MDNCache = namedtuple("MDNCache", "linear raw")
+
+
 def mdn_head_forward(h, P, cfg, base=None, name=HEAD):
-    """h (..., H) -> logits (..., K), mu (..., K, D), log_std (..., K, D), cache.
-    base (..., D), if given, is added to every component's mean (the residual head:
+    """h (H, N) -> logits (K, N), mu (K, D, N), log_std (K, D, N), cache.
+    base (D, N), if given, is added to every component's mean (the residual head:
     the head then predicts the change of z, and d mu / d out is still the identity)."""
     K, D = cfg.n_components, cfg.latent_dim
-    lead = h.shape[:-1]
-    out, lin_cache = linear_forward(h.reshape(-1, h.shape[-1]).T, P[f"{name}.W"], P[f"{name}.b"])
-    out = out.T.reshape(*lead, -1)                                    # the kit's columns, back to (..., out)
-    logits = out[..., :K]
-    mu = out[..., K:K + K * D].reshape(*lead, K, D)
+    out, lin_cache = linear_forward(h, P[f"{name}.W"], P[f"{name}.b"])   # (K + 2KD, N)
+    N = out.shape[1]
+    logits = out[:K]
+    mu = out[K:K + K * D].reshape(K, D, N)
     if base is not None:
-        mu = mu + base[..., None, :]
-    raw = out[..., K + K * D:].reshape(*lead, K, D) - LOG_STD_MIN
+        mu = mu + base
+    raw = out[K + K * D:].reshape(K, D, N) - LOG_STD_MIN
     log_std = LOG_STD_MIN + softplus(raw)                             # smooth floor: finite NLL, live gradient
-    return logits, mu, log_std, (lin_cache, raw)
+    return logits, mu, log_std, MDNCache(lin_cache, raw)
 
 
 def mdn_head_backward(dlogits, dmu, dlog_std, cache, P, name=HEAD):
-    """-> dh (..., H); the head's W and b gradients are ADDED into P.grad."""
-    lin_cache, raw = cache
-    lead = dlogits.shape[:-1]
-    draw = dlog_std * sigmoid(raw)                                    # softplus' = sigmoid
-    dout = np.concatenate([dlogits, dmu.reshape(*lead, -1), draw.reshape(*lead, -1)], axis=-1)
-    dh, dW, db = linear_backward(dout.reshape(-1, dout.shape[-1]).T, lin_cache)
+    """-> dh (H, N); the head's W and b gradients are ADDED into P.grad."""
+    N = dlogits.shape[1]
+    draw = dlog_std * sigmoid(cache.raw)                              # softplus' = sigmoid
+    dout = np.concatenate([dlogits, dmu.reshape(-1, N), draw.reshape(-1, N)])   # (K + 2KD, N)
+    dh, dW, db = linear_backward(dout, cache.linear)
     P.grad[f"{name}.W"] += dW
     P.grad[f"{name}.b"] += db
-    return dh.T.reshape(*lead, -1)
+    return dh
 
 
 def mixture_mean(logits, mu):
-    """sum_k pi_k mu_k: (..., K), (..., K, D) -> (..., D)"""
+    """sum_k pi_k mu_k: (K, N), (K, D, N) -> (D, N)"""
     pi = np.exp(log_softmax(logits))
-    return (pi[..., None] * mu).sum(axis=-2)
+    return (pi[:, None] * mu).sum(axis=0)
 
 
 def mdn_loss(logits, mu, log_std, target, kind):
-    """The mixture's loss against target (..., D). -> loss, (dlogits, dmu, dlog_std)
+    """The mixture's loss against target (D, N). -> loss, (dlogits, dmu, dlog_std)
 
     "mse": MSE(sum_k pi_k mu_k, target), mean over every element; log_std gets no gradient.
-    "nll": -log sum_k pi_k N(target; mu_k, diag(std_k^2)), mean over the leading axes,
+    "nll": -log sum_k pi_k N(target; mu_k, diag(std_k^2)), mean over the N columns,
            through log-softmax and log-sum-exp so no probability is ever exponentiated
            on its own (a tiny std or extreme logits would underflow or overflow it).
     """
-    log_pi = log_softmax(logits)                                      # (..., K)
+    log_pi = log_softmax(logits)                                      # (K, N)
     pi = np.exp(log_pi)
     if kind == "mse":
-        mean = (pi[..., None] * mu).sum(axis=-2)                      # (..., D)
+        mean = (pi[:, None] * mu).sum(axis=0)                         # (D, N)
         loss, dmean = mse_loss(mean, target)
-        dmu = pi[..., None] * dmean[..., None, :]                     # (..., K, D)
-        dpi = (dmean[..., None, :] * mu).sum(axis=-1)                 # (..., K)
-        dlogits = pi * (dpi - (pi * dpi).sum(axis=-1, keepdims=True)) # softmax backward
+        dmu = pi[:, None] * dmean                                     # (K, D, N)
+        dpi = (dmean * mu).sum(axis=1)                                # (K, N)
+        dlogits = pi * (dpi - (pi * dpi).sum(axis=0))                 # softmax backward
         return loss, (dlogits, dmu, np.zeros_like(log_std))
     if kind == "nll":
         inv_std = np.exp(-log_std)
-        u = (target[..., None, :] - mu) * inv_std                     # (..., K, D) standardized error
-        log_n = (-0.5 * u * u - log_std).sum(axis=-1) - 0.5 * LOG_2PI * mu.shape[-1]   # (..., K)
+        u = (target - mu) * inv_std                                   # (K, D, N) standardized error
+        log_n = (-0.5 * u * u - log_std).sum(axis=1) - 0.5 * LOG_2PI * mu.shape[1]   # (K, N)
         s = log_pi + log_n                                            # log pi_k N_k
-        log_p = logsumexp(s)                                          # (...,)
+        log_p = logsumexp(s)                                          # (N,)
         n = log_p.size
-        resp = np.exp(s - log_p[..., None])                           # posterior responsibility r_k
+        resp = np.exp(s - log_p)                                      # posterior responsibility r_k
         dlog_n = -resp / n                                            # d loss / d log N_k
         dlogits = (pi - resp) / n
-        dmu = dlog_n[..., None] * u * inv_std
-        dlog_std = dlog_n[..., None] * (u * u - 1.0)
+        dmu = dlog_n[:, None] * u * inv_std
+        dlog_std = dlog_n[:, None] * (u * u - 1.0)
         return float(-log_p.mean()), (dlogits, dmu, dlog_std)
     raise ValueError(f"kind: expected 'mse' or 'nll', got {kind!r}")
 
@@ -546,6 +549,12 @@ def init_mdrnn(cfg, rng, dtype=np.float32):
     return P
 
 
+def time_major_columns(x):
+    """(B, T, F) -> (F, T*B): one column per (t, b), in the order of the LSTM's hs (H, T, B)."""
+    B, T, F = x.shape
+    return x.transpose(2, 1, 0).reshape(F, T * B)
+
+
 def mdrnn_inputs(z, actions, cfg):
     """z (B, T, L), actions (B, T, n_agents) ids -> the LSTM's inputs [z_t, a_t] (B, T, input_dim)"""
     return np.concatenate([z, encode_actions(actions, cfg, z.dtype)], axis=-1)
@@ -562,14 +571,14 @@ def mdrnn_loss(P, z, actions, z_next, cfg, state=None, kind=None):
     if state is None:
         state = (np.zeros((B, cfg.hidden), z.dtype), np.zeros((B, cfg.hidden), z.dtype))
     xs = mdrnn_inputs(z, actions, cfg).transpose(2, 1, 0)           # (I, T, B), the LSTM's columns
-    h0, c0 = state[0].T, state[1].T                                  # (H, B)
-    hs, (h, c), lstm_caches = lstm_sequence_forward(xs, h0, c0, P)   # (H, T, B): h_{t+1}
-    hs = hs.transpose(2, 1, 0)                                       # (B, T, H)
-    logits, mu, log_std, head_cache = mdn_head_forward(hs, P, cfg, z if cfg.residual else None)
-    loss, (dlogits, dmu, dlog_std) = mdn_loss(logits, mu, log_std, z_next, kind or cfg.loss)
+    hs, (h, c), lstm_caches = lstm_sequence_forward(xs, state[0].T, state[1].T, P)   # (H, T, B): h_{t+1}
+    H, T, _ = hs.shape
+    base = time_major_columns(z) if cfg.residual else None          # (L, T*B)
+    logits, mu, log_std, head_cache = mdn_head_forward(hs.reshape(H, -1), P, cfg, base)
+    loss, grads = mdn_loss(logits, mu, log_std, time_major_columns(z_next), kind or cfg.loss)
     P.zero_grad()
-    dhs = mdn_head_backward(dlogits, dmu, dlog_std, head_cache, P)   # (B, T, H)
-    lstm_sequence_backward(dhs.transpose(2, 1, 0), lstm_caches, P)
+    dhs = mdn_head_backward(*grads, head_cache, P)                   # (H, T*B)
+    lstm_sequence_backward(dhs.reshape(H, T, B), lstm_caches, P)
     return loss, P.grad, (h.T, c.T)
 
 
@@ -586,9 +595,9 @@ class MDRNN:
         return h.T, c.T
 
     def predict_mean(self, h, z):
-        """h (..., H): the state after reading z_t (..., L) -> the mixture mean of z_{t+1} (..., L)"""
-        logits, mu, _, _ = mdn_head_forward(h, self.P, self.cfg, z if self.cfg.residual else None)
-        return mixture_mean(logits, mu)
+        """h (B, H): the state after reading z_t (B, L) -> the mixture mean of z_{t+1} (B, L)"""
+        logits, mu, _, _ = mdn_head_forward(h.T, self.P, self.cfg, z.T if self.cfg.residual else None)
+        return mixture_mean(logits, mu).T
 
 
 def mdrnn_evaluate(mdrnn, z, actions, z_next):
@@ -598,9 +607,9 @@ def mdrnn_evaluate(mdrnn, z, actions, z_next):
     B = z.shape[0]
     zeros = np.zeros((cfg.hidden, B), z.dtype)
     hs, _, _ = lstm_sequence_forward(mdrnn_inputs(z, actions, cfg).transpose(2, 1, 0), zeros, zeros, mdrnn.P)
-    hs = hs.transpose(2, 1, 0)                                       # (B, T, H)
-    logits, mu, log_std, _ = mdn_head_forward(hs, mdrnn.P, cfg, z if cfg.residual else None)
-    out = {kind: mdn_loss(logits, mu, log_std, z_next, kind)[0] for kind in ("mse", "nll")}
+    base = time_major_columns(z) if cfg.residual else None
+    logits, mu, log_std, _ = mdn_head_forward(hs.reshape(cfg.hidden, -1), mdrnn.P, cfg, base)
+    out = {kind: mdn_loss(logits, mu, log_std, time_major_columns(z_next), kind)[0] for kind in ("mse", "nll")}
     out["loss"] = out[cfg.loss]
     return out
 

@@ -201,8 +201,10 @@ def sample_categorical(p, rng):
 
 class ActorCritic:
     """Separate actor and critic MLPs over the features (no shared trunk, as CleanRL):
-        actor:  f (N, dim) -> tanh h -> tanh h -> logits (N, n_actions)
-        critic: f (N, dim) -> tanh h -> tanh h -> V (N,)
+        actor:  F (dim, N) -> tanh h -> tanh h -> logits (n_actions, N)
+        critic: F (dim, N) -> tanh h -> tanh h -> V (N,)
+    forward / backward work on columns, as smawm's kit; value and act take (B, dim)
+    batch-first features, as the rollout stores them.
     Orthogonal init with gain sqrt(2) in hidden layers, 0.01 on the policy head (an
     almost uniform initial policy) and 1 on the value head. The arrays live in
     self.P (one flat vector); forward/backward take P explicitly so that a float64

@@ -1,7 +1,13 @@
 """smawm.py -- a hand-written NumPy layer kit, and the SMAWM world model built on it.
 
+The array convention, for the kit and every model built on it (here, baselines.py,
+ppo.py): an activation is (features, batch), one COLUMN per example, as in the
+deeplearning.ai course. A Linear layer is Z = W @ X + b with W (out, in) and b (out, 1).
+Only the models' public methods take and return batch-first arrays, (B, obs_dim) and
+so on: they transpose at the door.
+
 Part 1, the kit. Every layer is a pair of plain functions in the style of CS231n's
-layers.py: `*_forward(x, ...)` returns `(out, cache)` and `*_backward(dout, cache)`
+layers.py: `*_forward(X, ...)` returns `(out, cache)` and `*_backward(dout, cache)`
 returns the gradients of the input and of the layer's parameters. On top of them:
 
   Params     named parameter arrays that are views into ONE flat vector, with a
@@ -14,7 +20,7 @@ returns the gradients of the input and of the layer's parameters. On top of them
 
 Part 2, SMAWM (Structured Multi-Agent World Models, below the kit). The learner's
 observation o_t (10 values) is encoded into K = 3 agent slots of D = 5 values each,
-s_t (B, K, D); a one-round graph neural network over all ordered agent pairs predicts
+s_t (K*D, B); a one-round graph neural network over all ordered agent pairs predicts
 every slot's change from the joint action, delta_s_t = T(s_t, a_t); a decoder maps a
 state back to an observation. Encoder, transition and decoder are trained jointly on
 
@@ -46,17 +52,12 @@ FORMAT_VERSION = 3     # of the parameter files written by save_params (3: W sto
 
 
 # ----------------------------------------------------------------------------------
-# Layers: forward returns (out, cache); backward takes (dout, cache).
+# Layers: forward returns (out, cache); backward takes (dout, cache). Every array is
+# 2-D, (features, N), N the batch (see the module docstring).
 #
-# The one array convention of this file (and of baselines.py and ppo.py): an
-# activation is a 2-D array (features, batch), one COLUMN per example, as in the
-# deeplearning.ai course. A Linear layer is then Z = W @ X + b with W (out, in) and
-# b (out, 1), and its backward is three matrix products. The public APIs of the
-# models still take and return (batch, features) arrays: they transpose at the door.
-#
-# The convention also suits NumPy here: our layers are narrow (10 features) and the
-# batches long, and a C-ordered (F, N) array keeps each feature's N values side by
-# side, so elementwise loops and the LayerNorm means (over axis 0) run N long.
+# Columns also suit NumPy here: our layers are narrow (10 features) and the batches
+# long, and a C-ordered (F, N) array keeps each feature's N values side by side, so
+# elementwise loops and the LayerNorm means over axis 0 run N long.
 # ----------------------------------------------------------------------------------
 
 LinearCache = namedtuple("LinearCache", "X W")
@@ -413,8 +414,11 @@ def load_params(path, kind, config):
             flat = f["flat"]
     except Exception as e:      # a truncated zip, a missing key, bad JSON ...
         raise ValueError(f"{path}: not a readable parameter file ({type(e).__name__}: {e})") from None
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: format version {meta.get('format_version')!r}, expected {FORMAT_VERSION}")
+    version = meta.get("format_version")
+    if version != FORMAT_VERSION:
+        older = isinstance(version, int) and version < FORMAT_VERSION
+        hint = " (an older file, whose weights are stored (in, out): train the model again)" if older else ""
+        raise ValueError(f"{path}: format version {version!r}, expected {FORMAT_VERSION}{hint}")
     if meta.get("kind") != kind:
         raise ValueError(f"{path}: holds a {meta.get('kind')!r} model, expected {kind!r}")
     want = json.loads(json.dumps(config, sort_keys=True))
@@ -476,7 +480,7 @@ def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
 # Part 2: SMAWM, the structured multi-agent world model
 # ==================================================================================
 #
-#   o_t (B, 10) --encoder--> s_t (B, K, D)          one D-vector per agent slot
+#   o_t (10, B) --encoder--> s_t (K*D, B)          one D-vector per agent slot
 #   e_ij      = f_edge([s_i, s_j])                  every ordered pair i != j
 #   delta_s_j = f_node([s_j, a_j, sum_{i != j} e_ij])
 #   s_{t+1}   = s_t + delta_s_t
@@ -595,7 +599,7 @@ def smawm_decoder(cfg):
 class Autoencoder:
     """SMAWM's encoder and decoder on their own, trained on reconstruction alone:
 
-        s_t = enc(o_t)  (B, K*D),    loss = MSE(o_t, dec(s_t))
+        s_t = enc(o_t)  (K*D, B),    loss = MSE(o_t, dec(s_t))
 
     A control for SMAWM: the same networks of the same sizes (an SMAWMConfig's obs_dim,
     hidden, n_agents and latent_dim; its transition fields are unused), by default

@@ -87,12 +87,12 @@ def test_mixture_head_gradients(kind, residual):
     cfg = bl.MDRNNConfig(residual=residual)
     r = rng(4)
     B, T = 3, 4
-    P = Params(merge_shapes(bl.mdn_shapes(cfg), {"h": (B, T, cfg.hidden)}), np.float64)
+    P = Params(merge_shapes(bl.mdn_shapes(cfg), {"h": (cfg.hidden, B * T)}), np.float64)   # columns
     P[f"{bl.HEAD}.W"] = r.standard_normal(P[f"{bl.HEAD}.W"].shape) * 0.5
     P[f"{bl.HEAD}.b"] = r.standard_normal(P[f"{bl.HEAD}.b"].shape) * 0.5
-    P["h"] = r.uniform(-1, 1, (B, T, cfg.hidden))
-    base = r.standard_normal((B, T, cfg.latent_dim)) if residual else None
-    target = r.standard_normal((B, T, cfg.latent_dim))
+    P["h"] = r.uniform(-1, 1, (cfg.hidden, B * T))
+    base = r.standard_normal((cfg.latent_dim, B * T)) if residual else None
+    target = r.standard_normal((cfg.latent_dim, B * T))
 
     def f(P):
         logits, mu, log_std, cache = bl.mdn_head_forward(P["h"], P, cfg, base)
@@ -124,17 +124,18 @@ def test_whole_mdrnn_window_gradients(kind, encoding):
 # ----------------------------------------------------------------------------------
 
 def direct_nll(logits, mu, log_std, target):
-    """The mixture NLL the naive way (fine for moderate values), float64."""
-    pi = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+    """The mixture NLL the naive way (fine for moderate values), float64. Columns:
+    logits (K, N), mu and log_std (K, D, N), target (D, N)."""
+    pi = np.exp(logits) / np.exp(logits).sum(0)
     std = np.exp(log_std)
-    dens = np.prod(np.exp(-0.5 * ((target[..., None, :] - mu) / std) ** 2) / (np.sqrt(2 * np.pi) * std), axis=-1)
-    return float(-np.log((pi * dens).sum(-1)).mean())
+    dens = np.prod(np.exp(-0.5 * ((target - mu) / std) ** 2) / (np.sqrt(2 * np.pi) * std), axis=1)
+    return float(-np.log((pi * dens).sum(0)).mean())
 
 
 def test_nll_matches_the_direct_formula():
     r = rng(6)
-    logits, mu = r.standard_normal((5, 3)), r.standard_normal((5, 3, 5))
-    log_std, target = r.uniform(-1, 0.5, (5, 3, 5)), r.standard_normal((5, 5))
+    logits, mu = r.standard_normal((3, 5)), r.standard_normal((3, 5, 5))     # K = 3, D = 5, N = 5
+    log_std, target = r.uniform(-1, 0.5, (3, 5, 5)), r.standard_normal((5, 5))
     loss, _ = bl.mdn_loss(logits, mu, log_std, target, "nll")
     assert loss == pytest.approx(direct_nll(logits, mu, log_std, target), rel=1e-10)
 
@@ -150,8 +151,8 @@ def test_nll_finite_for_extreme_logits_and_tiny_sigma(dtype):
     b[:K] = [1e4, -1e4, 0.0]                       # extreme mixture logits
     b[K + K * D:] = -1e4                           # raw log std: sigma would be exp(-1e4) = 0
     P[f"{bl.HEAD}.b"] = b[:, None]                 # a column (out, 1)
-    h = np.zeros((B, cfg.hidden), dtype)
-    target = np.full((B, D), 3.0, dtype)           # far from every mean (0): the worst case
+    h = np.zeros((cfg.hidden, B), dtype)
+    target = np.full((D, B), 3.0, dtype)           # far from every mean (0): the worst case
     logits, mu, log_std, cache = bl.mdn_head_forward(h, P, cfg)
     assert np.all(log_std >= bl.LOG_STD_MIN)
     loss, grads = bl.mdn_loss(logits, mu, log_std, target, "nll")
@@ -164,14 +165,15 @@ def test_nll_finite_for_extreme_logits_and_tiny_sigma(dtype):
     expect = D * (0.5 * (3.0 / s) ** 2 + bl.LOG_STD_MIN + 0.5 * bl.LOG_2PI)
     assert loss == pytest.approx(expect, rel=1e-3)
     # and the other extreme: logits -1e4 everywhere but one of -1e4 + 1 (all underflow naively)
-    loss2, _ = bl.mdn_loss(np.array([[-1e4, -1e4 + 1.0, -1e4]], dtype), mu[:1], log_std[:1], target[:1], "nll")
+    loss2, _ = bl.mdn_loss(np.array([[-1e4], [-1e4 + 1.0], [-1e4]], dtype), mu[..., :1], log_std[..., :1],
+                           target[:, :1], "nll")
     assert np.isfinite(loss2)
 
 
 def test_mse_loss_uses_the_mixture_mean():
-    logits = np.array([[0.0, np.log(3.0)]])                             # pi = (1/4, 3/4)
-    mu = np.array([[[1.0, 0.0], [5.0, 4.0]]])
-    loss, _ = bl.mdn_loss(logits, mu, np.zeros_like(mu), np.array([[4.0, 3.0]]), "mse")
+    logits = np.array([[0.0], [np.log(3.0)]])                           # pi = (1/4, 3/4), one column
+    mu = np.array([[[1.0], [0.0]], [[5.0], [4.0]]])                     # (K, D, N)
+    loss, _ = bl.mdn_loss(logits, mu, np.zeros_like(mu), np.array([[4.0], [3.0]]), "mse")
     assert loss == pytest.approx(0.0)                                   # mean = (4, 3)
 
 
@@ -301,9 +303,9 @@ def test_predict_open_loop():
     h = c = np.zeros((4, 10), np.float32)
     for t in range(5):
         h, c = wm.mdrnn.step(z, acts[:, t], h, c)
-        logits, mu, _, _ = bl.mdn_head_forward(h, wm.mdrnn.P, wm.mdrnn.cfg, z)
-        pi = np.exp(logits - logits.max(-1, keepdims=True))
-        z = ((pi / pi.sum(-1, keepdims=True))[..., None] * mu).sum(-2)
+        logits, mu, _, _ = bl.mdn_head_forward(h.T, wm.mdrnn.P, wm.mdrnn.cfg, z.T)   # columns
+        pi = np.exp(logits - logits.max(0))
+        z = ((pi / pi.sum(0))[:, None] * mu).sum(0).T
         np.testing.assert_allclose(pred[:, t], wm.vae.decode(z), atol=1e-5)
     np.testing.assert_allclose(wm.predict(obs0, acts[:, :2]), pred[:, :2], atol=1e-6)   # prefix-consistent
 
@@ -391,7 +393,7 @@ def test_bad_inputs_raise_value_error():
     with pytest.raises(ValueError, match="action_encoding"):
         bl.MDRNNConfig(action_encoding="binary")
     with pytest.raises(ValueError, match="kind"):
-        bl.mdn_loss(np.zeros((1, 3)), np.zeros((1, 3, 5)), np.zeros((1, 3, 5)), np.zeros((1, 5)), "l1")
+        bl.mdn_loss(np.zeros((3, 1)), np.zeros((3, 5, 1)), np.zeros((3, 5, 1)), np.zeros((5, 1)), "l1")
 
 
 # ----------------------------------------------------------------------------------

@@ -272,6 +272,9 @@ def test_load_refuses_other_version_and_shapes(saved):
     rewrite_meta(path, format_version=smawm.FORMAT_VERSION + 1)
     with pytest.raises(ValueError, match="format version"):
         load_params(path, "toy", {"size": 3})
+    rewrite_meta(path, format_version=2)                       # the batch-first kit's files: W (in, out)
+    with pytest.raises(ValueError, match="format version 2, expected 3 .an older file"):
+        load_params(path, "toy", {"size": 3})
     rewrite_meta(path, format_version=smawm.FORMAT_VERSION, shapes=[["w", [3, 3]], ["b", [2]]])
     with pytest.raises(ValueError, match="parameter vector of shape"):
         load_params(path, "toy", {"size": 3})

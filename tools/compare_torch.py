@@ -53,6 +53,7 @@ def main():
         print("compare_torch: torch is not installed; nothing to compare (skipped)")
         return 0
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))   # the project's root
+    import bench
     import smawm
 
     torch.manual_seed(0)
@@ -78,7 +79,7 @@ def main():
             step()
         times.append((time.perf_counter() - t0) / 50)
     torch_rate = BATCH / min(times[1:])
-    numpy_rate = smawm.train_step_rate()[0]   # BLAS threads as this process has them
+    numpy_rate = bench.train_step_rate()[0]   # BLAS threads as this process has them
     print(f"torch {torch.__version__} eager, {threads} thread(s): {torch_rate:,.0f} samples/s "
           f"({1e3 * BATCH / torch_rate:.2f} ms/step)")
     print(f"smawm.py NumPy (OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}): "
