@@ -66,7 +66,8 @@ LayerNormCache = namedtuple("LayerNormCache", "Zhat rstd g")
 
 def linear_forward(X, W, b):
     """Z = W X + b.   X (I, N), W (O, I), b (O, 1) -> Z (O, N)"""
-    Z = W @ X + b
+    Z = W @ X
+    Z += b                                         # in place: one (O, N) temporary fewer
     return Z, LinearCache(X, W)
 
 
@@ -244,19 +245,18 @@ class MLP:
             raise ValueError(f"MLP {self.name!r}: sizes must be at least two positive ints, got {self.sizes}")
         if self.act not in ACTIVATIONS:
             raise ValueError(f"MLP {self.name!r}: act must be one of {list(ACTIVATIONS)}, got {self.act!r}")
+        # layer i's parameter names (W, b, g, beta), spelled once: forward and backward run often
+        object.__setattr__(self, "param_names", tuple(
+            tuple(f"{self.name}.{i}.{p}" for p in ("W", "b", "g", "beta")) for i in range(len(self.sizes) - 1)))
 
     @property
     def n_layers(self):
         return len(self.sizes) - 1
 
-    def _names(self, i):
-        """Layer i's parameter names: W, b, g, beta."""
-        return tuple(f"{self.name}.{i}.{p}" for p in ("W", "b", "g", "beta"))
-
     def shapes(self):
         s = {}
         for i, (fan_in, fan_out) in enumerate(zip(self.sizes[:-1], self.sizes[1:])):
-            W, b, g, beta = self._names(i)
+            W, b, g, beta = self.param_names[i]
             s[W], s[b] = (fan_out, fan_in), (fan_out, 1)
             if self.norm and i < self.n_layers - 1:
                 s[g], s[beta] = (fan_out, 1), (fan_out, 1)
@@ -271,7 +271,7 @@ class MLP:
         W is drawn as an (in, out) matrix and stored transposed: the random numbers, and
         their order, are those of the earlier batch-first kit, so trained models stay put."""
         for i, (fan_in, fan_out) in enumerate(zip(self.sizes[:-1], self.sizes[1:])):
-            W, b, g, beta = self._names(i)
+            W, b, g, beta = self.param_names[i]
             if init == "torch":
                 P[W] = torch_uniform(rng, fan_in, (fan_in, fan_out), P.dtype).T
                 P[b] = torch_uniform(rng, fan_in, (fan_out,), P.dtype)[:, None]
@@ -291,7 +291,7 @@ class MLP:
         act_forward = ACTIVATIONS[self.act][0]
         caches = []
         for i in range(self.n_layers):
-            W, b, g, beta = self._names(i)
+            W, b, g, beta = self.param_names[i]
             X, c_lin = linear_forward(X, P[W], P[b])
             c_norm = c_act = None
             if i < self.n_layers - 1:
@@ -305,7 +305,7 @@ class MLP:
         """dout (out, N) -> dX (in, N); parameter gradients are ADDED into P.grad."""
         act_backward = ACTIVATIONS[self.act][1]
         for i in reversed(range(self.n_layers)):
-            W, b, g, beta = self._names(i)
+            W, b, g, beta = self.param_names[i]
             c = caches[i]
             if c.act is not None:             # dout came fresh from the Linear above: reuse it
                 dout = act_backward(dout, c.act, out=dout)
@@ -770,7 +770,7 @@ class SMAWM(Autoencoder):
     # --- the transition, forward and backward --------------------------------------
 
     def _nodes(self, s):
-        """(K*D, B) -> nodes (D, K, B), a view: column k of the middle axis is agent k's s_k."""
+        """(K*D, B) -> nodes (D, K, B), a view (when s is contiguous): nodes[:, k] is agent k's s_k."""
         return s.reshape(self.cfg.n_agents, self.cfg.latent_dim, -1).transpose(1, 0, 2)
 
     @staticmethod
@@ -841,9 +841,8 @@ class SMAWM(Autoencoder):
         B = obs.shape[0]
         actions = _check_actions(actions, "actions", (B, cfg.n_agents), cfg.n_actions)
         if next_obs is not None:
-            next_obs = _check_obs(next_obs, "next_obs", cfg.obs_dim, self.P.dtype, batch=B)
-        next_obs = None if next_obs is None else next_obs.T
-        return obs.T, encode_actions(actions, cfg, self.P.dtype), next_obs
+            next_obs = _check_obs(next_obs, "next_obs", cfg.obs_dim, self.P.dtype, batch=B).T
+        return obs.T, encode_actions(actions, cfg, self.P.dtype), next_obs      # columns
 
     # --- public API ----------------------------------------------------------------
 
