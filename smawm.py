@@ -1018,7 +1018,7 @@ class SMAWMOpponent(SMAWM):
         cfg, B = self.cfg, len(s)
         if others not in OTHERS_MODES:
             raise ValueError(f"others: expected one of {OTHERS_MODES}, got {others!r}")
-        code = np.empty((cfg.n_agents, B, cfg.action_dim), self.P.dtype)
+        code = np.empty((cfg.n_agents, B, cfg.action_dim), self.P.dtype)     # agent by agent; returned (A, K, B)
         code[self.ocfg.learner] = action_code(learner_action, cfg.action_encoding, cfg.n_actions, self.P.dtype)
         if others == "none":
             code[self.others] = action_code(np.zeros(B, np.int64), cfg.action_encoding, cfg.n_actions,
