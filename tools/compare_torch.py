@@ -5,8 +5,8 @@ timed beside smawm.py's NumPy one (batch 1024, float32, forward + backward + Ada
 
 Prints a note and exits 0 when torch is not installed: the project never needs it
 and nothing imports this file. Measured on the 2-core dev machine (torch 2.13.0 CPU
-in a separate venv, `pip install torch==2.13.0`): torch 65,600 samples/s at 2 threads
-and 68,000 at 1; smawm.py 258,000-260,000, i.e. 3.8-4.0x.
+in a separate venv, `pip install torch==2.13.0`): torch 183,000-186,000 samples/s at 1
+thread and 151,000 at 2; smawm.py 409,000-419,000 in the same runs, i.e. 2.2-2.3x and 2.7x.
 """
 import os
 import sys
@@ -53,6 +53,7 @@ def main():
         print("compare_torch: torch is not installed; nothing to compare (skipped)")
         return 0
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))   # the project's root
+    import bench
     import smawm
 
     torch.manual_seed(0)
@@ -78,7 +79,7 @@ def main():
             step()
         times.append((time.perf_counter() - t0) / 50)
     torch_rate = BATCH / min(times[1:])
-    numpy_rate = smawm.train_step_rate()[0]   # BLAS threads as this process has them
+    numpy_rate = bench.train_step_rate()[0]   # BLAS threads as this process has them
     print(f"torch {torch.__version__} eager, {threads} thread(s): {torch_rate:,.0f} samples/s "
           f"({1e3 * BATCH / torch_rate:.2f} ms/step)")
     print(f"smawm.py NumPy (OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}): "
