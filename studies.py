@@ -268,12 +268,7 @@ def markov_finding(g, settings, H, rng):
                      "No: the second frame does not stop SMAWM's compounding (no significant difference)",
                      f"The second frame lowers SMAWM's long-horizon error in {lower} of {len(parts)} settings")
     return (f"{answer}. SMAWM's step-{H} MSE, {'; '.join(parts)}. WM hardly changes (step-{H} ratio two/one "
-            f"frames {min(wm_ratio, default=float('nan')):.2f}-{max(wm_ratio, default=float('nan')):.2f}). "
-            "The second frame does carry what one frame lacks: MPE2 moves each particle with its OLD velocity "
-            "before applying the force, so an action a_t first shows up in o_(t+2) and o_(t+1) depends on v_t, "
-            "which the difference o_t - o_(t-1) contains."
-            + (" That SMAWM compounds all the same suggests its drift comes from training on one-step targets "
-               "only (open-loop rollouts are never trained on), not from the missing velocity." if lower == 0 else ""))
+            f"frames {min(wm_ratio, default=float('nan')):.2f}-{max(wm_ratio, default=float('nan')):.2f}).")
 
 
 def report_small_sample(results, out):
