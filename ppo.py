@@ -271,6 +271,23 @@ class ActorCritic:
 # The PPO loss and its backward
 # ----------------------------------------------------------------------------------
 
+def value_loss(v, ret, v_old, c, clip):
+    """The critic's loss and its gradient, v, ret, v_old (N,):
+      0.5 mean((V - R)^2), or with clip 0.5 mean(max((V - R)^2, (V_clip - R)^2)),
+      V_clip = V_old + clip(V - V_old, -c, c).
+    -> (loss, N * d loss / d V): 0.5 d(err^2)/dV = err; the clipped branch passes the
+    gradient only while V - V_old is inside the clip range."""
+    err = v - ret
+    if not clip:
+        return 0.5 * (err * err).mean(), err
+    dv_old = v - v_old
+    v_clip = v_old + np.clip(dv_old, -c, c)
+    err_clip = v_clip - ret
+    use_clip = err_clip * err_clip > err * err                 # the clipped term is the max
+    loss = 0.5 * np.maximum(err * err, err_clip * err_clip).mean()
+    return loss, np.where(use_clip, err_clip * (np.abs(dv_old) < c), err)
+
+
 def ppo_loss(net, P, batch, cfg):
     """The combined PPO loss of a minibatch and its gradient, by hand.
 
@@ -301,16 +318,7 @@ def ppo_loss(net, P, batch, cfg):
     entropy_i = -(p * logp_all).sum(axis=0)                    # (N,)
     entropy = entropy_i.mean()
 
-    ret, v_old = batch["ret"], batch["value"]
-    err = v - ret
-    if cfg.clip_vloss:
-        dv_old = v - v_old
-        v_clip = v_old + np.clip(dv_old, -c, c)
-        err_clip = v_clip - ret
-        use_clip = err_clip * err_clip > err * err             # the clipped term is the max
-        v_loss = 0.5 * np.maximum(err * err, err_clip * err_clip).mean()
-    else:
-        v_loss = 0.5 * (err * err).mean()
+    v_loss, dv = value_loss(v, batch["ret"], batch["value"], c, cfg.clip_vloss)
 
     loss = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
 
@@ -323,13 +331,7 @@ def ppo_loss(net, P, batch, cfg):
     dlogits[a, cols] += dlogp_a
     # Entropy: dH/dz = -p (log p + H), and the loss has -ent_coef * mean(H).
     dlogits += (cfg.ent_coef / N) * p * (logp_all + entropy_i)
-    # Value: 0.5 * d(err^2)/dv = err; the clipped branch passes the gradient only
-    # while V - V_old is inside the clip range.
-    if cfg.clip_vloss:
-        dv = np.where(use_clip, err_clip * (np.abs(dv_old) < c), err)
-    else:
-        dv = err
-    dv = (cfg.vf_coef / N) * dv
+    dv = (cfg.vf_coef / N) * dv                                # value_loss gave N * d v_loss / d v
 
     P.zero_grad()
     net.backward(P, dlogits.astype(P.dtype, copy=False), dv.astype(P.dtype, copy=False), cache)

@@ -1255,6 +1255,43 @@ def train_autoencoder(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True,
     return fit(Autoencoder(cfg, seed=_model_seed(tcfg, model_seed)), data, tcfg, verbose, run_name)
 
 
+def split_batches(cfg, data, val_fraction, rng):
+    """A dataset (see _dataset_arrays: episode-major (E, T, .) arrays), checked and split
+    into training and validation EPISODES. -> (train _Batches, val _Batches or None)"""
+    obs, actions, next_obs = _dataset_arrays(data, cfg.obs_dim)
+    if obs.ndim != 3:
+        raise ValueError(f"data: expected episode-major arrays (E, T, .) to split by episode, got obs {obs.shape}")
+    E, T = obs.shape[:2]
+    _check_obs(obs.reshape(-1, cfg.obs_dim), "data obs", cfg.obs_dim, np.float32)
+    _check_obs(next_obs.reshape(-1, cfg.obs_dim), "data next_obs", cfg.obs_dim, np.float32)
+    _check_actions(actions, "data actions", (E, T, cfg.n_agents), cfg.n_actions)
+    train_ep, val_ep = split_episodes(E, val_fraction, rng)
+    flat = lambda x, ep: x[ep].reshape(len(ep) * T, -1)
+    batches = lambda ep: _Batches(flat(obs, ep), flat(actions, ep), flat(next_obs, ep), cfg, np.float32)
+    return batches(train_ep), (batches(val_ep) if len(val_ep) else None)
+
+
+def train_epoch(model, train, opt, decay, tcfg, rng, step, run_name):
+    """One pass over the shuffled training set, one Adam step per minibatch, the learning
+    rate decaying geometrically. -> (mean (loss, recon, pred) over the epoch, step)"""
+    what = type(model).__name__
+    sums = np.zeros(3)
+    perm = rng.permutation(train.n)
+    for start in range(0, train.n, tcfg.batch_size):
+        o, a, o2 = train.get(perm[start:start + tcfg.batch_size])
+        total, recon, pred = model._loss(o, a, o2)
+        check_finite(total, f"{run_name}: {what} loss", step)
+        if tcfg.max_grad_norm > 0:
+            clip_grad_norm(model.P, tcfg.max_grad_norm)
+        opt.step()
+        opt.lr *= decay
+        b = o.shape[1]
+        sums += (b * total, b * recon, b * pred)
+        step += 1
+    check_finite(model.P.flat, f"{run_name}: {what} parameters", step)
+    return sums / train.n, step
+
+
 def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
     """Train a freshly built model (SMAWM, SMAWMOpponent or Autoencoder) in place on a
     dataset (see _dataset_arrays: episode-major (E, T, .) arrays, split into training
@@ -1268,21 +1305,9 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
     """
     if not isinstance(tcfg, TrainConfig):
         raise ValueError(f"tcfg: expected a TrainConfig, got {type(tcfg).__name__}")
-    cfg = model.cfg
-    obs, actions, next_obs = _dataset_arrays(data, cfg.obs_dim)
-    if obs.ndim != 3:
-        raise ValueError(f"data: expected episode-major arrays (E, T, .) to split by episode, got obs {obs.shape}")
-    E, T = obs.shape[:2]
-    _check_obs(obs.reshape(-1, cfg.obs_dim), "data obs", cfg.obs_dim, np.float32)
-    _check_obs(next_obs.reshape(-1, cfg.obs_dim), "data next_obs", cfg.obs_dim, np.float32)
-    _check_actions(actions, "data actions", (E, T, cfg.n_agents), cfg.n_actions)
-    keep_freed_memory()
     rng = np.random.default_rng(tcfg.seed)
-    train_ep, val_ep = split_episodes(E, tcfg.val_fraction, rng)
-    flat = lambda x, ep: x[ep].reshape(len(ep) * T, -1)
-    train = _Batches(flat(obs, train_ep), flat(actions, train_ep), flat(next_obs, train_ep), cfg, np.float32)
-    val = _Batches(flat(obs, val_ep), flat(actions, val_ep), flat(next_obs, val_ep), cfg, np.float32) \
-        if len(val_ep) else None
+    train, val = split_batches(model.cfg, data, tcfg.val_fraction, rng)
+    keep_freed_memory()
     opt = Adam(model.P, lr=tcfg.lr)
     steps_per_epoch = -(-train.n // tcfg.batch_size)
     decay = (tcfg.lr_final / tcfg.lr) ** (1.0 / max(1, tcfg.epochs * steps_per_epoch - 1))
@@ -1291,7 +1316,6 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
     history.update(best_epoch=None, n_train=train.n, n_val=0 if val is None else val.n,
                    baselines=None if val is None else trivial_predictors(train, val),
                    param_breakdown=model.param_breakdown(), objective=model.OBJECTIVE)
-    what = type(model).__name__
     if verbose:
         print(f"{run_name}: {model.describe()}")
         print(f"{run_name}: {train.n} training / {history['n_val']} validation transitions, "
@@ -1299,21 +1323,7 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
     best_val, best_flat = np.inf, None
     t0, step = time.perf_counter(), 0
     for epoch in range(tcfg.epochs):
-        sums = np.zeros(3)
-        perm = rng.permutation(train.n)
-        for start in range(0, train.n, tcfg.batch_size):
-            o, a, o2 = train.get(perm[start:start + tcfg.batch_size])
-            total, recon, pred = model._loss(o, a, o2)
-            check_finite(total, f"{run_name}: {what} loss", step)
-            if tcfg.max_grad_norm > 0:
-                clip_grad_norm(model.P, tcfg.max_grad_norm)
-            opt.step()
-            opt.lr *= decay
-            b = o.shape[1]
-            sums += (b * total, b * recon, b * pred)
-            step += 1
-        check_finite(model.P.flat, f"{run_name}: {what} parameters", step)
-        tr = sums / train.n
+        tr, step = train_epoch(model, train, opt, decay, tcfg, rng, step, run_name)
         va = evaluate(model, val) if val is not None else (np.nan,) * 3
         elapsed = time.perf_counter() - t0
         for k, v in zip(keys, (*tr, *va, opt.lr, elapsed)):
