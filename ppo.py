@@ -4,9 +4,9 @@ A CleanRL-style single file (Schulman et al. 2017; Huang et al. 2022, "The 37
 implementation details of PPO"). Top to bottom:
 
   PPOConfig       every hyperparameter with its default, checked on construction
-  features        the pluggable, frozen feature extractor (protocol below)
+  features        the pluggable, frozen feature extractor (its protocol, and the env's, there)
   ActorCritic     two tanh MLPs from smawm's kit: actor f -> logits, critic f -> V(f)
-  ppo_loss        clipped surrogate + value loss - entropy bonus, forward AND backward
+  ppo_loss        clipped surrogate + value_loss - entropy bonus, forward AND backward
   compute_gae     generalized advantage estimation over a (T, B) rollout
   rollout         T steps of B worlds at once, features computed batched
   train           rollout -> GAE -> epochs of minibatch Adam steps, logged per update
@@ -19,38 +19,6 @@ probability ratio r = pi(a|f) / pi_old(a|f) to [1 - clip, 1 + clip] in the objec
     L_clip = E[ min(r A, clip(r, 1 - eps, 1 + eps) A) ],
 so that once a step has moved r out of the trust region for a sample, that sample
 stops pulling. A is the advantage (GAE), normalized per minibatch.
-
-Environment interface (envs.Benchmark has it; training needs nothing else of envs.py):
-    obs = env.reset(seed)                       # (B, obs_dim) float32
-    obs, reward, done, info = env.step(action)  # action (B,) int; reward, done (B,)
-    info["joint_action"]  (B, n_agents) ints, the joint action that was applied
-    info["final_obs"]     (B, obs_dim), present on steps where some world is done:
-                          the last observation of the ended episodes (the returned
-                          obs is then already the next episode's first: auto-reset)
-    info["terminated"]    optional (B,) bool: done because the task ended, not the
-                          clock. Absent: every done is a time-limit truncation.
-
-Feature-extractor protocol (RawFeatures and StatelessFeatures here; the SMAWM and
-WM extractors live with their models). An extractor is an object with
-    dim                       int, the feature size
-    num_envs                  optional int: an extractor whose state is sized for a
-                              fixed number of worlds says so (evaluate() then runs
-                              that many worlds); without it any B is accepted.
-    reset(mask)               mask (B,) bool: worlds whose episode (re)starts.
-                              Called with all True at the start of every run.
-    __call__(obs) -> (B, dim) float32 features of the current observation. It must
-                              not advance any state: it may be called twice between
-                              two steps (once on info["final_obs"] for bootstrapping,
-                              then on the new obs); a stateful extractor may cache
-                              what it computed from the LAST call for observe().
-    observe(joint_action)     called after every env step with info["joint_action"],
-                              before reset(done) and the next __call__; a recurrent
-                              extractor (the WM's LSTM) advances its state here.
-One step of every loop in this file is
-    a ~ pi(f); obs, r, done, info = env.step(a); fx.observe(info["joint_action"])
-    [f_final = fx(info["final_obs"]) if any done]; fx.reset(done); f = fx(obs)
-and features are always computed for all B worlds at once, never per world. The
-extractor is frozen, so the PPO batch stores features, not observations.
 
 Choices and their measurements: README (one line each) and docs/choices.md.
 """
@@ -150,8 +118,40 @@ class PPOConfig:
 
 
 # ----------------------------------------------------------------------------------
-# Feature extractors (protocol in the module docstring)
+# Feature extractors
 # ----------------------------------------------------------------------------------
+#
+# Environment interface (envs.Benchmark has it; training needs nothing else of envs.py):
+#     obs = env.reset(seed)                       # (B, obs_dim) float32
+#     obs, reward, done, info = env.step(action)  # action (B,) int; reward, done (B,)
+#     info["joint_action"]  (B, n_agents) ints, the joint action that was applied
+#     info["final_obs"]     (B, obs_dim), present on steps where some world is done:
+#                           the last observation of the ended episodes (the returned
+#                           obs is then already the next episode's first: auto-reset)
+#     info["terminated"]    optional (B,) bool: done because the task ended, not the
+#                           clock. Absent: every done is a time-limit truncation.
+#
+# Feature-extractor protocol (RawFeatures and StatelessFeatures here; the SMAWM and
+# WM extractors live with their models). An extractor is an object with
+#     dim                       int, the feature size
+#     num_envs                  optional int: an extractor whose state is sized for a
+#                               fixed number of worlds says so (evaluate() then runs
+#                               that many worlds); without it any B is accepted.
+#     reset(mask)               mask (B,) bool: worlds whose episode (re)starts.
+#                               Called with all True at the start of every run.
+#     __call__(obs) -> (B, dim) float32 features of the current observation. It must
+#                               not advance any state: it may be called twice between
+#                               two steps (once on info["final_obs"] for bootstrapping,
+#                               then on the new obs); a stateful extractor may cache
+#                               what it computed from the LAST call for observe().
+#     observe(joint_action)     called after every env step with info["joint_action"],
+#                               before reset(done) and the next __call__; a recurrent
+#                               extractor (the WM's LSTM) advances its state here.
+# One step of every loop in this file is
+#     a ~ pi(f); obs, r, done, info = env.step(a); fx.observe(info["joint_action"])
+#     [f_final = fx(info["final_obs"]) if any done]; fx.reset(done); f = fx(obs)
+# and features are always computed for all B worlds at once, never per world. The
+# extractor is frozen, so the PPO batch stores features, not observations.
 
 class StatelessFeatures:
     """Features that depend on the current observation only: f = fn(obs).
