@@ -877,7 +877,7 @@ def fig3_returns(results, path, world=None):
         ax.set_xlabel("seed")
         ax.set_xticks(sorted({r["config"]["seed"] for m in ("wm", "smawm") for r in groups.get((m, s), [])}))
     axes[0][0].set_ylabel("mean benchmark return (95% CI)")
-    axes[0][0].legend(fontsize=7, loc="lower left")
+    axes[0][0].legend(fontsize=7, loc="best", framealpha=0.6)
     save_figure(fig, path, world)
 
 
