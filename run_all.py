@@ -350,12 +350,11 @@ def load_result(path, config=None):
 def remove_stale_temps(out, runs):
     """Delete the temp files a killed run of these runs left (PATH.XXXX.tmp beside its
     result and model files). Only these runs' own: another shard may share the folder."""
-    for run in runs:
-        for folder in ("runs", "models"):
-            prefix = run["id"] + "."
-            for name in os.listdir(os.path.join(out, folder)) if os.path.isdir(os.path.join(out, folder)) else []:
-                if name.startswith(prefix) and name.endswith(".tmp"):
-                    os.remove(os.path.join(out, folder, name))
+    prefixes = tuple(run["id"] + "." for run in runs)
+    for folder in (os.path.join(out, "runs"), os.path.join(out, "models")):
+        for name in os.listdir(folder) if os.path.isdir(folder) else []:
+            if name.endswith(".tmp") and name.startswith(prefixes):
+                os.remove(os.path.join(folder, name))
 
 
 class SweepMismatch(ValueError):
@@ -581,12 +580,10 @@ def infer_sweep(out):
 
 def planned_results(out, runs):
     """(the results of exactly these runs, in plan order; the names of the other files in OUT/runs)"""
+    done, _ = split_done(runs, out)
     folder = os.path.join(out, "runs")
-    want = {r["id"] + ".json": r["config"] for r in runs}
     names = sorted(f for f in os.listdir(folder) if f.endswith(".json")) if os.path.isdir(folder) else []
-    got = {f: load_result(os.path.join(folder, f), want[f]) for f in names if f in want}
-    results = [got[f] for f in want if got.get(f) is not None]
-    return results, [f for f in names if got.get(f) is None]
+    return [done[r["id"]] for r in runs if r["id"] in done], [f for f in names if f[:-len(".json")] not in done]
 
 
 def by_model(results):
