@@ -33,9 +33,9 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from smawm import (LEARNER_COLS, MLP, N_ACTIONS, Adam, Params, action_code, check_finite, clip_grad_norm,
-                   linear_backward, linear_forward, load_params, merge_shapes, mse_loss, save_params,
-                   tanh_backward, tanh_forward, torch_uniform)
+from smawm import (LEARNER_COLS, MLP, N_ACTIONS, Adam, Params, TrainConfig, action_code, check_finite,
+                   clip_grad_norm, linear_backward, linear_forward, load_params, log_softmax, merge_shapes,
+                   mse_loss, save_params, split_episodes, tanh_backward, tanh_forward, torch_uniform)
 
 OBS_DIM = 10                 # the learner's observation
 JOINT_OBS_DIM = 28           # a dataset's observation: adversary_0 (8) | agent_0 (10) | agent_1 (10)
@@ -98,29 +98,6 @@ class MDRNNConfig:
         return self.latent_dim + self.action_dim
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    epochs: int
-    batch_size: int                   # VAE: observations; MDRNN: episodes (each cut into windows)
-    lr: float
-    val_fraction: float = 0.1         # held-out EPISODES (the same split for the VAE and the MDRNN)
-    seed: int = 0
-    max_grad_norm: float = 0.0        # 0: no clipping
-    lr_final: float = 1.0             # lr is annealed linearly to lr * lr_final over the run
-
-    def __post_init__(self):
-        if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
-            raise ValueError(f"TrainConfig: epochs, batch_size and lr must be positive, got {self}")
-        if not 0 < self.val_fraction < 1:
-            raise ValueError(f"TrainConfig: val_fraction must be in (0, 1), got {self.val_fraction}")
-        if not 0 < self.lr_final <= 1:
-            raise ValueError(f"TrainConfig: lr_final must be in (0, 1], got {self.lr_final}")
-
-    def lr_at(self, progress):
-        """The learning rate at `progress` in [0, 1] of the run (linear annealing)."""
-        return self.lr * (1.0 - (1.0 - self.lr_final) * progress)
-
-
 def wm_configs(latent_dim=5):
     """The VAE and MDRNN configs of a WM whose latent z has latent_dim values, everything
     else at its default: wm_configs(15) is the `wm_z15` control, whose features [z, h]
@@ -139,8 +116,8 @@ def check_latent_dims(vae_cfg, mdrnn_cfg):
 
 
 # Measured on 1000 x 100-step episodes, one core: ~1.4 s + ~3.4 s (see the module docstring).
-VAE_TRAIN = TrainConfig(epochs=6, batch_size=512, lr=3e-3, lr_final=0.3)
-MDRNN_TRAIN = TrainConfig(epochs=9, batch_size=64, lr=2e-2, lr_final=0.1, max_grad_norm=1.0)
+VAE_TRAIN = TrainConfig(epochs=6, batch_size=512, lr=3e-3, lr_final=9e-4, keep_best=False)
+MDRNN_TRAIN = TrainConfig(epochs=9, batch_size=64, lr=2e-2, lr_final=2e-3, max_grad_norm=1.0, keep_best=False)
 
 
 # ----------------------------------------------------------------------------------
@@ -185,25 +162,10 @@ def softplus(x):
     return np.maximum(x, 0) + np.log1p(np.exp(-np.abs(x)))        # log(1 + e^x) without overflow
 
 
-def log_softmax(x):
-    """Over axis 0, the classes of each column."""
-    x = x - x.max(axis=0)                         # the shift makes exp safe for any logits
-    return x - np.log(np.exp(x).sum(axis=0))
-
-
 def logsumexp(x):
     """x (K, N) -> (N,), over axis 0."""
     m = x.max(axis=0)
     return m + np.log(np.exp(x - m).sum(axis=0))
-
-
-def split_episodes(n_episodes, val_fraction, seed):
-    """Shuffle episode indices with the seed and hold out val_fraction of them. -> (train, val)"""
-    n_val = max(1, int(round(n_episodes * val_fraction)))
-    if n_val >= n_episodes:
-        raise ValueError(f"data: {n_episodes} episodes are too few to hold out {val_fraction:.0%} for validation")
-    perm = np.random.default_rng([seed, STREAM_SPLIT]).permutation(n_episodes)
-    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
 def _get(data, key):
@@ -337,7 +299,7 @@ def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm
     and trivial_recon: the validation MSE of predicting the training mean observation.
     """
     obs = _learner_obs(data, "obs", cfg.obs_dim)
-    tr, va = split_episodes(obs.shape[0], train.val_fraction, train.seed)
+    tr, va = split_episodes(obs.shape[0], train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
     X, Xv = obs[tr].reshape(-1, cfg.obs_dim), obs[va].reshape(-1, cfg.obs_dim)
     rng = np.random.default_rng([train.seed, STREAM_VAE])
     eps_val = np.random.default_rng([train.seed, STREAM_VAL]).standard_normal((len(Xv), cfg.latent_dim)).astype(np.float32)
@@ -347,7 +309,7 @@ def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm
     hist = {"train_loss": [], "val_loss": [], "val_recon_mu": [], "val_kl": [], "val_active_dims": [],
             "trivial_recon": trivial}
     progress = Progress(f"[{run_name}] VAE", train.epochs, verbose)
-    step = 0
+    step, best = 0, (np.inf, None)
     for epoch in range(train.epochs):
         perm = rng.permutation(len(X))
         total = 0.0
@@ -364,11 +326,14 @@ def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm
             step += 1
         val = vae_evaluate(vae, Xv, eps_val)
         check_finite(val["loss"], f"{run_name}: VAE validation loss", step)
+        best = min(best, (val["loss"], vae.P.flat.copy()), key=lambda b: b[0])
         hist["train_loss"].append(total / len(X))
         for k in ("loss", "recon_mu", "kl", "active_dims"):
             hist["val_" + k].append(val[k])
         progress(epoch + 1, train=total / len(X), val=val["loss"], val_recon=val["recon_mu"],
                  trivial=trivial, kl=val["kl"], active=val["active_dims"])
+    if train.keep_best:
+        vae.P.flat[...] = best[1]
     return vae, hist
 
 
@@ -646,7 +611,7 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
         raise ValueError(f"cfg.latent_dim {cfg.latent_dim} does not match the VAE's {vae.cfg.latent_dim}")
     z, z_next, actions = latent_episodes(data, vae, cfg.n_agents)
     E, T, _ = z.shape
-    tr, va = split_episodes(E, train.val_fraction, train.seed)
+    tr, va = split_episodes(E, train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
     rng = np.random.default_rng([train.seed, STREAM_MDRNN])
     mdrnn = MDRNN(cfg, init_mdrnn(cfg, rng))
     opt = Adam(mdrnn.P, lr=train.lr)
@@ -654,7 +619,7 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
     hist = {"train_loss": [], "val_loss": [], "val_mse": [], "val_nll": [], "trivial_mse": trivial,
             "trivial_nll": persistence_nll(z[tr], z_next[tr], z[va], z_next[va])}
     progress = Progress(f"[{run_name}] MDRNN ({cfg.loss})", train.epochs, verbose)
-    step = 0
+    step, best = 0, (np.inf, None)
     for epoch in range(train.epochs):
         perm = rng.permutation(tr)
         total, count = 0.0, 0
@@ -673,11 +638,14 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
                 total, count, step = total + loss * n, count + n, step + 1
         val = mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va])
         check_finite(val["loss"], f"{run_name}: MDRNN validation loss", step)
+        best = min(best, (val["loss"], mdrnn.P.flat.copy()), key=lambda b: b[0])
         hist["train_loss"].append(total / count)
         for k in ("loss", "mse", "nll"):
             hist["val_" + k].append(val[k])
         progress(epoch + 1, train=total / count, val_mse=val["mse"], trivial_mse=trivial,
                  val_nll=val["nll"], trivial_nll=hist["trivial_nll"])
+    if train.keep_best:
+        mdrnn.P.flat[...] = best[1]
     return mdrnn, hist
 
 

@@ -31,7 +31,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from smawm import MLP, Adam, Params, check_finite, clip_grad_norm, load_params, merge_shapes, save_params
+from smawm import (MLP, Adam, Params, check_finite, clip_grad_norm, load_params, log_softmax, merge_shapes,
+                   save_params)
 
 # Reference returns on the benchmark: the scripted follow(goal) policy and SB3's PPO,
 # both measured on this exact benchmark.
@@ -185,13 +186,6 @@ class RawFeatures(StatelessFeatures):
 # Actor-critic
 # ----------------------------------------------------------------------------------
 
-def log_softmax(logits):
-    """logits (A, N), one column per sample -> log-probabilities (A, N), probabilities (A, N)."""
-    z = logits - logits.max(axis=0)                          # shift for exp's sake
-    logp = z - np.log(np.exp(z).sum(axis=0))
-    return logp, np.exp(logp)
-
-
 def sample_categorical(p, rng):
     """One draw per column of p (A, N) by inverting the CDF with a single uniform per column."""
     u = rng.random(p.shape[1], dtype=p.dtype)                 # p is float32 or float64
@@ -246,7 +240,8 @@ class ActorCritic:
         """f (B, dim) -> action (B,) int, log pi(action) (B,), V(f) (B,).
         deterministic: the most probable action (argmax); else a sample drawn with rng."""
         logits, value, _ = self.forward(self.P, f.T)              # (A, B), (B,)
-        logp, p = log_softmax(logits)
+        logp = log_softmax(logits)
+        p = np.exp(logp)
         if deterministic:
             a = logits.argmax(axis=0)
         else:
@@ -305,7 +300,8 @@ def ppo_loss(net, P, batch, cfg):
     logits, v, cache = net.forward(P, F)                       # (A, N), (N,)
 
     # --- forward
-    logp_all, p = log_softmax(logits)                          # (A, N)
+    logp_all = log_softmax(logits)                             # (A, N)
+    p = np.exp(logp_all)
     logratio = logp_all[a, cols] - batch["logp"]               # (N,)
     ratio = np.exp(logratio)
     adv = batch["adv"]

@@ -919,17 +919,21 @@ def action_ids(code, encoding, n_actions):
     return code.argmax(-1)
 
 
+def log_softmax(logits):
+    """logits (C, ...) -> log-probabilities over axis 0; the shift by the max makes exp safe."""
+    z = logits - logits.max(axis=0)
+    return z - np.log(np.exp(z).sum(axis=0))
+
+
 def softmax(logits):
-    """logits (C, ...) -> probabilities (C, ...) over axis 0, shifted by the max for stability."""
-    z = np.exp(logits - logits.max(axis=0))
-    return z / z.sum(axis=0)
+    """logits (C, ...) -> probabilities (C, ...) over axis 0."""
+    return np.exp(log_softmax(logits))
 
 
 def cross_entropy(logits, targets):
     """Mean cross-entropy of logits (C, N) against integer targets (N,). -> (loss, dlogits (C, N))"""
     cols = np.arange(len(targets))
-    z = logits - logits.max(axis=0)
-    log_p = z - np.log(np.exp(z).sum(axis=0))                       # (C, N)
+    log_p = log_softmax(logits)                                      # (C, N)
     loss = float(-log_p[targets, cols].mean())
     d = np.exp(log_p)                                                # softmax - onehot(target)
     d[targets, cols] -= 1.0
@@ -1126,7 +1130,7 @@ class TrainConfig:
     epochs: int = 7                # measured: ~4.8 s for 1000 x 100 transitions on one core
     batch_size: int = 256
     lr: float = 3e-3
-    lr_final: float = 3e-4         # lr decays geometrically from lr to lr_final over training
+    lr_final: float = 3e-4         # lr decays geometrically from lr to lr_final over training (lr_at)
     val_fraction: float = 0.1      # of the episodes
     seed: int = 0                  # the split, the batch order, the init (unless model_seed)
     max_grad_norm: float = 0.0     # global gradient-norm clipping; 0 = off
@@ -1143,6 +1147,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.max_grad_norm < 0:
             raise ValueError(f"TrainConfig.max_grad_norm must be >= 0, got {self.max_grad_norm}")
+
+    def lr_at(self, progress):
+        """The one schedule of every model: geometric from lr (progress 0) to lr_final (progress 1)."""
+        return self.lr * (self.lr_final / self.lr) ** progress
 
 
 def _dataset_arrays(data, obs_dim=10):
@@ -1271,20 +1279,20 @@ def split_batches(cfg, data, val_fraction, rng):
     return batches(train_ep), (batches(val_ep) if len(val_ep) else None)
 
 
-def train_epoch(model, train, opt, decay, tcfg, rng, step, run_name):
-    """One pass over the shuffled training set, one Adam step per minibatch, the learning
-    rate decaying geometrically. -> (mean (loss, recon, pred) over the epoch, step)"""
+def train_epoch(model, train, opt, n_steps, tcfg, rng, step, run_name):
+    """One pass over the shuffled training set, one Adam step per minibatch at the
+    learning rate tcfg.lr_at(step / n_steps). -> (mean (loss, recon, pred) over the epoch, step)"""
     what = type(model).__name__
     sums = np.zeros(3)
     perm = rng.permutation(train.n)
     for start in range(0, train.n, tcfg.batch_size):
         o, a, o2 = train.get(perm[start:start + tcfg.batch_size])
+        opt.lr = tcfg.lr_at(step / n_steps)
         total, recon, pred = model._loss(o, a, o2)
         check_finite(total, f"{run_name}: {what} loss", step)
         if tcfg.max_grad_norm > 0:
             clip_grad_norm(model.P, tcfg.max_grad_norm)
         opt.step()
-        opt.lr *= decay
         b = o.shape[1]
         sums += (b * total, b * recon, b * pred)
         step += 1
@@ -1310,7 +1318,7 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
     keep_freed_memory()
     opt = Adam(model.P, lr=tcfg.lr)
     steps_per_epoch = -(-train.n // tcfg.batch_size)
-    decay = (tcfg.lr_final / tcfg.lr) ** (1.0 / max(1, tcfg.epochs * steps_per_epoch - 1))
+    n_steps = tcfg.epochs * steps_per_epoch
     keys = ("train_loss", "train_recon", "train_pred", "val_loss", "val_recon", "val_pred", "lr", "time")
     history = {k: [] for k in keys}
     history.update(best_epoch=None, n_train=train.n, n_val=0 if val is None else val.n,
@@ -1323,7 +1331,7 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
     best_val, best_flat = np.inf, None
     t0, step = time.perf_counter(), 0
     for epoch in range(tcfg.epochs):
-        tr, step = train_epoch(model, train, opt, decay, tcfg, rng, step, run_name)
+        tr, step = train_epoch(model, train, opt, n_steps, tcfg, rng, step, run_name)
         va = evaluate(model, val) if val is not None else (np.nan,) * 3
         elapsed = time.perf_counter() - t0
         for k, v in zip(keys, (*tr, *va, opt.lr, elapsed)):

@@ -181,8 +181,9 @@ def test_mse_loss_uses_the_mixture_mean():
 # Training beats the trivial predictors; determinism; NaN stops the run
 # ----------------------------------------------------------------------------------
 
-FAST_VAE = bl.TrainConfig(epochs=10, batch_size=256, lr=1e-2, lr_final=0.1)
-FAST_MDRNN = bl.TrainConfig(epochs=25, batch_size=16, lr=2e-2, lr_final=0.1, max_grad_norm=1.0)
+FAST_VAE = bl.TrainConfig(epochs=10, batch_size=256, lr=1e-2, lr_final=1e-3, keep_best=False)
+FAST_MDRNN = bl.TrainConfig(epochs=25, batch_size=16, lr=2e-2, lr_final=2e-3, max_grad_norm=1.0,
+                            keep_best=False)
 
 
 @pytest.fixture(scope="module")
@@ -240,9 +241,25 @@ def test_non_finite_training_stops_naming_run_and_step():
 
 
 def test_split_is_by_episode():
-    tr, va = bl.split_episodes(50, 0.2, seed=1)
+    tr, va = bl.split_episodes(50, 0.2, np.random.default_rng(1))
     assert len(va) == 10 and len(np.intersect1d(tr, va)) == 0 and len(tr) + len(va) == 50
-    assert np.array_equal(va, bl.split_episodes(50, 0.2, seed=1)[1])
+    assert np.array_equal(va, bl.split_episodes(50, 0.2, np.random.default_rng(1))[1])
+
+
+def test_keep_best_restores_the_best_validation_epoch():
+    """lr grows 1e-2 -> 10 over the run, so later epochs get worse: keep_best must return
+    the best epoch's VAE, keep_best=False the last one's."""
+    data = tiny_data()
+    x = bl._learner_obs(data, "obs")
+    _, va = bl.split_episodes(len(x), 0.25, np.random.default_rng([0, bl.STREAM_SPLIT]))
+    eps = np.random.default_rng([0, bl.STREAM_VAL]).standard_normal((len(va) * x.shape[1], 5)).astype(np.float32)
+    val = lambda vae: bl.vae_evaluate(vae, x[va].reshape(-1, 10), eps)["loss"]
+    for keep in (True, False):
+        tc = bl.TrainConfig(epochs=5, batch_size=64, lr=1e-2, lr_final=10.0, val_fraction=0.25, keep_best=keep)
+        vae, hist = bl.train_vae(data, train=tc, verbose=False)
+        want = min(hist["val_loss"]) if keep else hist["val_loss"][-1]
+        assert np.isclose(val(vae), want, rtol=1e-6)
+    assert hist["val_loss"][-1] > min(hist["val_loss"])          # the run did get worse
 
 
 # ----------------------------------------------------------------------------------

@@ -94,7 +94,7 @@ def make_batch(net, P, rng, N=64):
     so that both sides of every clip are visited."""
     f = rng.standard_normal((N, net.obs_dim))
     logits, v, _ = net.forward(P, f.T)                         # (A, N), (N,)
-    logp, _ = ppo.log_softmax(logits)
+    logp = ppo.log_softmax(logits)
     a = rng.integers(0, net.n_actions, N)
     return {"feat": f, "action": a, "logp": logp[a, np.arange(N)] + rng.normal(0, 0.4, N),
             "value": v + rng.normal(0, 0.4, N), "adv": rng.standard_normal(N) + 0.3,
