@@ -1,30 +1,8 @@
 """Model-predictive control for the benchmark's learner (the planning the paper left out).
 
-The idea: at every benchmark step, imagine many short futures and act on the best.
-A controller proposes C sequences of the learner's actions over a horizon of H steps,
-a MODEL rolls each one forward and scores it with the benchmark reward, and the first
-action of the best sequence is taken. Then the world moves, and the controller
-re-plans from the new observation (receding horizon). Random shooting draws the C
-sequences uniformly; the cross-entropy method (CEM) repeats the draw `iterations`
-times from a per-step categorical refitted to the best `elite_frac` of the last draw.
-
-Two models plug into the same controller (and, for comparison, the WM baseline: WMModel):
-  SimulatorModel   the true simple_adversary (copied state through envs set_state, the
-                   other agents' actions sampled from the experts' policies, the same
-                   physics world as the Benchmark it plans in): the upper bound for
-                   planning at this horizon.
-  SMAWMModel       the learned world model alone: encode o_t, step the latent state with
-                   the learner's candidate action and the opponent model's prediction of
-                   the others' (or "none"), decode, score the decoded observation with
-                   obs_reward.
-
-Everything is batched over worlds W and candidates C: a model rolls W*C futures in one
-array; the only Python loop is over the H steps of the horizon.
-
-Why a module of its own: the controller is neither a world model (smawm.py), a baseline
-(baselines.py) nor an RL learner (ppo.py): it is a policy that USES a model, any model
-with `returns(context, seqs)`. The SMAWM-specific pieces (the opponent model and the
-latent rollouts it needs) live in smawm.py beside SMAWM.
+Each step a model rolls C sequences of the learner's actions H steps ahead, scored with the benchmark
+reward; the best one's first action is taken, then it re-plans (receding horizon). Random shooting draws
+uniformly; CEM redraws from per-step categoricals refitted to the elite. All batched over worlds x candidates.
 """
 from dataclasses import dataclass
 
@@ -37,19 +15,25 @@ import smawm
 LEARNER_INDEX = envs.SimpleAdversary.agents.index(envs.LEARNER)     # 1: agent_0 in world order
 
 
-# ----------------------------------------------------------------------------------
-# The benchmark reward as a function of the learner's observation
-# ----------------------------------------------------------------------------------
-# The good agents' reward is  -min(|goal - p_0|, |goal - p_1|) + |goal - p_adv|.
-# agent_0's 10 values are [goal, lm0, lm1, adversary, agent_1] - self, so
-#   goal - self = o[0:2], adversary - self = o[6:8], other - self = o[8:10], and
-#   goal - other = (goal - self) - (other - self), goal - adversary = (goal - self) - (adversary - self).
+def _check(ok, arg, msg):
+    if not ok:
+        raise ValueError(f"{arg}: {msg}")
+
+
+def _check_int(value, arg, least):
+    ok = isinstance(value, (int, np.integer)) and value >= least
+    _check(ok, arg, f"expected an int >= {least}, got {value!r}")
+
+
+# --- The benchmark reward from the learner's observation ---
+# The good agents' reward is -min(|goal - p_0|, |goal - p_1|) + |goal - p_adv|; agent_0 sees
+# [goal, lm0, lm1, adversary, agent_1] - self, so goal - self = o[0:2], goal - adversary = o[0:2] - o[6:8],
+# goal - other = o[0:2] - o[8:10].
 
 def obs_reward(obs):
     """The benchmark reward of the learner from its observation: (..., 10) -> (...)"""
     obs = np.asarray(obs)
-    if obs.shape[-1] != 10:
-        raise ValueError(f"obs: expected the learner's 10-value observation (..., 10), got {obs.shape}")
+    _check(obs.shape[-1] == 10, "obs", f"expected the learner's 10 values (..., 10), got {obs.shape}")
     goal_self = obs[..., 0:2]
     goal_other = goal_self - obs[..., 8:10]
     goal_adv = goal_self - obs[..., 6:8]
@@ -57,19 +41,12 @@ def obs_reward(obs):
     return -np.minimum(norm(goal_self), norm(goal_other)) + norm(goal_adv)
 
 
-# ----------------------------------------------------------------------------------
-# The controller
-# ----------------------------------------------------------------------------------
+# --- The controller ---
 
 @dataclass(frozen=True)
 class MPCConfig:
-    """horizon H, candidates C per world, iterations (1 = random shooting, > 1 = CEM),
-    elite_frac of the candidates refitted on, smoothing: the refitted per-step categorical
-    is mixed with this much of the uniform one, so no action becomes impossible."""
-    # Measured with the simulator, 100 episodes, in the paper's world (MPE2's in brackets):
-    # random shooting with 64 candidates at H 4 / 8 / 12 returns 50 / 62 / 65 (17 / 37 / 51);
-    # CEM with 32 x 3 at H 12, in about the same time, 66 (56); follow(goal) 26 (33). Short
-    # horizons do far better in the paper's world: there an action already pays next step.
+    """horizon H, candidates C per world, iterations (1 = random shooting, > 1 = CEM), elite_frac refitted on;
+    smoothing: the uniform share mixed into the refitted categorical, so no action becomes impossible."""
     horizon: int = 12
     candidates: int = 32
     iterations: int = 3
@@ -79,18 +56,13 @@ class MPCConfig:
 
     def __post_init__(self):
         for name in ("horizon", "candidates", "iterations"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, np.integer)) and v >= 1):
-                raise ValueError(f"MPCConfig.{name} must be a positive int, got {v!r}")
-        if not 0 < self.elite_frac <= 1:
-            raise ValueError(f"MPCConfig.elite_frac must be in (0, 1], got {self.elite_frac}")
-        if not 0 <= self.smoothing <= 1:
-            raise ValueError(f"MPCConfig.smoothing must be in [0, 1], got {self.smoothing}")
+            _check_int(getattr(self, name), f"MPCConfig.{name}", 1)
+        _check(0 < self.elite_frac <= 1, "MPCConfig.elite_frac", f"must be in (0, 1], got {self.elite_frac}")
+        _check(0 <= self.smoothing <= 1, "MPCConfig.smoothing", f"must be in [0, 1], got {self.smoothing}")
 
 
 def sample_sequences(probs, n, rng):
-    """probs (W, H, 5) per-step categoricals -> n action sequences per world (W, n, H),
-    by inverse-CDF draws."""
+    """probs (W, H, 5) per-step categoricals -> n action sequences per world (W, n, H), inverse-CDF."""
     W, H, A = probs.shape
     u = rng.random((W, n, H, 1))
     cdf = np.cumsum(probs, -1)[:, None]                              # (W, 1, H, A)
@@ -98,16 +70,11 @@ def sample_sequences(probs, n, rng):
 
 
 class MPC:
-    """A receding-horizon controller. act(obs, bench) -> the learner's actions (W,).
-
-    model.returns(context, seqs (W, C, H)) -> predicted returns (W, C); the context is
-    what the model needs to start from (SimulatorModel: the Benchmark; SMAWMModel: the
-    observation), given by model.context(obs, bench).
-    """
+    """act(obs, bench) -> the learner's actions (W,), from model.context(obs, bench) (what the model starts
+    from) and model.returns(context, seqs (W, C, H)) -> predicted returns (W, C)."""
 
     def __init__(self, model, cfg=MPCConfig()):
-        if not isinstance(cfg, MPCConfig):
-            raise ValueError(f"cfg: expected an MPCConfig, got {type(cfg).__name__}")
+        _check(isinstance(cfg, MPCConfig), "cfg", f"expected an MPCConfig, got {type(cfg).__name__}")
         self.model, self.cfg = model, cfg
         self.rng = np.random.default_rng([cfg.seed, 7])
 
@@ -137,17 +104,11 @@ class MPC:
         return self.plan(self.model.context(obs, bench), len(obs))[0]
 
 
-# ----------------------------------------------------------------------------------
-# Models
-# ----------------------------------------------------------------------------------
+# --- Models ---
 
 class SimulatorModel:
-    """The true simple_adversary as the planner's model: each world's state is copied
-    into C worlds of a scratch environment (set_state), the candidate sequence is the
-    learner's, the adversary and agent_1 act by their experts (eps-greedy, own generator),
-    and the return is the sum of the benchmark rewards. The scratch environment is made
-    in the Benchmark's own physics world (bench.physics): planning in the other world
-    would be planning with a subtly wrong model."""
+    """The true simple_adversary: each world's state copied into C scratch worlds of the Benchmark's own
+    physics; the learner plays the candidate, the others their eps-greedy experts; rewards summed."""
 
     def __init__(self, eps=envs.EPS, seed=0):
         self.eps = eps
@@ -155,8 +116,8 @@ class SimulatorModel:
         self.env = None
 
     def context(self, obs, bench):
-        if not isinstance(bench, envs.Benchmark):
-            raise ValueError(f"bench: the simulator model needs the envs.Benchmark, got {type(bench).__name__}")
+        _check(isinstance(bench, envs.Benchmark), "bench",
+               f"the simulator model needs the envs.Benchmark, got {type(bench).__name__}")
         return bench
 
     def returns(self, bench, seqs):
@@ -168,7 +129,7 @@ class SimulatorModel:
         env.set_state(np.repeat(src.p_pos, C, 0), np.repeat(src.p_vel, C, 0), np.repeat(src.goal, C))
         learner = seqs.reshape(W * C, H)
         total = np.zeros(W * C)
-        for t in range(H):                                               # a loop over time steps
+        for t in range(H):
             adv = envs.adversarial_expert(env.p_pos, self.rng, self.eps)
             other = envs.cooperative_expert(env.p_pos, 2, 1 - env.goal, self.rng, self.eps)
             _, rew, _ = env.step_joint(np.stack([adv, learner[:, t], other], 1))
@@ -177,18 +138,14 @@ class SimulatorModel:
 
 
 class SMAWMModel:
-    """A trained SMAWM as the planner's model: s = enc(o_t), then H latent steps with the
-    learner's candidate actions; the others' actions come from the opponent model
-    (others="expected" or "sample", an SMAWMOpponent) or are held at "none" (any SMAWM);
-    each step's decoded observation is scored with obs_reward."""
+    """A trained SMAWM: s = enc(o_t), H latent steps with the candidate, the others' actions from the opponent
+    model ("expected", "sample": an SMAWMOpponent) or "none"; obs_reward of each decoded step, summed."""
 
     def __init__(self, model, others="expected", seed=0):
-        if not isinstance(model, smawm.SMAWM):
-            raise ValueError(f"model: expected a trained smawm.SMAWM, got {type(model).__name__}")
-        if others not in smawm.OTHERS_MODES:
-            raise ValueError(f"others: expected one of {smawm.OTHERS_MODES}, got {others!r}")
-        if others != "none" and not isinstance(model, smawm.SMAWMOpponent):
-            raise ValueError(f"others={others!r} needs an SMAWMOpponent (a model with an opponent head)")
+        _check(isinstance(model, smawm.SMAWM), "model", f"expected an SMAWM, got {type(model).__name__}")
+        _check(others in smawm.OTHERS_MODES, "others", f"expected one of {smawm.OTHERS_MODES}: {others!r}")
+        _check(others == "none" or isinstance(model, smawm.SMAWMOpponent), f"others={others!r}",
+               "needs an SMAWMOpponent (a model with an opponent head)")
         self.model, self.others = model, others
         self.rng = np.random.default_rng([seed, 13])
 
@@ -208,21 +165,19 @@ class SMAWMModel:
         s = np.repeat(s0, C, 0)                                          # (W*C, K*D)
         learner = seqs.reshape(W * C, H)
         total = np.zeros(W * C)
-        for t in range(H):                                               # a loop over time steps
+        for t in range(H):
             s = self._step(s, learner[:, t])
             total += obs_reward(self.model.decode(s).astype(np.float64))
         return total.reshape(W, C)
 
 
 class WMModel:
-    """The WM baseline (baselines.WorldModel) as the planner's model, for comparison:
-    z = mu(o_t) and h = c = 0, as in WorldModel.predict (nothing seen before o_t); then
-    H LSTM steps with the learner's candidate action and the others' actions at "none"
-    (WM has no opponent model), each mixture mean decoded and scored with obs_reward."""
+    """The WM baseline: z = mu(o_t), h = c = 0 (as WorldModel.predict), H LSTM steps with the candidate and
+    the others at "none" (no opponent model); obs_reward of each decoded mixture mean, summed."""
 
     def __init__(self, model):
-        if not isinstance(model, baselines.WorldModel):
-            raise ValueError(f"model: expected a trained baselines.WorldModel, got {type(model).__name__}")
+        _check(isinstance(model, baselines.WorldModel), "model",
+               f"expected a baselines.WorldModel, got {type(model).__name__}")
         self.model = model
 
     def context(self, obs, bench=None):
@@ -237,7 +192,7 @@ class WMModel:
         joint = np.zeros((W * C, mdrnn.cfg.n_agents), np.int64)         # others: "none"
         learner = seqs.reshape(W * C, H)
         total = np.zeros(W * C)
-        for t in range(H):                                               # a loop over time steps
+        for t in range(H):
             joint[:, LEARNER_INDEX] = learner[:, t]
             h, c = mdrnn.step(z, joint, h, c)
             z = mdrnn.predict_mean(h, z)
@@ -245,25 +200,16 @@ class WMModel:
         return total.reshape(W, C)
 
 
-# ----------------------------------------------------------------------------------
-# Why a model plans well or badly: does its predicted return respond to the actions?
-# ----------------------------------------------------------------------------------
-# A planner can only choose among sequences its model tells apart. From benchmark
-# states, score the same random action sequences with the model and with the true
-# simulator (the experts' greedy actions): the spread over sequences says how much the
-# model's return responds to the learner's actions at all, the per-state correlation
-# whether it responds the right way.
+# --- Why a model plans well or badly: a planner can only choose among sequences its model tells apart
 
 def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed=0,
                        physics=envs.DEFAULT_PHYSICS):
-    """-> {"spread_model", "spread_sim": mean over states of the std over sequences of
-    the predicted / true return; "corr": mean over states of their correlation}.
-    The states: n_worlds benchmark worlds (of the given physics) after `warmup`
-    follow-goal steps."""
+    """Random sequences scored by the model and the simulator (greedy experts) from n_worlds states `warmup`
+    follow-goal steps in -> {"spread_model", "spread_sim": mean over states of the std over sequences of the
+    predicted / true return; "corr": mean over states of their correlation}."""
     for name, value, least in (("n_worlds", n_worlds, 1), ("n_seqs", n_seqs, 2), ("horizon", horizon, 1),
                                ("warmup", warmup, 0)):
-        if not (isinstance(value, (int, np.integer)) and value >= least):
-            raise ValueError(f"{name}: expected an int >= {least}, got {value!r}")
+        _check_int(value, name, least)
     bench = envs.Benchmark(num_envs=n_worlds, physics=physics)
     obs = bench.reset(seed)
     for _ in range(warmup):
@@ -278,12 +224,7 @@ def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed
             "corr": float(np.nanmean(corr)) if np.isfinite(corr).any() else float("nan")}
 
 
-# ----------------------------------------------------------------------------------
-# Evaluation, as every other learner: held-out benchmark episodes
-# ----------------------------------------------------------------------------------
-
 def evaluate(controller, n_episodes=100, seed=0, max_steps=envs.BENCH_STEPS, eps=envs.EPS,
              physics=envs.DEFAULT_PHYSICS):
-    """Per-episode returns (n_episodes,) of an MPC controller: envs.evaluate's episodes and
-    expert draws for the same seed (the controller's own draws come from its own generators)."""
+    """Per-episode returns (n_episodes,) of an MPC controller: envs.evaluate's episodes and expert draws."""
     return envs.evaluate(controller.act, n_episodes, seed, max_steps, eps, physics, pass_bench=True)
