@@ -1,11 +1,7 @@
-"""bench.py -- every speed figure of the project, one section per module.
+"""Every speed figure of the project, one section per module: python bench.py [envs|smawm|baselines|ppo|mpc].
 
-    python run_all.py bench [envs|smawm|baselines|ppo|mpc]
-
-Each section returns rows {"what", "value", "unit", "note"}. Timings take the best of a
-few repeats: on a shared machine the minimum is the least noisy estimate of the cost.
-The anchors (MPE2's environment, PyTorch eager) are figures recorded on a 2-core
-machine; `tools/compare_torch.py` measures SMAWM against PyTorch in one run.
+Each section returns rows {"what", "value", "unit", "note"}; timings take the best of a few repeats, the least
+noisy estimate on a shared machine. The MPE2 and PyTorch anchors were recorded on a 2-core machine.
 """
 import ast
 import ctypes
@@ -24,24 +20,37 @@ import ppo
 import smawm
 
 
-def best_time(fn, repeats=5, warmup=0.2):
-    """The shortest of `repeats` timings of fn() in seconds, after at least `warmup`
-    seconds of untimed runs (a process's first large steps run slower while the memory
-    allocator settles)."""
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < warmup:
-        fn()
-    best = np.inf
+def _timings(fn, repeats):
+    """The seconds of each of `repeats` calls of fn(), (repeats,)."""
+    times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+        times.append(time.perf_counter() - t0)
+    return np.array(times)
 
 
-# ----------------------------------------------------------------------------------
-# envs: the raw environments, the Benchmark, the datasets
-# ----------------------------------------------------------------------------------
+def best_time(fn, repeats=5, warmup=0.2):
+    """The shortest of `repeats` timings of fn() in seconds, after at least `warmup` seconds of untimed
+    runs (a process's first large steps run slower while the memory allocator settles)."""
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < warmup:
+        fn()
+    return float(_timings(fn, repeats).min())
+
+
+def _each(step, inputs):
+    def run():
+        for x in inputs:
+            step(x)
+    return run
+
+
+def _row(what, value, unit, note=""):
+    return {"what": what, "value": value, "unit": unit, "note": note}
+
+
+# --- envs: the raw environments, the Benchmark, the datasets ---
 
 MPE2_STEPS_PER_S = {"simple_adversary": 5_000, "simple_tag": 2_500}   # MPE2's parallel_env, one world
 TARGET_SPEEDUP = {1: 2, 1024: 500}                                      # ours / MPE2's, by number of worlds
@@ -54,28 +63,9 @@ def env_steps_per_second(scenario, num_envs, interface="joint", repeats=5):
     env.reset(seed=0)
     actions = np.random.default_rng(0).integers(0, env.n_actions, (n_steps, num_envs, env.n_agents))
     if interface == "joint":
-        def run():
-            for a in actions:
-                env.step_joint(a)
+        run = _each(env.step_joint, actions)
     else:
-        dicts = [{name: a[:, i] for i, name in enumerate(env.agents)} for a in actions]
-
-        def run():
-            for a in dicts:
-                env.step(a)
-    return num_envs * n_steps / best_time(run, repeats)
-
-
-def benchmark_steps_per_second(num_envs, repeats=3):
-    """Learner steps per second of the Benchmark (experts included, auto-reset)."""
-    bench = envs.Benchmark(num_envs=num_envs)
-    bench.reset(seed=0)
-    n_steps = 100 if num_envs > 1 else 300
-    actions = np.random.default_rng(0).integers(0, 5, (n_steps, num_envs))
-
-    def run():
-        for a in actions:
-            bench.step(a)
+        run = _each(env.step, [{name: a[:, i] for i, name in enumerate(env.agents)} for a in actions])
     return num_envs * n_steps / best_time(run, repeats)
 
 
@@ -88,22 +78,24 @@ def bench_envs():
                 sps = env_steps_per_second(scenario, num_envs, interface)
                 ratio = sps / MPE2_STEPS_PER_S[scenario]
                 shown = f"{ratio:.1f}" if ratio < 10 else f"{ratio:,.0f}"
-                rows.append({"what": f"{scenario} B={num_envs} {interface}", "value": sps, "unit": "env-steps/s",
-                             "note": f"{shown}x MPE2 (target {speedup}x = {target:,}): "
-                                     f"{'ok' if sps >= target else 'BELOW TARGET'}"})
-    for num_envs in (1, 1024):
-        rows.append({"what": f"Benchmark B={num_envs} (experts + learner)",
-                     "value": benchmark_steps_per_second(num_envs), "unit": "steps/s"})
-    for scenario, setting in [("simple_adversary", s) for s in envs.DATASET_SETTINGS] + [("simple_tag", "random")]:
-        seconds = best_time(lambda: envs.make_dataset(setting, 1000, 100, seed=0, scenario=scenario), repeats=1)
-        rows.append({"what": f"dataset {scenario}/{setting} 1000x100", "value": seconds, "unit": "s",
-                     "note": "ok" if seconds < 2.0 else "BELOW TARGET (< 2 s)"})
+                rows.append(_row(f"{scenario} B={num_envs} {interface}", sps, "env-steps/s",
+                                 f"{shown}x MPE2 (target {speedup}x = {target:,}): "
+                                 f"{'ok' if sps >= target else 'BELOW TARGET'}"))
+    for num_envs in (1, 1024):                                          # experts included, auto-reset
+        bench = envs.Benchmark(num_envs=num_envs)
+        bench.reset(seed=0)
+        actions = np.random.default_rng(0).integers(0, 5, (100 if num_envs > 1 else 300, num_envs))
+        rows.append(_row(f"Benchmark B={num_envs} (experts + learner)",
+                         actions.size / best_time(_each(bench.step, actions), 3), "steps/s"))
+    datasets = [("simple_adversary", s) for s in envs.DATASET_SETTINGS] + [("simple_tag", "random")]
+    for scenario, setting in datasets:
+        seconds = best_time(lambda: envs.make_dataset(setting, 1000, 100, seed=0, scenario=scenario), 1)
+        rows.append(_row(f"dataset {scenario}/{setting} 1000x100", seconds, "s",
+                         "ok" if seconds < 2.0 else "BELOW TARGET (< 2 s)"))
     return rows
 
 
-# ----------------------------------------------------------------------------------
-# smawm: training throughput, in a fresh Python per BLAS thread count
-# ----------------------------------------------------------------------------------
+# --- smawm: training throughput, in a fresh Python per BLAS thread count ---
 
 BENCH_BATCH = 1024
 TORCH_EAGER_SAMPLES_PER_S = 140_000    # the same model in PyTorch 2.13 eager, CPU, 2 threads
@@ -121,14 +113,12 @@ def train_step_rate(batch=BENCH_BATCH, steps=50, repeats=7, seed=0):
                           rng.uniform(-2, 2, (batch, cfg.obs_dim)), cfg, np.float32)
     obs, a, next_obs = data.get(np.arange(batch))
     opt = smawm.Adam(model.P, lr=1e-3)
-    times = []
-    for r in range(repeats + 1):            # the first round warms up
-        t0 = time.perf_counter()
+
+    def run():
         for _ in range(steps):
             model._loss(obs, a, next_obs)
             opt.step()
-        times.append((time.perf_counter() - t0) / steps)
-    times = np.array(times[1:])
+    times = _timings(run, repeats + 1)[1:] / steps                   # the first round warms up
     return batch / times.min(), batch / np.median(times)
 
 
@@ -144,9 +134,9 @@ def train_time(n_episodes=1000, n_steps=100, seed=0):
     return time.perf_counter() - t0
 
 
-def in_fresh_python(expr, blas_threads):
-    """Evaluate `expr` (with this module imported as bench) in a fresh Python whose BLAS
-    uses `blas_threads` threads: the thread count is fixed when NumPy loads."""
+def _in_fresh_python(expr, blas_threads):
+    """`expr` (with this module imported as bench) evaluated in a fresh Python whose BLAS uses
+    `blas_threads` threads: the thread count is fixed when NumPy loads."""
     n = str(blas_threads)
     env = dict(os.environ, OPENBLAS_NUM_THREADS=n, OMP_NUM_THREADS=n, MKL_NUM_THREADS=n)
     out = subprocess.run([sys.executable, "-c", f"import bench; print(repr({expr}))"], env=env,
@@ -159,24 +149,23 @@ def bench_smawm():
     target = 2 * TORCH_EAGER_SAMPLES_PER_S
     rows = []
     for threads in sorted({os.cpu_count() or 1, 1}, reverse=True):
-        best, median = in_fresh_python("tuple(float(x) for x in bench.train_step_rate())", threads)
-        rows.append({"what": f"SMAWM training samples/s, batch {BENCH_BATCH}, {threads} BLAS thread(s)",
-                     "value": best, "unit": "samples/s",
-                     "note": f"float32, forward+backward+Adam, best of 7 (median {median:,.0f}); target >= "
-                             f"{target:,} = 2x PyTorch eager CPU ({TORCH_EAGER_SAMPLES_PER_S:,}/s, 2 threads)"})
+        best, median = _in_fresh_python("tuple(float(x) for x in bench.train_step_rate())", threads)
+        rows.append(_row(f"SMAWM training samples/s, batch {BENCH_BATCH}, {threads} BLAS thread(s)",
+                         best, "samples/s",
+                         f"float32, forward+backward+Adam, best of 7 (median {median:,.0f}); target >= "
+                         f"{target:,} = 2x PyTorch eager CPU ({TORCH_EAGER_SAMPLES_PER_S:,}/s, 2 threads)"))
     tcfg = smawm.TrainConfig()
-    rows.append({"what": "SMAWM default training, 1000 x 100 transitions, 1 core",
-                 "value": in_fresh_python("bench.train_time()", 1), "unit": "s",
-                 "note": f"{tcfg.epochs} epochs, batch {tcfg.batch_size}, with per-epoch validation; target ~5 s"})
+    rows.append(_row("SMAWM default training, 1000 x 100 transitions, 1 core",
+                     _in_fresh_python("bench.train_time()", 1), "s",
+                     f"{tcfg.epochs} epochs, batch {tcfg.batch_size}, with per-epoch validation; "
+                     "target ~5 s"))
     return rows
 
 
-# ----------------------------------------------------------------------------------
-# baselines: the VAE, the MDRNN and the online features
-# ----------------------------------------------------------------------------------
+# --- baselines: the VAE, the MDRNN and the online features ---
 
-def rate(step, per_call, seconds):
-    """Calls of step() for `seconds`, as items per second (per_call items each call)."""
+def _rate(step, per_call, seconds):
+    """Calls of step(n) for `seconds` (n: the items so far), as items per second (per_call items a call)."""
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         step(n)
@@ -197,7 +186,7 @@ def bench_baselines(n_episodes=200, seconds=1.0):
         batch = X[(n % (len(X) // bs)) * bs:][:bs]
         bl.vae_loss(P, batch, rng.standard_normal((bs, vae_cfg.latent_dim)).astype(np.float32), vae_cfg)
         opt.step()
-    vae_rate = rate(vae_step, bs, seconds)
+    vae_rate = _rate(vae_step, bs, seconds)
 
     z = rng.standard_normal((n_episodes, 100, m_cfg.latent_dim)).astype(np.float32)
     Pm, mbs, W = bl.init_mdrnn(m_cfg, rng), bl.MDRNN_TRAIN.batch_size, m_cfg.window
@@ -208,7 +197,7 @@ def bench_baselines(n_episodes=200, seconds=1.0):
         bl.mdrnn_loss(Pm, z[ep, :W], actions[ep, :W], z[ep, 1:W + 1], m_cfg)
         smawm.clip_grad_norm(Pm, 1.0)
         opt_m.step()
-    mdrnn_rate = rate(mdrnn_step, mbs * W, seconds)
+    mdrnn_rate = _rate(mdrnn_step, mbs * W, seconds)
 
     B = 64
     fx = bl.WorldModel(bl.VAE(vae_cfg, P), bl.MDRNN(m_cfg, Pm)).feature_extractor(B)
@@ -216,24 +205,22 @@ def bench_baselines(n_episodes=200, seconds=1.0):
     def feature_step(n):
         fx(X[:B])
         fx.observe(actions[:B, 0])
-    feat_rate = rate(feature_step, B, seconds)
-    return [{"what": "WM VAE training", "value": vae_rate, "unit": "samples/s",
-             "note": f"batch {bs} observations, float32, forward+backward+Adam"},
-            {"what": "WM MDRNN training", "value": mdrnn_rate, "unit": "samples/s",
-             "note": f"batch {mbs} episodes x window {W} steps, {m_cfg.loss} loss, float32, BPTT+Adam; "
-                     f"a sample is one time step of one episode"},
-            {"what": "WM online features", "value": feat_rate, "unit": "world-steps/s",
-             "note": f"{B} worlds: encode + [z, h] + one LSTM step per call"}]
+    return [_row("WM VAE training", vae_rate, "samples/s",
+                 f"batch {bs} observations, float32, forward+backward+Adam"),
+            _row("WM MDRNN training", mdrnn_rate, "samples/s",
+                 f"batch {mbs} episodes x window {W} steps, {m_cfg.loss} loss, float32, BPTT+Adam; "
+                 f"a sample is one time step of one episode"),
+            _row("WM online features", _rate(feature_step, B, seconds), "world-steps/s",
+                 f"{B} worlds: encode + [z, h] + one LSTM step per call")]
 
 
-# ----------------------------------------------------------------------------------
-# ppo: training throughput on raw observations and on SMAWM features
-# ----------------------------------------------------------------------------------
+# --- ppo: training throughput on raw observations and on SMAWM features ---
 
-def blas_threads():
+def _blas_threads():
     """How many threads NumPy's OpenBLAS uses, if it can be asked; else the env vars."""
+    libs = os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*")
     try:
-        for lib in glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*")):
+        for lib in glob.glob(libs):
             lib = ctypes.CDLL(lib)
             for name in ("scipy_openblas_get_num_threads64_", "openblas_get_num_threads64_",
                          "openblas_get_num_threads"):
@@ -247,25 +234,21 @@ def blas_threads():
 
 def bench_ppo(total_steps=131_072, repeats=2):
     cfg = ppo.PPOConfig(total_steps=total_steps)
-    note = (f"best of {repeats} x {cfg.num_updates} updates of {cfg.num_envs} worlds x {cfg.rollout_len} steps, "
-            f"{cfg.epochs} epochs x {cfg.minibatches} minibatches, hidden {cfg.hidden}; "
-            f"{os.cpu_count()} cores, {blas_threads()}")
-    extractors = [(ppo.RawFeatures(envs.Benchmark.obs_dim), "raw observations (10)"),
-                  (smawm.SMAWM(seed=0).feature_extractor(), "SMAWM encoder features (15)")]  # untrained: cost only
+    note = (f"best of {repeats} x {cfg.num_updates} updates of {cfg.num_envs} worlds x {cfg.rollout_len} "
+            f"steps, {cfg.epochs} epochs x {cfg.minibatches} minibatches, hidden {cfg.hidden}; "
+            f"{os.cpu_count()} cores, {_blas_threads()}")
+    extractors = [(ppo.RawFeatures(envs.Benchmark.obs_dim), "raw observations (10)"),       # untrained:
+                  (smawm.SMAWM(seed=0).feature_extractor(), "SMAWM encoder features (15)")]  # cost only
     rows = []
     for fx, label in extractors:
-        best = 0.0
-        for _ in range(repeats):
-            t = time.perf_counter()
-            ppo.train(envs.Benchmark(num_envs=cfg.num_envs), fx, cfg, seed=0, verbose=False, run_name="bench")
-            best = max(best, cfg.num_updates * cfg.batch_size / (time.perf_counter() - t))
-        rows.append({"what": f"PPO training, {label}", "value": best, "unit": "env-steps/s", "note": note})
+        seconds = best_time(lambda: ppo.train(envs.Benchmark(num_envs=cfg.num_envs), fx, cfg, seed=0,
+                                              verbose=False, run_name="bench"), repeats, warmup=0)
+        rows.append(_row(f"PPO training, {label}", cfg.num_updates * cfg.batch_size / seconds, "env-steps/s",
+                         note))
     return rows
 
 
-# ----------------------------------------------------------------------------------
-# mpc: planning time per benchmark step
-# ----------------------------------------------------------------------------------
+# --- mpc: planning time per benchmark step ---
 
 def planning_time(model, cfg=mpc.MPCConfig(), n_worlds=100, n_steps=10, seed=0, physics=envs.DEFAULT_PHYSICS):
     """Milliseconds per benchmark step (all n_worlds planned) of MPC with a model."""
@@ -284,15 +267,16 @@ def bench_mpc():
     rng, vcfg, mcfg = np.random.default_rng(0), baselines.VAEConfig(), baselines.MDRNNConfig()
     wm = baselines.WorldModel(baselines.VAE(vcfg, baselines.init_vae(vcfg, rng)),
                               baselines.MDRNN(mcfg, baselines.init_mdrnn(mcfg, rng)))
-    rows = []                                       # untrained models: the cost does not depend on the weights
-    for what, model in [("MPC-simulator", mpc.SimulatorModel()),
-                        ("MPC-SMAWM (opponent model)", mpc.SMAWMModel(smawm.SMAWMOpponent(seed=0), "expected")),
-                        ("MPC-SMAWM (others none)", mpc.SMAWMModel(smawm.SMAWM(seed=0), "none")),
-                        ("MPC-WM (others none)", mpc.WMModel(wm))]:
+    models = {"MPC-simulator": mpc.SimulatorModel(),         # untrained: the cost is the same for any weights
+              "MPC-SMAWM (opponent model)": mpc.SMAWMModel(smawm.SMAWMOpponent(seed=0), "expected"),
+              "MPC-SMAWM (others none)": mpc.SMAWMModel(smawm.SMAWM(seed=0), "none"),
+              "MPC-WM (others none)": mpc.WMModel(wm)}
+    rows = []
+    for what, model in models.items():
         ms = planning_time(model, cfg)
-        rows.append({"what": f"{what}: planning time per benchmark step", "value": ms, "unit": "ms",
-                     "note": f"100 worlds, horizon {cfg.horizon}, {cfg.candidates} candidates, "
-                             f"{cfg.iterations} iteration(s); a 100-step episode = {ms / 10:.1f} s"})
+        rows.append(_row(f"{what}: planning time per benchmark step", ms, "ms",
+                         f"100 worlds, horizon {cfg.horizon}, {cfg.candidates} candidates, "
+                         f"{cfg.iterations} iteration(s); a 100-step episode = {ms / 10:.1f} s"))
     return rows
 
 
@@ -313,7 +297,7 @@ def main(names=None):
         for row in BENCHES[name]():
             value = row["value"]
             number = f"{value:,.0f}" if abs(value) >= 100 else f"{value:.3f}"
-            print(f"  {row['what']:44s} {number:>14s} {row['unit']:12s} {row.get('note', '')}")
+            print(f"  {row['what']:44s} {number:>14s} {row['unit']:12s} {row['note']}")
     return 0
 
 
