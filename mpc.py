@@ -3,6 +3,7 @@
 Each step a model rolls C sequences of the learner's actions H steps ahead, scored with the benchmark
 reward; the best one's first action is taken, then it re-plans (receding horizon). Random shooting draws
 uniformly; CEM redraws from per-step categoricals refitted to the elite. All batched over worlds x candidates.
+The controller USES any model with `returns(context, seqs)`; SMAWM's opponent model lives in smawm.py.
 """
 from dataclasses import dataclass
 
@@ -107,8 +108,8 @@ class MPC:
 # --- Models ---
 
 class SimulatorModel:
-    """The true simple_adversary: each world's state copied into C scratch worlds of the Benchmark's own
-    physics; the learner plays the candidate, the others their eps-greedy experts; rewards summed."""
+    """The true simple_adversary (the upper bound): each world's state copied into C scratch worlds of the
+    Benchmark's own physics (another would be a subtly wrong model); the others play eps-greedy experts."""
 
     def __init__(self, eps=envs.EPS, seed=0):
         self.eps = eps
