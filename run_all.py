@@ -7,26 +7,19 @@
     python run_all.py params           # every model's parameter breakdown
     python run_all.py aggregate --out DIR   # the table and figures from the result files in DIR
 
-The sweep is a list of independent *runs*. A run is one (model, setting, seed):
-train the world model on that setting's dataset, train PPO on its frozen features in
-the benchmark, evaluate the policy on held-out benchmark episodes, and measure the
-world model's open-loop prediction error on held-out expert episodes. Reference runs
-(scripted learners, PPO on raw observations) go through the same evaluation.
-
-Each run writes one JSON file the moment it finishes (temp file + rename), so a rerun
-skips what is done and `--shard i/n` lets several machines split the sweep:
-
-    #SBATCH --array=0-7
-    python run_all.py --shard $SLURM_ARRAY_TASK_ID/8 --out results/paper   # then: run_all.py aggregate
-
-A folder holds one sweep (OUT/sweep.json names its budget and world; another is refused),
-and the table holds only the runs that sweep plans. Nothing imports this file.
+A run is one (model, setting, seed): dataset -> world model -> PPO on its frozen features ->
+evaluation on held-out benchmark episodes (and the world model's open-loop prediction error on
+held-out expert episodes) -> one result JSON, written atomically, so a rerun skips what is done.
+Reference runs (scripted learners, PPO on raw observations) share the evaluation. `--shard i/n`
+splits the sweep between machines (`--shard $SLURM_ARRAY_TASK_ID/8`, then `run_all.py aggregate`).
+A folder holds one sweep (OUT/sweep.json names its budget and world; another is refused).
+Below: the plan, one run, the sweep, the statistics, Table 1, Figs 3-5, the CLI.
 """
 import os
 
-# One BLAS thread: at these matrix sizes threads cost more than they give, and a busy
-# second core can make them collapse. Set before NumPy is imported (workers inherit it).
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+_BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+# One BLAS thread: at these matrix sizes threads cost more than they give. Set before NumPy is imported.
+for _var in _BLAS_VARS:
     os.environ.setdefault(_var, "1")
 
 import argparse
@@ -35,6 +28,8 @@ import hashlib
 import itertools
 import json
 import math
+import multiprocessing
+import platform
 import resource
 import shutil
 import sys
@@ -43,8 +38,6 @@ import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, replace
-import multiprocessing
-import platform
 
 import numpy as np
 
@@ -54,38 +47,48 @@ import ppo
 import smawm
 
 RESULT_VERSION = 1
+RESULTS = "results"
+DEFAULT_SCENARIO = "simple_adversary"
 SETTINGS = ("random", "spurious", "expert")
 SETTING_TITLES = {"random": "Random Actions", "spurious": "Spurious Correlations",
                   "expert": "Expert Demonstrations"}
-# The paper's Table 1: (WM, SMAWM). Its first improvement is printed as 16.525, but
-# 48.504 - 31.529 = 16.975; we print the difference.
+# The paper's Table 1, (WM, SMAWM). Its first improvement is printed as 16.525, but 48.504 - 31.529 = 16.975.
 PAPER_TABLE1 = {"random": (31.529, 48.504), "spurious": (30.963, 45.128), "expert": (18.717, 20.699)}
 DATA_SEEDS = {"random": 0, "spurious": 1, "expert": 2}   # one fixed dataset per setting
-HELDOUT_SEED = 99          # the held-out expert episodes of the prediction-error study
+HELDOUT_SEED = 99          # the held-out expert episodes of the prediction error
 EVAL_SEED_BASE = 1_000_000  # evaluation episodes of seed s: EVAL_SEED_BASE + s, never trained on
 SCRIPTED = {"random": 0.0, "still": 0.0, "follow_goal": 0.0, "follow_goal_eps0.5": 0.5}
-# model name -> SMAWM config (the parameter-count study)
 SMAWM_VARIANTS = {"smawm": smawm.PAPER_CONFIGS[1590], "smawm_1850": smawm.PAPER_CONFIGS[1850],
-                  "smawm_2110": smawm.PAPER_CONFIGS[2110]}
-# The controls of Table 1: is it SMAWM's structure or its size? "ae": SMAWM's encoder and
-# decoder trained on reconstruction alone; "wm_z15": the WM baseline with 15 latents, as
-# many values as SMAWM's state.
+                  "smawm_2110": smawm.PAPER_CONFIGS[2110]}        # the parameter-count study
+# Table 1's controls, structure or size? "ae": SMAWM's encoder and decoder trained on reconstruction
+# alone; "wm_z15": the WM baseline with 15 latents, as many values as SMAWM's state.
 WM_LATENTS = {"wm": 5, "wm_z15": 15}
 TABLE1_MODELS = ("wm", "wm_z15", "ae", "smawm")
+PLANNING_MODELS = ("mpc_smawm", "mpc_smawm_none", "mpc_wm")
 # The two integration orders of envs.integrate, and the packages each one reproduces.
 PHYSICS_SOURCES = {"paper": "PettingZoo <= 1.22 (simple_adversary_v2; checked against pettingzoo==1.22.3)",
                    "mpe2": "PettingZoo >= 1.23 and MPE2 (simple_adversary_v3; checked against mpe2)"}
+MODEL_TITLES = {"wm": "WM", "wm_z15": "WM-z15", "ae": "AE", "smawm": "SMAWM", "smawm_1850": "SMAWM-1850",
+                "smawm_2110": "SMAWM-2110", "persistence": "persistence (o_{t+k} = o_t)",
+                "ppo_raw": "PPO on raw observations", "scripted_random": "scripted: random",
+                "scripted_still": "scripted: still", "scripted_follow_goal": "scripted: follow(goal)",
+                "scripted_follow_goal_eps0.5": "scripted: follow(goal), eps 0.5",
+                "mpc_sim": "MPC-simulator", "mpc_smawm": "MPC-SMAWM (opponent model)",
+                "mpc_smawm_none": "MPC-SMAWM, others 'none'", "mpc_wm": "MPC-WM, others 'none'"}
+COLORS = {"wm": "tab:orange", "wm_z15": "tab:red", "ae": "tab:green", "smawm": "tab:blue",
+          "smawm_1850": "tab:cyan", "smawm_2110": "tab:purple", "ppo_raw": "tab:gray"}
+MAX_EXACT = 200_000    # enumerate every split / sign pattern up to this many (C(20, 10) = 184,756)
+N_MONTE_CARLO = 100_000
+TABLE_COLS = ["physics", "model", "setting", "n_params", "n_seeds", "mean", "ci_lo", "ci_hi", "improvement",
+              "p_value", "p_paired", "paper"]
 
-
-# ----------------------------------------------------------------------------------
-# Budgets: how big each stage is (the full protocol, and --quick)
-# ----------------------------------------------------------------------------------
-
+# --- Budgets (the full protocol, and --quick) and the plan ---
 FULL = dict(name="full", n_episodes=1000, heldout_episodes=100, horizon=5, eval_episodes=200,
             ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={})
 QUICK = dict(name="quick", n_episodes=100, heldout_episodes=20, horizon=5, eval_episodes=100,
              ppo=dict(total_steps=32_768, num_envs=32, rollout_len=128),
              smawm_train=dict(epochs=2), vae_train=dict(epochs=2), mdrnn_train=dict(epochs=2))
+BUDGETS = {"full": FULL, "quick": QUICK}
 
 
 def in_world(budget, physics):
@@ -99,8 +102,8 @@ def jsonable(x):
 
 
 def plan_runs(settings, seeds, budget):
-    """Every run of the sweep as a spec: {"id", "config"}; the config is all a run needs
-    and is what a result file must match to be reused. budget: from in_world()."""
+    """Every run of the sweep as {"id", "config"}: the config is all a run needs, and what a
+    result file must match to be reused. budget: from in_world()."""
     ppo_cfg = asdict(replace(ppo.PPOConfig(), **budget["ppo"]))
     common = dict(eval_episodes=budget["eval_episodes"], ppo=ppo_cfg)
     data = lambda s: dict(setting=s, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[s])
@@ -127,10 +130,8 @@ def plan_runs(settings, seeds, budget):
 def world_model_run(model, setting, seed, data, heldout, budget, smawm_cfg=smawm.SMAWMConfig(),
                     vae_cfg=baselines.VAEConfig(), mdrnn_cfg=baselines.MDRNNConfig(), epochs_scale=1.0,
                     variant=None, **common):
-    """The config of one world-model run (a WM, an SMAWM or the autoencoder "ae"): its data,
-    held-out episodes, model configs and training configs (the budget's epochs times
-    epochs_scale); with `common` (eval_episodes, ppo) also a PPO agent on its features,
-    else prediction only."""
+    """The config of one WM, SMAWM or "ae" run (training epochs: the budget's times epochs_scale);
+    with `common` (eval_episodes, ppo) also a PPO agent on its features, else prediction only."""
     c = dict(model=model, setting=setting, seed=seed, data=data, heldout=heldout, **common,
              budget=budget["name"], physics=budget["physics"])
     if variant:
@@ -147,46 +148,37 @@ def world_model_run(model, setting, seed, data, heldout, budget, smawm_cfg=smawm
 
 
 def run_id(c):
-    """'smawm-random-s3'; the reference runs have no setting: 'ppo_raw-s3'; a study's
-    runs name their variant: 'smawm-random-frames2-s3'."""
+    """'smawm-random-s3'; reference runs have no setting ('ppo_raw-s3'); a study's name their variant."""
     setting = "" if c["setting"] == "-" else c["setting"] + "-"
     variant = c["variant"] + "-" if c.get("variant") else ""
     return f"{c['model']}-{setting}{variant}s{c['seed']}"
 
 
-# ----------------------------------------------------------------------------------
-# One run
-# ----------------------------------------------------------------------------------
+# --- One run: dataset -> world model -> PPO agent -> evaluation -> result file ---
 
-DEFAULT_SCENARIO = "simple_adversary"
-RESULTS = "results"
+def _check(ok, arg, msg):
+    if not ok:
+        raise ValueError(f"{arg}: {msg}")
 
 
 def default_out(physics, quick=False):
-    """results/paper, results/mpe2; a quick run never shares a folder with a full one:
-    results/quick/paper, results/quick/mpe2. A study's runs go in OUT/studies/NAME."""
+    """results/PHYSICS, or results/quick/PHYSICS: a quick run never shares a folder with a full one."""
     return os.path.join(RESULTS, "quick", physics) if quick else os.path.join(RESULTS, physics)
 
 
-def dataset_path(out, setting, n_episodes, seed, physics, scenario=DEFAULT_SCENARIO):
-    """The cache file of one dataset, keyed by everything that makes it: OUT/data/paper_random_1000x100_seed0.npz"""
-    prefix = "" if scenario == DEFAULT_SCENARIO else scenario + "_"
-    return os.path.join(out, "data", f"{physics}_{prefix}{setting}_{n_episodes}x{envs.BENCH_STEPS}_seed{seed}.npz")
-
-
 def get_dataset(out, setting, n_episodes, seed, physics, scenario=DEFAULT_SCENARIO):
-    return envs.load_or_make_dataset(dataset_path(out, setting, n_episodes, seed, physics, scenario), setting,
-                                     n_episodes, envs.BENCH_STEPS, seed, scenario, physics=physics)
+    """One dataset, cached under everything that makes it: OUT/data/paper_random_1000x100_seed0.npz"""
+    prefix = "" if scenario == DEFAULT_SCENARIO else scenario + "_"
+    name = f"{physics}_{prefix}{setting}_{n_episodes}x{envs.BENCH_STEPS}_seed{seed}.npz"
+    return envs.load_or_make_dataset(os.path.join(out, "data", name), setting, n_episodes, envs.BENCH_STEPS,
+                                     seed, scenario, physics=physics)
 
 
 def model_data(data, scenario=DEFAULT_SCENARIO, frames=1, first=None):
-    """What a world model trains on: the learner's columns of a dataset's joint
-    observations (envs.obs_slices), of its first `first` episodes (all if None).
-    frames=2 is the two-frame input of the Markov study, [o_t, o_t - o_{t-1}] (the
-    difference is 0 at t = 0): one frame holds no velocity, the difference does.
-    -> {"obs", "actions", "next_obs"}, episode-major (E, T, .)"""
-    if frames not in (1, 2):
-        raise ValueError(f"frames: expected 1 or 2, got {frames!r}")
+    """What a world model trains on: the learner's columns (envs.obs_slices) of the first `first`
+    episodes (all if None); frames=2 appends o_t - o_{t-1} (0 at t = 0), the velocity one frame
+    lacks. -> {"obs", "actions", "next_obs"}, episode-major (E, T, .)"""
+    _check(frames in (1, 2), "frames", f"expected 1 or 2, got {frames!r}")
     obs = envs.learner_obs(data["obs"][:first], scenario)        # (E, T, d)
     nxt = envs.learner_obs(data["next_obs"][:first], scenario)   # (E, T, d); nxt[:, t] = obs[:, t + 1]
     if frames == 2:
@@ -196,10 +188,8 @@ def model_data(data, scenario=DEFAULT_SCENARIO, frames=1, first=None):
 
 
 def prediction_error(predict, heldout, horizon, scenario=DEFAULT_SCENARIO, frames=1):
-    """Open-loop MSE per step: from o_t and the joint actions a_t..a_{t+h-1} of held-out
-    episodes, predict o_{t+1}..o_{t+h} and compare. Windows start every `horizon` steps.
-    predict(obs0 (N, frames*d), actions (N, h, K)) -> (N, h, frames*d); the error is on
-    the d observation values only (d = 10 for simple_adversary). Returns (h,) MSEs."""
+    """Open-loop MSE per step (h,): from o_t and a_t..a_{t+h-1}, predict o_{t+1}..o_{t+h}, windows every
+    `horizon` steps. predict(obs0 (N, frames*d), actions (N, h, K)) -> (N, h, frames*d); scored on d."""
     T = heldout["obs"].shape[1]
     starts = np.arange(0, T - horizon + 1, horizon)
     view = model_data(heldout, scenario, frames)
@@ -213,46 +203,39 @@ def prediction_error(predict, heldout, horizon, scenario=DEFAULT_SCENARIO, frame
     return ((pred - target) ** 2).mean(axis=(0, 2)).tolist()
 
 
-def scripted_fn(name, eps, rng):
-    base = name[len("scripted_"):].replace("_eps0.5", "")
-    return envs.scripted_policy(base, rng, eps)
-
-
 def episodes_fingerprint(n_worlds, seed, physics):
-    """A hash of the initial states and goals of the held-out episodes that an evaluation of
-    n_worlds worlds reset with `seed` plays. Every policy of a seed must play the same ones."""
+    """A hash of the starts and goals of the held-out episodes n_worlds worlds reset with `seed` play."""
     bench = envs.Benchmark(num_envs=n_worlds, physics=physics)
     bench.reset(seed)
     return hashlib.sha256(bench.env.p_pos.tobytes() + bench.env.goal.tobytes()).hexdigest()[:16]
 
 
 def eval_result(returns, n_worlds, eval_seed, physics):
-    """result["eval"] of a run: mean, normal 95% CI over its episodes, the returns, and which episodes."""
+    """result["eval"]: mean, normal 95% CI over episodes, the returns, and which episodes."""
     mean, ci = envs.mean_ci(returns)
     return {"mean": mean, "ci95": ci, "returns": np.asarray(returns).tolist(), "seed": eval_seed,
             "episodes": episodes_fingerprint(n_worlds, eval_seed, physics)}
 
 
 def new_result(run):
-    """The result file of a run as it starts: what it is, and room for its timings."""
     return {"version": RESULT_VERSION, "id": run["id"], "config": run["config"], "times": {}}
 
 
 def execute_run(run, out):
-    """Run one spec and write its result file. Runs in a worker process."""
+    """Run one spec top-down and write its result file. Runs in a worker process."""
     c, rid = run["config"], run["id"]
     t0 = time.perf_counter()
     result = new_result(run)
     eval_seed, physics = EVAL_SEED_BASE + c["seed"], c["physics"]
     if c["model"].startswith("scripted_"):
-        policy = scripted_fn(c["model"], c["eps"], np.random.default_rng([eval_seed, 7]))
+        rng = np.random.default_rng([eval_seed, 7])
+        policy = envs.scripted_policy(c["model"][len("scripted_"):].replace("_eps0.5", ""), rng, c["eps"])
         returns = envs.evaluate(policy, c["eval_episodes"], seed=eval_seed, physics=physics)
         result["eval"] = eval_result(returns, c["eval_episodes"], eval_seed, physics)
         return finish_run(out, result, t0)
     model, features = None, lambda n_worlds: ppo.RawFeatures(envs.Benchmark.obs_dim)
     if c["model"] != "ppo_raw":
-        # studies may add: data scenario / frames / first (episodes), heldout setting
-        d, h = c["data"], c["heldout"]
+        d, h = c["data"], c["heldout"]       # a study's may add data scenario / frames / first, heldout setting
         scenario, frames = d.get("scenario", DEFAULT_SCENARIO), d.get("frames", 1)
         data = model_data(get_dataset(out, d["setting"], d["n_episodes"], d["seed"], physics, scenario),
                           scenario, frames, d.get("first"))
@@ -285,15 +268,14 @@ def execute_run(run, out):
 
 
 def train_wm(c, data, rid):
-    """The WM baseline of a run config (its vae, mdrnn and training configs) -> (model, history)"""
+    """The WM baseline of a run config -> (model, history)"""
     return baselines.train_world_model(data, baselines.VAEConfig(**c["vae"]), baselines.MDRNNConfig(**c["mdrnn"]),
                                        baselines.TrainConfig(**c["vae_train"]),
                                        baselines.TrainConfig(**c["mdrnn_train"]), verbose=False, run_name=rid)
 
 
 def train_smawm_run(c, data, rid):
-    """The SMAWM of a run config, with its opponent head when the config has one, or the
-    autoencoder control "ae" (SMAWM's encoder and decoder, reconstruction only) -> (model, history)"""
+    """The SMAWM of a run config (with its opponent head if configured), or the "ae" control -> (model, history)"""
     cfg, tcfg = smawm.SMAWMConfig(**c["smawm"]), smawm.TrainConfig(**c["train"])
     if c["model"] == "ae":
         return smawm.train_autoencoder(data, cfg, tcfg, verbose=False, run_name=rid)
@@ -302,16 +284,16 @@ def train_smawm_run(c, data, rid):
 
 
 def finish_run(out, result, t0):
-    """Stamp the total time and write the result file (atomically): the end of every run."""
+    """Stamp the total time and write the result file: the end of every run."""
     result["times"]["total"] = time.perf_counter() - t0
     write_json_atomic(os.path.join(out, "runs", result["id"] + ".json"), result)
     return result
 
 
+# --- Files: atomic writes, result files, the folder's one sweep ---
+
 def write_atomic(path, text):
-    """Write a text file through a temp file beside it (PATH.XXXX.tmp) and a rename: a
-    reader sees the old file or the new one, never half of one. The one writer of every
-    result, table and report here."""
+    """Write through a temp file beside it (PATH.XXXX.tmp) and a rename: readers never see half a file."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
@@ -338,8 +320,7 @@ def read_json(path):
 
 
 def load_result(path, config=None):
-    """The result at path if it is a result file of this version (and, when given, of this
-    config); else None, whatever the file holds."""
+    """The result at path if it is a result file of this version (and of `config`, if given); else None."""
     r = read_json(path)
     if not (isinstance(r, dict) and r.get("version") == RESULT_VERSION and isinstance(r.get("config"), dict)
             and "eval" in r and isinstance(r.get("id"), str)):
@@ -347,9 +328,19 @@ def load_result(path, config=None):
     return r if config is None or r["config"] == config else None
 
 
+def _result_names(out):
+    folder = os.path.join(out, "runs")
+    return sorted(f for f in os.listdir(folder) if f.endswith(".json")) if os.path.isdir(folder) else []
+
+
+def load_results(out):
+    """Every result file in OUT/runs that loads."""
+    results = [load_result(os.path.join(out, "runs", f)) for f in _result_names(out)]
+    return [r for r in results if r is not None]
+
+
 def remove_stale_temps(out, runs):
-    """Delete the temp files a killed run of these runs left (PATH.XXXX.tmp beside its
-    result and model files). Only these runs' own: another shard may share the folder."""
+    """Delete the temp files killed runs of these runs left; only theirs: another shard may share OUT."""
     prefixes = tuple(run["id"] + "." for run in runs)
     for folder in (os.path.join(out, "runs"), os.path.join(out, "models")):
         for name in os.listdir(folder) if os.path.isdir(folder) else []:
@@ -362,25 +353,19 @@ class SweepMismatch(ValueError):
 
 
 def claim_folder(out, sweep):
-    """OUT/sweep.json names the sweep a folder holds ({"kind", "budget", "physics", ...});
-    a sweep of another kind, budget or world is refused. The rest (seeds, settings) is
-    the latest invocation's plan, which `aggregate` re-plans from."""
+    """Write OUT/sweep.json ({"kind", "budget", "physics", seeds, settings}); refuse another kind,
+    budget or world. Seeds and settings are the latest plan, which `aggregate` re-plans from."""
     path = os.path.join(out, "sweep.json")
     held = read_json(path)
-    key = ("kind", "budget", "physics")
-    if isinstance(held, dict) and any(held.get(k) != sweep[k] for k in key):
-        raise SweepMismatch(f"{out} holds the {describe_sweep(held)}, not the {describe_sweep(sweep)}: "
+    name = lambda s: f"{s.get('budget')} {s.get('kind')} in the {s.get('physics')} world"
+    if isinstance(held, dict) and any(held.get(k) != sweep[k] for k in ("kind", "budget", "physics")):
+        raise SweepMismatch(f"{out} holds the {name(held)}, not the {name(sweep)}: "
                             f"give another --out, or --fresh to replace it")
     write_json_atomic(path, sweep)
 
 
-def describe_sweep(sweep):
-    return f"{sweep.get('budget')} {sweep.get('kind')} in the {sweep.get('physics')} world"
-
-
 def split_done(runs, out):
-    """(finished results by id, runs still to do): a result file is reused only if it
-    holds exactly the run's config; any other file in its place is redone."""
+    """(finished results by id, runs to do): a result is reused only if it holds exactly the run's config."""
     done, todo = {}, []
     for run in runs:
         r = load_result(os.path.join(out, "runs", run["id"] + ".json"), run["config"])
@@ -390,6 +375,50 @@ def split_done(runs, out):
             done[run["id"]] = r
     return done, todo
 
+
+def planned_results(out, runs):
+    """(the results of exactly these runs, in plan order; the names of the other files in OUT/runs)"""
+    done, _ = split_done(runs, out)
+    strays = [f for f in _result_names(out) if f[:-len(".json")] not in done]
+    return [done[r["id"]] for r in runs if r["id"] in done], strays
+
+
+def sweep_plan(out):
+    """The runs of the sweep OUT holds, from OUT/sweep.json, or else from its result files."""
+    m = read_json(os.path.join(out, "sweep.json"))
+    if not (isinstance(m, dict) and m.get("kind") == "sweep" and m.get("budget") in BUDGETS):
+        m = infer_sweep(out)
+    return plan_runs(m["settings"], m["seeds"], in_world(BUDGETS[m["budget"]], m["physics"]))
+
+
+def infer_sweep(out):
+    """The sweep of a folder gathered from several machines; one that mixes budgets or worlds is refused."""
+    results = load_results(out)
+    kinds = {}
+    for r in results:
+        kinds.setdefault((r["config"].get("budget"), r["config"].get("physics")), []).append(r)
+    if len(kinds) > 1:
+        mix = ", ".join(f"{b} budget in the {p} world ({len(g)} files)" for (b, p), g in sorted(kinds.items(), key=str))
+        raise SweepMismatch(f"{out}/runs mixes {len(kinds)} sweeps: {mix}; aggregate each in a folder of its own")
+    if not results or next(iter(kinds))[0] not in BUDGETS:
+        raise SweepMismatch(f"{out}: no sweep.json and no result files of a known sweep in {out}/runs")
+    (budget, physics), = kinds
+    return dict(kind="sweep", budget=budget, physics=physics, seeds=sorted({r["config"]["seed"] for r in results}),
+                settings=[s for s in SETTINGS if any(r["config"]["setting"] == s for r in results)])
+
+
+def study_folder(out, name):
+    """Where `python studies.py NAME` keeps its runs: beside the main sweep's."""
+    return os.path.join(out, "studies", name)
+
+
+def planning_results(out, physics):
+    """The planning study's MPC runs of this world beside this sweep: their rows join the main table."""
+    return [r for r in load_results(study_folder(out, "planning"))
+            if r["config"]["model"].startswith("mpc_") and r["config"].get("physics") == physics]
+
+
+# --- The sweep: worker processes, resume ---
 
 def _worker(run, out, execute):
     """Pool entry point: never raises, so one failed run cannot take the others down."""
@@ -413,7 +442,7 @@ def run_cost(run):
     model = run["config"]["model"]
     if model.startswith("scripted_"):
         return 0.02
-    if model.startswith("mpc_"):          # measured: ~10 s (simulator), ~35 s (SMAWM) per 200 episodes
+    if model.startswith("mpc_"):
         return 1.0 if model == "mpc_sim" else 4.0
     return 0.35 if model == "ppo_raw" else 1.0 if "ppo" in run["config"] else 0.5
 
@@ -433,9 +462,8 @@ def fmt_time(s):
 
 
 def run_sweep(runs, out, workers, execute=None):
-    """Run the specs not finished yet, `workers` processes at a time (BLAS pinned to one
-    thread in each), each with execute(run, out) (default execute_run; a study passes its
-    own). Returns (results by id, failures {id: message})."""
+    """Run the unfinished specs with execute(run, out) (default execute_run), `workers` processes
+    at a time, one BLAS thread each. -> (results by id, failures {id: message})"""
     execute = execute or execute_run
     done, todo = split_done(runs, out)
     remove_stale_temps(out, todo)
@@ -444,40 +472,31 @@ def run_sweep(runs, out, workers, execute=None):
     failures, t0 = {}, time.perf_counter()
     if not todo:
         return done, failures
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    for var in _BLAS_VARS:
         os.environ[var] = "1"     # inherited by the spawned workers before they import numpy
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    cost = {r["id"]: run_cost(r) for r in todo}
+    total = left = sum(cost.values())
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [pool.submit(_worker, run, out, execute) for run in todo]
-        left = sum(run_cost(r) for r in todo)
-        cost = {r["id"]: run_cost(r) for r in todo}
         for n, fut in enumerate(as_completed(futures), 1):
             rid, result, err = fut.result()
             el = time.perf_counter() - t0
             left -= cost[rid]
-            eta = el / (sum(cost.values()) - left) * left
             if err is None:
                 done[rid] = result
                 what = f"{run_summary(result)} in {fmt_time(result['times']['total'])}"
             else:
                 failures[rid] = err
                 what = "FAILED: " + err.splitlines()[0]
-            print(f"[runs] {n}/{len(todo)} {rid}: {what} | elapsed {fmt_time(el)}, ETA {fmt_time(eta)}",
-                  flush=True)
+            print(f"[runs] {n}/{len(todo)} {rid}: {what} | elapsed {fmt_time(el)}, "
+                  f"ETA {fmt_time(el / (total - left) * left)}", flush=True)
     return done, failures
 
 
-# ----------------------------------------------------------------------------------
-# Aggregation: table and figures from whatever result files a folder holds
-# ----------------------------------------------------------------------------------
-
-MAX_EXACT = 200_000    # enumerate every split / sign pattern up to this many (C(20, 10) = 184,756)
-N_MONTE_CARLO = 100_000
-
+# --- Statistics: the t-interval, exact permutation tests ---
 
 def t_quantile(p, df):
-    """The p-quantile of Student's t with df degrees of freedom, by bisection on its CDF
-    (the density integrated with Simpson's rule): no SciPy needed."""
+    """The p-quantile of Student's t: bisection on its CDF, the density integrated by Simpson's rule."""
     log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
 
     def cdf(x):                                          # P(T <= x) for x >= 0
@@ -494,9 +513,7 @@ def t_quantile(p, df):
 
 
 def t_interval(x, level=0.95):
-    """(lo, hi): the t-interval of the mean of x, mean +- t_{(1+level)/2, n-1} * s / sqrt(n).
-    It covers 95% at n = 10 seeds, where a percentile bootstrap covers about 91%
-    (test_run_all measures both). NaN for fewer than two values."""
+    """(lo, hi) = mean +- t_{(1+level)/2, n-1} * s / sqrt(n); NaN for fewer than two values."""
     x = np.asarray(x, dtype=np.float64)
     if x.size < 2:
         return float("nan"), float("nan")
@@ -509,8 +526,7 @@ def permutation_is_exact(n_a, n_b):
 
 
 def permutation_test(a, b, rng, n_perm=N_MONTE_CARLO):
-    """Two-sided p-value of mean(a) != mean(b) when the labels are exchangeable.
-    Exact (every split enumerated) up to MAX_EXACT splits, else Monte Carlo with n_perm."""
+    """Two-sided p of mean(a) != mean(b), labels exchangeable: every split up to MAX_EXACT, else Monte Carlo."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.size < 1 or b.size < 1:
         return float("nan")
@@ -527,9 +543,8 @@ def permutation_test(a, b, rng, n_perm=N_MONTE_CARLO):
 
 
 def paired_permutation_test(d, rng, n_perm=N_MONTE_CARLO):
-    """Two-sided p-value of mean(d) != 0 for paired differences d (one per seed): the
-    signs are exchangeable under the null. Exact (every sign pattern) up to MAX_EXACT
-    patterns, else Monte Carlo."""
+    """Two-sided p of mean(d) != 0, paired differences d with exchangeable signs: every sign pattern
+    up to MAX_EXACT, else Monte Carlo."""
     d = np.asarray(d, np.float64)
     if d.size < 1:
         return float("nan")
@@ -541,50 +556,7 @@ def paired_permutation_test(d, rng, n_perm=N_MONTE_CARLO):
     return float((1 + np.sum(np.abs(signs @ d / d.size) >= observed)) / (n_perm + 1))
 
 
-def load_results(out):
-    """Every result file in OUT/runs that loads (a study's report reads them all)."""
-    folder = os.path.join(out, "runs")
-    names = sorted(f for f in os.listdir(folder) if f.endswith(".json")) if os.path.isdir(folder) else []
-    results = [load_result(os.path.join(folder, f)) for f in names]
-    return [r for r in results if r is not None]
-
-
-BUDGETS = {"full": FULL, "quick": QUICK}
-
-
-def sweep_plan(out):
-    """The runs of the main sweep OUT holds, re-planned from OUT/sweep.json (or, for a folder
-    without one, from what its result files say: infer_sweep)."""
-    m = read_json(os.path.join(out, "sweep.json"))
-    if not (isinstance(m, dict) and m.get("kind") == "sweep" and m.get("budget") in BUDGETS):
-        m = infer_sweep(out)
-    return plan_runs(m["settings"], m["seeds"], in_world(BUDGETS[m["budget"]], m["physics"]))
-
-
-def infer_sweep(out):
-    """The sweep of a folder copied together from several machines, from its result files'
-    budget, world, seeds and settings; a folder that mixes budgets or worlds is refused."""
-    results = load_results(out)
-    kinds = {}
-    for r in results:
-        kinds.setdefault((r["config"].get("budget"), r["config"].get("physics")), []).append(r)
-    if len(kinds) > 1:
-        mix = ", ".join(f"{b} budget in the {p} world ({len(g)} files)" for (b, p), g in sorted(kinds.items(), key=str))
-        raise SweepMismatch(f"{out}/runs mixes {len(kinds)} sweeps: {mix}; aggregate each in a folder of its own")
-    if not results or next(iter(kinds))[0] not in BUDGETS:
-        raise SweepMismatch(f"{out}: no sweep.json and no result files of a known sweep in {out}/runs")
-    (budget, physics), = kinds
-    return dict(kind="sweep", budget=budget, physics=physics, seeds=sorted({r["config"]["seed"] for r in results}),
-                settings=[s for s in SETTINGS if any(r["config"]["setting"] == s for r in results)])
-
-
-def planned_results(out, runs):
-    """(the results of exactly these runs, in plan order; the names of the other files in OUT/runs)"""
-    done, _ = split_done(runs, out)
-    folder = os.path.join(out, "runs")
-    names = sorted(f for f in os.listdir(folder) if f.endswith(".json")) if os.path.isdir(folder) else []
-    return [done[r["id"]] for r in runs if r["id"] in done], [f for f in names if f[:-len(".json")] not in done]
-
+# --- Summaries: one row per (model, setting), the prediction errors ---
 
 def by_model(results):
     """{(model, setting): [results sorted by seed]}"""
@@ -599,18 +571,8 @@ def seed_means(group):
     return np.array([r["eval"]["mean"] for r in group])
 
 
-MODEL_TITLES = {"wm": "WM", "wm_z15": "WM-z15", "ae": "AE", "smawm": "SMAWM", "smawm_1850": "SMAWM-1850",
-                "smawm_2110": "SMAWM-2110", "persistence": "persistence (o_{t+k} = o_t)",
-                "ppo_raw": "PPO on raw observations", "scripted_random": "scripted: random",
-                "scripted_still": "scripted: still", "scripted_follow_goal": "scripted: follow(goal)",
-                "scripted_follow_goal_eps0.5": "scripted: follow(goal), eps 0.5",
-                "mpc_sim": "MPC-simulator", "mpc_smawm": "MPC-SMAWM (opponent model)",
-                "mpc_smawm_none": "MPC-SMAWM, others 'none'", "mpc_wm": "MPC-WM, others 'none'"}
-
-
 def check_same_episodes(results):
-    """Every policy of a seed must have played the same held-out episodes (the fingerprint
-    each run records); ValueError naming the runs otherwise."""
+    """ValueError naming the runs unless every policy of a seed played the same held-out episodes."""
     seen = {}
     for r in results:
         if r.get("eval") and "episodes" in r["eval"]:
@@ -622,8 +584,7 @@ def check_same_episodes(results):
 
 
 def compare(a, b, rng):
-    """SMAWM's advantage over another model: mean(a) - mean(b) over seeds, the permutation
-    p-value over seeds, and the paired (sign-flip) p-value over the seeds both have."""
+    """mean(a) - mean(b) over seeds, its permutation p-value, and the paired p over the seeds both have."""
     xa, xb = seed_means(a), seed_means(b)
     pa = {r["config"]["seed"]: r["eval"]["mean"] for r in a}
     d = [pa[r["config"]["seed"]] - r["eval"]["mean"] for r in b if r["config"]["seed"] in pa]
@@ -632,8 +593,7 @@ def compare(a, b, rng):
 
 
 def summarize(results):
-    """Rows for the table: one per (model, setting). On the rows of WM and the controls,
-    `improvement` is SMAWM's mean minus the row's, with its p-values."""
+    """Table rows, one per (model, setting); on WM's and the controls', SMAWM's improvement and p-values."""
     rng = np.random.default_rng(0)
     check_same_episodes(results)
     groups = by_model(results)
@@ -653,13 +613,12 @@ def summarize(results):
 
 
 def persistence_error(heldout, horizon):
-    """The trivial predictor's open-loop error: o_{t+k} = o_t, copying the last frame."""
+    """The trivial predictor's open-loop error: o_{t+k} = o_t."""
     return prediction_error(lambda o0, a: np.repeat(o0[:, None], a.shape[1], 1), heldout, horizon)
 
 
 def prediction_summary(results, out):
-    """{(model, setting): errors (seeds, steps)}, and the persistence predictor's error on
-    the same held-out episodes as ("persistence", "-"): (1, steps)."""
+    """{(model, setting): errors (seeds, steps)}, with persistence's on the same episodes as ("persistence", "-")."""
     pred, heldout = {}, None
     for (model, setting), group in by_model(results).items():
         errs = np.array([r["pred_error"] for r in group if r.get("pred_error") is not None])
@@ -673,24 +632,6 @@ def prediction_summary(results, out):
     return pred
 
 
-def fmt_p(p):
-    return "nan" if math.isnan(p) else "< 0.001" if p < 0.001 else f"{p:.3f}"
-
-
-def steps_text(steps):
-    return ", ".join(map(str, steps)) if steps else "none"
-
-
-def fmt(x, nd=2):
-    return "" if x == "" or x is None else ("nan" if isinstance(x, float) and math.isnan(x) else f"{x:.{nd}f}")
-
-
-def beats_persistence(mean, persistence):
-    """'1-3' / '1, 4' / 'none': the steps at which a model's mean error is below persistence's."""
-    steps = [k + 1 for k in range(len(mean)) if mean[k] < persistence[k]]
-    return steps_text(steps)
-
-
 def machine_info():
     """What the numbers were measured on: Python, NumPy and its BLAS, the CPU, the cores."""
     blas = "unknown"
@@ -699,7 +640,6 @@ def machine_info():
         blas = f"{deps.get('name', '?')} {deps.get('version', '')}".strip()
     except Exception:            # older NumPy: no dict form
         pass
-    cpu = "unknown"
     try:
         with open("/proc/cpuinfo") as f:
             cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
@@ -714,8 +654,22 @@ def machine_line(info):
             f"{info['cpu']}, {info['cores']} cores.")
 
 
-TABLE_COLS = ["physics", "model", "setting", "n_params", "n_seeds", "mean", "ci_lo", "ci_hi", "improvement",
-              "p_value", "p_paired", "paper"]
+# --- Table 1: table.md and table.csv ---
+
+def fmt_p(p):
+    return "nan" if math.isnan(p) else "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def steps_text(steps):
+    return ", ".join(map(str, steps)) if steps else "none"
+
+
+def fmt(x, nd=2):
+    return "" if x == "" or x is None else ("nan" if isinstance(x, float) and math.isnan(x) else f"{x:.{nd}f}")
+
+
+def _ci(r):
+    return f"{r['mean']:.1f} [{fmt(r['ci_lo'], 1)}, {fmt(r['ci_hi'], 1)}]"
 
 
 def write_tables(rows, pred, out, physics, info=None):
@@ -724,7 +678,6 @@ def write_tables(rows, pred, out, physics, info=None):
                                                for c in TABLE_COLS) for r in rows]
     write_atomic(os.path.join(out, "table.csv"), "\n".join(lines) + "\n")
     get = {(r["model"], r["setting"]): r for r in rows}
-    ci = lambda r: f"{r['mean']:.1f} [{fmt(r['ci_lo'], 1)}, {fmt(r['ci_hi'], 1)}]"
     n = max((r["n_seeds"] for r in rows if r["model"] == "smawm"), default=0)
     how = "exact: every split enumerated" if permutation_is_exact(n, n) else \
         f"Monte Carlo, {N_MONTE_CARLO:,} permutations"
@@ -742,7 +695,7 @@ def write_tables(rows, pred, out, physics, info=None):
         if w is None or m is None:
             continue
         pw, pm = PAPER_TABLE1[s]
-        md.append(f"| {SETTING_TITLES[s]} | {ci(w)} | {ci(m)} | {w['improvement']:+.1f} | {fmt_p(w['p_value'])} "
+        md.append(f"| {SETTING_TITLES[s]} | {_ci(w)} | {_ci(m)} | {w['improvement']:+.1f} | {fmt_p(w['p_value'])} "
                   f"| {fmt_p(w['p_paired'])} | {m['n_seeds']} | {pw:.3f} | {pm:.3f} | {pm - pw:+.3f} |")
     md += ["", "## Controls: structure or size?", "",
            "AE: SMAWM's encoder and decoder trained on reconstruction alone (no transition, no prediction",
@@ -753,25 +706,20 @@ def write_tables(rows, pred, out, physics, info=None):
         a, z = get.get(("ae", s)), get.get(("wm_z15", s))
         if a is None or z is None or a["improvement"] == "" or z["improvement"] == "":
             continue
-        md.append(f"| {SETTING_TITLES[s]} | {ci(a)} | {ci(z)} | {a['improvement']:+.1f} | {fmt_p(a['p_value'])} | "
+        md.append(f"| {SETTING_TITLES[s]} | {_ci(a)} | {_ci(z)} | {a['improvement']:+.1f} | {fmt_p(a['p_value'])} | "
                   f"{fmt_p(a['p_paired'])} | {z['improvement']:+.1f} | {fmt_p(z['p_value'])} | "
                   f"{fmt_p(z['p_paired'])} |")
     md += ["", "## Reference learners (same evaluation)", "", "| learner | return | seeds |", "|---|---|---|"]
-    for model in ["scripted_random", "scripted_still", "scripted_follow_goal", "scripted_follow_goal_eps0.5",
-                  "ppo_raw"]:
-        if (model, "-") in get:
-            r = get[(model, "-")]
-            md.append(f"| {MODEL_TITLES[model]} | {ci(r)} | {r['n_seeds']} |")
-    md += planning_table(get, ci)
+    md += [f"| {MODEL_TITLES[m]} | {_ci(get[(m, '-')])} | {get[(m, '-')]['n_seeds']} |"
+           for m in ["scripted_" + name for name in SCRIPTED] + ["ppo_raw"] if (m, "-") in get]
+    md += planning_table(get)
     study = [get[(m, "random")] for m in ("smawm", "smawm_1850", "smawm_2110", "ae", "wm", "wm_z15")
              if (m, "random") in get]
     if study:
         md += ["", "## Parameter count (Random Actions)", "", "| model | parameters | return | seeds |",
                "|---|---|---|---|"]
-        md += [f"| {MODEL_TITLES[r['model']]} | {r['n_params']} | {ci(r)} | {r['n_seeds']} |" for r in study]
-    md += prediction_table(pred)
-    if info:
-        md += ["", machine_line(info)]
+        md += [f"| {MODEL_TITLES[r['model']]} | {r['n_params']} | {_ci(r)} | {r['n_seeds']} |" for r in study]
+    md += prediction_table(pred) + (["", machine_line(info)] if info else [])
     text = "\n".join(md)
     write_atomic(os.path.join(out, "table.md"), text + "\n")
     return text
@@ -788,18 +736,15 @@ def prediction_table(pred):
           "|---|---|" + "---|" * (horizon + 1)]
     for (model, setting), errs in pred.items():
         mean = errs.mean(0)
-        trained = SETTING_TITLES.get(setting, "-")
-        beats = "" if persistence is None or model == "persistence" else beats_persistence(mean, persistence)
-        md.append(f"| {MODEL_TITLES[model]} | {trained} | " + " | ".join(f"{v:.4f}" for v in mean) + f" | {beats} |")
+        beats = "" if persistence is None or model == "persistence" else \
+            steps_text([k + 1 for k in range(len(mean)) if mean[k] < persistence[k]])
+        md.append(f"| {MODEL_TITLES[model]} | {SETTING_TITLES.get(setting, '-')} | "
+                  + " | ".join(f"{v:.4f}" for v in mean) + f" | {beats} |")
     return md
 
 
-PLANNING_MODELS = ("mpc_smawm", "mpc_smawm_none", "mpc_wm")
-
-
-def planning_table(get, ci):
-    """The planning study's rows: MPC with SMAWM (with and without its opponent model) and with the
-    simulator, beside Table 1's PPO agents, from the planning study's runs."""
+def planning_table(get):
+    """The planning study's MPC rows (SMAWM with and without its opponent model, the simulator) beside PPO's."""
     md = ["", "## Planning with the world model (MPC) beside the PPO agents", ""]
     if not any(m.startswith("mpc_") for m, _ in get):
         return md + ["No planning runs beside this sweep: `python studies.py planning` (about 23 minutes "
@@ -809,18 +754,20 @@ def planning_table(get, ci):
     md += ["| setting | PPO-WM | PPO-SMAWM | " + " | ".join(MODEL_TITLES[m] for m in PLANNING_MODELS) + " | seeds (MPC) |",
            "|---|---|---|" + "---|" * len(PLANNING_MODELS) + "---|"]
     for s in SETTINGS:
-        cells = [ci(get[(m, s)]) if (m, s) in get else "" for m in cols]
+        cells = [_ci(get[(m, s)]) if (m, s) in get else "" for m in cols]
         n = get[("mpc_smawm", s)]["n_seeds"] if ("mpc_smawm", s) in get else ""
         md.append(f"| {SETTING_TITLES[s]} | " + " | ".join(cells) + f" | {n} |")
     for m in ("mpc_sim", "ppo_raw"):
         if (m, "-") in get:
             r = get[(m, "-")]
-            md += ["", f"{MODEL_TITLES[m]} (no world model to learn): {ci(r)} over {r['n_seeds']} seeds."]
+            md += ["", f"{MODEL_TITLES[m]} (no world model to learn): {_ci(r)} over {r['n_seeds']} seeds."]
     md += ["", "MPC re-plans every step with the study's MPCConfig; the others' actions come from SMAWM's "
                "opponent model (or are held at 'none'; WM has no opponent model); MPC-simulator plans with the "
                "true environment, the upper bound at that horizon. Details: studies/planning/study_planning.md."]
     return md
 
+
+# --- Figures 3-5, the PPO curves, one episode as a GIF ---
 
 def sweep_world(out):
     """The physics of the sweep a folder holds (its sweep.json), or None."""
@@ -829,8 +776,7 @@ def sweep_world(out):
 
 
 def save_figure(fig, path, world=None):
-    """Name the world it holds (by default the world of the sweep in the figure's folder),
-    lay out, write as PNG and close: the end of every figure here."""
+    """Name the world (default: that of the sweep in the figure's folder), lay out, write the PNG, close."""
     world = world or sweep_world(os.path.dirname(os.path.abspath(path)))
     if world:
         fig.suptitle(f"{world} physics", fontsize=9, x=0.99, ha="right")
@@ -846,26 +792,24 @@ def _plt():
     return plt
 
 
-COLORS = {"wm": "tab:orange", "wm_z15": "tab:red", "ae": "tab:green", "smawm": "tab:blue", "smawm_1850": "tab:cyan", "smawm_2110": "tab:purple",
-          "ppo_raw": "tab:gray"}
+def _panels(n, height=3.6):
+    """A row of max(1, n) panels sharing y -> (fig, axes)"""
+    fig, axes = _plt().subplots(1, max(1, n), figsize=(4.2 * max(1, n), height), sharey=True, squeeze=False)
+    return fig, axes[0]
 
 
 def fig3_returns(results, path, world=None):
     """Per setting: every seed's mean return with its 95% CI over episodes, WM beside SMAWM."""
-    plt = _plt()
     groups = by_model(results)
     settings = [s for s in SETTINGS if ("smawm", s) in groups or ("wm", s) in groups]
-    fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(4.2 * max(1, len(settings)), 3.6),
-                             sharey=True, squeeze=False)
+    fig, axes = _panels(len(settings))
     follow = groups.get(("scripted_follow_goal", "-"))
-    for ax, s in zip(axes[0], settings):
+    for ax, s in zip(axes, settings):
         for k, model in enumerate(("wm", "smawm")):
             g = groups.get((model, s), [])
-            seeds = np.array([r["config"]["seed"] for r in g])
-            means = seed_means(g)
-            cis = np.array([r["eval"]["ci95"] for r in g])
-            ax.errorbar(seeds + (k - 0.5) * 0.3, means, yerr=cis, fmt="o", ms=4, capsize=2,
-                        color=COLORS[model], label=MODEL_TITLES[model])
+            seeds, means = np.array([r["config"]["seed"] for r in g]), seed_means(g)
+            ax.errorbar(seeds + (k - 0.5) * 0.3, means, yerr=np.array([r["eval"]["ci95"] for r in g]), fmt="o",
+                        ms=4, capsize=2, color=COLORS[model], label=MODEL_TITLES[model])
             if len(means):
                 ax.axhline(means.mean(), color=COLORS[model], lw=1, ls="--")
         if follow:
@@ -873,16 +817,15 @@ def fig3_returns(results, path, world=None):
         ax.set_title(SETTING_TITLES[s])
         ax.set_xlabel("seed")
         ax.set_xticks(sorted({r["config"]["seed"] for m in ("wm", "smawm") for r in groups.get((m, s), [])}))
-    axes[0][0].set_ylabel("mean benchmark return (95% CI)")
-    axes[0][0].legend(fontsize=7, loc="best", framealpha=0.6)
+    axes[0].set_ylabel("mean benchmark return (95% CI)")
+    axes[0].legend(fontsize=7, loc="best", framealpha=0.6)
     save_figure(fig, path, world)
 
 
 def fig4_params(results, path, world=None):
     """Return against parameter count on Random Actions: SMAWM 1590/1850/2110, the WMs and the AE."""
-    plt = _plt()
     groups = by_model(results)
-    fig, ax = plt.subplots(figsize=(4.8, 3.6))
+    fig, ax = _plt().subplots(figsize=(4.8, 3.6))
     pts = []
     for model in ("smawm", "smawm_1850", "smawm_2110", "ae", "wm", "wm_z15"):
         g = groups.get((model, "random"))
@@ -905,9 +848,8 @@ def fig4_params(results, path, world=None):
 
 
 def plot_kstep(ax, errors, color, label, style="o-"):
-    """One model's open-loop error against the prediction step on a log axis: the mean
-    over seeds, and a band from the best to the worst seed (the errors are heavy-tailed
-    over seeds, so a symmetric interval would cross zero). errors (seeds, steps)."""
+    """errors (seeds, steps) against the prediction step, log axis: the mean, and a min-max band over
+    seeds (the errors are heavy-tailed: a symmetric interval would cross zero)."""
     k = np.arange(1, errors.shape[1] + 1)
     ax.plot(k, errors.mean(0), style, ms=4, color=color, label=label)
     if len(errors) > 1:
@@ -919,31 +861,27 @@ def plot_kstep(ax, errors, color, label, style="o-"):
 
 def fig5_prediction_error(pred, path, world=None):
     """Open-loop MSE against rollout step, per training setting: WM, WM-z15, SMAWM and persistence."""
-    plt = _plt()
     settings = [s for s in SETTINGS if any(k[1] == s for k in pred)]
-    fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(4.2 * max(1, len(settings)), 3.6),
-                             sharey=True, squeeze=False)
-    for ax, s in zip(axes[0], settings):
+    fig, axes = _panels(len(settings))
+    for ax, s in zip(axes, settings):
         for model in ("wm", "wm_z15", "smawm"):
             if (model, s) in pred:
                 plot_kstep(ax, pred[(model, s)], COLORS[model], MODEL_TITLES[model])
         if ("persistence", "-") in pred:
             plot_kstep(ax, pred[("persistence", "-")], "k", "persistence (o_t+k = o_t)", style="--")
         ax.set_title(f"trained on {SETTING_TITLES[s]}")
-    axes[0][0].set_ylabel("MSE on held-out expert episodes\n(mean; band: min-max over seeds)")
-    axes[0][0].legend(fontsize=7)
+    axes[0].set_ylabel("MSE on held-out expert episodes\n(mean; band: min-max over seeds)")
+    axes[0].legend(fontsize=7)
     save_figure(fig, path, world)
 
 
 def fig_curves(results, path, world=None):
     """PPO learning curves: mean over seeds of the mean return of finished episodes."""
-    plt = _plt()
     groups = by_model(results)
     panels = [("-", "reference")] + [(s, SETTING_TITLES[s]) for s in SETTINGS]
     panels = [(s, t) for s, t in panels if any(k[1] == s and "curve" in g[0] for k, g in groups.items())]
-    fig, axes = plt.subplots(1, max(1, len(panels)), figsize=(4.2 * max(1, len(panels)), 3.4),
-                             sharey=True, squeeze=False)
-    for ax, (s, title) in zip(axes[0], panels):
+    fig, axes = _panels(len(panels), height=3.4)
+    for ax, (s, title) in zip(axes, panels):
         for (model, setting), g in groups.items():
             if setting != s or "curve" not in g[0]:
                 continue
@@ -959,7 +897,7 @@ def fig_curves(results, path, world=None):
         ax.set_title(title)
         ax.set_xlabel("environment steps")
         ax.legend(fontsize=7)
-    axes[0][0].set_ylabel("episode return\n(mean; band: min-max over seeds)")
+    axes[0].set_ylabel("episode return\n(mean; band: min-max over seeds)")
     save_figure(fig, path, world)
 
 
@@ -972,10 +910,10 @@ def best_smawm_gif(results, out, path):
     c = best["config"]
     model = smawm.SMAWM.load(os.path.join(out, "models", best["id"] + ".model.npz"),
                              smawm.SMAWMConfig(**c["smawm"]))
-    policy = ppo.ActorCritic.load(os.path.join(out, "models", best["id"] + ".policy.npz"),
-                                  model.feature_extractor().dim, tuple(c["ppo"]["hidden"]))
-    # one step more than an episode, so the benchmark does not auto-reset at its end
     fx = model.feature_extractor()
+    policy = ppo.ActorCritic.load(os.path.join(out, "models", best["id"] + ".policy.npz"), fx.dim,
+                                  tuple(c["ppo"]["hidden"]))
+    # one step more than an episode, so the benchmark does not auto-reset at its end
     bench = envs.Benchmark(num_envs=1, max_steps=envs.BENCH_STEPS + 1, physics=c["physics"])
     obs = bench.reset(seed=EVAL_SEED_BASE + c["seed"])
     positions, total = [bench.env.p_pos[0].copy()], 0.0
@@ -988,22 +926,9 @@ def best_smawm_gif(results, out, path):
     return best["id"], total
 
 
-def study_folder(out, name):
-    """Where `python studies.py NAME` keeps its runs: beside the main sweep's."""
-    return os.path.join(out, "studies", name)
-
-
-def planning_results(out, physics):
-    """The planning study's MPC runs of this world, if it has been run beside this sweep:
-    their rows join the main table (Table 1's PPO agents beside the MPC controllers)."""
-    return [r for r in load_results(study_folder(out, "planning"))
-            if r["config"]["model"].startswith("mpc_") and r["config"].get("physics") == physics]
-
-
 def aggregate(out, runs=None, gif=True):
-    """Table and figures from the result files of `runs` (default: the sweep OUT holds,
-    see sweep_plan); files in OUT/runs that the sweep did not plan are named and left out.
-    Returns the markdown table."""
+    """Table and figures from the result files of `runs` (default: the sweep OUT holds); files in
+    OUT/runs it did not plan are named and left out. Returns the markdown table."""
     runs = sweep_plan(out) if runs is None else runs
     results, strays = planned_results(out, runs)
     if strays:
@@ -1030,6 +955,8 @@ def aggregate(out, runs=None, gif=True):
     return md
 
 
+# --- The CLI ---
+
 def prepare_folder(out, sweep, fresh, clear):
     """--fresh, create OUT, claim it for this sweep: 0, or 2 after one clear line on stderr."""
     try:
@@ -1046,6 +973,57 @@ def prepare_folder(out, sweep, fresh, clear):
     return 0
 
 
+def clear_sweep(out):
+    """--fresh: delete the sweep's files in out, but keep out/studies (hours of other runs)."""
+    for name in os.listdir(out) if os.path.isdir(out) else []:
+        if name != "studies":
+            path = os.path.join(out, name)
+            shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+
+
+def _need(ok, msg):
+    """A bad flag: argparse prints one line and exits with 2."""
+    if not ok:
+        raise argparse.ArgumentTypeError(msg)
+
+
+def parse_shard(text):
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected i/n such as 0/4, got {text!r}") from None
+    _need(n >= 1 and 0 <= i < n, f"need 0 <= i < n, got {text!r}")
+    return i, n
+
+
+def parse_settings(text):
+    names = [s for s in text.split(",") if s]
+    _need(names and all(s in SETTINGS for s in names),
+          f"expected a comma-separated subset of {','.join(SETTINGS)}, got {text!r}")
+    return tuple(s for s in SETTINGS if s in names)
+
+
+def parse_seeds(text):
+    """'10' -> seeds 0..9; '3,5,8' -> those seeds."""
+    try:
+        seeds = [int(v) for v in text.split(",")] if "," in text else list(range(int(text)))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a count (10) or a list (0,3,7), got {text!r}") from None
+    _need(seeds and min(seeds) >= 0, f"need at least one seed, all >= 0, got {text!r}")
+    twice = sorted({s for s in seeds if seeds.count(s) > 1})
+    _need(not twice, f"seeds {twice} given more than once in {text!r}")
+    return seeds
+
+
+def positive_int(text):
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    _need(v >= 1, f"expected a positive integer, got {text!r}")
+    return v
+
+
 def cmd_bench(args):
     import bench                     # only here: it times every module
     return bench.main(args.names)
@@ -1054,7 +1032,7 @@ def cmd_bench(args):
 def cmd_params(args):
     """Every model's parameter breakdown."""
     print("SMAWM (paper: 1590; the parameter-count study: 1850, 2110)")
-    for name, cfg in SMAWM_VARIANTS.items():
+    for cfg in SMAWM_VARIANTS.values():
         print("  " + smawm.SMAWM(cfg).describe())
     print("  " + smawm.SMAWM(replace(smawm.SMAWMConfig(), action_encoding="onehot")).describe())
     print()
@@ -1067,58 +1045,18 @@ def cmd_params(args):
     return 0
 
 
-def parse_shard(text):
+def cmd_aggregate(args):
+    out = args.out or default_out(args.physics, args.quick)
     try:
-        i, n = (int(v) for v in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected i/n such as 0/4, got {text!r}") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise argparse.ArgumentTypeError(f"need 0 <= i < n, got {text!r}")
-    return i, n
-
-
-def parse_settings(text):
-    names = [s for s in text.split(",") if s]
-    bad = [s for s in names if s not in SETTINGS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {','.join(SETTINGS)}, "
-                                         f"got {text!r}")
-    return tuple(s for s in SETTINGS if s in names)
-
-
-def parse_seeds(text):
-    """'10' -> seeds 0..9; '3,5,8' -> those seeds."""
-    try:
-        seeds = [int(v) for v in text.split(",")] if "," in text else list(range(int(text)))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a count (10) or a list (0,3,7), got {text!r}") from None
-    if not seeds or min(seeds) < 0:
-        raise argparse.ArgumentTypeError(f"need at least one seed, all >= 0, got {text!r}")
-    if len(set(seeds)) < len(seeds):
-        twice = sorted({s for s in seeds if seeds.count(s) > 1})
-        raise argparse.ArgumentTypeError(f"seeds {twice} given more than once in {text!r}")
-    return seeds
-
-
-def positive_int(text):
-    try:
-        v = int(text)
-    except ValueError:
-        v = 0
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
-
-
-def clear_sweep(out):
-    """--fresh: delete the sweep's files in out, but keep out/studies (hours of other runs)."""
-    for name in os.listdir(out) if os.path.isdir(out) else []:
-        if name != "studies":
-            path = os.path.join(out, name)
-            shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+        print(aggregate(out))
+    except (SweepMismatch, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def run_experiment(args):
+    """The sweep: datasets, then this shard's runs, then the table and figures of the finished ones."""
     out = args.out or default_out(args.physics, args.quick)
     budget = in_world(QUICK if args.quick else FULL, args.physics)
     seeds = args.seeds if args.seeds is not None else ([0, 1] if args.quick else list(range(10)))
@@ -1130,20 +1068,17 @@ def run_experiment(args):
     print(f"[sweep] {budget['name']} budget, {args.physics} physics ({PHYSICS_SOURCES[args.physics]}); "
           f"results in {out}/", flush=True)
     write_json_atomic(os.path.join(out, "environment.json"), machine_info())
-    # stage 1: datasets, generated once and verified on every later load
     needed = [(s, budget["n_episodes"], DATA_SEEDS[s]) for s in args.settings]
     needed.append(("expert", budget["heldout_episodes"], HELDOUT_SEED))
-    for n, (setting, n_ep, seed) in enumerate(needed, 1):
+    for n, (setting, n_ep, seed) in enumerate(needed, 1):        # generated once, verified on every load
         t0 = time.perf_counter()
         get_dataset(out, setting, n_ep, seed, args.physics)
         print(f"[datasets] {n}/{len(needed)} {setting} {n_ep}x{envs.BENCH_STEPS} (seed {seed}) "
               f"ready in {fmt_time(time.perf_counter() - t0)}", flush=True)
-    # stage 2: the runs (this shard's share of them)
     runs = plan_runs(args.settings, seeds, budget)
     i, n = args.shard
     done, failures = run_sweep(runs[i::n], out, args.workers)
     t_runs = time.perf_counter() - t_start
-    # stage 3: the table and figures from the planned runs that are finished
     code = 0
     try:
         print(aggregate(out, runs))
@@ -1157,49 +1092,36 @@ def run_experiment(args):
     return max(code, report_failures(failures))
 
 
-def cmd_aggregate(args):
-    out = args.out or default_out(args.physics, args.quick)
-    try:
-        print(aggregate(out))
-    except (SweepMismatch, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true",
-                        help="a small end-to-end smoke run of every stage (2 seeds, small data and budgets)")
-    parser.add_argument("--seeds", type=parse_seeds, default=None,
-                        help="how many seeds (10 -> 0..9) or which (0,3,7); default 10, or 2 with --quick")
-    parser.add_argument("--settings", type=parse_settings, default=SETTINGS,
-                        help="comma-separated dataset settings to run (default: random,spurious,expert)")
-    parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1,
-                        help="worker processes, each with one BLAS thread (default: all cores)")
-    parser.add_argument("--physics", choices=envs.PHYSICS, default=envs.DEFAULT_PHYSICS,
-                        help="the integration order: 'paper' (PettingZoo <= 1.22, the paper's world; default) "
-                             "or 'mpe2' (PettingZoo >= 1.23 and MPE2)")
-    parser.add_argument("--out", default=None,
-                        help="results folder (default: results/PHYSICS, or results/quick/PHYSICS with --quick)")
-    parser.add_argument("--fresh", action="store_true", help="delete the sweep's results first (OUT/studies is kept)")
-    parser.add_argument("--shard", type=parse_shard, default=(0, 1),
-                        help="i/n: run only every n-th run of the sweep, starting at i (SLURM arrays)")
+    add = parser.add_argument
+    add("--quick", action="store_true",
+        help="a small end-to-end smoke run of every stage (2 seeds, small data and budgets)")
+    add("--seeds", type=parse_seeds, default=None,
+        help="how many seeds (10 -> 0..9) or which (0,3,7); default 10, or 2 with --quick")
+    add("--settings", type=parse_settings, default=SETTINGS,
+        help="comma-separated dataset settings to run (default: random,spurious,expert)")
+    add("--workers", type=positive_int, default=os.cpu_count() or 1,
+        help="worker processes, each with one BLAS thread (default: all cores)")
+    add("--physics", choices=envs.PHYSICS, default=envs.DEFAULT_PHYSICS,
+        help="the integration order: 'paper' (PettingZoo <= 1.22, the paper's world; default) "
+             "or 'mpe2' (PettingZoo >= 1.23 and MPE2)")
+    add("--out", default=None,
+        help="results folder (default: results/PHYSICS, or results/quick/PHYSICS with --quick)")
+    add("--fresh", action="store_true", help="delete the sweep's results first (OUT/studies is kept)")
+    add("--shard", type=parse_shard, default=(0, 1),
+        help="i/n: run only every n-th run of the sweep, starting at i (SLURM arrays)")
     sub = parser.add_subparsers(dest="command")
     bench = sub.add_parser("bench", help="every throughput figure of the project, in one report")
     bench.add_argument("names", nargs="*", help="benchmarks to run: envs, smawm, baselines, ppo, mpc (default: all)")
     bench.set_defaults(func=cmd_bench)
-    params = sub.add_parser("params", help="every model's parameter breakdown")
-    params.set_defaults(func=cmd_params)
+    sub.add_parser("params", help="every model's parameter breakdown").set_defaults(func=cmd_params)
     agg = sub.add_parser("aggregate", help="build the table and figures from the result files in --out")
-    agg.add_argument("--out", default=argparse.SUPPRESS,
-                     help="the folder holding runs/*.json (default: results/PHYSICS)")
+    agg.add_argument("--out", default=argparse.SUPPRESS, help="the folder holding runs/*.json (default: results/PHYSICS)")
     agg.add_argument("--physics", choices=envs.PHYSICS, default=argparse.SUPPRESS, help="which world's default folder")
     agg.set_defaults(func=cmd_aggregate)
     args = parser.parse_args(argv)
-    if args.command is None:
-        return run_experiment(args)
-    return args.func(args)
+    return run_experiment(args) if args.command is None else args.func(args)
 
 
 if __name__ == "__main__":
