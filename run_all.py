@@ -118,8 +118,9 @@ def plan_runs(settings, seeds, budget):
         for setting in settings:
             variants = list(SMAWM_VARIANTS) if setting == "random" else ["smawm"]
             for name in variants + ["ae"]:
+                cfg = SMAWM_VARIANTS.get(name, smawm.SMAWMConfig())
                 runs.append(world_model_run(name, setting, seed, data(setting), heldout, budget,
-                                            smawm_cfg=SMAWM_VARIANTS.get(name, smawm.SMAWMConfig()), **common))
+                                            smawm_cfg=cfg, **common))
             for name, z in WM_LATENTS.items():
                 vae_cfg, mdrnn_cfg = baselines.wm_configs(z)
                 runs.append(world_model_run(name, setting, seed, data(setting), heldout, budget,
@@ -137,13 +138,13 @@ def world_model_run(model, setting, seed, data, heldout, budget, smawm_cfg=smawm
     if variant:
         c["variant"] = variant
     scaled = lambda tc: replace(tc, epochs=max(1, int(round(tc.epochs * epochs_scale))))
+    train = lambda tc, key: asdict(scaled(replace(tc, seed=seed, **budget[key])))
     if model in WM_LATENTS:
         c.update(vae=asdict(vae_cfg), mdrnn=asdict(mdrnn_cfg),
-                 vae_train=asdict(scaled(replace(baselines.VAE_TRAIN, seed=seed, **budget["vae_train"]))),
-                 mdrnn_train=asdict(scaled(replace(baselines.MDRNN_TRAIN, seed=seed, **budget["mdrnn_train"]))))
+                 vae_train=train(baselines.VAE_TRAIN, "vae_train"),
+                 mdrnn_train=train(baselines.MDRNN_TRAIN, "mdrnn_train"))
     else:
-        c.update(smawm=asdict(smawm_cfg),
-                 train=asdict(scaled(replace(smawm.TrainConfig(), seed=seed, **budget["smawm_train"]))))
+        c.update(smawm=asdict(smawm_cfg), train=train(smawm.TrainConfig(), "smawm_train"))
     return c
 
 
@@ -235,7 +236,7 @@ def execute_run(run, out):
         return finish_run(out, result, t0)
     model, features = None, lambda n_worlds: ppo.RawFeatures(envs.Benchmark.obs_dim)
     if c["model"] != "ppo_raw":
-        d, h = c["data"], c["heldout"]       # a study's may add data scenario / frames / first, heldout setting
+        d, h = c["data"], c["heldout"]        # a study may add scenario, frames, first; a heldout setting
         scenario, frames = d.get("scenario", DEFAULT_SCENARIO), d.get("frames", 1)
         data = model_data(get_dataset(out, d["setting"], d["n_episodes"], d["seed"], physics, scenario),
                           scenario, frames, d.get("first"))
@@ -269,13 +270,13 @@ def execute_run(run, out):
 
 def train_wm(c, data, rid):
     """The WM baseline of a run config -> (model, history)"""
-    return baselines.train_world_model(data, baselines.VAEConfig(**c["vae"]), baselines.MDRNNConfig(**c["mdrnn"]),
-                                       baselines.TrainConfig(**c["vae_train"]),
+    vae, mdrnn = baselines.VAEConfig(**c["vae"]), baselines.MDRNNConfig(**c["mdrnn"])
+    return baselines.train_world_model(data, vae, mdrnn, baselines.TrainConfig(**c["vae_train"]),
                                        baselines.TrainConfig(**c["mdrnn_train"]), verbose=False, run_name=rid)
 
 
 def train_smawm_run(c, data, rid):
-    """The SMAWM of a run config (with its opponent head if configured), or the "ae" control -> (model, history)"""
+    """The SMAWM of a run config (with its opponent head if any), or the "ae" control -> (model, history)"""
     cfg, tcfg = smawm.SMAWMConfig(**c["smawm"]), smawm.TrainConfig(**c["train"])
     if c["model"] == "ae":
         return smawm.train_autoencoder(data, cfg, tcfg, verbose=False, run_name=rid)
@@ -398,12 +399,15 @@ def infer_sweep(out):
     for r in results:
         kinds.setdefault((r["config"].get("budget"), r["config"].get("physics")), []).append(r)
     if len(kinds) > 1:
-        mix = ", ".join(f"{b} budget in the {p} world ({len(g)} files)" for (b, p), g in sorted(kinds.items(), key=str))
-        raise SweepMismatch(f"{out}/runs mixes {len(kinds)} sweeps: {mix}; aggregate each in a folder of its own")
+        mix = ", ".join(f"{b} budget in the {p} world ({len(g)} files)"
+                        for (b, p), g in sorted(kinds.items(), key=str))
+        raise SweepMismatch(f"{out}/runs mixes {len(kinds)} sweeps: {mix}; "
+                            "aggregate each in a folder of its own")
     if not results or next(iter(kinds))[0] not in BUDGETS:
         raise SweepMismatch(f"{out}: no sweep.json and no result files of a known sweep in {out}/runs")
     (budget, physics), = kinds
-    return dict(kind="sweep", budget=budget, physics=physics, seeds=sorted({r["config"]["seed"] for r in results}),
+    seeds = sorted({r["config"]["seed"] for r in results})
+    return dict(kind="sweep", budget=budget, physics=physics, seeds=seeds,
                 settings=[s for s in SETTINGS if any(r["config"]["setting"] == s for r in results)])
 
 
@@ -433,7 +437,8 @@ def run_summary(result):
     if result["eval"] is not None:
         return f"return {result['eval']['mean']:.1f}"
     if "kstep" in result:
-        return f"1-step error {result['kstep']['smawm']['given'][0]:.3f} (WM {result['kstep']['wm']['given'][0]:.3f})"
+        k = result["kstep"]
+        return f"1-step error {k['smawm']['given'][0]:.3f} (WM {k['wm']['given'][0]:.3f})"
     return f"1-step error {result['pred_error'][0]:.3f}"
 
 
@@ -526,7 +531,7 @@ def permutation_is_exact(n_a, n_b):
 
 
 def permutation_test(a, b, rng, n_perm=N_MONTE_CARLO):
-    """Two-sided p of mean(a) != mean(b), labels exchangeable: every split up to MAX_EXACT, else Monte Carlo."""
+    """Two-sided p of mean(a) != mean(b), labels exchangeable: exact up to MAX_EXACT splits, else sampled."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.size < 1 or b.size < 1:
         return float("nan")
@@ -579,7 +584,8 @@ def check_same_episodes(results):
             seen.setdefault(r["config"]["seed"], {}).setdefault(r["eval"]["episodes"], []).append(r["id"])
     for seed, prints in seen.items():
         if len(prints) > 1:
-            groups = "; ".join(", ".join(ids[:3]) + (" ..." if len(ids) > 3 else "") for ids in prints.values())
+            groups = "; ".join(", ".join(ids[:3]) + (" ..." if len(ids) > 3 else "")
+                               for ids in prints.values())
             raise ValueError(f"seed {seed}: the runs played different held-out episodes ({groups})")
 
 
@@ -601,8 +607,9 @@ def summarize(results):
     for (model, setting), group in groups.items():
         x = seed_means(group)
         lo, hi = t_interval(x)
-        row = dict(physics=group[0]["config"].get("physics", ""), model=model, setting=setting, n_seeds=len(x),
-                   mean=float(x.mean()), ci_lo=lo, ci_hi=hi, n_params=int(group[0].get("n_params", 0)),
+        first = group[0]
+        row = dict(physics=first["config"].get("physics", ""), model=model, setting=setting, n_seeds=len(x),
+                   mean=float(x.mean()), ci_lo=lo, ci_hi=hi, n_params=int(first.get("n_params", 0)),
                    improvement="", p_value="", p_paired="", paper="")
         if setting in PAPER_TABLE1 and model in ("wm", "smawm"):
             row["paper"] = PAPER_TABLE1[setting][model == "smawm"]
@@ -618,7 +625,7 @@ def persistence_error(heldout, horizon):
 
 
 def prediction_summary(results, out):
-    """{(model, setting): errors (seeds, steps)}, with persistence's on the same episodes as ("persistence", "-")."""
+    """{(model, setting): errors (seeds, steps)}, persistence's (same episodes) as ("persistence", "-")"""
     pred, heldout = {}, None
     for (model, setting), group in by_model(results).items():
         errs = np.array([r["pred_error"] for r in group if r.get("pred_error") is not None])
@@ -665,7 +672,9 @@ def steps_text(steps):
 
 
 def fmt(x, nd=2):
-    return "" if x == "" or x is None else ("nan" if isinstance(x, float) and math.isnan(x) else f"{x:.{nd}f}")
+    if x == "" or x is None:
+        return ""
+    return "nan" if isinstance(x, float) and math.isnan(x) else f"{x:.{nd}f}"
 
 
 def _ci(r):
@@ -688,27 +697,30 @@ def write_tables(rows, pred, out, physics, info=None):
           "seeds (every policy of a seed plays the same held-out episodes). The paper's Table 1 is",
           "beside (its first improvement is printed as 16.525; 48.504 - 31.529 = 16.975).", "",
           "## Table 1", "",
-          "| setting | WM | SMAWM | SMAWM - WM | p | p paired | seeds | paper WM | paper SMAWM | paper improvement |",
+          "| setting | WM | SMAWM | SMAWM - WM | p | p paired | seeds | paper WM | paper SMAWM "
+          "| paper improvement |",
           "|---|---|---|---|---|---|---|---|---|---|"]
     for s in SETTINGS:
         w, m = get.get(("wm", s)), get.get(("smawm", s))
         if w is None or m is None:
             continue
         pw, pm = PAPER_TABLE1[s]
-        md.append(f"| {SETTING_TITLES[s]} | {_ci(w)} | {_ci(m)} | {w['improvement']:+.1f} | {fmt_p(w['p_value'])} "
-                  f"| {fmt_p(w['p_paired'])} | {m['n_seeds']} | {pw:.3f} | {pm:.3f} | {pm - pw:+.3f} |")
+        md.append(f"| {SETTING_TITLES[s]} | {_ci(w)} | {_ci(m)} | {w['improvement']:+.1f} "
+                  f"| {fmt_p(w['p_value'])} | {fmt_p(w['p_paired'])} | {m['n_seeds']} | {pw:.3f} | {pm:.3f} "
+                  f"| {pm - pw:+.3f} |")
     md += ["", "## Controls: structure or size?", "",
            "AE: SMAWM's encoder and decoder trained on reconstruction alone (no transition, no prediction",
-           "term), features s_t. WM-z15: the WM baseline with 15 latents, as many values as SMAWM's state.", "",
+           "term), features s_t. WM-z15: the WM baseline with 15 latents, as many values as SMAWM's state.",
+           "",
            "| setting | AE | WM-z15 | SMAWM - AE | p | p paired | SMAWM - WM-z15 | p | p paired |",
            "|---|---|---|---|---|---|---|---|---|"]
     for s in SETTINGS:
         a, z = get.get(("ae", s)), get.get(("wm_z15", s))
         if a is None or z is None or a["improvement"] == "" or z["improvement"] == "":
             continue
-        md.append(f"| {SETTING_TITLES[s]} | {_ci(a)} | {_ci(z)} | {a['improvement']:+.1f} | {fmt_p(a['p_value'])} | "
-                  f"{fmt_p(a['p_paired'])} | {z['improvement']:+.1f} | {fmt_p(z['p_value'])} | "
-                  f"{fmt_p(z['p_paired'])} |")
+        md.append(f"| {SETTING_TITLES[s]} | {_ci(a)} | {_ci(z)} | {a['improvement']:+.1f} "
+                  f"| {fmt_p(a['p_value'])} | {fmt_p(a['p_paired'])} | {z['improvement']:+.1f} "
+                  f"| {fmt_p(z['p_value'])} | {fmt_p(z['p_paired'])} |")
     md += ["", "## Reference learners (same evaluation)", "", "| learner | return | seeds |", "|---|---|---|"]
     md += [f"| {MODEL_TITLES[m]} | {_ci(get[(m, '-')])} | {get[(m, '-')]['n_seeds']} |"
            for m in ["scripted_" + name for name in SCRIPTED] + ["ppo_raw"] if (m, "-") in get]
@@ -732,7 +744,8 @@ def prediction_table(pred):
     horizon = next(iter(pred.values())).shape[1]
     persistence = pred[("persistence", "-")].mean(0) if ("persistence", "-") in pred else None
     md = ["", "## Open-loop prediction error on held-out expert episodes (MSE per step)", "",
-          "| model | trained on | " + " | ".join(f"step {k + 1}" for k in range(horizon)) + " | beats persistence at steps |",
+          "| model | trained on | " + " | ".join(f"step {k + 1}" for k in range(horizon))
+          + " | beats persistence at steps |",
           "|---|---|" + "---|" * (horizon + 1)]
     for (model, setting), errs in pred.items():
         mean = errs.mean(0)
@@ -744,14 +757,15 @@ def prediction_table(pred):
 
 
 def planning_table(get):
-    """The planning study's MPC rows (SMAWM with and without its opponent model, the simulator) beside PPO's."""
+    """The planning study's MPC rows (SMAWM with and without its opponent model, WM, the simulator)."""
     md = ["", "## Planning with the world model (MPC) beside the PPO agents", ""]
     if not any(m.startswith("mpc_") for m, _ in get):
         return md + ["No planning runs beside this sweep: `python studies.py planning` (about 23 minutes "
-                     "at full size, in OUT/studies/planning), then "
-                     "`python run_all.py aggregate`, adds the MPC-SMAWM, MPC-SMAWM-none, MPC-WM and MPC-simulator rows here."]
+                     "at full size, in OUT/studies/planning), then `python run_all.py aggregate`, adds the "
+                     "MPC-SMAWM, MPC-SMAWM-none, MPC-WM and MPC-simulator rows here."]
     cols = ["wm", "smawm", *PLANNING_MODELS]
-    md += ["| setting | PPO-WM | PPO-SMAWM | " + " | ".join(MODEL_TITLES[m] for m in PLANNING_MODELS) + " | seeds (MPC) |",
+    md += ["| setting | PPO-WM | PPO-SMAWM | " + " | ".join(MODEL_TITLES[m] for m in PLANNING_MODELS)
+           + " | seeds (MPC) |",
            "|---|---|---|" + "---|" * len(PLANNING_MODELS) + "---|"]
     for s in SETTINGS:
         cells = [_ci(get[(m, s)]) if (m, s) in get else "" for m in cols]
@@ -762,8 +776,8 @@ def planning_table(get):
             r = get[(m, "-")]
             md += ["", f"{MODEL_TITLES[m]} (no world model to learn): {_ci(r)} over {r['n_seeds']} seeds."]
     md += ["", "MPC re-plans every step with the study's MPCConfig; the others' actions come from SMAWM's "
-               "opponent model (or are held at 'none'; WM has no opponent model); MPC-simulator plans with the "
-               "true environment, the upper bound at that horizon. Details: studies/planning/study_planning.md."]
+           "opponent model (or are held at 'none'; WM has no opponent model); MPC-simulator plans with the "
+           "true environment, the upper bound at that horizon. Details: studies/planning/study_planning.md."]
     return md
 
 
@@ -808,8 +822,9 @@ def fig3_returns(results, path, world=None):
         for k, model in enumerate(("wm", "smawm")):
             g = groups.get((model, s), [])
             seeds, means = np.array([r["config"]["seed"] for r in g]), seed_means(g)
-            ax.errorbar(seeds + (k - 0.5) * 0.3, means, yerr=np.array([r["eval"]["ci95"] for r in g]), fmt="o",
-                        ms=4, capsize=2, color=COLORS[model], label=MODEL_TITLES[model])
+            cis = np.array([r["eval"]["ci95"] for r in g])
+            ax.errorbar(seeds + (k - 0.5) * 0.3, means, yerr=cis, fmt="o", ms=4, capsize=2,
+                        color=COLORS[model], label=MODEL_TITLES[model])
             if len(means):
                 ax.axhline(means.mean(), color=COLORS[model], lw=1, ls="--")
         if follow:
@@ -932,9 +947,9 @@ def aggregate(out, runs=None, gif=True):
     runs = sweep_plan(out) if runs is None else runs
     results, strays = planned_results(out, runs)
     if strays:
-        print(f"[aggregate] left out {len(strays)} file(s) in {os.path.join(out, 'runs')} that this sweep did not "
-              f"plan or that do not match its config: {', '.join(strays[:6])}{' ...' if len(strays) > 6 else ''}",
-              flush=True)
+        more = " ..." if len(strays) > 6 else ""
+        print(f"[aggregate] left out {len(strays)} file(s) in {os.path.join(out, 'runs')} that this sweep "
+              f"did not plan or that do not match its config: {', '.join(strays[:6])}{more}", flush=True)
     if not results:
         raise SweepMismatch(f"no result files of this sweep in {os.path.join(out, 'runs')}")
     t0 = time.perf_counter()
@@ -1060,7 +1075,8 @@ def run_experiment(args):
     out = args.out or default_out(args.physics, args.quick)
     budget = in_world(QUICK if args.quick else FULL, args.physics)
     seeds = args.seeds if args.seeds is not None else ([0, 1] if args.quick else list(range(10)))
-    sweep = dict(kind="sweep", budget=budget["name"], physics=args.physics, seeds=seeds, settings=list(args.settings))
+    sweep = dict(kind="sweep", budget=budget["name"], physics=args.physics, seeds=seeds,
+                 settings=list(args.settings))
     code = prepare_folder(out, sweep, args.fresh, lambda: clear_sweep(out))
     if code:
         return code
@@ -1093,7 +1109,8 @@ def run_experiment(args):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     add = parser.add_argument
     add("--quick", action="store_true",
         help="a small end-to-end smoke run of every stage (2 seeds, small data and budgets)")
@@ -1113,12 +1130,15 @@ def main(argv=None):
         help="i/n: run only every n-th run of the sweep, starting at i (SLURM arrays)")
     sub = parser.add_subparsers(dest="command")
     bench = sub.add_parser("bench", help="every throughput figure of the project, in one report")
-    bench.add_argument("names", nargs="*", help="benchmarks to run: envs, smawm, baselines, ppo, mpc (default: all)")
+    bench.add_argument("names", nargs="*",
+                       help="benchmarks to run: envs, smawm, baselines, ppo, mpc (default: all)")
     bench.set_defaults(func=cmd_bench)
     sub.add_parser("params", help="every model's parameter breakdown").set_defaults(func=cmd_params)
     agg = sub.add_parser("aggregate", help="build the table and figures from the result files in --out")
-    agg.add_argument("--out", default=argparse.SUPPRESS, help="the folder holding runs/*.json (default: results/PHYSICS)")
-    agg.add_argument("--physics", choices=envs.PHYSICS, default=argparse.SUPPRESS, help="which world's default folder")
+    agg.add_argument("--out", default=argparse.SUPPRESS,
+                     help="the folder holding runs/*.json (default: results/PHYSICS)")
+    agg.add_argument("--physics", choices=envs.PHYSICS, default=argparse.SUPPRESS,
+                     help="which world's default folder")
     agg.set_defaults(func=cmd_aggregate)
     args = parser.parse_args(argv)
     return run_experiment(args) if args.command is None else args.func(args)
