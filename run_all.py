@@ -681,6 +681,11 @@ def _ci(r):
     return f"{r['mean']:.1f} [{fmt(r['ci_lo'], 1)}, {fmt(r['ci_hi'], 1)}]"
 
 
+def _vs(r):
+    """SMAWM's improvement over row r, and its two p-values, as three table cells."""
+    return f"{r['improvement']:+.1f} | {fmt_p(r['p_value'])} | {fmt_p(r['p_paired'])}"
+
+
 def write_tables(rows, pred, out, physics, info=None):
     """table.csv and table.md of one world's sweep; returns the markdown."""
     lines = [",".join(TABLE_COLS)] + [",".join(fmt(r[c], 4) if isinstance(r[c], float) else str(r[c])
@@ -705,9 +710,8 @@ def write_tables(rows, pred, out, physics, info=None):
         if w is None or m is None:
             continue
         pw, pm = PAPER_TABLE1[s]
-        md.append(f"| {SETTING_TITLES[s]} | {_ci(w)} | {_ci(m)} | {w['improvement']:+.1f} "
-                  f"| {fmt_p(w['p_value'])} | {fmt_p(w['p_paired'])} | {m['n_seeds']} | {pw:.3f} | {pm:.3f} "
-                  f"| {pm - pw:+.3f} |")
+        md.append(f"| {SETTING_TITLES[s]} | {_ci(w)} | {_ci(m)} | {_vs(w)} | {m['n_seeds']} | {pw:.3f} "
+                  f"| {pm:.3f} | {pm - pw:+.3f} |")
     md += ["", "## Controls: structure or size?", "",
            "AE: SMAWM's encoder and decoder trained on reconstruction alone (no transition, no prediction",
            "term), features s_t. WM-z15: the WM baseline with 15 latents, as many values as SMAWM's state.",
@@ -718,9 +722,7 @@ def write_tables(rows, pred, out, physics, info=None):
         a, z = get.get(("ae", s)), get.get(("wm_z15", s))
         if a is None or z is None or a["improvement"] == "" or z["improvement"] == "":
             continue
-        md.append(f"| {SETTING_TITLES[s]} | {_ci(a)} | {_ci(z)} | {a['improvement']:+.1f} "
-                  f"| {fmt_p(a['p_value'])} | {fmt_p(a['p_paired'])} | {z['improvement']:+.1f} "
-                  f"| {fmt_p(z['p_value'])} | {fmt_p(z['p_paired'])} |")
+        md.append(f"| {SETTING_TITLES[s]} | {_ci(a)} | {_ci(z)} | {_vs(a)} | {_vs(z)} |")
     md += ["", "## Reference learners (same evaluation)", "", "| learner | return | seeds |", "|---|---|---|"]
     md += [f"| {MODEL_TITLES[m]} | {_ci(get[(m, '-')])} | {get[(m, '-')]['n_seeds']} |"
            for m in ["scripted_" + name for name in SCRIPTED] + ["ppo_raw"] if (m, "-") in get]
