@@ -9,8 +9,8 @@
 
 Each study plans runs with run_all.world_model_run, runs them with run_all.run_sweep
 (resumable, one JSON file per run), then writes OUT/study_NAME.{md,csv,png}: a table, a
-per-seed CSV, a figure and a paragraph of findings generated from the numbers. The
-planning study's MPC rows also join the main results table.
+per-seed CSV, a figure and a one-line finding. The planning study's MPC rows also join
+the main results table.
 """
 import argparse
 import os
@@ -32,8 +32,8 @@ from run_all import (COLORS, DATA_SEEDS, DEFAULT_SCENARIO, EVAL_SEED_BASE, HELDO
                      default_out, eval_result, finish_run, fmt, fmt_p, fmt_time, get_dataset, in_world, jsonable,
                      model_data, new_result, paired_permutation_test, permutation_test, plot_kstep,
                      prediction_error, prepare_folder, report_failures, run_id, run_sweep, save_figure, seed_means,
-                     steps_text, study_folder, sweep_world, t_interval, train_smawm_run, train_wm,
-                     world_model_run, write_atomic)
+                     study_folder, sweep_world, t_interval, train_smawm_run, train_wm, world_model_run,
+                     write_atomic)
 
 STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, eval_episodes=200,
                   ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={},
@@ -75,8 +75,7 @@ def plan_markov(budget):
                 data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
                 if frames == 2:
                     data["frames"] = 2
-                obs_dim = frames * baselines.OBS_DIM
-                variant = f"frames{frames}"
+                obs_dim, variant = frames * baselines.OBS_DIM, f"frames{frames}"
                 runs.append(world_model_run("smawm", setting, seed, data, heldout, budget, variant=variant,
                                             smawm_cfg=smawm.SMAWMConfig(obs_dim=obs_dim)))
                 runs.append(world_model_run("wm", setting, seed, data, heldout, budget, variant=variant,
@@ -146,7 +145,9 @@ def study_datasets(runs):
     return need
 
 
-def ci_text(x, rng, nd=2):
+# --- the reports: a table, a CSV, a figure and a one-line finding per study ---
+
+def ci_text(x, nd=2):
     """'mean [lo, hi]' with the 95% t-interval over seeds."""
     x = np.asarray(x, np.float64)
     lo, hi = t_interval(x)
@@ -157,9 +158,10 @@ def p_text(p):
     return "p < 0.001" if p < 0.001 else f"p = {fmt_p(p)}"
 
 
-def verdict(significant, total, all_text, none_text, some_text):
-    """The finding's wording from how many comparisons were significant."""
-    return all_text if significant == total else none_text if significant == 0 else some_text
+def ci_row(x, name="mean", **keys):
+    """A CSV row: `keys`, the mean of x under `name` and its 95% t-interval (ci_lo, ci_hi)."""
+    lo, hi = t_interval(x)
+    return dict(keys, **{name: float(np.mean(x)), "ci_lo": lo, "ci_hi": hi})
 
 
 def write_study_files(out, name, cols, rows, md):
@@ -188,17 +190,16 @@ def pred_errors(group):
     return np.array([r["pred_error"] for r in group], np.float64)     # (seeds, horizon)
 
 
-def _frames(c):
-    return c["data"].get("frames", 1)
+def frames_text(frames):
+    return f"{frames} frame{'s' * (frames > 1)}"
 
 
 def report_markov(results, out):
     rng = np.random.default_rng(0)
-    g = study_groups(results, lambda c: (c["setting"], c["model"], _frames(c)))
+    g = study_groups(results, lambda c: (c["setting"], c["model"], c["data"].get("frames", 1)))
     settings = [s for s in SETTINGS if any(k[0] == s for k in g)]
     H = len(results[0]["pred_error"])
-    show = [k for k in (1, 2, 3, 5, H) if k <= H]
-    show = sorted(set(show))
+    show = sorted({k for k in (1, 2, 3, 5, H) if k <= H})
     rows, md = [], ["# Study: the Markov assumption (one frame vs two)", "",
                     f"Open-loop MSE on the 10 observation values of held-out expert episodes, mean over "
                     f"{len(next(iter(g.values())))} seeds [95% t-interval]; 'growth' = error at step {H} / "
@@ -212,23 +213,32 @@ def report_markov(results, out):
                 if not e.size:
                     continue
                 growth = e[:, H - 1] / e[:, min(3, H) - 1]
-                rows += [dict(setting=s, model=model, frames=frames, step=k + 1, mse=float(e[:, k].mean()),
-                              ci_lo=t_interval(e[:, k])[0], ci_hi=t_interval(e[:, k])[1],
-                              n_seeds=len(e)) for k in range(H)]
-                md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | {frames} frame{'s' * (frames > 1)} | "
-                          + " | ".join(ci_text(e[:, k - 1], rng, 3) for k in show) + f" | {ci_text(growth, rng, 1)} |")
-    md += ["", "Two frames against one, per model: step-1 and step-" + str(H) + " error ratio (two / one), "
+                rows += [ci_row(e[:, k], "mse", setting=s, model=model, frames=frames, step=k + 1, n_seeds=len(e))
+                         for k in range(H)]
+                md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | {frames_text(frames)} | "
+                          + " | ".join(ci_text(e[:, k - 1], 3) for k in show) + f" | {ci_text(growth, 1)} |")
+    md += ["", f"Two frames against one, per model: step-1 and step-{H} error ratio (two / one), "
            "p: permutation test over seeds.", "",
-           "| trained on | model | step 1 ratio | p | step " + str(H) + " ratio | p |", "|---|---|---|---|---|---|"]
+           f"| trained on | model | step 1 ratio | p | step {H} ratio | p |", "|---|---|---|---|---|---|"]
+    finding = []
     for s in settings:
         for model in ("smawm", "wm"):
             one, two = pred_errors(g.get((s, model, 1), [])), pred_errors(g.get((s, model, 2), []))
             if not (one.size and two.size):
                 continue
-            cells = [f"{two[:, k].mean() / one[:, k].mean():.2f} | {fmt_p(permutation_test(two[:, k], one[:, k], rng))}"
-                     for k in (0, H - 1)]
-            md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | " + " | ".join(cells) + " |")
-    md += ["", "## Finding", "", markov_finding(g, settings, H, rng)]
+            p = [permutation_test(two[:, k], one[:, k], rng) for k in (0, H - 1)]
+            md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | " + " | ".join(
+                f"{two[:, k].mean() / one[:, k].mean():.2f} | {fmt_p(pk)}" for k, pk in zip((0, H - 1), p)) + " |")
+            if model == "smawm":
+                finding.append(f"{SETTING_TITLES[s]} {ci_text(two[:, H - 1])} against {ci_text(one[:, H - 1])} "
+                               f"({p_text(p[1])})")
+    md += ["", "## Finding", "", f"SMAWM's step-{H} MSE with two frames against one: " + "; ".join(finding) + "."]
+    markov_figure(g, settings, out)
+    return write_study_files(out, "markov", ["setting", "model", "frames", "step", "mse", "ci_lo", "ci_hi",
+                                             "n_seeds"], rows, md)
+
+
+def markov_figure(g, settings, out):
     plt = _plt()
     fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(4.2 * max(1, len(settings)), 3.6),
                              sharey=True, squeeze=False)
@@ -237,45 +247,19 @@ def report_markov(results, out):
             for frames in (1, 2):
                 e = pred_errors(g.get((s, model, frames), []))
                 if e.size:
-                    label = f"{MODEL_TITLES[model]}, {frames} frame{'s' * (frames > 1)}"
+                    label = f"{MODEL_TITLES[model]}, {frames_text(frames)}"
                     plot_kstep(ax, e, STUDY_COLORS[(model, frames)], label, "o-" if frames == 1 else "s--")
         ax.set_title(f"trained on {SETTING_TITLES[s]}")
     axes[0][0].set_ylabel("MSE on held-out expert episodes")
     axes[0][0].legend(fontsize=7)
     save_figure(fig, os.path.join(out, "study_markov.png"))
-    return write_study_files(out, "markov", ["setting", "model", "frames", "step", "mse", "ci_lo", "ci_hi",
-                                             "n_seeds"], rows, md)
-
-
-def markov_finding(g, settings, H, rng):
-    """One paragraph: does the second frame stop SMAWM's compounding after step 3?"""
-    parts, lower = [], 0
-    for s in settings:
-        one, two = pred_errors(g.get((s, "smawm", 1), [])), pred_errors(g.get((s, "smawm", 2), []))
-        if not (one.size and two.size):
-            continue
-        p = permutation_test(two[:, H - 1], one[:, H - 1], rng)
-        lower += bool(p < 0.05 and two[:, H - 1].mean() < one[:, H - 1].mean())
-        g1, g2 = one[:, H - 1] / one[:, 2], two[:, H - 1] / two[:, 2]
-        p3 = permutation_test(two[:, 2], one[:, 2], rng)
-        parts.append(f"{SETTING_TITLES[s]}: {ci_text(two[:, H - 1], rng)} with two frames against "
-                     f"{ci_text(one[:, H - 1], rng)} with one ({p_text(p)}; at step 3 {two[:, 2].mean():.2f} "
-                     f"against {one[:, 2].mean():.2f}, {p_text(p3)}; growth from step 3 to {H}: "
-                     f"{g2.mean():.1f}x against {g1.mean():.1f}x)")
-    wm = [(pred_errors(g.get((s, "wm", 2), [])), pred_errors(g.get((s, "wm", 1), []))) for s in settings]
-    wm_ratio = [two[:, H - 1].mean() / one[:, H - 1].mean() for two, one in wm if two.size and one.size]
-    answer = verdict(lower, len(parts), "The second frame lowers SMAWM's long-horizon error in every setting",
-                     "No: the second frame does not stop SMAWM's compounding (no significant difference)",
-                     f"The second frame lowers SMAWM's long-horizon error in {lower} of {len(parts)} settings")
-    return (f"{answer}. SMAWM's step-{H} MSE, {'; '.join(parts)}. WM hardly changes (step-{H} ratio two/one "
-            f"frames {min(wm_ratio, default=float('nan')):.2f}-{max(wm_ratio, default=float('nan')):.2f}).")
 
 
 def report_small_sample(results, out):
     rng = np.random.default_rng(0)
     g = study_groups(results, lambda c: (c["setting"], c["data"]["first"], c["model"]))
     sizes = sorted({k[1] for k in g}, reverse=True)
-    rows = []
+    rows, finding = [], []
     md = ["# Study: small-sample spurious correlations", "",
           "The first N episodes of the setting's 1000-episode dataset; every N gets the same number of "
           "gradient steps. Benchmark return and 1-step prediction error (held-out expert episodes), mean over "
@@ -295,11 +279,21 @@ def report_small_sample(results, out):
                 rows.append(dict(setting=s, n_episodes=n, model=model, n_seeds=len(ret), return_mean=float(ret.mean()),
                                  return_lo=lo, return_hi=hi, pred1=float(err.mean()), pred1_lo=elo, pred1_hi=ehi,
                                  seeds_returns=" ".join(f"{v:.2f}" for v in ret)))
-            md.append(f"| {SETTING_TITLES[s]} | {n} | {ci_text(wr, rng, 1)} | {ci_text(mr, rng, 1)} | "
-                      f"{mr.mean() - wr.mean():+.1f} | {fmt_p(permutation_test(mr, wr, rng))} | "
-                      f"{ci_text(we, rng, 3)} | "
-                      f"{ci_text(me, rng, 3)} | {fmt_p(permutation_test(me, we, rng))} |")
-    md += ["", "## Finding", "", small_sample_finding(g, sizes, rng)]
+            p = permutation_test(mr, wr, rng)
+            md.append(f"| {SETTING_TITLES[s]} | {n} | {ci_text(wr, 1)} | {ci_text(mr, 1)} | "
+                      f"{mr.mean() - wr.mean():+.1f} | {fmt_p(p)} | {ci_text(we, 3)} | "
+                      f"{ci_text(me, 3)} | {fmt_p(permutation_test(me, we, rng))} |")
+            lo, hi = t_interval(mr - wr)     # seed s of both models: the same evaluation episodes
+            finding.append(f"{SETTING_TITLES[s]} {n}: {mr.mean() - wr.mean():+.1f} [{lo:+.1f}, {hi:+.1f}] ({p_text(p)})")
+    md += ["", "## Finding", "", "SMAWM - WM return [95% CI of the per-seed difference] by training episodes: "
+           + "; ".join(finding) + "."]
+    small_sample_figure(g, sizes, out)
+    cols = ["setting", "n_episodes", "model", "n_seeds", "return_mean", "return_lo", "return_hi", "pred1",
+            "pred1_lo", "pred1_hi", "seeds_returns"]
+    return write_study_files(out, "small_sample", cols, rows, md)
+
+
+def small_sample_figure(g, sizes, out):
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
     for s, ls in (("spurious", "-"), ("random", ":")):
@@ -320,46 +314,17 @@ def report_small_sample(results, out):
     axes[0][1].set_yscale("log")
     axes[0][0].legend(fontsize=7)
     save_figure(fig, os.path.join(out, "study_small_sample.png"))
-    cols = ["setting", "n_episodes", "model", "n_seeds", "return_mean", "return_lo", "return_hi", "pred1",
-            "pred1_lo", "pred1_hi", "seeds_returns"]
-    return write_study_files(out, "small_sample", cols, rows, md)
-
-
-def small_sample_finding(g, sizes, rng):
-    """One paragraph: does SMAWM's advantage over WM grow as the data shrink?"""
-    parts, grows = [], 0
-    for s in ("spurious", "random"):
-        ns = [n for n in sizes if (s, n, "wm") in g and (s, n, "smawm") in g]
-        if not ns:
-            continue
-        adv, cells = {}, []
-        for n in ns:
-            mr, wr = seed_means(g[(s, n, "smawm")]), seed_means(g[(s, n, "wm")])
-            me, we = pred_errors(g[(s, n, "smawm")])[:, 0], pred_errors(g[(s, n, "wm")])[:, 0]
-            adv[n] = (mr.mean() - wr.mean(), permutation_test(mr, wr, rng))
-            lo, hi = t_interval(mr - wr)     # seed s of both models: the same evaluation episodes
-            cells.append(f"{n}: {adv[n][0]:+.1f} [{lo:+.1f}, {hi:+.1f}] ({p_text(adv[n][1])}; 1-step MSE "
-                         f"{me.mean():.3f} vs {we.mean():.3f}, {p_text(permutation_test(me, we, rng))})")
-        small, large = min(ns), max(ns)
-        grows += bool(adv[small][0] > adv[large][0] and adv[small][1] < 0.05)
-        parts.append(f"{SETTING_TITLES[s]}, SMAWM - WM return [95% CI of the per-seed difference] by "
-                     "training episodes, " + "; ".join(cells))
-    answer = verdict(grows, len(parts), "Yes: SMAWM's advantage is larger on the smallest dataset in both settings",
-                     "No: SMAWM's advantage does not grow significantly as the data shrink",
-                     f"Only in {grows} of {len(parts)} settings does SMAWM's advantage grow as the data shrink")
-    return f"{answer}. " + ". ".join(parts) + "."
 
 
 def report_action_encoding(results, out):
     rng = np.random.default_rng(0)
     g = study_groups(results, lambda c: (c["model"], c["variant"]))
     H = len(results[0]["pred_error"])
-    rows = []
+    rows, finding = [], []
     md = ["# Study: action encoding (index vs one-hot), Random Actions", "",
           "Mean over seeds [95% t-interval]; return on the benchmark, open-loop MSE on held-out expert episodes; "
           "p: permutation test one-hot vs index over seeds.", "",
-          "| model | actions | parameters | return | step 1 MSE | step " + str(H) + " MSE |",
-          "|---|---|---|---|---|---|"]
+          f"| model | actions | parameters | return | step 1 MSE | step {H} MSE |", "|---|---|---|---|---|---|"]
     for model in ("smawm", "wm"):
         for enc in smawm.ACTION_ENCODINGS:
             grp = g.get((model, enc))
@@ -370,19 +335,30 @@ def report_action_encoding(results, out):
             rows.append(dict(model=model, encoding=enc, n_params=int(grp[0]["n_params"]), n_seeds=len(ret),
                              return_mean=float(ret.mean()), return_lo=lo, return_hi=hi,
                              **{f"mse_step{k + 1}": float(e[:, k].mean()) for k in range(H)}))
-            md.append(f"| {MODEL_TITLES[model]} | {enc} | {grp[0]['n_params']} | {ci_text(ret, rng, 1)} | "
-                      f"{ci_text(e[:, 0], rng, 3)} | {ci_text(e[:, -1], rng, 3)} |")
-    md += ["", "| model | return, one-hot - index | p | step 1 MSE ratio (one-hot / index) | p | step " + str(H)
-           + " ratio | p |", "|---|---|---|---|---|---|---|"]
+            md.append(f"| {MODEL_TITLES[model]} | {enc} | {grp[0]['n_params']} | {ci_text(ret, 1)} | "
+                      f"{ci_text(e[:, 0], 3)} | {ci_text(e[:, -1], 3)} |")
+    md += ["", f"| model | return, one-hot - index | p | step 1 MSE ratio (one-hot / index) | p | step {H} ratio | p |",
+           "|---|---|---|---|---|---|---|"]
     for model in ("smawm", "wm"):
         i, o = g.get((model, "index")), g.get((model, "onehot"))
         if not (i and o):
             continue
         ri, ro, ei, eo = seed_means(i), seed_means(o), pred_errors(i), pred_errors(o)
-        md.append(f"| {MODEL_TITLES[model]} | {ro.mean() - ri.mean():+.1f} | {fmt_p(permutation_test(ro, ri, rng))} | "
-                  f"{eo[:, 0].mean() / ei[:, 0].mean():.2f} | {fmt_p(permutation_test(eo[:, 0], ei[:, 0], rng))} | "
+        p = [permutation_test(ro, ri, rng), permutation_test(eo[:, 0], ei[:, 0], rng)]
+        md.append(f"| {MODEL_TITLES[model]} | {ro.mean() - ri.mean():+.1f} | {fmt_p(p[0])} | "
+                  f"{eo[:, 0].mean() / ei[:, 0].mean():.2f} | {fmt_p(p[1])} | "
                   f"{eo[:, -1].mean() / ei[:, -1].mean():.2f} | {fmt_p(permutation_test(eo[:, -1], ei[:, -1], rng))} |")
-    md += ["", "## Finding", "", action_encoding_finding(g, H, rng)]
+        finding.append(f"{MODEL_TITLES[model]} return {ci_text(ro, 1)} one-hot against {ci_text(ri, 1)} index "
+                       f"({p_text(p[0])}), 1-step MSE {eo[:, 0].mean():.3f} against {ei[:, 0].mean():.3f} "
+                       f"({p_text(p[1])})")
+    md += ["", "## Finding", "", "; ".join(finding) + "."]
+    action_encoding_figure(g, out)
+    cols = ["model", "encoding", "n_params", "n_seeds", "return_mean", "return_lo", "return_hi"] + \
+        [f"mse_step{k + 1}" for k in range(H)]
+    return write_study_files(out, "action_encoding", cols, rows, md)
+
+
+def action_encoding_figure(g, out):
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
     for k, (model, enc) in enumerate([(m, e) for m in ("smawm", "wm") for e in smawm.ACTION_ENCODINGS]):
@@ -403,45 +379,6 @@ def report_action_encoding(results, out):
     axes[0][1].set_ylabel("MSE on held-out expert episodes")
     axes[0][1].legend(fontsize=7)
     save_figure(fig, os.path.join(out, "study_action_encoding.png"))
-    cols = ["model", "encoding", "n_params", "n_seeds", "return_mean", "return_lo", "return_hi"] + \
-        [f"mse_step{k + 1}" for k in range(H)]
-    return write_study_files(out, "action_encoding", cols, rows, md)
-
-
-def action_encoding_finding(g, H, rng):
-    """One paragraph: does feeding the action one-hot instead of as one number matter?"""
-    parts, n_sig, n_tests = [], 0, 0
-    for model in ("smawm", "wm"):
-        i, o = g.get((model, "index")), g.get((model, "onehot"))
-        if not (i and o):
-            continue
-        ri, ro, ei, eo = seed_means(i), seed_means(o), pred_errors(i), pred_errors(o)
-        ps = [permutation_test(ro, ri, rng), permutation_test(eo[:, 0], ei[:, 0], rng),
-              permutation_test(eo[:, -1], ei[:, -1], rng)]
-        n_sig, n_tests = n_sig + sum(p < 0.05 for p in ps), n_tests + len(ps)
-        parts.append(f"{MODEL_TITLES[model]} ({i[0]['n_params']} -> {o[0]['n_params']} parameters): return "
-                     f"{ci_text(ro, rng, 1)} one-hot against {ci_text(ri, rng, 1)} index ({p_text(ps[0])}); "
-                     f"1-step MSE {eo[:, 0].mean():.3f} against {ei[:, 0].mean():.3f} ({p_text(ps[1])}); "
-                     f"step-{H} MSE {eo[:, -1].mean():.3f} against {ei[:, -1].mean():.3f} ({p_text(ps[2])})")
-    answer = verdict(n_sig, n_tests, "One-hot and index differ on every measure",
-                     "No difference: one-hot and index actions give the same return and prediction error within "
-                     "the noise", f"Mostly no difference: only {n_sig} of {n_tests} comparisons differ at p < 0.05 "
-                     "(uncorrected for the multiple comparisons)")
-    return f"{answer}. " + "; ".join(parts) + "."
-
-
-def four_agents_finding(g, H, rng):
-    """One paragraph: SMAWM (K = 4) against WM on simple_tag, step by step."""
-    em, ew = pred_errors(g["smawm"]), pred_errors(g["wm"])
-    ps = [permutation_test(em[:, k], ew[:, k], rng) for k in range(H)]
-    better = [k + 1 for k in range(H) if em[:, k].mean() < ew[:, k].mean() and ps[k] < 0.05]
-    worse = [k + 1 for k in range(H) if em[:, k].mean() > ew[:, k].mean() and ps[k] < 0.05]
-    return (f"With four agents SMAWM (K = 4, {g['smawm'][0]['n_params']} parameters) against WM "
-            f"({g['wm'][0]['n_params']}): step-1 MSE {ci_text(em[:, 0], rng, 3)} against {ci_text(ew[:, 0], rng, 3)} "
-            f"({p_text(ps[0])}), step {H} {ci_text(em[:, -1], rng, 3)} against {ci_text(ew[:, -1], rng, 3)} "
-            f"({p_text(ps[-1])}). Steps where SMAWM is significantly better (p < 0.05): {steps_text(better)}; "
-            f"significantly worse: {steps_text(worse)}" + (": the same short-horizon advantage and compounding as with three "
-                                                "agents." if better and worse else "."))
 
 
 def report_four_agents(results, out):
@@ -459,25 +396,25 @@ def report_four_agents(results, out):
         if not grp:
             continue
         e = pred_errors(grp)
-        for k in range(H):
-            lo, hi = t_interval(e[:, k])
-            rows.append(dict(model=model, n_params=int(grp[0]["n_params"]), n_seeds=len(e), step=k + 1,
-                             mse=float(e[:, k].mean()), ci_lo=lo, ci_hi=hi))
+        rows += [ci_row(e[:, k], "mse", model=model, n_params=int(grp[0]["n_params"]), n_seeds=len(e), step=k + 1)
+                 for k in range(H)]
         md.append(f"| {MODEL_TITLES[model]} | {grp[0]['n_params']} | {len(e)} | "
-                  + " | ".join(ci_text(e[:, k], rng, 4) for k in range(H)) + " |")
+                  + " | ".join(ci_text(e[:, k], 4) for k in range(H)) + " |")
     if "smawm" in g and "wm" in g:
         em, ew = pred_errors(g["smawm"]), pred_errors(g["wm"])
+        p = [permutation_test(em[:, k], ew[:, k], rng) for k in range(H)]
         md += ["", "| step | SMAWM / WM | p |", "|---|---|---|"]
-        md += [f"| {k + 1} | {em[:, k].mean() / ew[:, k].mean():.2f} | "
-               f"{fmt_p(permutation_test(em[:, k], ew[:, k], rng))} |" for k in range(H)]
-        md += ["", "## Finding", "", four_agents_finding(g, H, rng)]
+        md += [f"| {k + 1} | {em[:, k].mean() / ew[:, k].mean():.2f} | {fmt_p(p[k])} |" for k in range(H)]
+        md += ["", "## Finding", "",
+               f"SMAWM (K = 4, {g['smawm'][0]['n_params']} parameters) against WM ({g['wm'][0]['n_params']}): "
+               f"step-1 MSE {ci_text(em[:, 0], 3)} against {ci_text(ew[:, 0], 3)} ({p_text(p[0])}), "
+               f"step {H} {ci_text(em[:, -1], 3)} against {ci_text(ew[:, -1], 3)} ({p_text(p[-1])})."]
     plt = _plt()
     fig, ax = plt.subplots(figsize=(4.8, 3.6))
     for model in ("wm", "smawm"):
         grp = g.get(model)
-        if not grp:
-            continue
-        plot_kstep(ax, pred_errors(grp), COLORS[model], f"{MODEL_TITLES[model]} ({grp[0]['n_params']} parameters)")
+        if grp:
+            plot_kstep(ax, pred_errors(grp), COLORS[model], f"{MODEL_TITLES[model]} ({grp[0]['n_params']} parameters)")
     ax.set_ylabel("MSE, good agent's observation")
     ax.set_title("simple_tag, 4 agents (random data)")
     ax.legend(fontsize=7)
@@ -487,21 +424,15 @@ def report_four_agents(results, out):
 
 
 # --- planning: the opponent model and MPC with SMAWM or the simulator ---
-# mpc_sim          MPC with the true simulator as its model (the upper bound at that horizon)
-# mpc_smawm        MPC with an SMAWM trained with its opponent model (others' actions predicted)
-# mpc_smawm_none   the same model, the others' actions held at "none"
-# mpc_wm           MPC with the WM baseline as its model (others "none"): is a failure
-#                  SMAWM's own, or any learned model's here?
-# others_kstep     no planning: the same SMAWM and the WM baseline, trained on the same
-#                  data, measured on held-out episodes of their setting: the opponent
-#                  model's per-agent accuracy (against the majority class of the training
-#                  data), the k-step error with the others' actions given, predicted or
-#                  "none" for BOTH models, and how much each model's predicted return
-#                  responds to the learner's actions (mpc.action_sensitivity).
-# "Predicted" is one condition for both models: the learner's true actions, and for every
-# other agent the opponent model's most likely action along SMAWM's own learner-only
-# rollout (SMAWMOpponent.predicted_actions). WM has no opponent model of its own, so it is
-# handed the same guesses; SMAWM is also measured with the expected one-hot ("expected").
+# mpc_sim plans with the true simulator (the upper bound at that horizon); mpc_smawm with an SMAWM whose
+# opponent model predicts the others' actions; mpc_smawm_none the same model with the others at "none";
+# mpc_wm with the WM baseline (others "none"): is a failure SMAWM's own, or any learned model's here?
+# others_kstep plans nothing: the same SMAWM and the WM, trained on the same data, on held-out episodes of
+# their setting: the opponent model's per-agent accuracy (against the training data's majority class), the
+# k-step error with the others' actions given, predicted or "none" for BOTH models, and how much each
+# predicted return responds to the learner's actions (mpc.action_sensitivity). "Predicted" is one condition
+# for both: the opponent model's most likely actions along SMAWM's own learner-only rollout (WM has no
+# opponent model, so it gets the same guesses); SMAWM is also measured with the expected one-hot.
 
 PLANNING_HORIZON = 10        # steps of the k-step prediction error
 OTHERS_CONDITIONS = {"smawm": ("given", "predicted", "expected", "none"), "wm": ("given", "predicted", "none")}
@@ -561,8 +492,7 @@ def others_predictors(opp, model):
 
 
 def execute_planning_run(run, out):
-    """One run of the planning study: an MPC controller on the benchmark, or the
-    others_kstep measurements. Runs in a worker process."""
+    """One run of the planning study (in a worker): an MPC controller on the benchmark, or others_kstep."""
     c, rid = run["config"], run["id"]
     t0 = time.perf_counter()
     result, eval_seed = new_result(run), EVAL_SEED_BASE + c["seed"]
@@ -615,22 +545,22 @@ CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's 
 
 def report_planning(results, out):
     """study_planning.md / .csv / .png: the returns, the opponent model, the k-step
-    errors, the action sensitivity, and the finding (one rng, in that order)."""
+    errors, the action sensitivity, and the finding."""
     rng = np.random.default_rng(0)
     g = study_groups(results, lambda c: (c["model"], c["setting"]))
     measured = {s: g[("others_kstep", s)] for s in SETTINGS if ("others_kstep", s) in g}
     md, rows = ["# Study: planning with the learned world model (MPC)", ""], []
     for section in (planning_returns_md, opponent_md, others_kstep_md, sensitivity_md):
-        lines, new_rows = section(g, measured, rng)
+        lines, new_rows = section(g, measured)
         md += lines
         rows += new_rows
     md += ["", "## Finding", "", planning_finding(g, rng)]
-    planning_figure(g, out, rng)
+    planning_figure(g, out)
     return write_study_files(out, "planning", ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"],
                              rows, md)
 
 
-def planning_returns_md(g, measured, rng):
+def planning_returns_md(g, measured):
     md, rows = [], []
     mpc_runs = [grp[0] for (model, _), grp in g.items() if model in PLANNING_TITLES]
     if mpc_runs:                   # (a report of a partly failed study shows what finished)
@@ -643,16 +573,14 @@ def planning_returns_md(g, measured, rng):
     for (model, setting), grp in sorted(g.items()):
         if model not in PLANNING_TITLES:
             continue
-        x = np.array([r["eval"]["mean"] for r in grp])
-        lo, hi = t_interval(x)
+        x = seed_means(grp)
         t = np.mean([r["times"]["planning"] for r in grp])
-        rows.append(dict(kind="return", model=model, setting=setting, n_seeds=len(x), what="return",
-                         mean=float(x.mean()), ci_lo=lo, ci_hi=hi))
-        md.append(f"| {PLANNING_TITLES[model]} | {setting} | {len(x)} | {ci_text(x, rng, 1)} | {t:.1f} |")
+        rows.append(ci_row(x, kind="return", model=model, setting=setting, n_seeds=len(x), what="return"))
+        md.append(f"| {PLANNING_TITLES[model]} | {setting} | {len(x)} | {ci_text(x, 1)} | {t:.1f} |")
     return md, rows
 
 
-def opponent_md(g, measured, rng):
+def opponent_md(g, measured):
     md = ["", "## The opponent model: held-out accuracy against the majority class", "",
           "| setting | agent | accuracy | majority class |", "|---|---|---|---|"]
     rows = []
@@ -660,14 +588,13 @@ def opponent_md(g, measured, rng):
         for i, agent in enumerate(grp[0]["opponent"]["agents"]):
             acc = np.array([r["opponent"]["accuracy"][i] for r in grp])
             base = np.array([r["opponent"]["majority"][i] for r in grp])
-            lo, hi = t_interval(acc)
-            rows.append(dict(kind="opponent", model="smawm", setting=setting, n_seeds=len(acc),
-                             what=f"accuracy {agent}", mean=float(acc.mean()), ci_lo=lo, ci_hi=hi))
-            md.append(f"| {setting} | {agent} | {ci_text(acc, rng, 3)} | {base.mean():.3f} |")
+            rows.append(ci_row(acc, kind="opponent", model="smawm", setting=setting, n_seeds=len(acc),
+                               what=f"accuracy {agent}"))
+            md.append(f"| {setting} | {agent} | {ci_text(acc, 3)} | {base.mean():.3f} |")
     return md + ["", "On the expert data the experts' eps-greedy policies bound the accuracy at about 0.84."], rows
 
 
-def others_kstep_md(g, measured, rng):
+def others_kstep_md(g, measured):
     H = PLANNING_HORIZON
     show = sorted({1, 2, min(5, H), H})
     md = ["", "## k-step prediction error: the others' actions given, predicted, or 'none' (SMAWM and WM)", "",
@@ -683,15 +610,13 @@ def others_kstep_md(g, measured, rng):
                     continue
                 e = kstep(grp, name, cond)
                 md.append(f"| {setting} | {CONDITION_TITLES[cond]} | {MODEL_TITLES[name]} | "
-                          + " | ".join(ci_text(e[:, k - 1], rng, 4) for k in show) + " |")
-                for k in range(e.shape[1]):
-                    lo, hi = t_interval(e[:, k])
-                    rows.append(dict(kind=f"kstep_{cond}", model=name, setting=setting, n_seeds=len(e),
-                                     what=f"step {k + 1}", mean=float(e[:, k].mean()), ci_lo=lo, ci_hi=hi))
+                          + " | ".join(ci_text(e[:, k - 1], 4) for k in show) + " |")
+                rows += [ci_row(e[:, k], kind=f"kstep_{cond}", model=name, setting=setting, n_seeds=len(e),
+                                what=f"step {k + 1}") for k in range(e.shape[1])]
     return md, rows
 
 
-def sensitivity_md(g, measured, rng):
+def sensitivity_md(g, measured):
     if not measured:
         return [], []
     sens = next(iter(measured.values()))[0]["config"]["sensitivity"]
@@ -705,12 +630,10 @@ def sensitivity_md(g, measured, rng):
     for setting, grp in measured.items():
         for name in sens["models"]:
             vals = sensitivity_values(grp, name)
-            md.append(f"| {setting} | {MODEL_TITLES[name]} | " + " | ".join(ci_text(v, rng, 3) for v in vals.values())
+            md.append(f"| {setting} | {MODEL_TITLES[name]} | " + " | ".join(ci_text(v, 3) for v in vals.values())
                       + " |")
-            for k, v in vals.items():
-                lo, hi = t_interval(v)
-                rows.append(dict(kind="sensitivity", model=name, setting=setting, n_seeds=len(v), what=k,
-                                 mean=float(v.mean()), ci_lo=lo, ci_hi=hi))
+            rows += [ci_row(v, kind="sensitivity", model=name, setting=setting, n_seeds=len(v), what=k)
+                     for k, v in vals.items()]
     return md, rows
 
 
@@ -724,87 +647,28 @@ def sensitivity_values(group, name):
 
 
 def planning_finding(g, rng):
-    """Paragraph 1: the returns (with against without the opponent model, paired by seed;
-    against the simulator). Then per setting, why: the action sensitivity and the
-    k-step errors of SMAWM and WM with the others' actions predicted."""
-    ret = lambda grp: np.array([r["eval"]["mean"] for r in grp])
-    sim = g.get(("mpc_sim", "-"))
-    parts = []
-    for setting in SETTINGS:
-        a, b, w = (g.get((m, setting)) for m in PLANNING_MODELS)
-        if not (a and b):
-            continue
-        xa, xb = ret(a), ret(b)
-        lo, hi = t_interval(xa - xb)
-        text = (f"{setting}: MPC-SMAWM {xa.mean():.1f} with the opponent model, {xb.mean():.1f} with the "
-                f"others at 'none' (paired difference {xa.mean() - xb.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}], "
-                f"{p_text(paired_permutation_test(xa - xb, rng))})")
-        if w:
-            text += f"; MPC-WM {ret(w).mean():.1f} ({p_text(permutation_test(xa, ret(w), rng))} against MPC-SMAWM)"
-        if sim:
-            text += f"; MPC-simulator {ret(sim).mean():.1f} ({p_text(permutation_test(xa, ret(sim), rng))} against it)"
-        parts.append(text + ".")
-    paragraphs = [" ".join(parts + ["Planning with the simulator is the upper bound at this horizon; the gap "
-                                    "to it is what the learned model's errors cost."])]
-    for setting in SETTINGS:
-        grp = g.get(("others_kstep", setting))
-        if grp:
-            texts = [sensitivity_text(grp, name) for name in grp[0]["config"]["sensitivity"]["models"]]
-            paragraphs.append(f"{setting}: " + " ".join(texts + [others_kstep_text(grp, rng)]))
-    paragraphs.append(ranking_text(g))
-    return "\n\n".join(p for p in paragraphs if p)
-
-
-def ranking_text(g):
-    """MPC's return beside its model's correlation with the true return, every (model, data)."""
+    """Per setting: MPC-SMAWM with the opponent model against the others at 'none' (paired by seed),
+    and how far SMAWM's and WM's predicted returns spread over the candidate sequences."""
     cells = []
     for setting in SETTINGS:
+        parts, a, b = [], g.get(("mpc_smawm", setting)), g.get(("mpc_smawm_none", setting))
+        if a and b:
+            d = seed_means(a) - seed_means(b)
+            lo, hi = t_interval(d)
+            parts.append(f"MPC-SMAWM's return with the opponent model minus with the others at 'none' "
+                         f"{d.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}] ({p_text(paired_permutation_test(d, rng))})")
         grp = g.get(("others_kstep", setting))
-        for name, mpc_model in (("smawm", "mpc_smawm"), ("wm", "mpc_wm")):
-            if grp and (mpc_model, setting) in g:
-                corr = sensitivity_values(grp, name)["corr"].mean()
-                ret = np.mean([r["eval"]["mean"] for r in g[(mpc_model, setting)]])
-                cells.append((corr, ret, f"{MODEL_TITLES[name]} on {setting}"))
-    if len(cells) < 3:
-        return ""
-    cells.sort()
-    c, r = np.array([x[0] for x in cells]), np.array([x[1] for x in cells])
-    rank_corr = np.corrcoef(np.argsort(np.argsort(c)), np.argsort(np.argsort(r)))[0, 1]
-    listed = "; ".join(f"{what}: correlation {x:+.2f}, MPC return {y:.1f}" for x, y, what in cells)
-    how = ("follows" if rank_corr >= 0.5 else "runs against" if rank_corr <= -0.5 else "does not clearly follow")
-    return (f"Across models and data, MPC's return {how} how well the model ranks the candidates "
-            f"(Spearman {rank_corr:+.2f} over {len(cells)} cells): {listed}.")
+        if grp:
+            sm, wm = ({k: v.mean() for k, v in sensitivity_values(grp, m).items()} for m in ("smawm", "wm"))
+            parts.append(f"SMAWM's predicted return spreads {sm['spread_model']:.3f} (correlation {sm['corr']:+.2f} "
+                         f"with the true return) against WM's {wm['spread_model']:.3f} ({wm['corr']:+.2f}) and the "
+                         f"simulator's {sm['spread_sim']:.3f}")
+        if parts:
+            cells.append(f"{setting}: " + "; ".join(parts) + ".")
+    return " ".join(cells)
 
 
-def sensitivity_text(grp, name):
-    s = {k: v.mean() for k, v in sensitivity_values(grp, name).items()}
-    ratio = s["spread_model"] / s["spread_sim"]
-    # A planner needs only the ranking (the scale does not matter): the correlation decides.
-    if ratio < 0.2 and abs(s["corr"]) < 0.2:
-        verdict = "barely responds to the learner's actions"
-    elif s["corr"] >= 0.2:
-        verdict = "ranks the candidates partly as the true return does"
-    elif s["corr"] <= -0.2:
-        verdict = "ranks the candidates AGAINST the true return"
-    else:
-        verdict = "responds to the learner's actions, but its ranking is unrelated to the true return's"
-    return (f"{MODEL_TITLES[name]}'s predicted return spreads {s['spread_model']:.3f} over candidate "
-            f"sequences against the simulator's {s['spread_sim']:.3f} ({ratio:.2f}x), correlation {s['corr']:.2f} with "
-            f"the true return: the model {verdict}.")
-
-
-def others_kstep_text(grp, rng):
-    (sm_p, wm_p), (sm_g, wm_g) = [[kstep(grp, m, cond) for m in ("smawm", "wm")] for cond in ("predicted", "given")]
-    H = sm_p.shape[1]
-    p1, pH = (p_text(permutation_test(sm_p[:, k], wm_p[:, k], rng)) for k in (0, -1))
-    return (f"With the others' actions predicted, SMAWM's error is {sm_p[:, 0].mean():.4f} at step 1 and "
-            f"{sm_p[:, -1].mean():.3f} at step {H} against WM's {wm_p[:, 0].mean():.4f} and "
-            f"{wm_p[:, -1].mean():.3f} ({p1}; {pH}); predicting rather than being given the others' actions "
-            f"changes the step-{H} error by {sm_p[:, -1].mean() / sm_g[:, -1].mean() - 1:+.1%} for SMAWM and "
-            f"{wm_p[:, -1].mean() / wm_g[:, -1].mean() - 1:+.1%} for WM.")
-
-
-def planning_figure(g, out, rng):
+def planning_figure(g, out):
     plt = _plt()
     fig, axes = plt.subplots(2, 2, figsize=(9.6, 7.0))
     ax1, width = axes[0, 0], 0.8 / len(PLANNING_MODELS)
@@ -813,14 +677,14 @@ def planning_figure(g, out, rng):
         for i, setting in enumerate(SETTINGS):
             if (model, setting) not in g:
                 continue
-            x = np.array([r["eval"]["mean"] for r in g[(model, setting)]])
+            x = seed_means(g[(model, setting)])
             lo, hi = t_interval(x)
             pos = i + (k - (len(PLANNING_MODELS) - 1) / 2) * width
             ax1.bar(pos, x.mean(), width, color=colors[model], label=MODEL_TITLES[model] if i == 0 else None)
             if np.isfinite(lo):
                 ax1.errorbar(pos, x.mean(), [[x.mean() - lo], [hi - x.mean()]], color="k", capsize=2)
     if ("mpc_sim", "-") in g:
-        ax1.axhline(np.mean([r["eval"]["mean"] for r in g[("mpc_sim", "-")]]), color="tab:green", ls="--",
+        ax1.axhline(seed_means(g[("mpc_sim", "-")]).mean(), color="tab:green", ls="--",
                     label=MODEL_TITLES["mpc_sim"])
     ax1.set_xticks(range(len(SETTINGS)))
     ax1.set_xticklabels([SETTING_TITLES[s] for s in SETTINGS], fontsize=7)
@@ -848,8 +712,7 @@ STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_s
 
 
 def execute_study_run(run, out):
-    """run_sweep's worker for a study: the planning runs here, every other run as the
-    protocol's own (run_all.execute_run)."""
+    """run_sweep's worker: the planning runs here, every other run as the protocol's own."""
     c = run["config"]
     if c["model"].startswith("mpc_") or c["model"] == "others_kstep":
         return execute_planning_run(run, out)
