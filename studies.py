@@ -18,6 +18,7 @@ import shutil
 import sys
 import time
 from dataclasses import asdict, replace
+from itertools import product
 
 import numpy as np
 
@@ -29,21 +30,21 @@ import run_all
 import smawm
 from run_all import (COLORS, DATA_SEEDS, DEFAULT_SCENARIO, EVAL_SEED_BASE, HELDOUT_SEED, MODEL_TITLES,
                      PHYSICS_SOURCES, PLANNING_MODELS, QUICK, SETTING_TITLES, SETTINGS, _plt, aggregate,
-                     default_out, eval_result, finish_run, fmt, fmt_p, fmt_time, get_dataset, in_world, jsonable,
-                     model_data, new_result, paired_permutation_test, permutation_test, plot_kstep,
-                     prediction_error, prepare_folder, report_failures, run_id, run_sweep, save_figure, seed_means,
-                     study_folder, sweep_world, t_interval, train_smawm_run, train_wm, world_model_run,
-                     write_atomic)
+                     default_out, eval_result, finish_run, fmt, fmt_p, fmt_time, get_dataset, in_world,
+                     jsonable, model_data, new_result, paired_permutation_test, permutation_test, plot_kstep,
+                     prediction_error, prepare_folder, report_failures, run_id, run_sweep, save_figure,
+                     seed_means, study_folder, sweep_world, t_interval, train_smawm_run, train_wm,
+                     world_model_run, write_atomic)
 
 STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, eval_episodes=200,
                   ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={},
                   markov_seeds=10, markov_horizon=10, small_seeds=5, small_ppo=dict(total_steps=300_000),
                   small_sizes=(1000, 300, 100, 30), tag_horizon=5, planning_mpc={})
-STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20, ppo=QUICK["ppo"],
-                   smawm_train=dict(epochs=1), vae_train=dict(epochs=1), mdrnn_train=dict(epochs=1),
-                   markov_seeds=2, markov_horizon=10, small_seeds=2,
-                   small_ppo=dict(QUICK["ppo"], total_steps=16_384),
-                   small_sizes=(40, 10), tag_horizon=5, planning_mpc=dict(horizon=6, candidates=16, iterations=2),
+STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20,
+                   ppo=QUICK["ppo"], smawm_train=dict(epochs=1), vae_train=dict(epochs=1),
+                   mdrnn_train=dict(epochs=1), markov_seeds=2, markov_horizon=10, small_seeds=2,
+                   small_ppo=dict(QUICK["ppo"], total_steps=16_384), small_sizes=(40, 10), tag_horizon=5,
+                   planning_mpc=dict(horizon=6, candidates=16, iterations=2),
                    planning_sensitivity=dict(n_worlds=8, n_seqs=16))
 TAG_SCENARIO, TAG_DATA_SEED = "simple_tag", 0
 STUDY_COLORS = {("smawm", 1): "tab:blue", ("smawm", 2): "tab:cyan", ("wm", 1): "tab:orange",
@@ -69,33 +70,27 @@ def plan_markov(budget):
     """SMAWM and WM on one frame (10 values) and on two ([o_t, o_t - o_{t-1}], 20 values),
     trained on each setting, 1-10-step error on held-out expert episodes. No agent."""
     runs, heldout = [], _heldout(budget, budget["markov_horizon"])
-    for seed in range(budget["markov_seeds"]):
-        for setting in SETTINGS:
-            for frames in (1, 2):
-                data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
-                if frames == 2:
-                    data["frames"] = 2
-                obs_dim, variant = frames * baselines.OBS_DIM, f"frames{frames}"
-                runs.append(world_model_run("smawm", setting, seed, data, heldout, budget, variant=variant,
-                                            smawm_cfg=smawm.SMAWMConfig(obs_dim=obs_dim)))
-                runs.append(world_model_run("wm", setting, seed, data, heldout, budget, variant=variant,
-                                            vae_cfg=baselines.VAEConfig(obs_dim=obs_dim)))
+    for seed, setting, frames in product(range(budget["markov_seeds"]), SETTINGS, (1, 2)):
+        data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
+        if frames == 2:
+            data["frames"] = 2
+        obs_dim, variant = frames * baselines.OBS_DIM, f"frames{frames}"
+        runs.append(world_model_run("smawm", setting, seed, data, heldout, budget, variant=variant,
+                                    smawm_cfg=smawm.SMAWMConfig(obs_dim=obs_dim)))
+        runs.append(world_model_run("wm", setting, seed, data, heldout, budget, variant=variant,
+                                    vae_cfg=baselines.VAEConfig(obs_dim=obs_dim)))
     return _specs(runs)
 
 
 def plan_small_sample(budget):
     """SMAWM and WM on the first N episodes of the spurious and the random dataset, with
     the same number of gradient steps for every N (epochs scaled by 1000 / N)."""
-    runs, heldout = [], _heldout(budget, 5)
-    largest = budget["small_sizes"][0]
-    for seed in range(budget["small_seeds"]):
-        for setting in ("spurious", "random"):
-            for n in budget["small_sizes"]:
-                data = dict(setting=setting, n_episodes=largest, seed=DATA_SEEDS[setting], first=n)
-                for model in ("smawm", "wm"):
-                    runs.append(world_model_run(model, setting, seed, data, heldout, budget, variant=f"n{n}",
-                                                epochs_scale=largest / n,
-                                                **_study_common(budget, budget["small_ppo"])))
+    runs, heldout, largest = [], _heldout(budget, 5), budget["small_sizes"][0]
+    for seed, setting, n in product(range(budget["small_seeds"]), ("spurious", "random"), budget["small_sizes"]):
+        data = dict(setting=setting, n_episodes=largest, seed=DATA_SEEDS[setting], first=n)
+        runs += [world_model_run(model, setting, seed, data, heldout, budget, variant=f"n{n}",
+                                 epochs_scale=largest / n, **_study_common(budget, budget["small_ppo"]))
+                 for model in ("smawm", "wm")]
     return _specs(runs)
 
 
@@ -103,13 +98,12 @@ def plan_action_encoding(budget):
     """SMAWM and WM with the action id as one number or one-hot, Random Actions."""
     runs, heldout = [], _heldout(budget, 5)
     data = dict(setting="random", n_episodes=budget["n_episodes"], seed=DATA_SEEDS["random"])
-    for seed in range(budget["seeds"]):
-        for enc in smawm.ACTION_ENCODINGS:
-            runs.append(world_model_run("smawm", "random", seed, data, heldout, budget, variant=enc,
-                                        smawm_cfg=smawm.SMAWMConfig(action_encoding=enc), **_study_common(budget)))
-            runs.append(world_model_run("wm", "random", seed, data, heldout, budget, variant=enc,
-                                        mdrnn_cfg=baselines.MDRNNConfig(action_encoding=enc),
-                                        **_study_common(budget)))
+    for seed, enc in product(range(budget["seeds"]), smawm.ACTION_ENCODINGS):
+        runs.append(world_model_run("smawm", "random", seed, data, heldout, budget, variant=enc,
+                                    smawm_cfg=smawm.SMAWMConfig(action_encoding=enc), **_study_common(budget)))
+        runs.append(world_model_run("wm", "random", seed, data, heldout, budget, variant=enc,
+                                    mdrnn_cfg=baselines.MDRNNConfig(action_encoding=enc),
+                                    **_study_common(budget)))
     return _specs(runs)
 
 
@@ -133,10 +127,7 @@ def plan_four_agents(budget):
 def study_datasets(runs):
     """Every (setting, n_episodes, seed, scenario) the runs read, each once."""
     need = []
-    for r in runs:
-        c = r["config"]
-        if "data" not in c:          # a run that reads no dataset (mpc_sim)
-            continue
+    for c in (r["config"] for r in runs if "data" in r["config"]):     # (mpc_sim reads no dataset)
         scenario = c["data"].get("scenario", DEFAULT_SCENARIO)
         for d in (c["data"], dict(c["heldout"], setting=c["heldout"].get("setting", "expert"))):
             key = (d["setting"], d["n_episodes"], d["seed"], scenario)
@@ -162,6 +153,15 @@ def ci_row(x, name="mean", **keys):
     """A CSV row: `keys`, the mean of x under `name` and its 95% t-interval (ci_lo, ci_hi)."""
     lo, hi = t_interval(x)
     return dict(keys, **{name: float(np.mean(x)), "ci_lo": lo, "ci_hi": hi})
+
+
+def md_row(*cells):
+    return "| " + " | ".join(map(str, cells)) + " |"
+
+
+def md_head(*cells):
+    """A markdown table's header row and its separator."""
+    return [md_row(*cells), "|" + "---|" * len(cells)]
 
 
 def write_study_files(out, name, cols, rows, md):
@@ -200,55 +200,49 @@ def report_markov(results, out):
     settings = [s for s in SETTINGS if any(k[0] == s for k in g)]
     H = len(results[0]["pred_error"])
     show = sorted({k for k in (1, 2, 3, 5, H) if k <= H})
-    rows, md = [], ["# Study: the Markov assumption (one frame vs two)", "",
-                    f"Open-loop MSE on the 10 observation values of held-out expert episodes, mean over "
-                    f"{len(next(iter(g.values())))} seeds [95% t-interval]; 'growth' = error at step {H} / "
-                    f"error at step 3. Two frames: the input [o_t, o_t - o_(t-1)].", "",
-                    "| trained on | model | input | " + " | ".join(f"step {k}" for k in show) + " | growth |",
-                    "|---|---|---|" + "---|" * (len(show) + 1)]
-    for s in settings:
-        for model in ("smawm", "wm"):
-            for frames in (1, 2):
-                e = pred_errors(g.get((s, model, frames), []))
-                if not e.size:
-                    continue
-                growth = e[:, H - 1] / e[:, min(3, H) - 1]
-                rows += [ci_row(e[:, k], "mse", setting=s, model=model, frames=frames, step=k + 1, n_seeds=len(e))
-                         for k in range(H)]
-                md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | {frames_text(frames)} | "
-                          + " | ".join(ci_text(e[:, k - 1], 3) for k in show) + f" | {ci_text(growth, 1)} |")
+    rows, finding = [], []
+    md = ["# Study: the Markov assumption (one frame vs two)", "",
+          f"Open-loop MSE on the 10 observation values of held-out expert episodes, mean over "
+          f"{len(next(iter(g.values())))} seeds [95% t-interval]; 'growth' = error at step {H} / "
+          f"error at step 3. Two frames: the input [o_t, o_t - o_(t-1)].", "",
+          *md_head("trained on", "model", "input", *(f"step {k}" for k in show), "growth")]
+    for s, model, frames in product(settings, ("smawm", "wm"), (1, 2)):
+        e = pred_errors(g.get((s, model, frames), []))
+        if not e.size:
+            continue
+        growth = e[:, H - 1] / e[:, min(3, H) - 1]
+        rows += [ci_row(e[:, k], "mse", setting=s, model=model, frames=frames, step=k + 1, n_seeds=len(e))
+                 for k in range(H)]
+        md.append(md_row(SETTING_TITLES[s], MODEL_TITLES[model], frames_text(frames),
+                         *(ci_text(e[:, k - 1], 3) for k in show), ci_text(growth, 1)))
     md += ["", f"Two frames against one, per model: step-1 and step-{H} error ratio (two / one), "
            "p: permutation test over seeds.", "",
-           f"| trained on | model | step 1 ratio | p | step {H} ratio | p |", "|---|---|---|---|---|---|"]
-    finding = []
-    for s in settings:
-        for model in ("smawm", "wm"):
-            one, two = pred_errors(g.get((s, model, 1), [])), pred_errors(g.get((s, model, 2), []))
-            if not (one.size and two.size):
-                continue
-            p = [permutation_test(two[:, k], one[:, k], rng) for k in (0, H - 1)]
-            md.append(f"| {SETTING_TITLES[s]} | {MODEL_TITLES[model]} | " + " | ".join(
-                f"{two[:, k].mean() / one[:, k].mean():.2f} | {fmt_p(pk)}" for k, pk in zip((0, H - 1), p)) + " |")
-            if model == "smawm":
-                finding.append(f"{SETTING_TITLES[s]} {ci_text(two[:, H - 1])} against {ci_text(one[:, H - 1])} "
-                               f"({p_text(p[1])})")
-    md += ["", "## Finding", "", f"SMAWM's step-{H} MSE with two frames against one: " + "; ".join(finding) + "."]
+           *md_head("trained on", "model", "step 1 ratio", "p", f"step {H} ratio", "p")]
+    for s, model in product(settings, ("smawm", "wm")):
+        one, two = (pred_errors(g.get((s, model, frames), [])) for frames in (1, 2))
+        if not (one.size and two.size):
+            continue
+        p = [permutation_test(two[:, k], one[:, k], rng) for k in (0, H - 1)]
+        md.append(md_row(SETTING_TITLES[s], MODEL_TITLES[model], f"{two[:, 0].mean() / one[:, 0].mean():.2f}",
+                         fmt_p(p[0]), f"{two[:, -1].mean() / one[:, -1].mean():.2f}", fmt_p(p[1])))
+        if model == "smawm":
+            finding.append(f"{SETTING_TITLES[s]} {ci_text(two[:, -1])} against {ci_text(one[:, -1])} "
+                           f"({p_text(p[1])})")
+    md += ["", "## Finding", "", f"SMAWM's step-{H} MSE with two frames against one: {'; '.join(finding)}."]
     markov_figure(g, settings, out)
-    return write_study_files(out, "markov", ["setting", "model", "frames", "step", "mse", "ci_lo", "ci_hi",
-                                             "n_seeds"], rows, md)
+    cols = ["setting", "model", "frames", "step", "mse", "ci_lo", "ci_hi", "n_seeds"]
+    return write_study_files(out, "markov", cols, rows, md)
 
 
 def markov_figure(g, settings, out):
-    plt = _plt()
-    fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(4.2 * max(1, len(settings)), 3.6),
-                             sharey=True, squeeze=False)
+    fig, axes = _plt().subplots(1, max(1, len(settings)), figsize=(4.2 * max(1, len(settings)), 3.6),
+                                sharey=True, squeeze=False)
     for ax, s in zip(axes[0], settings):
-        for model in ("wm", "smawm"):
-            for frames in (1, 2):
-                e = pred_errors(g.get((s, model, frames), []))
-                if e.size:
-                    label = f"{MODEL_TITLES[model]}, {frames_text(frames)}"
-                    plot_kstep(ax, e, STUDY_COLORS[(model, frames)], label, "o-" if frames == 1 else "s--")
+        for model, frames in product(("wm", "smawm"), (1, 2)):
+            e = pred_errors(g.get((s, model, frames), []))
+            if e.size:
+                plot_kstep(ax, e, STUDY_COLORS[(model, frames)], f"{MODEL_TITLES[model]}, {frames_text(frames)}",
+                           "o-" if frames == 1 else "s--")
         ax.set_title(f"trained on {SETTING_TITLES[s]}")
     axes[0][0].set_ylabel("MSE on held-out expert episodes")
     axes[0][0].legend(fontsize=7)
@@ -263,30 +257,27 @@ def report_small_sample(results, out):
     md = ["# Study: small-sample spurious correlations", "",
           "The first N episodes of the setting's 1000-episode dataset; every N gets the same number of "
           "gradient steps. Benchmark return and 1-step prediction error (held-out expert episodes), mean over "
-          f"{len(next(iter(g.values())))} seeds [95% t-interval]; p: permutation test SMAWM vs WM over seeds.", "",
-          "| setting | episodes | WM return | SMAWM return | SMAWM - WM | p | WM 1-step MSE | SMAWM 1-step MSE | p |",
-          "|---|---|---|---|---|---|---|---|---|"]
-    for s in ("spurious", "random"):
-        for n in sizes:
-            w, m = g.get((s, n, "wm")), g.get((s, n, "smawm"))
-            if not (w and m):
-                continue
-            wr, mr = seed_means(w), seed_means(m)
-            we, me = pred_errors(w)[:, 0], pred_errors(m)[:, 0]
-            for model, ret, err in (("wm", wr, we), ("smawm", mr, me)):
-                lo, hi = t_interval(ret)
-                elo, ehi = t_interval(err)
-                rows.append(dict(setting=s, n_episodes=n, model=model, n_seeds=len(ret), return_mean=float(ret.mean()),
-                                 return_lo=lo, return_hi=hi, pred1=float(err.mean()), pred1_lo=elo, pred1_hi=ehi,
-                                 seeds_returns=" ".join(f"{v:.2f}" for v in ret)))
-            p = permutation_test(mr, wr, rng)
-            md.append(f"| {SETTING_TITLES[s]} | {n} | {ci_text(wr, 1)} | {ci_text(mr, 1)} | "
-                      f"{mr.mean() - wr.mean():+.1f} | {fmt_p(p)} | {ci_text(we, 3)} | "
-                      f"{ci_text(me, 3)} | {fmt_p(permutation_test(me, we, rng))} |")
-            lo, hi = t_interval(mr - wr)     # seed s of both models: the same evaluation episodes
-            finding.append(f"{SETTING_TITLES[s]} {n}: {mr.mean() - wr.mean():+.1f} [{lo:+.1f}, {hi:+.1f}] ({p_text(p)})")
-    md += ["", "## Finding", "", "SMAWM - WM return [95% CI of the per-seed difference] by training episodes: "
-           + "; ".join(finding) + "."]
+          f"{len(next(iter(g.values())))} seeds [95% t-interval]; p: permutation test SMAWM vs WM over seeds.",
+          "", *md_head("setting", "episodes", "WM return", "SMAWM return", "SMAWM - WM", "p", "WM 1-step MSE",
+                       "SMAWM 1-step MSE", "p")]
+    for s, n in product(("spurious", "random"), sizes):
+        w, m = g.get((s, n, "wm")), g.get((s, n, "smawm"))
+        if not (w and m):
+            continue
+        wr, mr = seed_means(w), seed_means(m)
+        we, me = pred_errors(w)[:, 0], pred_errors(m)[:, 0]
+        for model, ret, err in (("wm", wr, we), ("smawm", mr, me)):
+            (lo, hi), (elo, ehi) = t_interval(ret), t_interval(err)
+            rows.append(dict(setting=s, n_episodes=n, model=model, n_seeds=len(ret), return_mean=float(ret.mean()),
+                             return_lo=lo, return_hi=hi, pred1=float(err.mean()), pred1_lo=elo, pred1_hi=ehi,
+                             seeds_returns=" ".join(f"{v:.2f}" for v in ret)))
+        p = permutation_test(mr, wr, rng)
+        md.append(md_row(SETTING_TITLES[s], n, ci_text(wr, 1), ci_text(mr, 1), f"{mr.mean() - wr.mean():+.1f}",
+                         fmt_p(p), ci_text(we, 3), ci_text(me, 3), fmt_p(permutation_test(me, we, rng))))
+        lo, hi = t_interval(mr - wr)     # seed s of both models: the same evaluation episodes
+        finding.append(f"{SETTING_TITLES[s]} {n}: {mr.mean() - wr.mean():+.1f} [{lo:+.1f}, {hi:+.1f}] ({p_text(p)})")
+    md += ["", "## Finding", "",
+           f"SMAWM - WM return [95% CI of the per-seed difference] by training episodes: {'; '.join(finding)}."]
     small_sample_figure(g, sizes, out)
     cols = ["setting", "n_episodes", "model", "n_seeds", "return_mean", "return_lo", "return_hi", "pred1",
             "pred1_lo", "pred1_hi", "seeds_returns"]
@@ -294,19 +285,17 @@ def report_small_sample(results, out):
 
 
 def small_sample_figure(g, sizes, out):
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
-    for s, ls in (("spurious", "-"), ("random", ":")):
-        for model in ("wm", "smawm"):
-            ns = [n for n in sizes if (s, n, model) in g]
+    fig, axes = _plt().subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
+    for (s, ls), model in product((("spurious", "-"), ("random", ":")), ("wm", "smawm")):
+        ns = [n for n in sizes if (s, n, model) in g]
+        for ax, vals in ((axes[0][0], [seed_means(g[(s, n, model)]) for n in ns]),
+                         (axes[0][1], [pred_errors(g[(s, n, model)])[:, 0] for n in ns])):
             if not ns:
                 continue
-            for ax, vals in ((axes[0][0], [seed_means(g[(s, n, model)]) for n in ns]),
-                             (axes[0][1], [pred_errors(g[(s, n, model)])[:, 0] for n in ns])):
-                cis = np.array([t_interval(v) for v in vals])
-                ax.plot(ns, [v.mean() for v in vals], "o" + ls, color=COLORS[model],
-                        label=f"{MODEL_TITLES[model]}, {SETTING_TITLES[s]}")
-                ax.fill_between(ns, cis[:, 0], cis[:, 1], color=COLORS[model], alpha=0.15)
+            cis = np.array([t_interval(v) for v in vals])
+            ax.plot(ns, [v.mean() for v in vals], "o" + ls, color=COLORS[model],
+                    label=f"{MODEL_TITLES[model]}, {SETTING_TITLES[s]}")
+            ax.fill_between(ns, cis[:, 0], cis[:, 1], color=COLORS[model], alpha=0.15)
     for ax, ylabel in ((axes[0][0], "mean benchmark return"), (axes[0][1], "1-step MSE (held-out expert)")):
         ax.set_xscale("log")
         ax.set_xlabel("training episodes")
@@ -324,57 +313,55 @@ def report_action_encoding(results, out):
     md = ["# Study: action encoding (index vs one-hot), Random Actions", "",
           "Mean over seeds [95% t-interval]; return on the benchmark, open-loop MSE on held-out expert episodes; "
           "p: permutation test one-hot vs index over seeds.", "",
-          f"| model | actions | parameters | return | step 1 MSE | step {H} MSE |", "|---|---|---|---|---|---|"]
-    for model in ("smawm", "wm"):
-        for enc in smawm.ACTION_ENCODINGS:
-            grp = g.get((model, enc))
-            if not grp:
-                continue
-            ret, e = seed_means(grp), pred_errors(grp)
-            lo, hi = t_interval(ret)
-            rows.append(dict(model=model, encoding=enc, n_params=int(grp[0]["n_params"]), n_seeds=len(ret),
-                             return_mean=float(ret.mean()), return_lo=lo, return_hi=hi,
-                             **{f"mse_step{k + 1}": float(e[:, k].mean()) for k in range(H)}))
-            md.append(f"| {MODEL_TITLES[model]} | {enc} | {grp[0]['n_params']} | {ci_text(ret, 1)} | "
-                      f"{ci_text(e[:, 0], 3)} | {ci_text(e[:, -1], 3)} |")
-    md += ["", f"| model | return, one-hot - index | p | step 1 MSE ratio (one-hot / index) | p | step {H} ratio | p |",
-           "|---|---|---|---|---|---|---|"]
+          *md_head("model", "actions", "parameters", "return", "step 1 MSE", f"step {H} MSE")]
+    for model, enc in product(("smawm", "wm"), smawm.ACTION_ENCODINGS):
+        grp = g.get((model, enc))
+        if not grp:
+            continue
+        ret, e = seed_means(grp), pred_errors(grp)
+        lo, hi = t_interval(ret)
+        rows.append(dict(model=model, encoding=enc, n_params=int(grp[0]["n_params"]), n_seeds=len(ret),
+                         return_mean=float(ret.mean()), return_lo=lo, return_hi=hi,
+                         **{f"mse_step{k + 1}": float(e[:, k].mean()) for k in range(H)}))
+        md.append(md_row(MODEL_TITLES[model], enc, grp[0]["n_params"], ci_text(ret, 1), ci_text(e[:, 0], 3),
+                         ci_text(e[:, -1], 3)))
+    md += ["", *md_head("model", "return, one-hot - index", "p", "step 1 MSE ratio (one-hot / index)", "p",
+                        f"step {H} ratio", "p")]
     for model in ("smawm", "wm"):
         i, o = g.get((model, "index")), g.get((model, "onehot"))
         if not (i and o):
             continue
         ri, ro, ei, eo = seed_means(i), seed_means(o), pred_errors(i), pred_errors(o)
-        p = [permutation_test(ro, ri, rng), permutation_test(eo[:, 0], ei[:, 0], rng)]
-        md.append(f"| {MODEL_TITLES[model]} | {ro.mean() - ri.mean():+.1f} | {fmt_p(p[0])} | "
-                  f"{eo[:, 0].mean() / ei[:, 0].mean():.2f} | {fmt_p(p[1])} | "
-                  f"{eo[:, -1].mean() / ei[:, -1].mean():.2f} | {fmt_p(permutation_test(eo[:, -1], ei[:, -1], rng))} |")
+        p = [permutation_test(ro, ri, rng), permutation_test(eo[:, 0], ei[:, 0], rng),
+             permutation_test(eo[:, -1], ei[:, -1], rng)]
+        md.append(md_row(MODEL_TITLES[model], f"{ro.mean() - ri.mean():+.1f}", fmt_p(p[0]),
+                         f"{eo[:, 0].mean() / ei[:, 0].mean():.2f}", fmt_p(p[1]),
+                         f"{eo[:, -1].mean() / ei[:, -1].mean():.2f}", fmt_p(p[2])))
         finding.append(f"{MODEL_TITLES[model]} return {ci_text(ro, 1)} one-hot against {ci_text(ri, 1)} index "
                        f"({p_text(p[0])}), 1-step MSE {eo[:, 0].mean():.3f} against {ei[:, 0].mean():.3f} "
                        f"({p_text(p[1])})")
     md += ["", "## Finding", "", "; ".join(finding) + "."]
     action_encoding_figure(g, out)
-    cols = ["model", "encoding", "n_params", "n_seeds", "return_mean", "return_lo", "return_hi"] + \
-        [f"mse_step{k + 1}" for k in range(H)]
+    cols = ["model", "encoding", "n_params", "n_seeds", "return_mean", "return_lo", "return_hi",
+            *(f"mse_step{k + 1}" for k in range(H))]
     return write_study_files(out, "action_encoding", cols, rows, md)
 
 
 def action_encoding_figure(g, out):
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
-    for k, (model, enc) in enumerate([(m, e) for m in ("smawm", "wm") for e in smawm.ACTION_ENCODINGS]):
+    fig, axes = _plt().subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
+    cells = list(product(("smawm", "wm"), smawm.ACTION_ENCODINGS))
+    for k, (model, enc) in enumerate(cells):
         grp = g.get((model, enc))
         if not grp:
             continue
-        color = STUDY_COLORS[(model, 1 if enc == "index" else 2)]
-        label = f"{MODEL_TITLES[model]}, {enc}"
+        color, label = STUDY_COLORS[(model, 1 if enc == "index" else 2)], f"{MODEL_TITLES[model]}, {enc}"
         ret = seed_means(grp)
-        axes[0][0].scatter(np.full(len(ret), k), ret, s=10, alpha=0.5, color=color)
         lo, hi = t_interval(ret)
+        axes[0][0].scatter(np.full(len(ret), k), ret, s=10, alpha=0.5, color=color)
         axes[0][0].errorbar([k], [ret.mean()], yerr=[[ret.mean() - lo], [hi - ret.mean()]] if len(ret) > 1 else None,
                             fmt="o", capsize=3, color=color, label=label)
         plot_kstep(axes[0][1], pred_errors(grp), color, label, "o-" if enc == "index" else "s--")
-    axes[0][0].set_xticks(range(4), [f"{MODEL_TITLES[m]}\n{e}" for m in ("smawm", "wm")
-                                     for e in smawm.ACTION_ENCODINGS])
+    axes[0][0].set_xticks(range(len(cells)), [f"{MODEL_TITLES[m]}\n{e}" for m, e in cells])
     axes[0][0].set_ylabel("mean benchmark return\n(95% CI over seeds)")
     axes[0][1].set_ylabel("MSE on held-out expert episodes")
     axes[0][1].legend(fontsize=7)
@@ -389,60 +376,56 @@ def report_four_agents(results, out):
     md = ["# Study: four agents (simple_tag, random dataset)", "",
           "Open-loop MSE on the good agent's 14 observation values of held-out random simple_tag episodes, "
           "mean over seeds [95% t-interval]; SMAWM with K = 4 slots of 5.", "",
-          "| model | parameters | seeds | " + " | ".join(f"step {k + 1}" for k in range(H)) + " |",
-          "|---|---|---|" + "---|" * H]
-    for model in ("smawm", "wm"):
-        grp = g.get(model)
-        if not grp:
-            continue
-        e = pred_errors(grp)
-        rows += [ci_row(e[:, k], "mse", model=model, n_params=int(grp[0]["n_params"]), n_seeds=len(e), step=k + 1)
+          *md_head("model", "parameters", "seeds", *(f"step {k + 1}" for k in range(H)))]
+    for model in (m for m in ("smawm", "wm") if m in g):
+        e, n_params = pred_errors(g[model]), g[model][0]["n_params"]
+        rows += [ci_row(e[:, k], "mse", model=model, n_params=int(n_params), n_seeds=len(e), step=k + 1)
                  for k in range(H)]
-        md.append(f"| {MODEL_TITLES[model]} | {grp[0]['n_params']} | {len(e)} | "
-                  + " | ".join(ci_text(e[:, k], 4) for k in range(H)) + " |")
+        md.append(md_row(MODEL_TITLES[model], n_params, len(e), *(ci_text(e[:, k], 4) for k in range(H))))
     if "smawm" in g and "wm" in g:
         em, ew = pred_errors(g["smawm"]), pred_errors(g["wm"])
         p = [permutation_test(em[:, k], ew[:, k], rng) for k in range(H)]
-        md += ["", "| step | SMAWM / WM | p |", "|---|---|---|"]
-        md += [f"| {k + 1} | {em[:, k].mean() / ew[:, k].mean():.2f} | {fmt_p(p[k])} |" for k in range(H)]
+        md += ["", *md_head("step", "SMAWM / WM", "p")]
+        md += [md_row(k + 1, f"{em[:, k].mean() / ew[:, k].mean():.2f}", fmt_p(p[k])) for k in range(H)]
         md += ["", "## Finding", "",
                f"SMAWM (K = 4, {g['smawm'][0]['n_params']} parameters) against WM ({g['wm'][0]['n_params']}): "
                f"step-1 MSE {ci_text(em[:, 0], 3)} against {ci_text(ew[:, 0], 3)} ({p_text(p[0])}), "
                f"step {H} {ci_text(em[:, -1], 3)} against {ci_text(ew[:, -1], 3)} ({p_text(p[-1])})."]
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(4.8, 3.6))
-    for model in ("wm", "smawm"):
-        grp = g.get(model)
-        if grp:
-            plot_kstep(ax, pred_errors(grp), COLORS[model], f"{MODEL_TITLES[model]} ({grp[0]['n_params']} parameters)")
+    fig, ax = _plt().subplots(figsize=(4.8, 3.6))
+    for model in (m for m in ("wm", "smawm") if m in g):
+        plot_kstep(ax, pred_errors(g[model]), COLORS[model],
+                   f"{MODEL_TITLES[model]} ({g[model][0]['n_params']} parameters)")
     ax.set_ylabel("MSE, good agent's observation")
     ax.set_title("simple_tag, 4 agents (random data)")
     ax.legend(fontsize=7)
     save_figure(fig, os.path.join(out, "study_four_agents.png"))
-    return write_study_files(out, "four_agents", ["model", "n_params", "n_seeds", "step", "mse", "ci_lo", "ci_hi"],
-                             rows, md)
+    cols = ["model", "n_params", "n_seeds", "step", "mse", "ci_lo", "ci_hi"]
+    return write_study_files(out, "four_agents", cols, rows, md)
 
 
 # --- planning: the opponent model and MPC with SMAWM or the simulator ---
 # mpc_sim plans with the true simulator (the upper bound at that horizon); mpc_smawm with an SMAWM whose
-# opponent model predicts the others' actions; mpc_smawm_none the same model with the others at "none";
+# opponent model predicts the others' actions; mpc_smawm_none the same model, the others at "none";
 # mpc_wm with the WM baseline (others "none"): is a failure SMAWM's own, or any learned model's here?
-# others_kstep plans nothing: the same SMAWM and the WM, trained on the same data, on held-out episodes of
-# their setting: the opponent model's per-agent accuracy (against the training data's majority class), the
-# k-step error with the others' actions given, predicted or "none" for BOTH models, and how much each
-# predicted return responds to the learner's actions (mpc.action_sensitivity). "Predicted" is one condition
-# for both: the opponent model's most likely actions along SMAWM's own learner-only rollout (WM has no
-# opponent model, so it gets the same guesses); SMAWM is also measured with the expected one-hot.
+# others_kstep plans nothing: the same SMAWM and the WM, on held-out episodes of their setting: the
+# opponent model's accuracy (against the training data's majority class), the k-step error with the
+# others' actions given, predicted or "none" for BOTH models, and how much each predicted return responds
+# to the learner's actions (mpc.action_sensitivity). "Predicted" is one condition for both: the opponent
+# model's most likely actions along SMAWM's own learner-only rollout (WM has no opponent model, so it gets
+# the same guesses); SMAWM is also measured with the expected one-hot ("expected").
 
 PLANNING_HORIZON = 10        # steps of the k-step prediction error
 OTHERS_CONDITIONS = {"smawm": ("given", "predicted", "expected", "none"), "wm": ("given", "predicted", "none")}
 WM_KEYS = ("vae", "mdrnn", "vae_train", "mdrnn_train")
+PLANNING_TITLES = {m: MODEL_TITLES[m] for m in ("mpc_sim", *PLANNING_MODELS)}
+CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's most likely)",
+                    "expected": "predicted (expected one-hot, SMAWM only)", "none": "none"}
 
 
 def plan_planning(budget):
     mpc_cfg = asdict(mpc.MPCConfig(**budget.get("planning_mpc", {})))
-    sensitivity = dict(budget.get("planning_sensitivity", dict(n_worlds=50, n_seqs=64)), horizon=mpc_cfg["horizon"],
-                       models=["smawm", "wm"])
+    sensitivity = dict(budget.get("planning_sensitivity", dict(n_worlds=50, n_seqs=64)),
+                       horizon=mpc_cfg["horizon"], models=["smawm", "wm"])
     runs = []
     for seed in range(budget["seeds"]):
         runs.append(dict(model="mpc_sim", setting="-", seed=seed, mpc=mpc_cfg,
@@ -491,9 +474,12 @@ def others_predictors(opp, model):
     return predictors
 
 
-def execute_planning_run(run, out):
-    """One run of the planning study (in a worker): an MPC controller on the benchmark, or others_kstep."""
+def execute_study_run(run, out):
+    """run_sweep's worker: a planning run (an MPC controller on the benchmark, or others_kstep)
+    here, every other run as the protocol's own (run_all.execute_run)."""
     c, rid = run["config"], run["id"]
+    if not (c["model"].startswith("mpc_") or c["model"] == "others_kstep"):
+        return run_all.execute_run(run, out)
     t0 = time.perf_counter()
     result, eval_seed = new_result(run), EVAL_SEED_BASE + c["seed"]
     if c["model"] == "mpc_sim":
@@ -532,35 +518,29 @@ def measure_others(c, out, result, opp, raw, t0):
                        for name, model in (("smawm", opp), ("wm", wm))}
     sens = {k: v for k, v in c["sensitivity"].items() if k != "models"}
     planners = {"smawm": mpc.SMAWMModel(opp, "expected"), "wm": mpc.WMModel(wm)}
-    result["sensitivity"] = {name: mpc.action_sensitivity(planners[name], seed=c["seed"], physics=c["physics"], **sens)
-                             for name in c["sensitivity"]["models"]}
+    result["sensitivity"] = {name: mpc.action_sensitivity(planners[name], seed=c["seed"], physics=c["physics"],
+                                                          **sens) for name in c["sensitivity"]["models"]}
     result["eval"] = None
     return finish_run(out, result, t0)
 
 
-PLANNING_TITLES = {m: MODEL_TITLES[m] for m in ("mpc_sim", *PLANNING_MODELS)}
-CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's most likely)",
-                    "expected": "predicted (expected one-hot, SMAWM only)", "none": "none"}
-
-
 def report_planning(results, out):
-    """study_planning.md / .csv / .png: the returns, the opponent model, the k-step
-    errors, the action sensitivity, and the finding."""
-    rng = np.random.default_rng(0)
+    """study_planning.{md,csv,png}: the returns, the opponent model, the k-step errors, the action
+    sensitivity and the finding."""
     g = study_groups(results, lambda c: (c["model"], c["setting"]))
     measured = {s: g[("others_kstep", s)] for s in SETTINGS if ("others_kstep", s) in g}
     md, rows = ["# Study: planning with the learned world model (MPC)", ""], []
-    for section in (planning_returns_md, opponent_md, others_kstep_md, sensitivity_md):
-        lines, new_rows = section(g, measured)
+    for lines, new_rows in (planning_returns_md(g), opponent_md(measured), others_kstep_md(measured),
+                            sensitivity_md(measured)):
         md += lines
         rows += new_rows
-    md += ["", "## Finding", "", planning_finding(g, rng)]
+    md += ["", "## Finding", "", planning_finding(g, np.random.default_rng(0))]
     planning_figure(g, out)
-    return write_study_files(out, "planning", ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"],
-                             rows, md)
+    cols = ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"]
+    return write_study_files(out, "planning", cols, rows, md)
 
 
-def planning_returns_md(g, measured):
+def planning_returns_md(g):
     md, rows = [], []
     mpc_runs = [grp[0] for (model, _), grp in g.items() if model in PLANNING_TITLES]
     if mpc_runs:                   # (a report of a partly failed study shows what finished)
@@ -569,20 +549,18 @@ def planning_returns_md(g, measured):
                f"iteration(s), re-planned every step. Mean benchmark return over seeds [95% t-interval], each "
                f"seed evaluated on {n_eval} held-out episodes (the sweep's evaluation seeds). Compare with "
                "Table 1 (PPO-SMAWM, PPO-WM) and the reference learners.", ""]
-    md += ["| controller | setting | seeds | return | planning s / run |", "|---|---|---|---|---|"]
+    md += md_head("controller", "setting", "seeds", "return", "planning s / run")
     for (model, setting), grp in sorted(g.items()):
-        if model not in PLANNING_TITLES:
-            continue
-        x = seed_means(grp)
-        t = np.mean([r["times"]["planning"] for r in grp])
-        rows.append(ci_row(x, kind="return", model=model, setting=setting, n_seeds=len(x), what="return"))
-        md.append(f"| {PLANNING_TITLES[model]} | {setting} | {len(x)} | {ci_text(x, 1)} | {t:.1f} |")
+        if model in PLANNING_TITLES:
+            x, t = seed_means(grp), np.mean([r["times"]["planning"] for r in grp])
+            rows.append(ci_row(x, kind="return", model=model, setting=setting, n_seeds=len(x), what="return"))
+            md.append(md_row(PLANNING_TITLES[model], setting, len(x), ci_text(x, 1), f"{t:.1f}"))
     return md, rows
 
 
-def opponent_md(g, measured):
+def opponent_md(measured):
     md = ["", "## The opponent model: held-out accuracy against the majority class", "",
-          "| setting | agent | accuracy | majority class |", "|---|---|---|---|"]
+          *md_head("setting", "agent", "accuracy", "majority class")]
     rows = []
     for setting, grp in measured.items():
         for i, agent in enumerate(grp[0]["opponent"]["agents"]):
@@ -590,33 +568,28 @@ def opponent_md(g, measured):
             base = np.array([r["opponent"]["majority"][i] for r in grp])
             rows.append(ci_row(acc, kind="opponent", model="smawm", setting=setting, n_seeds=len(acc),
                                what=f"accuracy {agent}"))
-            md.append(f"| {setting} | {agent} | {ci_text(acc, 3)} | {base.mean():.3f} |")
+            md.append(md_row(setting, agent, ci_text(acc, 3), f"{base.mean():.3f}"))
     return md + ["", "On the expert data the experts' eps-greedy policies bound the accuracy at about 0.84."], rows
 
 
-def others_kstep_md(g, measured):
-    H = PLANNING_HORIZON
-    show = sorted({1, 2, min(5, H), H})
+def others_kstep_md(measured):
+    show = sorted({1, 2, min(5, PLANNING_HORIZON), PLANNING_HORIZON})
     md = ["", "## k-step prediction error: the others' actions given, predicted, or 'none' (SMAWM and WM)", "",
           "MSE of the learner's 10 observation values on held-out episodes of the model's own setting; "
           "'predicted' hands both models the same guesses (see run_all.py, the planning section).", "",
-          "| setting | others' actions | model | " + " | ".join(f"step {k}" for k in show) + " |",
-          "|---|---|---|" + "---|" * len(show)]
+          *md_head("setting", "others' actions", "model", *(f"step {k}" for k in show))]
     rows = []
-    for setting, grp in measured.items():
-        for cond in OTHERS_CONDITIONS["smawm"]:
-            for name in ("smawm", "wm"):
-                if cond not in OTHERS_CONDITIONS[name]:
-                    continue
-                e = kstep(grp, name, cond)
-                md.append(f"| {setting} | {CONDITION_TITLES[cond]} | {MODEL_TITLES[name]} | "
-                          + " | ".join(ci_text(e[:, k - 1], 4) for k in show) + " |")
-                rows += [ci_row(e[:, k], kind=f"kstep_{cond}", model=name, setting=setting, n_seeds=len(e),
-                                what=f"step {k + 1}") for k in range(e.shape[1])]
+    for (setting, grp), cond, name in product(measured.items(), OTHERS_CONDITIONS["smawm"], ("smawm", "wm")):
+        if cond in OTHERS_CONDITIONS[name]:
+            e = kstep(grp, name, cond)
+            md.append(md_row(setting, CONDITION_TITLES[cond], MODEL_TITLES[name],
+                             *(ci_text(e[:, k - 1], 4) for k in show)))
+            rows += [ci_row(e[:, k], kind=f"kstep_{cond}", model=name, setting=setting, n_seeds=len(e),
+                            what=f"step {k + 1}") for k in range(e.shape[1])]
     return md, rows
 
 
-def sensitivity_md(g, measured):
+def sensitivity_md(measured):
     if not measured:
         return [], []
     sens = next(iter(measured.values()))[0]["config"]["sensitivity"]
@@ -625,15 +598,13 @@ def sensitivity_md(g, measured):
           f"sequences of {sens['horizon']} learner actions scored by the model (SMAWM: others 'expected'; WM: "
           "others 'none') and by the simulator (experts greedy): std of the return over sequences, and their "
           "correlation per state (mpc.action_sensitivity).", "",
-          "| setting | model | spread, model | spread, simulator | correlation |", "|---|---|---|---|---|"]
+          *md_head("setting", "model", "spread, model", "spread, simulator", "correlation")]
     rows = []
-    for setting, grp in measured.items():
-        for name in sens["models"]:
-            vals = sensitivity_values(grp, name)
-            md.append(f"| {setting} | {MODEL_TITLES[name]} | " + " | ".join(ci_text(v, 3) for v in vals.values())
-                      + " |")
-            rows += [ci_row(v, kind="sensitivity", model=name, setting=setting, n_seeds=len(v), what=k)
-                     for k, v in vals.items()]
+    for (setting, grp), name in product(measured.items(), sens["models"]):
+        vals = sensitivity_values(grp, name)
+        md.append(md_row(setting, MODEL_TITLES[name], *(ci_text(v, 3) for v in vals.values())))
+        rows += [ci_row(v, kind="sensitivity", model=name, setting=setting, n_seeds=len(v), what=k)
+                 for k, v in vals.items()]
     return md, rows
 
 
@@ -657,26 +628,23 @@ def planning_finding(g, rng):
             lo, hi = t_interval(d)
             parts.append(f"MPC-SMAWM's return with the opponent model minus with the others at 'none' "
                          f"{d.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}] ({p_text(paired_permutation_test(d, rng))})")
-        grp = g.get(("others_kstep", setting))
-        if grp:
-            sm, wm = ({k: v.mean() for k, v in sensitivity_values(grp, m).items()} for m in ("smawm", "wm"))
-            parts.append(f"SMAWM's predicted return spreads {sm['spread_model']:.3f} (correlation {sm['corr']:+.2f} "
-                         f"with the true return) against WM's {wm['spread_model']:.3f} ({wm['corr']:+.2f}) and the "
-                         f"simulator's {sm['spread_sim']:.3f}")
+        if ("others_kstep", setting) in g:
+            sm, wm = ({k: v.mean() for k, v in sensitivity_values(g[("others_kstep", setting)], m).items()}
+                      for m in ("smawm", "wm"))
+            parts.append(f"SMAWM's predicted return spreads {sm['spread_model']:.3f} (correlation "
+                         f"{sm['corr']:+.2f} with the true return) against WM's {wm['spread_model']:.3f} "
+                         f"({wm['corr']:+.2f}) and the simulator's {sm['spread_sim']:.3f}")
         if parts:
-            cells.append(f"{setting}: " + "; ".join(parts) + ".")
+            cells.append(f"{setting}: {'; '.join(parts)}.")
     return " ".join(cells)
 
 
 def planning_figure(g, out):
-    plt = _plt()
-    fig, axes = plt.subplots(2, 2, figsize=(9.6, 7.0))
+    fig, axes = _plt().subplots(2, 2, figsize=(9.6, 7.0))
     ax1, width = axes[0, 0], 0.8 / len(PLANNING_MODELS)
     colors = {"mpc_smawm": "tab:blue", "mpc_smawm_none": "tab:cyan", "mpc_wm": "tab:orange"}
-    for k, model in enumerate(PLANNING_MODELS):                 # bars: controllers, grouped by data
-        for i, setting in enumerate(SETTINGS):
-            if (model, setting) not in g:
-                continue
+    for (k, model), (i, setting) in product(enumerate(PLANNING_MODELS), enumerate(SETTINGS)):
+        if (model, setting) in g:            # bars: the controllers, grouped by the data they learned from
             x = seed_means(g[(model, setting)])
             lo, hi = t_interval(x)
             pos = i + (k - (len(PLANNING_MODELS) - 1) / 2) * width
@@ -686,8 +654,7 @@ def planning_figure(g, out):
     if ("mpc_sim", "-") in g:
         ax1.axhline(seed_means(g[("mpc_sim", "-")]).mean(), color="tab:green", ls="--",
                     label=MODEL_TITLES["mpc_sim"])
-    ax1.set_xticks(range(len(SETTINGS)))
-    ax1.set_xticklabels([SETTING_TITLES[s] for s in SETTINGS], fontsize=7)
+    ax1.set_xticks(range(len(SETTINGS)), [SETTING_TITLES[s] for s in SETTINGS], fontsize=7)
     ax1.set_ylabel("benchmark return")
     ax1.set_title("MPC returns (trained on)")
     if ax1.get_legend_handles_labels()[0]:
@@ -697,9 +664,8 @@ def planning_figure(g, out):
         if not grp:
             ax.set_visible(False)
             continue
-        for name, color in (("smawm", COLORS["smawm"]), ("wm", COLORS["wm"])):
-            for cond, style in (("given", "-"), ("predicted", "--"), ("none", ":")):
-                plot_kstep(ax, kstep(grp, name, cond), color, f"{MODEL_TITLES[name]}, {cond}", style)
+        for name, (cond, style) in product(("smawm", "wm"), (("given", "-"), ("predicted", "--"), ("none", ":"))):
+            plot_kstep(ax, kstep(grp, name, cond), COLORS[name], f"{MODEL_TITLES[name]}, {cond}", style)
         ax.set_ylabel("MSE, learner's observation")
         ax.set_title(f"{SETTING_TITLES[setting]}: others' actions given / predicted / none", fontsize=8)
         ax.legend(fontsize=6)
@@ -709,14 +675,6 @@ def planning_figure(g, out):
 STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_sample, report_small_sample),
            "action_encoding": (plan_action_encoding, report_action_encoding),
            "four_agents": (plan_four_agents, report_four_agents), "planning": (plan_planning, report_planning)}
-
-
-def execute_study_run(run, out):
-    """run_sweep's worker: the planning runs here, every other run as the protocol's own."""
-    c = run["config"]
-    if c["model"].startswith("mpc_") or c["model"] == "others_kstep":
-        return execute_planning_run(run, out)
-    return run_all.execute_run(run, out)
 
 
 def run_study(name, quick=False, physics=envs.DEFAULT_PHYSICS, out=None, workers=None, fresh=False):
