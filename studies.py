@@ -57,8 +57,8 @@ def _study_common(budget, ppo_budget=None):
                 ppo=asdict(replace(ppo.PPOConfig(), **(ppo_budget or budget["ppo"]))))
 
 
-def _heldout(budget, horizon, setting="expert", seed=HELDOUT_SEED):
-    h = dict(n_episodes=budget["heldout_episodes"], seed=seed, horizon=horizon)
+def _heldout(budget, horizon, setting="expert"):
+    h = dict(n_episodes=budget["heldout_episodes"], seed=HELDOUT_SEED, horizon=horizon)
     return h if setting == "expert" else dict(h, setting=setting)
 
 
@@ -67,8 +67,7 @@ def _specs(configs):
 
 
 def plan_markov(budget):
-    """SMAWM and WM on one frame (10 values) and on two ([o_t, o_t - o_{t-1}], 20 values),
-    trained on each setting, 1-10-step error on held-out expert episodes. No agent."""
+    """SMAWM and WM on one frame (10 values) or two ([o_t, o_t - o_{t-1}], 20), each setting. No agent."""
     runs, heldout = [], _heldout(budget, budget["markov_horizon"])
     for seed, setting, frames in product(range(budget["markov_seeds"]), SETTINGS, (1, 2)):
         data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
@@ -83,10 +82,10 @@ def plan_markov(budget):
 
 
 def plan_small_sample(budget):
-    """SMAWM and WM on the first N episodes of the spurious and the random dataset, with
-    the same number of gradient steps for every N (epochs scaled by 1000 / N)."""
+    """SMAWM and WM on the first N episodes of spurious / random, epochs scaled by 1000 / N (equal steps)."""
     runs, heldout, largest = [], _heldout(budget, 5), budget["small_sizes"][0]
-    for seed, setting, n in product(range(budget["small_seeds"]), ("spurious", "random"), budget["small_sizes"]):
+    settings = ("spurious", "random")
+    for seed, setting, n in product(range(budget["small_seeds"]), settings, budget["small_sizes"]):
         data = dict(setting=setting, n_episodes=largest, seed=DATA_SEEDS[setting], first=n)
         runs += [world_model_run(model, setting, seed, data, heldout, budget, variant=f"n{n}",
                                  epochs_scale=largest / n, **_study_common(budget, budget["small_ppo"]))
@@ -100,7 +99,8 @@ def plan_action_encoding(budget):
     data = dict(setting="random", n_episodes=budget["n_episodes"], seed=DATA_SEEDS["random"])
     for seed, enc in product(range(budget["seeds"]), smawm.ACTION_ENCODINGS):
         runs.append(world_model_run("smawm", "random", seed, data, heldout, budget, variant=enc,
-                                    smawm_cfg=smawm.SMAWMConfig(action_encoding=enc), **_study_common(budget)))
+                                    smawm_cfg=smawm.SMAWMConfig(action_encoding=enc),
+                                    **_study_common(budget)))
         runs.append(world_model_run("wm", "random", seed, data, heldout, budget, variant=enc,
                                     mdrnn_cfg=baselines.MDRNNConfig(action_encoding=enc),
                                     **_study_common(budget)))
@@ -108,8 +108,7 @@ def plan_action_encoding(budget):
 
 
 def plan_four_agents(budget):
-    """simple_tag, random dataset: SMAWM with K = 4 slots vs WM, from the good agent's
-    14-value observation; 1-5-step error on held-out random simple_tag episodes."""
+    """simple_tag, random data: SMAWM with K = 4 slots vs WM on the good agent's 14 observation values."""
     d = envs.obs_slices(TAG_SCENARIO)[envs.LEARNER]
     obs_dim, K = d.stop - d.start, len(envs.SCENARIOS[TAG_SCENARIO].agents)
     data = dict(setting="random", n_episodes=budget["n_episodes"], seed=TAG_DATA_SEED, scenario=TAG_SCENARIO)
@@ -165,8 +164,7 @@ def md_head(*cells):
 
 
 def write_study_files(out, name, cols, rows, md):
-    """study_NAME.csv (rows: dicts with cols) and study_NAME.md, each written atomically;
-    the markdown says under its title which world the study ran in."""
+    """study_NAME.csv (rows: dicts with cols) and .md, the world named under the md's title."""
     world = sweep_world(out)
     if world:
         md = md[:1] + ["", f"In the {world} world (physics \"{world}\": {PHYSICS_SOURCES[world]})."] + md[1:]
@@ -241,8 +239,8 @@ def markov_figure(g, settings, out):
         for model, frames in product(("wm", "smawm"), (1, 2)):
             e = pred_errors(g.get((s, model, frames), []))
             if e.size:
-                plot_kstep(ax, e, STUDY_COLORS[(model, frames)], f"{MODEL_TITLES[model]}, {frames_text(frames)}",
-                           "o-" if frames == 1 else "s--")
+                label = f"{MODEL_TITLES[model]}, {frames_text(frames)}"
+                plot_kstep(ax, e, STUDY_COLORS[(model, frames)], label, "o-" if frames == 1 else "s--")
         ax.set_title(f"trained on {SETTING_TITLES[s]}")
     axes[0][0].set_ylabel("MSE on held-out expert episodes")
     axes[0][0].legend(fontsize=7)
@@ -256,8 +254,9 @@ def report_small_sample(results, out):
     rows, finding = [], []
     md = ["# Study: small-sample spurious correlations", "",
           "The first N episodes of the setting's 1000-episode dataset; every N gets the same number of "
-          "gradient steps. Benchmark return and 1-step prediction error (held-out expert episodes), mean over "
-          f"{len(next(iter(g.values())))} seeds [95% t-interval]; p: permutation test SMAWM vs WM over seeds.",
+          "gradient steps. Benchmark return and 1-step prediction error (held-out expert episodes), "
+          f"mean over {len(next(iter(g.values())))} seeds [95% t-interval]; p: permutation test SMAWM vs WM "
+          "over seeds.",
           "", *md_head("setting", "episodes", "WM return", "SMAWM return", "SMAWM - WM", "p", "WM 1-step MSE",
                        "SMAWM 1-step MSE", "p")]
     for s, n in product(("spurious", "random"), sizes):
@@ -268,16 +267,18 @@ def report_small_sample(results, out):
         we, me = pred_errors(w)[:, 0], pred_errors(m)[:, 0]
         for model, ret, err in (("wm", wr, we), ("smawm", mr, me)):
             (lo, hi), (elo, ehi) = t_interval(ret), t_interval(err)
-            rows.append(dict(setting=s, n_episodes=n, model=model, n_seeds=len(ret), return_mean=float(ret.mean()),
-                             return_lo=lo, return_hi=hi, pred1=float(err.mean()), pred1_lo=elo, pred1_hi=ehi,
+            rows.append(dict(setting=s, n_episodes=n, model=model, n_seeds=len(ret),
+                             return_mean=float(ret.mean()), return_lo=lo, return_hi=hi,
+                             pred1=float(err.mean()), pred1_lo=elo, pred1_hi=ehi,
                              seeds_returns=" ".join(f"{v:.2f}" for v in ret)))
         p = permutation_test(mr, wr, rng)
-        md.append(md_row(SETTING_TITLES[s], n, ci_text(wr, 1), ci_text(mr, 1), f"{mr.mean() - wr.mean():+.1f}",
-                         fmt_p(p), ci_text(we, 3), ci_text(me, 3), fmt_p(permutation_test(me, we, rng))))
+        diff = mr.mean() - wr.mean()
+        md.append(md_row(SETTING_TITLES[s], n, ci_text(wr, 1), ci_text(mr, 1), f"{diff:+.1f}", fmt_p(p),
+                         ci_text(we, 3), ci_text(me, 3), fmt_p(permutation_test(me, we, rng))))
         lo, hi = t_interval(mr - wr)     # seed s of both models: the same evaluation episodes
-        finding.append(f"{SETTING_TITLES[s]} {n}: {mr.mean() - wr.mean():+.1f} [{lo:+.1f}, {hi:+.1f}] ({p_text(p)})")
-    md += ["", "## Finding", "",
-           f"SMAWM - WM return [95% CI of the per-seed difference] by training episodes: {'; '.join(finding)}."]
+        finding.append(f"{SETTING_TITLES[s]} {n}: {diff:+.1f} [{lo:+.1f}, {hi:+.1f}] ({p_text(p)})")
+    md += ["", "## Finding", "", "SMAWM - WM return [95% CI of the per-seed difference] by training "
+           f"episodes: {'; '.join(finding)}."]
     small_sample_figure(g, sizes, out)
     cols = ["setting", "n_episodes", "model", "n_seeds", "return_mean", "return_lo", "return_hi", "pred1",
             "pred1_lo", "pred1_hi", "seeds_returns"]
@@ -311,8 +312,8 @@ def report_action_encoding(results, out):
     H = len(results[0]["pred_error"])
     rows, finding = [], []
     md = ["# Study: action encoding (index vs one-hot), Random Actions", "",
-          "Mean over seeds [95% t-interval]; return on the benchmark, open-loop MSE on held-out expert episodes; "
-          "p: permutation test one-hot vs index over seeds.", "",
+          "Mean over seeds [95% t-interval]; return on the benchmark, open-loop MSE on held-out expert "
+          "episodes; p: permutation test one-hot vs index over seeds.", "",
           *md_head("model", "actions", "parameters", "return", "step 1 MSE", f"step {H} MSE")]
     for model, enc in product(("smawm", "wm"), smawm.ACTION_ENCODINGS):
         grp = g.get((model, enc))
@@ -337,9 +338,9 @@ def report_action_encoding(results, out):
         md.append(md_row(MODEL_TITLES[model], f"{ro.mean() - ri.mean():+.1f}", fmt_p(p[0]),
                          f"{eo[:, 0].mean() / ei[:, 0].mean():.2f}", fmt_p(p[1]),
                          f"{eo[:, -1].mean() / ei[:, -1].mean():.2f}", fmt_p(p[2])))
-        finding.append(f"{MODEL_TITLES[model]} return {ci_text(ro, 1)} one-hot against {ci_text(ri, 1)} index "
-                       f"({p_text(p[0])}), 1-step MSE {eo[:, 0].mean():.3f} against {ei[:, 0].mean():.3f} "
-                       f"({p_text(p[1])})")
+        finding.append(f"{MODEL_TITLES[model]} return {ci_text(ro, 1)} one-hot against {ci_text(ri, 1)} "
+                       f"index ({p_text(p[0])}), 1-step MSE {eo[:, 0].mean():.3f} against "
+                       f"{ei[:, 0].mean():.3f} ({p_text(p[1])})")
     md += ["", "## Finding", "", "; ".join(finding) + "."]
     action_encoding_figure(g, out)
     cols = ["model", "encoding", "n_params", "n_seeds", "return_mean", "return_lo", "return_hi",
@@ -358,8 +359,8 @@ def action_encoding_figure(g, out):
         ret = seed_means(grp)
         lo, hi = t_interval(ret)
         axes[0][0].scatter(np.full(len(ret), k), ret, s=10, alpha=0.5, color=color)
-        axes[0][0].errorbar([k], [ret.mean()], yerr=[[ret.mean() - lo], [hi - ret.mean()]] if len(ret) > 1 else None,
-                            fmt="o", capsize=3, color=color, label=label)
+        yerr = [[ret.mean() - lo], [hi - ret.mean()]] if len(ret) > 1 else None
+        axes[0][0].errorbar([k], [ret.mean()], yerr=yerr, fmt="o", capsize=3, color=color, label=label)
         plot_kstep(axes[0][1], pred_errors(grp), color, label, "o-" if enc == "index" else "s--")
     axes[0][0].set_xticks(range(len(cells)), [f"{MODEL_TITLES[m]}\n{e}" for m, e in cells])
     axes[0][0].set_ylabel("mean benchmark return\n(95% CI over seeds)")
@@ -388,7 +389,8 @@ def report_four_agents(results, out):
         md += ["", *md_head("step", "SMAWM / WM", "p")]
         md += [md_row(k + 1, f"{em[:, k].mean() / ew[:, k].mean():.2f}", fmt_p(p[k])) for k in range(H)]
         md += ["", "## Finding", "",
-               f"SMAWM (K = 4, {g['smawm'][0]['n_params']} parameters) against WM ({g['wm'][0]['n_params']}): "
+               f"SMAWM (K = 4, {g['smawm'][0]['n_params']} parameters) against WM "
+               f"({g['wm'][0]['n_params']}): "
                f"step-1 MSE {ci_text(em[:, 0], 3)} against {ci_text(ew[:, 0], 3)} ({p_text(p[0])}), "
                f"step {H} {ci_text(em[:, -1], 3)} against {ci_text(ew[:, -1], 3)} ({p_text(p[-1])})."]
     fig, ax = _plt().subplots(figsize=(4.8, 3.6))
@@ -404,18 +406,16 @@ def report_four_agents(results, out):
 
 
 # --- planning: the opponent model and MPC with SMAWM or the simulator ---
-# mpc_sim plans with the true simulator (the upper bound at that horizon); mpc_smawm with an SMAWM whose
-# opponent model predicts the others' actions; mpc_smawm_none the same model, the others at "none";
-# mpc_wm with the WM baseline (others "none"): is a failure SMAWM's own, or any learned model's here?
-# others_kstep plans nothing: the same SMAWM and the WM, on held-out episodes of their setting: the
-# opponent model's accuracy (against the training data's majority class), the k-step error with the
-# others' actions given, predicted or "none" for BOTH models, and how much each predicted return responds
-# to the learner's actions (mpc.action_sensitivity). "Predicted" is one condition for both: the opponent
-# model's most likely actions along SMAWM's own learner-only rollout (WM has no opponent model, so it gets
-# the same guesses); SMAWM is also measured with the expected one-hot ("expected").
+# mpc_sim plans with the simulator (the upper bound), mpc_smawm with SMAWM and its opponent model,
+# mpc_smawm_none with the others at "none", mpc_wm with WM (others "none": SMAWM's failure or any model's?).
+# others_kstep plans nothing: the opponent model's held-out accuracy, SMAWM's and WM's k-step error with
+# the others' actions given, predicted or "none", and how each predicted return responds to the learner's
+# actions. "Predicted" is one condition for both: the opponent model's most likely actions along SMAWM's
+# learner-only rollout (WM has no opponent model); SMAWM also with the expected one-hot ("expected").
 
 PLANNING_HORIZON = 10        # steps of the k-step prediction error
-OTHERS_CONDITIONS = {"smawm": ("given", "predicted", "expected", "none"), "wm": ("given", "predicted", "none")}
+OTHERS_CONDITIONS = {"smawm": ("given", "predicted", "expected", "none"),
+                     "wm": ("given", "predicted", "none")}
 WM_KEYS = ("vae", "mdrnn", "vae_train", "mdrnn_train")
 PLANNING_TITLES = {m: MODEL_TITLES[m] for m in ("mpc_sim", *PLANNING_MODELS)}
 CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's most likely)",
@@ -429,7 +429,8 @@ def plan_planning(budget):
     runs = []
     for seed in range(budget["seeds"]):
         runs.append(dict(model="mpc_sim", setting="-", seed=seed, mpc=mpc_cfg,
-                         eval_episodes=budget["eval_episodes"], budget=budget["name"], physics=budget["physics"]))
+                         eval_episodes=budget["eval_episodes"], budget=budget["name"],
+                         physics=budget["physics"]))
         for setting in SETTINGS:
             data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
             heldout = _heldout(budget, PLANNING_HORIZON, setting=setting)
@@ -445,8 +446,7 @@ def plan_planning(budget):
 
 
 def opponent_accuracy(model, train_actions, heldout):
-    """Per other agent: accuracy of the opponent model's most likely action on held-out
-    transitions, and of always guessing the training data's most frequent action."""
+    """Per other agent: held-out accuracy of the most likely action, and of the training majority class."""
     obs, actions, _ = smawm.transitions(model_data(heldout))
     target = actions[:, model.others]                                    # (N, K-1)
     acc = (model.predict_actions(obs) == target).mean(0)
@@ -458,8 +458,7 @@ def opponent_accuracy(model, train_actions, heldout):
 
 
 def others_predictors(opp, model):
-    """{condition: predict(obs0, joint actions)} for `model` (the SMAWMOpponent itself or
-    a WM) under each condition on the other agents' actions (see the section comment)."""
+    """{condition: predict(obs0, joint actions)} for `model`: the SMAWMOpponent itself or a WM."""
     L = opp.ocfg.learner
 
     def none(a):
@@ -475,8 +474,7 @@ def others_predictors(opp, model):
 
 
 def execute_study_run(run, out):
-    """run_sweep's worker: a planning run (an MPC controller on the benchmark, or others_kstep)
-    here, every other run as the protocol's own (run_all.execute_run)."""
+    """run_sweep's worker: MPC and others_kstep runs here, every other run by run_all.execute_run."""
     c, rid = run["config"], run["id"]
     if not (c["model"].startswith("mpc_") or c["model"] == "others_kstep"):
         return run_all.execute_run(run, out)
@@ -494,8 +492,9 @@ def execute_study_run(run, out):
         result["times"]["world_model"] = time.perf_counter() - t0
         if c["model"] == "others_kstep":
             return measure_others(c, out, result, model, raw, t0)
+        others = "expected" if c["model"] == "mpc_smawm" else "none"
         model_for_mpc = (mpc.WMModel(model) if c["model"] == "mpc_wm" else
-                         mpc.SMAWMModel(model, "expected" if c["model"] == "mpc_smawm" else "none", seed=c["seed"]))
+                         mpc.SMAWMModel(model, others, seed=c["seed"]))
     t1 = time.perf_counter()
     controller = mpc.MPC(model_for_mpc, mpc.MPCConfig(**{**c["mpc"], "seed": c["seed"]}))
     returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed, physics=c["physics"])
@@ -518,15 +517,15 @@ def measure_others(c, out, result, opp, raw, t0):
                        for name, model in (("smawm", opp), ("wm", wm))}
     sens = {k: v for k, v in c["sensitivity"].items() if k != "models"}
     planners = {"smawm": mpc.SMAWMModel(opp, "expected"), "wm": mpc.WMModel(wm)}
-    result["sensitivity"] = {name: mpc.action_sensitivity(planners[name], seed=c["seed"], physics=c["physics"],
-                                                          **sens) for name in c["sensitivity"]["models"]}
+    result["sensitivity"] = {name: mpc.action_sensitivity(planners[name], seed=c["seed"],
+                                                          physics=c["physics"], **sens)
+                             for name in c["sensitivity"]["models"]}
     result["eval"] = None
     return finish_run(out, result, t0)
 
 
 def report_planning(results, out):
-    """study_planning.{md,csv,png}: the returns, the opponent model, the k-step errors, the action
-    sensitivity and the finding."""
+    """study_planning.{md,csv,png}: returns, opponent model, k-step errors, action sensitivity, finding."""
     g = study_groups(results, lambda c: (c["model"], c["setting"]))
     measured = {s: g[("others_kstep", s)] for s in SETTINGS if ("others_kstep", s) in g}
     md, rows = ["# Study: planning with the learned world model (MPC)", ""], []
@@ -546,9 +545,9 @@ def planning_returns_md(g):
     if mpc_runs:                   # (a report of a partly failed study shows what finished)
         cfg, n_eval = mpc_runs[0]["config"]["mpc"], mpc_runs[0]["config"]["eval_episodes"]
         md += [f"MPC: horizon {cfg['horizon']}, {cfg['candidates']} candidates, {cfg['iterations']} CEM "
-               f"iteration(s), re-planned every step. Mean benchmark return over seeds [95% t-interval], each "
-               f"seed evaluated on {n_eval} held-out episodes (the sweep's evaluation seeds). Compare with "
-               "Table 1 (PPO-SMAWM, PPO-WM) and the reference learners.", ""]
+               "iteration(s), re-planned every step. Mean benchmark return over seeds [95% t-interval], "
+               f"each seed evaluated on {n_eval} held-out episodes (the sweep's evaluation seeds). Compare "
+               "with Table 1 (PPO-SMAWM, PPO-WM) and the reference learners.", ""]
     md += md_head("controller", "setting", "seeds", "return", "planning s / run")
     for (model, setting), grp in sorted(g.items()):
         if model in PLANNING_TITLES:
@@ -569,12 +568,14 @@ def opponent_md(measured):
             rows.append(ci_row(acc, kind="opponent", model="smawm", setting=setting, n_seeds=len(acc),
                                what=f"accuracy {agent}"))
             md.append(md_row(setting, agent, ci_text(acc, 3), f"{base.mean():.3f}"))
-    return md + ["", "On the expert data the experts' eps-greedy policies bound the accuracy at about 0.84."], rows
+    md += ["", "On the expert data the experts' eps-greedy policies bound the accuracy at about 0.84."]
+    return md, rows
 
 
 def others_kstep_md(measured):
     show = sorted({1, 2, min(5, PLANNING_HORIZON), PLANNING_HORIZON})
-    md = ["", "## k-step prediction error: the others' actions given, predicted, or 'none' (SMAWM and WM)", "",
+    md = ["", "## k-step prediction error: the others' actions given, predicted, or 'none' "
+          "(SMAWM and WM)", "",
           "MSE of the learner's 10 observation values on held-out episodes of the model's own setting; "
           "'predicted' hands both models the same guesses (see run_all.py, the planning section).", "",
           *md_head("setting", "others' actions", "model", *(f"step {k}" for k in show))]
@@ -594,10 +595,10 @@ def sensitivity_md(measured):
         return [], []
     sens = next(iter(measured.values()))[0]["config"]["sensitivity"]
     md = ["", "## Does a model's predicted return respond to the learner's actions?", "",
-          f"From {sens['n_worlds']} benchmark states (after 5 follow-goal steps), the same {sens['n_seqs']} random "
-          f"sequences of {sens['horizon']} learner actions scored by the model (SMAWM: others 'expected'; WM: "
-          "others 'none') and by the simulator (experts greedy): std of the return over sequences, and their "
-          "correlation per state (mpc.action_sensitivity).", "",
+          f"From {sens['n_worlds']} benchmark states (after 5 follow-goal steps), the same "
+          f"{sens['n_seqs']} random sequences of {sens['horizon']} learner actions scored by the model "
+          "(SMAWM: others 'expected'; WM: others 'none') and by the simulator (experts greedy): std of the "
+          "return over sequences, and their correlation per state (mpc.action_sensitivity).", "",
           *md_head("setting", "model", "spread, model", "spread, simulator", "correlation")]
     rows = []
     for (setting, grp), name in product(measured.items(), sens["models"]):
@@ -614,20 +615,21 @@ def kstep(group, name, cond):
 
 def sensitivity_values(group, name):
     """{"spread_model", "spread_sim", "corr"}: one value per seed each"""
-    return {k: np.array([r["sensitivity"][name][k] for r in group]) for k in ("spread_model", "spread_sim", "corr")}
+    return {k: np.array([r["sensitivity"][name][k] for r in group])
+            for k in ("spread_model", "spread_sim", "corr")}
 
 
 def planning_finding(g, rng):
-    """Per setting: MPC-SMAWM with the opponent model against the others at 'none' (paired by seed),
-    and how far SMAWM's and WM's predicted returns spread over the candidate sequences."""
+    """Per setting: MPC-SMAWM with against without the opponent model, and the predicted returns' spread."""
     cells = []
     for setting in SETTINGS:
         parts, a, b = [], g.get(("mpc_smawm", setting)), g.get(("mpc_smawm_none", setting))
         if a and b:
             d = seed_means(a) - seed_means(b)
             lo, hi = t_interval(d)
+            p = paired_permutation_test(d, rng)
             parts.append(f"MPC-SMAWM's return with the opponent model minus with the others at 'none' "
-                         f"{d.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}] ({p_text(paired_permutation_test(d, rng))})")
+                         f"{d.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}] ({p_text(p)})")
         if ("others_kstep", setting) in g:
             sm, wm = ({k: v.mean() for k, v in sensitivity_values(g[("others_kstep", setting)], m).items()}
                       for m in ("smawm", "wm"))
@@ -664,7 +666,8 @@ def planning_figure(g, out):
         if not grp:
             ax.set_visible(False)
             continue
-        for name, (cond, style) in product(("smawm", "wm"), (("given", "-"), ("predicted", "--"), ("none", ":"))):
+        styles = (("given", "-"), ("predicted", "--"), ("none", ":"))
+        for name, (cond, style) in product(("smawm", "wm"), styles):
             plot_kstep(ax, kstep(grp, name, cond), COLORS[name], f"{MODEL_TITLES[name]}, {cond}", style)
         ax.set_ylabel("MSE, learner's observation")
         ax.set_title(f"{SETTING_TITLES[setting]}: others' actions given / predicted / none", fontsize=8)
@@ -674,7 +677,8 @@ def planning_figure(g, out):
 
 STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_sample, report_small_sample),
            "action_encoding": (plan_action_encoding, report_action_encoding),
-           "four_agents": (plan_four_agents, report_four_agents), "planning": (plan_planning, report_planning)}
+           "four_agents": (plan_four_agents, report_four_agents),
+           "planning": (plan_planning, report_planning)}
 
 
 def run_study(name, quick=False, physics=envs.DEFAULT_PHYSICS, out=None, workers=None, fresh=False):
@@ -707,7 +711,8 @@ def run_study(name, quick=False, physics=envs.DEFAULT_PHYSICS, out=None, workers
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("name", choices=list(STUDIES))
     parser.add_argument("--quick", action="store_true", help="tiny: a smoke run")
     parser.add_argument("--physics", choices=envs.PHYSICS, default=envs.DEFAULT_PHYSICS,
