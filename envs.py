@@ -1,19 +1,13 @@
 """Batched particle worlds: MPE's simple_adversary and simple_tag in NumPy, B worlds at once.
 
-A step runs MPE's phases: action force -> contact force -> integrate (Euler, linear damping) -> observe
--> reward. This file holds the physics (``contact_forces``, ``integrate``); the two scenarios
-(``make(name, num_envs=B)``, a PettingZoo-parallel-style dict interface ``reset``/``step`` and an array
-interface ``reset_joint``/``step_joint``); the scripted experts; ``Benchmark`` (simple_adversary seen by
-agent_0, the others scripted: PPO's environment) and ``evaluate``; the offline datasets
-(``make_dataset``, ``save_dataset``, ``load_dataset``); rendering (``render_world``, ``save_episode_gif``).
-
-Two physics worlds (``physics=``) differ only in the integration order (see ``integrate``): "paper"
-(the default: PettingZoo <= 1.22, the paper's simple_adversary_v2) and "mpe2" (PettingZoo >= 1.23, MPE2).
-Entities are in MPE's world order: agents (adversaries first), then landmarks. The state reads as
-(B, E, 2) arrays (``p_pos``, ``p_vel``) but is kept world-last, (E, 2, B), so that each operation is one
-long vector operation over the worlds. State is float64, observations float32 (as in MPE); every random
-draw goes through an explicit ``np.random.Generator``. Replaying fixtures/pz122_*.npz ("paper") and
-fixtures/mpe2_*.npz ("mpe2") reproduces their observations and rewards to float32 precision.
+A step runs MPE's phases: action force -> contact force -> integrate -> observe -> reward. Here: the
+physics; the two scenarios (``make``; a dict interface ``reset``/``step``, an array one ``*_joint``);
+the scripted experts; ``Benchmark`` (agent_0's view, PPO's environment) and ``evaluate``; the offline
+datasets (make/save/load); rendering. Two physics worlds (``physics=``) differ only in the integration order
+(see ``integrate``): "paper" (the default: PettingZoo <= 1.22, the paper's) and "mpe2" (PettingZoo >= 1.23).
+Entities are in MPE's world order: agents (adversaries first), then landmarks. The state reads as (B, E, 2)
+but is kept world-last, (E, 2, B), so each operation is one long vector operation over the worlds. State is
+float64, observations float32 (as in MPE); every random draw goes through an explicit np.random.Generator.
 """
 import os
 import tempfile
@@ -62,25 +56,15 @@ def check_physics(physics):
 
 
 # --- Physics: arrays are world-last, (entities, 2, B) ---
-def softplus(x):
-    """log(1 + e^x) as MPE writes it (np.logaddexp(0, x)), taken as 0 where x <= SOFTPLUS_CUTOFF."""
-    out = np.zeros(x.shape)
-    near = x > SOFTPLUS_CUTOFF
-    out[near] = np.logaddexp(0.0, x[near])
-    return out
-
-
-def pair_geometry(pos, pair_a, pair_b):
-    """delta = p_a - p_b (P, 2, B) and dist = |delta| (P, B) for the listed pairs; pos (E, 2, B)."""
-    delta = pos[pair_a] - pos[pair_b]                                  # (P, 2, B)
-    return delta, np.sqrt(delta[:, 0] ** 2 + delta[:, 1] ** 2)
-
-
 def contact_forces(delta, dist, dmin, signs):
-    """Soft contact forces on the M movable entities (M, 2, B), from pair_geometry of the P colliding pairs
-    (a, b), a < b; dmin (P, 1) = size_a + size_b; signs (M, P) = +1 where m is pair p's a, -1 its b, else 0."""
+    """Soft contact forces on the M movable entities (M, 2, B). delta (P, 2, B) = p_a - p_b, dist (P, B) of
+    the colliding pairs (a, b), a < b; dmin (P, 1) = size_a + size_b; signs (M, P) = +1 where m is pair p's
+    a, -1 its b. Penetration = k * softplus((dmin - dist) / k), as np.logaddexp(0, x) like MPE."""
     k = CONTACT_MARGIN
-    pen = softplus((dmin - dist) / k) * k                              # (P, B) soft penetration depth
+    x = (dmin - dist) / k                                              # (P, B)
+    pen = np.zeros(x.shape)                                            # (P, B) soft penetration depth
+    near = x > SOFTPLUS_CUTOFF                                         # else softplus(x) < 5e-18: no contact
+    pen[near] = np.logaddexp(0.0, x[near]) * k
     # Two entities at the same point have no direction to push along: MPE gives NaN, we give zero force.
     f = CONTACT_FORCE * delta / np.maximum(dist, TINY)[:, None] * pen[:, None]  # (P, 2, B) force on a
     return np.einsum("mp,pcb->mcb", signs, f)                          # +f on a, -f on b
@@ -125,7 +109,8 @@ def _check_actions(a, shape, what):
     _check(a.shape == shape, what, lambda: f"expected shape {shape}, got {a.shape}")
     # Viewed as unsigned, negative ids wrap to huge numbers: one max() checks both bounds.
     in_range = not a.size or a.view(a.dtype.str.replace("i", "u")).max() < N_ACTIONS
-    _check(in_range, what, lambda: f"action ids must be in 0..{N_ACTIONS - 1}, got values in {a.min()}..{a.max()}")
+    _check(in_range, what,
+           lambda: f"action ids must be in 0..{N_ACTIONS - 1}, got values in {a.min()}..{a.max()}")
     return a
 
 
@@ -138,6 +123,7 @@ def _check_state(x, shape, what):
 
 
 def _readonly(x):
+    """A read-only view of x."""
     x = x.view()
     x.flags.writeable = False
     return x
@@ -145,21 +131,12 @@ def _readonly(x):
 
 # --- Environments ---
 class ParticleEnv:
-    """B independent worlds of one scenario; a subclass is a scenario, with the hooks _obs_rows(i)
-    (agent i's observation as [(plus_row, minus_row)] of the state table), _reset_state (draw from
-    self.rng) and _rewards (B, n_agents). Read-only state, world order, landmarks included: p_pos, p_vel
-    (B, E, 2) float64, goal (B,) (simple_adversary), t = steps of this episode; set with reset or set_state.
-    The state table (2E + 2, 2, B), world-last, holds the positions (rows 0..E-1), the velocities
-    (E..2E-1), the goal position (2E) and zeros (2E+1): every observation entry is a difference of two rows.
-    """
-    name = None
-    agents = ()          # names in world order, adversaries first
-    n_adversaries = 0
-    n_landmarks = 0
-    size = None          # (E,)
-    accel = None         # (n_agents,)
-    max_speed = None     # (n_agents,), np.inf = no limit; None: nothing limited
-    collide = None       # (E,) bool
+    """B independent worlds of one scenario. A scenario (subclass) sets name, agents (world order),
+    n_adversaries, n_landmarks, size (E,), accel (N,), max_speed (N,) (np.inf: no limit) or None, collide
+    (E,) bool, and the hooks _obs_rows(i) (agent i's observation as [(plus_row, minus_row)]), _reset_state
+    and _rewards (B, N). State: p_pos, p_vel (B, E, 2), goal (B,) (read-only), t = steps this episode.
+    It lives world-last in one table (2E + 2, 2, B): positions (rows 0..E-1), velocities (E..2E-1), the
+    goal position (2E) and zeros (2E+1); every observation entry is a difference of two rows."""
     n_actions = N_ACTIONS
 
     def __init__(self, num_envs=1, max_steps=25, physics=DEFAULT_PHYSICS):
@@ -169,8 +146,7 @@ class ParticleEnv:
         self.max_steps = int(max_steps)
         self.physics = check_physics(physics)                            # "paper" | "mpe2"
         self.n_agents = N = len(self.agents)
-        self.entities = tuple(self.agents) + tuple(f"landmark_{i}" for i in range(self.n_landmarks))
-        self.n_entities = E = len(self.entities)
+        self.n_entities = E = N + self.n_landmarks
         self.movable = np.arange(E) < N                                   # (E,) only agents move
         self.rng = np.random.default_rng()
         self.t = 0
@@ -178,44 +154,28 @@ class ParticleEnv:
         self._pos, self._vel = self._table[:E], self._table[E:2 * E]      # (E, 2, B) views
         self._goal_pos = self._table[2 * E]                               # (2, B) view
         self._goal = np.zeros(B, dtype=np.int64)
-
+        self.p_pos = _readonly(self._pos.transpose(2, 0, 1))             # (B, E, 2) views of the table
+        self.p_vel = _readonly(self._vel.transpose(2, 0, 1))
+        self.goal = _readonly(self._goal)                                 # (B,) (0 in simple_tag)
         # Action forces: _fx[5 n + a], _fy[5 n + a] = force on agent n under action a.
         self._fx = (self.accel[:, None] * ACTION_VECTORS[None, :, 0]).ravel()   # (N * 5,)
         self._fy = (self.accel[:, None] * ACTION_VECTORS[None, :, 1]).ravel()
         self._action_offset = (N_ACTIONS * np.arange(N))[:, None]              # (N, 1)
         self._max_speed = None if self.max_speed is None else self.max_speed[:, None, None]
-
         # Colliding pairs a < b with at least one movable end, and who gets +f / -f.
         a, b = np.triu_indices(E, k=1)
         keep = self.collide[a] & self.collide[b] & (self.movable[a] | self.movable[b])
         self._pair_a, self._pair_b = a[keep], b[keep]
-        self._signs = np.zeros((N, len(self._pair_a)))                    # (N, P)
-        self._signs[self._pair_a[self._pair_a < N], np.flatnonzero(self._pair_a < N)] = 1.0
-        self._signs[self._pair_b[self._pair_b < N], np.flatnonzero(self._pair_b < N)] = -1.0
+        agent = np.arange(N)[:, None]
+        self._signs = (self._pair_a == agent) - (self._pair_b == agent).astype(float)   # (N, P)
         self._dmin = (self.size[self._pair_a] + self.size[self._pair_b])[:, None]   # (P, 1)
-        self._geometry = None      # pair_geometry of the current state, once computed
-
+        self._geometry = None      # _pair_geometry of the current state, once computed
         rows = [self._obs_rows(i) for i in range(N)]                      # all agents, world order
         self._obs_plus = np.array([p for r in rows for p, _ in r])
         self._obs_minus = np.array([m for r in rows for _, m in r])
         self.observation_dims = {a: 2 * len(r) for a, r in zip(self.agents, rows)}
         self.obs_slices = obs_slices(self.name)
         self.obs_total = sum(self.observation_dims.values())
-
-    @property
-    def p_pos(self):
-        """Positions (B, E, 2), world order, read-only."""
-        return _readonly(self._pos.transpose(2, 0, 1))
-
-    @property
-    def p_vel(self):
-        """Velocities (B, E, 2), world order, read-only."""
-        return _readonly(self._vel.transpose(2, 0, 1))
-
-    @property
-    def goal(self):
-        """Goal landmark index (B,) (simple_adversary; 0 elsewhere), read-only."""
-        return _readonly(self._goal)
 
     def _set_goal(self, goal):
         self._goal[:] = goal
@@ -224,16 +184,16 @@ class ParticleEnv:
 
     # --- array interface ---
     def observe_joint(self):
-        """Every agent's observation, concatenated in world order: (B, obs_total) float32, the transpose
-        of a world-last (obs_total, B) array."""
+        """Every agent's observation, world order: (B, obs_total) float32 (a transposed world-last array)."""
         table = self._table
         obs = (table[self._obs_plus] - table[self._obs_minus]).reshape(self.obs_total, self.num_envs)
         return obs.astype(np.float32).T                                  # (B, obs_total)
 
     def _pair_geometry(self):
-        """pair_geometry of the colliding pairs, once per state: this step's rewards, the next step's forces."""
+        """delta = p_a - p_b (P, 2, B), dist = |delta| (P, B) of the colliding pairs, once per state."""
         if self._geometry is None:
-            self._geometry = pair_geometry(self._pos, self._pair_a, self._pair_b)
+            delta = self._pos[self._pair_a] - self._pos[self._pair_b]
+            self._geometry = delta, np.sqrt(delta[:, 0] ** 2 + delta[:, 1] ** 2)
         return self._geometry
 
     def reset_joint(self, seed=None):
@@ -247,8 +207,7 @@ class ParticleEnv:
         return self.observe_joint()
 
     def step_joint(self, actions):
-        """actions (B, n_agents) int in world order -> (obs (B, obs_total) float32,
-        rewards (B, n_agents) float64, truncated (B,) bool)."""
+        """actions (B, N) int, world order -> (obs (B, obs_total) float32, rewards (B, N), truncated (B,))."""
         return self._step(_check_actions(actions, (self.num_envs, self.n_agents), "actions"))
 
     def _step(self, actions):
@@ -281,29 +240,28 @@ class ParticleEnv:
         _check(isinstance(actions, dict), "actions",
                lambda: f"expected a dict {{agent name: (B,) int array}}, got {type(actions).__name__}")
         _check(actions.keys() == set(self.agents), "actions",
-               lambda: f"keys must be exactly {list(self.agents)}; missing "
-                       f"{[a for a in self.agents if a not in actions]}, unknown {[a for a in actions if a not in self.agents]}")
+               lambda: f"keys must be exactly {list(self.agents)}; "
+                       f"missing {[a for a in self.agents if a not in actions]}, "
+                       f"unknown {[a for a in actions if a not in self.agents]}")
         joint = np.array([_check_actions(actions[a], (self.num_envs,), f"actions[{a!r}]")
                           for a in self.agents]).T                        # (B, N)
         obs, rew, trunc = self._step(joint)
-        no = np.zeros(self.num_envs, dtype=bool)
         return (self.split(obs), {a: rew[:, i] for i, a in enumerate(self.agents)},
-                {a: no.copy() for a in self.agents}, {a: trunc.copy() for a in self.agents},
-                {a: {} for a in self.agents})
+                {a: np.zeros(self.num_envs, dtype=bool) for a in self.agents},
+                {a: trunc.copy() for a in self.agents}, {a: {} for a in self.agents})
 
     def set_state(self, p_pos, p_vel=None, goal=None):
-        """Put every world in a given state, restart the episode clock; returns the observation dict.
-        p_pos, p_vel (B, E, 2) world order (landmark velocities 0); goal (B,) landmark index
-        (simple_adversary only), None keeps the current goal."""
+        """Put every world in a state, restart the clock; -> observation dict. p_pos, p_vel (B, E, 2) world
+        order (landmark velocities 0); goal (B,) landmark index (simple_adversary), None keeps it."""
         B, shape = self.num_envs, (self.num_envs, self.n_entities, 2)
         p_pos = _check_state(p_pos, shape, "p_pos")
         p_vel = np.zeros(shape) if p_vel is None else _check_state(p_vel, shape, "p_vel")
-        _check(not np.any(p_vel[:, ~self.movable] != 0), "p_vel", "landmarks are fixed; their velocity must be 0")
+        _check(not np.any(p_vel[:, ~self.movable]), "p_vel", "landmarks are fixed; their velocity must be 0")
         if goal is not None:
             _check(self.name == "simple_adversary", "goal", f"{self.name} has no goal; pass goal=None")
             goal = np.asarray(goal)
             _check(goal.dtype.kind in "iu" and goal.shape == (B,), "goal",
-                   f"expected integer landmark indices of shape ({B},), got dtype {goal.dtype}, shape {goal.shape}")
+                   f"expected integer landmark indices of shape ({B},), got {goal.dtype}, shape {goal.shape}")
             _check(not np.any((goal < 0) | (goal >= self.n_landmarks)), "goal",
                    lambda: f"landmark indices must be in {{0, 1}}, got {np.unique(goal)}")
         self._pos[:] = p_pos.transpose(1, 2, 0)
@@ -315,9 +273,8 @@ class ParticleEnv:
 
 
 class SimpleAdversary(ParticleEnv):
-    """Two good agents know which of two landmarks is the goal; the adversary does not.
-    Good agents are rewarded for being near the goal and for the adversary being far
-    from it; the adversary for being near it. Nothing collides."""
+    """Two good agents know which of two landmarks is the goal, the adversary does not. Good agents gain
+    by being near the goal and by the adversary being far from it; the adversary by being near it."""
     name = "simple_adversary"
     agents = ("adversary_0", "agent_0", "agent_1")
     n_adversaries = 1
@@ -351,9 +308,8 @@ class SimpleAdversary(ParticleEnv):
 
 
 class SimpleTag(ParticleEnv):
-    """Three slower adversaries chase one faster good agent among two obstacles.
-    Every touch costs the good agent 10 and pays every adversary 10; the good
-    agent is also penalised for leaving the arena. Everything collides."""
+    """Three slower adversaries chase one faster good agent among two obstacles. Every touch costs the good
+    agent 10 and pays every adversary 10; leaving the arena costs the good agent too. Everything collides."""
     name = "simple_tag"
     agents = ("adversary_0", "adversary_1", "adversary_2", "agent_0")
     n_adversaries = 3
@@ -388,11 +344,11 @@ class SimpleTag(ParticleEnv):
         A, N = self.n_adversaries, self.n_agents
         _, dist = self._pair_geometry()                                    # (P, B), pairs (a, b), a < b
         touching = dist[self._touch_pairs] < self._touch_dmin              # (G, A, B) good/adversary pairs
-        touch = touching.sum(1)                                            # (G, B) adversaries on each good agent
+        touch = touching.sum(1)                                            # (G, B) adversaries touching g
         bound = boundary_penalty(np.abs(self._pos[A:N]))                   # (G, 2, B)
         rew = np.empty((N, self.num_envs))
         rew[A:] = -10.0 * touch - bound[:, 0] - bound[:, 1]
-        rew[:A] = 10.0 * touch.sum(0)                                      # every touching pair, for every adversary
+        rew[:A] = 10.0 * touch.sum(0)                                      # every touch, to every adversary
         return rew.T.copy()                                                # (B, N)
 
 
@@ -435,16 +391,14 @@ def follow(delta):
 
 
 def epsilon_random(actions, rng, eps=EPS):
-    """Replace each action by a uniform random one (of the 5) with probability eps.
-    Both draws are always made, so the generator advances the same way whatever eps is."""
+    """Each action replaced by a uniform random one with probability eps (both draws made whatever eps is)."""
     explore = rng.random(actions.shape) < eps
     random = rng.integers(0, N_ACTIONS, actions.shape)
     return np.where(explore, random, actions)
 
 
 def cooperative_expert(p_pos, agent, landmark, rng, eps=EPS, n_agents=3):
-    """Agent ``agent`` (entity index) heads for its assigned landmark (B,) index; eps-random.
-    p_pos (B, E, 2) -> actions (B,)."""
+    """Agent ``agent`` (entity index) heads for its landmark (B,); eps-random. p_pos (B, E, 2) -> (B,)."""
     B = p_pos.shape[0]
     target = p_pos[np.arange(B), n_agents + np.asarray(landmark)]        # (B, 2)
     return epsilon_random(follow(target - p_pos[:, agent]), rng, eps)
@@ -481,9 +435,8 @@ class Benchmark:
         return self.env.reset_joint(seed)[:, self._learner]
 
     def step(self, action):
-        """action (B,) int in 0..4 -> (obs (B, 10) float32, reward (B,) float64, done (B,) bool, info);
-        info["joint_action"] (B, 3) in world order; info["final_obs"] (B, 10) when done (obs is then
-        the new episode's first)."""
+        """action (B,) int -> (obs (B, 10) float32, reward (B,), done (B,), info); info["joint_action"]
+        (B, 3); when done, info["final_obs"] (B, 10) and obs is the new episode's first."""
         env = self.env
         action = _check_actions(action, (self.num_envs,), "action")
         adv = adversarial_expert(env.p_pos, env.rng, self.eps)
@@ -562,33 +515,29 @@ def _dataset_actions(setting, env, rng):
 
 def make_dataset(setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0, scenario="simple_adversary",
                  physics=DEFAULT_PHYSICS):
-    """n_episodes episodes of n_steps steps, all at once, as a dict, episode-major: obs / next_obs
-    (E, T, obs_total) float32 (every agent's, world order), actions (E, T, N) int8, rewards (E, T, N)
-    float32, episode (E,) int32, goal (E,) int8 (-1: none), positions (E, T+1, entities, 2) float32,
-    and the metadata format_version, scenario, setting, seed, physics, agents, obs_dims."""
+    """n_episodes episodes of n_steps steps, all at once: obs, next_obs (E, T, obs_total) float32 (all
+    agents), actions (E, T, N) int8, rewards (E, T, N) float32, episode (E,) int32, goal (E,) int8 (-1:
+    none), positions (E, T+1, entities, 2) float32; metadata (format_version, scenario, setting, seed,
+    physics, agents, obs_dims)."""
     _scenario(scenario)
     _check(setting in DATASET_SETTINGS, "setting",
            f"unknown dataset setting {setting!r}; expected one of {list(DATASET_SETTINGS)}")
     env = make(scenario, num_envs=n_episodes, max_steps=n_steps, physics=physics)
     _check(setting == "random" or scenario == "simple_adversary", "setting",
            f"{setting!r} is defined for simple_adversary only; {scenario} has 'random'")
-    o = env.reset_joint(seed)
-    E, T, N, D = n_episodes, n_steps, env.n_agents, env.obs_total
-    obs = np.empty((E, T, D), np.float32)
-    next_obs = np.empty((E, T, D), np.float32)
-    actions = np.empty((E, T, N), np.int8)
-    rewards = np.empty((E, T, N), np.float32)
-    positions = np.empty((E, T + 1, env.n_entities, 2), np.float32)
-    positions[:, 0] = env.p_pos
-    goal = env.goal.astype(np.int8) if scenario == "simple_adversary" else np.full(E, -1, np.int8)
-    for t in range(T):
-        a = _dataset_actions(setting, env, env.rng)
-        obs[:, t] = o
-        o, r, _ = env._step(a)
-        next_obs[:, t], actions[:, t], rewards[:, t] = o, a, r
-        positions[:, t + 1] = env.p_pos
-    return {"obs": obs, "next_obs": next_obs, "actions": actions, "rewards": rewards,
-            "episode": np.arange(E, dtype=np.int32), "goal": goal, "positions": positions,
+    obs, actions, rewards, positions = [env.reset_joint(seed)], [], [], [env.p_pos.astype(np.float32)]
+    for _ in range(n_steps):
+        actions.append(_dataset_actions(setting, env, env.rng))
+        o, r, _ = env._step(actions[-1])
+        obs.append(o)
+        rewards.append(r.astype(np.float32))
+        positions.append(env.p_pos.astype(np.float32))
+    obs = np.stack(obs, axis=1)                                          # (E, T + 1, obs_total)
+    goal = env.goal.astype(np.int8) if scenario == "simple_adversary" else np.full(n_episodes, -1, np.int8)
+    return {"obs": obs[:, :-1].copy(), "next_obs": obs[:, 1:].copy(),
+            "actions": np.stack(actions, 1).astype(np.int8), "rewards": np.stack(rewards, 1),
+            "episode": np.arange(n_episodes, dtype=np.int32), "goal": goal,
+            "positions": np.stack(positions, 1),
             "format_version": DATASET_FORMAT_VERSION, "scenario": scenario, "setting": setting,
             "seed": int(seed), "physics": env.physics, "agents": tuple(env.agents),
             "obs_dims": tuple(env.observation_dims[a] for a in env.agents)}
@@ -600,8 +549,7 @@ _META_KEYS = ("format_version", "scenario", "setting", "seed", "physics", "agent
 
 
 def save_dataset(path, data):
-    """Write a dataset as .npz, atomically (temp file, then os.replace); the zip entries get a fixed
-    timestamp, so the same data always gives the same bytes."""
+    """Write a dataset as .npz, atomically; fixed zip timestamps: the same data gives the same bytes."""
     path = os.fspath(path)
     _check_dataset(data, path)
     arrays = {k: np.ascontiguousarray(data[k]) for k in _ARRAY_KEYS}
@@ -623,8 +571,7 @@ def save_dataset(path, data):
 
 
 def load_dataset(path):
-    """Read a dataset written by save_dataset; ValueError if it is unreadable, of another
-    format version, or has missing keys or inconsistent shapes/dtypes."""
+    """A dataset written by save_dataset; ValueError if unreadable, of another version or inconsistent."""
     path = os.fspath(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -633,7 +580,8 @@ def load_dataset(path):
         raise ValueError(f"{path}: not a readable dataset file ({type(e).__name__}: {e})") from None
     _check("format_version" in raw, path, "no format_version; not a dataset written by save_dataset")
     version = raw["format_version"]
-    _check(version.shape == () and version.dtype.kind in "iu" and int(version) == DATASET_FORMAT_VERSION, path,
+    ok = version.shape == () and version.dtype.kind in "iu" and int(version) == DATASET_FORMAT_VERSION
+    _check(ok, path,
            f"dataset format version {version} is not the supported version {DATASET_FORMAT_VERSION} "
            f"(which records the physics world that made the data); regenerate the dataset")
     missing = [k for k in (*_ARRAY_KEYS, *_META_KEYS) if k not in raw]
@@ -653,7 +601,8 @@ def _check_dataset(data, where):
     scenario, physics = data.get("scenario"), data.get("physics")
     need(scenario in SCENARIOS, f"unknown scenario {scenario!r}")
     need(physics in PHYSICS, f"physics {physics!r} is not one of {PHYSICS}")
-    agents = SCENARIOS[scenario].agents
+    cls = SCENARIOS[scenario]
+    agents = cls.agents
     N, D = len(agents), obs_slices(scenario)[agents[-1]].stop
     need(tuple(data["agents"]) == agents, f"agents {data['agents']} are not {agents}")
     for k, dtype in _ARRAY_KEYS.items():
@@ -662,25 +611,24 @@ def _check_dataset(data, where):
     need(data["obs"].ndim == 3, f"obs has shape {data['obs'].shape}, expected (episodes, steps, {D})")
     E, T = data["obs"].shape[:2]
     expected = {"obs": (E, T, D), "next_obs": (E, T, D), "actions": (E, T, N), "rewards": (E, T, N),
-                "episode": (E,), "goal": (E,), "positions": (E, T + 1, N + SCENARIOS[scenario].n_landmarks, 2)}
+                "episode": (E,), "goal": (E,), "positions": (E, T + 1, N + cls.n_landmarks, 2)}
     for k, shape in expected.items():
         need(data[k].shape == shape, f"{k} has shape {data[k].shape}, expected {shape}")
     actions = data["actions"]
-    need(not actions.size or (actions.min() >= 0 and actions.max() < N_ACTIONS), f"actions outside 0..{N_ACTIONS - 1}")
+    in_range = not actions.size or (actions.min() >= 0 and actions.max() < N_ACTIONS)
+    need(in_range, f"actions outside 0..{N_ACTIONS - 1}")
 
 
 def load_or_make_dataset(path, setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0,
                          scenario="simple_adversary", physics=DEFAULT_PHYSICS):
-    """Load the dataset at path if it is valid and was made with these arguments (the same
-    physics world included); else make and save it."""
+    """The dataset at path if valid and made with these arguments (physics too); else make and save it."""
     check_physics(physics)
     if os.path.exists(path):
         try:
             data = load_dataset(path)
             wanted = {"setting": setting, "seed": int(seed), "scenario": scenario, "physics": physics,
                       "size": (n_episodes, n_steps)}
-            found = {"setting": data["setting"], "seed": data["seed"], "scenario": data["scenario"],
-                     "physics": data["physics"], "size": data["obs"].shape[:2]}
+            found = {**{k: data[k] for k in wanted if k != "size"}, "size": data["obs"].shape[:2]}
             differ = [f"{k} {found[k]!r}, not {wanted[k]!r}" for k in wanted if found[k] != wanted[k]]
             if not differ:
                 return data
@@ -704,19 +652,11 @@ def render_world(ax, p_pos, goal=None, scenario="simple_adversary", lim=1.5, tit
     from matplotlib.patches import Circle
     cls = SCENARIOS[scenario]
     N = len(cls.agents)
+    colors = [ADVERSARY_COLOR] * cls.n_adversaries + [GOOD_COLOR] * (N - cls.n_adversaries)
+    colors += [GOAL_COLOR if l == goal else LANDMARK_COLOR for l in range(cls.n_landmarks)]
     for e, (x, y) in enumerate(np.asarray(p_pos)):
-        if e < cls.n_adversaries:
-            color = ADVERSARY_COLOR
-        elif e < N:
-            color = GOOD_COLOR
-        else:
-            color = GOAL_COLOR if goal is not None and e - N == goal else LANDMARK_COLOR
-        ax.add_patch(Circle((x, y), cls.size[e], color=color, alpha=0.9, zorder=2 if e < N else 1))
-    ax.set_xlim(-lim, lim)
-    ax.set_ylim(-lim, lim)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
+        ax.add_patch(Circle((x, y), cls.size[e], color=colors[e], alpha=0.9, zorder=2 if e < N else 1))
+    ax.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xticks=[], yticks=[])
     if title:
         ax.set_title(title)
 
