@@ -122,13 +122,6 @@ def _check_state(x, shape, what):
     return x
 
 
-def _readonly(x):
-    """A read-only view of x."""
-    x = x.view()
-    x.flags.writeable = False
-    return x
-
-
 # --- Environments ---
 class ParticleEnv:
     """B independent worlds of one scenario. A scenario (subclass) sets name, agents (world order),
@@ -154,9 +147,11 @@ class ParticleEnv:
         self._pos, self._vel = self._table[:E], self._table[E:2 * E]      # (E, 2, B) views
         self._goal_pos = self._table[2 * E]                               # (2, B) view
         self._goal = np.zeros(B, dtype=np.int64)
-        self.p_pos = _readonly(self._pos.transpose(2, 0, 1))             # (B, E, 2) views of the table
-        self.p_vel = _readonly(self._vel.transpose(2, 0, 1))
-        self.goal = _readonly(self._goal)                                 # (B,) (0 in simple_tag)
+        self.p_pos = self._pos.transpose(2, 0, 1)                         # (B, E, 2) read-only views
+        self.p_vel = self._vel.transpose(2, 0, 1)
+        self.goal = self._goal[:]                                         # (B,) (0 in simple_tag)
+        for view in (self.p_pos, self.p_vel, self.goal):
+            view.flags.writeable = False
         # Action forces: _fx[5 n + a], _fy[5 n + a] = force on agent n under action a.
         self._fx = (self.accel[:, None] * ACTION_VECTORS[None, :, 0]).ravel()   # (N * 5,)
         self._fy = (self.accel[:, None] * ACTION_VECTORS[None, :, 1]).ravel()
