@@ -102,14 +102,17 @@ def boundary_penalty(x):
     return pen
 
 
-def _check_actions(a, shape, what):
-    """a as an array of integer action ids in 0..4 of the given shape; ValueError naming what otherwise."""
+def _in_range(a):
+    """Whether the integer action ids a are all in 0..4: viewed as unsigned, negatives wrap to huge numbers."""
+    return not a.size or a.view(a.dtype.str.replace("i", "u")).max() < N_ACTIONS
+
+
+def _check_actions(a, shape, what, check_range=True):
+    """a as an array of integer action ids (in 0..4) of the given shape; ValueError naming what otherwise."""
     a = np.asarray(a)
     _check(a.dtype.kind in "iu", what, lambda: f"expected integer action ids, got dtype {a.dtype}")
     _check(a.shape == shape, what, lambda: f"expected shape {shape}, got {a.shape}")
-    # Viewed as unsigned, negative ids wrap to huge numbers: one max() checks both bounds.
-    in_range = not a.size or a.view(a.dtype.str.replace("i", "u")).max() < N_ACTIONS
-    _check(in_range, what,
+    _check(not check_range or _in_range(a), what,
            lambda: f"action ids must be in 0..{N_ACTIONS - 1}, got values in {a.min()}..{a.max()}")
     return a
 
@@ -238,8 +241,12 @@ class ParticleEnv:
                lambda: f"keys must be exactly {list(self.agents)}; "
                        f"missing {[a for a in self.agents if a not in actions]}, "
                        f"unknown {[a for a in actions if a not in self.agents]}")
-        joint = np.array([_check_actions(actions[a], (self.num_envs,), f"actions[{a!r}]")
+        shape = (self.num_envs,)
+        joint = np.array([_check_actions(actions[a], shape, f"actions[{a!r}]", check_range=False)
                           for a in self.agents]).T                        # (B, N)
+        if not _in_range(joint):                                          # one range check, then the culprit
+            for i, a in enumerate(self.agents):
+                _check_actions(joint[:, i], shape, f"actions[{a!r}]")
         obs, rew, trunc = self._step(joint)
         return (self.split(obs), {a: rew[:, i] for i, a in enumerate(self.agents)},
                 {a: np.zeros(self.num_envs, dtype=bool) for a in self.agents},
@@ -520,19 +527,20 @@ def make_dataset(setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0, scenario
     env = make(scenario, num_envs=n_episodes, max_steps=n_steps, physics=physics)
     _check(setting == "random" or scenario == "simple_adversary", "setting",
            f"{setting!r} is defined for simple_adversary only; {scenario} has 'random'")
-    obs, actions, rewards, positions = [env.reset_joint(seed)], [], [], [env.p_pos.astype(np.float32)]
-    for _ in range(n_steps):
-        actions.append(_dataset_actions(setting, env, env.rng))
-        o, r, _ = env._step(actions[-1])
-        obs.append(o)
-        rewards.append(r.astype(np.float32))
-        positions.append(env.p_pos.astype(np.float32))
-    obs = np.stack(obs, axis=1)                                          # (E, T + 1, obs_total)
-    goal = env.goal.astype(np.int8) if scenario == "simple_adversary" else np.full(n_episodes, -1, np.int8)
-    return {"obs": obs[:, :-1].copy(), "next_obs": obs[:, 1:].copy(),
-            "actions": np.stack(actions, 1).astype(np.int8), "rewards": np.stack(rewards, 1),
-            "episode": np.arange(n_episodes, dtype=np.int32), "goal": goal,
-            "positions": np.stack(positions, 1),
+    o = env.reset_joint(seed)
+    E, T, N, D = n_episodes, n_steps, env.n_agents, env.obs_total
+    obs, next_obs = np.empty((E, T, D), np.float32), np.empty((E, T, D), np.float32)
+    actions, rewards = np.empty((E, T, N), np.int8), np.empty((E, T, N), np.float32)
+    positions = np.empty((E, T + 1, env.n_entities, 2), np.float32)
+    positions[:, 0] = env.p_pos
+    for t in range(T):
+        a = _dataset_actions(setting, env, env.rng)
+        obs[:, t] = o
+        o, r, _ = env._step(a)
+        next_obs[:, t], actions[:, t], rewards[:, t], positions[:, t + 1] = o, a, r, env.p_pos
+    goal = env.goal.astype(np.int8) if scenario == "simple_adversary" else np.full(E, -1, np.int8)
+    return {"obs": obs, "next_obs": next_obs, "actions": actions, "rewards": rewards,
+            "episode": np.arange(E, dtype=np.int32), "goal": goal, "positions": positions,
             "format_version": DATASET_FORMAT_VERSION, "scenario": scenario, "setting": setting,
             "seed": int(seed), "physics": env.physics, "agents": tuple(env.agents),
             "obs_dims": tuple(env.observation_dims[a] for a in env.agents)}
