@@ -103,7 +103,7 @@ def boundary_penalty(x):
 
 
 def _in_range(a):
-    """Whether the integer action ids a are all in 0..4: viewed as unsigned, negatives wrap to huge numbers."""
+    """Whether the integer action ids a are all in 0..4 (as unsigned, negatives wrap to huge numbers)."""
     return not a.size or a.view(a.dtype.str.replace("i", "u")).max() < N_ACTIONS
 
 
