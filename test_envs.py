@@ -462,15 +462,11 @@ def test_benchmark_experts_follow_their_targets():
 # --------------------------------------------------------------------------- datasets
 @pytest.fixture(scope="module")
 def spurious():
-    t0 = time.perf_counter()
-    data = envs.make_dataset("spurious", n_episodes=1000, n_steps=100, seed=0)
-    return data, time.perf_counter() - t0
+    return envs.make_dataset("spurious", n_episodes=1000, n_steps=100, seed=0)     # its speed: bench.py envs
 
 
-def test_dataset_full_size_generation_is_fast(spurious):
-    data, seconds = spurious
-    assert seconds < 2.0
-    assert data["obs"].shape == (1000, 100, 28)
+def test_dataset_full_size_shape(spurious):
+    assert spurious["obs"].shape == (1000, 100, 28)
 
 
 def test_dataset_shapes_and_dtypes():
@@ -497,7 +493,7 @@ def test_dataset_shapes_and_dtypes():
 
 
 def test_spurious_copy_rate(spurious):
-    a = spurious[0]["actions"].reshape(-1, 3)
+    a = spurious["actions"].reshape(-1, 3)
     # copied with prob 0.95, and an independent uniform action equals agent_0's with prob 0.2
     assert abs((a[:, 2] == a[:, 1]).mean() - (0.95 + 0.05 * 0.2)) < 0.003
     assert abs((a[:, 0] == a[:, 1]).mean() - 0.2) < 0.005            # adversary independent
