@@ -1,40 +1,20 @@
 """smawm.py -- a hand-written NumPy layer kit, and the SMAWM world model built on it.
 
-The array convention, for the kit and every model built on it (here, baselines.py,
-ppo.py): an activation is (features, batch), one COLUMN per example, as in the
-deeplearning.ai course. A Linear layer is Z = W @ X + b with W (out, in) and b (out, 1).
-Only the models' public methods take and return batch-first arrays, (B, obs_dim) and
-so on: they transpose at the door.
+The array convention (here, baselines.py, ppo.py): inside a model an activation is (features, batch), one
+column per example, and a Linear layer is Z = W @ X + b, W (out, in), b (out, 1). Public methods take and
+return batch-first arrays, (B, obs_dim) and so on, and transpose at the door.
 
-Part 1, the kit. Every layer is a pair of plain functions in the style of CS231n's
-layers.py: `*_forward(X, ...)` returns `(out, cache)` and `*_backward(dout, cache)`
-returns the gradients of the input and of the layer's parameters. On top of them:
+The kit: every layer is a pair `*_forward(X, ...) -> (out, cache)`, `*_backward(dout, cache) -> grads`;
+Params (named views into ONE flat vector, so Adam, clipping and saving are vector operations), MLP, Adam,
+clip_grad_norm, check_finite, grad_check (float64 finite differences), save_params / load_params (a checked
+.npz), TrainConfig.lr_at (the one schedule) and split_episodes. Linear layers start as PyTorch's default
+U(-1/sqrt(fan_in), 1/sqrt(fan_in)), or orthogonal (PPO); LayerNorm starts as the identity.
 
-  Params     named parameter arrays that are views into ONE flat vector, with a
-             gradient vector of the same layout -- so Adam, gradient clipping and
-             saving are single vector operations.
-  MLP        Linear -> [LayerNorm] -> act, ..., Linear, built from a tuple of sizes.
-  Adam       with bias correction; clip_grad_norm; mse_loss.
-  save_params / load_params   a checked .npz format (version, kind, config, checksum).
-  grad_check                  central finite differences in float64.
-
-Part 2, SMAWM (Structured Multi-Agent World Models, below the kit). The learner's
-observation o_t (10 values) is encoded into K = 3 agent slots of D = 5 values each,
-s_t (K*D, B); a one-round graph neural network over all ordered agent pairs predicts
-every slot's change from the joint action, delta_s_t = T(s_t, a_t); a decoder maps a
-state back to an observation. Encoder, transition and decoder are trained jointly on
-
-    MSE(o_t, dec(s_t)) + MSE(o_{t+1}, dec(s_t + delta_s_t)),
-
-with every backward pass written out by hand. The agent's features are the 15 values
-of s_t. SMAWMConfig / SMAWM (loss, encode, transition, decode, predict, save, load),
-TrainConfig / train_smawm, transitions, plot_history.
-Autoencoder / train_autoencoder: the control without the transition, the same encoder
-and decoder trained on MSE(o_t, dec(s_t)) alone (SMAWM is built on it).
-
-Initialization: Linear layers use PyTorch's default, W, b ~ U(-1/sqrt(fan_in), +1/sqrt(fan_in));
-`init="orthogonal"` gives orthogonal weights with a gain and zero biases (what PPO wants).
-LayerNorm starts as the identity (gain 1, bias 0).
+SMAWM: the learner's observation o_t (10) is encoded into K = 3 agent slots of D = 5, s_t (K*D, B); a
+one-round graph network over all ordered agent pairs predicts delta_s_t = T(s_t, a_t); a decoder maps a
+state back. Encoder, transition and decoder train jointly on MSE(o_t, dec(s_t)) + MSE(o_{t+1}, dec(s_t +
+delta_s_t)). Autoencoder is the control without the transition; SMAWMOpponent adds a head that predicts
+the other agents' actions. Training: fit, train_epoch, train_smawm, train_autoencoder, plot_history.
 """
 import hashlib
 import json
@@ -51,14 +31,19 @@ LN_EPS = 1e-5          # LayerNorm's epsilon, as in PyTorch
 FORMAT_VERSION = 3     # of the parameter files written by save_params (3: W stored as (out, in))
 
 
-# ----------------------------------------------------------------------------------
-# Layers: forward returns (out, cache); backward takes (dout, cache). Every array is
-# 2-D, (features, N), N the batch (see the module docstring).
-#
-# Columns also suit NumPy here: our layers are narrow (10 features) and the batches
-# long, and a C-ordered (F, N) array keeps each feature's N values side by side, so
-# elementwise loops and the LayerNorm means over axis 0 run N long.
-# ----------------------------------------------------------------------------------
+def _check(ok, arg, msg):
+    """Every input check of this module: a ValueError that names the argument."""
+    if not ok:
+        raise ValueError(f"{arg}: {msg}")
+
+
+def _ints(values, least=1):
+    return all(isinstance(v, (int, np.integer)) and v >= least for v in values)
+
+
+# --- Layers: forward -> (out, cache), backward(dout, cache); every array is 2-D, (features, N) ---
+# Columns suit NumPy here: the layers are narrow and the batches long, so each feature's N values
+# sit side by side and the elementwise loops and LayerNorm's means over axis 0 run N long.
 
 LinearCache = namedtuple("LinearCache", "X W")
 LayerNormCache = namedtuple("LayerNormCache", "Zhat rstd g")
@@ -81,8 +66,8 @@ def linear_backward(dZ, cache):
 
 
 def layernorm_forward(Z, g, b, eps=LN_EPS):
-    """Normalize each column to zero mean and unit variance over its features, then
-    scale and shift.   Z (F, N), g (F, 1), b (F, 1) -> out (F, N)"""
+    """out = g * (Z - mean) / std + b, mean and std over each column's features.
+    Z (F, N), g (F, 1), b (F, 1) -> out (F, N)"""
     mu = Z.mean(axis=0)                            # (N,)
     Zc = Z - mu                                    # (F, N) centred
     rstd = 1.0 / np.sqrt((Zc * Zc).mean(axis=0) + eps)   # (N,) 1 / std
@@ -92,8 +77,7 @@ def layernorm_forward(Z, g, b, eps=LN_EPS):
 
 
 def layernorm_backward(dout, cache):
-    """The textbook closed form, with dZhat = g * dout:
-    dZ = rstd * (dZhat - mean(dZhat) - Zhat * mean(dZhat * Zhat)), means over the features.
+    """dZ = rstd * (dZhat - mean(dZhat) - Zhat * mean(dZhat * Zhat)), dZhat = g * dout, means over features.
     dout (F, N) -> dZ (F, N), dg (F, 1), db (F, 1)"""
     Zhat, rstd, g = cache
     dg = (dout * Zhat).sum(axis=1, keepdims=True)
@@ -104,14 +88,13 @@ def layernorm_backward(dout, cache):
 
 
 def relu_forward(Z, out=None):
-    """out= may be Z itself (the MLP does that: it owns its intermediate arrays).
-    The cache is the mask Z > 0."""
+    """out= may be Z itself (the MLP owns its intermediate arrays). The cache is the mask Z > 0."""
     mask = Z > 0
     return np.multiply(Z, mask, out=out), mask    # as np.maximum(Z, 0), twice as fast here
 
 
 def relu_backward(dout, mask, out=None):
-    return np.multiply(dout, mask, out=out)       # the gradient flows where the input was positive
+    return np.multiply(dout, mask, out=out)
 
 
 def tanh_forward(Z, out=None):
@@ -133,18 +116,11 @@ def mse_loss(pred, target):
     return float(np.mean(diff * diff)), (2.0 / diff.size) * diff
 
 
-# ----------------------------------------------------------------------------------
-# Params: named views into one flat vector
-# ----------------------------------------------------------------------------------
+# --- Params: named views into one flat vector ---
 
 class Params:
-    """A set of named arrays stored back to back in one flat vector `self.flat`.
-
-    `P["enc.0.W"]` is a view into `P.flat`, and `P.grad["enc.0.W"]` a view into
-    `P.grad_flat`, so an optimizer or a clipper touches the whole model in one op.
-    Backward passes ADD into P.grad (a network used twice, like SMAWM's decoder,
-    then gets the sum of both uses); call `zero_grad()` before each backward.
-    """
+    """Named arrays back to back in one flat vector: P["enc.0.W"] views P.flat, P.grad["enc.0.W"] views
+    P.grad_flat. Backward passes ADD into P.grad (a network used twice gets the sum): zero_grad() first."""
 
     def __init__(self, shapes, dtype=np.float32):
         self.shapes = {name: tuple(int(d) for d in s) for name, s in shapes.items()}
@@ -163,7 +139,7 @@ class Params:
         return self._views[name]
 
     def __setitem__(self, name, value):
-        self._views[name][...] = value       # write in place: the view must stay a view
+        self._views[name][...] = value       # in place: the view must stay a view
 
     def __contains__(self, name):
         return name in self._views
@@ -184,24 +160,18 @@ class Params:
         other.flat[...] = self.flat
         return other
 
-    def copy(self):
-        return self.astype(self.dtype)
-
 
 def merge_shapes(*dicts):
     """Join several {name: shape} dicts, refusing a name that appears twice."""
     out = {}
     for d in dicts:
         for k, v in d.items():
-            if k in out:
-                raise ValueError(f"parameter name {k!r} is used twice")
+            _check(k not in out, "shapes", f"parameter name {k!r} is used twice")
             out[k] = v
     return out
 
 
-# ----------------------------------------------------------------------------------
-# Initialization
-# ----------------------------------------------------------------------------------
+# --- Initialization ---
 
 def torch_uniform(rng, fan_in, shape, dtype):
     """PyTorch's nn.Linear default for both weight and bias: U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
@@ -220,34 +190,29 @@ def orthogonal(rng, shape, gain, dtype):
     return (gain * q[:rows, :cols]).astype(dtype)
 
 
-# ----------------------------------------------------------------------------------
-# MLP
-# ----------------------------------------------------------------------------------
+# --- MLP ---
 
 LayerCache = namedtuple("LayerCache", "linear norm act")     # norm / act: None where the layer has none
 
 
 @dataclass(frozen=True)
 class MLP:
-    """Linear -> [LayerNorm] -> act for every hidden layer, then a linear output layer.
-
-    sizes = (in, h1, ..., out). The MLP holds no arrays: its parameters live in a
-    Params object under the names f"{name}.{i}.W" (out, in) / ".b" (out, 1), and
-    ".g" / ".beta" (out, 1) for LayerNorm.
-    """
+    """Linear -> [LayerNorm] -> act per hidden layer, then a linear output; sizes = (in, h1, ..., out).
+    It holds no arrays: they live in a Params as f"{name}.{i}.W" (out, in), ".b", ".g", ".beta" (out, 1)."""
     name: str
     sizes: tuple
     norm: bool = True
     act: str = "relu"
 
     def __post_init__(self):
-        if len(self.sizes) < 2 or any(int(s) < 1 for s in self.sizes):
-            raise ValueError(f"MLP {self.name!r}: sizes must be at least two positive ints, got {self.sizes}")
-        if self.act not in ACTIVATIONS:
-            raise ValueError(f"MLP {self.name!r}: act must be one of {list(ACTIVATIONS)}, got {self.act!r}")
+        _check(len(self.sizes) >= 2 and _ints(self.sizes), f"MLP {self.name!r}",
+               f"sizes must be at least two positive ints, got {self.sizes}")
+        _check(self.act in ACTIVATIONS, f"MLP {self.name!r}",
+               f"act must be one of {list(ACTIVATIONS)}, got {self.act!r}")
         # layer i's parameter names (W, b, g, beta), spelled once: forward and backward run often
-        object.__setattr__(self, "param_names", tuple(
-            tuple(f"{self.name}.{i}.{p}" for p in ("W", "b", "g", "beta")) for i in range(len(self.sizes) - 1)))
+        names = tuple(tuple(f"{self.name}.{i}.{p}" for p in ("W", "b", "g", "beta"))
+                      for i in range(self.n_layers))
+        object.__setattr__(self, "param_names", names)
 
     @property
     def n_layers(self):
@@ -266,23 +231,21 @@ class MLP:
         return sum(int(np.prod(v)) for v in self.shapes().values())
 
     def init(self, P, rng, init="torch", gains=None, out_gain=None):
-        """Fill this MLP's arrays in P. init="torch" (PyTorch default) or "orthogonal"
-        (hidden gain `gains`, default sqrt(2); output gain `out_gain`, default 1).
-        W is drawn as an (in, out) matrix and stored transposed: the random numbers, and
-        their order, are those of the earlier batch-first kit, so trained models stay put."""
+        """Fill this MLP's arrays in P: "torch" (PyTorch default) or "orthogonal" (hidden gain `gains`,
+        default sqrt(2); output `out_gain`, default 1). W is drawn (in, out) and stored transposed, so the
+        draws and their order are those of the earlier batch-first kit."""
+        _check(init in ("torch", "orthogonal"), "init", f"must be 'torch' or 'orthogonal', got {init!r}")
+        hidden_gain = np.sqrt(2.0) if gains is None else gains
+        out_gain = 1.0 if out_gain is None else out_gain
         for i, (fan_in, fan_out) in enumerate(zip(self.sizes[:-1], self.sizes[1:])):
             W, b, g, beta = self.param_names[i]
             if init == "torch":
                 P[W] = torch_uniform(rng, fan_in, (fan_in, fan_out), P.dtype).T
                 P[b] = torch_uniform(rng, fan_in, (fan_out,), P.dtype)[:, None]
-            elif init == "orthogonal":
-                last = i == self.n_layers - 1
-                gain = (1.0 if out_gain is None else out_gain) if last else \
-                    (np.sqrt(2.0) if gains is None else gains)
+            else:
+                gain = out_gain if i == self.n_layers - 1 else hidden_gain
                 P[W] = orthogonal(rng, (fan_in, fan_out), gain, P.dtype).T
                 P[b] = 0.0
-            else:
-                raise ValueError(f"init must be 'torch' or 'orthogonal', got {init!r}")
             if g in P:
                 P[g], P[beta] = 1.0, 0.0
 
@@ -319,17 +282,13 @@ class MLP:
         return dout
 
 
-# ----------------------------------------------------------------------------------
-# Optimization
-# ----------------------------------------------------------------------------------
+# --- Optimization ---
 
 class Adam:
-    """Adam (Kingma & Ba) with bias correction, on the whole flat parameter vector at once.
-    `lr` may be changed between steps (learning-rate annealing)."""
+    """Adam (Kingma & Ba) with bias correction on the whole flat vector; `lr` may change between steps."""
 
     def __init__(self, P, lr=1e-3, betas=(0.9, 0.999), eps=1e-8):
-        if not lr > 0:
-            raise ValueError(f"lr must be > 0, got {lr}")
+        _check(lr > 0, "lr", f"must be > 0, got {lr}")
         self.P, self.lr, self.eps = P, lr, eps
         self.b1, self.b2 = betas
         self.m = np.zeros_like(P.flat)
@@ -349,8 +308,7 @@ class Adam:
 
 
 def clip_grad_norm(P, max_norm):
-    """Scale all gradients together so their global L2 norm is at most max_norm.
-    Returns the norm before clipping (as torch.nn.utils.clip_grad_norm_)."""
+    """Scale all gradients together to a global L2 norm <= max_norm. -> the norm before (as PyTorch)"""
     norm = float(np.sqrt(np.dot(P.grad_flat, P.grad_flat)))
     if norm > max_norm:
         P.grad_flat *= max_norm / (norm + 1e-6)
@@ -365,32 +323,22 @@ def check_finite(value, what, step=None):
 
 
 def keep_freed_memory():
-    """Make the C allocator keep freed memory for reuse (glibc malloc, i.e. Linux).
-
-    A training step allocates a few MB of fresh arrays and frees them again. At first
-    glibc serves blocks above 128 KB with fresh mmap'ed pages and hands them back on
-    free, so every step page-faults the same megabytes in again: at batch 1024 about
-    1,000 faults, a third of a SMAWM step. Freeing one large mmap'ed block raises
-    glibc's threshold to that block's size (its documented dynamic mmap threshold), and
-    from then on the step's arrays are recycled from the heap. bench.py calls
-    it too. Harmless elsewhere: it allocates and frees 16 MB."""
+    """Make glibc malloc keep freed memory for reuse: freeing one large mmap'ed block raises its dynamic
+    mmap threshold, so a training step's few-MB arrays come from the heap, not fresh pages."""
     block = np.ones(2_000_000)     # 16 MB: below glibc's 32 MB cap for the dynamic threshold
     del block
 
 
-# ----------------------------------------------------------------------------------
-# Saving and loading, refusing anything that does not match
-# ----------------------------------------------------------------------------------
+# --- Saving and loading, refusing anything that does not match ---
 
 def _checksum(P):
     return hashlib.sha256(np.ascontiguousarray(P.flat).tobytes()).hexdigest()
 
 
 def save_params(path, P, kind, config):
-    """Write P to an .npz with a header: format version, model kind, its config (a
-    JSON-able dict), the parameter shapes and a checksum. Atomic: temp file + rename."""
+    """Write P to an .npz with a header (format version, kind, config, shapes, checksum); atomic."""
     meta = {"format_version": FORMAT_VERSION, "kind": kind, "config": config,
-            "dtype": P.dtype.str, "shapes": [[k, list(v)] for k, v in P.shapes.items()],  # a list: keeps the order
+            "dtype": P.dtype.str, "shapes": [[k, list(v)] for k, v in P.shapes.items()],  # a list keeps order
             "sha256": _checksum(P)}
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
@@ -406,8 +354,8 @@ def save_params(path, P, kind, config):
 
 
 def load_params(path, kind, config):
-    """Read a file written by save_params. Raises ValueError if it is unreadable or
-    corrupted, of another format version or kind, or made with a different config."""
+    """Read a file of save_params; a ValueError if it is unreadable, corrupted, or of another format
+    version, kind or config."""
     try:
         with np.load(os.fspath(path), allow_pickle=False) as f:
             meta = json.loads(str(f["__meta__"]))
@@ -415,43 +363,32 @@ def load_params(path, kind, config):
     except Exception as e:      # a truncated zip, a missing key, bad JSON ...
         raise ValueError(f"{path}: not a readable parameter file ({type(e).__name__}: {e})") from None
     version = meta.get("format_version")
-    if version != FORMAT_VERSION:
-        older = isinstance(version, int) and version < FORMAT_VERSION
-        hint = " (an older file, whose weights are stored (in, out): train the model again)" if older else ""
-        raise ValueError(f"{path}: format version {version!r}, expected {FORMAT_VERSION}{hint}")
-    if meta.get("kind") != kind:
-        raise ValueError(f"{path}: holds a {meta.get('kind')!r} model, expected {kind!r}")
+    older = isinstance(version, int) and version < FORMAT_VERSION
+    hint = " (an older file, whose weights are stored (in, out): train the model again)" if older else ""
+    _check(version == FORMAT_VERSION, path, f"format version {version!r}, expected {FORMAT_VERSION}{hint}")
+    _check(meta.get("kind") == kind, path, f"holds a {meta.get('kind')!r} model, expected {kind!r}")
     want = json.loads(json.dumps(config, sort_keys=True))
-    if meta.get("config") != want:
-        raise ValueError(f"{path}: config {meta.get('config')} does not match the expected {want}")
+    got = meta.get("config")
+    _check(got == want, path, f"config {got} does not match the expected {want}")
     try:      # [[name, shape], ...] in the order of the flat vector (a JSON dict would get sorted)
         P = Params({str(k): tuple(int(d) for d in v) for k, v in meta["shapes"]}, np.dtype(meta["dtype"]))
     except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"{path}: malformed header, no usable shapes/dtype ({type(e).__name__}: {e})") from None
-    if flat.shape != P.flat.shape or flat.dtype != P.dtype:
-        raise ValueError(f"{path}: parameter vector of shape {flat.shape} {flat.dtype}, "
-                         f"expected {P.flat.shape} {P.dtype}")
+        raise ValueError(f"{path}: malformed header, no usable shapes/dtype ({type(e).__name__}: {e})") \
+            from None
+    _check(flat.shape == P.flat.shape and flat.dtype == P.dtype, path,
+           f"parameter vector of shape {flat.shape} {flat.dtype}, expected {P.flat.shape} {P.dtype}")
     P.flat[...] = flat
-    if _checksum(P) != meta.get("sha256"):
-        raise ValueError(f"{path}: checksum mismatch, the file is corrupted")
+    _check(_checksum(P) == meta.get("sha256"), path, "checksum mismatch, the file is corrupted")
     return P
 
 
-# ----------------------------------------------------------------------------------
-# Gradient check
-# ----------------------------------------------------------------------------------
+# --- Gradient check ---
 
 def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
-    """Compare analytic gradients with central finite differences (float64).
-
-    f(P) -> (loss, grads), grads a {name: array} dict (often P.grad itself) computed
-    by the analytic backward at the current values of P. Every entry of every array
-    is perturbed (or a random `max_per_array` of them). Returns {name: relative error}
-    where relative error = |g_analytic - g_numeric| / (|g_analytic| + |g_numeric|)
-    as vector norms over the entries checked (0 when both gradients are 0).
-    """
-    if P.dtype != np.float64:
-        raise ValueError(f"grad_check needs float64 parameters, got {P.dtype}")
+    """Analytic gradients against central finite differences (float64); f(P) -> (loss, {name: grad}).
+    Every entry is perturbed (or a random `max_per_array` per array). -> {name: relative error}, the
+    error |g_analytic - g_numeric| / (|g_analytic| + |g_numeric|) over the entries checked (0 if both 0)."""
+    _check(P.dtype == np.float64, "P", f"grad_check needs float64 parameters, got {P.dtype}")
     rng = np.random.default_rng(0) if rng is None else rng
     _, grads = f(P)
     analytic = {k: np.array(v, dtype=np.float64, copy=True) for k, v in grads.items()}
@@ -476,42 +413,28 @@ def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
     return errors
 
 
-# ==================================================================================
-# Part 2: SMAWM, the structured multi-agent world model
-# ==================================================================================
-#
+# === SMAWM, the structured multi-agent world model ===
 #   o_t (10, B) --encoder--> s_t (K*D, B)          one D-vector per agent slot
 #   e_ij      = f_edge([s_i, s_j])                  every ordered pair i != j
 #   delta_s_j = f_node([s_j, a_j, sum_{i != j} e_ij])
 #   s_{t+1}   = s_t + delta_s_t
 #   loss      = MSE(o_t, dec(s_t)) + MSE(o_{t+1}, dec(s_{t+1}))
-#
-# Inside, every array is (features, ..., batch), as in the kit: the state is s (K*D, B),
-# K agent blocks of D rows, and the transition sees it as nodes (D, K, B) and the edges
-# as (., P, B), P = K(K-1) ordered pairs sorted by receiver, so the K-1 edges into
-# node j are adjacent and the message sum is a reshape + sum. The public API speaks
-# (B, K*D): the 15 features an agent sees.
+# The transition sees s as nodes (D, K, B) and the edges as (., P, B), P = K(K-1) ordered pairs sorted by
+# receiver, so the K-1 edges into node j are adjacent and the message sum is a reshape + sum.
 
 N_ACTIONS = 5                  # MPE's discrete actions: none, left, right, down, up
 LEARNER_COLS = slice(8, 18)    # agent_0's 10 values in a dataset's 28-value joint observation
 ACTION_ENCODINGS = ("index", "onehot")
-SMAWM_KIND = "smawm"           # the `kind` written into saved parameter files
-AE_KIND = "smawm_ae"           # ... and for the autoencoder control
 
 
 @dataclass(frozen=True)
 class SMAWMConfig:
-    """SMAWM's architecture. The defaults are the paper's 1590-parameter model.
-
-    hidden applies to the encoder and the decoder, gnn_hidden to f_edge and f_node:
-    the paper's 1850-parameter model is SMAWMConfig(hidden=(10, 10, 10)) (our reading:
-    the extra layer goes into encoder and decoder), the 2110 one SMAWMConfig(latent_dim=10).
-    action_encoding "index" feeds each agent's action id as ONE number, scaled from
-    0..4 to -1..1 ((a - 2) / 2, the range of the observations); "onehot" feeds 5.
-    """
+    """SMAWM's architecture; the defaults are the paper's 1590-parameter model. hidden: encoder and
+    decoder; gnn_hidden: f_edge and f_node. action_encoding "index" feeds each agent's action id as ONE
+    number, (a - 2) / 2 in -1..1 like the observations; "onehot" feeds 5."""
     latent_dim: int = 5            # D, per agent slot
-    hidden: tuple = (10, 10)       # encoder and decoder hidden layers
-    gnn_hidden: tuple = (10, 10)   # f_edge and f_node hidden layers
+    hidden: tuple = (10, 10)
+    gnn_hidden: tuple = (10, 10)
     message_dim: int = 10          # size of an edge message e_ij
     action_encoding: str = "index"
     n_agents: int = 3              # K: adversary_0, agent_0, agent_1 (world order)
@@ -519,22 +442,17 @@ class SMAWMConfig:
     n_actions: int = N_ACTIONS
 
     def __post_init__(self):
-        # tuples, also when the config comes back from JSON as lists
-        object.__setattr__(self, "hidden", tuple(self.hidden))
+        object.__setattr__(self, "hidden", tuple(self.hidden))          # also when read back from JSON
         object.__setattr__(self, "gnn_hidden", tuple(self.gnn_hidden))
-        for name in ("latent_dim", "message_dim", "obs_dim", "n_actions"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, np.integer)) and v >= 1):
-                raise ValueError(f"SMAWMConfig.{name} must be a positive int, got {v!r}")
-        if not (isinstance(self.n_agents, (int, np.integer)) and self.n_agents >= 2):
-            raise ValueError(f"SMAWMConfig.n_agents must be an int >= 2, got {self.n_agents!r}")
+        for name in ("latent_dim", "message_dim", "obs_dim", "n_actions", "n_agents"):
+            least = 2 if name == "n_agents" else 1
+            _check(_ints([getattr(self, name)], least), f"SMAWMConfig.{name}",
+                   f"must be an int >= {least}, got {getattr(self, name)!r}")
         for name in ("hidden", "gnn_hidden"):
-            v = getattr(self, name)
-            if not all(isinstance(h, (int, np.integer)) and h >= 1 for h in v):
-                raise ValueError(f"SMAWMConfig.{name} must be a tuple of positive ints, got {v!r}")
-        if self.action_encoding not in ACTION_ENCODINGS:
-            raise ValueError(f"SMAWMConfig.action_encoding must be one of {ACTION_ENCODINGS}, "
-                             f"got {self.action_encoding!r}")
+            _check(_ints(getattr(self, name)), f"SMAWMConfig.{name}",
+                   f"must be a tuple of positive ints, got {getattr(self, name)!r}")
+        _check(self.action_encoding in ACTION_ENCODINGS, "SMAWMConfig.action_encoding",
+               f"must be one of {ACTION_ENCODINGS}, got {self.action_encoding!r}")
 
     @property
     def action_dim(self):
@@ -542,19 +460,26 @@ class SMAWMConfig:
         return 1 if self.action_encoding == "index" else self.n_actions
 
 
-# The three sizes the paper studies (Fig. 4), by parameter count.
+# The three sizes the paper studies (Fig. 4), by parameter count; our reading of 1850: the extra layer
+# goes into encoder and decoder.
 PAPER_CONFIGS = {1590: SMAWMConfig(), 1850: SMAWMConfig(hidden=(10, 10, 10)),
                  2110: SMAWMConfig(latent_dim=10)}
 
 
 def action_code(a, encoding, n_actions, dtype):
-    """Action ids (...) -> (..., A). "index": ONE number, the id scaled from 0..4 to
-    -1..1 (the range of the observations); "onehot": n_actions numbers. The WM
-    baseline encodes its actions with this too."""
+    """Action ids (...) -> (..., A): "index", the id scaled from 0..4 to -1..1; "onehot". Also the WM's."""
     if encoding == "index":
         centre = (n_actions - 1) / 2
         return ((a.astype(dtype) - centre) / centre)[..., None]
     return np.eye(n_actions, dtype=dtype)[a]
+
+
+def action_ids(code, encoding, n_actions):
+    """The inverse of action_code: (..., A) -> action ids (...). Exact for both codes."""
+    if encoding == "index":
+        centre = (n_actions - 1) / 2
+        return np.rint(code[..., 0] * centre + centre).astype(np.int64)
+    return code.argmax(-1)
 
 
 def encode_actions(actions, cfg, dtype):
@@ -565,75 +490,48 @@ def encode_actions(actions, cfg, dtype):
 
 def _check_obs(x, name, obs_dim, dtype, batch=None):
     x = np.asarray(x)
-    if x.ndim != 2 or x.shape[1] != obs_dim or (batch is not None and x.shape[0] != batch):
-        want = f"({batch if batch is not None else 'B'}, {obs_dim})"
-        raise ValueError(f"{name}: expected shape {want}, got {x.shape}")
-    if not np.issubdtype(x.dtype, np.number) or np.issubdtype(x.dtype, np.complexfloating):
-        raise ValueError(f"{name}: expected real numbers, got dtype {x.dtype}")
-    if not np.all(np.isfinite(x)):
-        raise ValueError(f"{name}: contains NaN or inf")
+    _check(x.ndim == 2 and x.shape[1] == obs_dim and batch in (None, x.shape[0]), name,
+           f"expected shape ({'B' if batch is None else batch}, {obs_dim}), got {x.shape}")
+    _check(np.issubdtype(x.dtype, np.number) and not np.issubdtype(x.dtype, np.complexfloating), name,
+           f"expected real numbers, got dtype {x.dtype}")
+    _check(np.all(np.isfinite(x)), name, "contains NaN or inf")
     return x.astype(dtype, copy=False)
 
 
 def _check_actions(a, name, shape, n_actions):
     a = np.asarray(a)
-    if a.shape != shape:
-        raise ValueError(f"{name}: expected shape {shape} (joint actions, world order), got {a.shape}")
-    if not np.issubdtype(a.dtype, np.integer):
-        raise ValueError(f"{name}: expected integer action ids, got dtype {a.dtype}")
-    if a.size and (a.min() < 0 or a.max() >= n_actions):
-        raise ValueError(f"{name}: action ids must be in 0..{n_actions - 1}, got {a.min()}..{a.max()}")
+    _check(a.shape == shape, name, f"expected shape {shape} (joint actions, world order), got {a.shape}")
+    _check(np.issubdtype(a.dtype, np.integer), name, f"expected integer action ids, got dtype {a.dtype}")
+    lo, hi = (a.min(), a.max()) if a.size else (0, 0)
+    _check(lo >= 0 and hi < n_actions, name, f"action ids must be in 0..{n_actions - 1}, got {lo}..{hi}")
     return a
 
 
-def smawm_encoder(cfg):
-    """o_t (obs_dim, B) -> s_t (K*D, B): obs_dim -> hidden... -> K*D"""
-    return MLP("enc", (cfg.obs_dim, *cfg.hidden, cfg.n_agents * cfg.latent_dim))
-
-
-def smawm_decoder(cfg):
-    """s (K*D, B) -> o_hat (obs_dim, B): K*D -> hidden... -> obs_dim"""
-    return MLP("dec", (cfg.n_agents * cfg.latent_dim, *cfg.hidden, cfg.obs_dim))
-
-
 class Autoencoder:
-    """SMAWM's encoder and decoder on their own, trained on reconstruction alone:
-
-        s_t = enc(o_t)  (K*D, B),    loss = MSE(o_t, dec(s_t))
-
-    A control for SMAWM: the same networks of the same sizes (an SMAWMConfig's obs_dim,
-    hidden, n_agents and latent_dim; its transition fields are unused), by default
-    encoder 425 + decoder 420 = 845 parameters, but no transition and no prediction
-    term. If the agent does as well on its features s_t (15 values) as on SMAWM's, the
-    GNN transition and the prediction loss did nothing for the agent.
-
-    SMAWM below is this class plus the transition; both share encode, decode, the
-    feature extractor and save / load. The encoder's initial weights equal those of an
-    SMAWM with the same seed (it draws first from the same generator).
-    model = Autoencoder(SMAWMConfig(), seed=0)      float32 for training
-    """
-    KIND = AE_KIND
+    """SMAWM's encoder and decoder alone (an SMAWMConfig's transition fields unused), trained on
+    s_t = enc(o_t) (K*D, B), loss = MSE(o_t, dec(s_t)): the control that shows what the transition and the
+    prediction term add. SMAWM is this class plus the transition; the same seed gives the same encoder."""
+    KIND = "smawm_ae"             # written into saved parameter files
     OBJECTIVE = "recon"           # recorded as history["objective"] by fit()
 
     def __init__(self, cfg=SMAWMConfig(), seed=0, dtype=np.float32):
-        if not isinstance(cfg, SMAWMConfig):
-            raise ValueError(f"cfg: expected an SMAWMConfig, got {type(cfg).__name__}")
-        self.cfg = cfg
+        _check(isinstance(cfg, SMAWMConfig), "cfg", f"expected an SMAWMConfig, got {type(cfg).__name__}")
+        self.cfg, self._cfgs = cfg, (cfg,)
         self.nets = self._networks(cfg)
         self.enc, self.dec = self.nets["encoder"], self.nets["decoder"]
         self.P = Params(merge_shapes(*(net.shapes() for net in self.nets.values())), dtype)
         rng = np.random.default_rng(seed)
         for net in self.nets.values():              # in this order: the init is part of the model
-            net.init(self.P, rng)                   # PyTorch's default Linear init
+            net.init(self.P, rng)
 
     @staticmethod
     def _networks(cfg):
-        return {"encoder": smawm_encoder(cfg), "decoder": smawm_decoder(cfg)}
-
-    # --- sizes ---------------------------------------------------------------------
+        KD = cfg.n_agents * cfg.latent_dim
+        return {"encoder": MLP("enc", (cfg.obs_dim, *cfg.hidden, KD)),       # o_t -> s_t
+                "decoder": MLP("dec", (KD, *cfg.hidden, cfg.obs_dim))}       # s -> o_hat
 
     def param_breakdown(self):
-        """{network: parameters, ..., "total": their sum}; here {"encoder": 425, "decoder": 420, "total": 845}"""
+        """{network: parameters, ..., "total": their sum}; default encoder 425 + decoder 420 = 845"""
         counts = {name: net.n_params() for name, net in self.nets.items()}
         counts["total"] = sum(counts.values())
         assert counts["total"] == self.P.flat.size
@@ -644,14 +542,11 @@ class Autoencoder:
 
     def _describe_parts(self):
         c, cfg = self.param_breakdown(), self.cfg
-        return (f"Autoencoder (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}; no transition): "
-                f"encoder {c['encoder']} + decoder {c['decoder']}")
-
-    # --- the loss, forward and backward ------------------------------------------
+        return (f"Autoencoder (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}; "
+                f"no transition): encoder {c['encoder']} + decoder {c['decoder']}")
 
     def _forward(self, obs, a=None, next_obs=None):
-        """MSE(o_t, dec(enc(o_t))) on checked columns obs (obs_dim, B). a and next_obs, which
-        the training loop passes to every model, are not used: there is no prediction.
+        """MSE(o_t, dec(enc(o_t))) on checked columns obs (obs_dim, B); a and next_obs are not used.
         -> (reconstruction term, prediction term = 0.0, cache)"""
         s, c_enc = self.enc.forward(self.P, obs)                     # (K*D, B)
         o_hat, c_dec = self.dec.forward(self.P, s)                   # (obs_dim, B)
@@ -659,19 +554,15 @@ class Autoencoder:
         return recon, 0.0, {"enc": c_enc, "dec": c_dec, "d_o_hat": d_o_hat}
 
     def _backward(self, cache):
-        """Add the gradient of the reconstruction loss into P.grad."""
         ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])   # (K*D, B)
         self.enc.backward(self.P, ds, cache["enc"])
 
     def _loss(self, obs, a=None, next_obs=None):
-        """Forward and backward on checked arrays; P.grad is overwritten.
-        -> (loss, reconstruction term, prediction term)"""
+        """Forward and backward on checked columns; P.grad is overwritten. -> (loss, recon, pred)"""
         self.P.zero_grad()
         recon, pred, cache = self._forward(obs, a, next_obs)
         self._backward(cache)
         return recon + pred, recon, pred
-
-    # --- public API ----------------------------------------------------------------
 
     def loss(self, obs):
         """obs (B, obs_dim) -> (MSE(o_t, dec(enc(o_t))), P.grad). Forward AND backward."""
@@ -685,10 +576,8 @@ class Autoencoder:
         return self.enc.forward(self.P, obs.T)[0].T
 
     def _check_state(self, s):
-        s = np.asarray(s)
-        KD = self.cfg.n_agents * self.cfg.latent_dim
-        if s.ndim != 2 or s.shape[1] != KD:
-            raise ValueError(f"s: expected shape (B, {KD}), got {s.shape}")
+        s, KD = np.asarray(s), self.cfg.n_agents * self.cfg.latent_dim
+        _check(s.ndim == 2 and s.shape[1] == KD, "s", f"expected shape (B, {KD}), got {s.shape}")
         return s.astype(self.P.dtype, copy=False)
 
     def decode(self, s):
@@ -696,78 +585,71 @@ class Autoencoder:
         return self.dec.forward(self.P, self._check_state(s).T)[0].T
 
     def _check_predict(self, obs0, actions):
-        """The arguments of predict: obs0 (B, obs_dim), joint actions (B, k, K) ids."""
-        obs0 = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype)
+        """obs0 (B, obs_dim), joint actions (B, k, K) ids."""
+        obs0, K = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype), self.cfg.n_agents
         actions = np.asarray(actions)
-        if actions.ndim != 3:
-            raise ValueError(f"actions: expected shape (B, k, {self.cfg.n_agents}), got {actions.shape}")
-        B, k = obs0.shape[0], actions.shape[1]
-        return obs0, _check_actions(actions, "actions", (B, k, self.cfg.n_agents), self.cfg.n_actions)
+        _check(actions.ndim == 3, "actions", f"expected shape (B, k, {K}), got {actions.shape}")
+        return obs0, _check_actions(actions, "actions", (len(obs0), actions.shape[1], K), self.cfg.n_actions)
 
     def predict(self, obs0, actions):
-        """"Nothing moves", seen through the autoencoder's own reconstruction: it has no
-        transition, so its prediction of every later observation is dec(enc(o_0)).
-        The actions are checked as SMAWM.predict checks them, then ignored.
-        obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
+        """Without a transition, every later observation is predicted as dec(enc(o_0)) ("nothing moves");
+        the actions are checked, then ignored. obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
         obs0, actions = self._check_predict(obs0, actions)
         o_hat = self.decode(self.encode(obs0))                       # (B, obs_dim)
         return np.repeat(o_hat[:, None], actions.shape[1], axis=1)   # (B, k, obs_dim)
 
     def feature_extractor(self):
-        """The frozen encoder as PPO's feature extractor (dim, reset, __call__, observe)."""
-        return SMAWMFeatures(self)
+        """The frozen encoder as PPO's (stateless) feature extractor: f = s_t."""
+        from ppo import StatelessFeatures        # here: ppo.py builds on this module
+        return StatelessFeatures(self.encode, self.cfg.n_agents * self.cfg.latent_dim)
 
-    # --- saving --------------------------------------------------------------------
+    @staticmethod
+    def _file_config(cfg):
+        return asdict(cfg)
 
     def save(self, path):
-        save_params(path, self.P, self.KIND, asdict(self.cfg))
+        save_params(path, self.P, self.KIND, self._file_config(*self._cfgs))
 
     @classmethod
     def load(cls, path, cfg=SMAWMConfig()):
         """A model from a file written by save(); refuses another kind, config or shapes."""
-        P = load_params(path, cls.KIND, asdict(cfg))
-        model = cls(cfg, dtype=P.dtype)
-        if list(P.shapes.items()) != list(model.P.shapes.items()):     # names, shapes AND their order
-            raise ValueError(f"{path}: parameter shapes {P.shapes} do not match the model's {model.P.shapes}")
+        return cls._load(path, cfg)
+
+    @classmethod
+    def _load(cls, path, *cfgs):
+        P = load_params(path, cls.KIND, cls._file_config(*cfgs))
+        model = cls(*cfgs, dtype=P.dtype)
+        _check(list(P.shapes.items()) == list(model.P.shapes.items()), path,      # names, shapes AND order
+               f"parameter shapes {P.shapes} do not match the model's {model.P.shapes}")
         model.P.flat[...] = P.flat
         return model
 
 
 class SMAWM(Autoencoder):
-    """The world model: the autoencoder above plus the GNN transition, trained on both
-    terms. param_breakdown() of the default config: {"encoder": 425, "edge": 370,
-    "node": 375, "decoder": 420, "total": 1590}.
-
-    model = SMAWM(SMAWMConfig(), seed=0)            float32 for training
-    model = SMAWM(cfg, seed=0, dtype=np.float64)    for gradient checks
-    """
-    KIND = SMAWM_KIND
+    """The world model: the autoencoder plus the GNN transition, trained on both terms. Default
+    param_breakdown(): encoder 425, edge 370, node 375, decoder 420, total 1590. float64 for grad checks."""
+    KIND = "smawm"
     OBJECTIVE = "joint"
 
     def __init__(self, cfg=SMAWMConfig(), seed=0, dtype=np.float32):
         super().__init__(cfg, seed, dtype)
         self.edge, self.node = self.nets["edge"], self.nets["node"]
-        # The graph, built once: pair p is the edge sender[p] -> receiver[p], every ordered
-        # pair i != j once, sorted by receiver (the K-1 edges into node j are adjacent).
+        # pair p is the edge sender[p] -> receiver[p]: every ordered pair i != j once, sorted by receiver
         K = cfg.n_agents
         self.receiver = np.repeat(np.arange(K), K - 1)                          # (P,)
         self.sender = np.array([i for j in range(K) for i in range(K) if i != j])  # (P,)
 
     @staticmethod
     def _networks(cfg):
-        D, M = cfg.latent_dim, cfg.message_dim
-        return {"encoder": smawm_encoder(cfg),
-                "edge": MLP("edge", (2 * D, *cfg.gnn_hidden, M)),
-                "node": MLP("node", (D + cfg.action_dim + M, *cfg.gnn_hidden, D)),
-                "decoder": smawm_decoder(cfg)}
+        D, M, ae = cfg.latent_dim, cfg.message_dim, Autoencoder._networks(cfg)
+        return {"encoder": ae["encoder"], "edge": MLP("edge", (2 * D, *cfg.gnn_hidden, M)),
+                "node": MLP("node", (D + cfg.action_dim + M, *cfg.gnn_hidden, D)), "decoder": ae["decoder"]}
 
     def _describe_parts(self):
         c, cfg = self.param_breakdown(), self.cfg
         return (f"SMAWM (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}, "
                 f"gnn {cfg.gnn_hidden}, actions {cfg.action_encoding}): encoder {c['encoder']} + "
                 f"edge {c['edge']} + node {c['node']} + decoder {c['decoder']}")
-
-    # --- the transition, forward and backward --------------------------------------
 
     def _nodes(self, s):
         """(K*D, B) -> nodes (D, K, B), a view (when s is contiguous): nodes[:, k] is agent k's s_k."""
@@ -780,14 +662,10 @@ class SMAWM(Autoencoder):
         return nodes.transpose(1, 0, 2).reshape(K * D, B)
 
     def _transition_forward(self, s, a):
-        """s (D, K, B), a (A, K, B) -> delta_s (D, K, B), cache
-
-            e_ij      = f_edge([s_i, s_j])                   every ordered pair i != j
-            delta_s_j = f_node([s_j, a_j, sum_{i != j} e_ij])
-        """
+        """s (D, K, B), a (A, K, B) -> delta_s (D, K, B), cache"""
         D, K, B = s.shape
         x_edge = np.concatenate([s[:, self.sender], s[:, self.receiver]])    # (2D, P, B) [s_i; s_j]
-        e, c_edge = self.edge.forward(self.P, x_edge.reshape(2 * D, -1))     # (M, P*B)
+        e, c_edge = self.edge.forward(self.P, x_edge.reshape(2 * D, -1))     # (M, P*B) e_ij
         messages = e.reshape(len(e), K, K - 1, B).sum(axis=2)                 # (M, K, B) sum_{i != j} e_ij
         x_node = np.concatenate([s, a, messages])                            # (D + A + M, K, B)
         delta_s, c_node = self.node.forward(self.P, x_node.reshape(len(x_node), -1))   # (D, K*B)
@@ -811,8 +689,7 @@ class SMAWM(Autoencoder):
         return s + self._flat(delta_s), cache
 
     def _forward(self, obs, a, next_obs):
-        """The joint loss on checked columns: obs, next_obs (obs_dim, B), a (A, K, B).
-        -> (reconstruction term, prediction term, cache)"""
+        """The joint loss on checked columns obs, next_obs (obs_dim, B), a (A, K, B). -> recon, pred, cache"""
         s, c_enc = self.enc.forward(self.P, obs)                     # (K*D, B)
         s_next, c_tr = self._step(s, a)                              # (K*D, B)
         o_hat, c_dec = self.dec.forward(self.P, s)                   # (obs_dim, B)
@@ -824,12 +701,10 @@ class SMAWM(Autoencoder):
         return recon, pred, cache
 
     def _backward(self, cache, extra_ds=None):
-        """Add the gradient of the joint loss into P.grad. extra_ds (K*D, B): a gradient
-        on s_t from a further head (the opponent model), added before the encoder."""
+        """Add the joint loss's gradient into P.grad; extra_ds (K*D, B): one on s_t from a further head."""
         ds_next = self.dec.backward(self.P, cache["d_o_next_hat"], cache["dec_next"])   # (K*D, B)
         ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])                  # (K*D, B)
-        # s_t reaches the loss three ways: decoded directly, through s_{t+1} = s_t + ...,
-        # and through delta_s = T(s_t, a_t).
+        # s_t reaches the loss three ways: decoded, through s_{t+1} = s_t + ..., and through T(s_t, a_t)
         ds += ds_next + self._flat(self._transition_backward(self._nodes(ds_next), cache["tr"]))
         if extra_ds is not None:
             ds += extra_ds
@@ -838,96 +713,65 @@ class SMAWM(Autoencoder):
     def _check_batch(self, obs, actions, next_obs=None):
         cfg = self.cfg
         obs = _check_obs(obs, "obs", cfg.obs_dim, self.P.dtype)
-        B = obs.shape[0]
-        actions = _check_actions(actions, "actions", (B, cfg.n_agents), cfg.n_actions)
+        actions = _check_actions(actions, "actions", (len(obs), cfg.n_agents), cfg.n_actions)
         if next_obs is not None:
-            next_obs = _check_obs(next_obs, "next_obs", cfg.obs_dim, self.P.dtype, batch=B).T
+            next_obs = _check_obs(next_obs, "next_obs", cfg.obs_dim, self.P.dtype, batch=len(obs)).T
         return obs.T, encode_actions(actions, cfg, self.P.dtype), next_obs      # columns
-
-    # --- public API ----------------------------------------------------------------
 
     def loss(self, obs, actions, next_obs):
         """obs (B, obs_dim), actions (B, K) ints, next_obs (B, obs_dim) -> (loss, P.grad).
         Forward AND backward: P.grad holds the gradient afterwards; `self.terms` the two parts."""
-        obs, a, next_obs = self._check_batch(obs, actions, next_obs)
-        total, recon, pred = self._loss(obs, a, next_obs)
+        total, recon, pred = self._loss(*self._check_batch(obs, actions, next_obs))
         self.terms = {"recon": recon, "pred": pred}
         return total, self.P.grad
 
     def transition(self, s, actions):
         """s (B, K*D), actions (B, K) ints -> s_{t+1} = s + delta_s, (B, K*D)"""
         s = self._check_state(s)
-        actions = _check_actions(actions, "actions", (s.shape[0], self.cfg.n_agents), self.cfg.n_actions)
+        actions = _check_actions(actions, "actions", (len(s), self.cfg.n_agents), self.cfg.n_actions)
         return self._step(s.T, encode_actions(actions, self.cfg, self.P.dtype))[0].T
 
     def predict(self, obs0, actions):
-        """Open-loop rollout in latent space: encode o_0 once, step the transition with
-        each joint action, decode every step. obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
+        """Open-loop rollout: encode o_0 once, step with each joint action, decode every step.
+        obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
         obs0, actions = self._check_predict(obs0, actions)
         B, k = actions.shape[:2]
         s = self.enc.forward(self.P, obs0.T)[0]                      # (K*D, B)
         o_hat = np.empty((B, k, self.cfg.obs_dim), self.P.dtype)
-        for t in range(k):                                           # a loop over time steps
+        for t in range(k):
             s, _ = self._step(s, encode_actions(actions[:, t], self.cfg, self.P.dtype))
             o_hat[:, t] = self.dec.forward(self.P, s)[0].T
         return o_hat
 
 
-# ----------------------------------------------------------------------------------
-# The opponent model: SMAWM that also predicts the other agents' actions
-# ----------------------------------------------------------------------------------
-# The paper's SMAWM needs every agent's action to step forward, so it cannot be rolled
-# out by a learner who only knows its own. The opponent model closes that gap: an MLP
-# over the agent-factored state, a_hat_{2:K} = f(s_t), a categorical over each other
-# agent's 5 actions, trained with SMAWM by cross-entropy. The transition then takes the
-# learner's action and, for every other agent, the model's expected one-hot (the mean
-# of the action code under the predicted distribution), a sample, or "none".
+# --- The opponent model: SMAWM that also predicts the other agents' actions ---
+# SMAWM needs every agent's action to step, so a learner who knows only its own cannot roll it out. The
+# head a_hat_{2:K} = f(s_t), a categorical over each other agent's actions trained with SMAWM by
+# cross-entropy, fills in the others: their expected action code under it, a sample, or "none".
 
-OPPONENT_KIND = "smawm_opponent"
 OTHERS_MODES = ("expected", "sample", "none")
 
 
 @dataclass(frozen=True)
 class OpponentConfig:
-    """The opponent head and its weight in the joint loss
-    recon + pred + weight * CE(f(s_t), a_t of the other agents).
-    Measured on the expert dataset (1000 episodes, 7 epochs, held-out episodes):
-    weight 0.1 / hidden (16,) leaves the head at 0.41 / 0.30 accuracy (adversary /
-    agent_1); weight 1.0 / (32,) reaches 0.43 / 0.81 (the eps-greedy bound is ~0.84)
-    with the world model's validation loss no worse (0.073 against 0.075 alone).
-    learner: the learner's index in world order (agent_0 = 1); the others are every
-    other agent."""
+    """The opponent head and its weight in the loss recon + pred + weight * CE(f(s_t), the others' a_t);
+    learner: the learner's index in world order (agent_0 = 1), the others are every other agent."""
     hidden: tuple = (32,)
     weight: float = 1.0
     learner: int = 1
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(self.hidden))
-        if not all(isinstance(h, (int, np.integer)) and h >= 1 for h in self.hidden):
-            raise ValueError(f"OpponentConfig.hidden must be a tuple of positive ints, got {self.hidden!r}")
-        if not (np.isfinite(self.weight) and self.weight >= 0):
-            raise ValueError(f"OpponentConfig.weight must be a finite number >= 0, got {self.weight!r}")
-        if not (isinstance(self.learner, (int, np.integer)) and self.learner >= 0):
-            raise ValueError(f"OpponentConfig.learner must be an int >= 0, got {self.learner!r}")
-
-
-def action_ids(code, encoding, n_actions):
-    """The inverse of action_code: (..., A) -> action ids (...). Exact for both codes."""
-    if encoding == "index":
-        centre = (n_actions - 1) / 2
-        return np.rint(code[..., 0] * centre + centre).astype(np.int64)
-    return code.argmax(-1)
+        _check(_ints(self.hidden), "OpponentConfig.hidden", f"must be positive ints, got {self.hidden!r}")
+        _check(np.isfinite(self.weight) and self.weight >= 0, "OpponentConfig.weight",
+               f"must be a finite number >= 0, got {self.weight!r}")
+        _check(_ints([self.learner], 0), "OpponentConfig.learner", f"must be an int >= 0, got {self.learner}")
 
 
 def log_softmax(logits):
     """logits (C, ...) -> log-probabilities over axis 0; the shift by the max makes exp safe."""
     z = logits - logits.max(axis=0)
     return z - np.log(np.exp(z).sum(axis=0))
-
-
-def softmax(logits):
-    """logits (C, ...) -> probabilities (C, ...) over axis 0."""
-    return np.exp(log_softmax(logits))
 
 
 def cross_entropy(logits, targets):
@@ -941,22 +785,18 @@ def cross_entropy(logits, targets):
 
 
 class SMAWMOpponent(SMAWM):
-    """SMAWM plus the opponent head `opp`: s_t (B, K*D) -> logits (B, K-1, n_actions).
-
-    The world-model networks are initialized exactly as SMAWM(cfg, seed) would be; the
-    head draws its init from its own generator (seed, 1). self.others: the world-order
-    indices the head predicts.
-    """
-    KIND = OPPONENT_KIND
+    """SMAWM plus the opponent head `opp`: s_t (B, K*D) -> logits (B, K-1, n_actions). The world model is
+    initialized as SMAWM(cfg, seed); the head from its own generator (seed, 1). self.others: world-order
+    indices of the agents the head predicts."""
+    KIND = "smawm_opponent"
 
     def __init__(self, cfg=SMAWMConfig(), ocfg=OpponentConfig(), seed=0, dtype=np.float32):
-        if not isinstance(ocfg, OpponentConfig):
-            raise ValueError(f"ocfg: expected an OpponentConfig, got {type(ocfg).__name__}")
+        _check(isinstance(ocfg, OpponentConfig), "ocfg",
+               f"expected an OpponentConfig, got {type(ocfg).__name__}")
         super().__init__(cfg, seed=seed, dtype=dtype)
         K = cfg.n_agents
-        if ocfg.learner >= K:
-            raise ValueError(f"OpponentConfig.learner must be < n_agents={K}, got {ocfg.learner}")
-        self.ocfg = ocfg
+        _check(ocfg.learner < K, "OpponentConfig.learner", f"must be < n_agents={K}, got {ocfg.learner}")
+        self.ocfg, self._cfgs = ocfg, (cfg, ocfg)
         self.others = np.array([k for k in range(K) if k != ocfg.learner])     # (K-1,)
         self.opp = MLP("opp", (K * cfg.latent_dim, *ocfg.hidden, (K - 1) * cfg.n_actions))
         base = self.P
@@ -966,12 +806,18 @@ class SMAWMOpponent(SMAWM):
         self.opp.init(self.P, np.random.default_rng([seed, 1]))
         self.nets["opponent"] = self.opp
 
+    @staticmethod
+    def _file_config(cfg, ocfg):
+        return {"smawm": asdict(cfg), "opponent": asdict(ocfg)}
+
+    @classmethod
+    def load(cls, path, cfg=SMAWMConfig(), ocfg=OpponentConfig()):
+        return cls._load(path, cfg, ocfg)
+
     def describe(self):
         c = self.param_breakdown()
         return (f"{self._describe_parts()} = {c['total'] - c['opponent']} + opponent head {c['opponent']} "
                 f"(weight {self.ocfg.weight}) = {c['total']} parameters")
-
-    # --- the joint loss -------------------------------------------------------------
 
     def _opp_forward(self, s):
         """s (K*D, B) -> logits (C, K-1, B), cache"""
@@ -979,8 +825,8 @@ class SMAWMOpponent(SMAWM):
         return logits.reshape(len(self.others), self.cfg.n_actions, -1).transpose(1, 0, 2), cache
 
     def _forward(self, obs, a, next_obs):
-        """As SMAWM._forward; the cross-entropy term is left in self._ce (evaluate() and
-        the best-epoch choice keep seeing the world model's two MSEs)."""
+        """As SMAWM._forward; the cross-entropy is left in self._ce, so evaluate() and the best-epoch
+        choice keep seeing the world model's two MSEs."""
         recon, pred, cache = super()._forward(obs, a, next_obs)
         logits, cache["opp"] = self._opp_forward(cache["s"])              # (C, K-1, B)
         code = a[:, self.others].transpose(1, 2, 0)                       # (K-1, B, A)
@@ -999,51 +845,43 @@ class SMAWMOpponent(SMAWM):
         return recon + pred + w * self._ce, recon, pred
 
     def loss(self, obs, actions, next_obs):
-        """As SMAWM.loss, with the opponent term: loss = recon + pred + weight * CE;
-        self.terms["opponent"] is the CE."""
+        """As SMAWM.loss, with loss = recon + pred + weight * CE; self.terms["opponent"] is the CE."""
         total, grad = super().loss(obs, actions, next_obs)
         self.terms["opponent"] = self._ce
         return total, grad
 
-    # --- predicting the others ----------------------------------------------------
-
     def opponent_probs(self, s):
         """s (B, K*D) -> (B, K-1, n_actions): the predicted action distribution of each other agent"""
         logits, _ = self._opp_forward(self._check_state(s).T)            # (C, K-1, B)
-        return softmax(logits).transpose(2, 1, 0)
+        return np.exp(log_softmax(logits)).transpose(2, 1, 0)
 
     def predict_actions(self, obs):
         """obs (B, obs_dim) -> the most likely action of each other agent (B, K-1)"""
         return self.opponent_probs(self.encode(obs)).argmax(-1)
 
     def _joint_code(self, s, learner_action, others, rng):
-        """The transition's action input (A, K, B) from s (B, K*D), the learner's action
-        ids (B,) and the others' predicted (or "none") actions."""
+        """The transition's action input (A, K, B) from s (B, K*D), the learner's action ids (B,) and the
+        others' predicted (or "none") actions."""
         cfg, B = self.cfg, len(s)
-        if others not in OTHERS_MODES:
-            raise ValueError(f"others: expected one of {OTHERS_MODES}, got {others!r}")
-        code = np.empty((cfg.n_agents, B, cfg.action_dim), self.P.dtype)     # agent by agent; returned (A, K, B)
-        code[self.ocfg.learner] = action_code(learner_action, cfg.action_encoding, cfg.n_actions, self.P.dtype)
+        code_of = lambda a: action_code(a, cfg.action_encoding, cfg.n_actions, self.P.dtype)
+        _check(others in OTHERS_MODES, "others", f"expected one of {OTHERS_MODES}, got {others!r}")
+        code = np.empty((cfg.n_agents, B, cfg.action_dim), self.P.dtype)     # (K, B, A), agent by agent
+        code[self.ocfg.learner] = code_of(learner_action)
+        p = None if others == "none" else self.opponent_probs(s).transpose(1, 0, 2)   # (K-1, B, C)
         if others == "none":
-            code[self.others] = action_code(np.zeros(B, np.int64), cfg.action_encoding, cfg.n_actions,
-                                            self.P.dtype)
-            return code.transpose(2, 0, 1)
-        p = self.opponent_probs(s).transpose(1, 0, 2)                     # (K-1, B, C)
-        if others == "sample":
-            if not isinstance(rng, np.random.Generator):
-                raise ValueError("rng: others='sample' needs an np.random.Generator")
+            code[self.others] = code_of(np.zeros(B, np.int64))
+        elif others == "sample":
+            _check(isinstance(rng, np.random.Generator), "rng", "others='sample' needs a np.random.Generator")
             u = rng.random(p.shape[:2])[..., None]                          # (K-1, B, 1)
             a = np.minimum((p.cumsum(-1) < u).sum(-1), cfg.n_actions - 1)   # inverse-CDF draw
-            code[self.others] = action_code(a, cfg.action_encoding, cfg.n_actions, self.P.dtype)
-        else:      # expected one-hot, pushed through the (linear) action code
-            table = action_code(np.arange(cfg.n_actions), cfg.action_encoding, cfg.n_actions, self.P.dtype)
-            code[self.others] = p @ table                                   # (K-1, B, A)
+            code[self.others] = code_of(a)
+        else:      # the expected one-hot, pushed through the (linear) action code
+            code[self.others] = p @ code_of(np.arange(cfg.n_actions))       # (K-1, B, A)
         return code.transpose(2, 0, 1)                                      # (A, K, B)
 
     def transition_learner(self, s, learner_action, others="expected", rng=None):
-        """One step knowing only the learner's action: s (B, K*D), learner_action (B,) ints
-        -> s_{t+1} (B, K*D); the others' actions from the opponent model (others="expected"
-        or "sample", with rng) or held at "none"."""
+        """One step knowing only the learner's action: s (B, K*D), learner_action (B,) ints -> s_{t+1}
+        (B, K*D); the others' actions "expected" or "sample"d (with rng) from the head, or held at "none"."""
         s = self._check_state(s)
         learner_action = _check_actions(learner_action, "learner_action", (len(s),), self.cfg.n_actions)
         return self._step(s.T, self._joint_code(s, learner_action, others, rng))[0].T
@@ -1051,83 +889,45 @@ class SMAWMOpponent(SMAWM):
     def _check_rollout(self, obs0, learner_actions):
         obs0 = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype)
         learner_actions = np.asarray(learner_actions)
-        if learner_actions.ndim != 2 or learner_actions.shape[0] != len(obs0):
-            raise ValueError(f"learner_actions: expected shape ({len(obs0)}, k), got {learner_actions.shape}")
+        _check(learner_actions.ndim == 2 and learner_actions.shape[0] == len(obs0), "learner_actions",
+               f"expected shape ({len(obs0)}, k), got {learner_actions.shape}")
         return obs0, learner_actions
 
     def predict_learner(self, obs0, learner_actions, others="expected", rng=None):
-        """Open-loop rollout from the learner's actions alone: obs0 (B, obs_dim),
-        learner_actions (B, k) -> predicted observations (B, k, obs_dim)"""
+        """Open-loop rollout from the learner's actions alone: obs0 (B, obs_dim), learner_actions (B, k)
+        -> predicted observations (B, k, obs_dim)"""
         obs0, learner_actions = self._check_rollout(obs0, learner_actions)
         B, k = learner_actions.shape
         if k == 0:
             return np.zeros((B, 0, self.cfg.obs_dim), self.P.dtype)
         s, states = self.encode(obs0), []
-        for t in range(k):                                               # a loop over time steps
+        for t in range(k):
             s = self.transition_learner(s, learner_actions[:, t], others, rng)
             states.append(s)
         return self.decode(np.concatenate(states)).reshape(k, B, -1).transpose(1, 0, 2)
 
     def predicted_actions(self, obs0, learner_actions):
-        """The joint actions the model expects along its own learner-only rollout (others
-        "expected"): obs0 (B, obs_dim), learner_actions (B, k) -> (B, k, K) action ids,
-        the learner's as given and every other agent's most likely action at each
-        predicted s_t. Fed to any world model's predict (SMAWM's, WM's), they put it
-        under one condition: the others' actions predicted from the state, not given."""
+        """The joint actions (B, k, K) along the model's own rollout (others "expected"): the learner's as
+        given, every other agent's most likely one at each predicted s_t; fed to any world model's predict,
+        they put it under one condition: the others' actions predicted from the state, not given."""
         obs0, learner_actions = self._check_rollout(obs0, learner_actions)
         B, k = learner_actions.shape
         joint = np.empty((B, k, self.cfg.n_agents), np.int64)
         joint[:, :, self.ocfg.learner] = learner_actions
         s = self.encode(obs0)
-        for t in range(k):                                               # a loop over time steps
+        for t in range(k):
             joint[:, t, self.others] = self.opponent_probs(s).argmax(-1)
             s = self.transition_learner(s, learner_actions[:, t], "expected")
         return joint
 
-    # --- saving ------------------------------------------------------------------
 
-    def save(self, path):
-        save_params(path, self.P, OPPONENT_KIND, {"smawm": asdict(self.cfg), "opponent": asdict(self.ocfg)})
-
-    @classmethod
-    def load(cls, path, cfg=SMAWMConfig(), ocfg=OpponentConfig()):
-        P = load_params(path, OPPONENT_KIND, {"smawm": asdict(cfg), "opponent": asdict(ocfg)})
-        model = cls(cfg, ocfg, dtype=P.dtype)
-        if list(P.shapes.items()) != list(model.P.shapes.items()):
-            raise ValueError(f"{path}: parameter shapes {P.shapes} do not match the model's {model.P.shapes}")
-        model.P.flat[...] = P.flat
-        return model
-
-
-class SMAWMFeatures:
-    """PPO's feature-extractor protocol over a frozen SMAWM (or Autoencoder): the
-    encoder output s_t. The encoder has no memory, so reset() and observe() do nothing."""
-
-    def __init__(self, model):
-        self.model = model
-        self.dim = model.cfg.n_agents * model.cfg.latent_dim
-
-    def reset(self, mask=None):
-        pass
-
-    def __call__(self, obs):
-        """obs (B, obs_dim) -> (B, dim) float32"""
-        return np.asarray(self.model.encode(obs), dtype=np.float32)
-
-    def observe(self, joint_action):
-        pass
-
-
-# ----------------------------------------------------------------------------------
-# Training
-# ----------------------------------------------------------------------------------
+# --- Training ---
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """How one SMAWM (or Autoencoder) is trained: minibatch Adam for a FIXED number of epochs, keeping
-    the parameters of the epoch with the lowest validation loss. Training runs in
-    float32. The validation split is by episode, never by transition."""
-    epochs: int = 7                # measured: ~4.8 s for 1000 x 100 transitions on one core
+    """How one SMAWM (or Autoencoder) is trained: minibatch Adam in float32 for a FIXED number of epochs,
+    keeping the epoch of lowest validation loss; the validation split is by episode."""
+    epochs: int = 7
     batch_size: int = 256
     lr: float = 3e-3
     lr_final: float = 3e-4         # lr decays geometrically from lr to lr_final over training (lr_at)
@@ -1137,16 +937,15 @@ class TrainConfig:
     keep_best: bool = True         # restore the best-validation epoch at the end
 
     def __post_init__(self):
-        if not (isinstance(self.epochs, (int, np.integer)) and self.epochs >= 1):
-            raise ValueError(f"TrainConfig.epochs must be a positive int, got {self.epochs!r}")
-        if not (isinstance(self.batch_size, (int, np.integer)) and self.batch_size >= 1):
-            raise ValueError(f"TrainConfig.batch_size must be a positive int, got {self.batch_size!r}")
-        if not (self.lr > 0 and self.lr_final > 0):
-            raise ValueError(f"TrainConfig.lr and lr_final must be > 0, got {self.lr}, {self.lr_final}")
-        if not 0 <= self.val_fraction < 1:
-            raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
-        if self.max_grad_norm < 0:
-            raise ValueError(f"TrainConfig.max_grad_norm must be >= 0, got {self.max_grad_norm}")
+        for name in ("epochs", "batch_size"):
+            v = getattr(self, name)
+            _check(_ints([v]), f"TrainConfig.{name}", f"must be a positive int, got {v!r}")
+        _check(self.lr > 0 and self.lr_final > 0, "TrainConfig.lr and lr_final",
+               f"must be > 0, got {self.lr}, {self.lr_final}")
+        _check(0 <= self.val_fraction < 1, "TrainConfig.val_fraction",
+               f"must be in [0, 1), got {self.val_fraction}")
+        _check(self.max_grad_norm >= 0, "TrainConfig.max_grad_norm",
+               f"must be >= 0, got {self.max_grad_norm}")
 
     def lr_at(self, progress):
         """The one schedule of every model: geometric from lr (progress 0) to lr_final (progress 1)."""
@@ -1154,34 +953,29 @@ class TrainConfig:
 
 
 def _dataset_arrays(data, obs_dim=10):
-    """A dataset dict from envs.make_dataset (or a tuple (obs, actions, next_obs)) ->
-    the learner's obs, the joint actions and next obs, leading axes untouched.
-    A 28-value joint observation is cut down to agent_0's 10 values (LEARNER_COLS)."""
+    """A dataset dict of envs.make_dataset, or a tuple (obs, actions, next_obs) -> the learner's obs (a
+    28-value joint observation cut to LEARNER_COLS), the joint actions and next obs, leading axes kept."""
     if isinstance(data, dict):
         missing = [k for k in ("obs", "actions", "next_obs") if k not in data]
-        if missing:
-            raise ValueError(f"data: the dataset dict lacks {missing}")
-        obs, actions, next_obs = data["obs"], data["actions"], data["next_obs"]
-    elif isinstance(data, (tuple, list)) and len(data) == 3:
-        obs, actions, next_obs = data
-    else:
-        raise ValueError("data: expected a dataset dict (obs, actions, next_obs) or a tuple "
-                         f"(obs, actions, next_obs), got {type(data).__name__}")
-    obs, actions, next_obs = np.asarray(obs), np.asarray(actions), np.asarray(next_obs)
+        _check(not missing, "data", f"the dataset dict lacks {missing}")
+        data = data["obs"], data["actions"], data["next_obs"]
+    _check(isinstance(data, (tuple, list)) and len(data) == 3, "data", "expected a dataset dict (obs, "
+           f"actions, next_obs) or a tuple (obs, actions, next_obs), got {type(data).__name__}")
+    obs, actions, next_obs = (np.asarray(x) for x in data)
     if obs.shape[-1] == 28 and obs_dim == 10:
         obs, next_obs = obs[..., LEARNER_COLS], next_obs[..., LEARNER_COLS]
-    if obs.shape != next_obs.shape or obs.shape[-1] != obs_dim or obs.shape[:-1] != actions.shape[:-1]:
-        raise ValueError(f"data: expected obs and next_obs (..., {obs_dim}) (or the 28-value joint "
-                         f"observation) and actions (..., K) with the same leading axes; got obs "
-                         f"{obs.shape}, actions {actions.shape}, next_obs {next_obs.shape}")
+    _check(obs.shape == next_obs.shape and obs.shape[-1] == obs_dim and obs.shape[:-1] == actions.shape[:-1],
+           "data", f"expected obs and next_obs (..., {obs_dim}) (or the 28-value joint observation) and "
+           f"actions (..., K) with the same leading axes; got obs {obs.shape}, actions {actions.shape}, "
+           f"next_obs {next_obs.shape}")
     return obs, actions, next_obs
 
 
 def transitions(data, obs_dim=10):
-    """Flatten a dataset to transitions: -> obs (N, obs_dim) float32, actions (N, K) int64,
-    next_obs (N, obs_dim) float32."""
+    """A dataset -> transitions: obs (N, obs_dim) float32, actions (N, K) int64, next_obs (N, obs_dim)"""
     obs, actions, next_obs = _dataset_arrays(data, obs_dim)
-    return (obs.reshape(-1, obs_dim).astype(np.float32), actions.reshape(-1, actions.shape[-1]).astype(np.int64),
+    return (obs.reshape(-1, obs_dim).astype(np.float32),
+            actions.reshape(-1, actions.shape[-1]).astype(np.int64),
             next_obs.reshape(-1, obs_dim).astype(np.float32))
 
 
@@ -1190,15 +984,14 @@ def split_episodes(n_episodes, val_fraction, rng):
     n_val = int(round(val_fraction * n_episodes))
     if val_fraction > 0:
         n_val = max(n_val, 1)
-        if n_val >= n_episodes:
-            raise ValueError(f"val_fraction={val_fraction} leaves no training episodes out of {n_episodes}")
+        _check(n_val < n_episodes, "val_fraction",
+               f"{val_fraction} leaves no training episodes out of {n_episodes}")
     perm = rng.permutation(n_episodes)
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
 class _Batches:
-    """Transitions stored as columns, as the models take them: obs (obs_dim, N), the
-    actions encoded (A, K, N), next_obs (obs_dim, N)."""
+    """Transitions as the models take them: obs (obs_dim, N), the actions encoded (A, K, N), next_obs."""
 
     def __init__(self, obs, actions, next_obs, cfg, dtype):
         self.n = len(obs)
@@ -1210,15 +1003,12 @@ class _Batches:
         """-> obs (obs_dim, b), a (A, K, b), next_obs (obs_dim, b)"""
         return self.obs_cols[:, idx], self.a_cols[:, :, idx], self.next_cols[:, idx]
 
-    def chunks(self, size):
-        for start in range(0, self.n, size):
-            yield self.get(slice(start, start + size))
-
 
 def evaluate(model, batches, chunk=8192):
     """Mean loss terms over a _Batches set (forward only). -> (total, recon, pred)"""
     recon = pred = 0.0
-    for obs, a, next_obs in batches.chunks(chunk):
+    for start in range(0, batches.n, chunk):
+        obs, a, next_obs = batches.get(slice(start, start + chunk))
         r, p, _ = model._forward(obs, a, next_obs)
         recon += r * obs.shape[1]
         pred += p * obs.shape[1]
@@ -1227,9 +1017,8 @@ def evaluate(model, batches, chunk=8192):
 
 
 def trivial_predictors(train, val):
-    """Validation losses of models that learn nothing: predict the training mean
-    observation for o_t and o_{t+1} (both terms, and o_t alone: the autoencoder's
-    yardstick); predict o_{t+1} = o_t ("nothing moves")."""
+    """Validation losses of models that learn nothing: the training mean observation for o_t and o_{t+1}
+    (both terms, and o_t alone: the autoencoder's yardstick); o_{t+1} = o_t ("nothing moves")."""
     mean_obs = train.obs_cols.mean(axis=1, keepdims=True, dtype=np.float64)       # (obs_dim, 1)
     mean_recon = float(((val.obs_cols - mean_obs) ** 2).mean())
     mean_pred = float(((val.next_cols - mean_obs) ** 2).mean())
@@ -1239,49 +1028,44 @@ def trivial_predictors(train, val):
 
 
 def _model_seed(tcfg, model_seed):
-    if not isinstance(tcfg, TrainConfig):
-        raise ValueError(f"tcfg: expected a TrainConfig, got {type(tcfg).__name__}")
+    _check(isinstance(tcfg, TrainConfig), "tcfg", f"expected a TrainConfig, got {type(tcfg).__name__}")
     return tcfg.seed if model_seed is None else model_seed
 
 
 def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="smawm", model_seed=None,
                 opponent=None):
-    """Train one SMAWM on a dataset (see fit). The model is initialized with model_seed
-    (default tcfg.seed). opponent: None (the paper's SMAWM) or an OpponentConfig, to
-    train an SMAWMOpponent jointly (its cross-entropy term is in train_loss; val_loss,
-    which picks the best epoch, stays the world model's two MSEs). -> (model, history)"""
+    """Train one SMAWM (see fit), initialized with model_seed (default tcfg.seed); opponent: an
+    OpponentConfig trains an SMAWMOpponent (its CE is in train_loss, not in val_loss). -> (model, history)"""
     seed = _model_seed(tcfg, model_seed)
     model = SMAWM(cfg, seed=seed) if opponent is None else SMAWMOpponent(cfg, opponent, seed=seed)
     return fit(model, data, tcfg, verbose, run_name)
 
 
-def train_autoencoder(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="ae", model_seed=None):
-    """Train the Autoencoder control (SMAWM's encoder and decoder of config cfg, on
-    reconstruction alone) exactly as train_smawm trains SMAWM: the same loop, split,
-    schedule and best-epoch choice. In its history train_pred and val_pred are 0 and
-    val_loss = val_recon. -> (model, history)"""
+def train_autoencoder(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="ae",
+                      model_seed=None):
+    """Train the Autoencoder control exactly as train_smawm trains SMAWM; its train_pred and val_pred are
+    0 and val_loss = val_recon. -> (model, history)"""
     return fit(Autoencoder(cfg, seed=_model_seed(tcfg, model_seed)), data, tcfg, verbose, run_name)
 
 
 def split_batches(cfg, data, val_fraction, rng):
-    """A dataset (see _dataset_arrays: episode-major (E, T, .) arrays), checked and split
-    into training and validation EPISODES. -> (train _Batches, val _Batches or None)"""
+    """A dataset of episode-major (E, T, .) arrays, checked and split into training and validation
+    EPISODES. -> (train _Batches, val _Batches or None)"""
     obs, actions, next_obs = _dataset_arrays(data, cfg.obs_dim)
-    if obs.ndim != 3:
-        raise ValueError(f"data: expected episode-major arrays (E, T, .) to split by episode, got obs {obs.shape}")
+    _check(obs.ndim == 3, "data", f"expected episode-major arrays (E, T, .) to split, got obs {obs.shape}")
     E, T = obs.shape[:2]
     _check_obs(obs.reshape(-1, cfg.obs_dim), "data obs", cfg.obs_dim, np.float32)
     _check_obs(next_obs.reshape(-1, cfg.obs_dim), "data next_obs", cfg.obs_dim, np.float32)
     _check_actions(actions, "data actions", (E, T, cfg.n_agents), cfg.n_actions)
     train_ep, val_ep = split_episodes(E, val_fraction, rng)
     flat = lambda x, ep: x[ep].reshape(len(ep) * T, -1)
-    batches = lambda ep: _Batches(flat(obs, ep), flat(actions, ep), flat(next_obs, ep), cfg, np.float32)
+    batches = lambda ep: _Batches(*(flat(x, ep) for x in (obs, actions, next_obs)), cfg, np.float32)
     return batches(train_ep), (batches(val_ep) if len(val_ep) else None)
 
 
 def train_epoch(model, train, opt, n_steps, tcfg, rng, step, run_name):
-    """One pass over the shuffled training set, one Adam step per minibatch at the
-    learning rate tcfg.lr_at(step / n_steps). -> (mean (loss, recon, pred) over the epoch, step)"""
+    """One pass over the shuffled training set, one Adam step per minibatch at the learning rate
+    tcfg.lr_at(step / n_steps). -> (mean (loss, recon, pred) over the epoch, step)"""
     what = type(model).__name__
     sums = np.zeros(3)
     perm = rng.permutation(train.n)
@@ -1301,18 +1085,11 @@ def train_epoch(model, train, opt, n_steps, tcfg, rng, step, run_name):
 
 
 def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
-    """Train a freshly built model (SMAWM, SMAWMOpponent or Autoencoder) in place on a
-    dataset (see _dataset_arrays: episode-major (E, T, .) arrays, split into training
-    and validation EPISODES), keeping the best-validation epoch. -> (model, history)
-
-    history: per epoch "train_loss", "train_recon", "train_pred" (means over the epoch's
-    minibatches), "val_loss", "val_recon", "val_pred", "lr", "time" (seconds since start);
-    and "best_epoch" (1-based), "baselines" (validation losses of the no-learning
-    predictors), "n_train" / "n_val" (transitions), "param_breakdown", "objective"
-    ("joint": recon + pred; "recon": the autoencoder's, whose pred terms are 0).
-    """
-    if not isinstance(tcfg, TrainConfig):
-        raise ValueError(f"tcfg: expected a TrainConfig, got {type(tcfg).__name__}")
+    """Train a fresh SMAWM, SMAWMOpponent or Autoencoder in place on a dataset (see split_batches),
+    keeping the best-validation epoch if tcfg.keep_best. -> (model, history): per epoch train_loss,
+    train_recon, train_pred (minibatch means), val_loss, val_recon, val_pred, lr, time (s); and best_epoch
+    (1-based), baselines (the no-learning predictors), n_train, n_val, param_breakdown, objective."""
+    _check(isinstance(tcfg, TrainConfig), "tcfg", f"expected a TrainConfig, got {type(tcfg).__name__}")
     rng = np.random.default_rng(tcfg.seed)
     train, val = split_batches(model.cfg, data, tcfg.val_fraction, rng)
     keep_freed_memory()
@@ -1353,18 +1130,16 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
 def _summary(run_name, history, best_val):
     """The last line of a verbose run: the best epoch against the no-learning predictors."""
     b, best = history["baselines"], history["best_epoch"] - 1
+    head = f"{run_name}: best epoch {best + 1}, val {best_val:.5f}; mean-observation "
     if history["objective"] == "recon":
-        return (f"{run_name}: best epoch {best + 1}, val {best_val:.5f}; mean-observation "
-                f"reconstruction {b['mean_obs_recon']:.5f}")
-    return (f"{run_name}: best epoch {best + 1}, val {best_val:.5f}; mean-observation "
-            f"predictor {b['mean_obs_loss']:.5f}; nothing-moves one-step {b['nothing_moves_pred']:.5f} "
-            f"vs ours {history['val_pred'][best]:.5f}")
+        return head + f"reconstruction {b['mean_obs_recon']:.5f}"
+    return head + (f"predictor {b['mean_obs_loss']:.5f}; nothing-moves one-step "
+                   f"{b['nothing_moves_pred']:.5f} vs ours {history['val_pred'][best]:.5f}")
 
 
 def plot_history(history, path, title="SMAWM training"):
-    """Loss curves (train, validation, and the loss terms) against epoch, with the
-    no-learning baselines, saved as a PNG. An autoencoder's history (objective
-    "recon") has one term and is compared with the mean observation's reconstruction."""
+    """Loss curves against epoch with the no-learning baselines, as a PNG; an autoencoder's history
+    (objective "recon") has one term and is compared with the mean observation's reconstruction."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -1382,10 +1157,7 @@ def plot_history(history, path, title="SMAWM training"):
         ax.axhline(b["nothing_moves_pred"], color="k", ls=":", lw=1, label="one-step: nothing moves")
     elif b:
         ax.axhline(b["mean_obs_recon"], color="grey", lw=1, label="reconstruct as the mean observation")
-    ax.set_yscale("log")
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("loss (MSE)")
-    ax.set_title(title)
+    ax.set(yscale="log", xlabel="epoch", ylabel="loss (MSE)", title=title)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
