@@ -1,20 +1,15 @@
 """smawm.py -- a hand-written NumPy layer kit, and the SMAWM world model built on it.
 
-The array convention (here, baselines.py, ppo.py): inside a model an activation is (features, batch), one
-column per example, and a Linear layer is Z = W @ X + b, W (out, in), b (out, 1). Public methods take and
+Array convention (here, baselines.py, ppo.py): inside a model an activation is (features, batch), one
+column per example; a Linear layer is Z = W @ X + b, W (out, in), b (out, 1). Public methods take and
 return batch-first arrays, (B, obs_dim) and so on, and transpose at the door.
 
-The kit: every layer is a pair `*_forward(X, ...) -> (out, cache)`, `*_backward(dout, cache) -> grads`;
-Params (named views into ONE flat vector, so Adam, clipping and saving are vector operations), MLP, Adam,
-clip_grad_norm, check_finite, grad_check (float64 finite differences), save_params / load_params (a checked
-.npz), TrainConfig.lr_at (the one schedule) and split_episodes. Linear layers start as PyTorch's default
-U(-1/sqrt(fan_in), 1/sqrt(fan_in)), or orthogonal (PPO); LayerNorm starts as the identity.
-
-SMAWM: the learner's observation o_t (10) is encoded into K = 3 agent slots of D = 5, s_t (K*D, B); a
-one-round graph network over all ordered agent pairs predicts delta_s_t = T(s_t, a_t); a decoder maps a
-state back. Encoder, transition and decoder train jointly on MSE(o_t, dec(s_t)) + MSE(o_{t+1}, dec(s_t +
-delta_s_t)). Autoencoder is the control without the transition; SMAWMOpponent adds a head that predicts
-the other agents' actions. Training: fit, train_epoch, train_smawm, train_autoencoder, plot_history.
+The kit: layers as `*_forward(X, ...) -> (out, cache)` and `*_backward(dout, cache)`; Params (named views
+into ONE flat vector), MLP, Adam, clip_grad_norm, check_finite, grad_check, save_params / load_params.
+SMAWM: o_t (10) is encoded into K = 3 agent slots of D = 5, s_t (K*D, B); a one-round GNN over all ordered
+agent pairs predicts delta_s_t = T(s_t, a_t); all of it trains on MSE(o_t, dec(s_t)) + MSE(o_{t+1},
+dec(s_t + delta_s_t)). Autoencoder: the control without T; SMAWMOpponent: SMAWM plus a head predicting
+the other agents' actions. Training: TrainConfig (lr_at: the one schedule), split_episodes, fit, train_smawm.
 """
 import hashlib
 import json
@@ -205,7 +200,7 @@ class MLP:
     act: str = "relu"
 
     def __post_init__(self):
-        _check(len(self.sizes) >= 2 and _ints(self.sizes), f"MLP {self.name!r}",
+        _check(len(self.sizes) >= 2 and all(int(n) >= 1 for n in self.sizes), f"MLP {self.name!r}",
                f"sizes must be at least two positive ints, got {self.sizes}")
         _check(self.act in ACTIVATIONS, f"MLP {self.name!r}",
                f"act must be one of {list(ACTIVATIONS)}, got {self.act!r}")
