@@ -1,24 +1,15 @@
 """ppo.py -- Proximal Policy Optimization in NumPy, backward pass by hand.
 
 A CleanRL-style single file (Schulman et al. 2017; Huang et al. 2022, "The 37
-implementation details of PPO"). Top to bottom:
+implementation details of PPO"): PPOConfig, the frozen feature extractor (RawFeatures),
+ActorCritic (two tanh MLPs: f -> logits, f -> V(f)), ppo_loss (forward AND backward),
+compute_gae, Rollout and train, evaluate (mean and 95% CI over held-out episodes), save_curve.
 
-  PPOConfig       every hyperparameter with its default, checked on construction
-  features        the pluggable, frozen feature extractor (its protocol, and the env's, there)
-  ActorCritic     two tanh MLPs from smawm's kit: actor f -> logits, critic f -> V(f)
-  ppo_loss        clipped surrogate + value_loss - entropy bonus, forward AND backward
-  compute_gae     generalized advantage estimation over a (T, B) rollout
-  rollout         T steps of B worlds at once, features computed batched
-  train           rollout -> GAE -> epochs of minibatch Adam steps, logged per update
-  evaluate        mean return and 95% CI over held-out, separately seeded episodes
-  save_curve      the learning curve as JSON and PNG
-
-The idea of PPO: collect a batch with the current policy pi_old, then take several
-gradient steps on it, but keep the new policy close to the old one by clipping the
-probability ratio r = pi(a|f) / pi_old(a|f) to [1 - clip, 1 + clip] in the objective
+PPO collects a batch with the current policy pi_old, then takes several gradient steps
+on it, clipping the probability ratio r = pi(a|f) / pi_old(a|f) in the objective
     L_clip = E[ min(r A, clip(r, 1 - eps, 1 + eps) A) ],
-so that once a step has moved r out of the trust region for a sample, that sample
-stops pulling. A is the advantage (GAE), normalized per minibatch.
+so that a sample whose r has left the trust region stops pulling. A is the advantage
+(GAE), normalized per minibatch.
 
 Choices and their measurements: README (one line each) and docs/choices.md.
 """
@@ -34,8 +25,7 @@ import numpy as np
 from smawm import (MLP, Adam, Params, check_finite, clip_grad_norm, load_params, log_softmax, merge_shapes,
                    save_params)
 
-# Reference returns on the benchmark: the scripted follow(goal) policy and SB3's PPO,
-# both measured on this exact benchmark.
+# Reference returns on this benchmark, drawn as lines on the learning curve.
 REFERENCES = {"follow(goal) scripted 41.6": 41.6, "SB3 PPO @300k 50": 50.0, "SB3 PPO @1M 54": 54.0}
 ACTOR_OUT_GAIN = 0.01      # near-uniform initial policy (CleanRL / "37 details")
 CRITIC_OUT_GAIN = 1.0
@@ -45,9 +35,20 @@ CI_Z = 1.96                # normal 95% confidence interval of a mean
 EVAL_SEED_BASE = 1_000_000  # held-out evaluation episodes of training seed s: reset(EVAL_SEED_BASE + s)
 
 
-# ----------------------------------------------------------------------------------
-# Config
-# ----------------------------------------------------------------------------------
+def _check(ok, arg, msg):
+    if not ok:
+        raise ValueError(f"{arg}: {msg}")
+
+
+def _is_int(v):
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+def _is_num(v):
+    return (_is_int(v) or isinstance(v, (float, np.floating))) and math.isfinite(v)
+
+
+# --- Config ---
 
 @dataclass(frozen=True)
 class PPOConfig:
@@ -70,96 +71,56 @@ class PPOConfig:
     norm_adv: bool = True           # normalize advantages per minibatch
     hidden: tuple = (32, 32)        # hidden sizes of both the actor and the critic
     n_actions: int = 5
-    truncation: str = "bootstrap"   # "bootstrap" or "terminal" (see the module docstring)
+    truncation: str = "bootstrap"   # "bootstrap" (a time limit is no terminal state) or "terminal"
+
+    def _need(self, ok, field, expected):
+        _check(ok, f"PPOConfig.{field}", f"expected {expected}, got {getattr(self, field)!r}")
 
     def __post_init__(self):
-        def need(ok, field, expected):
-            if not ok:
-                raise ValueError(f"PPOConfig.{field}: expected {expected}, got {getattr(self, field)!r}")
-
-        def is_int(v):
-            return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
-
-        def is_num(v):
-            return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) \
-                and math.isfinite(v)
-
-        for f in ("num_envs", "rollout_len", "total_steps", "epochs", "minibatches"):
-            need(is_int(getattr(self, f)) and getattr(self, f) >= 1, f, "an integer >= 1")
-        need(is_int(self.n_actions) and self.n_actions >= 2, "n_actions", "an integer >= 2")
-        need(is_num(self.gamma) and 0 < self.gamma <= 1, "gamma", "a number in (0, 1]")
-        need(is_num(self.gae_lambda) and 0 <= self.gae_lambda <= 1, "gae_lambda", "a number in [0, 1]")
-        for f in ("clip_coef", "lr", "adam_eps", "max_grad_norm", "reward_scale"):
-            need(is_num(getattr(self, f)) and getattr(self, f) > 0, f, "a finite number > 0")
-        for f in ("ent_coef", "vf_coef"):
-            need(is_num(getattr(self, f)) and getattr(self, f) >= 0, f, "a finite number >= 0")
         if isinstance(self.hidden, list):                     # as it comes back from JSON
             object.__setattr__(self, "hidden", tuple(self.hidden))
-        need(isinstance(self.hidden, tuple) and len(self.hidden) >= 1
-             and all(is_int(h) and h >= 1 for h in self.hidden), "hidden", "a tuple of integers >= 1")
-        need(self.truncation in ("bootstrap", "terminal"), "truncation", "'bootstrap' or 'terminal'")
-        if self.batch_size % self.minibatches:
-            raise ValueError(f"PPOConfig.minibatches: {self.minibatches} does not divide the batch "
-                             f"num_envs * rollout_len = {self.batch_size}")
-        if self.total_steps < self.batch_size:
-            raise ValueError(f"PPOConfig.total_steps: {self.total_steps} is less than one batch "
-                             f"(num_envs * rollout_len = {self.batch_size})")
+        for f in ("num_envs", "rollout_len", "total_steps", "epochs", "minibatches"):
+            self._need(_is_int(getattr(self, f)) and getattr(self, f) >= 1, f, "an integer >= 1")
+        self._need(_is_int(self.n_actions) and self.n_actions >= 2, "n_actions", "an integer >= 2")
+        self._need(_is_num(self.gamma) and 0 < self.gamma <= 1, "gamma", "a number in (0, 1]")
+        self._need(_is_num(self.gae_lambda) and 0 <= self.gae_lambda <= 1, "gae_lambda", "a number in [0, 1]")
+        for f in ("clip_coef", "lr", "adam_eps", "max_grad_norm", "reward_scale"):
+            self._need(_is_num(getattr(self, f)) and getattr(self, f) > 0, f, "a finite number > 0")
+        for f in ("ent_coef", "vf_coef"):
+            self._need(_is_num(getattr(self, f)) and getattr(self, f) >= 0, f, "a finite number >= 0")
+        self._need(isinstance(self.hidden, tuple) and len(self.hidden) >= 1
+                   and all(_is_int(h) and h >= 1 for h in self.hidden), "hidden", "a tuple of integers >= 1")
+        self._need(self.truncation in ("bootstrap", "terminal"), "truncation", "'bootstrap' or 'terminal'")
+        self._need(self.batch_size % self.minibatches == 0, "minibatches",
+                   f"a divisor of the batch num_envs * rollout_len = {self.batch_size}")
+        self._need(self.total_steps >= self.batch_size, "total_steps",
+                   f"at least one batch (num_envs * rollout_len = {self.batch_size})")
 
     @property
     def batch_size(self):
         return self.num_envs * self.rollout_len
 
     @property
-    def minibatch_size(self):
-        return self.batch_size // self.minibatches
-
-    @property
     def num_updates(self):
         return self.total_steps // self.batch_size
 
 
-# ----------------------------------------------------------------------------------
-# Feature extractors
-# ----------------------------------------------------------------------------------
-#
-# Environment interface (envs.Benchmark has it; training needs nothing else of envs.py):
-#     obs = env.reset(seed)                       # (B, obs_dim) float32
-#     obs, reward, done, info = env.step(action)  # action (B,) int; reward, done (B,)
-#     info["joint_action"]  (B, n_agents) ints, the joint action that was applied
-#     info["final_obs"]     (B, obs_dim), present on steps where some world is done:
-#                           the last observation of the ended episodes (the returned
-#                           obs is then already the next episode's first: auto-reset)
-#     info["terminated"]    optional (B,) bool: done because the task ended, not the
-#                           clock. Absent: every done is a time-limit truncation.
-#
-# Feature-extractor protocol (RawFeatures and StatelessFeatures here; the SMAWM and
-# WM extractors live with their models). An extractor is an object with
-#     dim                       int, the feature size
-#     num_envs                  optional int: an extractor whose state is sized for a
-#                               fixed number of worlds says so (evaluate() then runs
-#                               that many worlds); without it any B is accepted.
-#     reset(mask)               mask (B,) bool: worlds whose episode (re)starts.
-#                               Called with all True at the start of every run.
-#     __call__(obs) -> (B, dim) float32 features of the current observation. It must
-#                               not advance any state: it may be called twice between
-#                               two steps (once on info["final_obs"] for bootstrapping,
-#                               then on the new obs); a stateful extractor may cache
-#                               what it computed from the LAST call for observe().
-#     observe(joint_action)     called after every env step with info["joint_action"],
-#                               before reset(done) and the next __call__; a recurrent
-#                               extractor (the WM's LSTM) advances its state here.
-# One step of every loop in this file is
+# --- Feature extractors ---
+# The env (envs.Benchmark): obs = reset(seed) (B, obs_dim); obs, reward, done, info = step(action (B,)),
+# auto-reset; info: "joint_action" (B, n_agents), "final_obs" (B, obs_dim) when some world is done,
+# optional "terminated" (B,) bool (done by the task; otherwise every done is a time-limit truncation).
+# An extractor (the SMAWM and WM ones live with their models): dim; optional num_envs (the worlds a
+# stateful one is sized for); reset(mask (B,) bool), all True at a run's start; __call__(obs) -> (B, dim)
+# float32, advancing no state (it may see info["final_obs"], then the new obs); observe(joint_action).
+# One step of every loop below, features always for all B worlds at once:
 #     a ~ pi(f); obs, r, done, info = env.step(a); fx.observe(info["joint_action"])
 #     [f_final = fx(info["final_obs"]) if any done]; fx.reset(done); f = fx(obs)
-# and features are always computed for all B worlds at once, never per world. The
-# extractor is frozen, so the PPO batch stores features, not observations.
 
-class StatelessFeatures:
-    """Features that depend on the current observation only: f = fn(obs).
-    fn (B, obs_dim) -> (B, dim), batched; reset() and observe() do nothing."""
+class RawFeatures:
+    """The raw observation itself as the features: obs (B, obs_dim) -> (B, obs_dim) float32."""
 
-    def __init__(self, fn, dim):
-        self.fn, self.dim = fn, int(dim)
+    def __init__(self, obs_dim):
+        self.dim = int(obs_dim)
 
     def reset(self, mask):
         pass
@@ -168,23 +129,12 @@ class StatelessFeatures:
         pass
 
     def __call__(self, obs):
-        f = np.asarray(self.fn(obs), dtype=np.float32)
-        if f.shape != (len(obs), self.dim):
-            raise ValueError(f"feature extractor: expected features of shape ({len(obs)}, {self.dim}), "
-                             f"got {f.shape}")
+        f = np.asarray(obs, dtype=np.float32)
+        _check(f.shape == (len(obs), self.dim), "obs", f"expected ({len(obs)}, {self.dim}), got {f.shape}")
         return f
 
 
-class RawFeatures(StatelessFeatures):
-    """The raw observation itself."""
-
-    def __init__(self, obs_dim):
-        super().__init__(lambda obs: obs, obs_dim)
-
-
-# ----------------------------------------------------------------------------------
-# Actor-critic
-# ----------------------------------------------------------------------------------
+# --- Actor-critic ---
 
 def sample_categorical(p, rng):
     """One draw per column of p (A, N) by inverting the CDF with a single uniform per column."""
@@ -194,35 +144,27 @@ def sample_categorical(p, rng):
 
 
 class ActorCritic:
-    """Separate actor and critic MLPs over the features (no shared trunk, as CleanRL):
-        actor:  F (dim, N) -> tanh h -> tanh h -> logits (n_actions, N)
-        critic: F (dim, N) -> tanh h -> tanh h -> V (N,)
-    forward / backward work on columns, as smawm's kit; value and act take (B, dim)
-    batch-first features, as the rollout stores them.
-    Orthogonal init with gain sqrt(2) in hidden layers, 0.01 on the policy head (an
-    almost uniform initial policy) and 1 on the value head. The arrays live in
-    self.P (one flat vector); forward/backward take P explicitly so that a float64
-    copy can be gradient-checked."""
+    """Separate actor and critic tanh MLPs (no shared trunk, as CleanRL), on columns F (dim, N):
+    actor F -> logits (n_actions, N), critic F -> V (N,). Orthogonal init, gains sqrt(2) / 0.01 / 1.
+    P (one flat vector) is passed explicitly, so that a float64 copy can be gradient-checked."""
 
     KIND = "ppo_actor_critic"
 
     def __init__(self, obs_dim, hidden=PPOConfig.hidden, n_actions=5, dtype=np.float32, rng=None):
-        self.obs_dim, self.hidden, self.n_actions = int(obs_dim), tuple(int(h) for h in hidden), int(n_actions)
+        self.obs_dim, self.n_actions = int(obs_dim), int(n_actions)
+        self.hidden = tuple(int(h) for h in hidden)
         self.actor = MLP("actor", (self.obs_dim, *self.hidden, self.n_actions), norm=False, act="tanh")
         self.critic = MLP("critic", (self.obs_dim, *self.hidden, 1), norm=False, act="tanh")
         self.P = Params(merge_shapes(self.actor.shapes(), self.critic.shapes()), dtype)
         if rng is not None:
-            self.init(rng)
-
-    def init(self, rng):
-        self.actor.init(self.P, rng, init="orthogonal", gains=HIDDEN_GAIN, out_gain=ACTOR_OUT_GAIN)
-        self.critic.init(self.P, rng, init="orthogonal", gains=HIDDEN_GAIN, out_gain=CRITIC_OUT_GAIN)
+            self.actor.init(self.P, rng, init="orthogonal", gains=HIDDEN_GAIN, out_gain=ACTOR_OUT_GAIN)
+            self.critic.init(self.P, rng, init="orthogonal", gains=HIDDEN_GAIN, out_gain=CRITIC_OUT_GAIN)
 
     def config(self):
         return {"obs_dim": self.obs_dim, "hidden": list(self.hidden), "n_actions": self.n_actions}
 
     def forward(self, P, F):
-        """F (dim, N), one column per sample -> logits (A, N), value (N,), cache"""
+        """F (dim, N) -> logits (A, N), value (N,), cache"""
         logits, c_actor = self.actor.forward(P, F)
         value, c_critic = self.critic.forward(P, F)              # (1, N)
         return logits, value[0], {"actor": c_actor, "critic": c_critic}
@@ -237,16 +179,14 @@ class ActorCritic:
         return self.critic.forward(self.P, f.T)[0][0]
 
     def act(self, f, rng=None, deterministic=False):
-        """f (B, dim) -> action (B,) int, log pi(action) (B,), V(f) (B,).
-        deterministic: the most probable action (argmax); else a sample drawn with rng."""
+        """f (B, dim) -> action (B,), log pi(action) (B,), V(f) (B,); the argmax or a sample."""
         logits, value, _ = self.forward(self.P, f.T)              # (A, B), (B,)
         logp = log_softmax(logits)
         p = np.exp(logp)
         if deterministic:
             a = logits.argmax(axis=0)
         else:
-            if rng is None:
-                raise ValueError("act: a stochastic policy needs rng (an np.random.Generator)")
+            _check(rng is not None, "rng", "a stochastic policy (act) needs an np.random.Generator")
             a = sample_categorical(p, rng)
         return a, logp[a, np.arange(len(a))], value
 
@@ -257,21 +197,15 @@ class ActorCritic:
     def load(cls, path, obs_dim, hidden=PPOConfig.hidden, n_actions=5):
         """Load a policy saved by save(); raises ValueError if it was made with another shape."""
         net = cls(obs_dim, hidden, n_actions)
-        P = load_params(path, cls.KIND, net.config())
-        net.P = P
+        net.P = load_params(path, cls.KIND, net.config())
         return net
 
 
-# ----------------------------------------------------------------------------------
-# The PPO loss and its backward
-# ----------------------------------------------------------------------------------
+# --- The PPO loss and its backward ---
 
 def value_loss(v, ret, v_old, c, clip):
-    """The critic's loss and its gradient, v, ret, v_old (N,):
-      0.5 mean((V - R)^2), or with clip 0.5 mean(max((V - R)^2, (V_clip - R)^2)),
-      V_clip = V_old + clip(V - V_old, -c, c).
-    -> (loss, N * d loss / d V): 0.5 d(err^2)/dV = err; the clipped branch passes the
-    gradient only while V - V_old is inside the clip range."""
+    """v, ret, v_old (N,) -> (loss, N * d loss / dV) of 0.5 mean((V - R)^2), or with clip of
+    0.5 mean(max((V - R)^2, (V_clip - R)^2)), V_clip = V_old + clip(V - V_old, -c, c)."""
     err = v - ret
     if not clip:
         return 0.5 * (err * err).mean(), err
@@ -280,26 +214,26 @@ def value_loss(v, ret, v_old, c, clip):
     err_clip = v_clip - ret
     use_clip = err_clip * err_clip > err * err                 # the clipped term is the max
     loss = 0.5 * np.maximum(err * err, err_clip * err_clip).mean()
+    # the clipped branch passes the gradient only while V - V_old is inside the clip range
     return loss, np.where(use_clip, err_clip * (np.abs(dv_old) < c), err)
 
 
 def ppo_loss(net, P, batch, cfg):
-    """The combined PPO loss of a minibatch and its gradient, by hand.
+    """The PPO loss of a minibatch and its gradient (written into P.grad, zeroed first).
 
-    batch: "feat" (N, dim), "action" (N,) int, "logp" (N,) log pi_old(action),
-           "value" (N,) V_old, "adv" (N,) GAE advantages, "ret" (N,) returns = adv + V_old.
+    batch: "feat" (N, dim), "action" (N,), "logp" (N,) log pi_old(a), "value" (N,) V_old,
+           "adv" (N,) GAE advantages, "ret" (N,) returns = adv + V_old.
     loss = pg_loss - ent_coef * entropy + vf_coef * v_loss, with
       pg_loss = mean(max(-A r, -A clip(r, 1-c, 1+c))),  r = exp(logp_new - logp_old)
-      v_loss  = 0.5 mean(max((V - R)^2, (V_clip - R)^2)),  V_clip = V_old + clip(V - V_old, -c, c)
-      entropy = mean(-sum_a p log p)
-    Returns (loss, P.grad, stats); the gradients are written into P.grad (zeroed first).
+      v_loss  = value_loss(V, R, V_old),  entropy = mean(-sum_a p log p)
+    Returns (loss, P.grad, stats).
     """
     F, a = batch["feat"].T, batch["action"]                   # F (dim, N): columns
     N, c = len(a), cfg.clip_coef
     cols = np.arange(N)
     logits, v, cache = net.forward(P, F)                       # (A, N), (N,)
 
-    # --- forward
+    # forward
     logp_all = log_softmax(logits)                             # (A, N)
     p = np.exp(logp_all)
     logratio = logp_all[a, cols] - batch["logp"]               # (N,)
@@ -310,25 +244,19 @@ def ppo_loss(net, P, batch, cfg):
     pg1 = -adv * ratio
     pg2 = -adv * np.clip(ratio, 1 - c, 1 + c)
     pg_loss = np.maximum(pg1, pg2).mean()
-
     entropy_i = -(p * logp_all).sum(axis=0)                    # (N,)
     entropy = entropy_i.mean()
-
     v_loss, dv = value_loss(v, batch["ret"], batch["value"], c, cfg.clip_vloss)
-
     loss = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
 
-    # --- backward
-    # Surrogate: where the unclipped term is the max, d/dr = -A; where the clipped
-    # one is strictly larger, r lies outside [1-c, 1+c] and the sample has no gradient.
+    # backward. Where the clipped surrogate term is strictly larger, r lies outside
+    # [1-c, 1+c] and the sample has no gradient; elsewhere d/dr = -A.
     dratio = np.where(pg1 >= pg2, -adv, 0.0) / N               # (N,)
     dlogp_a = dratio * ratio                                   # d r / d logp = r
     dlogits = -dlogp_a * p                                     # d logp_a / d z = onehot(a) - p
     dlogits[a, cols] += dlogp_a
-    # Entropy: dH/dz = -p (log p + H), and the loss has -ent_coef * mean(H).
-    dlogits += (cfg.ent_coef / N) * p * (logp_all + entropy_i)
+    dlogits += (cfg.ent_coef / N) * p * (logp_all + entropy_i)  # dH/dz = -p (log p + H)
     dv = (cfg.vf_coef / N) * dv                                # value_loss gave N * d v_loss / d v
-
     P.zero_grad()
     net.backward(P, dlogits.astype(P.dtype, copy=False), dv.astype(P.dtype, copy=False), cache)
 
@@ -339,32 +267,22 @@ def ppo_loss(net, P, batch, cfg):
     return float(loss), P.grad, stats
 
 
-# ----------------------------------------------------------------------------------
-# Generalized advantage estimation
-# ----------------------------------------------------------------------------------
+# --- Generalized advantage estimation ---
 
 def compute_gae(rewards, values, dones, last_value, gamma, lam):
-    """GAE over a rollout of T steps of B worlds.
-
-    rewards, values, dones (T, B); last_value (B,) = V of the observation after the
-    last step. dones[t] means step t ended its episode: values[t+1] then belongs to
-    the next episode, so the chain is cut (a truncated step's bootstrap value is
-    folded into rewards[t] by the caller).
+    """rewards, values, dones (T, B), last_value (B,) -> advantages (T, B), returns = adv + values.
       delta_t = r_t + gamma * V_{t+1} * (1 - done_t) - V_t
       A_t     = delta_t + gamma * lam * (1 - done_t) * A_{t+1}
-    Returns advantages (T, B) and returns = advantages + values (the value targets).
-    """
+    done_t cuts the chain; a truncated step's bootstrap value is already folded into r_t."""
     rewards, values = np.asarray(rewards), np.asarray(values)
-    if rewards.ndim != 2 or values.shape != rewards.shape or np.shape(dones) != rewards.shape:
-        raise ValueError(f"compute_gae: rewards, values and dones must all be (T, B); got "
-                         f"{rewards.shape}, {values.shape}, {np.shape(dones)}")
-    if np.shape(last_value) != rewards.shape[1:]:
-        raise ValueError(f"compute_gae: last_value must be (B,) = {rewards.shape[1:]}, got {np.shape(last_value)}")
-    T = len(rewards)
+    shapes = (rewards.shape, values.shape, np.shape(dones))
+    _check(rewards.ndim == 2 and len(set(shapes)) == 1, "rewards, values and dones", f"expected (T, B): {shapes}")
+    _check(np.shape(last_value) == rewards.shape[1:], "last_value",
+           f"expected (B,) = {rewards.shape[1:]}, got {np.shape(last_value)}")
     not_done = 1.0 - np.asarray(dones, dtype=rewards.dtype)
     adv = np.zeros_like(rewards)
     next_value, next_adv = np.asarray(last_value, dtype=rewards.dtype), np.zeros_like(rewards[0])
-    for t in reversed(range(T)):
+    for t in reversed(range(len(rewards))):
         delta = rewards[t] + gamma * next_value * not_done[t] - values[t]
         next_adv = delta + (gamma * lam) * not_done[t] * next_adv
         adv[t] = next_adv
@@ -372,9 +290,7 @@ def compute_gae(rewards, values, dones, last_value, gamma, lam):
     return adv, adv + values
 
 
-# ----------------------------------------------------------------------------------
-# Rollout
-# ----------------------------------------------------------------------------------
+# --- Rollout and training ---
 
 class Rollout:
     """Runs the worlds, T steps at a time, keeping the state between rollouts
@@ -384,8 +300,7 @@ class Rollout:
         self.env, self.fx, self.net, self.cfg, self.rng = env, extractor, net, cfg, rng
         obs = env.reset(seed)
         B = len(obs)
-        if B != cfg.num_envs:
-            raise ValueError(f"env: has {B} worlds but cfg.num_envs is {cfg.num_envs}")
+        _check(B == cfg.num_envs, "env", f"has {B} worlds but cfg.num_envs is {cfg.num_envs}")
         extractor.reset(np.ones(B, dtype=bool))
         self.f = extractor(obs)                                   # (B, dim)
         T, D = cfg.rollout_len, extractor.dim
@@ -399,7 +314,6 @@ class Rollout:
     def run(self):
         """Collect T steps; returns the flat batch dict for the update (advantages included)."""
         cfg, fx, net = self.cfg, self.fx, self.net
-        bootstrap = cfg.truncation == "bootstrap"
         self.finished = []
         for t in range(cfg.rollout_len):
             a, logp, v = net.act(self.f, self.rng)
@@ -409,7 +323,7 @@ class Rollout:
             self.ep_return += r
             r = (cfg.reward_scale * r).astype(np.float32)
             if done.any():
-                if bootstrap:
+                if cfg.truncation == "bootstrap":
                     # A time limit is not a property of the state: the return goes on
                     # after it, so the TD target of a truncated step is r + gamma V(final).
                     trunc = done & ~np.asarray(info.get("terminated", np.zeros_like(done)), bool)
@@ -427,19 +341,9 @@ class Rollout:
                 "value": flat(self.value), "adv": flat(adv), "ret": flat(ret)}
 
 
-def explained_variance(pred, target):
-    """1 - Var(target - pred) / Var(target): 1 is a perfect critic, 0 no better than a constant."""
-    var = target.var()
-    return float("nan") if var == 0 else float(1 - (target - pred).var() / var)
-
-
-# ----------------------------------------------------------------------------------
-# Training
-# ----------------------------------------------------------------------------------
-
 def update(net, opt, batch, cfg, rng, run_name="ppo", step=None):
     """cfg.epochs passes of cfg.minibatches Adam steps over one batch; mean stats."""
-    n, mb = cfg.batch_size, cfg.minibatch_size
+    n, mb = cfg.batch_size, cfg.batch_size // cfg.minibatches
     sums = {}
     for _ in range(cfg.epochs):
         order = rng.permutation(n)
@@ -456,17 +360,13 @@ def update(net, opt, batch, cfg, rng, run_name="ppo", step=None):
 
 
 def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo", curve_path=None):
-    """Train a fresh actor-critic on env's features from `extractor`.
+    """Train a fresh actor-critic on env's (cfg.num_envs worlds, reset with seed) extractor features.
 
-    env: a batched env with cfg.num_envs worlds (interface in the module docstring),
-    reset with `seed`; the same seed drives the initialization, the action sampling
-    and the minibatch shuffling. Returns (policy: ActorCritic, history), history a
-    dict of per-update columns (env_steps, mean_return of the episodes finished in
-    that rollout, approx_kl, clipfrac, entropy, explained_variance, losses, lr,
-    time) plus run and config. curve_path: also save_curve(history, curve_path).
+    `seed` also drives the initialization, the action sampling and the minibatch shuffling.
+    Returns (policy: ActorCritic, history: per-update columns plus run, seed and config);
+    curve_path: also save_curve(history, curve_path).
     """
-    if not isinstance(cfg, PPOConfig):
-        raise ValueError(f"cfg: expected a PPOConfig, got {type(cfg).__name__}")
+    _check(isinstance(cfg, PPOConfig), "cfg", f"expected a PPOConfig, got {type(cfg).__name__}")
     rng = np.random.default_rng(seed)
     net = ActorCritic(extractor.dim, cfg.hidden, cfg.n_actions, rng=rng)
     opt = Adam(net.P, lr=cfg.lr, eps=cfg.adam_eps)
@@ -482,10 +382,12 @@ def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo",
         batch = roll.run()
         check_finite(batch["ret"], f"{run_name}: value targets", u)
         stats = update(net, opt, batch, cfg, rng, run_name, u)
+        ret = batch["ret"]                   # explained variance: 1 is a perfect critic, 0 a constant
+        ev = float("nan") if ret.var() == 0 else float(1 - (ret - batch["value"]).var() / ret.var())
         row = {"env_steps": (u + 1) * cfg.batch_size,
                "mean_return": float(np.mean(roll.finished)) if roll.finished else float("nan"),
                "episodes": len(roll.finished),
-               "explained_variance": explained_variance(batch["value"], batch["ret"]),
+               "explained_variance": ev,
                "lr": opt.lr, "time": time.perf_counter() - t0, **stats}
         for k in cols:
             history[k].append(row[k])
@@ -501,24 +403,17 @@ def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo",
     return net, history
 
 
-# ----------------------------------------------------------------------------------
-# Evaluation
-# ----------------------------------------------------------------------------------
+# --- Evaluation ---
 
 def evaluate(policy, env, extractor, n_episodes=200, seed=12345, deterministic=True):
-    """Mean return over n_episodes held-out episodes.
+    """Mean return over n_episodes held-out episodes of env reset with `seed`.
 
-    env: a batched env, or a factory num_envs -> env such as envs.Benchmark (then one
-    world per episode, all run at once -- or extractor.num_envs worlds if the
-    extractor has a fixed size). Its reset(seed) gets `seed`: use seeds never used
-    for training.
-    deterministic: argmax actions (SB3's evaluate_policy default); else sampled with
-    a generator seeded from `seed`. Episodes are collected in the order they end
-    (ties by world index) until n_episodes are done.
+    env: a batched env, or a factory num_envs -> env such as envs.Benchmark (one world per
+    episode, or extractor.num_envs worlds). deterministic: argmax actions, else sampled.
+    Episodes count in the order they end (ties by world index).
     Returns {"mean", "ci95" (half-width, normal approximation), "returns" (n,)}.
     """
-    if not isinstance(n_episodes, (int, np.integer)) or n_episodes < 2:
-        raise ValueError(f"n_episodes: expected an integer >= 2, got {n_episodes!r}")
+    _check(_is_int(n_episodes) and n_episodes >= 2, "n_episodes", f"expected an integer >= 2: {n_episodes!r}")
     if isinstance(env, type) or not hasattr(env, "step"):     # a class or a factory
         env = env(int(getattr(extractor, "num_envs", n_episodes)))
     rng = np.random.default_rng([seed, 1])
@@ -543,18 +438,13 @@ def evaluate(policy, env, extractor, n_episodes=200, seed=12345, deterministic=T
             "returns": returns}
 
 
-# ----------------------------------------------------------------------------------
-# Learning curve
-# ----------------------------------------------------------------------------------
+# --- Learning curve ---
 
 def save_curve(history, path, references=REFERENCES):
-    """Write learning curves (one history from train(), or a list of them): `path`
-    ending in .json -> the history as JSON; .png -> the plot (x env steps, y mean
-    episode return, reference lines); any other ending -> both, as path + ".json"
-    and path + ".png". Returns the paths written."""
+    """Write one history from train() (or a list of them) to path .json, .png, or both
+    (any other ending: path + ".json" and path + ".png"). Returns the paths written."""
     path = os.fspath(path)
-    ext = os.path.splitext(path)[1]
-    paths = [path] if ext in (".json", ".png") else [path + ".json", path + ".png"]
+    paths = [path] if os.path.splitext(path)[1] in (".json", ".png") else [path + ".json", path + ".png"]
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     for p in paths:
         if p.endswith(".json"):
@@ -569,10 +459,8 @@ def _plot_curve(histories, path, references):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    if isinstance(histories, dict):
-        histories = [histories]
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    for h in histories:
+    for h in [histories] if isinstance(histories, dict) else histories:
         x, y = np.array(h["env_steps"], float), np.array(h["mean_return"], float)
         ok = np.isfinite(y)                  # updates in which no episode ended have no return
         ax.plot(x[ok], y[ok], lw=1.0, alpha=0.85, label=f"{h['run']} (seed {h['seed']})")
@@ -600,17 +488,16 @@ def main(argv=None):
     ap.add_argument("--curve", default="results/ppo_raw_curve", help="writes CURVE.json and CURVE.png")
     args = ap.parse_args(argv)
     bench = functools.partial(envs.Benchmark, physics=args.physics)
+    fx = RawFeatures(envs.Benchmark.obs_dim)
     histories = []
     for steps in (int(x) for x in args.steps.split(",")):
         for seed in (int(x) for x in args.seeds.split(",")):
             cfg = PPOConfig(total_steps=steps)
             name = f"ppo raw {steps // 1000}k ({args.physics} physics)"
-            net, hist = train(bench(num_envs=cfg.num_envs), RawFeatures(envs.Benchmark.obs_dim),
-                              cfg, seed=seed, run_name=name)
+            net, hist = train(bench(num_envs=cfg.num_envs), fx, cfg, seed=seed, run_name=name)
             histories.append(hist)
             for det in (True, False):
-                res = evaluate(net, bench, RawFeatures(envs.Benchmark.obs_dim), args.episodes,
-                               seed=EVAL_SEED_BASE + seed, deterministic=det)
+                res = evaluate(net, bench, fx, args.episodes, seed=EVAL_SEED_BASE + seed, deterministic=det)
                 print(f"{name} seed {seed} {'deterministic' if det else 'stochastic   '}: "
                       f"{res['mean']:.2f} +- {res['ci95']:.2f} (95% CI, {args.episodes} held-out episodes)")
     paths = save_curve(histories, args.curve)
