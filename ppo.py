@@ -276,7 +276,7 @@ def compute_gae(rewards, values, dones, last_value, gamma, lam):
     done_t cuts the chain; a truncated step's bootstrap value is already folded into r_t."""
     rewards, values = np.asarray(rewards), np.asarray(values)
     shapes = (rewards.shape, values.shape, np.shape(dones))
-    _check(rewards.ndim == 2 and len(set(shapes)) == 1, "rewards, values and dones", f"expected (T, B): {shapes}")
+    _check(rewards.ndim == 2 and len(set(shapes)) == 1, "rewards, values and dones", f"not (T, B): {shapes}")
     _check(np.shape(last_value) == rewards.shape[1:], "last_value",
            f"expected (B,) = {rewards.shape[1:]}, got {np.shape(last_value)}")
     not_done = 1.0 - np.asarray(dones, dtype=rewards.dtype)
@@ -343,10 +343,9 @@ class Rollout:
 
 def update(net, opt, batch, cfg, rng, run_name="ppo", step=None):
     """cfg.epochs passes of cfg.minibatches Adam steps over one batch; mean stats."""
-    n, mb = cfg.batch_size, cfg.batch_size // cfg.minibatches
-    sums = {}
+    mb, sums = cfg.batch_size // cfg.minibatches, {}
     for _ in range(cfg.epochs):
-        order = rng.permutation(n)
+        order = rng.permutation(cfg.batch_size)
         for k in range(cfg.minibatches):
             idx = order[k * mb:(k + 1) * mb]
             loss, _, stats = ppo_loss(net, net.P, {key: x[idx] for key, x in batch.items()}, cfg)
@@ -360,12 +359,9 @@ def update(net, opt, batch, cfg, rng, run_name="ppo", step=None):
 
 
 def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo", curve_path=None):
-    """Train a fresh actor-critic on env's (cfg.num_envs worlds, reset with seed) extractor features.
-
-    `seed` also drives the initialization, the action sampling and the minibatch shuffling.
-    Returns (policy: ActorCritic, history: per-update columns plus run, seed and config);
-    curve_path: also save_curve(history, curve_path).
-    """
+    """Train a fresh actor-critic on the features `extractor` makes of env (cfg.num_envs worlds).
+    `seed` resets env and drives the init, the action sampling and the minibatch shuffling.
+    -> (policy: ActorCritic, history: per-update columns, run, seed, config); curve_path: save_curve too."""
     _check(isinstance(cfg, PPOConfig), "cfg", f"expected a PPOConfig, got {type(cfg).__name__}")
     rng = np.random.default_rng(seed)
     net = ActorCritic(extractor.dim, cfg.hidden, cfg.n_actions, rng=rng)
@@ -392,12 +388,11 @@ def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo",
         for k in cols:
             history[k].append(row[k])
         if verbose and (u % max(1, n_up // 20) == 0 or u == n_up - 1):
-            el = row["time"]
-            eta = el / (u + 1) * (n_up - u - 1)
+            eta = row["time"] / (u + 1) * (n_up - u - 1)
             print(f"[{run_name}] update {u + 1}/{n_up} steps {row['env_steps']:,} "
                   f"return {row['mean_return']:6.2f} kl {row['approx_kl']:.4f} clip {row['clipfrac']:.3f} "
                   f"ent {row['entropy']:.3f} ev {row['explained_variance']:.3f} loss {row['loss']:.4f} "
-                  f"| {row['env_steps'] / el:,.0f} steps/s, ETA {eta:.0f}s", flush=True)
+                  f"| {row['env_steps'] / row['time']:,.0f} steps/s, ETA {eta:.0f}s", flush=True)
     if curve_path is not None:
         save_curve(history, curve_path)
     return net, history
@@ -406,13 +401,9 @@ def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo",
 # --- Evaluation ---
 
 def evaluate(policy, env, extractor, n_episodes=200, seed=12345, deterministic=True):
-    """Mean return over n_episodes held-out episodes of env reset with `seed`.
-
-    env: a batched env, or a factory num_envs -> env such as envs.Benchmark (one world per
-    episode, or extractor.num_envs worlds). deterministic: argmax actions, else sampled.
-    Episodes count in the order they end (ties by world index).
-    Returns {"mean", "ci95" (half-width, normal approximation), "returns" (n,)}.
-    """
+    """Mean return of n_episodes held-out episodes (env reset with `seed`) in the order they end.
+    env: a batched env or a factory num_envs -> env (one world per episode, or extractor.num_envs).
+    deterministic: argmax actions, else sampled. -> {"mean", "ci95" (normal half-width), "returns" (n,)}"""
     _check(_is_int(n_episodes) and n_episodes >= 2, "n_episodes", f"expected an integer >= 2: {n_episodes!r}")
     if isinstance(env, type) or not hasattr(env, "step"):     # a class or a factory
         env = env(int(getattr(extractor, "num_envs", n_episodes)))
@@ -466,8 +457,7 @@ def _plot_curve(histories, path, references):
         ax.plot(x[ok], y[ok], lw=1.0, alpha=0.85, label=f"{h['run']} (seed {h['seed']})")
     for (name, y), style in zip(references.items(), (":", "--", "-.", "-")):
         ax.axhline(y, color="k", ls=style, lw=1, label=name)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("mean return of the episodes ending in the update")
+    ax.set(xlabel="environment steps", ylabel="mean return of the episodes ending in the update")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
@@ -483,8 +473,7 @@ def main(argv=None):
     ap.add_argument("--seeds", default="0", help="comma-separated training seeds")
     ap.add_argument("--steps", default="300000,1000000", help="comma-separated total_steps")
     ap.add_argument("--episodes", type=int, default=1000, help="held-out evaluation episodes")
-    ap.add_argument("--physics", choices=envs.PHYSICS, default=envs.DEFAULT_PHYSICS,
-                    help="the integration order: 'paper' (PettingZoo <= 1.22) or 'mpe2'")
+    ap.add_argument("--physics", choices=envs.PHYSICS, default=envs.DEFAULT_PHYSICS)
     ap.add_argument("--curve", default="results/ppo_raw_curve", help="writes CURVE.json and CURVE.png")
     args = ap.parse_args(argv)
     bench = functools.partial(envs.Benchmark, physics=args.physics)
