@@ -341,23 +341,6 @@ class Rollout:
                 "value": flat(self.value), "adv": flat(adv), "ret": flat(ret)}
 
 
-def update(net, opt, batch, cfg, rng, run_name="ppo", step=None):
-    """cfg.epochs passes of cfg.minibatches Adam steps over one batch; mean stats."""
-    mb, sums = cfg.batch_size // cfg.minibatches, {}
-    for _ in range(cfg.epochs):
-        order = rng.permutation(cfg.batch_size)
-        for k in range(cfg.minibatches):
-            idx = order[k * mb:(k + 1) * mb]
-            loss, _, stats = ppo_loss(net, net.P, {key: x[idx] for key, x in batch.items()}, cfg)
-            check_finite(loss, f"{run_name}: PPO loss", step)
-            stats["grad_norm"] = clip_grad_norm(net.P, cfg.max_grad_norm)
-            check_finite(stats["grad_norm"], f"{run_name}: PPO gradient norm", step)
-            opt.step()
-            for key, val in stats.items():
-                sums[key] = sums.get(key, 0.0) + val
-    return {key: val / (cfg.epochs * cfg.minibatches) for key, val in sums.items()}
-
-
 def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo", curve_path=None):
     """Train a fresh actor-critic on the features `extractor` makes of env (cfg.num_envs worlds).
     `seed` resets env and drives the init, the action sampling and the minibatch shuffling.
@@ -370,21 +353,32 @@ def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo",
     cols = ("env_steps", "mean_return", "episodes", "approx_kl", "clipfrac", "entropy",
             "explained_variance", "pg_loss", "v_loss", "grad_norm", "lr", "time")
     history = {"run": run_name, "seed": seed, "config": asdict(cfg), **{k: [] for k in cols}}
-    t0 = time.perf_counter()
-    n_up = cfg.num_updates
+    t0, n_up, mb = time.perf_counter(), cfg.num_updates, cfg.batch_size // cfg.minibatches
     for u in range(n_up):
         if cfg.anneal_lr:
             opt.lr = cfg.lr * (1.0 - u / n_up)
         batch = roll.run()
         check_finite(batch["ret"], f"{run_name}: value targets", u)
-        stats = update(net, opt, batch, cfg, rng, run_name, u)
+        sums = {}
+        for _ in range(cfg.epochs):                         # epochs of minibatch Adam steps
+            order = rng.permutation(cfg.batch_size)
+            for k in range(cfg.minibatches):
+                idx = order[k * mb:(k + 1) * mb]
+                loss, _, stats = ppo_loss(net, net.P, {key: x[idx] for key, x in batch.items()}, cfg)
+                check_finite(loss, f"{run_name}: PPO loss", u)
+                stats["grad_norm"] = clip_grad_norm(net.P, cfg.max_grad_norm)
+                check_finite(stats["grad_norm"], f"{run_name}: PPO gradient norm", u)
+                opt.step()
+                for key, val in stats.items():
+                    sums[key] = sums.get(key, 0.0) + val
         ret = batch["ret"]                   # explained variance: 1 is a perfect critic, 0 a constant
         ev = float("nan") if ret.var() == 0 else float(1 - (ret - batch["value"]).var() / ret.var())
         row = {"env_steps": (u + 1) * cfg.batch_size,
                "mean_return": float(np.mean(roll.finished)) if roll.finished else float("nan"),
                "episodes": len(roll.finished),
                "explained_variance": ev,
-               "lr": opt.lr, "time": time.perf_counter() - t0, **stats}
+               "lr": opt.lr, "time": time.perf_counter() - t0,
+               **{key: val / (cfg.epochs * cfg.minibatches) for key, val in sums.items()}}
         for k in cols:
             history[k].append(row[k])
         if verbose and (u % max(1, n_up // 20) == 0 or u == n_up - 1):
