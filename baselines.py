@@ -1,30 +1,16 @@
-"""baselines.py -- the purely connectionist World Model baseline (WM): a VAE and an MDRNN.
+"""baselines.py -- the World Model baseline (WM) of Ha & Schmidhuber: a VAE and an MDRNN, at the paper's
+sizes, written out by hand on the layer kit in smawm.py and trained in two stages:
 
-Ha & Schmidhuber's World Models, shrunk to the paper's sizes and written out by hand
-on the layer kit in smawm.py. It is trained in two stages:
+  1. VAE: the learner's observation o_t (10 values) -> q(z | o) = N(mu, exp(logvar)) over a 5-dim z;
+     z = mu + std * eps (eps an input: the reparameterization trick) is decoded back to o_t.
+     Loss: MSE(o, dec(z)) + beta * KL(q(z | o) || N(0, I)).
+  2. MDRNN on the frozen latents z_t = mu(o_t): an LSTM (h, c of 10) reads [z_t, a_t] (a_t the joint
+     action), a linear head turns h_{t+1} into a 3-component diagonal Gaussian mixture over z_{t+1}.
+     Loss: MSE(sum_k pi_k mu_k, z_{t+1}) ("mse", the paper's) or the mixture's NLL ("nll"); backprop
+     through time step by step (lstm_step_backward), truncated to windows of the 100-step episodes.
 
-  1. VAE. The learner's 10-value observation o_t is encoded to a diagonal Gaussian
-     q(z | o) = N(mu, exp(logvar)) over a 5-dim latent, a sample z = mu + std * eps
-     (the reparameterization trick: the noise eps is an input, so the sample is a
-     differentiable function of mu and logvar) is decoded back to o_t. Loss:
-         MSE(o, dec(z)) + beta * KL(q(z | o) || N(0, I)).
-  2. MDRNN, on the frozen VAE's latents z_t = mu(o_t). An LSTM with a 10-dim hidden
-     state reads [z_t, a_t] (a_t the joint action of all three agents) and a linear
-     head turns h_{t+1} into a 3-component diagonal Gaussian mixture over z_{t+1}
-     (mixture logits, means, log std). The paper trains it with MSE on the latents,
-     here the MSE between the mixture mean sum_k pi_k mu_k and z_{t+1} ("mse", the
-     default); the mixture's negative log-likelihood ("nll") is the usual alternative.
-     Backprop through time is written out step by step (lstm_step_backward) and
-     truncated to windows of the 100-step episodes.
-
-The agent's features are [z_t, h_t] (15 values): z_t the encoder mean of the current
-observation, h_t the LSTM state after reading (z_0, a_0) ... (z_{t-1}, a_{t-1}), stepped
-online as the episode runs (WorldModel.feature_extractor). The wm_z15 control gives z
-15 values instead of 5 (wm_configs(15)), so its features have 25.
-
-Choices and their measurements (beta, residual means, the LSTM, truncated BPTT, the
-parameter count against the paper's 2434): README (one line each) and docs/choices.md.
-
+The agent's features are [z_t, h_t] (15 values; 25 for the wm_z15 control, wm_configs(15)), h_t stepped
+online as the episode runs (WorldModel.feature_extractor). Choices and their measurements: docs/choices.md.
 Training runs in float32; the gradient checks in the tests run in float64.
 """
 import time
@@ -50,9 +36,12 @@ ENCODER, DECODER, LSTM, HEAD = "vae.enc", "vae.dec", "mdrnn.lstm", "mdrnn.head"
 STREAM_SPLIT, STREAM_VAE, STREAM_MDRNN, STREAM_VAL = 0, 1, 2, 3   # independent random streams per seed
 
 
-# ----------------------------------------------------------------------------------
-# Configs
-# ----------------------------------------------------------------------------------
+def _check(ok, arg, msg):
+    if not ok:
+        raise ValueError(f"{arg}: {msg}")
+
+
+# --- Configs ---
 
 @dataclass(frozen=True)
 class VAEConfig:
@@ -63,10 +52,8 @@ class VAEConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(self.hidden))    # also when given a list
-        if self.obs_dim < 1 or self.latent_dim < 1 or any(h < 1 for h in self.hidden):
-            raise ValueError(f"VAEConfig: sizes must be positive, got {self}")
-        if not self.beta >= 0:
-            raise ValueError(f"VAEConfig: beta must be >= 0, got {self.beta}")
+        _check(min(self.obs_dim, self.latent_dim, *self.hidden) >= 1, "VAEConfig", f"sizes must be positive, got {self}")
+        _check(self.beta >= 0, "VAEConfig", f"beta must be >= 0, got {self.beta}")
 
 
 @dataclass(frozen=True)
@@ -79,15 +66,14 @@ class MDRNNConfig:
     action_encoding: str = "index"    # "index": the ids as n_agents numbers; "onehot": n_agents * n_actions
     loss: str = "mse"                 # "mse" (mixture mean vs z_{t+1}, the paper's) | "nll"
     window: int = 10                  # truncated-BPTT window (10 tiles a 100-step episode)
-    residual: bool = True             # mixture means = z_t + head output (see the module docstring)
+    residual: bool = True             # mixture means = z_t + head output: the head predicts the change of z
 
     def __post_init__(self):
-        if self.action_encoding not in ("index", "onehot"):
-            raise ValueError(f"MDRNNConfig: action_encoding must be 'index' or 'onehot', got {self.action_encoding!r}")
-        if self.loss not in ("mse", "nll"):
-            raise ValueError(f"MDRNNConfig: loss must be 'mse' or 'nll', got {self.loss!r}")
-        if min(self.latent_dim, self.hidden, self.n_components, self.n_agents, self.n_actions, self.window) < 1:
-            raise ValueError(f"MDRNNConfig: sizes and window must be positive, got {self}")
+        _check(self.action_encoding in ("index", "onehot"), "MDRNNConfig.action_encoding",
+               f"expected 'index' or 'onehot', got {self.action_encoding!r}")
+        _check(self.loss in ("mse", "nll"), "MDRNNConfig.loss", f"expected 'mse' or 'nll', got {self.loss!r}")
+        _check(min(self.latent_dim, self.hidden, self.n_components, self.n_agents, self.n_actions, self.window) >= 1,
+               "MDRNNConfig", f"sizes and window must be positive, got {self}")
 
     @property
     def action_dim(self):
@@ -99,60 +85,58 @@ class MDRNNConfig:
 
 
 def wm_configs(latent_dim=5):
-    """The VAE and MDRNN configs of a WM whose latent z has latent_dim values, everything
-    else at its default: wm_configs(15) is the `wm_z15` control, whose features [z, h]
-    have 15 + 10 = 25 values. -> (VAEConfig, MDRNNConfig)"""
+    """(VAEConfig, MDRNNConfig) of a WM whose z has latent_dim values; wm_configs(15) is `wm_z15`."""
     return VAEConfig(latent_dim=latent_dim), MDRNNConfig(latent_dim=latent_dim)
 
 
 def check_latent_dims(vae_cfg, mdrnn_cfg):
     """The MDRNN models the VAE's latent: both configs must give it the same size."""
-    if not isinstance(vae_cfg, VAEConfig) or not isinstance(mdrnn_cfg, MDRNNConfig):
-        raise ValueError(f"vae_cfg, mdrnn_cfg: expected a VAEConfig and an MDRNNConfig, got "
-                         f"{type(vae_cfg).__name__} and {type(mdrnn_cfg).__name__}")
-    if vae_cfg.latent_dim != mdrnn_cfg.latent_dim:
-        raise ValueError(f"mdrnn_cfg.latent_dim = {mdrnn_cfg.latent_dim} differs from vae_cfg.latent_dim = "
-                         f"{vae_cfg.latent_dim}: the MDRNN models the VAE's latent (see wm_configs)")
+    _check(isinstance(vae_cfg, VAEConfig) and isinstance(mdrnn_cfg, MDRNNConfig), "vae_cfg, mdrnn_cfg",
+           f"expected a VAEConfig and an MDRNNConfig, got {type(vae_cfg).__name__} and {type(mdrnn_cfg).__name__}")
+    _check(vae_cfg.latent_dim == mdrnn_cfg.latent_dim, "latent_dim",
+           f"mdrnn_cfg.latent_dim = {mdrnn_cfg.latent_dim} differs from vae_cfg.latent_dim = {vae_cfg.latent_dim}: "
+           f"the MDRNN models the VAE's latent (see wm_configs)")
 
 
-# Measured on 1000 x 100-step episodes, one core: ~1.4 s + ~3.4 s (see the module docstring).
 VAE_TRAIN = TrainConfig(epochs=6, batch_size=512, lr=3e-3, lr_final=9e-4, keep_best=False)
 MDRNN_TRAIN = TrainConfig(epochs=9, batch_size=64, lr=2e-2, lr_final=2e-3, max_grad_norm=1.0, keep_best=False)
 
 
-# ----------------------------------------------------------------------------------
-# Input checks
-# ----------------------------------------------------------------------------------
+# --- Inputs ---
 
-def _check_array(x, what, ndim, last=None, dtype_kind="f"):
+def _array(x, arg, ndim, last=None, first=None, ints=False):
+    """x as an array of ndim axes (the first and last of the sizes given): finite reals, or (ints) action ids."""
     x = np.asarray(x)
-    if x.ndim != ndim or (last is not None and x.shape[-1] != last):
-        want = f"{ndim}-d" + (f" with last axis {last}" if last is not None else "")
-        raise ValueError(f"{what}: expected a {want} array, got shape {x.shape}")
-    if dtype_kind == "f" and not (np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating)):
-        raise ValueError(f"{what}: expected real numbers, got dtype {x.dtype}")
-    if dtype_kind == "f" and not np.all(np.isfinite(x)):
-        raise ValueError(f"{what}: contains NaN or inf")
-    if dtype_kind == "i" and not np.issubdtype(x.dtype, np.integer):
-        raise ValueError(f"{what}: expected integer action ids, got dtype {x.dtype}")
+    want = f"a {ndim}-d array" + (f" of {first} rows" if first else "") + (f" with last axis {last}" if last else "")
+    ok = x.ndim == ndim and (last is None or x.shape[-1] == last) and (first is None or x.shape[0] == first)
+    _check(ok, arg, f"expected {want}, got shape {x.shape}")
+    if ints:
+        _check(np.issubdtype(x.dtype, np.integer), arg, f"expected integer action ids, got dtype {x.dtype}")
+        _check(np.min(x, initial=0) >= 0 and np.max(x, initial=0) < N_ACTIONS, arg,
+               f"action ids must be in 0..{N_ACTIONS - 1}")
+        return x
+    _check(np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating), arg,
+           f"expected real numbers, got dtype {x.dtype}")
+    _check(np.all(np.isfinite(x)), arg, "contains NaN or inf")
     return x
 
 
-def _check_actions(a, what, n_actions=N_ACTIONS):
-    if np.min(a, initial=0) < 0 or np.max(a, initial=0) >= n_actions:
-        raise ValueError(f"{what}: action ids must be in 0..{n_actions - 1}")
-    return a
+def _get(data, key):
+    _check(hasattr(data, "keys") and key in data, "data", f"expected a dataset dict with {key!r} (see envs.make_dataset)")
+    return data[key]
 
 
-def encode_actions(actions, cfg, dtype=np.float32):
-    """Joint action ids (..., n_agents) -> the LSTM's action input (..., action_dim), as in SMAWM."""
-    code = action_code(actions, cfg.action_encoding, cfg.n_actions, dtype)    # (..., n_agents, A)
-    return code.reshape(*actions.shape[:-1], cfg.action_dim)
+def _learner_obs(data, key, obs_dim=OBS_DIM):
+    """data[key] (E, T, 28 joint or obs_dim) -> the learner's observations (E, T, obs_dim) float32."""
+    x = _array(_get(data, key), f"data[{key!r}]", 3)
+    if x.shape[-1] != obs_dim:                           # a simple_adversary joint observation: agent_0's columns
+        _check(x.shape[-1] == JOINT_OBS_DIM and obs_dim == OBS_DIM, f"data[{key!r}]",
+               f"expected (E, T, 28) joint or (E, T, {obs_dim}) learner observations, got {x.shape}")
+        x = x[..., LEARNER_COLS]
+    return x.astype(np.float32)
 
 
-# ----------------------------------------------------------------------------------
-# Small pieces the kit does not have
-# ----------------------------------------------------------------------------------
+# --- Small pieces the kit does not have ---
 
 def sigmoid(x):
     return 0.5 * (1.0 + np.tanh(0.5 * x))        # never overflows, unlike 1 / (1 + exp(-x))
@@ -168,48 +152,41 @@ def logsumexp(x):
     return m + np.log(np.exp(x - m).sum(axis=0))
 
 
-def _get(data, key):
-    if not hasattr(data, "keys") or key not in data:
-        raise ValueError(f"data: expected a dataset dict with {key!r} (see envs.make_dataset)")
-    return data[key]
+def _fit(P, train, what, run_name, verbose, steps, evaluate, hist, figures):
+    """The loop of both stages: one Adam step per (progress in the epoch, loss, samples) that steps(epoch)
+    yields with P.grad filled; after each epoch, evaluate()'s figures go to hist["val_" + name]."""
+    opt = Adam(P, lr=train.lr)
+    step, best, t0 = 0, (np.inf, None), time.perf_counter()
+    for epoch in range(train.epochs):
+        total, count = 0.0, 0
+        for progress, loss, n in steps(epoch):
+            check_finite(loss, f"{run_name}: {what} loss", step)
+            if train.max_grad_norm > 0:
+                clip_grad_norm(P, train.max_grad_norm)
+            opt.lr = train.lr_at((epoch + progress) / train.epochs)
+            opt.step()
+            total, count, step = total + loss * n, count + n, step + 1
+        val = evaluate()
+        check_finite(val["loss"], f"{run_name}: {what} validation loss", step)
+        best = min(best, (val["loss"], P.flat.copy()), key=lambda b: b[0])
+        hist["train_loss"].append(total / count)
+        for key in hist:
+            if key.startswith("val_"):
+                hist[key].append(val[key[len("val_"):]])
+        if verbose:
+            elapsed, left = time.perf_counter() - t0, train.epochs - epoch - 1
+            figs = "  ".join(f"{k} {v}" if isinstance(v, (int, np.integer)) else f"{k} {v:.4g}"
+                             for k, v in figures(total / count, val).items())
+            print(f"[{run_name}] {what} epoch {epoch + 1}/{train.epochs}  {figs}  "
+                  f"({elapsed:.1f}s, ETA {elapsed / (epoch + 1) * left:.1f}s)", flush=True)
+    if train.keep_best:
+        P.flat[...] = best[1]
 
 
-def _learner_obs(data, key, obs_dim=OBS_DIM):
-    """The learner's observations: a simple_adversary joint observation is cut to agent_0's
-    columns; arrays that already have obs_dim values (another scenario, the two-frame
-    input) are taken as they are."""
-    x = _check_array(_get(data, key), f"data[{key!r}]", 3)
-    if x.shape[-1] == obs_dim:               # already the learner's columns
-        return x.astype(np.float32)
-    if x.shape[-1] != JOINT_OBS_DIM or obs_dim != OBS_DIM:
-        raise ValueError(f"data[{key!r}]: expected (E, T, 28) joint or (E, T, {obs_dim}) learner "
-                         f"observations, got {x.shape}")
-    return x[..., LEARNER_COLS].astype(np.float32)
-
-
-class Progress:
-    """One line per epoch: what, epoch / count, figures, ETA."""
-
-    def __init__(self, what, total, verbose):
-        self.what, self.total, self.verbose, self.t0 = what, total, verbose, time.perf_counter()
-
-    def __call__(self, done, **figures):
-        if not self.verbose:
-            return
-        elapsed = time.perf_counter() - self.t0
-        eta = elapsed / done * (self.total - done)
-        figs = "  ".join(f"{k} {v}" if isinstance(v, (int, np.integer)) else f"{k} {v:.4g}"
-                         for k, v in figures.items())
-        print(f"{self.what} epoch {done}/{self.total}  {figs}  ({elapsed:.1f}s, ETA {eta:.1f}s)", flush=True)
-
-
-# ----------------------------------------------------------------------------------
-# VAE
-# ----------------------------------------------------------------------------------
+# --- VAE ---
 
 def vae_encoder(cfg):
-    # One output layer of 2 * latent_dim values split into (mu, logvar): the same count
-    # as two heads of latent_dim each.
+    # one output layer of 2L values split into (mu, logvar): the same count as two heads of L
     return MLP(ENCODER, (cfg.obs_dim, *cfg.hidden, 2 * cfg.latent_dim))
 
 
@@ -235,14 +212,10 @@ def vae_encode(P, obs, cfg):
 
 
 def vae_loss(P, obs, eps, cfg=VAEConfig(), stats=None):
-    """MSE(obs, dec(mu + std * eps)) + beta * KL, with the noise eps (N, L) given.
-
-    obs (N, obs_dim), eps (N, L): batch-first, as every public function here takes them.
-    Zeroes P.grad, then fills it. Returns (loss, P.grad). If `stats` is a dict it
-    receives the two terms ("recon", "kl").
-    """
+    """MSE(obs, dec(mu + std * eps)) + beta * KL, obs (N, obs_dim) and the noise eps (N, L) given.
+    Zeroes P.grad, then fills it. -> (loss, P.grad); `stats` (a dict) receives "recon" and "kl"."""
     obs, eps = obs.T, eps.T                                          # columns: (obs_dim, N), (L, N)
-    mu, logvar, enc_cache = vae_encode(P, obs, cfg)                  # (L, N) each, L = cfg.latent_dim
+    mu, logvar, enc_cache = vae_encode(P, obs, cfg)                  # (L, N) each
     std = np.exp(0.5 * logvar)
     z = mu + std * eps                                               # the reparameterized sample
     rec, dec_cache = vae_decoder(cfg).forward(P, z)                  # (obs_dim, N)
@@ -269,21 +242,21 @@ class VAE:
 
     def encode(self, obs):
         """obs (..., obs_dim) -> mu (..., L): the deterministic latent the MDRNN and the agent use."""
-        obs = _check_array(obs, "obs", np.ndim(obs), self.cfg.obs_dim)
+        obs = _array(obs, "obs", np.ndim(obs), self.cfg.obs_dim)
         flat = obs.reshape(-1, self.cfg.obs_dim).astype(self.P.dtype, copy=False)
         mu, _, _ = vae_encode(self.P, flat.T, self.cfg)
         return mu.T.reshape(*obs.shape[:-1], self.cfg.latent_dim)
 
     def decode(self, z):
         """z (..., L) -> reconstructed observation (..., obs_dim)"""
-        z = _check_array(z, "z", np.ndim(z), self.cfg.latent_dim)
+        z = _array(z, "z", np.ndim(z), self.cfg.latent_dim)
         out, _ = vae_decoder(self.cfg).forward(self.P, z.reshape(-1, self.cfg.latent_dim).T)
         return out.T.reshape(*z.shape[:-1], self.cfg.obs_dim)
 
 
 def vae_evaluate(vae, obs, eps):
-    """Validation figures on obs (N, obs_dim) with fixed noise eps: loss, its terms, the
-    reconstruction MSE from the mean (deterministic) and the number of active latent dims."""
+    """Figures on obs (N, obs_dim) with fixed noise eps: the loss and its terms, the reconstruction MSE
+    from the mean (recon_mu) and the number of active latent dims."""
     stats = {}
     loss, _ = vae_loss(vae.P, obs, eps, vae.cfg, stats)
     mu = vae.encode(obs)
@@ -293,53 +266,36 @@ def vae_evaluate(vae, obs, eps):
 
 
 def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm"):
-    """Train the VAE on the learner's observations data["obs"] (E, T, 28 or 10). -> (VAE, history)
-
-    history: per-epoch train_loss / val_loss / val_recon_mu / val_kl / val_active_dims,
-    and trivial_recon: the validation MSE of predicting the training mean observation.
-    """
+    """Train the VAE on the learner's observations data["obs"] (E, T, 28 or 10). -> (VAE, history):
+    per-epoch train_loss / val_loss / val_recon_mu / val_kl / val_active_dims, and trivial_recon
+    (the validation MSE of predicting the training mean observation)."""
     obs = _learner_obs(data, "obs", cfg.obs_dim)
     tr, va = split_episodes(obs.shape[0], train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
     X, Xv = obs[tr].reshape(-1, cfg.obs_dim), obs[va].reshape(-1, cfg.obs_dim)
     rng = np.random.default_rng([train.seed, STREAM_VAE])
-    eps_val = np.random.default_rng([train.seed, STREAM_VAL]).standard_normal((len(Xv), cfg.latent_dim)).astype(np.float32)
+    eps_val = np.random.default_rng([train.seed, STREAM_VAL]).standard_normal((len(Xv), cfg.latent_dim))
+    eps_val = eps_val.astype(np.float32)
     vae = VAE(cfg, init_vae(cfg, rng))
-    opt = Adam(vae.P, lr=train.lr)
     trivial, _ = mse_loss(np.broadcast_to(X.mean(axis=0), Xv.shape), Xv)
     hist = {"train_loss": [], "val_loss": [], "val_recon_mu": [], "val_kl": [], "val_active_dims": [],
             "trivial_recon": trivial}
-    progress = Progress(f"[{run_name}] VAE", train.epochs, verbose)
-    step, best = 0, (np.inf, None)
-    for epoch in range(train.epochs):
+
+    def steps(epoch):
         perm = rng.permutation(len(X))
-        total = 0.0
         for start in range(0, len(X), train.batch_size):
-            opt.lr = train.lr_at((epoch + start / len(X)) / train.epochs)
             batch = X[perm[start:start + train.batch_size]]
             eps = rng.standard_normal((len(batch), cfg.latent_dim)).astype(np.float32)
-            loss, _ = vae_loss(vae.P, batch, eps, cfg)
-            check_finite(loss, f"{run_name}: VAE loss", step)
-            if train.max_grad_norm > 0:
-                clip_grad_norm(vae.P, train.max_grad_norm)
-            opt.step()
-            total += loss * len(batch)
-            step += 1
-        val = vae_evaluate(vae, Xv, eps_val)
-        check_finite(val["loss"], f"{run_name}: VAE validation loss", step)
-        best = min(best, (val["loss"], vae.P.flat.copy()), key=lambda b: b[0])
-        hist["train_loss"].append(total / len(X))
-        for k in ("loss", "recon_mu", "kl", "active_dims"):
-            hist["val_" + k].append(val[k])
-        progress(epoch + 1, train=total / len(X), val=val["loss"], val_recon=val["recon_mu"],
-                 trivial=trivial, kl=val["kl"], active=val["active_dims"])
-    if train.keep_best:
-        vae.P.flat[...] = best[1]
+            yield start / len(X), vae_loss(vae.P, batch, eps, cfg)[0], len(batch)
+
+    def figures(train_loss, val):
+        return dict(train=train_loss, val=val["loss"], val_recon=val["recon_mu"], trivial=trivial, kl=val["kl"],
+                    active=val["active_dims"])
+
+    _fit(vae.P, train, "VAE", run_name, verbose, steps, lambda: vae_evaluate(vae, Xv, eps_val), hist, figures)
     return vae, hist
 
 
-# ----------------------------------------------------------------------------------
-# LSTM, gate by gate
-# ----------------------------------------------------------------------------------
+# --- LSTM, gate by gate ---
 
 LSTMCache = namedtuple("LSTMCache", "linear gates c tanh_c")
 
@@ -391,8 +347,7 @@ def lstm_step_backward(dh, dc, cache, P, name=LSTM):
 
 
 def lstm_sequence_forward(xs, h0, c0, P, name=LSTM):
-    """xs (I, T, B), h0, c0 (H, B) -> hs (H, T, B) (h after each input), (h_T, c_T), caches.
-    The only Python loop is over time."""
+    """xs (I, T, B), h0, c0 (H, B) -> hs (H, T, B) (h after each input), (h_T, c_T), caches."""
     _, T, B = xs.shape
     hs = np.empty((len(h0), T, B), dtype=np.result_type(xs, h0, P.dtype))
     h, c, caches = h0, c0, []
@@ -418,13 +373,10 @@ def lstm_sequence_backward(dhs, caches, P, dh_T=None, dc_T=None, name=LSTM):
     return dxs, dh_next, dc_next
 
 
-# ----------------------------------------------------------------------------------
-# Mixture density head and its two losses
-# ----------------------------------------------------------------------------------
+# --- Mixture density head and its two losses ---
 
 def mdn_shapes(cfg, name=HEAD):
-    K, D = cfg.n_components, cfg.latent_dim
-    out = K * (1 + 2 * D)                                             # logits, means, log std
+    out = cfg.n_components * (1 + 2 * cfg.latent_dim)                 # logits, means, log std
     return {f"{name}.W": (out, cfg.hidden), f"{name}.b": (out, 1)}
 
 
@@ -432,9 +384,8 @@ MDNCache = namedtuple("MDNCache", "linear raw")
 
 
 def mdn_head_forward(h, P, cfg, base=None, name=HEAD):
-    """h (H, N) -> logits (K, N), mu (K, D, N), log_std (K, D, N), cache.
-    base (D, N), if given, is added to every component's mean (the residual head:
-    the head then predicts the change of z, and d mu / d out is still the identity)."""
+    """h (H, N) -> logits (K, N), mu (K, D, N), log_std (K, D, N), cache. base (D, N), if given, is added
+    to every component's mean (the residual head; d mu / d out stays the identity)."""
     K, D = cfg.n_components, cfg.latent_dim
     out, lin_cache = linear_forward(h, P[f"{name}.W"], P[f"{name}.b"])   # (K + 2KD, N)
     N = out.shape[1]
@@ -466,12 +417,9 @@ def mixture_mean(logits, mu):
 
 def mdn_loss(logits, mu, log_std, target, kind):
     """The mixture's loss against target (D, N). -> loss, (dlogits, dmu, dlog_std)
-
     "mse": MSE(sum_k pi_k mu_k, target), mean over every element; log_std gets no gradient.
-    "nll": -log sum_k pi_k N(target; mu_k, diag(std_k^2)), mean over the N columns,
-           through log-softmax and log-sum-exp so no probability is ever exponentiated
-           on its own (a tiny std or extreme logits would underflow or overflow it).
-    """
+    "nll": -log sum_k pi_k N(target; mu_k, diag(std_k^2)), mean over the N columns, through log-softmax
+           and log-sum-exp: no probability is exponentiated on its own (it could under- or overflow)."""
     log_pi = log_softmax(logits)                                      # (K, N)
     pi = np.exp(log_pi)
     if kind == "mse":
@@ -481,25 +429,22 @@ def mdn_loss(logits, mu, log_std, target, kind):
         dpi = (dmean * mu).sum(axis=1)                                # (K, N)
         dlogits = pi * (dpi - (pi * dpi).sum(axis=0))                 # softmax backward
         return loss, (dlogits, dmu, np.zeros_like(log_std))
-    if kind == "nll":
-        inv_std = np.exp(-log_std)
-        u = (target - mu) * inv_std                                   # (K, D, N) standardized error
-        log_n = (-0.5 * u * u - log_std).sum(axis=1) - 0.5 * LOG_2PI * mu.shape[1]   # (K, N)
-        s = log_pi + log_n                                            # log pi_k N_k
-        log_p = logsumexp(s)                                          # (N,)
-        n = log_p.size
-        resp = np.exp(s - log_p)                                      # posterior responsibility r_k
-        dlog_n = -resp / n                                            # d loss / d log N_k
-        dlogits = (pi - resp) / n
-        dmu = dlog_n[:, None] * u * inv_std
-        dlog_std = dlog_n[:, None] * (u * u - 1.0)
-        return float(-log_p.mean()), (dlogits, dmu, dlog_std)
-    raise ValueError(f"kind: expected 'mse' or 'nll', got {kind!r}")
+    _check(kind == "nll", "kind", f"expected 'mse' or 'nll', got {kind!r}")
+    inv_std = np.exp(-log_std)
+    u = (target - mu) * inv_std                                       # (K, D, N) standardized error
+    log_n = (-0.5 * u * u - log_std).sum(axis=1) - 0.5 * LOG_2PI * mu.shape[1]   # (K, N)
+    s = log_pi + log_n                                                # log pi_k N_k
+    log_p = logsumexp(s)                                              # (N,)
+    n = log_p.size
+    resp = np.exp(s - log_p)                                          # posterior responsibility r_k
+    dlog_n = -resp / n                                                # d loss / d log N_k
+    dlogits = (pi - resp) / n
+    dmu = dlog_n[:, None] * u * inv_std
+    dlog_std = dlog_n[:, None] * (u * u - 1.0)
+    return float(-log_p.mean()), (dlogits, dmu, dlog_std)
 
 
-# ----------------------------------------------------------------------------------
-# MDRNN: LSTM + head
-# ----------------------------------------------------------------------------------
+# --- MDRNN: LSTM + head ---
 
 def mdrnn_shapes(cfg):
     return merge_shapes(lstm_shapes(cfg.input_dim, cfg.hidden), mdn_shapes(cfg))
@@ -521,29 +466,33 @@ def time_major_columns(x):
 
 
 def mdrnn_inputs(z, actions, cfg):
-    """z (B, T, L), actions (B, T, n_agents) ids -> the LSTM's inputs [z_t, a_t] (B, T, input_dim)"""
-    return np.concatenate([z, encode_actions(actions, cfg, z.dtype)], axis=-1)
+    """z (..., L), actions (..., n_agents) ids -> the LSTM's inputs [z_t, a_t] (..., input_dim), as in SMAWM"""
+    code = action_code(actions, cfg.action_encoding, cfg.n_actions, z.dtype)    # (..., n_agents, A)
+    return np.concatenate([z, code.reshape(*actions.shape[:-1], cfg.action_dim)], axis=-1)
+
+
+def _mdrnn_forward(P, z, actions, cfg, h0, c0):
+    """z (B, T, L), actions (B, T, n_agents), h0, c0 (H, B) -> the mixtures over every z_{t+1}
+    (logits, mu, log_std) in time-major columns, (h_T, c_T), caches."""
+    xs = mdrnn_inputs(z, actions, cfg).transpose(2, 1, 0)           # (I, T, B), the LSTM's columns
+    hs, state, lstm_caches = lstm_sequence_forward(xs, h0, c0, P)   # (H, T, B): h_{t+1}
+    base = time_major_columns(z) if cfg.residual else None          # (L, T*B)
+    logits, mu, log_std, head_cache = mdn_head_forward(hs.reshape(cfg.hidden, -1), P, cfg, base)
+    return (logits, mu, log_std), state, (lstm_caches, head_cache)
 
 
 def mdrnn_loss(P, z, actions, z_next, cfg, state=None, kind=None):
-    """The MDRNN's loss over one window, forward and backward through time.
-
-    z, z_next (B, T, L), actions (B, T, n_agents); state = (h0, c0) carried in (zeros if
-    None); kind defaults to cfg.loss. Zeroes P.grad, then fills it.
-    Returns (loss, P.grad, (h_T, c_T)) -- the final state to carry into the next window.
-    """
-    B = z.shape[0]
+    """The MDRNN's loss over one window, forward and backward through time. z, z_next (B, T, L),
+    actions (B, T, n_agents); state = (h0, c0) (B, H) carried in (zeros if None); kind defaults to
+    cfg.loss. Zeroes P.grad, then fills it. -> (loss, P.grad, (h_T, c_T)) to carry into the next window."""
+    B, T, _ = z.shape
     if state is None:
         state = (np.zeros((B, cfg.hidden), z.dtype), np.zeros((B, cfg.hidden), z.dtype))
-    xs = mdrnn_inputs(z, actions, cfg).transpose(2, 1, 0)           # (I, T, B), the LSTM's columns
-    hs, (h, c), lstm_caches = lstm_sequence_forward(xs, state[0].T, state[1].T, P)   # (H, T, B): h_{t+1}
-    H, T, _ = hs.shape
-    base = time_major_columns(z) if cfg.residual else None          # (L, T*B)
-    logits, mu, log_std, head_cache = mdn_head_forward(hs.reshape(H, -1), P, cfg, base)
-    loss, grads = mdn_loss(logits, mu, log_std, time_major_columns(z_next), kind or cfg.loss)
+    mixture, (h, c), (lstm_caches, head_cache) = _mdrnn_forward(P, z, actions, cfg, state[0].T, state[1].T)
+    loss, grads = mdn_loss(*mixture, time_major_columns(z_next), kind or cfg.loss)
     P.zero_grad()
     dhs = mdn_head_backward(*grads, head_cache, P)                   # (H, T*B)
-    lstm_sequence_backward(dhs.reshape(H, T, B), lstm_caches, P)
+    lstm_sequence_backward(dhs.reshape(cfg.hidden, T, B), lstm_caches, P)
     return loss, P.grad, (h.T, c.T)
 
 
@@ -555,8 +504,7 @@ class MDRNN:
 
     def step(self, z, actions, h, c):
         """One online step: z (B, L), actions (B, n_agents) -> h, c (B, H)."""
-        x = np.concatenate([z, encode_actions(actions, self.cfg, z.dtype)], axis=-1)
-        h, c, _ = lstm_step_forward(x.T, h.T, c.T, self.P)
+        h, c, _ = lstm_step_forward(mdrnn_inputs(z, actions, self.cfg).T, h.T, c.T, self.P)
         return h.T, c.T
 
     def predict_mean(self, h, z):
@@ -566,15 +514,12 @@ class MDRNN:
 
 
 def mdrnn_evaluate(mdrnn, z, actions, z_next):
-    """Whole episodes from h = c = 0 (the same state history as training with carried
-    windows). -> {"mse": MSE of the mixture mean, "nll": mixture NLL, "loss": the config's}"""
+    """Whole episodes from h = c = 0 (the state history of training with carried windows).
+    -> {"mse": MSE of the mixture mean, "nll": mixture NLL, "loss": the config's}"""
     cfg = mdrnn.cfg
-    B = z.shape[0]
-    zeros = np.zeros((cfg.hidden, B), z.dtype)
-    hs, _, _ = lstm_sequence_forward(mdrnn_inputs(z, actions, cfg).transpose(2, 1, 0), zeros, zeros, mdrnn.P)
-    base = time_major_columns(z) if cfg.residual else None
-    logits, mu, log_std, _ = mdn_head_forward(hs.reshape(cfg.hidden, -1), mdrnn.P, cfg, base)
-    out = {kind: mdn_loss(logits, mu, log_std, time_major_columns(z_next), kind)[0] for kind in ("mse", "nll")}
+    zeros = np.zeros((cfg.hidden, z.shape[0]), z.dtype)
+    mixture, _, _ = _mdrnn_forward(mdrnn.P, z, actions, cfg, zeros, zeros)
+    out = {kind: mdn_loss(*mixture, time_major_columns(z_next), kind)[0] for kind in ("mse", "nll")}
     out["loss"] = out[cfg.loss]
     return out
 
@@ -589,112 +534,83 @@ def persistence_nll(z, z_next, z_val, z_next_val):
 
 def latent_episodes(data, vae, n_agents=N_AGENTS):
     """The frozen VAE's latents of every episode: z (E, T, L) from obs, z_next from next_obs,
-    and the joint actions (E, T, n_agents)."""
+    and the joint actions (E, T, n_agents) int64."""
     z = vae.encode(_learner_obs(data, "obs", vae.cfg.obs_dim))
     z_next = vae.encode(_learner_obs(data, "next_obs", vae.cfg.obs_dim))
-    actions = _check_array(_get(data, "actions"), "data['actions']", 3, n_agents, dtype_kind="i")
-    if actions.shape[:2] != z.shape[:2]:
-        raise ValueError(f"data['actions']: shape {actions.shape} does not match data['obs'] {z.shape[:2]}")
-    _check_actions(actions, "data['actions']")
+    actions = _array(_get(data, "actions"), "data['actions']", 3, n_agents, ints=True)
+    _check(actions.shape[:2] == z.shape[:2], "data['actions']",
+           f"shape {actions.shape} does not match data['obs'] {z.shape[:2]}")
     return z, z_next, actions.astype(np.int64)
 
 
 def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, run_name="wm"):
     """Train the MDRNN on the frozen VAE's latents of data's episodes. -> (MDRNN, history)
 
-    Each epoch shuffles the training episodes into batches; each batch walks its episodes
-    window by window, carrying (h, c) across windows, one Adam step per window.
-    history: per-epoch train_loss / val_loss / val_mse / val_nll; trivial_mse and trivial_nll:
-    the validation scores of predicting z_{t+1} = z_t (see persistence_nll).
+    Each epoch shuffles the training episodes into batches; each batch walks its episodes window by window,
+    carrying (h, c) across windows, one Adam step per window. history: per-epoch train_loss / val_loss /
+    val_mse / val_nll; trivial_mse, trivial_nll: the validation scores of z_{t+1} = z_t (persistence_nll).
     """
-    if cfg.latent_dim != vae.cfg.latent_dim:
-        raise ValueError(f"cfg.latent_dim {cfg.latent_dim} does not match the VAE's {vae.cfg.latent_dim}")
+    check_latent_dims(vae.cfg, cfg)
     z, z_next, actions = latent_episodes(data, vae, cfg.n_agents)
     E, T, _ = z.shape
     tr, va = split_episodes(E, train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
     rng = np.random.default_rng([train.seed, STREAM_MDRNN])
     mdrnn = MDRNN(cfg, init_mdrnn(cfg, rng))
-    opt = Adam(mdrnn.P, lr=train.lr)
     trivial, _ = mse_loss(z[va], z_next[va])
     hist = {"train_loss": [], "val_loss": [], "val_mse": [], "val_nll": [], "trivial_mse": trivial,
             "trivial_nll": persistence_nll(z[tr], z_next[tr], z[va], z_next[va])}
-    progress = Progress(f"[{run_name}] MDRNN ({cfg.loss})", train.epochs, verbose)
-    step, best = 0, (np.inf, None)
-    for epoch in range(train.epochs):
+
+    def steps(epoch):
         perm = rng.permutation(tr)
-        total, count = 0.0, 0
         for start in range(0, len(perm), train.batch_size):
-            opt.lr = train.lr_at((epoch + start / len(perm)) / train.epochs)
-            ep = perm[start:start + train.batch_size]
-            state = None
+            ep, state = perm[start:start + train.batch_size], None
             for t0 in range(0, T, cfg.window):
                 w = slice(t0, t0 + cfg.window)
                 loss, _, state = mdrnn_loss(mdrnn.P, z[ep, w], actions[ep, w], z_next[ep, w], cfg, state)
-                check_finite(loss, f"{run_name}: MDRNN {cfg.loss} loss", step)
-                if train.max_grad_norm > 0:
-                    clip_grad_norm(mdrnn.P, train.max_grad_norm)
-                opt.step()
-                n = len(ep) * z[0, w].shape[0]
-                total, count, step = total + loss * n, count + n, step + 1
-        val = mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va])
-        check_finite(val["loss"], f"{run_name}: MDRNN validation loss", step)
-        best = min(best, (val["loss"], mdrnn.P.flat.copy()), key=lambda b: b[0])
-        hist["train_loss"].append(total / count)
-        for k in ("loss", "mse", "nll"):
-            hist["val_" + k].append(val[k])
-        progress(epoch + 1, train=total / count, val_mse=val["mse"], trivial_mse=trivial,
-                 val_nll=val["nll"], trivial_nll=hist["trivial_nll"])
-    if train.keep_best:
-        mdrnn.P.flat[...] = best[1]
+                yield start / len(perm), loss, len(ep) * z[0, w].shape[0]
+
+    def figures(train_loss, val):
+        return dict(train=train_loss, val_mse=val["mse"], trivial_mse=trivial, val_nll=val["nll"],
+                    trivial_nll=hist["trivial_nll"])
+
+    _fit(mdrnn.P, train, f"MDRNN ({cfg.loss})", run_name, verbose, steps,
+         lambda: mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va]), hist, figures)
     return mdrnn, hist
 
 
-# ----------------------------------------------------------------------------------
-# The world model: features for the agent, open-loop prediction, save / load
-# ----------------------------------------------------------------------------------
+# --- The world model: features for the agent, open-loop prediction, save / load ---
 
 class WMFeatures:
-    """The PPO feature extractor: [z_t, h_t] for B worlds, the LSTM stepped online.
-
-    Per environment step: feats = fx(obs) (remembers z_t), the env steps, then
-    fx.observe(joint_action) advances (h, c) with [z_t, a_t], then fx.reset(done).
-    """
+    """The PPO feature extractor: [z_t, h_t] for B worlds, the LSTM stepped online. Per environment step:
+    feats = fx(obs) (remembers z_t), the env steps, fx.observe(joint_action) advances (h, c) with
+    [z_t, a_t], then fx.reset(done)."""
 
     def __init__(self, wm, num_envs):
-        if int(num_envs) < 1:
-            raise ValueError(f"num_envs: expected a positive int, got {num_envs}")
+        _check(int(num_envs) >= 1, "num_envs", f"expected a positive int, got {num_envs}")
         self.wm, self.num_envs = wm, int(num_envs)
         self.dim = wm.feature_dim
-        H = wm.mdrnn.cfg.hidden
-        self.h = np.zeros((self.num_envs, H), wm.mdrnn.P.dtype)
+        self.h = np.zeros((self.num_envs, wm.mdrnn.cfg.hidden), wm.mdrnn.P.dtype)
         self.c = np.zeros_like(self.h)
         self.z = None
 
     def reset(self, mask):
         """mask (B,) bool: zero h and c of the worlds whose episode ended."""
         mask = np.asarray(mask)
-        if mask.shape != (self.num_envs,) or mask.dtype != bool:
-            raise ValueError(f"mask: expected a ({self.num_envs},) bool array, got {mask.shape} {mask.dtype}")
+        _check(mask.shape == (self.num_envs,) and mask.dtype == bool, "mask",
+               f"expected a ({self.num_envs},) bool array, got {mask.shape} {mask.dtype}")
         self.h[mask] = 0
         self.c[mask] = 0
         self.z = None if mask.all() else self.z
 
     def __call__(self, obs):
         """obs (B, obs_dim) -> features (B, L + H) float32"""
-        obs = _check_array(obs, "obs", 2, self.wm.vae.cfg.obs_dim)
-        if obs.shape[0] != self.num_envs:
-            raise ValueError(f"obs: expected {self.num_envs} worlds, got {obs.shape[0]}")
-        self.z = self.wm.encode(obs)
+        self.z = self.wm.encode(_array(obs, "obs", 2, self.wm.vae.cfg.obs_dim, first=self.num_envs))
         return np.concatenate([self.z, self.h], axis=1).astype(np.float32)
 
     def observe(self, joint_action):
         """joint_action (B, n_agents) ids, the actions applied after the last __call__."""
-        if self.z is None:
-            raise ValueError("observe: call the extractor on the observation before observing its action")
-        a = _check_array(joint_action, "joint_action", 2, self.wm.mdrnn.cfg.n_agents, dtype_kind="i")
-        if a.shape[0] != self.num_envs:
-            raise ValueError(f"joint_action: expected {self.num_envs} worlds, got {a.shape[0]}")
-        _check_actions(a, "joint_action")
+        _check(self.z is not None, "observe", "call the extractor on the observation before observing its action")
+        a = _array(joint_action, "joint_action", 2, self.wm.mdrnn.cfg.n_agents, first=self.num_envs, ints=True)
         self.h, self.c = self.wm.mdrnn.step(self.z, a, self.h, self.c)
 
 
@@ -720,14 +636,11 @@ class WorldModel:
         return fx
 
     def predict(self, obs0, actions):
-        """Open-loop rollout: obs0 (B, obs_dim), actions (B, k, n_agents) -> predicted
-        observations (B, k, obs_dim). z_0 = mu(obs0), h = c = 0 (nothing seen before obs0);
-        each step z_{t+1} = the mixture mean, decoded to an observation."""
-        obs0 = _check_array(obs0, "obs0", 2, self.vae.cfg.obs_dim)
-        actions = _check_array(actions, "actions", 3, self.mdrnn.cfg.n_agents, dtype_kind="i")
-        if actions.shape[0] != obs0.shape[0]:
-            raise ValueError(f"actions: expected {obs0.shape[0]} rollouts, got {actions.shape[0]}")
-        _check_actions(actions, "actions")
+        """Open-loop rollout: obs0 (B, obs_dim), actions (B, k, n_agents) -> predicted observations
+        (B, k, obs_dim). z_0 = mu(obs0), h = c = 0 (nothing seen before obs0); each step z_{t+1} =
+        the mixture mean, decoded to an observation."""
+        obs0 = _array(obs0, "obs0", 2, self.vae.cfg.obs_dim)
+        actions = _array(actions, "actions", 3, self.mdrnn.cfg.n_agents, first=obs0.shape[0], ints=True)
         B, k, _ = actions.shape
         z = self.encode(obs0)
         h = np.zeros((B, self.mdrnn.cfg.hidden), z.dtype)
@@ -745,7 +658,7 @@ class WorldModel:
     def param_breakdown(self):
         return param_breakdown(self.vae.cfg, self.mdrnn.cfg)
 
-    # Save / load: one file of kind "wm" holding both parameter sets and both configs.
+    # Save / load: one file of kind "wm" holding both parameter sets (the VAE's, then the MDRNN's) and configs.
     @staticmethod
     def _config(vae_cfg, mdrnn_cfg):
         return {"vae": asdict(vae_cfg), "mdrnn": asdict(mdrnn_cfg)}
@@ -760,22 +673,18 @@ class WorldModel:
         """Raises ValueError if the file is not a WM of exactly these configs."""
         check_latent_dims(vae_cfg, mdrnn_cfg)
         loaded = load_params(path, cls.KIND, cls._config(vae_cfg, mdrnn_cfg))
-        vae_part, mdrnn_part = vae_shapes(vae_cfg), mdrnn_shapes(mdrnn_cfg)
-        if list(loaded.shapes.items()) != list(merge_shapes(vae_part, mdrnn_part).items()):
-            raise ValueError(f"{path}: parameter shapes do not match the configs")
-        parts, start = [], 0
-        for part in (vae_part, mdrnn_part):                  # the vector is the VAE's, then the MDRNN's
-            P = Params(part, loaded.dtype)
-            P.flat[...] = loaded.flat[start:start + P.flat.size]
-            start += P.flat.size
-            parts.append(P)
-        return cls(VAE(vae_cfg, parts[0]), MDRNN(mdrnn_cfg, parts[1]))
+        vae_P, mdrnn_P = Params(vae_shapes(vae_cfg), loaded.dtype), Params(mdrnn_shapes(mdrnn_cfg), loaded.dtype)
+        _check(list(loaded.shapes.items()) == list(merge_shapes(vae_P.shapes, mdrnn_P.shapes).items()), path,
+               "parameter shapes do not match the configs")
+        vae_P.flat[...] = loaded.flat[:vae_P.flat.size]
+        mdrnn_P.flat[...] = loaded.flat[vae_P.flat.size:]
+        return cls(VAE(vae_cfg, vae_P), MDRNN(mdrnn_cfg, mdrnn_P))
 
 
 def train_world_model(data, vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig(), vae_train=VAE_TRAIN,
                       mdrnn_train=MDRNN_TRAIN, seed=None, verbose=True, run_name="wm"):
-    """Both stages: the VAE, then the MDRNN on its frozen latents. `seed` (if given)
-    replaces both train configs' seeds. -> (WorldModel, {"vae": history, "mdrnn": history})"""
+    """Both stages: the VAE, then the MDRNN on its frozen latents. `seed` (if given) replaces both
+    train configs' seeds. -> (WorldModel, {"vae": history, "mdrnn": history})"""
     check_latent_dims(vae_cfg, mdrnn_cfg)          # before the VAE's training, not after it
     if seed is not None:
         vae_train, mdrnn_train = replace(vae_train, seed=seed), replace(mdrnn_train, seed=seed)
@@ -786,9 +695,7 @@ def train_world_model(data, vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig(), vae_tr
     return WorldModel(vae, mdrnn), {"vae": vae_hist, "mdrnn": mdrnn_hist}
 
 
-# ----------------------------------------------------------------------------------
-# Parameter count
-# ----------------------------------------------------------------------------------
+# --- Parameter count ---
 
 def param_breakdown(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
     """{part: number of parameters} and the total. The default WM: 370 + 320 + 760 + 363
@@ -803,9 +710,9 @@ def param_breakdown(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
 
 
 def param_readings():
-    """Natural readings of the paper's WM and their counts: (reading, count). The extra
-    options are counted, not built: PyTorch's second LSTM bias adds 4H, a head that also
-    predicts reward and done (as in the public MDRNN implementations) adds 2 (H + 1)."""
+    """Natural readings of the paper's WM and their counts: (reading, count). The extra options are
+    counted, not built: PyTorch's second LSTM bias adds 4H, a head that also predicts reward and done
+    (as in the public MDRNN implementations) adds 2 (H + 1)."""
     H = MDRNNConfig().hidden
     rows = []
     for enc in ("index", "onehot"):
