@@ -1,21 +1,16 @@
-"""baselines.py -- the World Model baseline (WM) of Ha & Schmidhuber: a VAE and an MDRNN, at the paper's
-sizes, written out by hand on the layer kit in smawm.py and trained in two stages:
+"""baselines.py -- the World Model baseline (WM) of Ha & Schmidhuber, by hand on the kit in smawm.py.
 
-  1. VAE: the learner's observation o_t (10 values) -> q(z | o) = N(mu, exp(logvar)) over a 5-dim z;
-     z = mu + std * eps (eps an input: the reparameterization trick) is decoded back to o_t.
-     Loss: MSE(o, dec(z)) + beta * KL(q(z | o) || N(0, I)).
-  2. MDRNN on the frozen latents z_t = mu(o_t): an LSTM (h, c of 10) reads [z_t, a_t] (a_t the joint
-     action), a linear head turns h_{t+1} into a 3-component diagonal Gaussian mixture over z_{t+1}.
-     Loss: MSE(sum_k pi_k mu_k, z_{t+1}) ("mse", the paper's) or the mixture's NLL ("nll"); backprop
-     through time step by step (lstm_step_backward), truncated to windows of the 100-step episodes.
-
-The agent's features are [z_t, h_t] (15 values; 25 for the wm_z15 control, wm_configs(15)), h_t stepped
-online as the episode runs (WorldModel.feature_extractor). Choices and their measurements: docs/choices.md.
-Training runs in float32; the gradient checks in the tests run in float64.
+1. VAE: o_t (10) -> q(z | o) = N(mu, exp(logvar)), z (5) = mu + std * eps decoded back to o_t;
+   loss MSE(o, dec(z)) + beta * KL(q(z | o) || N(0, I)).
+2. MDRNN on the frozen z_t = mu(o_t): an LSTM (10) reads [z_t, a_t], a linear head turns h_{t+1} into a
+   3-Gaussian mixture over z_{t+1}; loss MSE(sum_k pi_k mu_k, z_{t+1}) ("mse", the paper's) or the NLL,
+   backprop through time step by step, truncated to windows.
+The agent's features: [z_t, h_t] (15; 25 for wm_configs(15)). Float32 training, float64 gradient checks.
 """
 import time
 from collections import namedtuple
 from dataclasses import asdict, dataclass, replace
+from itertools import product
 
 import numpy as np
 
@@ -52,7 +47,8 @@ class VAEConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(self.hidden))    # also when given a list
-        _check(min(self.obs_dim, self.latent_dim, *self.hidden) >= 1, "VAEConfig", f"sizes must be positive, got {self}")
+        _check(min(self.obs_dim, self.latent_dim, *self.hidden) >= 1, "VAEConfig",
+               f"sizes must be positive, got {self}")
         _check(self.beta >= 0, "VAEConfig", f"beta must be >= 0, got {self.beta}")
 
 
@@ -72,8 +68,8 @@ class MDRNNConfig:
         _check(self.action_encoding in ("index", "onehot"), "MDRNNConfig.action_encoding",
                f"expected 'index' or 'onehot', got {self.action_encoding!r}")
         _check(self.loss in ("mse", "nll"), "MDRNNConfig.loss", f"expected 'mse' or 'nll', got {self.loss!r}")
-        _check(min(self.latent_dim, self.hidden, self.n_components, self.n_agents, self.n_actions, self.window) >= 1,
-               "MDRNNConfig", f"sizes and window must be positive, got {self}")
+        sizes = (self.latent_dim, self.hidden, self.n_components, self.n_agents, self.n_actions, self.window)
+        _check(min(sizes) >= 1, "MDRNNConfig", f"sizes and window must be positive, got {self}")
 
     @property
     def action_dim(self):
@@ -92,24 +88,25 @@ def wm_configs(latent_dim=5):
 def check_latent_dims(vae_cfg, mdrnn_cfg):
     """The MDRNN models the VAE's latent: both configs must give it the same size."""
     _check(isinstance(vae_cfg, VAEConfig) and isinstance(mdrnn_cfg, MDRNNConfig), "vae_cfg, mdrnn_cfg",
-           f"expected a VAEConfig and an MDRNNConfig, got {type(vae_cfg).__name__} and {type(mdrnn_cfg).__name__}")
+           f"expected a VAEConfig and an MDRNNConfig, got {type(vae_cfg).__name__} and "
+           f"{type(mdrnn_cfg).__name__}")
     _check(vae_cfg.latent_dim == mdrnn_cfg.latent_dim, "latent_dim",
-           f"mdrnn_cfg.latent_dim = {mdrnn_cfg.latent_dim} differs from vae_cfg.latent_dim = {vae_cfg.latent_dim}: "
-           f"the MDRNN models the VAE's latent (see wm_configs)")
+           f"mdrnn_cfg.latent_dim = {mdrnn_cfg.latent_dim} differs from vae_cfg.latent_dim = "
+           f"{vae_cfg.latent_dim}: the MDRNN models the VAE's latent (see wm_configs)")
 
 
 VAE_TRAIN = TrainConfig(epochs=6, batch_size=512, lr=3e-3, lr_final=9e-4, keep_best=False)
 MDRNN_TRAIN = TrainConfig(epochs=9, batch_size=64, lr=2e-2, lr_final=2e-3, max_grad_norm=1.0, keep_best=False)
 
 
-# --- Inputs ---
+# --- Input checks, and the epoch loop of both stages ---
 
 def _array(x, arg, ndim, last=None, first=None, ints=False):
-    """x as an array of ndim axes (the first and last of the sizes given): finite reals, or (ints) action ids."""
+    """x as an array of ndim axes (first and last of the sizes given): finite reals, or (ints) action ids."""
     x = np.asarray(x)
-    want = f"a {ndim}-d array" + (f" of {first} rows" if first else "") + (f" with last axis {last}" if last else "")
+    want = f"{ndim}-d" + (f", {first} rows" if first else "") + (f", last axis {last}" if last else "")
     ok = x.ndim == ndim and (last is None or x.shape[-1] == last) and (first is None or x.shape[0] == first)
-    _check(ok, arg, f"expected {want}, got shape {x.shape}")
+    _check(ok, arg, f"expected a {want} array, got shape {x.shape}")
     if ints:
         _check(np.issubdtype(x.dtype, np.integer), arg, f"expected integer action ids, got dtype {x.dtype}")
         _check(np.min(x, initial=0) >= 0 and np.max(x, initial=0) < N_ACTIONS, arg,
@@ -122,37 +119,22 @@ def _array(x, arg, ndim, last=None, first=None, ints=False):
 
 
 def _get(data, key):
-    _check(hasattr(data, "keys") and key in data, "data", f"expected a dataset dict with {key!r} (see envs.make_dataset)")
+    _check(hasattr(data, "keys") and key in data, "data",
+           f"expected a dataset dict with {key!r} (see envs.make_dataset)")
     return data[key]
 
 
 def _learner_obs(data, key, obs_dim=OBS_DIM):
     """data[key] (E, T, 28 joint or obs_dim) -> the learner's observations (E, T, obs_dim) float32."""
     x = _array(_get(data, key), f"data[{key!r}]", 3)
-    if x.shape[-1] != obs_dim:                           # a simple_adversary joint observation: agent_0's columns
+    if x.shape[-1] != obs_dim:                  # a simple_adversary joint observation: agent_0's columns
         _check(x.shape[-1] == JOINT_OBS_DIM and obs_dim == OBS_DIM, f"data[{key!r}]",
                f"expected (E, T, 28) joint or (E, T, {obs_dim}) learner observations, got {x.shape}")
         x = x[..., LEARNER_COLS]
     return x.astype(np.float32)
 
 
-# --- Small pieces the kit does not have ---
-
-def sigmoid(x):
-    return 0.5 * (1.0 + np.tanh(0.5 * x))        # never overflows, unlike 1 / (1 + exp(-x))
-
-
-def softplus(x):
-    return np.maximum(x, 0) + np.log1p(np.exp(-np.abs(x)))        # log(1 + e^x) without overflow
-
-
-def logsumexp(x):
-    """x (K, N) -> (N,), over axis 0."""
-    m = x.max(axis=0)
-    return m + np.log(np.exp(x - m).sum(axis=0))
-
-
-def _fit(P, train, what, run_name, verbose, steps, evaluate, hist, figures):
+def _fit(P, train, what, run_name, verbose, steps, evaluate, hist):
     """The loop of both stages: one Adam step per (progress in the epoch, loss, samples) that steps(epoch)
     yields with P.grad filled; after each epoch, evaluate()'s figures go to hist["val_" + name]."""
     opt = Adam(P, lr=train.lr)
@@ -174,11 +156,11 @@ def _fit(P, train, what, run_name, verbose, steps, evaluate, hist, figures):
             if key.startswith("val_"):
                 hist[key].append(val[key[len("val_"):]])
         if verbose:
-            elapsed, left = time.perf_counter() - t0, train.epochs - epoch - 1
-            figs = "  ".join(f"{k} {v}" if isinstance(v, (int, np.integer)) else f"{k} {v:.4g}"
-                             for k, v in figures(total / count, val).items())
-            print(f"[{run_name}] {what} epoch {epoch + 1}/{train.epochs}  {figs}  "
-                  f"({elapsed:.1f}s, ETA {elapsed / (epoch + 1) * left:.1f}s)", flush=True)
+            trivial = {k: v for k, v in hist.items() if k.startswith("trivial")}
+            figs = {"train": total / count, **val, **trivial}
+            eta = (time.perf_counter() - t0) / (epoch + 1) * (train.epochs - epoch - 1)
+            print(f"[{run_name}] {what} epoch {epoch + 1}/{train.epochs}  "
+                  + "  ".join(f"{k} {v:.4g}" for k, v in figs.items()) + f"  (ETA {eta:.1f}s)", flush=True)
     if train.keep_best:
         P.flat[...] = best[1]
 
@@ -262,7 +244,7 @@ def vae_evaluate(vae, obs, eps):
     mu = vae.encode(obs)
     recon_mu, _ = mse_loss(vae.decode(mu), obs)
     active = int((mu.var(axis=0) > ACTIVE_VAR).sum())
-    return {"loss": loss, "recon": stats["recon"], "kl": stats["kl"], "recon_mu": recon_mu, "active_dims": active}
+    return {"loss": loss, **stats, "recon_mu": recon_mu, "active_dims": active}
 
 
 def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm"):
@@ -270,7 +252,7 @@ def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm
     per-epoch train_loss / val_loss / val_recon_mu / val_kl / val_active_dims, and trivial_recon
     (the validation MSE of predicting the training mean observation)."""
     obs = _learner_obs(data, "obs", cfg.obs_dim)
-    tr, va = split_episodes(obs.shape[0], train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
+    tr, va = split_episodes(len(obs), train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
     X, Xv = obs[tr].reshape(-1, cfg.obs_dim), obs[va].reshape(-1, cfg.obs_dim)
     rng = np.random.default_rng([train.seed, STREAM_VAE])
     eps_val = np.random.default_rng([train.seed, STREAM_VAL]).standard_normal((len(Xv), cfg.latent_dim))
@@ -287,15 +269,15 @@ def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm
             eps = rng.standard_normal((len(batch), cfg.latent_dim)).astype(np.float32)
             yield start / len(X), vae_loss(vae.P, batch, eps, cfg)[0], len(batch)
 
-    def figures(train_loss, val):
-        return dict(train=train_loss, val=val["loss"], val_recon=val["recon_mu"], trivial=trivial, kl=val["kl"],
-                    active=val["active_dims"])
-
-    _fit(vae.P, train, "VAE", run_name, verbose, steps, lambda: vae_evaluate(vae, Xv, eps_val), hist, figures)
+    _fit(vae.P, train, "VAE", run_name, verbose, steps, lambda: vae_evaluate(vae, Xv, eps_val), hist)
     return vae, hist
 
 
 # --- LSTM, gate by gate ---
+
+def sigmoid(x):
+    return 0.5 * (1.0 + np.tanh(0.5 * x))        # never overflows, unlike 1 / (1 + exp(-x))
+
 
 LSTMCache = namedtuple("LSTMCache", "linear gates c tanh_c")
 
@@ -394,7 +376,7 @@ def mdn_head_forward(h, P, cfg, base=None, name=HEAD):
     if base is not None:
         mu = mu + base
     raw = out[K + K * D:].reshape(K, D, N) - LOG_STD_MIN
-    log_std = LOG_STD_MIN + softplus(raw)                             # smooth floor: finite NLL, live gradient
+    log_std = LOG_STD_MIN + (np.maximum(raw, 0) + np.log1p(np.exp(-np.abs(raw))))   # softplus: a smooth floor
     return logits, mu, log_std, MDNCache(lin_cache, raw)
 
 
@@ -434,7 +416,8 @@ def mdn_loss(logits, mu, log_std, target, kind):
     u = (target - mu) * inv_std                                       # (K, D, N) standardized error
     log_n = (-0.5 * u * u - log_std).sum(axis=1) - 0.5 * LOG_2PI * mu.shape[1]   # (K, N)
     s = log_pi + log_n                                                # log pi_k N_k
-    log_p = logsumexp(s)                                              # (N,)
+    s_max = s.max(axis=0)
+    log_p = s_max + np.log(np.exp(s - s_max).sum(axis=0))            # (N,) log-sum-exp
     n = log_p.size
     resp = np.exp(s - log_p)                                          # posterior responsibility r_k
     dlog_n = -resp / n                                                # d loss / d log N_k
@@ -466,7 +449,7 @@ def time_major_columns(x):
 
 
 def mdrnn_inputs(z, actions, cfg):
-    """z (..., L), actions (..., n_agents) ids -> the LSTM's inputs [z_t, a_t] (..., input_dim), as in SMAWM"""
+    """z (..., L), actions (..., n_agents) ids -> the LSTM's inputs [z_t, a_t] (..., input_dim)"""
     code = action_code(actions, cfg.action_encoding, cfg.n_actions, z.dtype)    # (..., n_agents, A)
     return np.concatenate([z, code.reshape(*actions.shape[:-1], cfg.action_dim)], axis=-1)
 
@@ -524,41 +507,30 @@ def mdrnn_evaluate(mdrnn, z, actions, z_next):
     return out
 
 
-def persistence_nll(z, z_next, z_val, z_next_val):
-    """The trivial predictor's NLL: N(z_{t+1}; z_t, diag(sd^2)) with sd the per-dim std of
-    z_{t+1} - z_t on the training episodes, scored on the validation episodes."""
-    sd = (z_next - z).reshape(-1, z.shape[-1]).std(axis=0) + 1e-12
-    u = (z_next_val - z_val) / sd
-    return float((0.5 * u * u + np.log(sd) + 0.5 * LOG_2PI).sum(axis=-1).mean())
-
-
-def latent_episodes(data, vae, n_agents=N_AGENTS):
-    """The frozen VAE's latents of every episode: z (E, T, L) from obs, z_next from next_obs,
-    and the joint actions (E, T, n_agents) int64."""
-    z = vae.encode(_learner_obs(data, "obs", vae.cfg.obs_dim))
-    z_next = vae.encode(_learner_obs(data, "next_obs", vae.cfg.obs_dim))
-    actions = _array(_get(data, "actions"), "data['actions']", 3, n_agents, ints=True)
-    _check(actions.shape[:2] == z.shape[:2], "data['actions']",
-           f"shape {actions.shape} does not match data['obs'] {z.shape[:2]}")
-    return z, z_next, actions.astype(np.int64)
-
-
 def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, run_name="wm"):
     """Train the MDRNN on the frozen VAE's latents of data's episodes. -> (MDRNN, history)
 
     Each epoch shuffles the training episodes into batches; each batch walks its episodes window by window,
     carrying (h, c) across windows, one Adam step per window. history: per-epoch train_loss / val_loss /
-    val_mse / val_nll; trivial_mse, trivial_nll: the validation scores of z_{t+1} = z_t (persistence_nll).
+    val_mse / val_nll; trivial_mse, trivial_nll: the validation scores of predicting z_{t+1} ~ N(z_t, sd^2),
+    sd the per-dim std of z_{t+1} - z_t on the training episodes.
     """
     check_latent_dims(vae.cfg, cfg)
-    z, z_next, actions = latent_episodes(data, vae, cfg.n_agents)
+    z = vae.encode(_learner_obs(data, "obs", vae.cfg.obs_dim))                   # (E, T, L)
+    z_next = vae.encode(_learner_obs(data, "next_obs", vae.cfg.obs_dim))
+    actions = _array(_get(data, "actions"), "data['actions']", 3, cfg.n_agents, ints=True)
+    _check(actions.shape[:2] == z.shape[:2], "data['actions']",
+           f"shape {actions.shape} does not match data['obs'] {z.shape[:2]}")
+    actions = actions.astype(np.int64)
     E, T, _ = z.shape
     tr, va = split_episodes(E, train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
     rng = np.random.default_rng([train.seed, STREAM_MDRNN])
     mdrnn = MDRNN(cfg, init_mdrnn(cfg, rng))
-    trivial, _ = mse_loss(z[va], z_next[va])
-    hist = {"train_loss": [], "val_loss": [], "val_mse": [], "val_nll": [], "trivial_mse": trivial,
-            "trivial_nll": persistence_nll(z[tr], z_next[tr], z[va], z_next[va])}
+    sd = (z_next[tr] - z[tr]).reshape(-1, cfg.latent_dim).std(axis=0) + 1e-12
+    u = (z_next[va] - z[va]) / sd
+    hist = {"train_loss": [], "val_loss": [], "val_mse": [], "val_nll": [],
+            "trivial_mse": mse_loss(z[va], z_next[va])[0],
+            "trivial_nll": float((0.5 * u * u + np.log(sd) + 0.5 * LOG_2PI).sum(axis=-1).mean())}
 
     def steps(epoch):
         perm = rng.permutation(tr)
@@ -569,12 +541,8 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
                 loss, _, state = mdrnn_loss(mdrnn.P, z[ep, w], actions[ep, w], z_next[ep, w], cfg, state)
                 yield start / len(perm), loss, len(ep) * z[0, w].shape[0]
 
-    def figures(train_loss, val):
-        return dict(train=train_loss, val_mse=val["mse"], trivial_mse=trivial, val_nll=val["nll"],
-                    trivial_nll=hist["trivial_nll"])
-
     _fit(mdrnn.P, train, f"MDRNN ({cfg.loss})", run_name, verbose, steps,
-         lambda: mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va]), hist, figures)
+         lambda: mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va]), hist)
     return mdrnn, hist
 
 
@@ -609,8 +577,8 @@ class WMFeatures:
 
     def observe(self, joint_action):
         """joint_action (B, n_agents) ids, the actions applied after the last __call__."""
-        _check(self.z is not None, "observe", "call the extractor on the observation before observing its action")
-        a = _array(joint_action, "joint_action", 2, self.wm.mdrnn.cfg.n_agents, first=self.num_envs, ints=True)
+        _check(self.z is not None, "observe", "call the extractor on the observation before its action")
+        a = _array(joint_action, "joint_action", 2, self.wm.mdrnn.cfg.n_agents, self.num_envs, ints=True)
         self.h, self.c = self.wm.mdrnn.step(self.z, a, self.h, self.c)
 
 
@@ -658,7 +626,7 @@ class WorldModel:
     def param_breakdown(self):
         return param_breakdown(self.vae.cfg, self.mdrnn.cfg)
 
-    # Save / load: one file of kind "wm" holding both parameter sets (the VAE's, then the MDRNN's) and configs.
+    # Save / load: one file of kind "wm", both parameter vectors (the VAE's, then the MDRNN's) and configs
     @staticmethod
     def _config(vae_cfg, mdrnn_cfg):
         return {"vae": asdict(vae_cfg), "mdrnn": asdict(mdrnn_cfg)}
@@ -673,7 +641,8 @@ class WorldModel:
         """Raises ValueError if the file is not a WM of exactly these configs."""
         check_latent_dims(vae_cfg, mdrnn_cfg)
         loaded = load_params(path, cls.KIND, cls._config(vae_cfg, mdrnn_cfg))
-        vae_P, mdrnn_P = Params(vae_shapes(vae_cfg), loaded.dtype), Params(mdrnn_shapes(mdrnn_cfg), loaded.dtype)
+        vae_P = Params(vae_shapes(vae_cfg), loaded.dtype)
+        mdrnn_P = Params(mdrnn_shapes(mdrnn_cfg), loaded.dtype)
         _check(list(loaded.shapes.items()) == list(merge_shapes(vae_P.shapes, mdrnn_P.shapes).items()), path,
                "parameter shapes do not match the configs")
         vae_P.flat[...] = loaded.flat[:vae_P.flat.size]
@@ -713,16 +682,12 @@ def param_readings():
     """Natural readings of the paper's WM and their counts: (reading, count). The extra options are
     counted, not built: PyTorch's second LSTM bias adds 4H, a head that also predicts reward and done
     (as in the public MDRNN implementations) adds 2 (H + 1)."""
-    H = MDRNNConfig().hidden
-    rows = []
-    for enc in ("index", "onehot"):
-        base = param_breakdown(mdrnn_cfg=MDRNNConfig(action_encoding=enc))["total"]
-        for biases in (1, 2):
-            for reward_done in (False, True):
-                n = base + (biases - 1) * 4 * H + (2 * (H + 1) if reward_done else 0)
-                name = f"{enc} actions, {biases} LSTM bias{'es' if biases == 2 else ''}" + \
-                       (", head + reward & done" if reward_done else "")
-                rows.append((name, n))
+    H, rows = MDRNNConfig().hidden, []
+    for enc, biases, reward_done in product(("index", "onehot"), (1, 2), (False, True)):
+        n = param_breakdown(mdrnn_cfg=MDRNNConfig(action_encoding=enc))["total"]
+        n += (biases - 1) * 4 * H + (2 * (H + 1) if reward_done else 0)
+        name = f"{enc} actions, {biases} LSTM bias{'es' if biases == 2 else ''}"
+        rows.append((name + (", head + reward & done" if reward_done else ""), n))
     return rows
 
 
