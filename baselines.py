@@ -508,13 +508,9 @@ def mdrnn_evaluate(mdrnn, z, actions, z_next):
 
 
 def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, run_name="wm"):
-    """Train the MDRNN on the frozen VAE's latents of data's episodes. -> (MDRNN, history)
-
-    Each epoch shuffles the training episodes into batches; each batch walks its episodes window by window,
-    carrying (h, c) across windows, one Adam step per window. history: per-epoch train_loss / val_loss /
-    val_mse / val_nll; trivial_mse, trivial_nll: the validation scores of predicting z_{t+1} ~ N(z_t, sd^2),
-    sd the per-dim std of z_{t+1} - z_t on the training episodes.
-    """
+    """Train the MDRNN on the frozen VAE's latents, batches of episodes walked window by window, (h, c)
+    carried, one Adam step per window. -> (MDRNN, history): per-epoch train_loss / val_loss / val_mse /
+    val_nll; trivial_mse, trivial_nll: the validation scores of z_{t+1} ~ N(z_t, sd^2) (persistence)."""
     check_latent_dims(vae.cfg, cfg)
     z = vae.encode(_learner_obs(data, "obs", vae.cfg.obs_dim))                   # (E, T, L)
     z_next = vae.encode(_learner_obs(data, "next_obs", vae.cfg.obs_dim))
@@ -526,7 +522,7 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
     tr, va = split_episodes(E, train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
     rng = np.random.default_rng([train.seed, STREAM_MDRNN])
     mdrnn = MDRNN(cfg, init_mdrnn(cfg, rng))
-    sd = (z_next[tr] - z[tr]).reshape(-1, cfg.latent_dim).std(axis=0) + 1e-12
+    sd = (z_next[tr] - z[tr]).reshape(-1, cfg.latent_dim).std(axis=0) + 1e-12   # per dim, on the training set
     u = (z_next[va] - z[va]) / sd
     hist = {"train_loss": [], "val_loss": [], "val_mse": [], "val_nll": [],
             "trivial_mse": mse_loss(z[va], z_next[va])[0],
@@ -549,9 +545,8 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
 # --- The world model: features for the agent, open-loop prediction, save / load ---
 
 class WMFeatures:
-    """The PPO feature extractor: [z_t, h_t] for B worlds, the LSTM stepped online. Per environment step:
-    feats = fx(obs) (remembers z_t), the env steps, fx.observe(joint_action) advances (h, c) with
-    [z_t, a_t], then fx.reset(done)."""
+    """The PPO feature extractor [z_t, h_t] of B worlds. Per step: feats = fx(obs) (remembers z_t), the env
+    steps, fx.observe(joint_action) advances (h, c) with [z_t, a_t], then fx.reset(done)."""
 
     def __init__(self, wm, num_envs):
         _check(int(num_envs) >= 1, "num_envs", f"expected a positive int, got {num_envs}")
