@@ -31,9 +31,9 @@ ENCODER, DECODER, LSTM, HEAD = "vae.enc", "vae.dec", "mdrnn.lstm", "mdrnn.head"
 STREAM_SPLIT, STREAM_VAE, STREAM_MDRNN, STREAM_VAL = 0, 1, 2, 3   # independent random streams per seed
 
 
-def _check(ok, arg, msg):
-    if not ok:
-        raise ValueError(f"{arg}: {msg}")
+def _check(ok, arg, msg, *args):
+    if not ok:                              # msg.format(*args) only on failure: the checks run every step
+        raise ValueError(f"{arg}: {msg.format(*args) if args else msg}")
 
 
 # --- Configs ---
@@ -104,17 +104,17 @@ MDRNN_TRAIN = TrainConfig(epochs=9, batch_size=64, lr=2e-2, lr_final=2e-3, max_g
 def _array(x, arg, ndim, last=None, first=None, ints=False):
     """x as an array of ndim axes (first and last of the sizes given): finite reals, or (ints) action ids."""
     x = np.asarray(x)
-    want = f"{ndim}-d" + (f", {first} rows" if first else "") + (f", last axis {last}" if last else "")
     ok = x.ndim == ndim and (last is None or x.shape[-1] == last) and (first is None or x.shape[0] == first)
-    _check(ok, arg, f"expected a {want} array, got shape {x.shape}")
+    _check(ok, arg, "expected a {}-d array ({} rows, last axis {}), got shape {}", ndim, first or "any",
+           last or "any", x.shape)
     if ints:
-        _check(np.issubdtype(x.dtype, np.integer), arg, f"expected integer action ids, got dtype {x.dtype}")
-        _check(np.min(x, initial=0) >= 0 and np.max(x, initial=0) < N_ACTIONS, arg,
-               f"action ids must be in 0..{N_ACTIONS - 1}")
+        _check(np.issubdtype(x.dtype, np.integer), arg, "expected integer action ids, got dtype {}", x.dtype)
+        _check(x.min(initial=0) >= 0 and x.max(initial=0) < N_ACTIONS, arg, "action ids must be in 0..{}",
+               N_ACTIONS - 1)
         return x
     _check(np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating), arg,
-           f"expected real numbers, got dtype {x.dtype}")
-    _check(np.all(np.isfinite(x)), arg, "contains NaN or inf")
+           "expected real numbers, got dtype {}", x.dtype)
+    _check(np.isfinite(x).all(), arg, "contains NaN or inf")
     return x
 
 
@@ -560,7 +560,7 @@ class WMFeatures:
         """mask (B,) bool: zero h and c of the worlds whose episode ended."""
         mask = np.asarray(mask)
         _check(mask.shape == (self.num_envs,) and mask.dtype == bool, "mask",
-               f"expected a ({self.num_envs},) bool array, got {mask.shape} {mask.dtype}")
+               "expected a ({},) bool array, got {} {}", self.num_envs, mask.shape, mask.dtype)
         self.h[mask] = 0
         self.c[mask] = 0
         self.z = None if mask.all() else self.z
