@@ -391,12 +391,6 @@ def mdn_head_backward(dlogits, dmu, dlog_std, cache, P, name=HEAD):
     return dh
 
 
-def mixture_mean(logits, mu):
-    """sum_k pi_k mu_k: (K, N), (K, D, N) -> (D, N)"""
-    pi = np.exp(log_softmax(logits))
-    return (pi[:, None] * mu).sum(axis=0)
-
-
 def mdn_loss(logits, mu, log_std, target, kind):
     """The mixture's loss against target (D, N). -> loss, (dlogits, dmu, dlog_std)
     "mse": MSE(sum_k pi_k mu_k, target), mean over every element; log_std gets no gradient.
@@ -491,9 +485,10 @@ class MDRNN:
         return h.T, c.T
 
     def predict_mean(self, h, z):
-        """h (B, H): the state after reading z_t (B, L) -> the mixture mean of z_{t+1} (B, L)"""
+        """h (B, H), the state after reading z_t (B, L) -> sum_k pi_k mu_k, the mean of z_{t+1} (B, L)"""
         logits, mu, _, _ = mdn_head_forward(h.T, self.P, self.cfg, z.T if self.cfg.residual else None)
-        return mixture_mean(logits, mu).T
+        pi = np.exp(log_softmax(logits))                                 # (K, B)
+        return (pi[:, None] * mu).sum(axis=0).T
 
 
 def mdrnn_evaluate(mdrnn, z, actions, z_next):
@@ -594,9 +589,7 @@ class WorldModel:
         return self.vae.encode(obs)
 
     def feature_extractor(self, num_envs):
-        fx = WMFeatures(self, num_envs)
-        fx.reset(np.ones(num_envs, dtype=bool))
-        return fx
+        return WMFeatures(self, num_envs)                 # h = c = 0, no z yet
 
     def predict(self, obs0, actions):
         """Open-loop rollout: obs0 (B, obs_dim), actions (B, k, n_agents) -> predicted observations
