@@ -22,8 +22,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from smawm import (MLP, Adam, Params, check_finite, clip_grad_norm, load_params, log_softmax, merge_shapes,
-                   save_params)
+from smawm import (MLP, Adam, Params, StatelessFeatures, check_finite, clip_grad_norm, load_params, log_softmax,
+                   merge_shapes, save_params)
 
 # Reference returns on this benchmark, drawn as lines on the learning curve.
 REFERENCES = {"follow(goal) scripted 41.6": 41.6, "SB3 PPO @300k 50": 50.0, "SB3 PPO @1M 54": 54.0}
@@ -116,22 +116,11 @@ class PPOConfig:
 #     a ~ pi(f); obs, r, done, info = env.step(a); fx.observe(info["joint_action"])
 #     [f_final = fx(info["final_obs"]) if any done]; fx.reset(done); f = fx(obs)
 
-class RawFeatures:
+class RawFeatures(StatelessFeatures):
     """The raw observation itself as the features: obs (B, obs_dim) -> (B, obs_dim) float32."""
 
     def __init__(self, obs_dim):
-        self.dim = int(obs_dim)
-
-    def reset(self, mask):
-        pass
-
-    def observe(self, joint_action):
-        pass
-
-    def __call__(self, obs):
-        f = np.asarray(obs, dtype=np.float32)
-        _check(f.shape == (len(obs), self.dim), "obs", f"expected ({len(obs)}, {self.dim}), got {f.shape}")
-        return f
+        super().__init__(lambda obs: obs, obs_dim)
 
 
 # --- Actor-critic ---

@@ -377,6 +377,26 @@ def load_params(path, kind, config):
     return P
 
 
+
+class StatelessFeatures:
+    """PPO's feature-extractor protocol (see ppo.py) for features of the current observation
+    only: f = fn(obs), fn (B, obs_dim) -> (B, dim), batched; reset() and observe() do nothing."""
+
+    def __init__(self, fn, dim):
+        self.fn, self.dim = fn, int(dim)
+
+    def reset(self, mask):
+        pass
+
+    def observe(self, joint_action):
+        pass
+
+    def __call__(self, obs):
+        f = np.asarray(self.fn(obs), dtype=np.float32)
+        _check(f.shape == (len(obs), self.dim), "obs", f"expected features ({len(obs)}, {self.dim}), got {f.shape}")
+        return f
+
+
 # --- Gradient check ---
 
 def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
@@ -595,7 +615,6 @@ class Autoencoder:
 
     def feature_extractor(self):
         """The frozen encoder as PPO's (stateless) feature extractor: f = s_t."""
-        from ppo import StatelessFeatures        # here: ppo.py builds on this module
         return StatelessFeatures(self.encode, self.cfg.n_agents * self.cfg.latent_dim)
 
     @staticmethod
