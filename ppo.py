@@ -22,8 +22,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from smawm import (MLP, Adam, Params, StatelessFeatures, check_finite, clip_grad_norm, load_params, log_softmax,
-                   merge_shapes, save_params)
+from smawm import (MLP, Adam, Params, StatelessFeatures, check_finite, clip_grad_norm, linear_schedule, load_params,
+                   log_softmax, merge_shapes, save_params)
 
 # Reference returns on this benchmark, drawn as lines on the learning curve.
 REFERENCES = {"follow(goal) scripted 41.6": 41.6, "SB3 PPO @300k 50": 50.0, "SB3 PPO @1M 54": 54.0}
@@ -345,7 +345,7 @@ def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo",
     t0, n_up, mb = time.perf_counter(), cfg.num_updates, cfg.batch_size // cfg.minibatches
     for u in range(n_up):
         if cfg.anneal_lr:
-            opt.lr = cfg.lr * (1.0 - u / n_up)
+            opt.lr = linear_schedule(cfg.lr, 0.0, u / n_up)
         batch = roll.run()
         check_finite(batch["ret"], f"{run_name}: value targets", u)
         sums = {}

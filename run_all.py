@@ -46,7 +46,7 @@ import envs
 import ppo
 import smawm
 
-RESULT_VERSION = 1
+RESULT_VERSION = 2
 RESULTS = "results"
 DEFAULT_SCENARIO = "simple_adversary"
 SETTINGS = ("random", "spurious", "expert")

@@ -302,6 +302,12 @@ class Adam:
         self.P.flat -= (self.lr * m_hat_scale) * self.m / (np.sqrt(self.v * v_hat_scale) + self.eps)
 
 
+def linear_schedule(lr, lr_final, progress):
+    """The one learning-rate schedule of every model (world models and PPO): linear from lr
+    at progress 0 to lr_final at progress 1."""
+    return lr * (1.0 - progress) + lr_final * progress
+
+
 def clip_grad_norm(P, max_norm):
     """Scale all gradients together to a global L2 norm <= max_norm. -> the norm before (as PyTorch)"""
     norm = float(np.sqrt(np.dot(P.grad_flat, P.grad_flat)))
@@ -944,7 +950,7 @@ class TrainConfig:
     epochs: int = 7
     batch_size: int = 256
     lr: float = 3e-3
-    lr_final: float = 3e-4         # lr decays geometrically from lr to lr_final over training (lr_at)
+    lr_final: float = 3e-4         # lr falls linearly from lr to lr_final over training (lr_at)
     val_fraction: float = 0.1      # of the episodes
     seed: int = 0                  # the split, the batch order, the init (unless model_seed)
     max_grad_norm: float = 0.0     # global gradient-norm clipping; 0 = off
@@ -962,8 +968,7 @@ class TrainConfig:
                f"must be >= 0, got {self.max_grad_norm}")
 
     def lr_at(self, progress):
-        """The one schedule of every model: geometric from lr (progress 0) to lr_final (progress 1)."""
-        return self.lr * (self.lr_final / self.lr) ** progress
+        return linear_schedule(self.lr, self.lr_final, progress)
 
 
 def _dataset_arrays(data, obs_dim=10):

@@ -478,11 +478,11 @@ def validation_loss(model, data, tcfg):
 
 @pytest.mark.parametrize("train", [smawm.train_smawm, smawm.train_autoencoder])
 def test_training_returns_the_best_validation_epoch_not_the_last(train):
-    """lr grows from 3e-3 to 10 over the run (lr_final > lr), so the last epoch
+    """lr grows from 3e-3 to 100 over the run (lr_final > lr), so the last epoch
     diverges and is far worse than an earlier one: the returned model must be that
     earlier epoch's (keep_best), and the last one's with keep_best=False."""
     data = action_driven_dataset(20, 20, seed=3)
-    tcfg = TrainConfig(epochs=4, batch_size=32, lr=3e-3, lr_final=10.0, seed=0)
+    tcfg = TrainConfig(epochs=4, batch_size=32, lr=3e-3, lr_final=100.0, seed=0)
     model, h = train(data, tcfg=tcfg, verbose=False)
     best = min(h["val_loss"])
     assert h["best_epoch"] < tcfg.epochs and h["val_loss"][-1] > 2 * best     # the schedule did its job
@@ -741,3 +741,16 @@ def test_autoencoder_training_prints_and_plots(tmp_path, capsys):
     assert "aeX: Autoencoder" in out and "= 845 parameters" in out and "mean-observation reconstruction" in out
     smawm.plot_history(h, tmp_path / "ae.png", title="ae")
     assert (tmp_path / "ae.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_one_linear_schedule_for_every_trainer():
+    """The learning rate falls on a straight line from lr to lr_final: at the end of each
+    epoch SMAWM's history holds lr_at(step / n_steps) of that epoch's last step."""
+    assert smawm.linear_schedule(3e-3, 3e-4, 0.0) == 3e-3 and smawm.linear_schedule(3e-3, 3e-4, 1.0) == 3e-4
+    assert np.isclose(smawm.linear_schedule(3e-3, 3e-4, 0.5), 1.65e-3, rtol=1e-12)
+    tcfg = TrainConfig(epochs=3, batch_size=50, lr=1e-2, lr_final=1e-3)
+    data = action_driven_dataset(10, 10, seed=0)                  # 9 training episodes x 10 steps = 90
+    _, h = smawm.train_smawm(data, tcfg=tcfg, verbose=False)
+    n_steps, per_epoch = 3 * 2, 2
+    want = [tcfg.lr_at(((e + 1) * per_epoch - 1) / n_steps) for e in range(3)]
+    assert np.allclose(h["lr"], want, rtol=1e-12, atol=0)
