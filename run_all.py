@@ -223,7 +223,7 @@ def new_result(run):
 
 
 def execute_run(run, out):
-    """Run one spec top-down and write its result file. Runs in a worker process."""
+    """Run one planned run top-down and write its result file. Runs in a worker process."""
     c, rid = run["config"], run["id"]
     t0 = time.perf_counter()
     result = new_result(run)
@@ -888,7 +888,8 @@ def fig5_prediction_error(pred, path, world=None):
             plot_kstep(ax, pred[("persistence", "-")], "k", "persistence (o_t+k = o_t)", style="--")
         ax.set_title(f"trained on {SETTING_TITLES[s]}")
     axes[0].set_ylabel("MSE on held-out expert episodes\n(mean; band: min-max over seeds)")
-    axes[0].legend(fontsize=7)
+    if axes[0].get_legend_handles_labels()[0]:          # a partial sweep may have no line here yet
+        axes[0].legend(fontsize=7)
     save_figure(fig, path, world)
 
 

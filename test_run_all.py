@@ -448,3 +448,17 @@ def test_bench_names_its_sections_and_refuses_unknown_ones(capsys):
     assert set(bench.BENCHES) == {"envs", "smawm", "baselines", "ppo", "mpc"}
     assert run_all.main(["bench", "nope"]) == 2
     assert "unknown benchmark(s) ['nope']" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("tool, args, package", [("compare_mpe2.py", [], "mpe2"), ("compare_torch.py", [], "torch"),
+                                                 ("compare_sb3.py", [], "stable_baselines3"),
+                                                 ("record_fixtures.py", ["mpe2"], "mpe2")])
+def test_dev_tools_skip_cleanly_without_their_package(tool, args, package):
+    import importlib.util
+    if importlib.util.find_spec(package) is not None:
+        pytest.skip(f"{package} is installed here: the tool would run for real")
+    root = os.path.dirname(os.path.abspath(run_all.__file__))
+    done = subprocess.run([sys.executable, os.path.join(root, "tools", tool), *args], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "not installed" in done.stdout and "skipped" in done.stdout
