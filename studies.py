@@ -535,8 +535,21 @@ def report_planning(results, out):
         rows += new_rows
     md += ["", "## Finding", "", planning_finding(g, np.random.default_rng(0))]
     planning_figure(g, out)
+    write_planning_summary(out, [r for r in rows if r["kind"] == "return"])
     cols = ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"]
     return write_study_files(out, "planning", cols, rows, md)
+
+
+SUMMARY_COLS = ("controller", "setting", "physics", "n_seeds", "mean", "ci_lo", "ci_hi")
+
+
+def write_planning_summary(out, return_rows):
+    """planning_summary.csv: one row per controller and setting (MPC-simulator's setting is "-")."""
+    world = sweep_world(out) or "-"
+    lines = [",".join(SUMMARY_COLS)] + [",".join([r["model"], r["setting"], world, str(r["n_seeds"]),
+                                                   *(fmt(r[k], 5) for k in ("mean", "ci_lo", "ci_hi"))])
+                                         for r in return_rows]
+    write_atomic(os.path.join(out, "planning_summary.csv"), "\n".join(lines) + "\n")
 
 
 def planning_returns_md(g):

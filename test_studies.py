@@ -186,6 +186,13 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         finding = md.split("## Finding")[1]
         assert "spreads" in finding and "against WM's" in finding
         assert {r["kind"] for r in rows} >= {"return", "opponent", "sensitivity", "kstep_predicted"}
+        with open(out / "planning_summary.csv") as f:            # the machine-readable returns
+            summary = list(csv.DictReader(f))
+        assert list(summary[0]) == ["controller", "setting", "physics", "n_seeds", "mean", "ci_lo", "ci_hi"]
+        want = {(c, s) for c in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS}
+        assert {(r["controller"], r["setting"]) for r in summary} == want | {("mpc_sim", "-")}
+        assert all(r["physics"] == "paper" and float(r["ci_lo"]) <= float(r["mean"]) <= float(r["ci_hi"])
+                   for r in summary)
     if name == "four_agents":       # resumable: a rerun finds every run finished
         capsys.readouterr()
         assert studies.main([name, "--quick", "--out", str(out), "--workers", "1"]) == 0
