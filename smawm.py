@@ -447,6 +447,9 @@ N_ACTIONS = 5                  # MPE's discrete actions: none, left, right, down
 LEARNER_COLS = slice(8, 18)    # agent_0's 10 values in a dataset's 28-value joint observation
 ACTION_ENCODINGS = ("index", "onehot")
 
+# one step of the k-step loss: the transition that made s_{t+j}, its decoder pass and d loss / d dec(s_{t+j})
+StepCache = namedtuple("StepCache", "tr dec_next d_o_next_hat")
+
 
 @dataclass(frozen=True)
 class SMAWMConfig:
@@ -509,6 +512,15 @@ def encode_actions(actions, cfg, dtype):
     return code.transpose(2, 1, 0)
 
 
+def window_columns(obs, actions, next_obs, cfg, dtype):
+    """Windows of k steps, batch-first -> the columns of the k-step loss.
+    obs (B, obs_dim), actions (B, k, K) ints, next_obs (B, k, obs_dim)
+    -> obs (obs_dim, B), actions encoded (k, A, K, B), next_obs (k, obs_dim, B)"""
+    code = action_code(actions, cfg.action_encoding, cfg.n_actions, dtype)     # (B, k, K, A)
+    return (np.ascontiguousarray(obs.T, dtype=dtype), np.ascontiguousarray(code.transpose(1, 3, 2, 0)),
+            np.ascontiguousarray(next_obs.transpose(1, 2, 0), dtype=dtype))
+
+
 def _check_obs(x, name, obs_dim, dtype, batch=None):
     x = np.asarray(x)
     _check(x.ndim == 2 and x.shape[1] == obs_dim and batch in (None, x.shape[0]), name,
@@ -534,6 +546,7 @@ class Autoencoder:
     prediction term add. SMAWM is this class plus the transition; the same seed gives the same encoder."""
     KIND = "smawm_ae"             # written into saved parameter files
     OBJECTIVE = "recon"           # recorded as history["objective"] by fit()
+    MULTI_STEP = False            # no transition: fit() refuses TrainConfig.rollout_steps > 1
 
     def __init__(self, cfg=SMAWMConfig(), seed=0, dtype=np.float32):
         _check(isinstance(cfg, SMAWMConfig), "cfg", f"expected an SMAWMConfig, got {type(cfg).__name__}")
@@ -650,6 +663,7 @@ class SMAWM(Autoencoder):
     param_breakdown(): encoder 425, edge 370, node 375, decoder 420, total 1590. float64 for grad checks."""
     KIND = "smawm"
     OBJECTIVE = "joint"
+    MULTI_STEP = True             # trains with the k-step loss of TrainConfig.rollout_steps
 
     def __init__(self, cfg=SMAWMConfig(), seed=0, dtype=np.float32):
         super().__init__(cfg, seed, dtype)
@@ -709,23 +723,38 @@ class SMAWM(Autoencoder):
         return s + self._flat(delta_s), cache
 
     def _forward(self, obs, a, next_obs):
-        """The joint loss on checked columns obs, next_obs (obs_dim, B), a (A, K, B). -> recon, pred, cache"""
-        s, c_enc = self.enc.forward(self.P, obs)                     # (K*D, B)
-        s_next, c_tr = self._step(s, a)                              # (K*D, B)
+        """The joint loss on checked columns obs (obs_dim, B) and one step, a (A, K, B) and next_obs
+        (obs_dim, B), or a window of k steps, a (k, A, K, B) and next_obs (k, obs_dim, B): encode once,
+        s_{t+j} = s_{t+j-1} + T(s_{t+j-1}, a_{t+j-1}) open loop, loss = MSE(o_t, dec(s_t))
+        + (1/k) sum_j MSE(o_{t+j}, dec(s_{t+j})); one step is the window k = 1. -> recon, pred, cache"""
+        if a.ndim == 3:
+            a, next_obs = a[None], next_obs[None]                    # (1, A, K, B), (1, obs_dim, B)
+        k = len(a)
+        s, c_enc = self.enc.forward(self.P, obs)                     # s_t (K*D, B)
         o_hat, c_dec = self.dec.forward(self.P, s)                   # (obs_dim, B)
-        o_next_hat, c_dec_next = self.dec.forward(self.P, s_next)    # (obs_dim, B)
         recon, d_o_hat = mse_loss(o_hat, obs)                        # MSE(o_t, dec(s_t))
-        pred, d_o_next_hat = mse_loss(o_next_hat, next_obs)          # MSE(o_{t+1}, dec(s_t + delta_s))
-        cache = {"s": s, "enc": c_enc, "tr": c_tr, "dec": c_dec, "dec_next": c_dec_next,
-                 "d_o_hat": d_o_hat, "d_o_next_hat": d_o_next_hat}
+        cache = {"s": s, "enc": c_enc, "dec": c_dec, "d_o_hat": d_o_hat, "steps": []}
+        pred, s_next = 0.0, s
+        for j in range(k):
+            s_next, c_tr = self._step(s_next, a[j])                            # s_{t+j+1} (K*D, B)
+            o_next_hat, c_dec_next = self.dec.forward(self.P, s_next)          # (obs_dim, B)
+            mse, d_o_next_hat = mse_loss(o_next_hat, next_obs[j])              # MSE(o_{t+j+1}, dec(s_{t+j+1}))
+            pred += mse / k
+            cache["steps"].append(StepCache(c_tr, c_dec_next, d_o_next_hat / k))
         return recon, pred, cache
 
     def _backward(self, cache, extra_ds=None):
-        """Add the joint loss's gradient into P.grad; extra_ds (K*D, B): one on s_t from a further head."""
-        ds_next = self.dec.backward(self.P, cache["d_o_next_hat"], cache["dec_next"])   # (K*D, B)
+        """Back through time: add the loss's gradient into P.grad; extra_ds (K*D, B): one on s_t from a
+        further head."""
+        ds_later = None                  # d loss / d s_{t+j} through s_{t+j+1}, .., s_{t+k}
+        for c in reversed(cache["steps"]):                           # j = k, .., 1
+            ds_next = self.dec.backward(self.P, c.d_o_next_hat, c.dec_next)    # via dec(s_{t+j}) (K*D, B)
+            if ds_later is not None:
+                ds_next += ds_later
+            # s_{t+j} = s_{t+j-1} + T(s_{t+j-1}, a_{t+j-1}): to s_{t+j-1} directly and through T
+            ds_later = ds_next + self._flat(self._transition_backward(self._nodes(ds_next), c.tr))
         ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])                  # (K*D, B)
-        # s_t reaches the loss three ways: decoded, through s_{t+1} = s_t + ..., and through T(s_t, a_t)
-        ds += ds_next + self._flat(self._transition_backward(self._nodes(ds_next), cache["tr"]))
+        ds += ds_later                   # s_t reaches the loss decoded and through s_{t+1}
         if extra_ds is not None:
             ds += extra_ds
         self.enc.backward(self.P, ds, cache["enc"])
@@ -742,6 +771,21 @@ class SMAWM(Autoencoder):
         """obs (B, obs_dim), actions (B, K) ints, next_obs (B, obs_dim) -> (loss, P.grad).
         Forward AND backward: P.grad holds the gradient afterwards; `self.terms` the two parts."""
         total, recon, pred = self._loss(*self._check_batch(obs, actions, next_obs))
+        self.terms = {"recon": recon, "pred": pred}
+        return total, self.P.grad
+
+    def rollout_loss(self, obs, actions, next_obs):
+        """The k-step open-loop loss (see _forward): obs (B, obs_dim) o_t, actions (B, k, K) ints a_t ..
+        a_{t+k-1}, next_obs (B, k, obs_dim) o_{t+1} .. o_{t+k} -> (loss, P.grad); `self.terms` the parts."""
+        obs, actions = self._check_predict(obs, actions)
+        B, k, _ = actions.shape
+        _check(k >= 1, "actions", f"expected at least one step, got shape {actions.shape}")
+        next_obs = np.asarray(next_obs)
+        _check(next_obs.shape == (B, k, self.cfg.obs_dim), "next_obs",
+               f"expected shape ({B}, {k}, {self.cfg.obs_dim}), got {next_obs.shape}")
+        next_obs = _check_obs(next_obs.reshape(B * k, -1), "next_obs", self.cfg.obs_dim, self.P.dtype)
+        total, recon, pred = self._loss(*window_columns(obs, actions, next_obs.reshape(B, k, -1), self.cfg,
+                                                        self.P.dtype))
         self.terms = {"recon": recon, "pred": pred}
         return total, self.P.grad
 
@@ -809,6 +853,7 @@ class SMAWMOpponent(SMAWM):
     initialized as SMAWM(cfg, seed); the head from its own generator (seed, 1). self.others: world-order
     indices of the agents the head predicts."""
     KIND = "smawm_opponent"
+    MULTI_STEP = False            # the head's cross-entropy is a one-step term: fit() refuses k > 1
 
     def __init__(self, cfg=SMAWMConfig(), ocfg=OpponentConfig(), seed=0, dtype=np.float32):
         _check(isinstance(ocfg, OpponentConfig), "ocfg",
@@ -946,7 +991,8 @@ class SMAWMOpponent(SMAWM):
 @dataclass(frozen=True)
 class TrainConfig:
     """How one SMAWM (or Autoencoder) is trained: minibatch Adam in float32 for a FIXED number of epochs,
-    keeping the epoch of lowest validation loss; the validation split is by episode."""
+    keeping the epoch of lowest validation loss; the validation split is by episode. rollout_steps k > 1
+    trains SMAWM on windows of k transitions with the k-step open-loop loss (see SMAWM._forward)."""
     epochs: int = 7
     batch_size: int = 256
     lr: float = 3e-3
@@ -955,9 +1001,10 @@ class TrainConfig:
     seed: int = 0                  # the split, the batch order, the init (unless model_seed)
     max_grad_norm: float = 0.0     # global gradient-norm clipping; 0 = off
     keep_best: bool = True         # restore the best-validation epoch at the end
+    rollout_steps: int = 1         # k: train on k-step open-loop rollouts (SMAWM only); 1 = one step
 
     def __post_init__(self):
-        for name in ("epochs", "batch_size"):
+        for name in ("epochs", "batch_size", "rollout_steps"):
             v = getattr(self, name)
             _check(_ints([v]), f"TrainConfig.{name}", f"must be a positive int, got {v!r}")
         _check(self.lr > 0 and self.lr_final > 0, "TrainConfig.lr and lr_final",
@@ -1023,6 +1070,20 @@ class _Batches:
         return self.obs_cols[:, idx], self.a_cols[:, :, idx], self.next_cols[:, idx]
 
 
+class _Windows(_Batches):
+    """Windows of k transitions of one episode, as the k-step loss takes them: obs o_t (obs_dim, N), the
+    joint actions a_t .. a_{t+k-1} encoded (k, A, K, N), next_obs o_{t+1} .. o_{t+k} (k, obs_dim, N)."""
+
+    def __init__(self, obs, actions, next_obs, cfg, dtype):
+        """obs (N, obs_dim), actions (N, k, K), next_obs (N, k, obs_dim)"""
+        self.n = len(obs)
+        self.obs_cols, self.a_cols, self.next_cols = window_columns(obs, actions, next_obs, cfg, dtype)
+
+    def get(self, idx):
+        """-> obs (obs_dim, b), a (k, A, K, b), next_obs (k, obs_dim, b)"""
+        return self.obs_cols[:, idx], self.a_cols[..., idx], self.next_cols[..., idx]
+
+
 def evaluate(model, batches, chunk=8192):
     """Mean loss terms over a _Batches set (forward only). -> (total, recon, pred)"""
     recon = pred = 0.0
@@ -1037,7 +1098,8 @@ def evaluate(model, batches, chunk=8192):
 
 def trivial_predictors(train, val):
     """Validation losses of models that learn nothing: the training mean observation for o_t and o_{t+1}
-    (both terms, and o_t alone: the autoencoder's yardstick); o_{t+1} = o_t ("nothing moves")."""
+    (both terms, and o_t alone: the autoencoder's yardstick); o_{t+1} = o_t ("nothing moves"). On windows
+    (_Windows) the prediction terms are means over o_{t+1} .. o_{t+k}, as in the k-step loss."""
     mean_obs = train.obs_cols.mean(axis=1, keepdims=True, dtype=np.float64)       # (obs_dim, 1)
     mean_recon = float(((val.obs_cols - mean_obs) ** 2).mean())
     mean_pred = float(((val.next_cols - mean_obs) ** 2).mean())
@@ -1067,18 +1129,32 @@ def train_autoencoder(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True,
     return fit(Autoencoder(cfg, seed=_model_seed(tcfg, model_seed)), data, tcfg, verbose, run_name)
 
 
-def split_batches(cfg, data, val_fraction, rng):
+def episode_windows(obs, actions, next_obs, k):
+    """Episode-major (E, T, .) arrays -> the windows of k steps that start at t = 0, k, 2k, .. (n = T // k
+    per episode): obs o_t (E*n, d), actions (E*n, k, K), next_obs o_{t+1} .. o_{t+k} (E*n, k, d)"""
+    E, T = obs.shape[:2]
+    n = T // k
+    # the windows do not overlap: an epoch steps through each transition once, as with k = 1
+    return (obs[:, :n * k:k].reshape(E * n, -1), actions[:, :n * k].reshape(E * n, k, -1),
+            next_obs[:, :n * k].reshape(E * n, k, -1))
+
+
+def split_batches(cfg, data, val_fraction, rng, rollout_steps=1):
     """A dataset of episode-major (E, T, .) arrays, checked and split into training and validation
-    EPISODES. -> (train _Batches, val _Batches or None)"""
+    EPISODES. -> (train, val or None): _Batches of transitions, or _Windows of rollout_steps > 1"""
     obs, actions, next_obs = _dataset_arrays(data, cfg.obs_dim)
     _check(obs.ndim == 3, "data", f"expected episode-major arrays (E, T, .) to split, got obs {obs.shape}")
     E, T = obs.shape[:2]
     _check_obs(obs.reshape(-1, cfg.obs_dim), "data obs", cfg.obs_dim, np.float32)
     _check_obs(next_obs.reshape(-1, cfg.obs_dim), "data next_obs", cfg.obs_dim, np.float32)
     _check_actions(actions, "data actions", (E, T, cfg.n_agents), cfg.n_actions)
+    k = rollout_steps
+    _check(k <= T, "TrainConfig.rollout_steps", f"{k} steps are longer than an episode ({T} steps)")
     train_ep, val_ep = split_episodes(E, val_fraction, rng)
     flat = lambda x, ep: x[ep].reshape(len(ep) * T, -1)
     batches = lambda ep: _Batches(*(flat(x, ep) for x in (obs, actions, next_obs)), cfg, np.float32)
+    if k > 1:
+        batches = lambda ep: _Windows(*episode_windows(obs[ep], actions[ep], next_obs[ep], k), cfg, np.float32)
     return batches(train_ep), (batches(val_ep) if len(val_ep) else None)
 
 
@@ -1109,8 +1185,10 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
     train_recon, train_pred (minibatch means), val_loss, val_recon, val_pred, lr, time (s); and best_epoch
     (1-based), baselines (the no-learning predictors), n_train, n_val, param_breakdown, objective."""
     _check(isinstance(tcfg, TrainConfig), "tcfg", f"expected a TrainConfig, got {type(tcfg).__name__}")
+    _check(tcfg.rollout_steps == 1 or model.MULTI_STEP, "TrainConfig.rollout_steps",
+           f"{type(model).__name__} trains on one-step transitions only, got {tcfg.rollout_steps}")
     rng = np.random.default_rng(tcfg.seed)
-    train, val = split_batches(model.cfg, data, tcfg.val_fraction, rng)
+    train, val = split_batches(model.cfg, data, tcfg.val_fraction, rng, tcfg.rollout_steps)
     keep_freed_memory()
     opt = Adam(model.P, lr=tcfg.lr)
     steps_per_epoch = -(-train.n // tcfg.batch_size)
@@ -1122,7 +1200,8 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
                    param_breakdown=model.param_breakdown(), objective=model.OBJECTIVE)
     if verbose:
         print(f"{run_name}: {model.describe()}")
-        print(f"{run_name}: {train.n} training / {history['n_val']} validation transitions, "
+        unit = "transitions" if tcfg.rollout_steps == 1 else f"windows of {tcfg.rollout_steps} steps"
+        print(f"{run_name}: {train.n} training / {history['n_val']} validation {unit}, "
               f"{tcfg.epochs} epochs of {steps_per_epoch} steps (batch {tcfg.batch_size})")
     best_val, best_flat = np.inf, None
     t0, step = time.perf_counter(), 0
