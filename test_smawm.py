@@ -532,6 +532,166 @@ def test_plot_history_writes_a_png(tmp_path):
 
 
 # ----------------------------------------------------------------------------------
+# SMAWM: the k-step open-loop loss (TrainConfig.rollout_steps)
+# ----------------------------------------------------------------------------------
+
+def random_windows(rng, B=5, k=3, K=3, obs_dim=10):
+    """o_t (B, obs_dim), a_t .. a_{t+k-1} (B, k, K), o_{t+1} .. o_{t+k} (B, k, obs_dim)"""
+    return (rng.uniform(-2, 2, (B, obs_dim)), rng.integers(0, 5, (B, k, K)),
+            rng.uniform(-2, 2, (B, k, obs_dim)))
+
+
+@pytest.mark.parametrize("k,encoding", [(3, "index"), (3, "onehot"), (5, "index")])
+def test_kstep_loss_grad_check(k, encoding):
+    """Every parameter's gradient of the k-step loss, back through the k transitions."""
+    model = SMAWM(SMAWMConfig(action_encoding=encoding), seed=13, dtype=np.float64)
+    obs, act, nxt = random_windows(np.random.default_rng(k), k=k)
+    model.rollout_loss(obs, act, nxt)
+    grads = {name: g.copy() for name, g in model.P.grad.items()}
+    columns = smawm.window_columns(obs, act, nxt, model.cfg, np.float64)
+    assert columns[1].shape == (k, model.cfg.action_dim, 3, 5) and columns[2].shape == (k, 10, 5)
+
+    def f(P):
+        recon, pred, _ = model._forward(*columns)
+        return recon + pred, grads
+    errors = grad_check(f, model.P)
+    assert len(errors) == len(model.P.names())
+    assert max(errors.values()) < GRAD_TOL, sorted(errors.items(), key=lambda kv: -kv[1])[:3]
+
+
+def test_kstep_loss_value_is_recon_plus_the_mean_open_loop_mse():
+    """loss = MSE(o_t, dec(s_t)) + (1/k) sum_j MSE(o_{t+j}, dec(s_{t+j})), s_{t+j} the open-loop
+    rollout of predict() with the recorded actions."""
+    model = SMAWM(SMAWMConfig(), seed=3, dtype=np.float64)
+    obs, act, nxt = random_windows(np.random.default_rng(4), B=9, k=4)
+    total, _ = model.rollout_loss(obs, act, nxt)
+    recon = ((model.decode(model.encode(obs)) - obs) ** 2).mean()
+    per_step = ((model.predict(obs, act) - nxt) ** 2).mean(axis=(0, 2))            # (k,)
+    assert model.terms["recon"] == pytest.approx(recon, rel=1e-12)
+    assert model.terms["pred"] == pytest.approx(per_step.mean(), rel=1e-12)
+    assert total == pytest.approx(recon + per_step.mean(), rel=1e-12)
+
+
+def one_step_loss_as_before(model, obs, a, next_obs):
+    """The one-step joint loss and its backward as SMAWM computed them before the k-step loss."""
+    P = model.P
+    P.zero_grad()
+    s, c_enc = model.enc.forward(P, obs)
+    s_next, c_tr = model._step(s, a)
+    o_hat, c_dec = model.dec.forward(P, s)
+    o_next_hat, c_dec_next = model.dec.forward(P, s_next)
+    recon, d_o_hat = mse_loss(o_hat, obs)
+    pred, d_o_next_hat = mse_loss(o_next_hat, next_obs)
+    ds_next = model.dec.backward(P, d_o_next_hat, c_dec_next)
+    ds = model.dec.backward(P, d_o_hat, c_dec)
+    ds += ds_next + model._flat(model._transition_backward(model._nodes(ds_next), c_tr))
+    model.enc.backward(P, ds, c_enc)
+    return recon + pred, P.grad_flat.copy()
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_one_step_loss_is_bit_for_bit_the_loss_of_before(dtype):
+    """k = 1 is the window of one step: the same loss and gradient to the last bit, by loss()
+    (one transition) and by rollout_loss() (a window of k = 1; its columns are contiguous, and
+    a matrix product's last bits may depend on the memory layout, so the reference gets them too)."""
+    model = SMAWM(SMAWMConfig(), seed=6, dtype=dtype)
+    obs, act, nxt = random_batch(np.random.default_rng(6), B=33)
+    want_loss, want_grad = one_step_loss_as_before(model, *model._check_batch(obs, act, nxt))
+    total, _ = model.loss(obs, act, nxt)
+    assert total == want_loss and np.array_equal(model.P.grad_flat, want_grad)
+    o, a, o2 = smawm.window_columns(obs, act[:, None], nxt[:, None], model.cfg, model.P.dtype)
+    want_loss, want_grad = one_step_loss_as_before(model, o, a[0], o2[0])
+    total, _ = model.rollout_loss(obs, act[:, None], nxt[:, None])
+    assert total == want_loss and np.array_equal(model.P.grad_flat, want_grad)
+    tcfg = TrainConfig(epochs=2, batch_size=64)
+    data = action_driven_dataset(20, 20, seed=3)
+    default, explicit = (smawm.train_smawm(data, tcfg=t, verbose=False)[0]
+                         for t in (tcfg, TrainConfig(**dict(asdict(tcfg), rollout_steps=1))))
+    np.testing.assert_array_equal(default.P.flat, explicit.P.flat)
+
+
+def test_windows_are_non_overlapping_runs_of_k_steps_of_one_episode():
+    E, T, k = 3, 10, 4                                              # 2 windows per episode, t = 0 and 4
+    code = np.arange(E * T, dtype=np.float32).reshape(E, T, 1)      # 10 * episode + step
+    obs, nxt, act = code + 0.0, code + 1.0, code.astype(np.int64) % 5
+    w_obs, w_act, w_nxt = smawm.episode_windows(obs, act, nxt, k)
+    assert w_obs.shape == (E * 2, 1) and w_act.shape == (E * 2, k, 1) and w_nxt.shape == (E * 2, k, 1)
+    np.testing.assert_array_equal(w_obs[:, 0], [0, 4, 10, 14, 20, 24])
+    np.testing.assert_array_equal(w_nxt[:, :, 0], w_obs + 1 + np.arange(k))        # o_{t+1} .. o_{t+k}
+    np.testing.assert_array_equal(w_act[:, :, 0], (w_obs + np.arange(k)) % 5)      # a_t .. a_{t+k-1}
+
+
+def test_kstep_training_keeps_the_best_epoch_by_the_kstep_validation_loss():
+    data = action_driven_dataset(20, 12, seed=3)
+    tcfg = TrainConfig(epochs=4, batch_size=8, lr=3e-3, lr_final=100.0, seed=0, rollout_steps=3)
+    model, h = smawm.train_smawm(data, tcfg=tcfg, verbose=False)
+    assert h["n_train"] == 18 * 4 and h["n_val"] == 2 * 4           # 12 // 3 windows per episode
+    assert h["best_epoch"] < tcfg.epochs and h["val_loss"][-1] > 2 * min(h["val_loss"])
+    _, val = smawm.split_episodes(20, tcfg.val_fraction, np.random.default_rng(tcfg.seed))
+    windows = smawm.episode_windows(data["obs"][val], data["actions"][val], data["next_obs"][val], 3)
+    total, _ = model.rollout_loss(*windows)
+    assert total == pytest.approx(min(h["val_loss"]), rel=1e-5)
+    still = ((windows[2] - windows[0][:, None]) ** 2).mean()        # o_{t+j} = o_t over the window
+    assert h["baselines"]["nothing_moves_pred"] == pytest.approx(still, rel=1e-5)
+
+
+@pytest.mark.parametrize("rollout_steps", [0, -1, 2.5])
+def test_bad_rollout_steps_raise_value_error(rollout_steps):
+    with pytest.raises(ValueError, match=r"TrainConfig\.rollout_steps: must be a positive int"):
+        TrainConfig(rollout_steps=rollout_steps)
+
+
+def test_rollout_steps_beyond_an_episode_or_a_one_step_model_raise_value_error():
+    data = action_driven_dataset(10, 6, seed=0)
+    with pytest.raises(ValueError, match=r"TrainConfig\.rollout_steps: 7 steps are longer than an episode"):
+        smawm.train_smawm(data, tcfg=TrainConfig(rollout_steps=7), verbose=False)
+    smawm.train_smawm(data, tcfg=TrainConfig(epochs=1, rollout_steps=6), verbose=False)    # one window each
+    with pytest.raises(ValueError, match=r"TrainConfig\.rollout_steps: Autoencoder trains on one-step"):
+        smawm.train_autoencoder(data, tcfg=TrainConfig(rollout_steps=2), verbose=False)
+    with pytest.raises(ValueError, match=r"TrainConfig\.rollout_steps: SMAWMOpponent trains on one-step"):
+        smawm.train_smawm(data, tcfg=TrainConfig(rollout_steps=2), verbose=False,
+                          opponent=smawm.OpponentConfig())
+    model = SMAWM(SMAWMConfig())
+    obs, act, nxt = random_windows(np.random.default_rng(0), k=3)
+    with pytest.raises(ValueError, match=r"next_obs: expected shape \(5, 3, 10\)"):
+        model.rollout_loss(obs, act, nxt[:, :2])
+    with pytest.raises(ValueError, match="actions: expected at least one step"):
+        model.rollout_loss(obs, act[:, :0], nxt[:, :0])
+
+
+def momentum_dataset(n_episodes, n_steps, seed, K=2, step=0.2, damping=0.5):
+    """K agents on a plane whose action pushes their velocity; the positions move with the OLD
+    velocity, as in MPE2, so a_t first shows in o_{t+2}. The observation is the K positions
+    (2K values), no velocity: a one-step loss cannot see what the actions do."""
+    rng = np.random.default_rng(seed)
+    pos, vel = rng.uniform(-1, 1, (n_episodes, K, 2)), np.zeros((n_episodes, K, 2))
+    actions = rng.integers(0, 5, (n_episodes, n_steps, K))
+    obs, nxt = [], []
+    for t in range(n_steps):
+        obs.append(pos.reshape(n_episodes, 2 * K))
+        pos = pos + vel
+        vel = damping * vel + step * MOVES[actions[:, t]]
+        nxt.append(pos.reshape(n_episodes, 2 * K))
+    return {"obs": np.stack(obs, 1).astype(np.float32), "next_obs": np.stack(nxt, 1).astype(np.float32),
+            "actions": actions}
+
+
+def test_ten_step_training_beats_one_step_training_when_actions_act_later():
+    """Trained alike (the same TrainConfig but k; k = 1 takes 10x the Adam steps), the k = 10
+    model's 10-step open-loop rollouts are far better: it has learnt what the actions do."""
+    cfg = SMAWMConfig(n_agents=2, obs_dim=4, action_encoding="onehot")
+    data, heldout = momentum_dataset(200, 10, seed=0), momentum_dataset(100, 10, seed=99)
+    errors = {}
+    for k in (1, 10):
+        tcfg = TrainConfig(epochs=60, batch_size=16, lr=1e-2, seed=0, rollout_steps=k)
+        model, _ = smawm.train_smawm(data, cfg, tcfg, verbose=False)
+        pred = model.predict(heldout["obs"][:, 0], heldout["actions"])                 # (100, 10, 4)
+        errors[k] = ((pred - heldout["next_obs"]) ** 2).mean()
+    persistence = ((heldout["next_obs"] - heldout["obs"][:, :1]) ** 2).mean()
+    assert errors[10] < 0.5 * errors[1] and errors[10] < 0.5 * persistence, (errors, persistence)  # 0.15x
+
+
+# ----------------------------------------------------------------------------------
 # SMAWM: rollouts, features, save/load, input checks
 # ----------------------------------------------------------------------------------
 
