@@ -8,8 +8,9 @@ The kit: layers as `*_forward(X, ...) -> (out, cache)` and `*_backward(dout, cac
 into ONE flat vector), MLP, Adam, clip_grad_norm, check_finite, grad_check, save_params / load_params.
 SMAWM: o_t (10) is encoded into K = 3 agent slots of D = 5, s_t (K*D, B); a one-round GNN over all ordered
 agent pairs predicts delta_s_t = T(s_t, a_t); all of it trains on MSE(o_t, dec(s_t)) + MSE(o_{t+1},
-dec(s_t + delta_s_t)). Autoencoder: the control without T; SMAWMOpponent: SMAWM plus a head predicting
-the other agents' actions. Training: TrainConfig (lr_at: the one schedule), split_episodes, fit, train_smawm.
+dec(s_t + delta_s_t)), or on k-step open-loop rollouts (TrainConfig.rollout_steps). Autoencoder: the
+control without T; SMAWMOpponent: SMAWM plus a head predicting the other agents' actions. Training:
+TrainConfig (lr_at: the one schedule), split_episodes, fit, train_smawm.
 """
 import hashlib
 import json
@@ -440,6 +441,8 @@ def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
 #   delta_s_j = f_node([s_j, a_j, sum_{i != j} e_ij])
 #   s_{t+1}   = s_t + delta_s_t
 #   loss      = MSE(o_t, dec(s_t)) + MSE(o_{t+1}, dec(s_{t+1}))
+# or, trained on k steps (TrainConfig.rollout_steps), open loop from s_t with the recorded actions:
+#   loss      = MSE(o_t, dec(s_t)) + (1/k) sum_{j=1..k} MSE(o_{t+j}, dec(s_{t+j}))
 # The transition sees s as nodes (D, K, B) and the edges as (., P, B), P = K(K-1) ordered pairs sorted by
 # receiver, so the K-1 edges into node j are adjacent and the message sum is a reshape + sum.
 
@@ -735,10 +738,10 @@ class SMAWM(Autoencoder):
         recon, d_o_hat = mse_loss(o_hat, obs)                        # MSE(o_t, dec(s_t))
         cache = {"s": s, "enc": c_enc, "dec": c_dec, "d_o_hat": d_o_hat, "steps": []}
         pred, s_next = 0.0, s
-        for j in range(k):
-            s_next, c_tr = self._step(s_next, a[j])                            # s_{t+j+1} (K*D, B)
-            o_next_hat, c_dec_next = self.dec.forward(self.P, s_next)          # (obs_dim, B)
-            mse, d_o_next_hat = mse_loss(o_next_hat, next_obs[j])              # MSE(o_{t+j+1}, dec(s_{t+j+1}))
+        for j in range(k):                                           # open loop: the recorded a_{t+j}
+            s_next, c_tr = self._step(s_next, a[j])                  # s_{t+j+1} (K*D, B)
+            o_next_hat, c_dec_next = self.dec.forward(self.P, s_next)            # (obs_dim, B)
+            mse, d_o_next_hat = mse_loss(o_next_hat, next_obs[j])    # MSE(o_{t+j+1}, dec(s_{t+j+1}))
             pred += mse / k
             cache["steps"].append(StepCache(c_tr, c_dec_next, d_o_next_hat / k))
         return recon, pred, cache
@@ -746,14 +749,14 @@ class SMAWM(Autoencoder):
     def _backward(self, cache, extra_ds=None):
         """Back through time: add the loss's gradient into P.grad; extra_ds (K*D, B): one on s_t from a
         further head."""
-        ds_later = None                  # d loss / d s_{t+j} through s_{t+j+1}, .., s_{t+k}
+        ds_later = None                  # d loss / d s_{t+j} through the later states (K*D, B)
         for c in reversed(cache["steps"]):                           # j = k, .., 1
-            ds_next = self.dec.backward(self.P, c.d_o_next_hat, c.dec_next)    # via dec(s_{t+j}) (K*D, B)
+            ds_next = self.dec.backward(self.P, c.d_o_next_hat, c.dec_next)      # via dec(s_{t+j})
             if ds_later is not None:
-                ds_next += ds_later
+                ds_next += ds_later                                  # the whole d loss / d s_{t+j}
             # s_{t+j} = s_{t+j-1} + T(s_{t+j-1}, a_{t+j-1}): to s_{t+j-1} directly and through T
             ds_later = ds_next + self._flat(self._transition_backward(self._nodes(ds_next), c.tr))
-        ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])                  # (K*D, B)
+        ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])           # (K*D, B)
         ds += ds_later                   # s_t reaches the loss decoded and through s_{t+1}
         if extra_ds is not None:
             ds += extra_ds
@@ -1154,7 +1157,8 @@ def split_batches(cfg, data, val_fraction, rng, rollout_steps=1):
     flat = lambda x, ep: x[ep].reshape(len(ep) * T, -1)
     batches = lambda ep: _Batches(*(flat(x, ep) for x in (obs, actions, next_obs)), cfg, np.float32)
     if k > 1:
-        batches = lambda ep: _Windows(*episode_windows(obs[ep], actions[ep], next_obs[ep], k), cfg, np.float32)
+        windows = lambda ep: episode_windows(obs[ep], actions[ep], next_obs[ep], k)
+        batches = lambda ep: _Windows(*windows(ep), cfg, np.float32)
     return batches(train_ep), (batches(val_ep) if len(val_ep) else None)
 
 
