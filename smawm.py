@@ -355,9 +355,9 @@ def save_params(path, P, kind, config):
             os.remove(tmp)
 
 
-def load_params(path, kind, config):
+def load_params(path, kind, config, upgrade=None):
     """Read a file of save_params; a ValueError if it is unreadable, corrupted, or of another format
-    version, kind or config."""
+    version, kind or config. upgrade(file config) -> config: fills in fields older files lack."""
     try:
         with np.load(os.fspath(path), allow_pickle=False) as f:
             meta = json.loads(str(f["__meta__"]))
@@ -371,6 +371,8 @@ def load_params(path, kind, config):
     _check(meta.get("kind") == kind, path, f"holds a {meta.get('kind')!r} model, expected {kind!r}")
     want = json.loads(json.dumps(config, sort_keys=True))
     got = meta.get("config")
+    if upgrade is not None and isinstance(got, dict):
+        got = upgrade(got)
     _check(got == want, path, f"config {got} does not match the expected {want}")
     try:      # [[name, shape], ...] in the order of the flat vector (a JSON dict would get sorted)
         P = Params({str(k): tuple(int(d) for d in v) for k, v in meta["shapes"]}, np.dtype(meta["dtype"]))
@@ -400,7 +402,8 @@ class StatelessFeatures:
 
     def __call__(self, obs):
         f = np.asarray(self.fn(obs), dtype=np.float32)
-        _check(f.shape == (len(obs), self.dim), "obs", f"expected features ({len(obs)}, {self.dim}), got {f.shape}")
+        _check(f.shape == (len(obs), self.dim), "obs",
+               f"expected features ({len(obs)}, {self.dim}), got {f.shape}")
         return f
 
 
@@ -449,6 +452,7 @@ def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
 N_ACTIONS = 5                  # MPE's discrete actions: none, left, right, down, up
 LEARNER_COLS = slice(8, 18)    # agent_0's 10 values in a dataset's 28-value joint observation
 ACTION_ENCODINGS = ("index", "onehot")
+STATE_INPUTS = ("frame", "markov")
 
 # one step of the k-step loss: the transition that made s_{t+j}, its decoder pass and d loss / d dec(s_{t+j})
 StepCache = namedtuple("StepCache", "tr dec_next d_o_next_hat")
@@ -458,7 +462,8 @@ StepCache = namedtuple("StepCache", "tr dec_next d_o_next_hat")
 class SMAWMConfig:
     """SMAWM's architecture; the defaults are the paper's 1590-parameter model. hidden: encoder and
     decoder; gnn_hidden: f_edge and f_node. action_encoding "index" feeds each agent's action id as ONE
-    number, (a - 2) / 2 in -1..1 like the observations; "onehot" feeds 5."""
+    number, (a - 2) / 2 in -1..1 like the observations; "onehot" feeds 5. state_input: what the encoder
+    reads, "frame" o_t alone or "markov" x_t = [o_t, o_t - o_{t-1}, code(a_{t-1})] (see markov_inputs)."""
     latent_dim: int = 5            # D, per agent slot
     hidden: tuple = (10, 10)
     gnn_hidden: tuple = (10, 10)
@@ -467,6 +472,7 @@ class SMAWMConfig:
     n_agents: int = 3              # K: adversary_0, agent_0, agent_1 (world order)
     obs_dim: int = 10              # the learner's observation
     n_actions: int = N_ACTIONS
+    state_input: str = "frame"
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(self.hidden))          # also when read back from JSON
@@ -480,11 +486,20 @@ class SMAWMConfig:
                    f"must be a tuple of positive ints, got {getattr(self, name)!r}")
         _check(self.action_encoding in ACTION_ENCODINGS, "SMAWMConfig.action_encoding",
                f"must be one of {ACTION_ENCODINGS}, got {self.action_encoding!r}")
+        _check(self.state_input in STATE_INPUTS, "SMAWMConfig.state_input",
+               f"must be one of {STATE_INPUTS}, got {self.state_input!r}")
 
     @property
     def action_dim(self):
         """A: what one agent's action takes in f_node's input."""
         return 1 if self.action_encoding == "index" else self.n_actions
+
+    @property
+    def input_dim(self):
+        """The encoder's input: obs_dim ("frame"), or 2 obs_dim + K A ("markov")."""
+        if self.state_input == "frame":
+            return self.obs_dim
+        return 2 * self.obs_dim + self.n_agents * self.action_dim
 
 
 # The three sizes the paper studies (Fig. 4), by parameter count; our reading of 1850: the extra layer
@@ -515,13 +530,30 @@ def encode_actions(actions, cfg, dtype):
     return code.transpose(2, 1, 0)
 
 
+def markov_inputs(obs, actions, cfg, dtype):
+    """Episode-major o_t (E, T, obs_dim) and joint a_t (E, T, K) ids -> the "markov" encoder input
+    x_t = [o_t, o_t - o_{t-1}, code(a_{t-1})] (E, T, 2 obs_dim + K A); the first step has o_{-1} = o_0
+    (difference 0) and a_{-1} = 0 ("none") for every agent."""
+    obs = np.asarray(obs, dtype=dtype)
+    E, T, K = actions.shape
+    prev_obs = np.concatenate([obs[:, :1], obs[:, :-1]], axis=1)                     # o_{t-1} (E, T, d)
+    prev_actions = np.concatenate([np.zeros((E, 1, K), np.int64), actions[:, :-1]], axis=1)   # a_{t-1}
+    code = action_code(prev_actions, cfg.action_encoding, cfg.n_actions, dtype)      # (E, T, K, A)
+    return np.concatenate([obs, obs - prev_obs, code.reshape(E, T, -1)], axis=-1)   # (E, T, 2d + K A)
+
+
 def window_columns(obs, actions, next_obs, cfg, dtype):
-    """Windows of k steps, batch-first -> the columns of the k-step loss.
-    obs (B, obs_dim), actions (B, k, K) ints, next_obs (B, k, obs_dim)
-    -> obs (obs_dim, B), actions encoded (k, A, K, B), next_obs (k, obs_dim, B)"""
+    """Windows of k steps, batch-first -> the columns of the k-step loss. obs: the encoder's input at
+    the window's start, (B, cfg.input_dim); actions (B, k, K) ints, next_obs (B, k, obs_dim)
+    -> obs (input_dim, B), actions encoded (k, A, K, B), next_obs (k, obs_dim, B)"""
     code = action_code(actions, cfg.action_encoding, cfg.n_actions, dtype)     # (B, k, K, A)
     return (np.ascontiguousarray(obs.T, dtype=dtype), np.ascontiguousarray(code.transpose(1, 3, 2, 0)),
             np.ascontiguousarray(next_obs.transpose(1, 2, 0), dtype=dtype))
+
+
+def _input_note(cfg):
+    """What describe() adds for a model whose encoder reads more than o_t."""
+    return "" if cfg.state_input == "frame" else f", input {cfg.state_input} ({cfg.input_dim})"
 
 
 def _check_obs(x, name, obs_dim, dtype, batch=None):
@@ -564,7 +596,7 @@ class Autoencoder:
     @staticmethod
     def _networks(cfg):
         KD = cfg.n_agents * cfg.latent_dim
-        return {"encoder": MLP("enc", (cfg.obs_dim, *cfg.hidden, KD)),       # o_t -> s_t
+        return {"encoder": MLP("enc", (cfg.input_dim, *cfg.hidden, KD)),     # o_t (or x_t) -> s_t
                 "decoder": MLP("dec", (KD, *cfg.hidden, cfg.obs_dim))}       # s -> o_hat
 
     def param_breakdown(self):
@@ -579,15 +611,15 @@ class Autoencoder:
 
     def _describe_parts(self):
         c, cfg = self.param_breakdown(), self.cfg
-        return (f"Autoencoder (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}; "
-                f"no transition): encoder {c['encoder']} + decoder {c['decoder']}")
+        return (f"Autoencoder (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}"
+                f"{_input_note(cfg)}; no transition): encoder {c['encoder']} + decoder {c['decoder']}")
 
     def _forward(self, obs, a=None, next_obs=None):
-        """MSE(o_t, dec(enc(o_t))) on checked columns obs (obs_dim, B); a and next_obs are not used.
-        -> (reconstruction term, prediction term = 0.0, cache)"""
+        """MSE(o_t, dec(enc(x_t))) on checked columns obs = x_t (input_dim, B), whose first obs_dim rows
+        are o_t; a and next_obs are not used. -> (reconstruction term, prediction term = 0.0, cache)"""
         s, c_enc = self.enc.forward(self.P, obs)                     # (K*D, B)
         o_hat, c_dec = self.dec.forward(self.P, s)                   # (obs_dim, B)
-        recon, d_o_hat = mse_loss(o_hat, obs)
+        recon, d_o_hat = mse_loss(o_hat, obs[:self.cfg.obs_dim])
         return recon, 0.0, {"enc": c_enc, "dec": c_dec, "d_o_hat": d_o_hat}
 
     def _backward(self, cache):
@@ -601,15 +633,36 @@ class Autoencoder:
         self._backward(cache)
         return recon + pred, recon, pred
 
-    def loss(self, obs):
+    def loss(self, obs, prev_obs=None, prev_actions=None):
         """obs (B, obs_dim) -> (MSE(o_t, dec(enc(o_t))), P.grad). Forward AND backward."""
-        total, recon, _ = self._loss(_check_obs(obs, "obs", self.cfg.obs_dim, self.P.dtype).T)
+        total, recon, _ = self._loss(self._encoder_input(obs, prev_obs, prev_actions).T)
         self.terms = {"recon": recon}
         return total, self.P.grad
 
-    def encode(self, obs):
-        """obs (B, obs_dim) -> s (B, K*D): the agent-factored state, the agent's features."""
-        obs = _check_obs(obs, "obs", self.cfg.obs_dim, self.P.dtype)
+    def _encoder_input(self, obs, prev_obs=None, prev_actions=None, name="obs"):
+        """The checked encoder input (B, input_dim): o_t itself ("frame"), or x_t of markov_inputs from
+        o_t, o_{t-1} (B, obs_dim) and a_{t-1} (B, K), None meaning the first step of an episode."""
+        cfg, dtype = self.cfg, self.P.dtype
+        obs = _check_obs(obs, name, cfg.obs_dim, dtype)
+        if cfg.state_input == "frame":
+            _check(prev_obs is None and prev_actions is None, "prev_obs, prev_actions",
+                   "a 'frame' model reads o_t alone (SMAWMConfig.state_input='markov' reads the history)")
+            return obs
+        _check((prev_obs is None) == (prev_actions is None), "prev_obs, prev_actions",
+               "give both, or neither for the first step of an episode")
+        if prev_obs is None:         # a one-step episode: o_{-1} = o_0, a_{-1} = "none"
+            none = np.zeros((len(obs), 1, cfg.n_agents), np.int64)             # (B, 1, K)
+            return markov_inputs(obs[:, None], none, cfg, dtype)[:, 0]
+        prev_obs = _check_obs(prev_obs, "prev_obs", cfg.obs_dim, dtype, batch=len(obs))
+        prev_actions = _check_actions(prev_actions, "prev_actions", (len(obs), cfg.n_agents), cfg.n_actions)
+        pair = np.stack([prev_obs, obs], axis=1)                     # a two-step episode (B, 2, obs_dim)
+        acts = np.stack([prev_actions, prev_actions], axis=1)        # (B, 2, K): its step 1 reads a_{t-1}
+        return markov_inputs(pair, acts, cfg, dtype)[:, 1]
+
+    def encode(self, obs, prev_obs=None, prev_actions=None):
+        """obs (B, obs_dim) -> s (B, K*D): the agent-factored state, the agent's features. A "markov"
+        model also reads prev_obs o_{t-1} (B, obs_dim) and prev_actions a_{t-1} (B, K); None: a first step."""
+        obs = self._encoder_input(obs, prev_obs, prev_actions)
         return self.enc.forward(self.P, obs.T)[0].T
 
     def _check_state(self, s):
@@ -628,20 +681,28 @@ class Autoencoder:
         _check(actions.ndim == 3, "actions", f"expected shape (B, k, {K}), got {actions.shape}")
         return obs0, _check_actions(actions, "actions", (len(obs0), actions.shape[1], K), self.cfg.n_actions)
 
-    def predict(self, obs0, actions):
+    def predict(self, obs0, actions, prev_obs=None, prev_actions=None):
         """Without a transition, every later observation is predicted as dec(enc(o_0)) ("nothing moves");
         the actions are checked, then ignored. obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
         obs0, actions = self._check_predict(obs0, actions)
-        o_hat = self.decode(self.encode(obs0))                       # (B, obs_dim)
+        o_hat = self.decode(self.encode(obs0, prev_obs, prev_actions))   # (B, obs_dim)
         return np.repeat(o_hat[:, None], actions.shape[1], axis=1)   # (B, k, obs_dim)
 
     def feature_extractor(self):
-        """The frozen encoder as PPO's (stateless) feature extractor: f = s_t."""
+        """The frozen encoder as PPO's feature extractor: f = s_t; stateless for "frame", and for
+        "markov" a HistoryFeatures that remembers each world's o_{t-1} and a_{t-1}."""
+        if self.cfg.state_input == "markov":
+            return HistoryFeatures(self)
         return StatelessFeatures(self.encode, self.cfg.n_agents * self.cfg.latent_dim)
 
     @staticmethod
     def _file_config(cfg):
         return asdict(cfg)
+
+    @staticmethod
+    def _older_config(config):
+        """A file's config as of today: one written before state_input existed is a "frame" model's."""
+        return dict({"state_input": "frame"}, **config)
 
     def save(self, path):
         save_params(path, self.P, self.KIND, self._file_config(*self._cfgs))
@@ -653,7 +714,7 @@ class Autoencoder:
 
     @classmethod
     def _load(cls, path, *cfgs):
-        P = load_params(path, cls.KIND, cls._file_config(*cfgs))
+        P = load_params(path, cls.KIND, cls._file_config(*cfgs), cls._older_config)
         model = cls(*cfgs, dtype=P.dtype)
         _check(list(P.shapes.items()) == list(model.P.shapes.items()), path,      # names, shapes AND order
                f"parameter shapes {P.shapes} do not match the model's {model.P.shapes}")
@@ -685,8 +746,8 @@ class SMAWM(Autoencoder):
     def _describe_parts(self):
         c, cfg = self.param_breakdown(), self.cfg
         return (f"SMAWM (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}, "
-                f"gnn {cfg.gnn_hidden}, actions {cfg.action_encoding}): encoder {c['encoder']} + "
-                f"edge {c['edge']} + node {c['node']} + decoder {c['decoder']}")
+                f"gnn {cfg.gnn_hidden}, actions {cfg.action_encoding}{_input_note(cfg)}): "
+                f"encoder {c['encoder']} + edge {c['edge']} + node {c['node']} + decoder {c['decoder']}")
 
     def _nodes(self, s):
         """(K*D, B) -> nodes (D, K, B), a view (when s is contiguous): nodes[:, k] is agent k's s_k."""
@@ -726,16 +787,17 @@ class SMAWM(Autoencoder):
         return s + self._flat(delta_s), cache
 
     def _forward(self, obs, a, next_obs):
-        """The joint loss on checked columns obs (obs_dim, B) and one step, a (A, K, B) and next_obs
-        (obs_dim, B), or a window of k steps, a (k, A, K, B) and next_obs (k, obs_dim, B): encode once,
-        s_{t+j} = s_{t+j-1} + T(s_{t+j-1}, a_{t+j-1}) open loop, loss = MSE(o_t, dec(s_t))
-        + (1/k) sum_j MSE(o_{t+j}, dec(s_{t+j})); one step is the window k = 1. -> recon, pred, cache"""
+        """The joint loss on checked columns obs = x_t (input_dim, B), o_t its first obs_dim rows, and
+        one step, a (A, K, B) and next_obs (obs_dim, B), or a window of k steps, a (k, A, K, B) and
+        next_obs (k, obs_dim, B): encode once, s_{t+j} = s_{t+j-1} + T(s_{t+j-1}, a_{t+j-1}) open loop,
+        loss = MSE(o_t, dec(s_t)) + (1/k) sum_j MSE(o_{t+j}, dec(s_{t+j})); one step is the window k = 1.
+        -> recon, pred, cache"""
         if a.ndim == 3:
             a, next_obs = a[None], next_obs[None]                    # (1, A, K, B), (1, obs_dim, B)
         k = len(a)
         s, c_enc = self.enc.forward(self.P, obs)                     # s_t (K*D, B)
         o_hat, c_dec = self.dec.forward(self.P, s)                   # (obs_dim, B)
-        recon, d_o_hat = mse_loss(o_hat, obs)                        # MSE(o_t, dec(s_t))
+        recon, d_o_hat = mse_loss(o_hat, obs[:self.cfg.obs_dim])     # MSE(o_t, dec(s_t))
         cache = {"s": s, "enc": c_enc, "dec": c_dec, "d_o_hat": d_o_hat, "steps": []}
         pred, s_next = 0.0, s
         for j in range(k):                                           # open loop: the recorded a_{t+j}
@@ -762,25 +824,27 @@ class SMAWM(Autoencoder):
             ds += extra_ds
         self.enc.backward(self.P, ds, cache["enc"])
 
-    def _check_batch(self, obs, actions, next_obs=None):
+    def _check_batch(self, obs, actions, next_obs=None, prev_obs=None, prev_actions=None):
         cfg = self.cfg
-        obs = _check_obs(obs, "obs", cfg.obs_dim, self.P.dtype)
+        obs = self._encoder_input(obs, prev_obs, prev_actions)
         actions = _check_actions(actions, "actions", (len(obs), cfg.n_agents), cfg.n_actions)
         if next_obs is not None:
             next_obs = _check_obs(next_obs, "next_obs", cfg.obs_dim, self.P.dtype, batch=len(obs)).T
         return obs.T, encode_actions(actions, cfg, self.P.dtype), next_obs      # columns
 
-    def loss(self, obs, actions, next_obs):
-        """obs (B, obs_dim), actions (B, K) ints, next_obs (B, obs_dim) -> (loss, P.grad).
+    def loss(self, obs, actions, next_obs, prev_obs=None, prev_actions=None):
+        """obs (B, obs_dim), actions (B, K) ints, next_obs (B, obs_dim) -> (loss, P.grad); prev_*: as encode.
         Forward AND backward: P.grad holds the gradient afterwards; `self.terms` the two parts."""
-        total, recon, pred = self._loss(*self._check_batch(obs, actions, next_obs))
+        total, recon, pred = self._loss(*self._check_batch(obs, actions, next_obs, prev_obs, prev_actions))
         self.terms = {"recon": recon, "pred": pred}
         return total, self.P.grad
 
-    def rollout_loss(self, obs, actions, next_obs):
+    def rollout_loss(self, obs, actions, next_obs, prev_obs=None, prev_actions=None):
         """The k-step open-loop loss (see _forward): obs (B, obs_dim) o_t, actions (B, k, K) ints a_t ..
-        a_{t+k-1}, next_obs (B, k, obs_dim) o_{t+1} .. o_{t+k} -> (loss, P.grad); `self.terms` the parts."""
+        a_{t+k-1}, next_obs (B, k, obs_dim) o_{t+1} .. o_{t+k} -> (loss, P.grad); `self.terms` the parts.
+        prev_obs, prev_actions: o_{t-1}, a_{t-1} as in encode."""
         obs, actions = self._check_predict(obs, actions)
+        obs = self._encoder_input(obs, prev_obs, prev_actions)      # x_t (B, input_dim)
         B, k, _ = actions.shape
         _check(k >= 1, "actions", f"expected at least one step, got shape {actions.shape}")
         next_obs = np.asarray(next_obs)
@@ -798,17 +862,58 @@ class SMAWM(Autoencoder):
         actions = _check_actions(actions, "actions", (len(s), self.cfg.n_agents), self.cfg.n_actions)
         return self._step(s.T, encode_actions(actions, self.cfg, self.P.dtype))[0].T
 
-    def predict(self, obs0, actions):
+    def predict(self, obs0, actions, prev_obs=None, prev_actions=None):
         """Open-loop rollout: encode o_0 once, step with each joint action, decode every step.
-        obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
+        obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim); prev_obs, prev_actions: as in encode."""
         obs0, actions = self._check_predict(obs0, actions)
         B, k = actions.shape[:2]
-        s = self.enc.forward(self.P, obs0.T)[0]                      # (K*D, B)
+        x = self._encoder_input(obs0, prev_obs, prev_actions, "obs0")    # (B, input_dim)
+        s = self.enc.forward(self.P, x.T)[0]                         # (K*D, B)
         o_hat = np.empty((B, k, self.cfg.obs_dim), self.P.dtype)
         for t in range(k):
             s, _ = self._step(s, encode_actions(actions[:, t], self.cfg, self.P.dtype))
             o_hat[:, t] = self.dec.forward(self.P, s)[0].T
         return o_hat
+
+
+class HistoryFeatures:
+    """PPO's feature extractor (see ppo.py) for a "markov" SMAWM: f = enc(x_t), x_t from o_t and each
+    world's remembered o_{t-1} and a_{t-1}. __call__(obs) keeps obs as o_t, observe(joint_action) makes
+    them o_{t-1} and a_{t-1}; reset(mask) makes those worlds' next step the first of an episode."""
+
+    def __init__(self, model):
+        self.model, self.dim = model, model.cfg.n_agents * model.cfg.latent_dim
+        self.first = self.prev_obs = self.prev_actions = self.obs = None
+
+    def reset(self, mask):
+        """mask (B,) bool; the first call (all True) sizes the extractor for B worlds."""
+        mask = np.asarray(mask)
+        B = len(mask) if self.first is None else len(self.first)
+        _check(mask.shape == (B,) and mask.dtype == bool, "mask", f"expected a ({B},) bool array, "
+               f"got {mask.shape} {mask.dtype}")
+        if self.first is None:
+            cfg = self.model.cfg
+            self.first = np.ones(B, bool)
+            self.prev_obs = np.zeros((B, cfg.obs_dim), self.model.P.dtype)
+            self.prev_actions = np.zeros((B, cfg.n_agents), np.int64)
+        self.first |= mask
+
+    def __call__(self, obs):
+        """obs (B, obs_dim) -> features (B, K*D) float32; a first step reads o_{-1} = o_t, a_{-1} = 0."""
+        _check(self.first is not None, "reset", "call reset(mask) before the first observation")
+        self.obs = _check_obs(obs, "obs", self.model.cfg.obs_dim, self.model.P.dtype, batch=len(self.first))
+        first = self.first[:, None]
+        prev_obs = np.where(first, self.obs, self.prev_obs)              # (B, obs_dim)
+        prev_actions = np.where(first, 0, self.prev_actions)             # (B, K)
+        return self.model.encode(self.obs, prev_obs, prev_actions).astype(np.float32)
+
+    def observe(self, joint_action):
+        """joint_action (B, K) ids, the actions applied after the last __call__."""
+        _check(self.obs is not None, "observe", "call the extractor on the observation before its action")
+        cfg = self.model.cfg
+        self.prev_actions = _check_actions(joint_action, "joint_action", (len(self.first), cfg.n_agents),
+                                           cfg.n_actions).astype(np.int64)
+        self.prev_obs, self.first = self.obs, np.zeros_like(self.first)
 
 
 # --- The opponent model: SMAWM that also predicts the other agents' actions ---
@@ -862,6 +967,8 @@ class SMAWMOpponent(SMAWM):
         _check(isinstance(ocfg, OpponentConfig), "ocfg",
                f"expected an OpponentConfig, got {type(ocfg).__name__}")
         super().__init__(cfg, seed=seed, dtype=dtype)
+        _check(cfg.state_input == "frame", "SMAWMConfig.state_input",
+               f"SMAWMOpponent reads one frame, got {cfg.state_input!r}")
         K = cfg.n_agents
         _check(ocfg.learner < K, "OpponentConfig.learner", f"must be < n_agents={K}, got {ocfg.learner}")
         self.ocfg, self._cfgs = ocfg, (cfg, ocfg)
@@ -877,6 +984,11 @@ class SMAWMOpponent(SMAWM):
     @staticmethod
     def _file_config(cfg, ocfg):
         return {"smawm": asdict(cfg), "opponent": asdict(ocfg)}
+
+    @staticmethod
+    def _older_config(config):
+        smawm_cfg = config.get("smawm")
+        return dict(config, smawm=SMAWM._older_config(smawm_cfg)) if isinstance(smawm_cfg, dict) else config
 
     @classmethod
     def load(cls, path, cfg=SMAWMConfig(), ocfg=OpponentConfig()):
@@ -1103,10 +1215,11 @@ def trivial_predictors(train, val):
     """Validation losses of models that learn nothing: the training mean observation for o_t and o_{t+1}
     (both terms, and o_t alone: the autoencoder's yardstick); o_{t+1} = o_t ("nothing moves"). On windows
     (_Windows) the prediction terms are means over o_{t+1} .. o_{t+k}, as in the k-step loss."""
-    mean_obs = train.obs_cols.mean(axis=1, keepdims=True, dtype=np.float64)       # (obs_dim, 1)
-    mean_recon = float(((val.obs_cols - mean_obs) ** 2).mean())
+    d = val.next_cols.shape[-2]                                   # obs_dim: o_t is obs_cols[:d]
+    mean_obs = train.obs_cols[:d].mean(axis=1, keepdims=True, dtype=np.float64)   # (obs_dim, 1)
+    mean_recon = float(((val.obs_cols[:d] - mean_obs) ** 2).mean())
     mean_pred = float(((val.next_cols - mean_obs) ** 2).mean())
-    still = float(((val.next_cols - val.obs_cols).astype(np.float64) ** 2).mean())
+    still = float(((val.next_cols - val.obs_cols[:d]).astype(np.float64) ** 2).mean())
     return {"mean_obs_loss": mean_recon + mean_pred, "mean_obs_recon": mean_recon, "mean_obs_pred": mean_pred,
             "nothing_moves_pred": still}
 
@@ -1144,7 +1257,8 @@ def episode_windows(obs, actions, next_obs, k):
 
 def split_batches(cfg, data, val_fraction, rng, rollout_steps=1):
     """A dataset of episode-major (E, T, .) arrays, checked and split into training and validation
-    EPISODES. -> (train, val or None): _Batches of transitions, or _Windows of rollout_steps > 1"""
+    EPISODES. -> (train, val or None): _Batches of transitions, or _Windows of rollout_steps > 1; their
+    obs are the encoder's input, o_t or ("markov") x_t of markov_inputs."""
     obs, actions, next_obs = _dataset_arrays(data, cfg.obs_dim)
     _check(obs.ndim == 3, "data", f"expected episode-major arrays (E, T, .) to split, got obs {obs.shape}")
     E, T = obs.shape[:2]
@@ -1154,6 +1268,8 @@ def split_batches(cfg, data, val_fraction, rng, rollout_steps=1):
     k = rollout_steps
     _check(k <= T, "TrainConfig.rollout_steps", f"{k} steps are longer than an episode ({T} steps)")
     train_ep, val_ep = split_episodes(E, val_fraction, rng)
+    if cfg.state_input == "markov":
+        obs = markov_inputs(obs, actions, cfg, np.float32)          # x_t (E, T, input_dim)
     flat = lambda x, ep: x[ep].reshape(len(ep) * T, -1)
     batches = lambda ep: _Batches(*(flat(x, ep) for x in (obs, actions, next_obs)), cfg, np.float32)
     if k > 1:
