@@ -364,6 +364,7 @@ def test_smawm_loss_value_is_the_sum_of_the_two_mses():
     (1850, (555, 370, 375, 550), SMAWMConfig(hidden=(10, 10, 10))),
     (2110, (590, 470, 480, 570), SMAWMConfig(latent_dim=10)),
     (1630, (425, 370, 415, 420), SMAWMConfig(action_encoding="onehot")),
+    (1720, (555, 370, 375, 420), SMAWMConfig(state_input="markov")),       # encoder input 10 + 10 + 3
 ])
 def test_parameter_counts(total, breakdown, cfg):
     model = SMAWM(cfg)
@@ -914,3 +915,192 @@ def test_one_linear_schedule_for_every_trainer():
     n_steps, per_epoch = 3 * 2, 2
     want = [tcfg.lr_at(((e + 1) * per_epoch - 1) / n_steps) for e in range(3)]
     assert np.allclose(h["lr"], want, rtol=1e-12, atol=0)
+
+
+# ----------------------------------------------------------------------------------
+# SMAWM with the Markov state input: x_t = [o_t, o_t - o_{t-1}, code(a_{t-1})]
+# ----------------------------------------------------------------------------------
+
+MARKOV = SMAWMConfig(state_input="markov")
+
+
+def random_history(rng, B=5, K=3, obs_dim=10):
+    """o_{t-1} (B, obs_dim) and a_{t-1} (B, K)"""
+    return rng.uniform(-2, 2, (B, obs_dim)), rng.integers(0, 5, (B, K))
+
+
+@pytest.mark.parametrize("k,encoding", [(1, "index"), (1, "onehot"), (3, "index"), (3, "onehot")])
+def test_markov_loss_grad_check(k, encoding):
+    """Every parameter's gradient of the markov model's loss, one step (loss) and k steps (rollout_loss)."""
+    cfg = SMAWMConfig(action_encoding=encoding, state_input="markov")
+    model = SMAWM(cfg, seed=17, dtype=np.float64)
+    rng = np.random.default_rng(k)
+    obs, act, nxt = random_windows(rng, k=k)
+    prev_obs, prev_act = random_history(rng)
+    x = model._encoder_input(obs, prev_obs, prev_act)                         # (5, input_dim)
+    if k == 1:
+        model.loss(obs, act[:, 0], nxt[:, 0], prev_obs, prev_act)
+        columns = model._check_batch(obs, act[:, 0], nxt[:, 0], prev_obs, prev_act)
+    else:
+        model.rollout_loss(obs, act, nxt, prev_obs, prev_act)
+        columns = smawm.window_columns(x, act, nxt, cfg, np.float64)
+    assert columns[0].shape == (cfg.input_dim, 5) and cfg.input_dim == 20 + 3 * cfg.action_dim
+    grads = {name: g.copy() for name, g in model.P.grad.items()}
+
+    def f(P):
+        recon, pred, _ = model._forward(*columns)
+        return recon + pred, grads
+    errors = grad_check(f, model.P)
+    assert len(errors) == len(model.P.names())
+    assert max(errors.values()) < GRAD_TOL, sorted(errors.items(), key=lambda kv: -kv[1])[:3]
+
+
+@pytest.mark.parametrize("encoding", ["index", "onehot"])
+def test_markov_inputs_are_the_frame_its_difference_and_the_last_joint_action(encoding):
+    cfg = SMAWMConfig(obs_dim=2, action_encoding=encoding, state_input="markov")
+    E, T, d, K = 2, 4, 2, 3
+    obs = (np.arange(E * T * d) ** 2 * 0.01).reshape(E, T, d)                 # distinct differences
+    actions = np.random.default_rng(0).integers(0, 5, (E, T, K))
+    x = smawm.markov_inputs(obs, actions, cfg, np.float64)
+    code = lambda a: smawm.action_code(a, encoding, 5, np.float64).reshape(*a.shape[:-1], -1)
+    assert x.shape == (E, T, 2 * d + K * cfg.action_dim) == (E, T, cfg.input_dim)
+    np.testing.assert_array_equal(x[..., :d], obs)                                       # o_t
+    np.testing.assert_array_equal(x[:, 1:, d:2 * d], obs[:, 1:] - obs[:, :-1])           # o_t - o_{t-1}
+    np.testing.assert_array_equal(x[:, 1:, 2 * d:], code(actions[:, :-1]))               # a_{t-1}
+    np.testing.assert_array_equal(x[:, 0, d:2 * d], 0.0)                                 # o_{-1} = o_0
+    np.testing.assert_array_equal(x[:, 0, 2 * d:], code(np.zeros((E, K), int)))          # a_{-1} = none
+    none = -1.0 if encoding == "index" else np.tile([1.0, 0, 0, 0, 0], K)
+    np.testing.assert_array_equal(x[0, 0, 2 * d:], none)
+
+
+def test_markov_history_reaches_the_encoder_in_the_api_and_the_training_windows():
+    """encode(o_t, o_{t-1}, a_{t-1}) and encode(o_0) (a first step) read the x_t of markov_inputs, and
+    so do the training windows, at each window's start."""
+    model = SMAWM(MARKOV, seed=4, dtype=np.float64)
+    data = action_driven_dataset(6, 8, seed=1)
+    obs, act = data["obs"].astype(np.float64), data["actions"]
+    x = smawm.markov_inputs(obs, act, MARKOV, np.float64)                    # (6, 8, 23)
+    enc = lambda x: model.enc.forward(model.P, x.T)[0].T
+    np.testing.assert_array_equal(model.encode(obs[:, 5], obs[:, 4], act[:, 4]), enc(x[:, 5]))
+    np.testing.assert_array_equal(model.encode(obs[:, 0]), enc(x[:, 0]))
+    assert not np.allclose(model.encode(obs[:, 5]), enc(x[:, 5]))             # the history matters
+    train, val = smawm.split_batches(MARKOV, data, 0.0, np.random.default_rng(0), rollout_steps=4)
+    assert val is None and train.obs_cols.shape == (23, 6 * 2)
+    np.testing.assert_allclose(train.obs_cols.T, x[:, ::4].reshape(12, 23), rtol=1e-6, atol=1e-7)
+    targets = data["next_obs"].reshape(12, 4, 10).transpose(1, 2, 0)          # o_{t+1} .. o_{t+4}
+    np.testing.assert_array_equal(train.next_cols, targets)                   # (4, obs_dim, 12)
+
+
+def test_markov_kstep_loss_is_recon_plus_the_open_loop_mse_of_predict_from_the_history():
+    model = SMAWM(MARKOV, seed=3, dtype=np.float64)
+    rng = np.random.default_rng(5)
+    obs, act, nxt = random_windows(rng, B=9, k=4)
+    prev_obs, prev_act = random_history(rng, B=9)
+    total, _ = model.rollout_loss(obs, act, nxt, prev_obs, prev_act)
+    recon = ((model.decode(model.encode(obs, prev_obs, prev_act)) - obs) ** 2).mean()
+    per_step = ((model.predict(obs, act, prev_obs, prev_act) - nxt) ** 2).mean(axis=(0, 2))   # (k,)
+    assert model.terms["recon"] == pytest.approx(recon, rel=1e-12)
+    assert total == pytest.approx(recon + per_step.mean(), rel=1e-12)
+    first, _ = model.rollout_loss(obs, act, nxt)                  # None: the first step of an episode
+    assert first == pytest.approx(model.rollout_loss(obs, act, nxt, obs, np.zeros((9, 3), int))[0], rel=1e-12)
+
+
+def test_default_state_input_is_the_frame_model_bit_for_bit():
+    """The default is "frame": a fixed-seed training run gives the parameters of the same run with
+    state_input="frame" given explicitly, its encoder reads o_t (obs_dim inputs) and its config says so."""
+    assert SMAWMConfig().state_input == "frame" and SMAWMConfig().input_dim == 10
+    data = action_driven_dataset(20, 20, seed=3)
+    tcfg = TrainConfig(epochs=2, batch_size=64)
+    default, explicit = (smawm.train_smawm(data, cfg, tcfg, verbose=False)[0]
+                         for cfg in (SMAWMConfig(), SMAWMConfig(state_input="frame")))
+    np.testing.assert_array_equal(default.P.flat, explicit.P.flat)
+    assert default.P.shapes["enc.0.W"] == (10, 10) and default.param_breakdown()["total"] == 1590
+    assert "input" not in default.describe()
+    obs, act, nxt = random_batch(np.random.default_rng(0), B=17)
+    o32 = obs.astype(np.float32)
+    np.testing.assert_array_equal(default.encode(obs), default.enc.forward(default.P, o32.T)[0].T)
+    want_loss, want_grad = one_step_loss_as_before(default, *default._check_batch(obs, act, nxt))
+    total, _ = default.loss(obs, act, nxt)
+    assert total == want_loss and np.array_equal(default.P.grad_flat, want_grad)
+
+
+def test_bad_state_input_and_history_raise_value_error(model):
+    with pytest.raises(ValueError, match="SMAWMConfig.state_input"):
+        SMAWMConfig(state_input="velocity")
+    with pytest.raises(ValueError, match="SMAWMConfig.state_input"):
+        smawm.SMAWMOpponent(MARKOV)
+    obs, (prev_obs, prev_act) = np.zeros((5, 10)), random_history(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="prev_obs, prev_actions: a 'frame' model reads o_t alone"):
+        model.encode(obs, prev_obs, prev_act)
+    markov = SMAWM(MARKOV)
+    with pytest.raises(ValueError, match="give both, or neither"):
+        markov.encode(obs, prev_obs)
+    with pytest.raises(ValueError, match=r"prev_obs: expected shape \(5, 10\)"):
+        markov.encode(obs, prev_obs[:4], prev_act)
+    with pytest.raises(ValueError, match=r"prev_actions: action ids must be in 0\.\.4"):
+        markov.predict(obs, np.zeros((5, 2, 3), int), prev_obs, prev_act + 5)
+
+
+def test_markov_save_load_round_trip_and_older_files_load_as_frame(model, tmp_path):
+    markov = SMAWM(SMAWMConfig(state_input="markov", action_encoding="onehot"), seed=8)
+    path = tmp_path / "markov.npz"
+    markov.save(path)
+    with np.load(path) as f:
+        assert json.loads(str(f["__meta__"]))["config"]["state_input"] == "markov"
+    loaded = SMAWM.load(path, markov.cfg)
+    rng = np.random.default_rng(2)
+    obs, act = rng.uniform(-2, 2, (6, 10)), rng.integers(0, 5, (6, 3, 3))
+    prev_obs, prev_act = random_history(rng, B=6)
+    np.testing.assert_array_equal(loaded.encode(obs, prev_obs, prev_act),
+                                  markov.encode(obs, prev_obs, prev_act))
+    np.testing.assert_array_equal(loaded.predict(obs, act, prev_obs, prev_act),
+                                  markov.predict(obs, act, prev_obs, prev_act))
+    with pytest.raises(ValueError, match="config"):
+        SMAWM.load(path, SMAWMConfig(action_encoding="onehot"))
+    older = {k: v for k, v in asdict(SMAWMConfig()).items() if k != "state_input"}   # a header of before
+    save_params(tmp_path / "older.npz", model.P, "smawm", older)
+    older_model = SMAWM.load(tmp_path / "older.npz")                           # a "frame" model
+    np.testing.assert_array_equal(older_model.predict(obs, act), model.predict(obs, act))
+    with pytest.raises(ValueError, match="config"):
+        SMAWM.load(tmp_path / "older.npz", SMAWMConfig(state_input="markov"))
+    opp = smawm.SMAWMOpponent(seed=1)
+    save_params(tmp_path / "opp.npz", opp.P, "smawm_opponent",
+                {"smawm": older, "opponent": asdict(smawm.OpponentConfig())})
+    np.testing.assert_array_equal(smawm.SMAWMOpponent.load(tmp_path / "opp.npz").P.flat, opp.P.flat)
+
+
+def test_markov_feature_extractor_remembers_each_worlds_last_frame_and_joint_action():
+    """Fed as PPO feeds it (fx(o_t); env step; observe(a_t); reset(done); fx(o_{t+1})), the features are
+    the encoder on x_t of markov_inputs; world 1 starts a new episode at step 3 (a first step again)."""
+    model = SMAWM(MARKOV, seed=5)
+    data = action_driven_dataset(3, 6, seed=2)
+    obs, act = data["obs"].copy(), data["actions"]
+    obs[1, 3:] = action_driven_dataset(1, 3, seed=7)["obs"][0]                 # world 1's second episode
+    x = smawm.markov_inputs(obs, act, MARKOV, np.float32)                     # (3, 6, 23)
+    x[1, 3:] = smawm.markov_inputs(obs[1:2, 3:], act[1:2, 3:], MARKOV, np.float32)[0]
+    fx = model.feature_extractor()
+    assert fx.dim == 15
+    fx.reset(np.ones(3, bool))
+    for t in range(6):
+        if t == 3:
+            fx.reset(np.array([False, True, False]))
+        feats = fx(obs[:, t])
+        np.testing.assert_array_equal(fx(obs[:, t]), feats)                  # calling advances no state
+        want = model.enc.forward(model.P, x[:, t].T)[0].T
+        assert feats.dtype == np.float32
+        np.testing.assert_allclose(feats, want, rtol=1e-5, atol=1e-6)
+        fx.observe(act[:, t])
+    with pytest.raises(ValueError, match="mask"):
+        fx.reset(np.ones(2, bool))
+
+
+def test_markov_one_step_prediction_sees_the_velocity_a_frame_model_cannot():
+    """In momentum_dataset o_{t+1} = o_t + 0.9 (o_t - o_{t-1}) + 0.2 move(a_{t-1}): x_t determines it, o_t
+    does not. Trained alike on the one-step loss, the markov model predicts o_{t+1} far better."""
+    data = momentum_dataset(200, 10, seed=0, damping=0.9)
+    errors = {}
+    for state_input in ("frame", "markov"):
+        cfg = SMAWMConfig(n_agents=2, obs_dim=4, action_encoding="onehot", state_input=state_input)
+        _, h = smawm.train_smawm(data, cfg, TrainConfig(epochs=20, batch_size=32, lr=1e-2), verbose=False)
+        errors[state_input] = min(h["val_pred"])
+    assert errors["markov"] < 0.5 * errors["frame"], errors          # 0.3x; 0.7x without o_t - o_{t-1}
