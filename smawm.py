@@ -8,9 +8,12 @@ The kit: layers as `*_forward(X, ...) -> (out, cache)` and `*_backward(dout, cac
 into ONE flat vector), MLP, Adam, clip_grad_norm, check_finite, grad_check, save_params / load_params.
 SMAWM: o_t (10) is encoded into K = 3 agent slots of D = 5, s_t (K*D, B); a one-round GNN over all ordered
 agent pairs predicts delta_s_t = T(s_t, a_t); all of it trains on MSE(o_t, dec(s_t)) + MSE(o_{t+1},
-dec(s_t + delta_s_t)), or on k-step open-loop rollouts (TrainConfig.rollout_steps). Autoencoder: the
-control without T; SMAWMOpponent: SMAWM plus a head predicting the other agents' actions. Training:
-TrainConfig (lr_at: the one schedule), split_episodes, fit, train_smawm.
+dec(s_t + delta_s_t)), or on k-step open-loop rollouts (TrainConfig.rollout_steps). With
+SMAWMConfig.state_input "markov" the encoder reads x_t = [o_t, o_t - o_{t-1}, code(a_{t-1})]
+(markov_inputs), which holds the velocity o_t lacks; its public methods then take prev_obs, prev_actions
+and its PPO features are HistoryFeatures. Autoencoder: the control without T; SMAWMOpponent: SMAWM plus a
+head predicting the other agents' actions. Training: TrainConfig (lr_at: the one schedule),
+split_episodes, fit, train_smawm.
 """
 import hashlib
 import json
@@ -440,6 +443,7 @@ def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
 
 # === SMAWM, the structured multi-agent world model ===
 #   o_t (10, B) --encoder--> s_t (K*D, B)          one D-vector per agent slot
+#   ("markov": x_t = [o_t, o_t - o_{t-1}, code(a_{t-1})] (20 + K*A, B) --encoder--> s_t; dec still gives o_t)
 #   e_ij      = f_edge([s_i, s_j])                  every ordered pair i != j
 #   delta_s_j = f_node([s_j, a_j, sum_{i != j} e_ij])
 #   s_{t+1}   = s_t + delta_s_t
