@@ -22,8 +22,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from smawm import (MLP, Adam, Params, StatelessFeatures, check_finite, clip_grad_norm, linear_schedule, load_params,
-                   log_softmax, merge_shapes, save_params)
+from smawm import (MLP, Adam, Params, StatelessFeatures, check_finite, clip_grad_norm, linear_schedule,
+                   load_params, log_softmax, merge_shapes, save_params)
 
 # Reference returns on this benchmark, drawn as lines on the learning curve.
 REFERENCES = {"follow(goal) scripted 41.6": 41.6, "SB3 PPO @300k 50": 50.0, "SB3 PPO @1M 54": 54.0}
