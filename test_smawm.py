@@ -542,6 +542,16 @@ def random_windows(rng, B=5, k=3, K=3, obs_dim=10):
             rng.uniform(-2, 2, (B, k, obs_dim)))
 
 
+def assert_window_gradients(model, columns, grads):
+    """The k-step loss on window columns against central finite differences (float64)."""
+    def f(P):
+        recon, pred, _ = model._forward(*columns)
+        return recon + pred, grads
+    errors = grad_check(f, model.P)
+    assert len(errors) == len(model.P.names())
+    assert max(errors.values()) < GRAD_TOL, sorted(errors.items(), key=lambda kv: -kv[1])[:3]
+
+
 @pytest.mark.parametrize("k,encoding", [(3, "index"), (3, "onehot"), (5, "index")])
 def test_kstep_loss_grad_check(k, encoding):
     """Every parameter's gradient of the k-step loss, back through the k transitions."""
@@ -551,13 +561,7 @@ def test_kstep_loss_grad_check(k, encoding):
     grads = {name: g.copy() for name, g in model.P.grad.items()}
     columns = smawm.window_columns(obs, act, nxt, model.cfg, np.float64)
     assert columns[1].shape == (k, model.cfg.action_dim, 3, 5) and columns[2].shape == (k, 10, 5)
-
-    def f(P):
-        recon, pred, _ = model._forward(*columns)
-        return recon + pred, grads
-    errors = grad_check(f, model.P)
-    assert len(errors) == len(model.P.names())
-    assert max(errors.values()) < GRAD_TOL, sorted(errors.items(), key=lambda kv: -kv[1])[:3]
+    assert_window_gradients(model, columns, grads)
 
 
 def test_kstep_loss_value_is_recon_plus_the_mean_open_loop_mse():
@@ -946,13 +950,7 @@ def test_markov_loss_grad_check(k, encoding):
         columns = smawm.window_columns(x, act, nxt, cfg, np.float64)
     assert columns[0].shape == (cfg.input_dim, 5) and cfg.input_dim == 20 + 3 * cfg.action_dim
     grads = {name: g.copy() for name, g in model.P.grad.items()}
-
-    def f(P):
-        recon, pred, _ = model._forward(*columns)
-        return recon + pred, grads
-    errors = grad_check(f, model.P)
-    assert len(errors) == len(model.P.names())
-    assert max(errors.values()) < GRAD_TOL, sorted(errors.items(), key=lambda kv: -kv[1])[:3]
+    assert_window_gradients(model, columns, grads)
 
 
 @pytest.mark.parametrize("encoding", ["index", "onehot"])
