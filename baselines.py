@@ -7,16 +7,15 @@
    backprop through time step by step, truncated to windows.
 The agent's features: [z_t, h_t] (15; 25 for wm_configs(15)). Float32 training, float64 gradient checks.
 """
-import time
 from collections import namedtuple
 from dataclasses import asdict, dataclass, replace
 from itertools import product
 
 import numpy as np
 
-from smawm import (LEARNER_COLS, MLP, N_ACTIONS, Adam, Params, TrainConfig, action_code, check_finite,
-                   clip_grad_norm, linear_backward, linear_forward, load_params, log_softmax, merge_shapes,
-                   mse_loss, save_params, split_episodes, tanh_backward, tanh_forward, torch_uniform)
+from smawm import (LEARNER_COLS, MLP, N_ACTIONS, Params, TrainConfig, action_code, fit_loop, linear_backward,
+                   linear_forward, load_params, log_softmax, merge_shapes, mse_loss, save_params, split_episodes,
+                   tanh_backward, tanh_forward, torch_uniform)
 
 OBS_DIM = 10                 # the learner's observation
 JOINT_OBS_DIM = 28           # a dataset's observation: adversary_0 (8) | agent_0 (10) | agent_1 (10)
@@ -134,37 +133,6 @@ def _learner_obs(data, key, obs_dim=OBS_DIM):
     return x.astype(np.float32)
 
 
-def _fit(P, train, what, run_name, verbose, steps, evaluate, hist):
-    """The loop of both stages: one Adam step per (progress in the epoch, loss, samples) that steps(epoch)
-    yields with P.grad filled; after each epoch, evaluate()'s figures go to hist["val_" + name]."""
-    opt = Adam(P, lr=train.lr)
-    step, best, t0 = 0, (np.inf, None), time.perf_counter()
-    for epoch in range(train.epochs):
-        total, count = 0.0, 0
-        for progress, loss, n in steps(epoch):
-            check_finite(loss, f"{run_name}: {what} loss", step)
-            if train.max_grad_norm > 0:
-                clip_grad_norm(P, train.max_grad_norm)
-            opt.lr = train.lr_at((epoch + progress) / train.epochs)
-            opt.step()
-            total, count, step = total + loss * n, count + n, step + 1
-        val = evaluate()
-        check_finite(val["loss"], f"{run_name}: {what} validation loss", step)
-        best = min(best, (val["loss"], P.flat.copy()), key=lambda b: b[0])
-        hist["train_loss"].append(total / count)
-        for key in hist:
-            if key.startswith("val_"):
-                hist[key].append(val[key[len("val_"):]])
-        if verbose:
-            trivial = {k: v for k, v in hist.items() if k.startswith("trivial")}
-            figs = {"train": total / count, **val, **trivial}
-            eta = (time.perf_counter() - t0) / (epoch + 1) * (train.epochs - epoch - 1)
-            print(f"[{run_name}] {what} epoch {epoch + 1}/{train.epochs}  "
-                  + "  ".join(f"{k} {v:.4g}" for k, v in figs.items()) + f"  (ETA {eta:.1f}s)", flush=True)
-    if train.keep_best:
-        P.flat[...] = best[1]
-
-
 # --- VAE ---
 
 def vae_encoder(cfg):
@@ -269,7 +237,7 @@ def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm
             eps = rng.standard_normal((len(batch), cfg.latent_dim)).astype(np.float32)
             yield start / len(X), vae_loss(vae.P, batch, eps, cfg)[0], len(batch)
 
-    _fit(vae.P, train, "VAE", run_name, verbose, steps, lambda: vae_evaluate(vae, Xv, eps_val), hist)
+    fit_loop(vae.P, train, "VAE", run_name, verbose, steps, lambda: vae_evaluate(vae, Xv, eps_val), hist)
     return vae, hist
 
 
@@ -532,7 +500,7 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
                 loss, _, state = mdrnn_loss(mdrnn.P, z[ep, w], actions[ep, w], z_next[ep, w], cfg, state)
                 yield start / len(perm), loss, len(ep) * z[0, w].shape[0]
 
-    _fit(mdrnn.P, train, f"MDRNN ({cfg.loss})", run_name, verbose, steps,
+    fit_loop(mdrnn.P, train, f"MDRNN ({cfg.loss})", run_name, verbose, steps,
          lambda: mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va]), hist)
     return mdrnn, hist
 

@@ -36,7 +36,8 @@ EPS = 0.2              # probability that an expert takes a uniform random actio
 COPY_PROB = 0.95       # spurious dataset: agent_1 copies agent_0's action this often
 BENCH_STEPS = 100      # benchmark / dataset episode length
 LEARNER = "agent_0"    # the agent whose observation the world models and PPO see
-DATASET_SETTINGS = ("random", "spurious", "expert")
+DATASET_SETTINGS = ("random", "spurious", "expert", "explore")
+EXPLORE_EPS = 0.5      # "explore" dataset: the learner follows its goal, and acts at random this often
 DATASET_FORMAT_VERSION = 2   # 2: datasets record the physics that made them
 PHYSICS = ("paper", "mpe2")  # the two integration orders (see integrate)
 DEFAULT_PHYSICS = "paper"
@@ -433,8 +434,10 @@ class Benchmark:
         self._learner = obs_slices("simple_adversary")[LEARNER]
 
     def reset(self, seed=None):
-        """-> obs (B, 10) float32."""
-        return self.env.reset_joint(seed)[:, self._learner]
+        """-> obs (B, 10) float32. self.history: (o_{t-1}, joint a_{t-1}) of the last step (None at a
+        start), the history a "markov" model reads."""
+        self.obs, self.history = self.env.reset_joint(seed)[:, self._learner], None
+        return self.obs
 
     def step(self, action):
         """action (B,) int -> (obs (B, 10) float32, reward (B,), done (B,), info); info["joint_action"]
@@ -447,6 +450,7 @@ class Benchmark:
         obs, rew, done = env._step(joint)
         obs = obs[:, self._learner]
         info = {"joint_action": joint}
+        self.history, self.obs = (self.obs, joint), obs
         if done[0]:
             info["final_obs"] = obs
             obs = self.reset()
@@ -509,8 +513,8 @@ def _dataset_actions(setting, env, rng):
         copy = rng.random(B) < COPY_PROB
         a[:, 2] = np.where(copy, a[:, 1], a[:, 2])
         return a
-    adv = adversarial_expert(env.p_pos, rng)                             # "expert"
-    a0 = cooperative_expert(env.p_pos, 1, env.goal, rng)
+    adv = adversarial_expert(env.p_pos, rng)                   # "expert", "explore": the benchmark's others
+    a0 = cooperative_expert(env.p_pos, 1, env.goal, rng, EXPLORE_EPS if setting == "explore" else EPS)
     a1 = cooperative_expert(env.p_pos, 2, 1 - env.goal, rng)
     return np.stack([adv, a0, a1], axis=1)
 

@@ -105,6 +105,109 @@ class MPC:
         return self.plan(self.model.context(obs, bench), len(obs))[0]
 
 
+# --- Heads learned for planning: the others' policies and the learner's reward ---
+
+HEAD_TRAIN = smawm.TrainConfig(epochs=10, batch_size=256, lr=3e-3, lr_final=3e-4)
+
+
+class Head:
+    """An MLP x (B, n_in) -> y fitted by minibatch Adam. loss "ce": n_groups categoricals over n_classes
+    (y (B, n_groups) ints); "mse": one value (y (B,) floats). others: for an opponent head, the world-order
+    indices of the agents its groups predict."""
+
+    def __init__(self, n_in, loss, n_groups=1, n_classes=envs.N_ACTIONS, hidden=(64, 64), seed=0,
+                 others=None, dtype=np.float32):
+        _check(loss in ("ce", "mse"), "loss", f"expected 'ce' or 'mse', got {loss!r}")
+        self.loss_kind, self.n_groups, self.n_classes = loss, n_groups, n_classes
+        self.others = None if others is None else np.asarray(others)
+        n_out = n_groups * n_classes if loss == "ce" else 1
+        self.net = smawm.MLP("head", (n_in, *hidden, n_out))
+        self.P = smawm.Params(self.net.shapes(), dtype)
+        self.net.init(self.P, np.random.default_rng([seed, 19]))
+
+    def forward(self, x):
+        """x (B, n_in) -> logits (B, n_groups, n_classes) or values (B,)"""
+        out = self.net.forward(self.P, np.asarray(x, self.P.dtype).T)[0]        # (n_out, B)
+        if self.loss_kind == "mse":
+            return out[0]
+        return out.reshape(self.n_groups, self.n_classes, -1).transpose(2, 0, 1)
+
+    def loss(self, X, y):
+        """X (n_in, B), y (n_groups, B) ints or (B,) floats -> loss; its gradient is added into P.grad."""
+        out, caches = self.net.forward(self.P, X)
+        if self.loss_kind == "mse":
+            loss, d_out = smawm.mse_loss(out, y[None])
+        else:
+            C = self.n_classes                                                  # (G*C, B) -> (C, G*B)
+            logits = out.reshape(self.n_groups, C, -1).transpose(1, 0, 2).reshape(C, -1)
+            loss, d = smawm.cross_entropy(logits, y.reshape(-1))
+            d_out = d.reshape(C, self.n_groups, -1).transpose(1, 0, 2).reshape(out.shape)
+        self.net.backward(self.P, d_out, caches)
+        return loss
+
+    def fit(self, x, y, train=HEAD_TRAIN, verbose=False, run_name="head"):
+        """x (E, T, n_in), y (E, T, n_groups) or (E, T): split by episode, fitted on the training part.
+        -> history {"train_loss", "val_loss"}"""
+        rng = np.random.default_rng([train.seed, 23])
+        tr, va = smawm.split_episodes(len(x), train.val_fraction, rng)
+        rows = lambda ids, a: a[ids].reshape(-1, *a.shape[2:])
+        X, Y, Xv, Yv = rows(tr, x).T.copy(), rows(tr, y).T.copy(), rows(va, x).T.copy(), rows(va, y).T.copy()
+        if self.loss_kind == "ce":
+            Y, Yv = Y.astype(np.int64), Yv.astype(np.int64)
+        hist = {"train_loss": [], "val_loss": []}
+
+        def steps(epoch):
+            perm = rng.permutation(X.shape[1])
+            for start in range(0, len(perm), train.batch_size):
+                b = perm[start:start + train.batch_size]
+                self.P.zero_grad()
+                yield start / len(perm), self.loss(X[:, b], Y[..., b]), len(b)
+
+        if not Xv.shape[1]:                     # no validation episodes: report the training set's loss
+            Xv, Yv = X, Y
+        evaluate = lambda: {"loss": self.loss(Xv, Yv)}
+        smawm.fit_loop(self.P, train, run_name, run_name, verbose, steps, evaluate, hist)
+        return hist
+
+
+def fit_opponent(data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False):
+    """The others' policies imitated from a dataset in which they act as in the benchmark (the expert
+    dataset): the learner's observation o_t (10,) -> the adversary's and agent_1's actions at t."""
+    obs, actions = _episodes(data)
+    others = [k for k in range(actions.shape[-1]) if k != LEARNER_INDEX]
+    head = Head(obs.shape[-1], "ce", n_groups=len(others), hidden=hidden, seed=seed, others=others)
+    head.fit(obs, actions[..., others], train, verbose, "opponent")
+    return head
+
+
+def fit_reward(model, data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False):
+    """A learned reward head on a frame SMAWM's state: s_{t+1} = enc(o_{t+1}) -> the learner's r_t."""
+    _check(model.cfg.state_input == "frame", "model", "the reward head reads one frame's state")
+    obs, _ = _episodes(data, "next_obs")
+    s = model.encode(obs.reshape(-1, obs.shape[-1])).reshape(*obs.shape[:2], -1)     # (E, T, K*D)
+    head = Head(s.shape[-1], "mse", hidden=hidden, seed=seed)
+    head.fit(s, np.asarray(data["rewards"], np.float32)[..., LEARNER_INDEX], train, verbose, "reward")
+    return head
+
+
+def opponent_accuracy(head, data):
+    """Per other agent (world order): the held-out share of actions the head's most likely one matches."""
+    obs, actions = _episodes(data)
+    pred = head.forward(obs.reshape(-1, obs.shape[-1])).argmax(-1)                  # (N, K-1)
+    return (pred == actions.reshape(-1, actions.shape[-1])[:, head.others]).mean(0)
+
+
+def _episodes(data, key="obs"):
+    """A dataset dict -> the learner's observations data[key] (E, T, 10) and the joint actions (E, T, K)."""
+    _check(isinstance(data, dict) and key in data and "actions" in data, "data",
+           f"expected a dataset dict with {key!r} and 'actions' (see envs.make_dataset)")
+    obs = np.asarray(data[key])
+    obs = obs[..., smawm.LEARNER_COLS] if obs.shape[-1] == 28 else obs
+    _check(obs.ndim == 3 and obs.shape[-1] == 10, f"data[{key!r}]",
+           f"expected (E, T, 28 or 10), got {obs.shape}")
+    return obs.astype(np.float32), np.asarray(data["actions"]).astype(np.int64)
+
+
 # --- Models ---
 
 class SimulatorModel:
@@ -138,66 +241,90 @@ class SimulatorModel:
         return total.reshape(W, C)
 
 
-class SMAWMModel:
-    """A trained SMAWM: s = enc(o_t), H latent steps with the candidate, the others' actions from the opponent
-    model ("expected", "sample": an SMAWMOpponent) or "none"; obs_reward of each decoded step, summed."""
+def _others_from(head, obs, learner_action, n_agents):
+    """The joint action (B, K): the learner's as given, the others' the head's most likely on obs (B, 10)
+    (None: every other agent at "none")."""
+    joint = np.zeros((len(learner_action), n_agents), np.int64)
+    joint[:, LEARNER_INDEX] = learner_action
+    if head is not None:
+        joint[:, head.others] = head.forward(obs).argmax(-1)
+    return joint
 
-    def __init__(self, model, others="expected", seed=0):
+
+class SMAWMModel:
+    """A trained SMAWM: s = enc(o_t), H latent steps with the candidate; the others' actions from an
+    opponent head (fit_opponent) on each decoded step, from an SMAWMOpponent's own head ("expected",
+    "sample") or "none"; the reward obs_reward of each decoded step, or a reward head (fit_reward) on s."""
+
+    def __init__(self, model, others="expected", seed=0, reward=None):
         _check(isinstance(model, smawm.SMAWM), "model", f"expected an SMAWM, got {type(model).__name__}")
-        _check(others in smawm.OTHERS_MODES, "others", f"expected one of {smawm.OTHERS_MODES}: {others!r}")
-        _check(others == "none" or isinstance(model, smawm.SMAWMOpponent), f"others={others!r}",
-               "needs an SMAWMOpponent (a model with an opponent head)")
-        self.model, self.others = model, others
+        if isinstance(others, Head):
+            _check(others.others is not None, "others", "expected an opponent head (fit_opponent)")
+        else:
+            _check(others in smawm.OTHERS_MODES, "others",
+                   f"expected an opponent Head or one of {smawm.OTHERS_MODES}: {others!r}")
+            _check(others == "none" or isinstance(model, smawm.SMAWMOpponent), f"others={others!r}",
+                   "needs an SMAWMOpponent (a model with an opponent head)")
+        _check(reward is None or (isinstance(reward, Head) and reward.loss_kind == "mse"), "reward",
+               "expected None (obs_reward) or a reward Head (fit_reward)")
+        self.model, self.others, self.reward = model, others, reward
         self.rng = np.random.default_rng([seed, 13])
 
     def context(self, obs, bench=None):
-        return self.model.encode(obs)                                   # (W, K*D)
+        """-> (s (W, K*D), obs (W, 10)); a "markov" SMAWM also reads the Benchmark's last step."""
+        if self.model.cfg.state_input == "frame":
+            return self.model.encode(obs), obs
+        _check(isinstance(bench, envs.Benchmark), "bench",
+               "a 'markov' SMAWM reads the envs.Benchmark's history")
+        return self.model.encode(obs, *(bench.history or (None, None))), obs
 
-    def _step(self, s, a):
+    def _step(self, s, a, o):
         m = self.model
-        if isinstance(m, smawm.SMAWMOpponent):
+        if isinstance(self.others, str) and self.others != "none":
             return m.transition_learner(s, a, self.others, self.rng)
-        joint = np.zeros((len(a), m.cfg.n_agents), np.int64)             # others: "none"
-        joint[:, LEARNER_INDEX] = a
-        return m.transition(s, joint)
+        head = self.others if isinstance(self.others, Head) else None
+        return m.transition(s, _others_from(head, o, a, m.cfg.n_agents))
 
-    def returns(self, s0, seqs):
+    def returns(self, context, seqs):
         W, C, H = seqs.shape
-        s = np.repeat(s0, C, 0)                                          # (W*C, K*D)
+        s, o = (np.repeat(x, C, 0) for x in context)                     # (W*C, K*D), (W*C, 10)
         learner = seqs.reshape(W * C, H)
         total = np.zeros(W * C)
         for t in range(H):
-            s = self._step(s, learner[:, t])
-            total += obs_reward(self.model.decode(s).astype(np.float64))
+            s = self._step(s, learner[:, t], o)
+            o = self.model.decode(s)
+            total += obs_reward(o.astype(np.float64)) if self.reward is None else self.reward.forward(s)
         return total.reshape(W, C)
 
 
 class WMModel:
     """The WM baseline: z = mu(o_t), h = c = 0 (as WorldModel.predict), H LSTM steps with the candidate and
-    the others at "none" (no opponent model); obs_reward of each decoded mixture mean, summed."""
+    the others from an opponent head on each decoded step (None: "none"); obs_reward of each decoded
+    mixture mean, summed."""
 
-    def __init__(self, model):
+    def __init__(self, model, others=None):
         _check(isinstance(model, baselines.WorldModel), "model",
                f"expected a baselines.WorldModel, got {type(model).__name__}")
-        self.model = model
+        _check(others is None or (isinstance(others, Head) and others.others is not None), "others",
+               "expected None or an opponent head (fit_opponent)")
+        self.model, self.others = model, others
 
     def context(self, obs, bench=None):
-        return self.model.encode(obs)                                   # (W, L)
+        return self.model.encode(obs), obs                               # (W, L), (W, 10)
 
-    def returns(self, z0, seqs):
+    def returns(self, context, seqs):
         W, C, H = seqs.shape
         mdrnn = self.model.mdrnn
-        z = np.repeat(z0, C, 0)                                          # (W*C, L)
+        z, o = (np.repeat(x, C, 0) for x in context)                     # (W*C, L), (W*C, 10)
         h = np.zeros((W * C, mdrnn.cfg.hidden), z.dtype)
         c = np.zeros_like(h)
-        joint = np.zeros((W * C, mdrnn.cfg.n_agents), np.int64)         # others: "none"
         learner = seqs.reshape(W * C, H)
         total = np.zeros(W * C)
         for t in range(H):
-            joint[:, LEARNER_INDEX] = learner[:, t]
-            h, c = mdrnn.step(z, joint, h, c)
+            h, c = mdrnn.step(z, _others_from(self.others, o, learner[:, t], mdrnn.cfg.n_agents), h, c)
             z = mdrnn.predict_mean(h, z)
-            total += obs_reward(self.model.vae.decode(z).astype(np.float64))
+            o = self.model.vae.decode(z)
+            total += obs_reward(o.astype(np.float64))
         return total.reshape(W, C)
 
 

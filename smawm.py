@@ -327,6 +327,38 @@ def check_finite(value, what, step=None):
         raise FloatingPointError(f"{what}: non-finite value{at}")
 
 
+def fit_loop(P, train, what, run_name, verbose, steps, evaluate, hist):
+    """The epoch loop of the WM's two stages and the planning heads: one Adam step per (progress in the
+    epoch, loss, samples) that steps(epoch) yields with P.grad filled; after each epoch, evaluate()'s
+    figures go to hist["val_" + name]."""
+    opt = Adam(P, lr=train.lr)
+    step, best, t0 = 0, (np.inf, None), time.perf_counter()
+    for epoch in range(train.epochs):
+        total, count = 0.0, 0
+        for progress, loss, n in steps(epoch):
+            check_finite(loss, f"{run_name}: {what} loss", step)
+            if train.max_grad_norm > 0:
+                clip_grad_norm(P, train.max_grad_norm)
+            opt.lr = train.lr_at((epoch + progress) / train.epochs)
+            opt.step()
+            total, count, step = total + loss * n, count + n, step + 1
+        val = evaluate()
+        check_finite(val["loss"], f"{run_name}: {what} validation loss", step)
+        best = min(best, (val["loss"], P.flat.copy()), key=lambda b: b[0])
+        hist["train_loss"].append(total / count)
+        for key in hist:
+            if key.startswith("val_"):
+                hist[key].append(val[key[len("val_"):]])
+        if verbose:
+            trivial = {k: v for k, v in hist.items() if k.startswith("trivial")}
+            figs = {"train": total / count, **val, **trivial}
+            eta = (time.perf_counter() - t0) / (epoch + 1) * (train.epochs - epoch - 1)
+            print(f"[{run_name}] {what} epoch {epoch + 1}/{train.epochs}  "
+                  + "  ".join(f"{k} {v:.4g}" for k, v in figs.items()) + f"  (ETA {eta:.1f}s)", flush=True)
+    if train.keep_best:
+        P.flat[...] = best[1]
+
+
 def keep_freed_memory():
     """Make glibc malloc keep freed memory for reuse: freeing one large mmap'ed block raises its dynamic
     mmap threshold, so a training step's few-MB arrays come from the heap, not fresh pages."""

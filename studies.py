@@ -39,13 +39,15 @@ from run_all import (COLORS, DATA_SEEDS, DEFAULT_SCENARIO, EVAL_SEED_BASE, HELDO
 STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, eval_episodes=200,
                   ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={},
                   markov_seeds=10, markov_horizon=10, small_seeds=5, small_ppo=dict(total_steps=300_000),
-                  small_sizes=(1000, 300, 100, 30), tag_horizon=5, planning_mpc={})
+                  small_sizes=(1000, 300, 100, 30), tag_horizon=5, planning_mpc={},
+                  planner_seeds=10, ablation_seeds=3, planner_epochs=12, head_epochs=20)
 STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20,
                    ppo=QUICK["ppo"], smawm_train=dict(epochs=1), vae_train=dict(epochs=1),
                    mdrnn_train=dict(epochs=1), markov_seeds=2, markov_horizon=10, small_seeds=2,
                    small_ppo=dict(QUICK["ppo"], total_steps=16_384), small_sizes=(40, 10), tag_horizon=5,
                    planning_mpc=dict(horizon=6, candidates=16, iterations=2),
-                   planning_sensitivity=dict(n_worlds=8, n_seqs=16))
+                   planning_sensitivity=dict(n_worlds=8, n_seqs=16), planner_seeds=2, ablation_seeds=2,
+                   planner_epochs=1, head_epochs=1)
 TAG_SCENARIO, TAG_DATA_SEED = "simple_tag", 0
 STUDY_COLORS = {("smawm", 1): "tab:blue", ("smawm", 2): "tab:cyan", ("wm", 1): "tab:orange",
                 ("wm", 2): "tab:red"}
@@ -128,7 +130,8 @@ def study_datasets(runs):
     need = []
     for c in (r["config"] for r in runs if "data" in r["config"]):     # (mpc_sim reads no dataset)
         scenario = c["data"].get("scenario", DEFAULT_SCENARIO)
-        for d in (c["data"], dict(c["heldout"], setting=c["heldout"].get("setting", "expert"))):
+        planner = [*c["planner"]["data"], c["planner"]["opponent_data"]] if "planner" in c else []
+        for d in (c["data"], dict(c["heldout"], setting=c["heldout"].get("setting", "expert")), *planner):
             key = (d["setting"], d["n_episodes"], d["seed"], scenario)
             if key not in need:
                 need.append(key)
@@ -442,7 +445,94 @@ def plan_planning(budget):
                 runs.append(dict(base, model=model, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"]))
             runs.append(dict(smawm_run(), model="others_kstep", sensitivity=sensitivity,
                              **{k: wm[k] for k in WM_KEYS}))
+    runs += planner_runs(budget, mpc_cfg, sensitivity)
     return _specs(runs)
+
+
+# --- The planner: a SMAWM built to plan with, and one ablation row per ingredient ---
+# mpc_plan: width 32 and the 10-step open-loop loss, trained on the Random dataset together with the
+# "explore" one (the learner follows its goal with eps 0.5, the others act as in the benchmark); the others'
+# actions from an opponent head fitted on the explore data; obs_reward of each decoded step. Each other row
+# changes one ingredient.
+
+PLANNER_DATA_SEED = 3        # the "explore" dataset (the protocol's three settings use 0, 1, 2)
+PLANNER = dict(data=("random", "explore"), width=32, rollout_steps=10, state_input="frame", opponent=True,
+               reward="obs", opponent_hidden=(128, 128))
+PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_narrow": dict(width=10), "mpc_plan_k1": dict(rollout_steps=1),
+                    "mpc_plan_markov": dict(state_input="markov"),
+                    "mpc_plan_no_opponent": dict(opponent=False),
+                    "mpc_plan_reward_head": dict(reward="head"),
+                    "mpc_plan_random_data": dict(data=("random",)),
+                    "mpc_plan_explore_data": dict(data=("explore",))}
+PLANNER_TITLES = {"mpc_plan": "MPC-planner (all ingredients)", "mpc_plan_narrow": "hidden width 10 (not 32)",
+                  "mpc_plan_k1": "one-step loss (k = 1)", "mpc_plan_markov": "Markov input (not one frame)",
+                  "mpc_plan_no_opponent": "others at 'none' (no opponent head)",
+                  "mpc_plan_reward_head": "learned reward head (not obs_reward)",
+                  "mpc_plan_random_data": "Random data only", "mpc_plan_explore_data": "explore data only"}
+
+
+def planner_data(setting, budget):
+    seed = PLANNER_DATA_SEED if setting == "explore" else DATA_SEEDS[setting]
+    return dict(setting=setting, n_episodes=budget["n_episodes"], seed=seed)
+
+
+def planner_runs(budget, mpc_cfg, sensitivity):
+    runs = []
+    for name, change in PLANNER_VARIANTS.items():
+        p = dict(PLANNER, **change)
+        w, k = p["width"], p["rollout_steps"]
+        cfg = smawm.SMAWMConfig(hidden=(w, w), gnn_hidden=(w, w), message_dim=w, state_input=p["state_input"])
+        train = dict(epochs=budget["planner_epochs"], rollout_steps=k, batch_size=26 if k > 1 else 256)
+        data = [planner_data(setting, budget) for setting in p["data"]]
+        n_seeds = budget["planner_seeds"] if name == "mpc_plan" else budget["ablation_seeds"]
+        for seed in range(n_seeds):
+            heldout = _heldout(budget, PLANNING_HORIZON)
+            c = world_model_run("smawm", "+".join(p["data"]), seed, data[0], heldout, budget, cfg)
+            c["train"].update(train)
+            wm = world_model_run("wm", c["setting"], seed, data[0], heldout, budget)   # the same data
+            c.update({key: wm[key] for key in WM_KEYS})
+            runs.append(dict(c, model=name, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"],
+                             planner=dict(p, data=data, opponent_data=planner_data("explore", budget),
+                                          head_epochs=budget["head_epochs"]),
+                             sensitivity={k: v for k, v in sensitivity.items() if k != "models"}))
+    return runs
+
+
+def execute_planner_run(run, out):
+    """Train the planner's SMAWM and heads, measure prediction and action sensitivity, then plan."""
+    c, rid, t0 = run["config"], run["id"], time.perf_counter()
+    result, eval_seed, p, seed = new_result(run), EVAL_SEED_BASE + c["seed"], c["planner"], c["seed"]
+    get = lambda d: get_dataset(out, d["setting"], d["n_episodes"], d["seed"], c["physics"])
+    raws = [get(d) for d in p["data"]]
+    data = {k: np.concatenate([model_data(raw)[k] for raw in raws]) for k in ("obs", "actions", "next_obs")}
+    model, hist = train_smawm_run(c, data, rid)
+    result["wm_history"], result["n_params"] = jsonable(hist), int(model.param_breakdown()["total"])
+    result["times"]["smawm"] = time.perf_counter() - t0
+    head_train = smawm.TrainConfig(epochs=p["head_epochs"], seed=seed)
+    heldout = get(dict(c["heldout"], setting=c["heldout"].get("setting", "expert")))
+    others, reward = "none", None
+    if p["opponent"]:
+        others = mpc.fit_opponent(get(p["opponent_data"]), head_train, p["opponent_hidden"], seed)
+        result["opponent_accuracy"] = mpc.opponent_accuracy(others, heldout).tolist()
+    if p["reward"] == "head":
+        reward = mpc.fit_reward(model, {**data, "rewards": np.concatenate([r["rewards"] for r in raws])},
+                                head_train, seed=seed)
+    result["times"]["planner_training"] = time.perf_counter() - t0          # SMAWM and its heads
+    h = c["heldout"]["horizon"]
+    if model.cfg.state_input == "frame":         # (a Markov model's windows would need their history)
+        result["kstep"] = prediction_error(model.predict, heldout, h)
+    result["kstep_persistence"] = prediction_error(lambda o, a: np.repeat(o[:, None], h, 1), heldout, h)
+    result["kstep_wm"] = prediction_error(train_wm(c, data, rid)[0].predict, heldout, h)
+    result["times"]["world_model"] = time.perf_counter() - t0
+    planner = mpc.SMAWMModel(model, others, seed=seed, reward=reward)
+    result["sensitivity"] = mpc.action_sensitivity(planner, seed=seed, physics=c["physics"],
+                                                   **c["sensitivity"])
+    t1 = time.perf_counter()
+    controller = mpc.MPC(planner, mpc.MPCConfig(**{**c["mpc"], "seed": seed}))
+    returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed, physics=c["physics"])
+    result["times"]["planning"] = time.perf_counter() - t1
+    result["eval"] = eval_result(returns, c["eval_episodes"], eval_seed, c["physics"])
+    return finish_run(out, result, t0)
 
 
 def opponent_accuracy(model, train_actions, heldout):
@@ -476,6 +566,8 @@ def others_predictors(opp, model):
 def execute_study_run(run, out):
     """run_sweep's worker: MPC and others_kstep runs here, every other run by run_all.execute_run."""
     c, rid = run["config"], run["id"]
+    if c["model"] in PLANNER_VARIANTS:
+        return execute_planner_run(run, out)
     if not (c["model"].startswith("mpc_") or c["model"] == "others_kstep"):
         return run_all.execute_run(run, out)
     t0 = time.perf_counter()
@@ -529,8 +621,8 @@ def report_planning(results, out):
     g = study_groups(results, lambda c: (c["model"], c["setting"]))
     measured = {s: g[("others_kstep", s)] for s in SETTINGS if ("others_kstep", s) in g}
     md, rows = ["# Study: planning with the learned world model (MPC)", ""], []
-    for lines, new_rows in (planning_returns_md(g), opponent_md(measured), others_kstep_md(measured),
-                            sensitivity_md(measured)):
+    for lines, new_rows in (planning_returns_md(g), planner_md(g), opponent_md(measured),
+                            others_kstep_md(measured), sensitivity_md(measured)):
         md += lines
         rows += new_rows
     md += ["", "## Finding", "", planning_finding(g, np.random.default_rng(0))]
@@ -568,6 +660,43 @@ def planning_returns_md(g):
             rows.append(ci_row(x, kind="return", model=model, setting=setting, n_seeds=len(x), what="return"))
             md.append(md_row(PLANNING_TITLES[model], setting, len(x), ci_text(x, 1), f"{t:.1f}"))
     return md, rows
+
+
+def planner_md(g):
+    """The ablation table of the planner and its rows (kind "return" joins planning_summary.csv)."""
+    sim = seed_means(g[("mpc_sim", "-")]).mean() if ("mpc_sim", "-") in g else np.nan
+    md = ["", "## The planner and its ablation (one ingredient changed per row)", "",
+          *md_head("controller", "data", "parameters", "seeds", "return", "/ simulator", "opponent accuracy",
+                   "spread / simulator's", "correlation", "step-10 MSE: model / copy / WM", "train s",
+                   "ms / MPC step")]
+    rows = []
+    for name in PLANNER_VARIANTS:
+        grp = next((v for (m, _), v in g.items() if m == name), None)
+        if grp:
+            x = seed_means(grp)
+            md.append(md_row(PLANNER_TITLES[name], grp[0]["config"]["setting"], grp[0]["n_params"], len(x),
+                             ci_text(x, 1), f"{x.mean() / sim:.2f}", *planner_cells(grp)))
+            rows.append(ci_row(x, kind="return", model=name, setting=grp[0]["config"]["setting"],
+                               n_seeds=len(x), what="return"))
+    md += ["", "Opponent accuracy: the adversary / agent_1 on held-out expert episodes (the eps-greedy bound "
+           "is about 0.84). Step-10 MSE: open loop on held-out expert episodes, against copying the last "
+           "frame and the WM trained on the same data. Train s: SMAWM and its heads, one core. "
+           "ms / MPC step: per benchmark step, scaled to 100 worlds."]
+    return md, rows
+
+
+def planner_cells(grp):
+    """opponent accuracy, spread share, correlation, step-10 MSE, train s, ms per MPC step (100 worlds)"""
+    mean = lambda key, f: np.mean([f(r) for r in grp]) if all(key in r for r in grp) else None
+    acc = [r["opponent_accuracy"] for r in grp] if all("opponent_accuracy" in r for r in grp) else None
+    share = mean("sensitivity", lambda r: r["sensitivity"]["spread_model"] / r["sensitivity"]["spread_sim"])
+    corr = mean("sensitivity", lambda r: r["sensitivity"]["corr"])
+    step10 = [mean(key, lambda r: r[key][-1]) for key in ("kstep", "kstep_persistence", "kstep_wm")]
+    train = mean("times", lambda r: r["times"]["planner_training"])
+    steps = lambda r: envs.BENCH_STEPS * r["config"]["eval_episodes"] / 100      # in units of 100 worlds
+    ms = mean("times", lambda r: 1000 * r["times"]["planning"] / steps(r))
+    return (" / ".join(f"{a:.3f}" for a in np.mean(acc, 0)) if acc else "-", f"{share:.0%}", f"{corr:+.2f}",
+            " / ".join("-" if e is None else f"{e:.4f}" for e in step10), f"{train:.0f}", f"{ms:.0f}")
 
 
 def opponent_md(measured):

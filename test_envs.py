@@ -500,15 +500,17 @@ def test_spurious_copy_rate(spurious):
     assert np.allclose(np.bincount(a[:, 1], minlength=5) / len(a), 0.2, atol=0.005)
 
 
-def test_expert_dataset_agents_move_towards_their_targets():
-    data = envs.make_dataset("expert", n_episodes=300, n_steps=100, seed=2)
+@pytest.mark.parametrize("setting, learner_share", [("expert", 0.84), ("explore", 0.6)])
+def test_expert_dataset_agents_move_towards_their_targets(setting, learner_share):
+    """expert: every agent eps-greedy (0.8 + 0.2/5 = 0.84 on target); explore: the learner at eps 0.5."""
+    data = envs.make_dataset(setting, n_episodes=300, n_steps=100, seed=2)
     p, a, goal = data["positions"].astype(np.float64), data["actions"], data["goal"].astype(int)
     E = len(goal)
     goal_pos = p[np.arange(E), :, 3 + goal]                 # (E, T+1, 2)
     other_pos = p[np.arange(E), :, 4 - goal]
     follow0 = envs.follow(goal_pos[:, :-1] - p[:, :-1, 1])
     follow1 = envs.follow(other_pos[:, :-1] - p[:, :-1, 2])
-    assert abs((a[..., 1] == follow0).mean() - 0.84) < 0.01
+    assert abs((a[..., 1] == follow0).mean() - learner_share) < 0.01
     assert abs((a[..., 2] == follow1).mean() - 0.84) < 0.01
     d0 = np.linalg.norm(goal_pos - p[:, :, 1], axis=-1)
     d1 = np.linalg.norm(other_pos - p[:, :, 2], axis=-1)

@@ -358,7 +358,7 @@ def test_smawm_model_shapes_and_bad_input():
     s = opp.encode(obs)
     joint = np.zeros((3, 3), np.int64)
     joint[:, 1] = seqs[:, 0, 0]
-    np.testing.assert_allclose(a._step(s, seqs[:, 0, 0]), opp.transition(s, joint), rtol=1e-6)
+    np.testing.assert_allclose(a._step(s, seqs[:, 0, 0], obs), opp.transition(s, joint), rtol=1e-6)
     with pytest.raises(ValueError, match="SMAWMOpponent"):
         mpc.SMAWMModel(plain, "expected")
     with pytest.raises(ValueError, match="others"):
@@ -376,7 +376,10 @@ def test_smawm_model_shapes_and_bad_input():
 def test_planning_study_plan():
     import run_all
     import studies
-    runs = studies.plan_planning(run_all.in_world(studies.STUDY_FULL, "paper"))
+    planned = studies.plan_planning(run_all.in_world(studies.STUDY_FULL, "paper"))
+    assert len({r["id"] for r in planned}) == len(planned) == 130 + 10 + 3 * (len(studies.PLANNER_VARIANTS) - 1)
+    check_planner_runs([r["config"] for r in planned if r["config"]["model"] in studies.PLANNER_VARIANTS])
+    runs = [r for r in planned if r["config"]["model"] not in studies.PLANNER_VARIANTS]
     models = [r["config"]["model"] for r in runs]
     assert len(runs) == 130 and models.count("mpc_sim") == 10 and models.count("others_kstep") == 30
     assert {m for m in models} == {"mpc_sim", "mpc_smawm", "mpc_smawm_none", "mpc_wm", "others_kstep"}
@@ -406,3 +409,106 @@ def test_planning_study_plan():
             assert SMAWMConfig(**c["smawm"]) == SMAWMConfig()          # the paper's 1590-parameter model
             assert c["heldout"].get("setting", "expert") == c["setting"]
             assert "ppo" not in c
+
+
+def check_planner_runs(configs):
+    """The planner: 10 seeds of all ingredients, 3 of each ablation row, each changing one ingredient."""
+    import studies
+    by_model = {}
+    for c in configs:
+        by_model.setdefault(c["model"], []).append(c)
+    assert {m: len(v) for m, v in by_model.items()} == {m: 10 if m == "mpc_plan" else 3
+                                                        for m in studies.PLANNER_VARIANTS}
+    base = by_model["mpc_plan"][0]
+    assert SMAWMConfig(**base["smawm"]).hidden == (32, 32) and base["train"]["rollout_steps"] == 10
+    assert [d["setting"] for d in base["planner"]["data"]] == ["random", "explore"]
+    assert base["planner"]["opponent_data"]["setting"] == "explore" and base["planner"]["reward"] == "obs"
+    assert base["eval_episodes"] == 200 and mpc.MPCConfig(**base["mpc"]) == mpc.MPCConfig()
+    for name, grp in by_model.items():
+        c = grp[0]
+        changed = {k for k in c["planner"] if c["planner"][k] != base["planner"][k]}
+        assert changed == set(studies.PLANNER_VARIANTS[name]), (name, changed)     # one ingredient
+        assert (c["smawm"] == base["smawm"]) == (name not in ("mpc_plan_narrow", "mpc_plan_markov"))
+        assert [g["seed"] for g in grp] == list(range(len(grp)))
+
+
+# ----------------------------------------------------------------------------------
+# The planner's heads: the others' policies and the reward, learned
+# ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("loss", ["ce", "mse"])
+def test_head_loss_grad_check(loss):
+    r = np.random.default_rng(0)
+    head = mpc.Head(6, loss, n_groups=2, hidden=(7, 5), seed=0, dtype=np.float64)
+    X = r.standard_normal((6, 9))
+    y = r.integers(0, 5, (2, 9)) if loss == "ce" else r.standard_normal(9)
+
+    def f(P):
+        P.zero_grad()
+        return head.loss(X, y), {k: P.grad[k].copy() for k in P.names()}
+    errors = grad_check(f, head.P)
+    assert max(errors.values()) <= 1e-6, errors
+
+
+def test_fit_opponent_imitates_the_experts_and_fit_reward_learns_the_reward():
+    data = envs.make_dataset("explore", 200, 50, seed=3)
+    held = envs.make_dataset("expert", 40, 50, seed=99)
+    opp = mpc.fit_opponent(data, smawm.TrainConfig(epochs=8), hidden=(64, 64))
+    assert list(opp.others) == [0, 2]
+    acc = mpc.opponent_accuracy(opp, held)                               # eps-greedy bound ~0.84
+    assert acc.shape == (2,) and acc[0] > 0.45 and acc[1] > 0.6, acc
+    untrained = mpc.Head(10, "ce", n_groups=2, others=[0, 2])
+    assert (mpc.opponent_accuracy(untrained, held) < 0.35).all()
+    model = SMAWM(seed=0)
+    reward = mpc.fit_reward(model, data, smawm.TrainConfig(epochs=10))
+    s = model.encode(bl._learner_obs(held, "next_obs").reshape(-1, 10))
+    r = held["rewards"][..., 1].reshape(-1)
+    assert np.mean((reward.forward(s) - r) ** 2) < 0.8 * r.var()           # measured 0.71 x
+    assert np.mean((mpc.Head(15, "mse").forward(s) - r) ** 2) > r.var()
+    with pytest.raises(ValueError, match="data"):
+        mpc.fit_opponent({"obs": data["obs"]})
+    with pytest.raises(ValueError, match="loss"):
+        mpc.Head(3, "l1")
+
+
+def test_planners_use_the_opponent_head_and_the_reward_head():
+    obs = envs.Benchmark(num_envs=3).reset(0)
+    opp = mpc.Head(10, "ce", n_groups=2, others=[0, 2], seed=1)
+    reward = mpc.Head(15, "mse", seed=2)
+    model = SMAWM(seed=0)
+    planner = mpc.SMAWMModel(model, opp, reward=reward)
+    s, o = planner.context(obs)
+    a = np.array([1, 2, 3])
+    joint = np.stack([opp.forward(obs).argmax(-1)[:, 0], a, opp.forward(obs).argmax(-1)[:, 1]], 1)
+    s1 = model.transition(s, joint)
+    np.testing.assert_allclose(planner._step(s, a, o), s1, rtol=1e-6)
+    seqs = a[:, None, None]                                              # (3, 1, 1): one step
+    np.testing.assert_allclose(planner.returns((s, o), seqs)[:, 0], reward.forward(s1), rtol=1e-5)
+    wm = bl.WorldModel(bl.VAE(bl.VAEConfig(), bl.init_vae(bl.VAEConfig(), np.random.default_rng(0))),
+                       bl.MDRNN(bl.MDRNNConfig(), bl.init_mdrnn(bl.MDRNNConfig(), np.random.default_rng(1))))
+    assert mpc.WMModel(wm, opp).returns(mpc.WMModel(wm).context(obs), seqs).shape == (3, 1)
+    with pytest.raises(ValueError, match="opponent head"):
+        mpc.SMAWMModel(model, mpc.Head(10, "ce", n_groups=2))
+    with pytest.raises(ValueError, match="reward"):
+        mpc.SMAWMModel(model, "none", reward=opp)
+
+
+def test_a_markov_planner_reads_the_benchmark_history():
+    bench = envs.Benchmark(num_envs=4)
+    obs0 = bench.reset(0)
+    assert bench.history is None
+    model = SMAWM(SMAWMConfig(state_input="markov"), seed=0)
+    planner = mpc.SMAWMModel(model, "none")
+    np.testing.assert_allclose(planner.context(obs0, bench)[0], model.encode(obs0))
+    obs1, _, _, info = bench.step(np.array([1, 2, 3, 4]))
+    prev, joint = bench.history
+    np.testing.assert_array_equal(prev, obs0)
+    np.testing.assert_array_equal(joint, info["joint_action"])
+    np.testing.assert_allclose(planner.context(obs1, bench)[0], model.encode(obs1, obs0, joint))
+    assert not np.allclose(planner.context(obs1, bench)[0], model.encode(obs1))
+    with pytest.raises(ValueError, match="bench"):
+        planner.context(obs1)
+    short = envs.Benchmark(num_envs=2, max_steps=1)
+    short.reset(0)
+    short.step(np.zeros(2, np.int64))                                    # the episode ends: a new start
+    assert short.history is None

@@ -190,7 +190,11 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
             summary = list(csv.DictReader(f))
         assert list(summary[0]) == ["controller", "setting", "physics", "n_seeds", "mean", "ci_lo", "ci_hi"]
         want = {(c, s) for c in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS}
+        want |= {(v, "+".join(dict(studies.PLANNER, **change)["data"]))
+                 for v, change in studies.PLANNER_VARIANTS.items()}
         assert {(r["controller"], r["setting"]) for r in summary} == want | {("mpc_sim", "-")}
+        ablation = md.split("## The planner and its ablation")[1].split("##")[0]
+        assert all(f"| {title} |" in ablation for title in studies.PLANNER_TITLES.values())
         assert all(r["physics"] == "paper" and float(r["ci_lo"]) <= float(r["mean"]) <= float(r["ci_hi"])
                    for r in summary)
     if name == "four_agents":       # resumable: a rerun finds every run finished
