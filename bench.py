@@ -262,6 +262,15 @@ def planning_time(model, cfg=mpc.MPCConfig(), n_worlds=100, n_steps=10, seed=0, 
     return 1000 * (time.perf_counter() - t0) / n_steps
 
 
+def planner_model():
+    """The planning study's planner, untrained: SMAWM at its width with the opponent head."""
+    from studies import PLANNER
+    w = PLANNER["width"]
+    model = smawm.SMAWM(smawm.SMAWMConfig(hidden=(w, w), gnn_hidden=(w, w), message_dim=w), seed=0)
+    opponent = mpc.Head(10, "ce", n_groups=2, hidden=PLANNER["opponent_hidden"], others=[0, 2])
+    return mpc.SMAWMModel(model, opponent)
+
+
 def bench_mpc():
     cfg = mpc.MPCConfig()
     rng, vcfg, mcfg = np.random.default_rng(0), baselines.VAEConfig(), baselines.MDRNNConfig()
@@ -270,7 +279,7 @@ def bench_mpc():
     models = {"MPC-simulator": mpc.SimulatorModel(),         # untrained: the cost is the same for any weights
               "MPC-SMAWM (opponent model)": mpc.SMAWMModel(smawm.SMAWMOpponent(seed=0), "expected"),
               "MPC-SMAWM (others none)": mpc.SMAWMModel(smawm.SMAWM(seed=0), "none"),
-              "MPC-WM (others none)": mpc.WMModel(wm)}
+              "MPC-WM (others none)": mpc.WMModel(wm), "MPC-planner": planner_model()}
     rows = []
     for what, model in models.items():
         ms = planning_time(model, cfg)

@@ -447,8 +447,8 @@ def run_cost(run):
     model = run["config"]["model"]
     if model.startswith("scripted_"):
         return 0.02
-    if model.startswith("mpc_"):
-        return 1.0 if model == "mpc_sim" else 4.0
+    if model.startswith("mpc_"):         # simulator ~10 s, planner ~170 s (training and 200 episodes)
+        return 1.0 if model == "mpc_sim" else 17.0 if model.startswith("mpc_plan") else 4.0
     return 0.35 if model == "ppo_raw" else 1.0 if "ppo" in run["config"] else 0.5
 
 

@@ -453,19 +453,21 @@ def plan_planning(budget):
 # mpc_plan: width 32 and the 10-step open-loop loss, trained on the Random dataset together with the
 # "explore" one (the learner follows its goal with eps 0.5, the others act as in the benchmark); the others'
 # actions from an opponent head fitted on the explore data; obs_reward of each decoded step. Each other row
-# changes one ingredient.
+# changes one ingredient; the Markov input, the one that helps, is measured on every seed as well.
 
 PLANNER_DATA_SEED = 3        # the "explore" dataset (the protocol's three settings use 0, 1, 2)
 PLANNER = dict(data=("random", "explore"), width=32, rollout_steps=10, state_input="frame", opponent=True,
                reward="obs", opponent_hidden=(128, 128))
-PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_narrow": dict(width=10), "mpc_plan_k1": dict(rollout_steps=1),
-                    "mpc_plan_markov": dict(state_input="markov"),
+PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_markov": dict(state_input="markov"),
+                    "mpc_plan_narrow": dict(width=10), "mpc_plan_k1": dict(rollout_steps=1),
                     "mpc_plan_no_opponent": dict(opponent=False),
                     "mpc_plan_reward_head": dict(reward="head"),
                     "mpc_plan_random_data": dict(data=("random",)),
                     "mpc_plan_explore_data": dict(data=("explore",))}
-PLANNER_TITLES = {"mpc_plan": "MPC-planner (all ingredients)", "mpc_plan_narrow": "hidden width 10 (not 32)",
-                  "mpc_plan_k1": "one-step loss (k = 1)", "mpc_plan_markov": "Markov input (not one frame)",
+PLANNERS = ("mpc_plan", "mpc_plan_markov")      # the two measured on every seed; the other rows on a few
+PLANNER_TITLES = {"mpc_plan": "MPC-planner, one frame (the base)",
+                  "mpc_plan_markov": "MPC-planner, Markov input",
+                  "mpc_plan_narrow": "hidden width 10 (not 32)", "mpc_plan_k1": "one-step loss (k = 1)",
                   "mpc_plan_no_opponent": "others at 'none' (no opponent head)",
                   "mpc_plan_reward_head": "learned reward head (not obs_reward)",
                   "mpc_plan_random_data": "Random data only", "mpc_plan_explore_data": "explore data only"}
@@ -484,7 +486,7 @@ def planner_runs(budget, mpc_cfg, sensitivity):
         cfg = smawm.SMAWMConfig(hidden=(w, w), gnn_hidden=(w, w), message_dim=w, state_input=p["state_input"])
         train = dict(epochs=budget["planner_epochs"], rollout_steps=k, batch_size=26 if k > 1 else 256)
         data = [planner_data(setting, budget) for setting in p["data"]]
-        n_seeds = budget["planner_seeds"] if name == "mpc_plan" else budget["ablation_seeds"]
+        n_seeds = budget["planner_seeds"] if name in PLANNERS else budget["ablation_seeds"]
         for seed in range(n_seeds):
             heldout = _heldout(budget, PLANNING_HORIZON)
             c = world_model_run("smawm", "+".join(p["data"]), seed, data[0], heldout, budget, cfg)
@@ -780,7 +782,25 @@ def planning_finding(g, rng):
                          f"({wm['corr']:+.2f}) and the simulator's {sm['spread_sim']:.3f}")
         if parts:
             cells.append(f"{setting}: {'; '.join(parts)}.")
-    return " ".join(cells)
+    return " ".join(cells + [planner_finding(g, rng)])
+
+
+def planner_finding(g, rng):
+    """The planners against MPC-simulator, and the ablation row that loses most (paired on its seeds)."""
+    runs = {m: v for (m, _), v in g.items() if m in PLANNER_VARIANTS}
+    if "mpc_plan" not in runs or ("mpc_sim", "-") not in g:
+        return ""
+    x, sim = seed_means(runs["mpc_plan"]), seed_means(g[("mpc_sim", "-")])
+    text = "; ".join(f"{PLANNER_TITLES[m]} scores {seed_means(runs[m]).mean():.1f} on {len(runs[m])} seeds, "
+                     f"{seed_means(runs[m]).mean() / sim.mean():.2f} x MPC-simulator's {sim.mean():.1f}"
+                     for m in PLANNERS if m in runs)
+    drops = {m: x[:len(v)] - seed_means(v) for m, v in runs.items() if m != "mpc_plan" and len(v) <= len(x)}
+    if drops:
+        worst = max(drops, key=lambda m: drops[m].mean())
+        d = drops[worst]
+        text += (f"; against the base, the costliest change is '{PLANNER_TITLES[worst]}': {-d.mean():+.1f} "
+                 f"on {len(d)} paired seeds ({p_text(paired_permutation_test(d, rng))})")
+    return text + "."
 
 
 def planning_figure(g, out):
@@ -798,6 +818,10 @@ def planning_figure(g, out):
     if ("mpc_sim", "-") in g:
         ax1.axhline(seed_means(g[("mpc_sim", "-")]).mean(), color="tab:green", ls="--",
                     label=MODEL_TITLES["mpc_sim"])
+    for (model, setting), grp in g.items():
+        if model == "mpc_plan":                  # the planner learns from its own data: one line
+            ax1.axhline(seed_means(grp).mean(), color="tab:purple", ls="-.",
+                        label=f"{PLANNER_TITLES[model]}, {setting}")
     ax1.set_xticks(range(len(SETTINGS)), [SETTING_TITLES[s] for s in SETTINGS], fontsize=7)
     ax1.set_ylabel("benchmark return")
     ax1.set_title("MPC returns (trained on)")

@@ -377,7 +377,7 @@ def test_planning_study_plan():
     import run_all
     import studies
     planned = studies.plan_planning(run_all.in_world(studies.STUDY_FULL, "paper"))
-    assert len({r["id"] for r in planned}) == len(planned) == 130 + 10 + 3 * (len(studies.PLANNER_VARIANTS) - 1)
+    assert len({r["id"] for r in planned}) == len(planned) == 130 + 2 * 10 + 3 * (len(studies.PLANNER_VARIANTS) - 2)
     check_planner_runs([r["config"] for r in planned if r["config"]["model"] in studies.PLANNER_VARIANTS])
     runs = [r for r in planned if r["config"]["model"] not in studies.PLANNER_VARIANTS]
     models = [r["config"]["model"] for r in runs]
@@ -417,7 +417,7 @@ def check_planner_runs(configs):
     by_model = {}
     for c in configs:
         by_model.setdefault(c["model"], []).append(c)
-    assert {m: len(v) for m, v in by_model.items()} == {m: 10 if m == "mpc_plan" else 3
+    assert {m: len(v) for m, v in by_model.items()} == {m: 10 if m in studies.PLANNERS else 3
                                                         for m in studies.PLANNER_VARIANTS}
     base = by_model["mpc_plan"][0]
     assert SMAWMConfig(**base["smawm"]).hidden == (32, 32) and base["train"]["rollout_steps"] == 10
