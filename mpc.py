@@ -171,9 +171,9 @@ class Head:
 
 
 def fit_opponent(data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False):
-    """The others' policies imitated from a dataset in which they act as in the benchmark (the expert
-    dataset): the learner's observation o_t (10,) -> the adversary's and agent_1's actions at t."""
-    obs, actions = _episodes(data)
+    """The others' policies imitated from a dataset in which they act as in the benchmark (the expert or
+    explore dataset): the learner's observation o_t (10,) -> the adversary's and agent_1's actions at t."""
+    obs, actions, _ = smawm.dataset_arrays(data)
     others = [k for k in range(actions.shape[-1]) if k != LEARNER_INDEX]
     head = Head(obs.shape[-1], "ce", n_groups=len(others), hidden=hidden, seed=seed, others=others)
     head.fit(obs, actions[..., others], train, verbose, "opponent")
@@ -183,7 +183,8 @@ def fit_opponent(data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False)
 def fit_reward(model, data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False):
     """A learned reward head on a frame SMAWM's state: s_{t+1} = enc(o_{t+1}) -> the learner's r_t."""
     _check(model.cfg.state_input == "frame", "model", "the reward head reads one frame's state")
-    obs, _ = _episodes(data, "next_obs")
+    _check(isinstance(data, dict) and "rewards" in data, "data", "expected a dataset dict with 'rewards'")
+    _, _, obs = smawm.dataset_arrays(data)
     s = model.encode(obs.reshape(-1, obs.shape[-1])).reshape(*obs.shape[:2], -1)     # (E, T, K*D)
     head = Head(s.shape[-1], "mse", hidden=hidden, seed=seed)
     head.fit(s, np.asarray(data["rewards"], np.float32)[..., LEARNER_INDEX], train, verbose, "reward")
@@ -192,20 +193,9 @@ def fit_reward(model, data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=F
 
 def opponent_accuracy(head, data):
     """Per other agent (world order): the held-out share of actions the head's most likely one matches."""
-    obs, actions = _episodes(data)
+    obs, actions, _ = smawm.dataset_arrays(data)
     pred = head.forward(obs.reshape(-1, obs.shape[-1])).argmax(-1)                  # (N, K-1)
     return (pred == actions.reshape(-1, actions.shape[-1])[:, head.others]).mean(0)
-
-
-def _episodes(data, key="obs"):
-    """A dataset dict -> the learner's observations data[key] (E, T, 10) and the joint actions (E, T, K)."""
-    _check(isinstance(data, dict) and key in data and "actions" in data, "data",
-           f"expected a dataset dict with {key!r} and 'actions' (see envs.make_dataset)")
-    obs = np.asarray(data[key])
-    obs = obs[..., smawm.LEARNER_COLS] if obs.shape[-1] == 28 else obs
-    _check(obs.ndim == 3 and obs.shape[-1] == 10, f"data[{key!r}]",
-           f"expected (E, T, 28 or 10), got {obs.shape}")
-    return obs.astype(np.float32), np.asarray(data["actions"]).astype(np.int64)
 
 
 # --- Models ---

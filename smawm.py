@@ -1169,7 +1169,7 @@ class TrainConfig:
         return linear_schedule(self.lr, self.lr_final, progress)
 
 
-def _dataset_arrays(data, obs_dim=10):
+def dataset_arrays(data, obs_dim=10):
     """A dataset dict of envs.make_dataset, or a tuple (obs, actions, next_obs) -> the learner's obs (a
     28-value joint observation cut to LEARNER_COLS), the joint actions and next obs, leading axes kept."""
     if isinstance(data, dict):
@@ -1190,7 +1190,7 @@ def _dataset_arrays(data, obs_dim=10):
 
 def transitions(data, obs_dim=10):
     """A dataset -> transitions: obs (N, obs_dim) float32, actions (N, K) int64, next_obs (N, obs_dim)"""
-    obs, actions, next_obs = _dataset_arrays(data, obs_dim)
+    obs, actions, next_obs = dataset_arrays(data, obs_dim)
     return (obs.reshape(-1, obs_dim).astype(np.float32),
             actions.reshape(-1, actions.shape[-1]).astype(np.int64),
             next_obs.reshape(-1, obs_dim).astype(np.float32))
@@ -1295,7 +1295,7 @@ def split_batches(cfg, data, val_fraction, rng, rollout_steps=1):
     """A dataset of episode-major (E, T, .) arrays, checked and split into training and validation
     EPISODES. -> (train, val or None): _Batches of transitions, or _Windows of rollout_steps > 1; their
     obs are the encoder's input, o_t or ("markov") x_t of markov_inputs."""
-    obs, actions, next_obs = _dataset_arrays(data, cfg.obs_dim)
+    obs, actions, next_obs = dataset_arrays(data, cfg.obs_dim)
     _check(obs.ndim == 3, "data", f"expected episode-major arrays (E, T, .) to split, got obs {obs.shape}")
     E, T = obs.shape[:2]
     _check_obs(obs.reshape(-1, cfg.obs_dim), "data obs", cfg.obs_dim, np.float32)
