@@ -819,8 +819,8 @@ def planning_figure(g, out):
         ax1.axhline(seed_means(g[("mpc_sim", "-")]).mean(), color="tab:green", ls="--",
                     label=MODEL_TITLES["mpc_sim"])
     for (model, setting), grp in g.items():
-        if model == "mpc_plan":                  # the planner learns from its own data: one line
-            ax1.axhline(seed_means(grp).mean(), color="tab:purple", ls="-.",
+        if model in PLANNERS:                    # a planner learns from its own data: one line each
+            ax1.axhline(seed_means(grp).mean(), color="tab:purple", ls="-." if model == "mpc_plan" else ":",
                         label=f"{PLANNER_TITLES[model]}, {setting}")
     ax1.set_xticks(range(len(SETTINGS)), [SETTING_TITLES[s] for s in SETTINGS], fontsize=7)
     ax1.set_ylabel("benchmark return")
