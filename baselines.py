@@ -501,7 +501,7 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
                 yield start / len(perm), loss, len(ep) * z[0, w].shape[0]
 
     fit_loop(mdrnn.P, train, f"MDRNN ({cfg.loss})", run_name, verbose, steps,
-         lambda: mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va]), hist)
+             lambda: mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va]), hist)
     return mdrnn, hist
 
 
