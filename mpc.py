@@ -324,7 +324,9 @@ def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed
                        physics=envs.DEFAULT_PHYSICS):
     """Random sequences scored by the model and the simulator (greedy experts) from n_worlds states `warmup`
     follow-goal steps in -> {"spread_model", "spread_sim": mean over states of the std over sequences of the
-    predicted / true return; "corr": mean over states of their correlation}."""
+    predicted / true return; "corr": mean over states of their correlation; "first_agree": over the states
+    where one first action has the best true mean return over its sequences, the share where the model's
+    best is the same, the choice MPC executes (chance 1/5)}."""
     for name, value, least in (("n_worlds", n_worlds, 1), ("n_seqs", n_seqs, 2), ("horizon", horizon, 1),
                                ("warmup", warmup, 0)):
         _check_int(value, name, least)
@@ -338,8 +340,21 @@ def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed
     dt, dp = true - true.mean(1, keepdims=True), pred - pred.mean(1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):                  # a flat model: corr undefined
         corr = (dt * dp).sum(1) / np.sqrt((dt ** 2).sum(1) * (dp ** 2).sum(1))
+    first = seqs[:, :, 0, None] == np.arange(envs.N_ACTIONS)              # (W, C, 5) which first action
+    by_first = lambda ret: np.where(first.any(1), (ret[..., None] * first).sum(1) / first.sum(1).clip(1),
+                                    -np.inf)                              # (W, 5) mean return per first action
     return {"spread_model": float(pred.std(1).mean()), "spread_sim": float(true.std(1).mean()),
-            "corr": float(np.nanmean(corr)) if np.isfinite(corr).any() else float("nan")}
+            "corr": float(np.nanmean(corr)) if np.isfinite(corr).any() else float("nan"),
+            "first_agree": first_action_agreement(by_first(pred), by_first(true))}
+
+
+def first_action_agreement(pred, true):
+    """pred, true (W, 5) mean returns per first action -> the share of the states with one best true first
+    action (where the learner's actions matter) where pred's best is that one; nan if there is none."""
+    top2 = np.sort(true, axis=1)[:, -2:]
+    decided = top2[:, 1] > top2[:, 0] + 1e-9
+    same = pred.argmax(1) == true.argmax(1)
+    return float(same[decided].mean()) if decided.any() else float("nan")
 
 
 def evaluate(controller, n_episodes=100, seed=0, max_steps=envs.BENCH_STEPS, eps=envs.EPS,

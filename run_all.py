@@ -74,7 +74,10 @@ MODEL_TITLES = {"wm": "WM", "wm_z15": "WM-z15", "ae": "AE", "smawm": "SMAWM", "s
                 "scripted_still": "scripted: still", "scripted_follow_goal": "scripted: follow(goal)",
                 "scripted_follow_goal_eps0.5": "scripted: follow(goal), eps 0.5",
                 "mpc_sim": "MPC-simulator", "mpc_smawm": "MPC-SMAWM (opponent model)",
-                "mpc_smawm_none": "MPC-SMAWM, others 'none'", "mpc_wm": "MPC-WM, others 'none'"}
+                "mpc_smawm_none": "MPC-SMAWM, others 'none'", "mpc_wm": "MPC-WM, others 'none'",
+                "mpc_plan_markov": "MPC-planner, Markov input"}
+# the planning studies' MPC runs that join the main table, by study
+PLANNING_STUDIES = {"planning": ("mpc_sim", "mpc_plan_markov"), "planning_paper": PLANNING_MODELS}
 COLORS = {"wm": "tab:orange", "wm_z15": "tab:red", "ae": "tab:green", "smawm": "tab:blue",
           "smawm_1850": "tab:cyan", "smawm_2110": "tab:purple", "ppo_raw": "tab:gray"}
 MAX_EXACT = 200_000    # enumerate every split / sign pattern up to this many (C(20, 10) = 184,756)
@@ -188,9 +191,10 @@ def model_data(data, scenario=DEFAULT_SCENARIO, frames=1, first=None):
     return {"obs": obs, "actions": data["actions"][:first], "next_obs": nxt}
 
 
-def prediction_error(predict, heldout, horizon, scenario=DEFAULT_SCENARIO, frames=1):
+def prediction_error(predict, heldout, horizon, scenario=DEFAULT_SCENARIO, frames=1, history=False):
     """Open-loop MSE per step (h,): from o_t and a_t..a_{t+h-1}, predict o_{t+1}..o_{t+h}, windows every
-    `horizon` steps. predict(obs0 (N, frames*d), actions (N, h, K)) -> (N, h, frames*d); scored on d."""
+    `horizon` steps. predict(obs0 (N, frames*d), actions (N, h, K)) -> (N, h, frames*d); scored on d.
+    history: predict(obs0, actions, o_{t-1}, a_{t-1}) for a Markov model (at t = 0: o_0 and "none")."""
     T = heldout["obs"].shape[1]
     starts = np.arange(0, T - horizon + 1, horizon)
     view = model_data(heldout, scenario, frames)
@@ -200,7 +204,13 @@ def prediction_error(predict, heldout, horizon, scenario=DEFAULT_SCENARIO, frame
     steps = starts[:, None] + np.arange(horizon)               # (S, h)
     acts = heldout["actions"][:, steps].reshape(-1, horizon, heldout["actions"].shape[-1])
     target = nxt[:, steps, :d].reshape(-1, horizon, d)         # (E*S, h, d)
-    pred = predict(o0, acts.astype(np.int64))[..., :d]
+    args = (o0, acts.astype(np.int64))
+    if history:
+        prev = np.concatenate([obs[:, :1], obs[:, :-1]], axis=1)[:, starts].reshape(-1, obs.shape[-1])
+        a = heldout["actions"].astype(np.int64)
+        prev_a = np.concatenate([np.zeros_like(a[:, :1]), a[:, :-1]], axis=1)[:, starts]
+        args += (prev, prev_a.reshape(-1, a.shape[-1]))
+    pred = predict(*args)[..., :d]
     return ((pred - target) ** 2).mean(axis=(0, 2)).tolist()
 
 
@@ -417,9 +427,9 @@ def study_folder(out, name):
 
 
 def planning_results(out, physics):
-    """The planning study's MPC runs of this world beside this sweep: their rows join the main table."""
-    return [r for r in load_results(study_folder(out, "planning"))
-            if r["config"]["model"].startswith("mpc_") and r["config"].get("physics") == physics]
+    """The planning studies' MPC runs of this world beside this sweep: their rows join the main table."""
+    return [r for name, models in PLANNING_STUDIES.items() for r in load_results(study_folder(out, name))
+            if r["config"]["model"] in models and r["config"].get("physics") == physics]
 
 
 # --- The sweep: worker processes, resume ---
@@ -762,9 +772,10 @@ def planning_table(get):
     """The planning study's MPC rows (SMAWM with and without its opponent model, WM, the simulator)."""
     md = ["", "## Planning with the world model (MPC) beside the PPO agents", ""]
     if not any(m.startswith("mpc_") for m, _ in get):
-        return md + ["No planning runs beside this sweep: `python studies.py planning` (about 23 minutes "
-                     "at full size, in OUT/studies/planning), then `python run_all.py aggregate`, adds the "
-                     "MPC-SMAWM, MPC-SMAWM-none, MPC-WM and MPC-simulator rows here."]
+        return md + ["No planning runs beside this sweep: `python studies.py planning` (the planner and "
+                     "MPC-simulator, about 13 minutes at full size) and `python studies.py planning_paper` "
+                     "(the paper's SMAWM, about 35 minutes), then `python run_all.py aggregate`, add the "
+                     "MPC rows here."]
     cols = ["wm", "smawm", *PLANNING_MODELS]
     md += ["| setting | PPO-WM | PPO-SMAWM | " + " | ".join(MODEL_TITLES[m] for m in PLANNING_MODELS)
            + " | seeds (MPC) |",
@@ -777,9 +788,14 @@ def planning_table(get):
         if (m, "-") in get:
             r = get[(m, "-")]
             md += ["", f"{MODEL_TITLES[m]} (no world model to learn): {_ci(r)} over {r['n_seeds']} seeds."]
+    for (m, s), r in get.items():
+        if m == "mpc_plan_markov":
+            md += ["", f"{MODEL_TITLES[m]}, width 32 and a 10-step loss on the {s} data with an opponent "
+                   f"head: {_ci(r)} over {r['n_seeds']} seeds."]
     md += ["", "MPC re-plans every step with the study's MPCConfig; the others' actions come from SMAWM's "
            "opponent model (or are held at 'none'; WM has no opponent model); MPC-simulator plans with the "
-           "true environment, the upper bound at that horizon. Details: studies/planning/study_planning.md."]
+           "true environment, the upper bound at that horizon. Details: studies/planning_paper/"
+           "study_planning_paper.md and studies/planning/study_planning.md."]
     return md
 
 

@@ -68,10 +68,12 @@ def layernorm_forward(Z, g, b, eps=LN_EPS):
     """out = g * (Z - mean) / std + b, mean and std over each column's features.
     Z (F, N), g (F, 1), b (F, 1) -> out (F, N)"""
     mu = Z.mean(axis=0)                            # (N,)
-    Zc = Z - mu                                    # (F, N) centred
-    rstd = 1.0 / np.sqrt((Zc * Zc).mean(axis=0) + eps)   # (N,) 1 / std
-    Zhat = Zc * rstd                               # (F, N) normalized
-    out = g * Zhat + b
+    Zhat = Z - mu                                  # (F, N) centred
+    var = np.einsum("fn,fn->n", Zhat, Zhat) / len(Z)     # (N,) mean of squares, with no (F, N) temporary
+    rstd = 1.0 / np.sqrt(var + eps)                # (N,) 1 / std
+    Zhat *= rstd                                   # (F, N) normalized, in place (a fresh array)
+    out = Zhat * g
+    out += b
     return out, LayerNormCache(Zhat, rstd, g)
 
 
@@ -361,8 +363,9 @@ def fit_loop(P, train, what, run_name, verbose, steps, evaluate, hist):
 
 def keep_freed_memory():
     """Make glibc malloc keep freed memory for reuse: freeing one large mmap'ed block raises its dynamic
-    mmap threshold, so a training step's few-MB arrays come from the heap, not fresh pages."""
-    block = np.ones(2_000_000)     # 16 MB: below glibc's 32 MB cap for the dynamic threshold
+    mmap threshold (and the heap's trim threshold to twice that), so a training step's and a planning
+    step's few-MB arrays come from the heap, not fresh pages."""
+    block = np.ones(3_900_000)     # 31 MB: just below glibc's 32 MB cap for the dynamic threshold
     del block
 
 

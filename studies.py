@@ -4,13 +4,15 @@
     python studies.py small_sample      # 1000 / 300 / 100 / 30 episodes: return and 1-step error
     python studies.py action_encoding   # the action id as one number ("index") or five ("onehot")
     python studies.py four_agents       # simple_tag (K = 4): SMAWM vs WM, 1-5-step error
-    python studies.py planning          # MPC with the simulator, SMAWM (opponent model) and WM
+    python studies.py planning          # MPC with the planner (a SMAWM built to plan) vs the simulator
+    python studies.py planning_ablation # the planner with one ingredient changed per row
+    python studies.py planning_paper    # MPC with the paper's SMAWM (opponent model) and WM
     add --quick (tiny), --physics mpe2, --out DIR, --workers N, --fresh
 
 Each study plans runs with run_all.world_model_run, runs them with run_all.run_sweep
 (resumable, one JSON file per run), then writes OUT/study_NAME.{md,csv,png}: a table, a
-per-seed CSV, a figure and a one-line finding. The planning study's MPC rows also join
-the main results table.
+per-seed CSV, a figure and a one-line finding; the planning studies also NAME_summary.csv.
+The MPC rows of `planning` and `planning_paper` join the main results table.
 """
 import argparse
 import os
@@ -18,6 +20,7 @@ import shutil
 import sys
 import time
 from dataclasses import asdict, replace
+from functools import partial
 from itertools import product
 
 import numpy as np
@@ -425,15 +428,24 @@ CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's 
                     "expected": "predicted (expected one-hot, SMAWM only)", "none": "none"}
 
 
-def plan_planning(budget):
+def planning_settings(budget):
+    """The MPCConfig every planning study plans with, and its action-sensitivity measurement."""
     mpc_cfg = asdict(mpc.MPCConfig(**budget.get("planning_mpc", {})))
     sensitivity = dict(budget.get("planning_sensitivity", dict(n_worlds=50, n_seqs=64)),
                        horizon=mpc_cfg["horizon"], models=["smawm", "wm"])
-    runs = []
+    return mpc_cfg, sensitivity
+
+
+def simulator_runs(budget, mpc_cfg, n_seeds):
+    """MPC with the true simulator, the upper bound every planner is compared with."""
+    return [dict(model="mpc_sim", setting="-", seed=seed, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"],
+                 budget=budget["name"], physics=budget["physics"]) for seed in range(n_seeds)]
+
+
+def plan_planning_paper(budget):
+    mpc_cfg, sensitivity = planning_settings(budget)
+    runs = simulator_runs(budget, mpc_cfg, budget["seeds"])
     for seed in range(budget["seeds"]):
-        runs.append(dict(model="mpc_sim", setting="-", seed=seed, mpc=mpc_cfg,
-                         eval_episodes=budget["eval_episodes"], budget=budget["name"],
-                         physics=budget["physics"]))
         for setting in SETTINGS:
             data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
             heldout = _heldout(budget, PLANNING_HORIZON, setting=setting)
@@ -445,7 +457,6 @@ def plan_planning(budget):
                 runs.append(dict(base, model=model, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"]))
             runs.append(dict(smawm_run(), model="others_kstep", sensitivity=sensitivity,
                              **{k: wm[k] for k in WM_KEYS}))
-    runs += planner_runs(budget, mpc_cfg, sensitivity)
     return _specs(runs)
 
 
@@ -453,7 +464,8 @@ def plan_planning(budget):
 # mpc_plan: width 32 and the 10-step open-loop loss, trained on the Random dataset together with the
 # "explore" one (the learner follows its goal with eps 0.5, the others act as in the benchmark); the others'
 # actions from an opponent head fitted on the explore data; obs_reward of each decoded step. Each other row
-# changes one ingredient; the Markov input, the one that helps, is measured on every seed as well.
+# changes one ingredient. `study planning` measures the best row, the Markov input, on every seed against
+# MPC-simulator; `study planning_ablation` every row on a few seeds.
 
 PLANNER_DATA_SEED = 3        # the "explore" dataset (the protocol's three settings use 0, 1, 2)
 PLANNER = dict(data=("random", "explore"), width=32, rollout_steps=10, state_input="frame", opponent=True,
@@ -464,9 +476,9 @@ PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_markov": dict(state_input="markov"
                     "mpc_plan_reward_head": dict(reward="head"),
                     "mpc_plan_random_data": dict(data=("random",)),
                     "mpc_plan_explore_data": dict(data=("explore",))}
-PLANNERS = ("mpc_plan", "mpc_plan_markov")      # the two measured on every seed; the other rows on a few
+PLANNERS = ("mpc_plan_markov",)      # `study planning`'s planner, on every seed
 PLANNER_TITLES = {"mpc_plan": "MPC-planner, one frame (the base)",
-                  "mpc_plan_markov": "MPC-planner, Markov input",
+                  "mpc_plan_markov": MODEL_TITLES["mpc_plan_markov"],
                   "mpc_plan_narrow": "hidden width 10 (not 32)", "mpc_plan_k1": "one-step loss (k = 1)",
                   "mpc_plan_no_opponent": "others at 'none' (no opponent head)",
                   "mpc_plan_reward_head": "learned reward head (not obs_reward)",
@@ -478,15 +490,15 @@ def planner_data(setting, budget):
     return dict(setting=setting, n_episodes=budget["n_episodes"], seed=seed)
 
 
-def planner_runs(budget, mpc_cfg, sensitivity):
+def planner_runs(budget, names, n_seeds):
+    mpc_cfg, sensitivity = planning_settings(budget)
     runs = []
-    for name, change in PLANNER_VARIANTS.items():
-        p = dict(PLANNER, **change)
+    for name in names:
+        p = dict(PLANNER, **PLANNER_VARIANTS[name])
         w, k = p["width"], p["rollout_steps"]
         cfg = smawm.SMAWMConfig(hidden=(w, w), gnn_hidden=(w, w), message_dim=w, state_input=p["state_input"])
         train = dict(epochs=budget["planner_epochs"], rollout_steps=k, batch_size=26 if k > 1 else 256)
         data = [planner_data(setting, budget) for setting in p["data"]]
-        n_seeds = budget["planner_seeds"] if name in PLANNERS else budget["ablation_seeds"]
         for seed in range(n_seeds):
             heldout = _heldout(budget, PLANNING_HORIZON)
             c = world_model_run("smawm", "+".join(p["data"]), seed, data[0], heldout, budget, cfg)
@@ -498,6 +510,18 @@ def planner_runs(budget, mpc_cfg, sensitivity):
                                           head_epochs=budget["head_epochs"]),
                              sensitivity={k: v for k, v in sensitivity.items() if k != "models"}))
     return runs
+
+
+def plan_planning(budget):
+    """The planner against MPC-simulator on every seed."""
+    runs = simulator_runs(budget, planning_settings(budget)[0], budget["planner_seeds"])
+    return _specs(runs + planner_runs(budget, PLANNERS, budget["planner_seeds"]))
+
+
+def plan_planning_ablation(budget):
+    """Every ingredient's row, each changing one from the base, on a few seeds."""
+    runs = simulator_runs(budget, planning_settings(budget)[0], budget["ablation_seeds"])
+    return _specs(runs + planner_runs(budget, PLANNER_VARIANTS, budget["ablation_seeds"]))
 
 
 def execute_planner_run(run, out):
@@ -521,8 +545,7 @@ def execute_planner_run(run, out):
                                 head_train, seed=seed)
     result["times"]["planner_training"] = time.perf_counter() - t0          # SMAWM and its heads
     h = c["heldout"]["horizon"]
-    if model.cfg.state_input == "frame":         # (a Markov model's windows would need their history)
-        result["kstep"] = prediction_error(model.predict, heldout, h)
+    result["kstep"] = prediction_error(model.predict, heldout, h, history=model.cfg.state_input == "markov")
     result["kstep_persistence"] = prediction_error(lambda o, a: np.repeat(o[:, None], h, 1), heldout, h)
     result["kstep_wm"] = prediction_error(train_wm(c, data, rid)[0].predict, heldout, h)
     result["times"]["world_model"] = time.perf_counter() - t0
@@ -618,32 +641,54 @@ def measure_others(c, out, result, opp, raw, t0):
     return finish_run(out, result, t0)
 
 
-def report_planning(results, out):
-    """study_planning.{md,csv,png}: returns, opponent model, k-step errors, action sensitivity, finding."""
+PLANNING_COLS = ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"]
+
+
+def report_planning_paper(results, out):
+    """study_planning_paper.{md,csv,png}: the paper's SMAWM as a planner: returns, opponent model, k-step
+    errors, action sensitivity, finding."""
     g = study_groups(results, lambda c: (c["model"], c["setting"]))
     measured = {s: g[("others_kstep", s)] for s in SETTINGS if ("others_kstep", s) in g}
-    md, rows = ["# Study: planning with the learned world model (MPC)", ""], []
-    for lines, new_rows in (planning_returns_md(g), planner_md(g), opponent_md(measured),
-                            others_kstep_md(measured), sensitivity_md(measured)):
+    md, rows = ["# Study: planning with the paper's SMAWM (MPC)", ""], []
+    for lines, new_rows in (planning_returns_md(g), opponent_md(measured), others_kstep_md(measured),
+                            sensitivity_md(measured)):
         md += lines
         rows += new_rows
     md += ["", "## Finding", "", planning_finding(g, np.random.default_rng(0))]
     planning_figure(g, out)
-    write_planning_summary(out, [r for r in rows if r["kind"] == "return"])
-    cols = ["kind", "model", "setting", "n_seeds", "what", "mean", "ci_lo", "ci_hi"]
-    return write_study_files(out, "planning", cols, rows, md)
+    write_planning_summary(out, "planning_paper", rows)
+    return write_study_files(out, "planning_paper", PLANNING_COLS, rows, md)
+
+
+def report_planner(name, results, out):
+    """study_NAME.{md,csv,png} for `planning` and `planning_ablation`: the planner's rows against
+    MPC-simulator, with their prediction errors, action sensitivity and costs."""
+    g = study_groups(results, lambda c: (c["model"], c["setting"]))
+    title = ("the planner against MPC-simulator" if name == "planning" else
+             "the planner's ablation, one ingredient changed per row")
+    md, rows = [f"# Study: {title}", ""], []
+    for lines, new_rows in (planning_returns_md(g), planner_md(g)):
+        md += lines
+        rows += new_rows
+    md += ["", "## Finding", "", planner_finding(g, np.random.default_rng(0))]
+    planner_figure(g, out, name)
+    write_planning_summary(out, name, rows)
+    return write_study_files(out, name, PLANNING_COLS, rows, md)
 
 
 SUMMARY_COLS = ("controller", "setting", "physics", "n_seeds", "mean", "ci_lo", "ci_hi")
 
 
-def write_planning_summary(out, return_rows):
-    """planning_summary.csv: one row per controller and setting (MPC-simulator's setting is "-")."""
-    world = sweep_world(out) or "-"
-    lines = [",".join(SUMMARY_COLS)] + [",".join([r["model"], r["setting"], world, str(r["n_seeds"]),
-                                                   *(fmt(r[k], 5) for k in ("mean", "ci_lo", "ci_hi"))])
-                                         for r in return_rows]
-    write_atomic(os.path.join(out, "planning_summary.csv"), "\n".join(lines) + "\n")
+def write_planning_summary(out, name, rows):
+    """NAME_summary.csv: the returns, one row per controller and setting (MPC-simulator's setting is "-")."""
+    world, seen = sweep_world(out) or "-", set()
+    lines = [",".join(SUMMARY_COLS)]
+    for r in rows:
+        if r["kind"] == "return" and (r["model"], r["setting"]) not in seen:
+            seen.add((r["model"], r["setting"]))
+            lines.append(",".join([r["model"], r["setting"], world, str(r["n_seeds"]),
+                                   *(fmt(r[k], 5) for k in ("mean", "ci_lo", "ci_hi"))]))
+    write_atomic(os.path.join(out, f"{name}_summary.csv"), "\n".join(lines) + "\n")
 
 
 def planning_returns_md(g):
@@ -665,11 +710,14 @@ def planning_returns_md(g):
 
 
 def planner_md(g):
-    """The ablation table of the planner and its rows (kind "return" joins planning_summary.csv)."""
+    """The planner's rows with their measurements (kind "return" joins the summary CSV)."""
     sim = seed_means(g[("mpc_sim", "-")]).mean() if ("mpc_sim", "-") in g else np.nan
-    md = ["", "## The planner and its ablation (one ingredient changed per row)", "",
+    ablation = sum(m in PLANNER_VARIANTS for m, _ in g) > 1
+    md = ["", "## The planner and its ablation (one ingredient changed per row)" if ablation else
+          "## The planner", "",
           *md_head("controller", "data", "parameters", "seeds", "return", "/ simulator", "opponent accuracy",
-                   "spread / simulator's", "correlation", "step-10 MSE: model / copy / WM", "train s",
+                   "spread / simulator's", "correlation", "first action", "step-10 MSE: model / copy / WM",
+                   "train s",
                    "ms / MPC step")]
     rows = []
     for name in PLANNER_VARIANTS:
@@ -681,23 +729,29 @@ def planner_md(g):
             rows.append(ci_row(x, kind="return", model=name, setting=grp[0]["config"]["setting"],
                                n_seeds=len(x), what="return"))
     md += ["", "Opponent accuracy: the adversary / agent_1 on held-out expert episodes (the eps-greedy bound "
-           "is about 0.84). Step-10 MSE: open loop on held-out expert episodes, against copying the last "
+           "is about 0.84). Spread, correlation and first action: mpc.action_sensitivity (first action: how "
+           "often the model's best first action is the simulator's; chance 20%). "
+           "Step-10 MSE: open loop on held-out expert episodes, against copying the last "
            "frame and the WM trained on the same data. Train s: SMAWM and its heads, one core. "
            "ms / MPC step: per benchmark step, scaled to 100 worlds."]
     return md, rows
 
 
 def planner_cells(grp):
-    """opponent accuracy, spread share, correlation, step-10 MSE, train s, ms per MPC step (100 worlds)"""
+    """opponent accuracy, spread share, correlation, first-action agreement, step-10 MSE, train s, ms per MPC
+    step (100 worlds)"""
     mean = lambda key, f: np.mean([f(r) for r in grp]) if all(key in r for r in grp) else None
     acc = [r["opponent_accuracy"] for r in grp] if all("opponent_accuracy" in r for r in grp) else None
     share = mean("sensitivity", lambda r: r["sensitivity"]["spread_model"] / r["sensitivity"]["spread_sim"])
     corr = mean("sensitivity", lambda r: r["sensitivity"]["corr"])
+    first = [r["sensitivity"].get("first_agree") for r in grp if "sensitivity" in r]
+    first = np.nanmean(first) if first and None not in first else None
     step10 = [mean(key, lambda r: r[key][-1]) for key in ("kstep", "kstep_persistence", "kstep_wm")]
     train = mean("times", lambda r: r["times"]["planner_training"])
     steps = lambda r: envs.BENCH_STEPS * r["config"]["eval_episodes"] / 100      # in units of 100 worlds
     ms = mean("times", lambda r: 1000 * r["times"]["planning"] / steps(r))
     return (" / ".join(f"{a:.3f}" for a in np.mean(acc, 0)) if acc else "-", f"{share:.0%}", f"{corr:+.2f}",
+            "-" if first is None else f"{first:.0%}",
             " / ".join("-" if e is None else f"{e:.4f}" for e in step10), f"{train:.0f}", f"{ms:.0f}")
 
 
@@ -782,24 +836,34 @@ def planning_finding(g, rng):
                          f"({wm['corr']:+.2f}) and the simulator's {sm['spread_sim']:.3f}")
         if parts:
             cells.append(f"{setting}: {'; '.join(parts)}.")
-    return " ".join(cells + [planner_finding(g, rng)])
+    return " ".join(cells)
+
+
+def paired_text(d, rng):
+    """A paired difference over seeds: mean [95% t-interval] (permutation p)."""
+    lo, hi = t_interval(d)
+    return f"{d.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}] ({p_text(paired_permutation_test(d, rng))})"
 
 
 def planner_finding(g, rng):
-    """The planners against MPC-simulator, and the ablation row that loses most (paired on its seeds)."""
+    """Each planner row against MPC-simulator, and the ablation row that loses most against the base (both
+    paired on seeds)."""
     runs = {m: v for (m, _), v in g.items() if m in PLANNER_VARIANTS}
-    if "mpc_plan" not in runs or ("mpc_sim", "-") not in g:
+    if not runs or ("mpc_sim", "-") not in g:
         return ""
-    x, sim = seed_means(runs["mpc_plan"]), seed_means(g[("mpc_sim", "-")])
+    sim = seed_means(g[("mpc_sim", "-")])
+    shown = [m for m in PLANNER_VARIANTS if m in runs and (m in PLANNERS or m == "mpc_plan")]
     text = "; ".join(f"{PLANNER_TITLES[m]} scores {seed_means(runs[m]).mean():.1f} on {len(runs[m])} seeds, "
-                     f"{seed_means(runs[m]).mean() / sim.mean():.2f} x MPC-simulator's {sim.mean():.1f}"
-                     for m in PLANNERS if m in runs)
+                     f"{seed_means(runs[m]).mean() / sim.mean():.2f} x MPC-simulator's {sim.mean():.1f}, "
+                     f"a paired difference of {paired_text(seed_means(runs[m]) - sim[:len(runs[m])], rng)}"
+                     for m in shown)
+    x = seed_means(runs["mpc_plan"]) if "mpc_plan" in runs else np.array([])
     drops = {m: x[:len(v)] - seed_means(v) for m, v in runs.items() if m != "mpc_plan" and len(v) <= len(x)}
     if drops:
         worst = max(drops, key=lambda m: drops[m].mean())
         d = drops[worst]
-        text += (f"; against the base, the costliest change is '{PLANNER_TITLES[worst]}': {-d.mean():+.1f} "
-                 f"on {len(d)} paired seeds ({p_text(paired_permutation_test(d, rng))})")
+        text += (f"; against the base, the costliest change is '{PLANNER_TITLES[worst]}': "
+                 f"{paired_text(-d, rng)} on {len(d)} paired seeds")
     return text + "."
 
 
@@ -818,10 +882,6 @@ def planning_figure(g, out):
     if ("mpc_sim", "-") in g:
         ax1.axhline(seed_means(g[("mpc_sim", "-")]).mean(), color="tab:green", ls="--",
                     label=MODEL_TITLES["mpc_sim"])
-    for (model, setting), grp in g.items():
-        if model in PLANNERS:                    # a planner learns from its own data: one line each
-            ax1.axhline(seed_means(grp).mean(), color="tab:purple", ls="-." if model == "mpc_plan" else ":",
-                        label=f"{PLANNER_TITLES[model]}, {setting}")
     ax1.set_xticks(range(len(SETTINGS)), [SETTING_TITLES[s] for s in SETTINGS], fontsize=7)
     ax1.set_ylabel("benchmark return")
     ax1.set_title("MPC returns (trained on)")
@@ -838,13 +898,46 @@ def planning_figure(g, out):
         ax.set_ylabel("MSE, learner's observation")
         ax.set_title(f"{SETTING_TITLES[setting]}: others' actions given / predicted / none", fontsize=8)
         ax.legend(fontsize=6)
-    save_figure(fig, os.path.join(out, "study_planning.png"))
+    save_figure(fig, os.path.join(out, "study_planning_paper.png"))
+
+
+def planner_figure(g, out, name):
+    """Left: each planner row's return beside MPC-simulator's. Right: the k-step error of each row that
+    has one, with copying the last frame and the WM on the same data (of the first row)."""
+    fig, (ax1, ax2) = _plt().subplots(1, 2, figsize=(10.4, 4.2))
+    rows = [(m, grp) for m in ("mpc_sim", *PLANNER_VARIANTS) for (k, _), grp in g.items() if k == m]
+    for i, (m, grp) in enumerate(rows):
+        x = seed_means(grp)
+        lo, hi = t_interval(x)
+        ax1.barh(i, x.mean(), color="tab:green" if m == "mpc_sim" else "tab:purple")
+        if np.isfinite(lo):
+            ax1.errorbar(x.mean(), i, xerr=[[x.mean() - lo], [hi - x.mean()]], color="k", capsize=2)
+    ax1.set_yticks(range(len(rows)), [PLANNING_TITLES.get(m) or PLANNER_TITLES[m] for m, _ in rows],
+                   fontsize=7)
+    ax1.invert_yaxis()
+    ax1.set_xlabel("benchmark return (mean over seeds, 95% t-interval)")
+    ax1.set_title("MPC returns")
+    planners = [(m, grp) for m, grp in rows if m != "mpc_sim" and all("kstep" in r for r in grp)]
+    colors = [c for i, c in enumerate(_plt().cm.tab10.colors) if i != 7]     # gray is the WM's
+    for (m, grp), color in zip(planners, colors):
+        plot_kstep(ax2, np.array([r["kstep"] for r in grp]), color, PLANNER_TITLES[m])
+    if planners:
+        grp = planners[0][1]
+        for key, color, label in (("kstep_persistence", "k", "copy the last frame"),
+                                  ("kstep_wm", "gray", "WM, the same data")):
+            plot_kstep(ax2, np.array([r[key] for r in grp]), color, label, "--")
+        ax2.legend(fontsize=6)
+    ax2.set_ylabel("MSE, learner's observation (held-out expert episodes)")
+    ax2.set_title("open-loop prediction error")
+    save_figure(fig, os.path.join(out, f"study_{name}.png"))
 
 
 STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_sample, report_small_sample),
            "action_encoding": (plan_action_encoding, report_action_encoding),
            "four_agents": (plan_four_agents, report_four_agents),
-           "planning": (plan_planning, report_planning)}
+           "planning": (plan_planning, partial(report_planner, "planning")),
+           "planning_ablation": (plan_planning_ablation, partial(report_planner, "planning_ablation")),
+           "planning_paper": (plan_planning_paper, report_planning_paper)}
 
 
 def run_study(name, quick=False, physics=envs.DEFAULT_PHYSICS, out=None, workers=None, fresh=False):
@@ -869,10 +962,10 @@ def run_study(name, quick=False, physics=envs.DEFAULT_PHYSICS, out=None, workers
         print(report(results, out))
     print(f"\n[study {name}] wall time {fmt_time(time.perf_counter() - t_start)}; "
           f"study_{name}.md / .csv / .png in {out}/")
-    if name == "planning" and out == study_folder(main_out, name) and \
+    if name in run_all.PLANNING_STUDIES and out == study_folder(main_out, name) and \
             os.path.exists(os.path.join(main_out, "sweep.json")):
         aggregate(main_out, gif=False)                      # the MPC rows join the main table
-        print(f"[study planning] MPC rows added to {os.path.join(main_out, 'table.md')}")
+        print(f"[study {name}] MPC rows added to {os.path.join(main_out, 'table.md')}")
     return report_failures(failures)
 
 

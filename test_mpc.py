@@ -331,6 +331,20 @@ def test_action_sensitivity_tells_a_responsive_model_from_a_flat_one():
             mpc.action_sensitivity(_Flat(), **bad)
 
 
+class _Reversed(mpc.SimulatorModel):
+    """The true returns, negated: every ranking, of sequences and of first actions, upside down."""
+
+    def returns(self, bench, seqs):
+        return -super().returns(bench, seqs)
+
+
+def test_action_sensitivity_scores_the_first_action_mpc_executes():
+    kw = dict(n_worlds=6, n_seqs=40, horizon=4)
+    assert mpc.action_sensitivity(mpc.SimulatorModel(eps=0.0), **kw)["first_agree"] == 1.0
+    reversed_ = mpc.action_sensitivity(_Reversed(eps=0.0), **kw)
+    assert reversed_["corr"] == pytest.approx(-1.0, abs=1e-9) and reversed_["first_agree"] == 0.0
+
+
 def test_wm_model_scores_what_the_wm_predicts():
     r = np.random.default_rng(0)
     vcfg, mcfg = bl.VAEConfig(), bl.MDRNNConfig()
@@ -376,10 +390,13 @@ def test_smawm_model_shapes_and_bad_input():
 def test_planning_study_plan():
     import run_all
     import studies
-    planned = studies.plan_planning(run_all.in_world(studies.STUDY_FULL, "paper"))
-    assert len({r["id"] for r in planned}) == len(planned) == 130 + 2 * 10 + 3 * (len(studies.PLANNER_VARIANTS) - 2)
-    check_planner_runs([r["config"] for r in planned if r["config"]["model"] in studies.PLANNER_VARIANTS])
-    runs = [r for r in planned if r["config"]["model"] not in studies.PLANNER_VARIANTS]
+    full = run_all.in_world(studies.STUDY_FULL, "paper")
+    for plan, n_seeds, names in ((studies.plan_planning, 10, studies.PLANNERS),
+                                 (studies.plan_planning_ablation, 3, list(studies.PLANNER_VARIANTS))):
+        planned = [r["config"] for r in plan(full)]
+        assert [c["seed"] for c in planned if c["model"] == "mpc_sim"] == list(range(n_seeds))
+        check_planner_runs([c for c in planned if c["model"] != "mpc_sim"], n_seeds, names)
+    runs = studies.plan_planning_paper(full)
     models = [r["config"]["model"] for r in runs]
     assert len(runs) == 130 and models.count("mpc_sim") == 10 and models.count("others_kstep") == 30
     assert {m for m in models} == {"mpc_sim", "mpc_smawm", "mpc_smawm_none", "mpc_wm", "others_kstep"}
@@ -411,15 +428,16 @@ def test_planning_study_plan():
             assert "ppo" not in c
 
 
-def check_planner_runs(configs):
-    """The planner: 10 seeds of all ingredients, 3 of each ablation row, each changing one ingredient."""
+def check_planner_runs(configs, n_seeds, names):
+    """The planner rows `names`, n_seeds each, each changing one ingredient from the base's."""
     import studies
     by_model = {}
     for c in configs:
         by_model.setdefault(c["model"], []).append(c)
-    assert {m: len(v) for m, v in by_model.items()} == {m: 10 if m in studies.PLANNERS else 3
-                                                        for m in studies.PLANNER_VARIANTS}
-    base = by_model["mpc_plan"][0]
+    assert {m: len(v) for m, v in by_model.items()} == {m: n_seeds for m in names}
+    import run_all
+    full = run_all.in_world(studies.STUDY_FULL, "paper")
+    base = studies._specs(studies.planner_runs(full, ["mpc_plan"], 1))[0]["config"]      # as planned (JSON)
     assert SMAWMConfig(**base["smawm"]).hidden == (32, 32) and base["train"]["rollout_steps"] == 10
     assert [d["setting"] for d in base["planner"]["data"]] == ["random", "explore"]
     assert base["planner"]["opponent_data"]["setting"] == "explore" and base["planner"]["reward"] == "obs"

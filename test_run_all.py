@@ -104,6 +104,15 @@ def test_prediction_error_of_a_perfect_and_a_still_predictor():
     still = run_all.prediction_error(lambda o0, a: np.repeat(o0[:, None], a.shape[1], 1), held, 5)
     assert np.all(np.diff(still) > 0)          # things move: the error of "nothing moves" grows
 
+    def markov(o0, acts, prev_obs, prev_actions):     # the history: o_{t-1}, a_{t-1}; o_0 and "none" at t = 0
+        prev = [(obs[e, t0 - 1], held["actions"][e, t0 - 1]) if t0 else (obs[e, 0], 0 * held["actions"][e, 0])
+                for e, t0 in windows]
+        assert np.array_equal(prev_obs, np.array([p for p, _ in prev]))
+        assert np.array_equal(prev_actions, np.array([a for _, a in prev]))
+        return perfect(o0, acts)
+
+    assert np.allclose(run_all.prediction_error(markov, held, 5, history=True), 0)
+
 
 def fake_result(model, setting, seed, mean, physics="paper", episodes="e"):
     rid = f"{model}-{setting}-s{seed}" if setting != "-" else f"{model}-s{seed}"
@@ -171,23 +180,30 @@ def test_planning_rows_join_the_main_table(tmp_path):
             for s in run_all.SETTINGS for k in range(3)]
     md = run_all.write_tables(run_all.summarize(main), {}, str(tmp_path), "paper")
     assert "No planning runs beside this sweep" in md and "mpc_" not in (tmp_path / "table.csv").read_text()
-    planning = [fake_result(m, s, k, base + k) for m, base in (("mpc_smawm", 5.0), ("mpc_smawm_none", 6.0),
-                                                                 ("mpc_wm", 8.0))
-                for s in run_all.SETTINGS for k in range(3)] + [fake_result("mpc_sim", "-", k, 60.0 + k) for k in range(3)]
-    for r in planning:                           # where `study planning` keeps its runs, beside the sweep's
-        run_all.write_json_atomic(os.path.join(run_all.study_folder(str(tmp_path), "planning"), "runs",
-                                               r["id"] + ".json"), r)
+    paper = [fake_result(m, s, k, base + k) for m, base in (("mpc_smawm", 5.0), ("mpc_smawm_none", 6.0),
+                                                              ("mpc_wm", 8.0))
+             for s in run_all.SETTINGS for k in range(3)]
+    planner = [fake_result("mpc_sim", "-", k, 60.0 + k) for k in range(3)] + \
+        [fake_result("mpc_plan_markov", "random+explore", k, 50.0 + k) for k in range(3)]
+    stray = [fake_result("mpc_sim", "-", k, 0.0) for k in range(3)]     # the paper study's own simulator runs
+    for study, runs in (("planning_paper", paper + stray), ("planning", planner)):    # beside the sweep's
+        for r in runs:
+            run_all.write_json_atomic(os.path.join(run_all.study_folder(str(tmp_path), study), "runs",
+                                                   r["id"] + ".json"), r)
     got = run_all.planning_results(str(tmp_path), "paper")
-    assert sorted(r["id"] for r in got) == sorted(r["id"] for r in planning)
+    assert sorted(r["id"] for r in got) == sorted(r["id"] for r in paper + planner)
+    assert all(r["eval"]["mean"] >= 50 for r in got if r["config"]["model"] == "mpc_sim")
     md = run_all.write_tables(run_all.summarize(main + got), {}, str(tmp_path), "paper")
     section = md[md.index("## Planning"):]
     for s in run_all.SETTINGS:      # PPO-WM, PPO-SMAWM, MPC-SMAWM, MPC-SMAWM-none, MPC-WM: seed means
         cells = next(l for l in section.splitlines() if l.startswith(f"| {run_all.SETTING_TITLES[s]} |")).split(" | ")
         assert [c.split(" [")[0] for c in cells[1:6]] == ["31.0", "41.0", "6.0", "7.0", "9.0"] and cells[6] == "3 |"
     assert "MPC-simulator (no world model to learn): 61.0" in md
+    assert "MPC-planner, Markov input, width 32 and a 10-step loss on the random+explore data" in md
     rows = list(csv.DictReader(open(tmp_path / "table.csv")))
     assert {(r["model"], r["setting"]) for r in rows if r["model"].startswith("mpc_")} == \
-        {(m, s) for m in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS} | {("mpc_sim", "-")}
+        {(m, s) for m in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS} | \
+        {("mpc_sim", "-"), ("mpc_plan_markov", "random+explore")}
 
 
 # ---------------------------------------------------------------- the results folder

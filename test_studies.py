@@ -179,24 +179,29 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         rows = list(csv.DictReader(f))
     assert rows and all(v != "" for r in rows for k, v in r.items() if k != "seeds_returns")
     assert {r["physics"] for r in rows} == {"paper"} and "In the paper world" in md.splitlines()[2]
-    if name == "planning":          # both models under every condition, and the finding explains itself
+    if name == "planning_paper":    # both models under every condition, and the finding explains itself
         for cond in ("given", "predicted (opponent", "none"):
             for model in ("SMAWM", "WM"):
                 assert sum(f"| {cond}" in l and f"| {model} |" in l for l in md.splitlines()) == 3, (cond, model)
         finding = md.split("## Finding")[1]
         assert "spreads" in finding and "against WM's" in finding
         assert {r["kind"] for r in rows} >= {"return", "opponent", "sensitivity", "kstep_predicted"}
-        with open(out / "planning_summary.csv") as f:            # the machine-readable returns
+    if name.startswith("planning"):     # the machine-readable returns: one row per controller and setting
+        with open(out / f"{name}_summary.csv") as f:
             summary = list(csv.DictReader(f))
         assert list(summary[0]) == ["controller", "setting", "physics", "n_seeds", "mean", "ci_lo", "ci_hi"]
-        want = {(c, s) for c in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS}
-        want |= {(v, "+".join(dict(studies.PLANNER, **change)["data"]))
-                 for v, change in studies.PLANNER_VARIANTS.items()}
+        planners = studies.PLANNERS if name == "planning" else studies.PLANNER_VARIANTS
+        want = {(v, "+".join(dict(studies.PLANNER, **studies.PLANNER_VARIANTS[v])["data"])) for v in planners}
+        if name == "planning_paper":
+            want = {(c, s) for c in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS}
         assert {(r["controller"], r["setting"]) for r in summary} == want | {("mpc_sim", "-")}
-        ablation = md.split("## The planner and its ablation")[1].split("##")[0]
-        assert all(f"| {title} |" in ablation for title in studies.PLANNER_TITLES.values())
         assert all(r["physics"] == "paper" and float(r["ci_lo"]) <= float(r["mean"]) <= float(r["ci_hi"])
                    for r in summary)
+    if name == "planning_ablation":     # every ingredient's row, and the planner against the simulator
+        ablation = md.split("## The planner and its ablation")[1].split("##")[0]
+        assert all(f"| {title} |" in ablation for title in studies.PLANNER_TITLES.values())
+    if name == "planning":
+        assert "x MPC-simulator's" in md.split("## Finding")[1] and "step-10 MSE" in md
     if name == "four_agents":       # resumable: a rerun finds every run finished
         capsys.readouterr()
         assert studies.main([name, "--quick", "--out", str(out), "--workers", "1"]) == 0
