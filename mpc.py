@@ -342,7 +342,7 @@ def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed
         corr = (dt * dp).sum(1) / np.sqrt((dt ** 2).sum(1) * (dp ** 2).sum(1))
     first = seqs[:, :, 0, None] == np.arange(envs.N_ACTIONS)              # (W, C, 5) which first action
     by_first = lambda ret: np.where(first.any(1), (ret[..., None] * first).sum(1) / first.sum(1).clip(1),
-                                    -np.inf)                              # (W, 5) mean return per first action
+                                    -np.inf)                      # (W, 5) the mean return per first action
     return {"spread_model": float(pred.std(1).mean()), "spread_sim": float(true.std(1).mean()),
             "corr": float(np.nanmean(corr)) if np.isfinite(corr).any() else float("nan"),
             "first_agree": first_action_agreement(by_first(pred), by_first(true))}

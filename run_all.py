@@ -773,7 +773,7 @@ def planning_table(get):
     md = ["", "## Planning with the world model (MPC) beside the PPO agents", ""]
     if not any(m.startswith("mpc_") for m, _ in get):
         return md + ["No planning runs beside this sweep: `python studies.py planning` (the planner and "
-                     "MPC-simulator, about 13 minutes at full size) and `python studies.py planning_paper` "
+                     "MPC-simulator, about 15 minutes at full size) and `python studies.py planning_paper` "
                      "(the paper's SMAWM, about 35 minutes), then `python run_all.py aggregate`, add the "
                      "MPC rows here."]
     cols = ["wm", "smawm", *PLANNING_MODELS]
