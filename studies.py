@@ -681,13 +681,10 @@ SUMMARY_COLS = ("controller", "setting", "physics", "n_seeds", "mean", "ci_lo", 
 
 def write_planning_summary(out, name, rows):
     """NAME_summary.csv: the returns, one row per controller and setting (MPC-simulator's setting is "-")."""
-    world, seen = sweep_world(out) or "-", set()
-    lines = [",".join(SUMMARY_COLS)]
-    for r in rows:
-        if r["kind"] == "return" and (r["model"], r["setting"]) not in seen:
-            seen.add((r["model"], r["setting"]))
-            lines.append(",".join([r["model"], r["setting"], world, str(r["n_seeds"]),
-                                   *(fmt(r[k], 5) for k in ("mean", "ci_lo", "ci_hi"))]))
+    world = sweep_world(out) or "-"
+    lines = [",".join(SUMMARY_COLS)] + [",".join([r["model"], r["setting"], world, str(r["n_seeds"]),
+                                                   *(fmt(r[k], 5) for k in ("mean", "ci_lo", "ci_hi"))])
+                                         for r in rows if r["kind"] == "return"]
     write_atomic(os.path.join(out, f"{name}_summary.csv"), "\n".join(lines) + "\n")
 
 
@@ -717,8 +714,7 @@ def planner_md(g):
           "## The planner", "",
           *md_head("controller", "data", "parameters", "seeds", "return", "/ simulator", "opponent accuracy",
                    "spread / simulator's", "correlation", "first action", "step-10 MSE: model / copy / WM",
-                   "train s",
-                   "ms / MPC step")]
+                   "train s", "ms / MPC step")]
     rows = []
     for name in PLANNER_VARIANTS:
         grp = next((v for (m, _), v in g.items() if m == name), None)
@@ -744,14 +740,13 @@ def planner_cells(grp):
     acc = [r["opponent_accuracy"] for r in grp] if all("opponent_accuracy" in r for r in grp) else None
     share = mean("sensitivity", lambda r: r["sensitivity"]["spread_model"] / r["sensitivity"]["spread_sim"])
     corr = mean("sensitivity", lambda r: r["sensitivity"]["corr"])
-    first = [r["sensitivity"].get("first_agree") for r in grp if "sensitivity" in r]
-    first = np.nanmean(first) if first and None not in first else None
+    first = mean("sensitivity", lambda r: r["sensitivity"].get("first_agree", np.nan))   # nan: not measured
     step10 = [mean(key, lambda r: r[key][-1]) for key in ("kstep", "kstep_persistence", "kstep_wm")]
     train = mean("times", lambda r: r["times"]["planner_training"])
     steps = lambda r: envs.BENCH_STEPS * r["config"]["eval_episodes"] / 100      # in units of 100 worlds
     ms = mean("times", lambda r: 1000 * r["times"]["planning"] / steps(r))
     return (" / ".join(f"{a:.3f}" for a in np.mean(acc, 0)) if acc else "-", f"{share:.0%}", f"{corr:+.2f}",
-            "-" if first is None else f"{first:.0%}",
+            "-" if first is None or np.isnan(first) else f"{first:.0%}",
             " / ".join("-" if e is None else f"{e:.4f}" for e in step10), f"{train:.0f}", f"{ms:.0f}")
 
 
