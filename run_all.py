@@ -774,7 +774,7 @@ def planning_table(get):
     if not any(m.startswith("mpc_") for m, _ in get):
         return md + ["No planning runs beside this sweep: `python studies.py planning` (the planner and "
                      "MPC-simulator, about 15 minutes at full size) and `python studies.py planning_paper` "
-                     "(the paper's SMAWM, about 35 minutes), then `python run_all.py aggregate`, add the "
+                     "(the paper's SMAWM, about 17 minutes), then `python run_all.py aggregate`, add the "
                      "MPC rows here."]
     cols = ["wm", "smawm", *PLANNING_MODELS]
     md += ["| setting | PPO-WM | PPO-SMAWM | " + " | ".join(MODEL_TITLES[m] for m in PLANNING_MODELS)
