@@ -125,6 +125,10 @@ class Head:
         self.P = smawm.Params(self.net.shapes(), dtype)
         self.net.init(self.P, np.random.default_rng([seed, 19]))
 
+    def act(self, obs):
+        """An opponent head's most likely actions of the others: obs (B, 10) -> (B, n_groups) ints."""
+        return self.forward(obs).argmax(-1)
+
     def forward(self, x):
         """x (B, n_in) -> logits (B, n_groups, n_classes) or values (B,)"""
         out = self.net.forward(self.P, np.asarray(x, self.P.dtype).T)[0]        # (n_out, B)
@@ -194,18 +198,44 @@ def fit_reward(model, data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=F
 def opponent_accuracy(head, data):
     """Per other agent (world order): the held-out share of actions the head's most likely one matches."""
     obs, actions, _ = smawm.dataset_arrays(data)
-    pred = head.forward(obs.reshape(-1, obs.shape[-1])).argmax(-1)                  # (N, K-1)
+    pred = head.act(obs.reshape(-1, obs.shape[-1]))                                 # (N, K-1)
     return (pred == actions.reshape(-1, actions.shape[-1])[:, head.others]).mean(0)
+
+
+class ExpertOpponent:
+    """The benchmark's experts made greedy, read off the learner's observation: they depend only on
+    relative positions, which o_t holds with the learner at the origin. Not learned: it isolates what a
+    learned transition loses when the others' policies are known exactly."""
+    others = np.array([0, 2])                                        # adversary_0, agent_1
+
+    def __init__(self):
+        self.rng = np.random.default_rng(0)                      # the experts' eps draws, unused at eps 0
+
+    def act(self, obs):
+        """obs (B, 10) [goal, lm0, lm1, adversary, agent_1] - self -> (B, 2) the adversary's, agent_1's"""
+        o = np.asarray(obs, np.float64)
+        p_pos = np.zeros((len(o), 5, 2))                         # (B, E, 2) world order, the learner at 0
+        p_pos[:, 0], p_pos[:, 2], p_pos[:, 3], p_pos[:, 4] = o[:, 6:8], o[:, 8:10], o[:, 2:4], o[:, 4:6]
+        goal = np.linalg.norm(o[:, None, 0:2] - p_pos[:, 3:5], axis=-1).argmin(1)     # (B,) which landmark
+        adv = envs.adversarial_expert(p_pos, self.rng, eps=0.0)
+        other = envs.cooperative_expert(p_pos, 2, 1 - goal, self.rng, eps=0.0)
+        return np.stack([adv, other], 1)
+
+
+def _is_opponent(x):
+    return isinstance(x, ExpertOpponent) or (isinstance(x, Head) and x.others is not None)
 
 
 # --- Models ---
 
 class SimulatorModel:
     """The true simple_adversary (the upper bound): each world's state copied into C scratch worlds of the
-    Benchmark's own physics (another would be a subtly wrong model); the others play eps-greedy experts."""
+    Benchmark's own physics (another would be a subtly wrong model); the others play eps-greedy experts,
+    or, given `others` (an opponent Head), that head's actions on the learner's observation."""
 
-    def __init__(self, eps=envs.EPS, seed=0):
-        self.eps = eps
+    def __init__(self, eps=envs.EPS, seed=0, others=None):
+        _check(others is None or _is_opponent(others), "others", "expected None or an opponent head")
+        self.eps, self.others = eps, others
         self.rng = np.random.default_rng([seed, 11])
         self.env = None
 
@@ -224,20 +254,25 @@ class SimulatorModel:
         learner = seqs.reshape(W * C, H)
         total = np.zeros(W * C)
         for t in range(H):
-            adv = envs.adversarial_expert(env.p_pos, self.rng, self.eps)
-            other = envs.cooperative_expert(env.p_pos, 2, 1 - env.goal, self.rng, self.eps)
-            _, rew, _ = env.step_joint(np.stack([adv, learner[:, t], other], 1))
+            if self.others is None:
+                adv = envs.adversarial_expert(env.p_pos, self.rng, self.eps)
+                other = envs.cooperative_expert(env.p_pos, 2, 1 - env.goal, self.rng, self.eps)
+                joint = np.stack([adv, learner[:, t], other], 1)
+            else:
+                o = envs.learner_obs(env.observe_joint())                    # (W*C, 10)
+                joint = _others_from(self.others, o, learner[:, t], env.n_agents)
+            _, rew, _ = env.step_joint(joint)
             total += rew[:, LEARNER_INDEX]
         return total.reshape(W, C)
 
 
-def _others_from(head, obs, learner_action, n_agents):
-    """The joint action (B, K): the learner's as given, the others' the head's most likely on obs (B, 10)
-    (None: every other agent at "none")."""
+def _others_from(opponent, obs, learner_action, n_agents):
+    """The joint action (B, K): the learner's as given, the others' the opponent's (a Head's most likely,
+    or ExpertOpponent's) on obs (B, 10); None: every other agent at "none"."""
     joint = np.zeros((len(learner_action), n_agents), np.int64)
     joint[:, LEARNER_INDEX] = learner_action
-    if head is not None:
-        joint[:, head.others] = head.forward(obs).argmax(-1)
+    if opponent is not None:
+        joint[:, opponent.others] = opponent.act(obs)
     return joint
 
 
@@ -248,8 +283,8 @@ class SMAWMModel:
 
     def __init__(self, model, others="expected", seed=0, reward=None):
         _check(isinstance(model, smawm.SMAWM), "model", f"expected an SMAWM, got {type(model).__name__}")
-        if isinstance(others, Head):
-            _check(others.others is not None, "others", "expected an opponent head (fit_opponent)")
+        if isinstance(others, (Head, ExpertOpponent)):
+            _check(_is_opponent(others), "others", "expected an opponent head (fit_opponent)")
         else:
             _check(others in smawm.OTHERS_MODES, "others",
                    f"expected an opponent Head or one of {smawm.OTHERS_MODES}: {others!r}")
@@ -272,8 +307,8 @@ class SMAWMModel:
         m = self.model
         if isinstance(self.others, str) and self.others != "none":
             return m.transition_learner(s, a, self.others, self.rng)
-        head = self.others if isinstance(self.others, Head) else None
-        return m.transition(s, _others_from(head, o, a, m.cfg.n_agents))
+        opponent = self.others if _is_opponent(self.others) else None
+        return m.transition(s, _others_from(opponent, o, a, m.cfg.n_agents))
 
     def returns(self, context, seqs):
         W, C, H = seqs.shape
@@ -295,7 +330,7 @@ class WMModel:
     def __init__(self, model, others=None):
         _check(isinstance(model, baselines.WorldModel), "model",
                f"expected a baselines.WorldModel, got {type(model).__name__}")
-        _check(others is None or (isinstance(others, Head) and others.others is not None), "others",
+        _check(others is None or _is_opponent(others), "others",
                "expected None or an opponent head (fit_opponent)")
         self.model, self.others = model, others
 

@@ -790,8 +790,8 @@ def planning_table(get):
             md += ["", f"{MODEL_TITLES[m]} (no world model to learn): {_ci(r)} over {r['n_seeds']} seeds."]
     for (m, s), r in get.items():
         if m == "mpc_plan_markov":
-            md += ["", f"{MODEL_TITLES[m]}, width 32 and a 10-step loss on the {s} data with an opponent "
-                   f"head: {_ci(r)} over {r['n_seeds']} seeds."]
+            md += ["", f"{MODEL_TITLES[m]}, width 32, 12 latent units, a 10-step loss on the {s} data, "
+                   f"an opponent head: {_ci(r)} over {r['n_seeds']} seeds."]
     md += ["", "MPC re-plans every step with the study's MPCConfig; the others' actions come from SMAWM's "
            "opponent model (or are held at 'none'; WM has no opponent model); MPC-simulator plans with the "
            "true environment, the upper bound at that horizon. Details: studies/planning_paper/"

@@ -461,17 +461,19 @@ def plan_planning_paper(budget):
 
 
 # --- The planner: a SMAWM built to plan with, and one ablation row per ingredient ---
-# mpc_plan: width 32 and the 10-step open-loop loss, trained on the Random dataset together with the
+# mpc_plan: width 32, 12 latent units per agent slot and the 10-step open-loop loss, trained on the Random
+# dataset together with the
 # "explore" one (the learner follows its goal with eps 0.5, the others act as in the benchmark); the others'
 # actions from an opponent head fitted on the explore data; obs_reward of each decoded step. Each other row
 # changes one ingredient. `study planning` measures the best row, the Markov input, on every seed against
 # MPC-simulator; `study planning_ablation` every row on a few seeds.
 
 PLANNER_DATA_SEED = 3        # the "explore" dataset (the protocol's three settings use 0, 1, 2)
-PLANNER = dict(data=("random", "explore"), width=32, rollout_steps=10, state_input="frame", opponent=True,
-               reward="obs", opponent_hidden=(128, 128))
+PLANNER = dict(data=("random", "explore"), width=32, latent=12, rollout_steps=10, state_input="frame",
+               opponent=True, reward="obs", opponent_hidden=(64, 64))
 PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_markov": dict(state_input="markov"),
-                    "mpc_plan_narrow": dict(width=10), "mpc_plan_k1": dict(rollout_steps=1),
+                    "mpc_plan_narrow": dict(width=10), "mpc_plan_latent5": dict(latent=5),
+                    "mpc_plan_k1": dict(rollout_steps=1),
                     "mpc_plan_no_opponent": dict(opponent=False),
                     "mpc_plan_reward_head": dict(reward="head"),
                     "mpc_plan_random_data": dict(data=("random",)),
@@ -479,7 +481,8 @@ PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_markov": dict(state_input="markov"
 PLANNERS = ("mpc_plan_markov",)      # `study planning`'s planner, on every seed
 PLANNER_TITLES = {"mpc_plan": "MPC-planner, one frame (the base)",
                   "mpc_plan_markov": MODEL_TITLES["mpc_plan_markov"],
-                  "mpc_plan_narrow": "hidden width 10 (not 32)", "mpc_plan_k1": "one-step loss (k = 1)",
+                  "mpc_plan_narrow": "hidden width 10 (not 32)",
+                  "mpc_plan_latent5": "5 latent units per slot (not 12)", "mpc_plan_k1": "one-step loss (k = 1)",
                   "mpc_plan_no_opponent": "others at 'none' (no opponent head)",
                   "mpc_plan_reward_head": "learned reward head (not obs_reward)",
                   "mpc_plan_random_data": "Random data only", "mpc_plan_explore_data": "explore data only"}
@@ -496,7 +499,8 @@ def planner_runs(budget, names, n_seeds):
     for name in names:
         p = dict(PLANNER, **PLANNER_VARIANTS[name])
         w, k = p["width"], p["rollout_steps"]
-        cfg = smawm.SMAWMConfig(hidden=(w, w), gnn_hidden=(w, w), message_dim=w, state_input=p["state_input"])
+        cfg = smawm.SMAWMConfig(latent_dim=p["latent"], hidden=(w, w), gnn_hidden=(w, w), message_dim=w,
+                                state_input=p["state_input"])
         train = dict(epochs=budget["planner_epochs"], rollout_steps=k, batch_size=26 if k > 1 else 256)
         data = [planner_data(setting, budget) for setting in p["data"]]
         for seed in range(n_seeds):
@@ -550,8 +554,12 @@ def execute_planner_run(run, out):
     result["kstep_wm"] = prediction_error(train_wm(c, data, rid)[0].predict, heldout, h)
     result["times"]["world_model"] = time.perf_counter() - t0
     planner = mpc.SMAWMModel(model, others, seed=seed, reward=reward)
-    result["sensitivity"] = mpc.action_sensitivity(planner, seed=seed, physics=c["physics"],
-                                                   **c["sensitivity"])
+    sensitivity = lambda m: mpc.action_sensitivity(m, seed=seed, physics=c["physics"], **c["sensitivity"])
+    result["sensitivity"] = sensitivity(planner)
+    if p["opponent"] and p["reward"] == "obs":          # which half loses the correlation: swap in the truth
+        experts = mpc.SMAWMModel(model, mpc.ExpertOpponent())
+        result["sensitivity_parts"] = {"physics_head": sensitivity(mpc.SimulatorModel(others=others)),
+                                       "model_experts": sensitivity(experts)}
     t1 = time.perf_counter()
     controller = mpc.MPC(planner, mpc.MPCConfig(**{**c["mpc"], "seed": seed}))
     returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed, physics=c["physics"])
@@ -667,7 +675,7 @@ def report_planner(name, results, out):
     title = ("the planner against MPC-simulator" if name == "planning" else
              "the planner's ablation, one ingredient changed per row")
     md, rows = [f"# Study: {title}", ""], []
-    for lines, new_rows in (planning_returns_md(g), planner_md(g)):
+    for lines, new_rows in (planning_returns_md(g), planner_md(g), sensitivity_parts_md(g)):
         md += lines
         rows += new_rows
     md += ["", "## Finding", "", planner_finding(g, np.random.default_rng(0))]
@@ -731,6 +739,35 @@ def planner_md(g):
            "frame and the WM trained on the same data. Train s: SMAWM and its heads, one core. "
            "ms / MPC step: per benchmark step, scaled to 100 worlds."]
     return md, rows
+
+
+SENSITIVITY_PARTS = {"planner": "the planner: learned transition, opponent head",
+                     "physics_head": "exact physics, the opponent head",
+                     "model_experts": "the learned transition, the exact greedy experts"}
+
+
+def sensitivity_parts_md(g):
+    """Where a planner's correlation with the true return is lost: its transition and its opponent head, each
+    swapped for the truth (exact physics; mpc.ExpertOpponent), on the same states and sequences."""
+    md = ["", "## Where the correlation is lost: each half of the planner swapped for the truth", "",
+          *md_head("planner", "seeds", "model", "correlation", "first action", "spread / simulator's")]
+    rows = []
+    for name in PLANNER_VARIANTS:
+        grp = next((v for (m, _), v in g.items() if m == name), [])
+        grp = [r for r in grp if "sensitivity_parts" in r]
+        for part, title in SENSITIVITY_PARTS.items() if grp else ():
+            sens = [r["sensitivity"] if part == "planner" else r["sensitivity_parts"][part] for r in grp]
+            corr = np.array([s["corr"] for s in sens])
+            first = np.nanmean([s["first_agree"] for s in sens])
+            share = np.mean([s["spread_model"] / s["spread_sim"] for s in sens])
+            md.append(md_row(PLANNER_TITLES[name], len(grp), title, ci_text(corr, 2), f"{first:.0%}",
+                             f"{share:.0%}"))
+            rows.append(ci_row(corr, kind="sensitivity", model=name, setting=part, n_seeds=len(grp),
+                               what="correlation"))
+    if not rows:
+        return [], []
+    return md + ["", "The truth is the simulator with greedy experts, as in the planner's table. A half that "
+                 "costs little correlation when swapped for the truth is not what limits the planner."], rows
 
 
 def planner_cells(grp):

@@ -439,6 +439,7 @@ def check_planner_runs(configs, n_seeds, names):
     full = run_all.in_world(studies.STUDY_FULL, "paper")
     base = studies._specs(studies.planner_runs(full, ["mpc_plan"], 1))[0]["config"]      # as planned (JSON)
     assert SMAWMConfig(**base["smawm"]).hidden == (32, 32) and base["train"]["rollout_steps"] == 10
+    assert SMAWMConfig(**base["smawm"]).latent_dim == 12
     assert [d["setting"] for d in base["planner"]["data"]] == ["random", "explore"]
     assert base["planner"]["opponent_data"]["setting"] == "explore" and base["planner"]["reward"] == "obs"
     assert base["eval_episodes"] == 200 and mpc.MPCConfig(**base["mpc"]) == mpc.MPCConfig()
@@ -446,7 +447,8 @@ def check_planner_runs(configs, n_seeds, names):
         c = grp[0]
         changed = {k for k in c["planner"] if c["planner"][k] != base["planner"][k]}
         assert changed == set(studies.PLANNER_VARIANTS[name]), (name, changed)     # one ingredient
-        assert (c["smawm"] == base["smawm"]) == (name not in ("mpc_plan_narrow", "mpc_plan_markov"))
+        assert (c["smawm"] == base["smawm"]) == (name not in ("mpc_plan_narrow", "mpc_plan_markov",
+                                                               "mpc_plan_latent5"))
         assert [g["seed"] for g in grp] == list(range(len(grp)))
 
 
@@ -530,3 +532,30 @@ def test_a_markov_planner_reads_the_benchmark_history():
     short.reset(0)
     short.step(np.zeros(2, np.int64))                                    # the episode ends: a new start
     assert short.history is None
+
+
+def test_expert_opponent_reads_the_experts_off_the_learners_observation():
+    # the experts depend only on relative positions, so o_t alone gives their greedy actions
+    for physics in envs.PHYSICS:
+        bench = envs.Benchmark(num_envs=500, eps=0.0, physics=physics)
+        obs = bench.reset(3)
+        for _ in range(4):
+            obs, _, _, info = bench.step(np.random.default_rng(4).integers(0, 5, 500))
+            p, goal, rng = bench.env.p_pos, bench.env.goal, np.random.default_rng(0)
+            true = np.stack([envs.adversarial_expert(p, rng, 0.0),
+                             envs.cooperative_expert(p, 2, 1 - goal, rng, 0.0)], 1)
+            np.testing.assert_array_equal(mpc.ExpertOpponent().act(obs), true)
+
+
+def test_the_simulator_plays_a_given_opponent_on_its_observation():
+    bench = envs.Benchmark(num_envs=6)
+    bench.reset(1)
+    seqs = np.random.default_rng(2).integers(0, 5, (6, 8, 5))
+    exact = mpc.SimulatorModel(eps=0.0).returns(bench, seqs)
+    np.testing.assert_array_equal(mpc.SimulatorModel(others=mpc.ExpertOpponent()).returns(bench, seqs), exact)
+    opp = mpc.Head(10, "ce", n_groups=2, others=[0, 2], seed=1)               # untrained: other actions
+    assert not np.allclose(mpc.SimulatorModel(others=opp).returns(bench, seqs), exact)
+    planner = mpc.SMAWMModel(SMAWM(seed=0), mpc.ExpertOpponent())
+    assert planner.returns(planner.context(bench.reset(1)), seqs).shape == (6, 8)
+    with pytest.raises(ValueError, match="others"):
+        mpc.SimulatorModel(others="none")

@@ -199,7 +199,7 @@ def test_planning_rows_join_the_main_table(tmp_path):
         cells = next(l for l in section.splitlines() if l.startswith(f"| {run_all.SETTING_TITLES[s]} |")).split(" | ")
         assert [c.split(" [")[0] for c in cells[1:6]] == ["31.0", "41.0", "6.0", "7.0", "9.0"] and cells[6] == "3 |"
     assert "MPC-simulator (no world model to learn): 61.0" in md
-    assert "MPC-planner, Markov input, width 32 and a 10-step loss on the random+explore data" in md
+    assert "MPC-planner, Markov input, width 32, 12 latent units, a 10-step loss on the random+explore data" in md
     rows = list(csv.DictReader(open(tmp_path / "table.csv")))
     assert {(r["model"], r["setting"]) for r in rows if r["model"].startswith("mpc_")} == \
         {(m, s) for m in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS} | \

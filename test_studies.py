@@ -202,6 +202,9 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         assert all(f"| {title} |" in ablation for title in studies.PLANNER_TITLES.values())
     if name == "planning":
         assert "x MPC-simulator's" in md.split("## Finding")[1] and "step-10 MSE" in md
+        parts = md.split("## Where the correlation is lost")[1].split("##")[0]   # each half swapped for the truth
+        assert all(sum(f"| {t} |" in l for l in parts.splitlines()) == 1 for t in studies.SENSITIVITY_PARTS.values())
+        assert sum(r["kind"] == "sensitivity" for r in rows) == len(studies.SENSITIVITY_PARTS)
     if name == "four_agents":       # resumable: a rerun finds every run finished
         capsys.readouterr()
         assert studies.main([name, "--quick", "--out", str(out), "--workers", "1"]) == 0
