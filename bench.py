@@ -264,12 +264,9 @@ def planning_time(model, cfg=mpc.MPCConfig(), n_worlds=100, n_steps=10, seed=0, 
 
 def planner_model():
     """The planning study's planner, untrained: SMAWM at its width and input with the opponent head."""
-    from studies import PLANNER, PLANNER_VARIANTS, PLANNERS
+    from studies import PLANNER, PLANNER_VARIANTS, PLANNERS, planner_config
     p = dict(PLANNER, **PLANNER_VARIANTS[PLANNERS[0]])
-    w = p["width"]
-    cfg = smawm.SMAWMConfig(latent_dim=p["latent"], hidden=(w, w), gnn_hidden=(w, w), message_dim=w,
-                            state_input=p["state_input"])
-    model = smawm.SMAWM(cfg, seed=0)
+    model = smawm.SMAWM(planner_config(p), seed=0)
     opponent = mpc.Head(10, "ce", n_groups=2, hidden=p["opponent_hidden"], others=[0, 2])
     return mpc.SMAWMModel(model, opponent)
 

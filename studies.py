@@ -462,10 +462,9 @@ def plan_planning_paper(budget):
 
 # --- The planner: a SMAWM built to plan with, and one ablation row per ingredient ---
 # mpc_plan: width 32, 12 latent units per agent slot and the 10-step open-loop loss, trained on the Random
-# dataset together with the
-# "explore" one (the learner follows its goal with eps 0.5, the others act as in the benchmark); the others'
-# actions from an opponent head fitted on the explore data; obs_reward of each decoded step. Each other row
-# changes one ingredient. `study planning` measures the best row, the Markov input, on every seed against
+# dataset together with the "explore" one (the learner follows its goal with eps 0.5, the others act as in
+# the benchmark); the others' actions from an opponent head fitted on the explore data; obs_reward of each
+# decoded step. Each other row changes one ingredient. `study planning` measures the best row, the Markov input, on every seed against
 # MPC-simulator; `study planning_ablation` every row on a few seeds.
 
 PLANNER_DATA_SEED = 3        # the "explore" dataset (the protocol's three settings use 0, 1, 2)
@@ -493,14 +492,19 @@ def planner_data(setting, budget):
     return dict(setting=setting, n_episodes=budget["n_episodes"], seed=seed)
 
 
+def planner_config(p):
+    """The SMAWMConfig of a planner row p (PLANNER with one variant's change)."""
+    w = p["width"]
+    return smawm.SMAWMConfig(latent_dim=p["latent"], hidden=(w, w), gnn_hidden=(w, w), message_dim=w,
+                             state_input=p["state_input"])
+
+
 def planner_runs(budget, names, n_seeds):
     mpc_cfg, sensitivity = planning_settings(budget)
     runs = []
     for name in names:
         p = dict(PLANNER, **PLANNER_VARIANTS[name])
-        w, k = p["width"], p["rollout_steps"]
-        cfg = smawm.SMAWMConfig(latent_dim=p["latent"], hidden=(w, w), gnn_hidden=(w, w), message_dim=w,
-                                state_input=p["state_input"])
+        k, cfg = p["rollout_steps"], planner_config(p)
         train = dict(epochs=budget["planner_epochs"], rollout_steps=k, batch_size=26 if k > 1 else 256)
         data = [planner_data(setting, budget) for setting in p["data"]]
         for seed in range(n_seeds):
