@@ -185,11 +185,13 @@ def fit_opponent(data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False)
 
 
 def fit_reward(model, data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False):
-    """A learned reward head on a frame SMAWM's state: s_{t+1} = enc(o_{t+1}) -> the learner's r_t."""
-    _check(model.cfg.state_input == "frame", "model", "the reward head reads one frame's state")
+    """A learned reward head on SMAWM's state s_{t+1} = enc(o_{t+1}) -> the learner's r_t; a "markov" SMAWM
+    reads o_t and a_t as the previous step of x_{t+1}."""
     _check(isinstance(data, dict) and "rewards" in data, "data", "expected a dataset dict with 'rewards'")
-    _, _, obs = smawm.dataset_arrays(data)
-    s = model.encode(obs.reshape(-1, obs.shape[-1])).reshape(*obs.shape[:2], -1)     # (E, T, K*D)
+    obs, actions, next_obs = smawm.dataset_arrays(data)
+    flat = lambda x: x.reshape(-1, x.shape[-1])
+    history = () if model.cfg.state_input == "frame" else (flat(obs), flat(actions))
+    s = model.encode(flat(next_obs), *history).reshape(*next_obs.shape[:2], -1)     # (E, T, K*D)
     head = Head(s.shape[-1], "mse", hidden=hidden, seed=seed)
     head.fit(s, np.asarray(data["rewards"], np.float32)[..., LEARNER_INDEX], train, verbose, "reward")
     return head

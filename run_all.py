@@ -75,9 +75,9 @@ MODEL_TITLES = {"wm": "WM", "wm_z15": "WM-z15", "ae": "AE", "smawm": "SMAWM", "s
                 "scripted_follow_goal_eps0.5": "scripted: follow(goal), eps 0.5",
                 "mpc_sim": "MPC-simulator", "mpc_smawm": "MPC-SMAWM (opponent model)",
                 "mpc_smawm_none": "MPC-SMAWM, others 'none'", "mpc_wm": "MPC-WM, others 'none'",
-                "mpc_plan_markov": "MPC-planner, Markov input"}
+                "mpc_plan": "MPC-planner"}
 # the planning studies' MPC runs that join the main table, by study
-PLANNING_STUDIES = {"planning": ("mpc_sim", "mpc_plan_markov"), "planning_paper": PLANNING_MODELS}
+PLANNING_STUDIES = {"planning": ("mpc_sim", "mpc_plan"), "planning_paper": PLANNING_MODELS}
 COLORS = {"wm": "tab:orange", "wm_z15": "tab:red", "ae": "tab:green", "smawm": "tab:blue",
           "smawm_1850": "tab:cyan", "smawm_2110": "tab:purple", "ppo_raw": "tab:gray"}
 MAX_EXACT = 200_000    # enumerate every split / sign pattern up to this many (C(20, 10) = 184,756)
@@ -789,9 +789,10 @@ def planning_table(get):
             r = get[(m, "-")]
             md += ["", f"{MODEL_TITLES[m]} (no world model to learn): {_ci(r)} over {r['n_seeds']} seeds."]
     for (m, s), r in get.items():
-        if m == "mpc_plan_markov":
-            md += ["", f"{MODEL_TITLES[m]}, width 32, 12 latent units, a 10-step loss on the {s} data, "
-                   f"an opponent head: {_ci(r)} over {r['n_seeds']} seeds."]
+        if m == "mpc_plan":
+            md += ["", f"{MODEL_TITLES[m]}, the Markov input with one-hot actions, width 32, 12 latent "
+                   f"units, a 10-step loss on the {s} data, an opponent head: {_ci(r)} over "
+                   f"{r['n_seeds']} seeds."]
     md += ["", "MPC re-plans every step with the study's MPCConfig; the others' actions come from SMAWM's "
            "opponent model (or are held at 'none'; WM has no opponent model); MPC-simulator plans with the "
            "true environment, the upper bound at that horizon. Details: studies/planning_paper/"

@@ -461,27 +461,31 @@ def plan_planning_paper(budget):
 
 
 # --- The planner: a SMAWM built to plan with, and one ablation row per ingredient ---
-# mpc_plan: width 32, 12 latent units per agent slot and the 10-step open-loop loss, trained on the Random
-# dataset together with the "explore" one (the learner follows its goal with eps 0.5, the others act as in
-# the benchmark); the others' actions from an opponent head fitted on the explore data; obs_reward of each
-# decoded step. Each other row changes one ingredient. `study planning` measures the best row, the Markov input, on every seed against
-# MPC-simulator; `study planning_ablation` every row on a few seeds.
+# mpc_plan: the Markov input x_t = [o_t, o_t - o_{t-1}, a_{t-1}] with one-hot actions, width 32, 12 latent
+# units per agent slot and the 10-step open-loop loss, trained on the Random dataset together with the
+# "explore" one (the learner follows its goal with eps 0.5, the others act as in the benchmark); the others'
+# actions from an opponent head fitted on the explore data; obs_reward of each decoded step. Each other row
+# changes one ingredient. `study planning` measures the planner on every seed against MPC-simulator;
+# `study planning_ablation` every row on a few seeds.
 
 PLANNER_DATA_SEED = 3        # the "explore" dataset (the protocol's three settings use 0, 1, 2)
-PLANNER = dict(data=("random", "explore"), width=32, latent=12, rollout_steps=10, state_input="frame",
-               opponent=True, reward="obs", opponent_hidden=(64, 64))
-PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_markov": dict(state_input="markov"),
+PLANNER = dict(data=("random", "explore"), width=32, latent=12, rollout_steps=10, state_input="markov",
+               actions="onehot", opponent=True, reward="obs", opponent_hidden=(64, 64))
+PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_frame": dict(state_input="frame"),
+                    "mpc_plan_index": dict(actions="index"),
                     "mpc_plan_narrow": dict(width=10), "mpc_plan_latent5": dict(latent=5),
                     "mpc_plan_k1": dict(rollout_steps=1),
                     "mpc_plan_no_opponent": dict(opponent=False),
                     "mpc_plan_reward_head": dict(reward="head"),
                     "mpc_plan_random_data": dict(data=("random",)),
                     "mpc_plan_explore_data": dict(data=("explore",))}
-PLANNERS = ("mpc_plan_markov",)      # `study planning`'s planner, on every seed
-PLANNER_TITLES = {"mpc_plan": "MPC-planner, one frame (the base)",
-                  "mpc_plan_markov": MODEL_TITLES["mpc_plan_markov"],
+PLANNERS = ("mpc_plan",)      # `study planning`'s planner, on every seed
+PLANNER_TITLES = {"mpc_plan": MODEL_TITLES["mpc_plan"] + " (the base)",
+                  "mpc_plan_frame": "one frame o_t (not the Markov input)",
+                  "mpc_plan_index": "each action as one index number (not one-hot)",
                   "mpc_plan_narrow": "hidden width 10 (not 32)",
-                  "mpc_plan_latent5": "5 latent units per slot (not 12)", "mpc_plan_k1": "one-step loss (k = 1)",
+                  "mpc_plan_latent5": "5 latent units per slot (not 12)",
+                  "mpc_plan_k1": "one-step loss (k = 1)",
                   "mpc_plan_no_opponent": "others at 'none' (no opponent head)",
                   "mpc_plan_reward_head": "learned reward head (not obs_reward)",
                   "mpc_plan_random_data": "Random data only", "mpc_plan_explore_data": "explore data only"}
@@ -496,7 +500,7 @@ def planner_config(p):
     """The SMAWMConfig of a planner row p (PLANNER with one variant's change)."""
     w = p["width"]
     return smawm.SMAWMConfig(latent_dim=p["latent"], hidden=(w, w), gnn_hidden=(w, w), message_dim=w,
-                             state_input=p["state_input"])
+                             state_input=p["state_input"], action_encoding=p["actions"])
 
 
 def planner_runs(budget, names, n_seeds):
@@ -888,7 +892,7 @@ def planner_finding(g, rng):
     if not runs or ("mpc_sim", "-") not in g:
         return ""
     sim = seed_means(g[("mpc_sim", "-")])
-    shown = [m for m in PLANNER_VARIANTS if m in runs and (m in PLANNERS or m == "mpc_plan")]
+    shown = [m for m in PLANNERS if m in runs]
     text = "; ".join(f"{PLANNER_TITLES[m]} scores {seed_means(runs[m]).mean():.1f} on {len(runs[m])} seeds, "
                      f"{seed_means(runs[m]).mean() / sim.mean():.2f} x MPC-simulator's {sim.mean():.1f}, "
                      f"a paired difference of {paired_text(seed_means(runs[m]) - sim[:len(runs[m])], rng)}"

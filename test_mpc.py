@@ -439,7 +439,8 @@ def check_planner_runs(configs, n_seeds, names):
     full = run_all.in_world(studies.STUDY_FULL, "paper")
     base = studies._specs(studies.planner_runs(full, ["mpc_plan"], 1))[0]["config"]      # as planned (JSON)
     assert SMAWMConfig(**base["smawm"]).hidden == (32, 32) and base["train"]["rollout_steps"] == 10
-    assert SMAWMConfig(**base["smawm"]).latent_dim == 12
+    cfg = SMAWMConfig(**base["smawm"])
+    assert (cfg.latent_dim, cfg.state_input, cfg.action_encoding) == (12, "markov", "onehot")
     assert [d["setting"] for d in base["planner"]["data"]] == ["random", "explore"]
     assert base["planner"]["opponent_data"]["setting"] == "explore" and base["planner"]["reward"] == "obs"
     assert base["eval_episodes"] == 200 and mpc.MPCConfig(**base["mpc"]) == mpc.MPCConfig()
@@ -447,8 +448,8 @@ def check_planner_runs(configs, n_seeds, names):
         c = grp[0]
         changed = {k for k in c["planner"] if c["planner"][k] != base["planner"][k]}
         assert changed == set(studies.PLANNER_VARIANTS[name]), (name, changed)     # one ingredient
-        assert (c["smawm"] == base["smawm"]) == (name not in ("mpc_plan_narrow", "mpc_plan_markov",
-                                                               "mpc_plan_latent5"))
+        assert (c["smawm"] == base["smawm"]) == (name not in ("mpc_plan_narrow", "mpc_plan_frame",
+                                                               "mpc_plan_index", "mpc_plan_latent5"))
         assert [g["seed"] for g in grp] == list(range(len(grp)))
 
 
@@ -489,6 +490,22 @@ def test_fit_opponent_imitates_the_experts_and_fit_reward_learns_the_reward():
         mpc.fit_opponent({"obs": data["obs"]})
     with pytest.raises(ValueError, match="loss"):
         mpc.Head(3, "l1")
+
+
+def test_fit_reward_reads_a_markov_models_next_state(monkeypatch):
+    # s_{t+1} = enc(x_{t+1}), x_{t+1} = [o_{t+1}, o_{t+1} - o_t, a_t], the same x_t markov_inputs builds
+    data = envs.make_dataset("explore", 6, 20, seed=3)
+    model = SMAWM(SMAWMConfig(state_input="markov", action_encoding="onehot"), seed=0)
+    seen = {}
+    monkeypatch.setattr(mpc.Head, "fit", lambda self, x, y, *args: seen.update(x=x, y=y))
+    mpc.fit_reward(model, data)
+    obs, actions, next_obs = smawm.dataset_arrays(data)
+    frames = np.concatenate([obs, next_obs[:, -1:]], axis=1)                      # o_0 .. o_T
+    x = smawm.markov_inputs(frames, np.concatenate([actions, actions[:, -1:]], axis=1), model.cfg,
+                            np.float32)[:, 1:]                                     # x_1 .. x_T
+    s = model.enc.forward(model.P, x.reshape(-1, x.shape[-1]).T)[0].T
+    np.testing.assert_allclose(seen["x"].reshape(-1, s.shape[1]), s, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(seen["y"], data["rewards"][..., 1])
 
 
 def test_planners_use_the_opponent_head_and_the_reward_head():

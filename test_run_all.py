@@ -184,7 +184,7 @@ def test_planning_rows_join_the_main_table(tmp_path):
                                                               ("mpc_wm", 8.0))
              for s in run_all.SETTINGS for k in range(3)]
     planner = [fake_result("mpc_sim", "-", k, 60.0 + k) for k in range(3)] + \
-        [fake_result("mpc_plan_markov", "random+explore", k, 50.0 + k) for k in range(3)]
+        [fake_result("mpc_plan", "random+explore", k, 50.0 + k) for k in range(3)]
     stray = [fake_result("mpc_sim", "-", k, 0.0) for k in range(3)]     # the paper study's own simulator runs
     for study, runs in (("planning_paper", paper + stray), ("planning", planner)):    # beside the sweep's
         for r in runs:
@@ -199,11 +199,12 @@ def test_planning_rows_join_the_main_table(tmp_path):
         cells = next(l for l in section.splitlines() if l.startswith(f"| {run_all.SETTING_TITLES[s]} |")).split(" | ")
         assert [c.split(" [")[0] for c in cells[1:6]] == ["31.0", "41.0", "6.0", "7.0", "9.0"] and cells[6] == "3 |"
     assert "MPC-simulator (no world model to learn): 61.0" in md
-    assert "MPC-planner, Markov input, width 32, 12 latent units, a 10-step loss on the random+explore data" in md
+    assert ("MPC-planner, the Markov input with one-hot actions, width 32, 12 latent "
+            "units, a 10-step loss on the random+explore data") in md
     rows = list(csv.DictReader(open(tmp_path / "table.csv")))
     assert {(r["model"], r["setting"]) for r in rows if r["model"].startswith("mpc_")} == \
         {(m, s) for m in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS} | \
-        {("mpc_sim", "-"), ("mpc_plan_markov", "random+explore")}
+        {("mpc_sim", "-"), ("mpc_plan", "random+explore")}
 
 
 # ---------------------------------------------------------------- the results folder
