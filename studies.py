@@ -480,7 +480,7 @@ PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_frame": dict(state_input="frame"),
                     "mpc_plan_random_data": dict(data=("random",)),
                     "mpc_plan_explore_data": dict(data=("explore",))}
 PLANNERS = ("mpc_plan",)      # `study planning`'s planner, on every seed
-PLANNER_TITLES = {"mpc_plan": MODEL_TITLES["mpc_plan"] + " (the base)",
+PLANNER_TITLES = {"mpc_plan": MODEL_TITLES["mpc_plan"],
                   "mpc_plan_frame": "one frame o_t (not the Markov input)",
                   "mpc_plan_index": "each action as one index number (not one-hot)",
                   "mpc_plan_narrow": "hidden width 10 (not 32)",
@@ -531,7 +531,7 @@ def plan_planning(budget):
 
 
 def plan_planning_ablation(budget):
-    """Every ingredient's row, each changing one from the base, on a few seeds."""
+    """Every ingredient's row, each changing one from the planner's, on a few seeds."""
     runs = simulator_runs(budget, planning_settings(budget)[0], budget["ablation_seeds"])
     return _specs(runs + planner_runs(budget, PLANNER_VARIANTS, budget["ablation_seeds"]))
 
@@ -886,7 +886,7 @@ def paired_text(d, rng):
 
 
 def planner_finding(g, rng):
-    """Each planner row against MPC-simulator, and the ablation row that loses most against the base (both
+    """The planner against MPC-simulator, and the ablation row that loses most against the planner (both
     paired on seeds)."""
     runs = {m: v for (m, _), v in g.items() if m in PLANNER_VARIANTS}
     if not runs or ("mpc_sim", "-") not in g:
@@ -902,7 +902,7 @@ def planner_finding(g, rng):
     if drops:
         worst = max(drops, key=lambda m: drops[m].mean())
         d = drops[worst]
-        text += (f"; against the base, the costliest change is '{PLANNER_TITLES[worst]}': "
+        text += (f"; against the planner, the costliest change is '{PLANNER_TITLES[worst]}': "
                  f"{paired_text(-d, rng)} on {len(d)} paired seeds")
     return text + "."
 
