@@ -229,15 +229,34 @@ def _is_opponent(x):
 
 
 # --- Models ---
+# Each model steps B worlds: start(...) -> (state, the learner's obs (B, 10)) and step(state, learner
+# action (B,)) -> (state, obs, joint action (B, K), reward (B,)). MPC sums the rewards of candidate
+# sequences (rollout_returns); dream.Dream steps the same models as an environment.
+
+def repeat_rows(arrays, C):
+    """Each of W worlds' rows repeated for its C candidates: arrays (W, ...) -> (W*C, ...)"""
+    return tuple(np.repeat(x, C, 0) for x in arrays)
+
+
+def rollout_returns(model, state, seqs):
+    """seqs (W, C, H) -> the summed rewards (W, C); state: the model's state of the W*C rollouts."""
+    W, C, H = seqs.shape
+    learner = seqs.reshape(W * C, H)
+    total = np.zeros(W * C)
+    for t in range(H):
+        state, _, _, reward = model.step(state, learner[:, t])
+        total += reward
+    return total.reshape(W, C)
+
 
 class SimulatorModel:
-    """The true simple_adversary (the upper bound): each world's state copied into C scratch worlds of the
+    """The true simple_adversary (the upper bound): each world's state copied into scratch worlds of the
     Benchmark's own physics (another would be a subtly wrong model); the others play eps-greedy experts,
     or, given `others` (an opponent Head), that head's actions on the learner's observation."""
 
-    def __init__(self, eps=envs.EPS, seed=0, others=None):
+    def __init__(self, eps=envs.EPS, seed=0, others=None, physics=envs.DEFAULT_PHYSICS):
         _check(others is None or _is_opponent(others), "others", "expected None or an opponent head")
-        self.eps, self.others = eps, others
+        self.eps, self.others, self.physics = eps, others, envs.check_physics(physics)
         self.rng = np.random.default_rng([seed, 11])
         self.env = None
 
@@ -247,25 +266,30 @@ class SimulatorModel:
         return bench
 
     def returns(self, bench, seqs):
-        W, C, H = seqs.shape
-        if (self.env is None or self.env.num_envs != W * C or self.env.max_steps < H
-                or self.env.physics != bench.physics):
-            self.env = envs.make("simple_adversary", num_envs=W * C, max_steps=H, physics=bench.physics)
-        env, src = self.env, bench.env
-        env.set_state(np.repeat(src.p_pos, C, 0), np.repeat(src.p_vel, C, 0), np.repeat(src.goal, C))
-        learner = seqs.reshape(W * C, H)
-        total = np.zeros(W * C)
-        for t in range(H):
-            if self.others is None:
-                adv = envs.adversarial_expert(env.p_pos, self.rng, self.eps)
-                other = envs.cooperative_expert(env.p_pos, 2, 1 - env.goal, self.rng, self.eps)
-                joint = np.stack([adv, learner[:, t], other], 1)
-            else:
-                o = envs.learner_obs(env.observe_joint())                    # (W*C, 10)
-                joint = _others_from(self.others, o, learner[:, t], env.n_agents)
-            _, rew, _ = env.step_joint(joint)
-            total += rew[:, LEARNER_INDEX]
-        return total.reshape(W, C)
+        src = bench.env
+        rows = repeat_rows((src.p_pos, src.p_vel, src.goal), seqs.shape[1])
+        return rollout_returns(self, self.start(*rows, physics=bench.physics)[0], seqs)
+
+    def start(self, p_pos, p_vel, goal, physics=None):
+        """World states p_pos, p_vel (B, E, 2), goal (B,) of `physics` (default the model's) -> (state,
+        obs (B, 10))"""
+        physics = physics or self.physics
+        if self.env is None or self.env.num_envs != len(goal) or self.env.physics != physics:
+            self.env = envs.make("simple_adversary", num_envs=len(goal), max_steps=2 ** 62, physics=physics)
+        self.env.set_state(p_pos, p_vel, goal)
+        return (self.env,), envs.learner_obs(self.env.observe_joint())
+
+    def step(self, state, learner_action):
+        env = state[0]
+        if self.others is None:
+            adv = envs.adversarial_expert(env.p_pos, self.rng, self.eps)
+            other = envs.cooperative_expert(env.p_pos, 2, 1 - env.goal, self.rng, self.eps)
+            joint = np.stack([adv, learner_action, other], 1)
+        else:
+            obs = envs.learner_obs(env.observe_joint())
+            joint = _others_from(self.others, obs, learner_action, env.n_agents)
+        obs, rew, _ = env.step_joint(joint)
+        return state, envs.learner_obs(obs), joint, rew[:, LEARNER_INDEX]
 
 
 def _others_from(opponent, obs, learner_action, n_agents):
@@ -279,9 +303,9 @@ def _others_from(opponent, obs, learner_action, n_agents):
 
 
 class SMAWMModel:
-    """A trained SMAWM: s = enc(o_t), H latent steps with the candidate; the others' actions from an
-    opponent head (fit_opponent) on each decoded step, from an SMAWMOpponent's own head ("expected",
-    "sample") or "none"; the reward obs_reward of each decoded step, or a reward head (fit_reward) on s."""
+    """A trained SMAWM: s = enc(o_t), then latent steps; the others' actions from an opponent head
+    (fit_opponent) on each decoded step, from an SMAWMOpponent's own head ("expected", "sample"; the joint
+    action is then None) or "none"; the reward obs_reward of each decoded step, or a reward head on s."""
 
     def __init__(self, model, others="expected", seed=0, reward=None):
         _check(isinstance(model, smawm.SMAWM), "model", f"expected an SMAWM, got {type(model).__name__}")
@@ -300,34 +324,35 @@ class SMAWMModel:
     def context(self, obs, bench=None):
         """-> (s (W, K*D), obs (W, 10)); a "markov" SMAWM also reads the Benchmark's last step."""
         if self.model.cfg.state_input == "frame":
-            return self.model.encode(obs), obs
+            return self.start(obs)[0]
         _check(isinstance(bench, envs.Benchmark), "bench",
                "a 'markov' SMAWM reads the envs.Benchmark's history")
-        return self.model.encode(obs, *(bench.history or (None, None))), obs
-
-    def _step(self, s, a, o):
-        m = self.model
-        if isinstance(self.others, str) and self.others != "none":
-            return m.transition_learner(s, a, self.others, self.rng)
-        opponent = self.others if _is_opponent(self.others) else None
-        return m.transition(s, _others_from(opponent, o, a, m.cfg.n_agents))
+        return self.start(obs, *(bench.history or (None, None)))[0]
 
     def returns(self, context, seqs):
-        W, C, H = seqs.shape
-        s, o = (np.repeat(x, C, 0) for x in context)                     # (W*C, K*D), (W*C, 10)
-        learner = seqs.reshape(W * C, H)
-        total = np.zeros(W * C)
-        for t in range(H):
-            s = self._step(s, learner[:, t], o)
-            o = self.model.decode(s)
-            total += obs_reward(o.astype(np.float64)) if self.reward is None else self.reward.forward(s)
-        return total.reshape(W, C)
+        return rollout_returns(self, repeat_rows(context, seqs.shape[1]), seqs)
+
+    def start(self, obs, prev_obs=None, prev_actions=None):
+        """obs o_t (B, 10); a "markov" SMAWM also reads o_{t-1} and joint a_{t-1} (None: a first step)."""
+        history = () if self.model.cfg.state_input == "frame" else (prev_obs, prev_actions)
+        return (self.model.encode(obs, *history), obs), obs
+
+    def step(self, state, learner_action):
+        (s, o), m = state, self.model
+        if isinstance(self.others, str) and self.others != "none":
+            s, joint = m.transition_learner(s, learner_action, self.others, self.rng), None
+        else:
+            opponent = self.others if _is_opponent(self.others) else None
+            joint = _others_from(opponent, o, learner_action, m.cfg.n_agents)
+            s = m.transition(s, joint)
+        o = m.decode(s)
+        reward = obs_reward(o.astype(np.float64)) if self.reward is None else self.reward.forward(s)
+        return (s, o), o, joint, reward
 
 
 class WMModel:
-    """The WM baseline: z = mu(o_t), h = c = 0 (as WorldModel.predict), H LSTM steps with the candidate and
-    the others from an opponent head on each decoded step (None: "none"); obs_reward of each decoded
-    mixture mean, summed."""
+    """The WM baseline: z = mu(o_t), h = c = 0 (as WorldModel.predict), LSTM steps with the others from an
+    opponent head on each decoded step (None: "none"); obs_reward of each decoded mixture mean."""
 
     def __init__(self, model, others=None):
         _check(isinstance(model, baselines.WorldModel), "model",
@@ -337,22 +362,24 @@ class WMModel:
         self.model, self.others = model, others
 
     def context(self, obs, bench=None):
-        return self.model.encode(obs), obs                               # (W, L), (W, 10)
+        return self.start(obs)[0]
 
     def returns(self, context, seqs):
-        W, C, H = seqs.shape
-        mdrnn = self.model.mdrnn
-        z, o = (np.repeat(x, C, 0) for x in context)                     # (W*C, L), (W*C, 10)
-        h = np.zeros((W * C, mdrnn.cfg.hidden), z.dtype)
-        c = np.zeros_like(h)
-        learner = seqs.reshape(W * C, H)
-        total = np.zeros(W * C)
-        for t in range(H):
-            h, c = mdrnn.step(z, _others_from(self.others, o, learner[:, t], mdrnn.cfg.n_agents), h, c)
-            z = mdrnn.predict_mean(h, z)
-            o = self.model.vae.decode(z)
-            total += obs_reward(o.astype(np.float64))
-        return total.reshape(W, C)
+        return rollout_returns(self, repeat_rows(context, seqs.shape[1]), seqs)
+
+    def start(self, obs, prev_obs=None, prev_actions=None):
+        """obs (B, 10) -> ((z, h, c, obs), obs); the WM reads no history (h = c = 0)."""
+        z = self.model.encode(obs)
+        h = np.zeros((len(z), self.model.mdrnn.cfg.hidden), z.dtype)
+        return (z, h, np.zeros_like(h), obs), obs
+
+    def step(self, state, learner_action):
+        (z, h, c, o), mdrnn = state, self.model.mdrnn
+        joint = _others_from(self.others, o, learner_action, mdrnn.cfg.n_agents)
+        h, c = mdrnn.step(z, joint, h, c)
+        z = mdrnn.predict_mean(h, z)
+        o = self.model.vae.decode(z)
+        return (z, h, c, o), o, joint, obs_reward(o.astype(np.float64))
 
 
 # --- Why a model plans well or badly: a planner can only choose among sequences its model tells apart

@@ -330,13 +330,17 @@ class Rollout:
                 "value": flat(self.value), "adv": flat(adv), "ret": flat(ret)}
 
 
-def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo", curve_path=None):
-    """Train a fresh actor-critic on the features `extractor` makes of env (cfg.num_envs worlds).
-    `seed` resets env and drives the init, the action sampling and the minibatch shuffling.
+def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo", curve_path=None, policy=None,
+          on_update=None):
+    """Train a fresh actor-critic (or go on training `policy`, as the Dyna loop does) on the features
+    `extractor` makes of env (cfg.num_envs worlds). `seed` resets env and drives the init, the action
+    sampling and the minibatch shuffling. on_update(net, row): called after every update.
     -> (policy: ActorCritic, history: per-update columns, run, seed, config); curve_path: save_curve too."""
     _check(isinstance(cfg, PPOConfig), "cfg", f"expected a PPOConfig, got {type(cfg).__name__}")
+    _check(policy is None or (isinstance(policy, ActorCritic) and policy.obs_dim == extractor.dim), "policy",
+           f"expected None or an ActorCritic on {extractor.dim} features, got {policy!r}")
     rng = np.random.default_rng(seed)
-    net = ActorCritic(extractor.dim, cfg.hidden, cfg.n_actions, rng=rng)
+    net = ActorCritic(extractor.dim, cfg.hidden, cfg.n_actions, rng=rng) if policy is None else policy
     opt = Adam(net.P, lr=cfg.lr, eps=cfg.adam_eps)
     roll = Rollout(env, extractor, net, cfg, seed, rng)
     cols = ("env_steps", "mean_return", "episodes", "approx_kl", "clipfrac", "entropy",
@@ -370,6 +374,8 @@ def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo",
                **{key: val / (cfg.epochs * cfg.minibatches) for key, val in sums.items()}}
         for k in cols:
             history[k].append(row[k])
+        if on_update is not None:
+            on_update(net, row)
         if verbose and (u % max(1, n_up // 20) == 0 or u == n_up - 1):
             eta = row["time"] / (u + 1) * (n_up - u - 1)
             print(f"[{run_name}] update {u + 1}/{n_up} steps {row['env_steps']:,} "

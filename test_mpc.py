@@ -372,7 +372,11 @@ def test_smawm_model_shapes_and_bad_input():
     s = opp.encode(obs)
     joint = np.zeros((3, 3), np.int64)
     joint[:, 1] = seqs[:, 0, 0]
-    np.testing.assert_allclose(a._step(s, seqs[:, 0, 0], obs), opp.transition(s, joint), rtol=1e-6)
+    (s1, o1), obs1, joint1, reward = a.step(a.start(obs)[0], seqs[:, 0, 0])
+    np.testing.assert_allclose(s1, opp.transition(s, joint), rtol=1e-6)
+    np.testing.assert_array_equal(joint1, joint)
+    np.testing.assert_allclose(obs1, opp.decode(s1), rtol=1e-6)
+    np.testing.assert_allclose(reward, mpc.obs_reward(obs1.astype(np.float64)))
     with pytest.raises(ValueError, match="SMAWMOpponent"):
         mpc.SMAWMModel(plain, "expected")
     with pytest.raises(ValueError, match="others"):
@@ -518,7 +522,7 @@ def test_planners_use_the_opponent_head_and_the_reward_head():
     a = np.array([1, 2, 3])
     joint = np.stack([opp.forward(obs).argmax(-1)[:, 0], a, opp.forward(obs).argmax(-1)[:, 1]], 1)
     s1 = model.transition(s, joint)
-    np.testing.assert_allclose(planner._step(s, a, o), s1, rtol=1e-6)
+    np.testing.assert_allclose(planner.step((s, o), a)[0][0], s1, rtol=1e-6)
     seqs = a[:, None, None]                                              # (3, 1, 1): one step
     np.testing.assert_allclose(planner.returns((s, o), seqs)[:, 0], reward.forward(s1), rtol=1e-5)
     wm = bl.WorldModel(bl.VAE(bl.VAEConfig(), bl.init_vae(bl.VAEConfig(), np.random.default_rng(0))),
