@@ -113,8 +113,7 @@ def concat(datasets):
 
 # --- The Dyna loop ---
 
-DREAM_PPO = ppo.PPOConfig(num_envs=256, rollout_len=30, total_steps=100_000, epochs=3, minibatches=4)
-GAP_SEED_BASE = 2_000_000     # each iteration's held-out gap episodes: never collected, never the final ones
+DREAM_PPO = ppo.PPOConfig(num_envs=256, rollout_len=30, total_steps=50_000)
 COLLECT_SEED_BASE = 500_000   # iteration i of seed s collects the episodes reset(500_000 + 1000 s + i)
 
 
@@ -128,13 +127,13 @@ class DynaConfig:
     model: str = "smawm"                # "smawm" or "wm"
     real_steps: int = 50_000
     first_episodes: int = 100
-    episodes: int = 50
+    episodes: int = 100
     explore_eps: float = 0.1            # uniform actions mixed into the collecting policy
     horizon: int = 15
-    dream_steps: int = 100_000
+    dream_steps: int = 50_000
     reward: str = "obs"                 # "obs": obs_reward of the decoded step; "head": a learned reward
-    first_epochs: int = 30
-    epochs: int = 6
+    first_epochs: int = 15
+    epochs: int = 3
     head_epochs: int = 10
     gap_episodes: int = 100
     ppo_cfg: ppo.PPOConfig = DREAM_PPO
@@ -195,12 +194,11 @@ def dream_model(model, data, cfg, seed):
 def real_and_imagined(policy, stepper, n, seed, physics):
     """The policy's mean return in n held-out real episodes and in the model from their first observations,
     the same length: the gap shows a policy that exploits the model's errors."""
-    fx = ppo.RawFeatures(OBS_DIM)
-    real = ppo.evaluate(policy, lambda B: envs.Benchmark(B, physics=physics), fx, n, seed)["mean"]
     first = envs.Benchmark(n, physics=physics).reset(seed)
     starts = {"obs": first, "prev_obs": first, "prev_actions": np.zeros((n, 3), np.int64)}
     world = Dream(stepper, starts, n, horizon=envs.BENCH_STEPS, shuffle=False)
-    return real, ppo.evaluate(policy, world, fx, n, seed)["mean"]
+    imagined = ppo.evaluate(policy, world, ppo.RawFeatures(OBS_DIM), n, seed)["mean"]
+    return ppo.held_out_return(policy, n, seed, physics), imagined
 
 
 HISTORY_COLS = ("real_steps", "collected_return", "val_loss", "real_return", "imagined_return",
@@ -231,7 +229,8 @@ def train(cfg=DynaConfig(), models=Models(), seed=0, physics=envs.DEFAULT_PHYSIC
         agent = replace(cfg.ppo_cfg, total_steps=cfg.dream_steps)
         policy, _ = ppo.train(world, ppo.RawFeatures(OBS_DIM), agent, 1000 * seed + it, False, policy=policy)
         t_dream = time.perf_counter() - t
-        real, imagined = real_and_imagined(policy, stepper, cfg.gap_episodes, GAP_SEED_BASE + seed, physics)
+        gap_seed = ppo.CURVE_SEED_BASE + seed
+        real, imagined = real_and_imagined(policy, stepper, cfg.gap_episodes, gap_seed, physics)
         row = dict(real_steps=counter["real_steps"], collected_return=returns.mean(), val_loss=val_loss,
                    real_return=real, imagined_return=imagined, time_collect=t_collect, time_model=t_model,
                    time_dream=t_dream, time=time.perf_counter() - t0)

@@ -185,15 +185,16 @@ def fit_opponent(data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False)
 
 
 def fit_reward(model, data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False):
-    """A learned reward head on SMAWM's state s_{t+1} = enc(o_{t+1}) -> the learner's r_t; a "markov" SMAWM
-    reads o_t and a_t as the previous step of x_{t+1}."""
+    """A learned reward head on SMAWM's state s_{t+1} = enc(o_{t+1}) -> the learner's r_t (data["rewards"]:
+    every agent's, or the learner's alone); a "markov" SMAWM reads o_t and a_t as x_{t+1}'s previous step."""
     _check(isinstance(data, dict) and "rewards" in data, "data", "expected a dataset dict with 'rewards'")
     obs, actions, next_obs = smawm.dataset_arrays(data)
     flat = lambda x: x.reshape(-1, x.shape[-1])
     history = () if model.cfg.state_input == "frame" else (flat(obs), flat(actions))
     s = model.encode(flat(next_obs), *history).reshape(*next_obs.shape[:2], -1)     # (E, T, K*D)
     head = Head(s.shape[-1], "mse", hidden=hidden, seed=seed)
-    head.fit(s, np.asarray(data["rewards"], np.float32)[..., LEARNER_INDEX], train, verbose, "reward")
+    r = np.asarray(data["rewards"], np.float32)                         # every agent's (E, T, K), or (E, T)
+    head.fit(s, r[..., LEARNER_INDEX] if r.ndim == 3 else r, train, verbose, "reward")
     return head
 
 

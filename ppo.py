@@ -33,6 +33,7 @@ HIDDEN_GAIN = math.sqrt(2.0)
 ADV_EPS = 1e-8             # advantage normalization: std + ADV_EPS
 CI_Z = 1.96                # normal 95% confidence interval of a mean
 EVAL_SEED_BASE = 1_000_000  # held-out evaluation episodes of training seed s: reset(EVAL_SEED_BASE + s)
+CURVE_SEED_BASE = 2_000_000  # held-out episodes of a learning curve of seed s: never trained on, nor final
 
 
 def _check(ok, arg, msg):
@@ -416,6 +417,13 @@ def evaluate(policy, env, extractor, n_episodes=200, seed=12345, deterministic=T
     return {"mean": float(returns.mean()),
             "ci95": float(CI_Z * returns.std(ddof=1) / np.sqrt(n_episodes)),
             "returns": returns}
+
+
+def held_out_return(policy, n_episodes, seed, physics):
+    """The mean return of a policy on raw observations in n_episodes benchmark episodes reset(seed)."""
+    import envs
+    bench = lambda num_envs: envs.Benchmark(num_envs, physics=physics)
+    return evaluate(policy, bench, RawFeatures(envs.Benchmark.obs_dim), n_episodes, seed)["mean"]
 
 
 # --- Learning curve ---

@@ -56,7 +56,7 @@ SETTING_TITLES = {"random": "Random Actions", "spurious": "Spurious Correlations
 PAPER_TABLE1 = {"random": (31.529, 48.504), "spurious": (30.963, 45.128), "expert": (18.717, 20.699)}
 DATA_SEEDS = {"random": 0, "spurious": 1, "expert": 2}   # one fixed dataset per setting
 HELDOUT_SEED = 99          # the held-out expert episodes of the prediction error
-EVAL_SEED_BASE = 1_000_000  # evaluation episodes of seed s: EVAL_SEED_BASE + s, never trained on
+EVAL_SEED_BASE = ppo.EVAL_SEED_BASE  # evaluation episodes of seed s: EVAL_SEED_BASE + s, never trained on
 SCRIPTED = {"random": 0.0, "still": 0.0, "follow_goal": 0.0, "follow_goal_eps0.5": 0.5}
 SMAWM_VARIANTS = {"smawm": smawm.PAPER_CONFIGS[1590], "smawm_1850": smawm.PAPER_CONFIGS[1850],
                   "smawm_2110": smawm.PAPER_CONFIGS[2110]}        # the parameter-count study
@@ -266,7 +266,9 @@ def execute_run(run, out):
     t1 = time.perf_counter()
     cfg = ppo.PPOConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c["ppo"].items()})
     env = envs.Benchmark(num_envs=cfg.num_envs, physics=physics)
-    policy, curve = ppo.train(env, features(cfg.num_envs), cfg, seed=c["seed"], verbose=False, run_name=rid)
+    on_update = held_out_curve(c, result) if "curve_every" in c else None
+    policy, curve = ppo.train(env, features(cfg.num_envs), cfg, seed=c["seed"], verbose=False, run_name=rid,
+                              on_update=on_update)
     policy.save(os.path.join(out, "models", rid + ".policy.npz"))
     result["times"]["ppo"] = time.perf_counter() - t1
     result["curve"] = {k: curve[k] for k in ("env_steps", "mean_return", "entropy", "approx_kl")}
@@ -276,6 +278,19 @@ def execute_run(run, out):
                       n_episodes=c["eval_episodes"], seed=eval_seed)
     result["eval"] = eval_result(ev["returns"], n_worlds, eval_seed, physics)
     return finish_run(out, result, t0)
+
+
+def held_out_curve(c, result):
+    """ppo.train's on_update for a raw-observation run with a curve (the imagination study): every
+    c["curve_every"] steps, the held-out return of c["curve_episodes"] episodes: result["curve_held_out"]."""
+    curve = result["curve_held_out"] = {"env_steps": [], "return": []}
+
+    def on_update(net, row):
+        if row["env_steps"] // c["curve_every"] > len(curve["env_steps"]):
+            curve["env_steps"].append(row["env_steps"])
+            seed = ppo.CURVE_SEED_BASE + c["seed"]
+            curve["return"].append(ppo.held_out_return(net, c["curve_episodes"], seed, c["physics"]))
+    return on_update
 
 
 def train_wm(c, data, rid):

@@ -7,6 +7,7 @@
     python studies.py planning          # MPC with the planner (a SMAWM built to plan) vs the simulator
     python studies.py planning_ablation # the planner with one ingredient changed per row
     python studies.py planning_paper    # MPC with the paper's SMAWM (opponent model) and WM
+    python studies.py imagination       # PPO inside SMAWM (the Dyna loop) vs PPO on raw observations
     add --quick (tiny), --physics mpe2, --out DIR, --workers N, --fresh
 
 Each study plans runs with run_all.world_model_run, runs them with run_all.run_sweep
@@ -26,6 +27,7 @@ from itertools import product
 import numpy as np
 
 import baselines
+import dream
 import envs
 import mpc
 import ppo
@@ -43,14 +45,20 @@ STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, 
                   ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={},
                   markov_seeds=10, markov_horizon=10, small_seeds=5, small_ppo=dict(total_steps=300_000),
                   small_sizes=(1000, 300, 100, 30), tag_horizon=5, planning_mpc={},
-                  planner_seeds=10, ablation_seeds=3, planner_epochs=12, head_epochs=20)
+                  planner_seeds=10, ablation_seeds=3, planner_epochs=12, head_epochs=20,
+                  imagination=dict(seeds=10, dyna={}, ppo={}, ppo_steps=(50_000, 500_000),
+                                   curve_every=50_000))
 STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20,
                    ppo=QUICK["ppo"], smawm_train=dict(epochs=1), vae_train=dict(epochs=1),
                    mdrnn_train=dict(epochs=1), markov_seeds=2, markov_horizon=10, small_seeds=2,
                    small_ppo=dict(QUICK["ppo"], total_steps=16_384), small_sizes=(40, 10), tag_horizon=5,
                    planning_mpc=dict(horizon=6, candidates=16, iterations=2),
                    planning_sensitivity=dict(n_worlds=8, n_seqs=16), planner_seeds=2, ablation_seeds=2,
-                   planner_epochs=1, head_epochs=1)
+                   planner_epochs=1, head_epochs=1,
+                   imagination=dict(seeds=2, ppo=dict(num_envs=32, rollout_len=128), ppo_steps=(4096, 8192),
+                                    curve_every=4096, dyna=dict(real_steps=1000, first_episodes=4, episodes=3,
+                                    dream_steps=512, first_epochs=1, epochs=1, head_epochs=1, gap_episodes=4,
+                                    ppo_cfg=dict(num_envs=16, rollout_len=16, minibatches=2))))
 TAG_SCENARIO, TAG_DATA_SEED = "simple_tag", 0
 STUDY_COLORS = {("smawm", 1): "tab:blue", ("smawm", 2): "tab:cyan", ("wm", 1): "tab:orange",
                 ("wm", 2): "tab:red"}
@@ -609,6 +617,8 @@ def execute_study_run(run, out):
     c, rid = run["config"], run["id"]
     if c["model"] in PLANNER_VARIANTS:
         return execute_planner_run(run, out)
+    if c["model"] in DYNA_AGENTS:
+        return execute_dyna_run(run, out)
     if not (c["model"].startswith("mpc_") or c["model"] == "others_kstep"):
         return run_all.execute_run(run, out)
     t0 = time.perf_counter()
@@ -972,12 +982,213 @@ def planner_figure(g, out, name):
     save_figure(fig, os.path.join(out, f"study_{name}.png"))
 
 
+# --- Learning in imagination: the Dyna loop against PPO on raw observations ---
+# Dyna-SMAWM: the planner's SMAWM (Markov input, one-hot actions, width 32, the 10-step loss) in dream.train;
+# Dyna-WM: the WM baseline in the same loop; both with the opponent head and obs_reward, one row also with a
+# learned reward head. PPO on raw observations at the loop's real-step budget and at the full one.
+
+DYNA_AGENTS = {"dyna_smawm": dict(model="smawm"), "dyna_wm": dict(model="wm"),
+               "dyna_smawm_reward_head": dict(model="smawm", reward="head")}
+AGENT_TITLES = {"dyna_smawm": "Dyna-SMAWM", "dyna_wm": "Dyna-WM",
+                "dyna_smawm_reward_head": "Dyna-SMAWM, learned reward head",
+                "ppo_raw": "PPO on raw observations"}
+AGENT_COLORS = {"dyna_smawm": "tab:blue", "dyna_wm": "tab:orange", "dyna_smawm_reward_head": "tab:cyan",
+                "ppo_raw": "k"}
+
+
+def plan_imagination(budget):
+    """Every agent on every seed: the Dyna loops, PPO on raw observations at two budgets."""
+    runs, b = [], budget["imagination"]
+    tag = dict(setting="-", eval_episodes=budget["eval_episodes"], budget=budget["name"],
+               physics=budget["physics"])
+    gap = dream.DynaConfig(**b["dyna"]).gap_episodes           # PPO's held-out curve: the loops' episodes
+    for seed in range(b["seeds"]):
+        for name, change in DYNA_AGENTS.items():
+            c = dict(model=name, seed=seed, dyna=asdict(dream.DynaConfig(**{**b["dyna"], **change})), **tag)
+            if change["model"] == "smawm":
+                train = smawm.TrainConfig(rollout_steps=10, batch_size=52, seed=seed)   # epochs: the loop's
+                c.update(smawm=asdict(planner_config(PLANNER)), train=asdict(train))
+            else:
+                c.update({k: v for k, v in world_model_run("wm", "-", seed, {}, {}, budget).items()
+                          if k in WM_KEYS})
+            runs.append(c)
+        for steps in b["ppo_steps"]:
+            ppo_cfg = asdict(replace(ppo.PPOConfig(), **b["ppo"], total_steps=steps))
+            runs.append(dict(model="ppo_raw", variant=f"{steps // 1000}k", seed=seed, ppo=ppo_cfg,
+                             curve_every=b["curve_every"], curve_episodes=gap, **tag))
+    return _specs(runs)
+
+
+def execute_dyna_run(run, out):
+    """A Dyna loop's run: train it, then evaluate its policy on the held-out episodes."""
+    c, rid, t0 = run["config"], run["id"], time.perf_counter()
+    result, eval_seed = new_result(run), EVAL_SEED_BASE + c["seed"]
+    cfg = dream.DynaConfig(**c["dyna"])
+    if cfg.model == "smawm":
+        models = dream.Models(smawm.SMAWMConfig(**c["smawm"]), smawm.TrainConfig(**c["train"]))
+    else:
+        models = dream.Models(vae_cfg=baselines.VAEConfig(**c["vae"]),
+                              mdrnn_cfg=baselines.MDRNNConfig(**c["mdrnn"]),
+                              vae_train=baselines.TrainConfig(**c["vae_train"]),
+                              mdrnn_train=baselines.TrainConfig(**c["mdrnn_train"]))
+    policy, result["dyna"] = dream.train(cfg, models, c["seed"], c["physics"], verbose=False, run_name=rid)
+    for part in ("collect", "model", "dream"):
+        result["times"][part] = float(np.sum(result["dyna"]["time_" + part]))
+    bench = partial(envs.Benchmark, physics=c["physics"])
+    ev = ppo.evaluate(policy, bench, ppo.RawFeatures(envs.Benchmark.obs_dim), c["eval_episodes"], eval_seed)
+    result["eval"] = eval_result(ev["returns"], c["eval_episodes"], eval_seed, c["physics"])
+    result["n_params"] = int(smawm.SMAWM(models.smawm_cfg).param_breakdown()["total"] if cfg.model == "smawm"
+                             else baselines.param_breakdown(models.vae_cfg, models.mdrnn_cfg)["total"])
+    return finish_run(out, result, t0)
+
+
+def agent_steps(r):
+    """The real environment steps a run learned from."""
+    c = r["config"]
+    if "dyna" in r:
+        return int(r["dyna"]["real_steps"][-1])
+    return ppo.PPOConfig(**c["ppo"]).num_updates * ppo.PPOConfig(**c["ppo"]).batch_size
+
+
+IMAGINATION_COLS = ["kind", "agent", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi"]
+
+
+def ppo_groups(g):
+    """The PPO runs on raw observations, by budget, smallest first."""
+    return sorted((grp for (m, _), grp in g.items() if m == "ppo_raw"), key=lambda grp: agent_steps(grp[0]))
+
+
+def imagination_rows(g):
+    """The return table: every agent and budget, against PPO with the same steps and with the most."""
+    ppo_runs = ppo_groups(g)
+    full = ppo_runs[-1] if ppo_runs else None
+    md = ["## Returns (held-out episodes, mean over seeds with the 95% t-interval)", "",
+          *md_head("agent", "real steps", "return", "/ PPO at its full budget",
+                   "paired - PPO at the same budget", "seeds")]
+    rows, rng = [], np.random.default_rng(0)
+    for (m, _), grp in sorted(g.items(), key=lambda kv: (kv[0][0] == "ppo_raw", agent_steps(kv[1][0]))):
+        x, steps = seed_means(grp), agent_steps(grp[0])
+        same = min(ppo_runs, key=lambda p: abs(agent_steps(p[0]) - steps)) if ppo_runs else None
+        vs_full = vs_same = "-"
+        if full is not None and grp is not full:
+            ratio = x / seed_means(full)
+            vs_full = f"{ratio.mean():.2f} [{fmt(t_interval(ratio)[0])}, {fmt(t_interval(ratio)[1])}]"
+        if same is not None and same is not grp:
+            d = x - seed_means(same)
+            vs_same = f"{d.mean():+.1f} [{fmt(t_interval(d)[0], 1)}, {fmt(t_interval(d)[1], 1)}], " \
+                      f"{p_text(paired_permutation_test(d, rng))}"
+        md.append(md_row(AGENT_TITLES[m], f"{steps:,}", ci_text(x, 1), vs_full, vs_same, len(x)))
+        rows.append(ci_row(x, kind="return", agent=m, real_steps=steps, n_seeds=len(x)))
+    return md, rows
+
+
+def gap_md(g):
+    """Per iteration, over seeds: the real return and the imagined one of the same policy, same starts."""
+    md = ["", "## The model-exploitation gap", "", "Each iteration's policy in held-out episodes, real and "
+          "imagined from the same first observations, 100 steps.", "",
+          *md_head("agent", "real steps", "real", "imagined", "imagined - real", "model validation loss")]
+    rows = []
+    for (m, _), grp in g.items():
+        if m not in DYNA_AGENTS:
+            continue
+        keys = ("real_steps", "real_return", "imagined_return", "val_loss")
+        h = {k: np.array([r["dyna"][k] for r in grp]) for k in keys}
+        for i, steps in enumerate(h["real_steps"][0]):
+            real, imagined = h["real_return"][:, i], h["imagined_return"][:, i]
+            md.append(md_row(AGENT_TITLES[m], f"{int(steps):,}", ci_text(real, 1), ci_text(imagined, 1),
+                             f"{(imagined - real).mean():+.1f}", f"{h['val_loss'][:, i].mean():.4f}"))
+            rows += [ci_row(real, kind="real", agent=m, real_steps=int(steps), n_seeds=len(grp)),
+                     ci_row(imagined, kind="imagined", agent=m, real_steps=int(steps), n_seeds=len(grp))]
+    return md, rows
+
+
+def imagination_times_md(g):
+    md = ["", "## Where the time goes (seconds per run, mean over seeds)", "",
+          *md_head("agent", "collect", "model and heads", "PPO in the model", "total")]
+    for (m, v), grp in g.items():
+        t = lambda k: np.mean([r["times"].get(k, 0.0) for r in grp])
+        if m in DYNA_AGENTS:
+            parts = ("collect", "model", "dream", "total")
+            md.append(md_row(AGENT_TITLES[m], *(f"{t(k):.1f}" for k in parts)))
+        else:
+            md.append(md_row(f"{AGENT_TITLES[m]}, {v}", "-", "-", "-", f"{t('total'):.1f}"))
+    return md
+
+
+def imagination_finding(g, rng):
+    """Dyna-SMAWM against PPO on raw observations at the same budget and at the full one, and its last gap."""
+    ppo_runs = ppo_groups(g)
+    dyna = next((grp for (m, _), grp in g.items() if m == "dyna_smawm"), None)
+    if dyna is None or not ppo_runs:
+        return "The study has no Dyna-SMAWM run or no PPO run yet."
+    x, same, full = seed_means(dyna), seed_means(ppo_runs[0]), seed_means(ppo_runs[-1])
+    d, ratio = x - same, x / full
+    lo, hi = t_interval(d)
+    last = {k: np.array([r["dyna"][k][-1] for r in dyna]) for k in ("real_return", "imagined_return")}
+    return (f"With {agent_steps(dyna[0]):,} real steps Dyna-SMAWM scores {ci_text(x, 1)}, "
+            f"{ratio.mean():.2f} x PPO on raw observations at {agent_steps(ppo_runs[-1][0]):,} steps "
+            f"({full.mean():.1f}) and {d.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}] against PPO at "
+            f"{agent_steps(ppo_runs[0][0]):,} ({p_text(paired_permutation_test(d, rng))}, paired over "
+            f"{len(x)} seeds). At its last iteration the policy's imagined return is "
+            f"{last['imagined_return'].mean():.1f} against {last['real_return'].mean():.1f} real, from the "
+            f"same first observations.")
+
+
+def report_imagination(results, out):
+    g = study_groups(results, lambda c: (c["model"], c.get("variant", "")))
+    md = ["# Study: learning in imagination, the Dyna loop against PPO on raw observations", ""]
+    lines, rows = imagination_rows(g)
+    gap_lines, gap_rows = gap_md(g)
+    md += lines + gap_lines + imagination_times_md(g)
+    md += ["", "## Finding", "", imagination_finding(g, np.random.default_rng(0))]
+    imagination_figure(g, out)
+    world = sweep_world(out) or "-"
+    summary = [",".join(("agent", "physics", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi"))]
+    summary += [",".join([r["agent"], world, str(r["real_steps"]), str(r["n_seeds"]),
+                          *(fmt(r[k], 5) for k in ("mean", "ci_lo", "ci_hi"))]) for r in rows]
+    write_atomic(os.path.join(out, "imagination_summary.csv"), "\n".join(summary) + "\n")
+    return write_study_files(out, "imagination", IMAGINATION_COLS, rows + gap_rows, md)
+
+
+def imagination_figure(g, out):
+    """Left: the held-out return against the real steps learned from. Right: each Dyna loop's real and
+    imagined return of the same policy, per iteration."""
+    fig, (ax1, ax2) = _plt().subplots(1, 2, figsize=(10.4, 4.2))
+    for (m, v), grp in sorted(g.items()):
+        color = AGENT_COLORS[m]
+        if m in DYNA_AGENTS:
+            x = np.mean([r["dyna"]["real_steps"] for r in grp], 0)
+            for ax, key, style in ((ax1, "real_return", "o-"), (ax2, "real_return", "o-"),
+                                   (ax2, "imagined_return", "s--")):
+                y = np.array([r["dyna"][key] for r in grp])
+                label = AGENT_TITLES[m] + ("" if ax is ax1 else ", " + key.split("_")[0])
+                ax.plot(x, y.mean(0), style, color=color, ms=3, label=label)
+                if ax is ax1:
+                    ax.fill_between(x, *np.array([t_interval(col) for col in y.T]).T, color=color, alpha=0.15)
+        elif all("curve_held_out" in r for r in grp) and grp[0]["curve_held_out"]["env_steps"]:
+            x = np.array(grp[0]["curve_held_out"]["env_steps"])
+            y = np.array([r["curve_held_out"]["return"] for r in grp])
+            ax1.plot(x, y.mean(0), "-", color=color, lw=1, label=f"{AGENT_TITLES[m]}, {v}: held-out curve")
+        if m == "ppo_raw":
+            ax1.plot(agent_steps(grp[0]), seed_means(grp).mean(), "D", color=color, ms=5,
+                     label=f"{AGENT_TITLES[m]}, {v} (final, 200 episodes)")
+    ax1.set(xscale="log", xlabel="real environment steps learned from", title="return against real steps",
+            ylabel="held-out return (mean over seeds)")
+    ax2.set(xlabel="real environment steps learned from", ylabel="return of the same policy",
+            title="the model-exploitation gap: imagined (dashed) and real")
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    save_figure(fig, os.path.join(out, "study_imagination.png"))
+
+
 STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_sample, report_small_sample),
            "action_encoding": (plan_action_encoding, report_action_encoding),
            "four_agents": (plan_four_agents, report_four_agents),
            "planning": (plan_planning, partial(report_planner, "planning")),
            "planning_ablation": (plan_planning_ablation, partial(report_planner, "planning_ablation")),
-           "planning_paper": (plan_planning_paper, report_planning_paper)}
+           "planning_paper": (plan_planning_paper, report_planning_paper),
+           "imagination": (plan_imagination, report_imagination)}
 
 
 def run_study(name, quick=False, physics=envs.DEFAULT_PHYSICS, out=None, workers=None, fresh=False):

@@ -205,6 +205,13 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         parts = md.split("## Where the correlation is lost")[1].split("##")[0]   # each half swapped for the truth
         assert all(sum(f"| {t} |" in l for l in parts.splitlines()) == 1 for t in studies.SENSITIVITY_PARTS.values())
         assert sum(r["kind"] == "sensitivity" for r in rows) == len(studies.SENSITIVITY_PARTS)
+    if name == "imagination":       # every agent and budget, PPO at both, in the asked-for columns
+        with open(out / "imagination_summary.csv") as f:
+            summary = list(csv.DictReader(f))
+        assert list(summary[0]) == ["agent", "physics", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi"]
+        assert sorted((r["agent"], int(r["real_steps"])) for r in summary) == sorted(
+            [(a, 1000) for a in studies.DYNA_AGENTS] + [("ppo_raw", 4096), ("ppo_raw", 8192)])
+        assert "imagined" in md.split("## Finding")[1] and "## The model-exploitation gap" in md
     if name == "four_agents":       # resumable: a rerun finds every run finished
         capsys.readouterr()
         assert studies.main([name, "--quick", "--out", str(out), "--workers", "1"]) == 0
