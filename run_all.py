@@ -472,6 +472,8 @@ def run_cost(run):
     model = run["config"]["model"]
     if model.startswith("scripted_"):
         return 0.02
+    if model.startswith("dyna_"):         # the Dyna loop: SMAWM's ~60 s, the WM's ~25 s
+        return 2.5 if model == "dyna_wm" else 6.0
     if model.startswith("mpc_"):         # simulator ~10 s, planner ~170 s (training and 200 episodes)
         return 1.0 if model == "mpc_sim" else 17.0 if model.startswith("mpc_plan") else 4.0
     return 0.35 if model == "ppo_raw" else 1.0 if "ppo" in run["config"] else 0.5
@@ -1079,6 +1081,11 @@ def cmd_bench(args):
     return bench.main(args.names)
 
 
+def cmd_study(args):
+    import studies                   # only here: the studies build on this module
+    return studies.main(args.args)
+
+
 def cmd_params(args):
     """Every model's parameter breakdown."""
     print("SMAWM (paper: 1590; the parameter-count study: 1850, 2110)")
@@ -1169,6 +1176,9 @@ def main(argv=None):
                        help="benchmarks to run: envs, smawm, baselines, ppo, mpc (default: all)")
     bench.set_defaults(func=cmd_bench)
     sub.add_parser("params", help="every model's parameter breakdown").set_defaults(func=cmd_params)
+    study = sub.add_parser("study", help="a follow-up study, as python studies.py NAME [options]")
+    study.add_argument("args", nargs=argparse.REMAINDER, help="NAME [--quick] [--physics P] [--out DIR] ...")
+    study.set_defaults(func=cmd_study)
     agg = sub.add_parser("aggregate", help="build the table and figures from the result files in --out")
     agg.add_argument("--out", default=argparse.SUPPRESS,
                      help="the folder holding runs/*.json (default: results/PHYSICS)")

@@ -46,8 +46,8 @@ STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, 
                   markov_seeds=10, markov_horizon=10, small_seeds=5, small_ppo=dict(total_steps=300_000),
                   small_sizes=(1000, 300, 100, 30), tag_horizon=5, planning_mpc={},
                   planner_seeds=10, ablation_seeds=3, planner_epochs=12, head_epochs=20,
-                  imagination=dict(seeds=10, dyna={}, ppo={}, ppo_steps=(50_000, 500_000),
-                                   curve_every=50_000))
+                  imagination=dict(seeds=10, reward_head_seeds=3, dyna={}, ppo={},
+                                   ppo_steps=(50_000, 500_000), curve_every=50_000))
 STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20,
                    ppo=QUICK["ppo"], smawm_train=dict(epochs=1), vae_train=dict(epochs=1),
                    mdrnn_train=dict(epochs=1), markov_seeds=2, markov_horizon=10, small_seeds=2,
@@ -55,10 +55,11 @@ STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, ev
                    planning_mpc=dict(horizon=6, candidates=16, iterations=2),
                    planning_sensitivity=dict(n_worlds=8, n_seqs=16), planner_seeds=2, ablation_seeds=2,
                    planner_epochs=1, head_epochs=1,
-                   imagination=dict(seeds=2, ppo=dict(num_envs=32, rollout_len=128), ppo_steps=(4096, 8192),
-                                    curve_every=4096, dyna=dict(real_steps=1000, first_episodes=4, episodes=3,
-                                    dream_steps=512, first_epochs=1, epochs=1, head_epochs=1, gap_episodes=4,
-                                    ppo_cfg=dict(num_envs=16, rollout_len=16, minibatches=2))))
+                   imagination=dict(seeds=2, reward_head_seeds=2, ppo=dict(num_envs=32, rollout_len=128),
+                                    ppo_steps=(4096, 8192), curve_every=4096,
+                                    dyna=dict(real_steps=1000, first_episodes=4, episodes=3, dream_steps=512,
+                                              first_epochs=1, epochs=1, head_epochs=1, gap_episodes=4,
+                                              ppo_cfg=dict(num_envs=16, rollout_len=16, minibatches=2))))
 TAG_SCENARIO, TAG_DATA_SEED = "simple_tag", 0
 STUDY_COLORS = {("smawm", 1): "tab:blue", ("smawm", 2): "tab:cyan", ("wm", 1): "tab:orange",
                 ("wm", 2): "tab:red"}
@@ -1004,6 +1005,8 @@ def plan_imagination(budget):
     gap = dream.DynaConfig(**b["dyna"]).gap_episodes           # PPO's held-out curve: the loops' episodes
     for seed in range(b["seeds"]):
         for name, change in DYNA_AGENTS.items():
+            if change.get("reward") == "head" and seed >= b["reward_head_seeds"]:
+                continue                                        # the reward head: a comparison on a few seeds
             c = dict(model=name, seed=seed, dyna=asdict(dream.DynaConfig(**{**b["dyna"], **change})), **tag)
             if change["model"] == "smawm":
                 train = smawm.TrainConfig(rollout_steps=10, batch_size=52, seed=seed)   # epochs: the loop's
@@ -1053,6 +1056,12 @@ def agent_steps(r):
 IMAGINATION_COLS = ["kind", "agent", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi"]
 
 
+def on_seeds(grp, like):
+    """grp's seed means on the seeds of the group `like` (sorted by seed), for paired comparisons."""
+    means = {r["config"]["seed"]: r["eval"]["mean"] for r in grp}
+    return np.array([means[r["config"]["seed"]] for r in like])
+
+
 def ppo_groups(g):
     """The PPO runs on raw observations, by budget, smallest first."""
     return sorted((grp for (m, _), grp in g.items() if m == "ppo_raw"), key=lambda grp: agent_steps(grp[0]))
@@ -1071,10 +1080,10 @@ def imagination_rows(g):
         same = min(ppo_runs, key=lambda p: abs(agent_steps(p[0]) - steps)) if ppo_runs else None
         vs_full = vs_same = "-"
         if full is not None and grp is not full:
-            ratio = x / seed_means(full)
+            ratio = x / on_seeds(full, grp)
             vs_full = f"{ratio.mean():.2f} [{fmt(t_interval(ratio)[0])}, {fmt(t_interval(ratio)[1])}]"
         if same is not None and same is not grp:
-            d = x - seed_means(same)
+            d = x - on_seeds(same, grp)
             vs_same = f"{d.mean():+.1f} [{fmt(t_interval(d)[0], 1)}, {fmt(t_interval(d)[1], 1)}], " \
                       f"{p_text(paired_permutation_test(d, rng))}"
         md.append(md_row(AGENT_TITLES[m], f"{steps:,}", ci_text(x, 1), vs_full, vs_same, len(x)))
@@ -1121,7 +1130,7 @@ def imagination_finding(g, rng):
     dyna = next((grp for (m, _), grp in g.items() if m == "dyna_smawm"), None)
     if dyna is None or not ppo_runs:
         return "The study has no Dyna-SMAWM run or no PPO run yet."
-    x, same, full = seed_means(dyna), seed_means(ppo_runs[0]), seed_means(ppo_runs[-1])
+    x, same, full = seed_means(dyna), on_seeds(ppo_runs[0], dyna), on_seeds(ppo_runs[-1], dyna)
     d, ratio = x - same, x / full
     lo, hi = t_interval(d)
     last = {k: np.array([r["dyna"][k][-1] for r in dyna]) for k in ("real_return", "imagined_return")}

@@ -216,3 +216,10 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         capsys.readouterr()
         assert studies.main([name, "--quick", "--out", str(out), "--workers", "1"]) == 0
         assert "0 to run" in capsys.readouterr().out
+
+
+def test_run_all_runs_a_study_with_its_options(monkeypatch):
+    seen = []
+    monkeypatch.setattr(studies, "main", lambda argv: seen.append(argv) or 0)
+    assert run_all.main(["study", "imagination", "--quick", "--physics", "mpe2"]) == 0
+    assert seen == [["imagination", "--quick", "--physics", "mpe2"]]
