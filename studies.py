@@ -1034,7 +1034,7 @@ def execute_dyna_run(run, out):
                               mdrnn_cfg=baselines.MDRNNConfig(**c["mdrnn"]),
                               vae_train=baselines.TrainConfig(**c["vae_train"]),
                               mdrnn_train=baselines.TrainConfig(**c["mdrnn_train"]))
-    policy, result["dyna"] = dream.train(cfg, models, c["seed"], c["physics"], run_name=rid)  # prints progress
+    policy, result["dyna"] = dream.train(cfg, models, c["seed"], c["physics"], run_name=rid)
     for part in ("collect", "model", "dream"):
         result["times"][part] = float(np.sum(result["dyna"]["time_" + part]))
     bench = partial(envs.Benchmark, physics=c["physics"])
