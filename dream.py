@@ -91,19 +91,17 @@ def collect(policy, n_episodes, seed, physics, eps=0.0, counter=None):
     bench = envs.Benchmark(num_envs=n_episodes, physics=physics)
     rng = np.random.default_rng([seed, 31])
     obs = bench.reset(seed)
-    T = bench.max_steps
-    data = {"obs": np.zeros((n_episodes, T, OBS_DIM), np.float32), "next_obs": None,
-            "actions": np.zeros((n_episodes, T, bench.env.n_agents), np.int64),
-            "rewards": np.zeros((n_episodes, T))}
-    next_obs = np.zeros_like(data["obs"])
+    E, T, K = n_episodes, bench.max_steps, bench.env.n_agents
+    data = {"obs": np.zeros((E, T, OBS_DIM), np.float32), "actions": np.zeros((E, T, K), np.int64),
+            "next_obs": np.zeros((E, T, OBS_DIM), np.float32), "rewards": np.zeros((E, T))}
     for t in range(T):
         a = envs.epsilon_random(policy.act(obs, rng)[0], rng, eps)
         data["obs"][:, t] = obs
-        obs, data["rewards"][:, t], done, info = bench.step(a)
+        obs, data["rewards"][:, t], _, info = bench.step(a)
         if counter is not None:
-            counter["real_steps"] += n_episodes
-        data["actions"][:, t], next_obs[:, t] = info["joint_action"], info.get("final_obs", obs)
-    data["next_obs"] = next_obs
+            counter["real_steps"] += E
+        data["actions"][:, t] = info["joint_action"]
+        data["next_obs"][:, t] = info.get("final_obs", obs)          # the last step's, before the reset
     return data, data["rewards"].sum(1)
 
 

@@ -42,6 +42,8 @@ def _planner(seed=0):
 
 def test_dream_reward_is_obs_reward_of_its_observation_and_starts_are_real():
     data = _random_data()
+    np.testing.assert_array_equal(data["next_obs"][:, :-1], data["obs"][:, 1:])       # one episode per row
+    np.testing.assert_allclose(mpc.obs_reward(data["next_obs"].astype(np.float64)), data["rewards"], atol=1e-5)
     starts = dream.starts_from(data)
     assert len(starts["obs"]) == 6 * envs.BENCH_STEPS
     np.testing.assert_array_equal(starts["prev_obs"][1], data["obs"][0, 0])
