@@ -47,7 +47,7 @@ STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, 
                   small_sizes=(1000, 300, 100, 30), tag_horizon=5, planning_mpc={},
                   planner_seeds=10, ablation_seeds=3, planner_epochs=12, head_epochs=20,
                   imagination=dict(seeds=10, reward_head_seeds=3, dyna={}, ppo={},
-                                   ppo_steps=(50_000, 500_000), curve_every=50_000))
+                                   ppo_steps=(50_000, 500_000), curve_every=8192))
 STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20,
                    ppo=QUICK["ppo"], smawm_train=dict(epochs=1), vae_train=dict(epochs=1),
                    mdrnn_train=dict(epochs=1), markov_seeds=2, markov_horizon=10, small_seeds=2,
@@ -1111,6 +1111,33 @@ def gap_md(g):
     return md, rows
 
 
+def curve_md(g):
+    """Each Dyna loop's last real return against PPO's longest run after as many steps, on the same
+    held-out curve episodes: PPO's own curve, with its learning rate not yet annealed."""
+    ppo_runs = ppo_groups(g)
+    if not ppo_runs or not all(r.get("curve_held_out", {}).get("env_steps") for r in ppo_runs[-1]):
+        return []
+    full, rng = ppo_runs[-1], np.random.default_rng(0)
+    n = agent_steps(full[0])
+    md = ["", "## Against PPO's own curve", "", f"Each Dyna loop's last policy against PPO's {n:,}"
+          "-step run after as many steps (its last curve point not past them), on the same held-out curve "
+          "episodes.", "", *md_head("agent", "real steps", "Dyna", "PPO at", "PPO", "Dyna - PPO (paired)")]
+    for (m, _), grp in g.items():
+        if m not in DYNA_AGENTS:
+            continue
+        steps, curve_steps = agent_steps(grp[0]), full[0]["curve_held_out"]["env_steps"]
+        at = max([s for s in curve_steps if s <= steps] or curve_steps[:1])     # the first, if none is before
+        i = curve_steps.index(at)
+        ppo_at = {r["config"]["seed"]: r["curve_held_out"]["return"][i] for r in full}
+        x = np.array([r["dyna"]["real_return"][-1] for r in grp])
+        y = np.array([ppo_at[r["config"]["seed"]] for r in grp])
+        lo, hi = t_interval(x - y)
+        md.append(md_row(AGENT_TITLES[m], f"{steps:,}", ci_text(x, 1), f"{at:,}", ci_text(y, 1),
+                         f"{(x - y).mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}], "
+                         f"{p_text(paired_permutation_test(x - y, rng))}"))
+    return md
+
+
 def imagination_times_md(g):
     md = ["", "## Where the time goes (seconds per run, mean over seeds)", "",
           *md_head("agent", "collect", "model and heads", "PPO in the model", "total")]
@@ -1148,7 +1175,7 @@ def report_imagination(results, out):
     md = ["# Study: learning in imagination, the Dyna loop against PPO on raw observations", ""]
     lines, rows = imagination_rows(g)
     gap_lines, gap_rows = gap_md(g)
-    md += lines + gap_lines + imagination_times_md(g)
+    md += lines + curve_md(g) + gap_lines + imagination_times_md(g)
     md += ["", "## Finding", "", imagination_finding(g, np.random.default_rng(0))]
     imagination_figure(g, out)
     world = sweep_world(out) or "-"
@@ -1163,8 +1190,9 @@ def imagination_figure(g, out):
     """Left: the held-out return against the real steps learned from. Right: each Dyna loop's real and
     imagined return of the same policy, per iteration."""
     fig, (ax1, ax2) = _plt().subplots(1, 2, figsize=(10.4, 4.2))
+    ppo_runs = ppo_groups(g)
     for (m, v), grp in sorted(g.items()):
-        color = AGENT_COLORS[m]
+        color, smallest = AGENT_COLORS[m], ppo_runs and grp is ppo_runs[0]
         if m in DYNA_AGENTS:
             x = np.mean([r["dyna"]["real_steps"] for r in grp], 0)
             for ax, key, style in ((ax1, "real_return", "o-"), (ax2, "real_return", "o-"),
@@ -1177,9 +1205,10 @@ def imagination_figure(g, out):
         elif all("curve_held_out" in r for r in grp) and grp[0]["curve_held_out"]["env_steps"]:
             x = np.array(grp[0]["curve_held_out"]["env_steps"])
             y = np.array([r["curve_held_out"]["return"] for r in grp])
-            ax1.plot(x, y.mean(0), "-", color=color, lw=1, label=f"{AGENT_TITLES[m]}, {v}: held-out curve")
+            ax1.plot(x, y.mean(0), ":" if smallest else "-", color=color, lw=1,
+                     label=f"{AGENT_TITLES[m]}, {v}: held-out curve")
         if m == "ppo_raw":
-            ax1.plot(agent_steps(grp[0]), seed_means(grp).mean(), "D", color=color, ms=5,
+            ax1.plot(agent_steps(grp[0]), seed_means(grp).mean(), "D" if smallest else "s", color=color, ms=5,
                      label=f"{AGENT_TITLES[m]}, {v} (final, 200 episodes)")
     ax1.set(xscale="log", xlabel="real environment steps learned from", title="return against real steps",
             ylabel="held-out return (mean over seeds)")

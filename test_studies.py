@@ -212,6 +212,8 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         assert sorted((r["agent"], int(r["real_steps"])) for r in summary) == sorted(
             [(a, 1000) for a in studies.DYNA_AGENTS] + [("ppo_raw", 4096), ("ppo_raw", 8192)])
         assert "imagined" in md.split("## Finding")[1] and "## The model-exploitation gap" in md
+        curve = md.split("## Against PPO's own curve")[1].split("##")[0]       # on the same curve episodes
+        assert all(f"| {studies.AGENT_TITLES[a]} | 1,000 |" in curve for a in studies.DYNA_AGENTS)
     if name == "four_agents":       # resumable: a rerun finds every run finished
         capsys.readouterr()
         assert studies.main([name, "--quick", "--out", str(out), "--workers", "1"]) == 0
