@@ -276,6 +276,7 @@ class SimulatorModel:
         obs (B, 10))"""
         physics = physics or self.physics
         if self.env is None or self.env.num_envs != len(goal) or self.env.physics != physics:
+            # no time limit of its own: MPC and the Dream decide when a rollout ends
             self.env = envs.make("simple_adversary", num_envs=len(goal), max_steps=2 ** 62, physics=physics)
         self.env.set_state(p_pos, p_vel, goal)
         return (self.env,), envs.learner_obs(self.env.observe_joint())

@@ -1047,10 +1047,10 @@ def execute_dyna_run(run, out):
 
 def agent_steps(r):
     """The real environment steps a run learned from."""
-    c = r["config"]
     if "dyna" in r:
         return int(r["dyna"]["real_steps"][-1])
-    return ppo.PPOConfig(**c["ppo"]).num_updates * ppo.PPOConfig(**c["ppo"]).batch_size
+    cfg = ppo.PPOConfig(**r["config"]["ppo"])
+    return cfg.num_updates * cfg.batch_size
 
 
 IMAGINATION_COLS = ["kind", "agent", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi"]
