@@ -46,8 +46,10 @@ class Dream:
         self.n_starts = n.pop()
         _check(shuffle or self.n_starts == num_envs, "shuffle",
                f"starting in order needs one row per world: {self.n_starts} rows, {num_envs} worlds")
-        _check(getattr(model, "others", None) is None or not isinstance(model.others, str)
-               or model.others == "none", "model", "the others' actions must come from an opponent head")
+        # an SMAWMOpponent's own head ("expected", "sample") steps without a joint action to report
+        others = getattr(model, "others", None)
+        _check(not isinstance(others, str) or others == "none", "model",
+               "the others' actions must come from an opponent head")
         self.model, self.starts, self.num_envs, self.horizon = model, starts, num_envs, horizon
         self.shuffle, self.rng = shuffle, np.random.default_rng([seed, 29])
 
