@@ -307,9 +307,10 @@ def _others_from(opponent, obs, learner_action, n_agents):
 class SMAWMModel:
     """A trained SMAWM: s = enc(o_t), then latent steps; the others' actions from an opponent head
     (fit_opponent) on each decoded step, from an SMAWMOpponent's own head ("expected", "sample"; the joint
-    action is then None) or "none"; the reward obs_reward of each decoded step, or a reward head on s."""
+    action is then None) or "none"; the reward obs_reward of each decoded step (the known reward function),
+    or a reward head on s. true_history: a "markov" SMAWM reads the others' true a_{t-1} (a peek)."""
 
-    def __init__(self, model, others="expected", seed=0, reward=None):
+    def __init__(self, model, others="expected", seed=0, reward=None, true_history=False):
         _check(isinstance(model, smawm.SMAWM), "model", f"expected an SMAWM, got {type(model).__name__}")
         if isinstance(others, (Head, ExpertOpponent)):
             _check(_is_opponent(others), "others", "expected an opponent head (fit_opponent)")
@@ -320,16 +321,24 @@ class SMAWMModel:
                    "needs an SMAWMOpponent (a model with an opponent head)")
         _check(reward is None or (isinstance(reward, Head) and reward.loss_kind == "mse"), "reward",
                "expected None (obs_reward) or a reward Head (fit_reward)")
-        self.model, self.others, self.reward = model, others, reward
+        self.model, self.others, self.reward, self.true_history = model, others, reward, true_history
         self.rng = np.random.default_rng([seed, 13])
 
     def context(self, obs, bench=None):
-        """-> (s (W, K*D), obs (W, 10)); a "markov" SMAWM also reads the Benchmark's last step."""
+        """-> (s (W, K*D), obs (W, 10)); a "markov" SMAWM also reads the last step as the learner saw it:
+        o_{t-1} and its own a_{t-1} from the Benchmark's history, the others' a_{t-1} guessed by the
+        opponent head on o_{t-1} ("none" without one), or their true ones with true_history."""
         if self.model.cfg.state_input == "frame":
             return self.start(obs)[0]
         _check(isinstance(bench, envs.Benchmark), "bench",
                "a 'markov' SMAWM reads the envs.Benchmark's history")
-        return self.start(obs, *(bench.history or (None, None)))[0]
+        if bench.history is None:                                            # an episode's first step
+            return self.start(obs)[0]
+        prev_obs, joint = bench.history
+        if not self.true_history:
+            opponent = self.others if _is_opponent(self.others) else None
+            joint = _others_from(opponent, prev_obs, joint[:, LEARNER_INDEX], self.model.cfg.n_agents)
+        return self.start(obs, prev_obs, joint)[0]
 
     def returns(self, context, seqs):
         return rollout_returns(self, repeat_rows(context, seqs.shape[1]), seqs)

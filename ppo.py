@@ -32,8 +32,22 @@ CRITIC_OUT_GAIN = 1.0
 HIDDEN_GAIN = math.sqrt(2.0)
 ADV_EPS = 1e-8             # advantage normalization: std + ADV_EPS
 CI_Z = 1.96                # normal 95% confidence interval of a mean
-EVAL_SEED_BASE = 1_000_000  # held-out evaluation episodes of training seed s: reset(EVAL_SEED_BASE + s)
+# Held-out episodes. A run of seed s plays its final episodes reset(eval_seed(s)). Test runs (s below
+# VALIDATION_SEED) give every final number; validation runs (s from VALIDATION_SEED on) make every choice
+# (a design, a loop setting, a grid's winner), with training seeds and episodes of their own; a test
+# checks that no two uses of episode seeds meet.
+TEST_SEED_BASE = 1_000_000         # test run s plays reset(1_000_000 + s)
+VALIDATION_SEED_BASE = 3_000_000   # validation run s plays reset(3_000_000 + s)
+VALIDATION_SEED = 100              # test runs are seeds 0 .. 99, validation runs 100 .. 199
+MAX_RUN_SEED = 199
 CURVE_SEED_BASE = 2_000_000  # held-out episodes of a learning curve of seed s: never trained on, nor final
+
+
+def eval_seed(seed):
+    """The seed of run `seed`'s final held-out episodes: a test run's or a validation run's."""
+    _check(_is_int(seed) and 0 <= seed <= MAX_RUN_SEED, "seed",
+           f"expected a run seed 0 .. {MAX_RUN_SEED}, got {seed!r}")
+    return (VALIDATION_SEED_BASE if seed >= VALIDATION_SEED else TEST_SEED_BASE) + int(seed)
 
 
 def _check(ok, arg, msg):
@@ -483,7 +497,7 @@ def main(argv=None):
             net, hist = train(bench(num_envs=cfg.num_envs), fx, cfg, seed=seed, run_name=name)
             histories.append(hist)
             for det in (True, False):
-                res = evaluate(net, bench, fx, args.episodes, seed=EVAL_SEED_BASE + seed, deterministic=det)
+                res = evaluate(net, bench, fx, args.episodes, seed=eval_seed(seed), deterministic=det)
                 print(f"{name} seed {seed} {'deterministic' if det else 'stochastic   '}: "
                       f"{res['mean']:.2f} +- {res['ci95']:.2f} (95% CI, {args.episodes} held-out episodes)")
     paths = save_curve(histories, args.curve)

@@ -56,7 +56,6 @@ SETTING_TITLES = {"random": "Random Actions", "spurious": "Spurious Correlations
 PAPER_TABLE1 = {"random": (31.529, 48.504), "spurious": (30.963, 45.128), "expert": (18.717, 20.699)}
 DATA_SEEDS = {"random": 0, "spurious": 1, "expert": 2}   # one fixed dataset per setting
 HELDOUT_SEED = 99          # the held-out expert episodes of the prediction error
-EVAL_SEED_BASE = ppo.EVAL_SEED_BASE  # evaluation episodes of seed s: EVAL_SEED_BASE + s, never trained on
 SCRIPTED = {"random": 0.0, "still": 0.0, "follow_goal": 0.0, "follow_goal_eps0.5": 0.5}
 SMAWM_VARIANTS = {"smawm": smawm.PAPER_CONFIGS[1590], "smawm_1850": smawm.PAPER_CONFIGS[1850],
                   "smawm_2110": smawm.PAPER_CONFIGS[2110]}        # the parameter-count study
@@ -73,11 +72,12 @@ MODEL_TITLES = {"wm": "WM", "wm_z15": "WM-z15", "ae": "AE", "smawm": "SMAWM", "s
                 "ppo_raw": "PPO on raw observations", "scripted_random": "scripted: random",
                 "scripted_still": "scripted: still", "scripted_follow_goal": "scripted: follow(goal)",
                 "scripted_follow_goal_eps0.5": "scripted: follow(goal), eps 0.5",
-                "mpc_sim": "MPC-simulator", "mpc_smawm": "MPC-SMAWM (opponent model)",
+                "mpc_sim": "MPC-simulator", "mpc_sim_greedy": "MPC-simulator, greedy experts",
+                "mpc_smawm": "MPC-SMAWM (opponent model)",
                 "mpc_smawm_none": "MPC-SMAWM, others 'none'", "mpc_wm": "MPC-WM, others 'none'",
                 "mpc_plan": "MPC-planner"}
 # the planning studies' MPC runs that join the main table, by study
-PLANNING_STUDIES = {"planning": ("mpc_sim", "mpc_plan"), "planning_paper": PLANNING_MODELS}
+PLANNING_STUDIES = {"planning": ("mpc_sim", "mpc_sim_greedy", "mpc_plan"), "planning_paper": PLANNING_MODELS}
 COLORS = {"wm": "tab:orange", "wm_z15": "tab:red", "ae": "tab:green", "smawm": "tab:blue",
           "smawm_1850": "tab:cyan", "smawm_2110": "tab:purple", "ppo_raw": "tab:gray"}
 MAX_EXACT = 200_000    # enumerate every split / sign pattern up to this many (C(20, 10) = 184,756)
@@ -237,7 +237,7 @@ def execute_run(run, out):
     c, rid = run["config"], run["id"]
     t0 = time.perf_counter()
     result = new_result(run)
-    eval_seed, physics = EVAL_SEED_BASE + c["seed"], c["physics"]
+    eval_seed, physics = ppo.eval_seed(c["seed"]), c["physics"]
     if c["model"].startswith("scripted_"):
         rng = np.random.default_rng([eval_seed, 7])
         policy = envs.scripted_policy(c["model"][len("scripted_"):].replace("_eps0.5", ""), rng, c["eps"])
@@ -475,7 +475,7 @@ def run_cost(run):
     if model.startswith("dyna_"):         # the Dyna loop: SMAWM's ~60 s, the WM's ~25 s
         return 2.5 if model == "dyna_wm" else 6.0
     if model.startswith("mpc_"):         # simulator ~10 s, planner ~170 s (training and 200 episodes)
-        return 1.0 if model == "mpc_sim" else 17.0 if model.startswith("mpc_plan") else 4.0
+        return 1.0 if model.startswith("mpc_sim") else 17.0 if model.startswith("mpc_plan") else 4.0
     return 0.35 if model == "ppo_raw" else 1.0 if "ppo" in run["config"] else 0.5
 
 
@@ -801,7 +801,7 @@ def planning_table(get):
         cells = [_ci(get[(m, s)]) if (m, s) in get else "" for m in cols]
         n = get[("mpc_smawm", s)]["n_seeds"] if ("mpc_smawm", s) in get else ""
         md.append(f"| {SETTING_TITLES[s]} | " + " | ".join(cells) + f" | {n} |")
-    for m in ("mpc_sim", "ppo_raw"):
+    for m in ("mpc_sim", "mpc_sim_greedy", "ppo_raw"):
         if (m, "-") in get:
             r = get[(m, "-")]
             md += ["", f"{MODEL_TITLES[m]} (no world model to learn): {_ci(r)} over {r['n_seeds']} seeds."]
@@ -967,7 +967,7 @@ def best_smawm_gif(results, out, path):
                                   tuple(c["ppo"]["hidden"]))
     # one step more than an episode, so the benchmark does not auto-reset at its end
     bench = envs.Benchmark(num_envs=1, max_steps=envs.BENCH_STEPS + 1, physics=c["physics"])
-    obs = bench.reset(seed=EVAL_SEED_BASE + c["seed"])
+    obs = bench.reset(seed=ppo.eval_seed(c["seed"]))
     positions, total = [bench.env.p_pos[0].copy()], 0.0
     for t in range(envs.BENCH_STEPS):
         a, _, _ = policy.act(fx(obs), None, True)
@@ -1061,7 +1061,8 @@ def parse_seeds(text):
         seeds = [int(v) for v in text.split(",")] if "," in text else list(range(int(text)))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a count (10) or a list (0,3,7), got {text!r}") from None
-    _need(seeds and min(seeds) >= 0, f"need at least one seed, all >= 0, got {text!r}")
+    _need(seeds and 0 <= min(seeds) and max(seeds) < ppo.VALIDATION_SEED,
+          f"need at least one seed, all in 0 .. {ppo.VALIDATION_SEED - 1} (test runs), got {text!r}")
     twice = sorted({s for s in seeds if seeds.count(s) > 1})
     _need(not twice, f"seeds {twice} given more than once in {text!r}")
     return seeds

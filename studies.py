@@ -33,7 +33,7 @@ import mpc
 import ppo
 import run_all
 import smawm
-from run_all import (COLORS, DATA_SEEDS, DEFAULT_SCENARIO, EVAL_SEED_BASE, HELDOUT_SEED, MODEL_TITLES,
+from run_all import (COLORS, DATA_SEEDS, DEFAULT_SCENARIO, HELDOUT_SEED, MODEL_TITLES,
                      PHYSICS_SOURCES, PLANNING_MODELS, QUICK, SETTING_TITLES, SETTINGS, _plt, aggregate,
                      default_out, eval_result, finish_run, fmt, fmt_p, fmt_time, get_dataset, in_world,
                      jsonable, model_data, new_result, paired_permutation_test, permutation_test, plot_kstep,
@@ -47,7 +47,11 @@ STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, 
                   small_sizes=(1000, 300, 100, 30), tag_horizon=5, planning_mpc={},
                   planner_seeds=10, ablation_seeds=3, planner_epochs=12, head_epochs=20,
                   imagination=dict(seeds=10, reward_head_seeds=3, dyna={}, ppo={},
-                                   ppo_steps=(50_000, 500_000), curve_every=8192))
+                                   ppo_steps=(50_000, 500_000), curve_every=8192),
+                  ppo_tuning=dict(seeds=5, budgets=(2_500, 5_000, 10_000, 20_000, 50_000, 500_000),
+                                  grid=dict(num_envs=(4, 8, 16, 32, 64, 128, 256), rollout_len=(16, 32, 64),
+                                            epochs=(3, 10), lr=(1e-3, 2.5e-3, 5e-3), anneal_lr=(True, False)),
+                                  updates=(8, 80)))
 STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20,
                    ppo=QUICK["ppo"], smawm_train=dict(epochs=1), vae_train=dict(epochs=1),
                    mdrnn_train=dict(epochs=1), markov_seeds=2, markov_horizon=10, small_seeds=2,
@@ -59,7 +63,10 @@ STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, ev
                                     ppo_steps=(4096, 8192), curve_every=4096,
                                     dyna=dict(real_steps=1000, first_episodes=4, episodes=3, dream_steps=512,
                                               first_epochs=1, epochs=1, head_epochs=1, gap_episodes=4,
-                                              ppo_cfg=dict(num_envs=16, rollout_len=16, minibatches=2))))
+                                              ppo_cfg=dict(num_envs=16, rollout_len=16, minibatches=2))),
+                   ppo_tuning=dict(seeds=2, budgets=(2_500, 5_000),
+                                   grid=dict(num_envs=(4, 8), rollout_len=(16,), epochs=(3,), lr=(2.5e-3,),
+                                             anneal_lr=(True, False)), updates=(8, 80)))
 TAG_SCENARIO, TAG_DATA_SEED = "simple_tag", 0
 STUDY_COLORS = {("smawm", 1): "tab:blue", ("smawm", 2): "tab:cyan", ("wm", 1): "tab:orange",
                 ("wm", 2): "tab:red"}
@@ -432,7 +439,7 @@ PLANNING_HORIZON = 10        # steps of the k-step prediction error
 OTHERS_CONDITIONS = {"smawm": ("given", "predicted", "expected", "none"),
                      "wm": ("given", "predicted", "none")}
 WM_KEYS = ("vae", "mdrnn", "vae_train", "mdrnn_train")
-PLANNING_TITLES = {m: MODEL_TITLES[m] for m in ("mpc_sim", *PLANNING_MODELS)}
+PLANNING_TITLES = {m: MODEL_TITLES[m] for m in ("mpc_sim", "mpc_sim_greedy", *PLANNING_MODELS)}
 CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's most likely)",
                     "expected": "predicted (expected one-hot, SMAWM only)", "none": "none"}
 
@@ -445,15 +452,32 @@ def planning_settings(budget):
     return mpc_cfg, sensitivity
 
 
-def simulator_runs(budget, mpc_cfg, n_seeds):
-    """MPC with the true simulator, the upper bound every planner is compared with."""
-    return [dict(model="mpc_sim", setting="-", seed=seed, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"],
-                 budget=budget["name"], physics=budget["physics"]) for seed in range(n_seeds)]
+# The simulator references: MPC with the true simple_adversary, the experts eps-greedy as the benchmark plays
+# them (one draw per candidate) or greedy (the planner's own assumption: the opponent head's most likely
+# actions), at the same CEM budget. A planner is reported against the best of them.
+SIMULATORS = {"mpc_sim": envs.EPS, "mpc_sim_greedy": 0.0}       # the experts' eps inside the simulator
+
+
+def simulator_runs(budget, mpc_cfg, seeds):
+    """MPC with the true simulator, every reference, on `seeds`."""
+    return [dict(model=name, setting="-", seed=seed, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"],
+                 budget=budget["name"], physics=budget["physics"]) for name in SIMULATORS for seed in seeds]
+
+
+def best_simulator(g):
+    """The strongest simulator reference among the study's groups g: its runs, or None."""
+    sims = [g[(m, "-")] for m in SIMULATORS if (m, "-") in g]
+    return max(sims, key=lambda grp: seed_means(grp).mean()) if sims else None
+
+
+def validation_seeds(n):
+    """The first n validation runs' seeds: every choice is made on these, never on test runs."""
+    return list(range(ppo.VALIDATION_SEED, ppo.VALIDATION_SEED + n))
 
 
 def plan_planning_paper(budget):
     mpc_cfg, sensitivity = planning_settings(budget)
-    runs = simulator_runs(budget, mpc_cfg, budget["seeds"])
+    runs = simulator_runs(budget, mpc_cfg, range(budget["seeds"]))
     for seed in range(budget["seeds"]):
         for setting in SETTINGS:
             data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
@@ -479,7 +503,7 @@ def plan_planning_paper(budget):
 
 PLANNER_DATA_SEED = 3        # the "explore" dataset (the protocol's three settings use 0, 1, 2)
 PLANNER = dict(data=("random", "explore"), width=32, latent=12, rollout_steps=10, state_input="markov",
-               actions="onehot", opponent=True, reward="obs", opponent_hidden=(64, 64))
+               actions="onehot", opponent=True, reward="obs", opponent_hidden=(64, 64), epochs=12)
 PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_frame": dict(state_input="frame"),
                     "mpc_plan_index": dict(actions="index"),
                     "mpc_plan_narrow": dict(width=10), "mpc_plan_latent5": dict(latent=5),
@@ -487,7 +511,8 @@ PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_frame": dict(state_input="frame"),
                     "mpc_plan_no_opponent": dict(opponent=False),
                     "mpc_plan_reward_head": dict(reward="head"),
                     "mpc_plan_random_data": dict(data=("random",)),
-                    "mpc_plan_explore_data": dict(data=("explore",))}
+                    "mpc_plan_explore_data": dict(data=("explore",)), "mpc_plan_epochs8": dict(epochs=8),
+                    "mpc_plan_head128": dict(opponent_hidden=(128, 128))}
 PLANNERS = ("mpc_plan",)      # `study planning`'s planner, on every seed
 PLANNER_TITLES = {"mpc_plan": MODEL_TITLES["mpc_plan"],
                   "mpc_plan_frame": "one frame o_t (not the Markov input)",
@@ -497,7 +522,9 @@ PLANNER_TITLES = {"mpc_plan": MODEL_TITLES["mpc_plan"],
                   "mpc_plan_k1": "one-step loss (k = 1)",
                   "mpc_plan_no_opponent": "others at 'none' (no opponent head)",
                   "mpc_plan_reward_head": "learned reward head (not obs_reward)",
-                  "mpc_plan_random_data": "Random data only", "mpc_plan_explore_data": "explore data only"}
+                  "mpc_plan_random_data": "Random data only", "mpc_plan_explore_data": "explore data only",
+                  "mpc_plan_epochs8": "8 training epochs (not 12)",
+                  "mpc_plan_head128": "opponent head 128 x 128 (not 64 x 64)"}
 
 
 def planner_data(setting, budget):
@@ -512,15 +539,18 @@ def planner_config(p):
                              state_input=p["state_input"], action_encoding=p["actions"])
 
 
-def planner_runs(budget, names, n_seeds):
+def planner_runs(budget, names, seeds, compare_history=False):
+    """The planner rows `names` on `seeds` (planner_epochs caps the epochs: the quick budget's 1);
+    compare_history: also plan with the others' true a_{t-1}, a peek, to measure what it was worth."""
     mpc_cfg, sensitivity = planning_settings(budget)
     runs = []
     for name in names:
         p = dict(PLANNER, **PLANNER_VARIANTS[name])
         k, cfg = p["rollout_steps"], planner_config(p)
-        train = dict(epochs=budget["planner_epochs"], rollout_steps=k, batch_size=26 if k > 1 else 256)
+        train = dict(epochs=min(p["epochs"], budget["planner_epochs"]), rollout_steps=k,
+                     batch_size=26 if k > 1 else 256)
         data = [planner_data(setting, budget) for setting in p["data"]]
-        for seed in range(n_seeds):
+        for seed in seeds:
             heldout = _heldout(budget, PLANNING_HORIZON)
             c = world_model_run("smawm", "+".join(p["data"]), seed, data[0], heldout, budget, cfg)
             c["train"].update(train)
@@ -528,27 +558,30 @@ def planner_runs(budget, names, n_seeds):
             c.update({key: wm[key] for key in WM_KEYS})
             runs.append(dict(c, model=name, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"],
                              planner=dict(p, data=data, opponent_data=planner_data("explore", budget),
-                                          head_epochs=budget["head_epochs"]),
+                                          head_epochs=budget["head_epochs"], compare_history=compare_history),
                              sensitivity={k: v for k, v in sensitivity.items() if k != "models"}))
     return runs
 
 
 def plan_planning(budget):
-    """The planner against MPC-simulator on every seed."""
-    runs = simulator_runs(budget, planning_settings(budget)[0], budget["planner_seeds"])
-    return _specs(runs + planner_runs(budget, PLANNERS, budget["planner_seeds"]))
+    """The planner against the simulator references on every test seed."""
+    seeds = range(budget["planner_seeds"])
+    runs = simulator_runs(budget, planning_settings(budget)[0], seeds)
+    return _specs(runs + planner_runs(budget, PLANNERS, seeds, compare_history=True))
 
 
 def plan_planning_ablation(budget):
-    """Every ingredient's row, each changing one from the planner's, on a few seeds."""
-    runs = simulator_runs(budget, planning_settings(budget)[0], budget["ablation_seeds"])
-    return _specs(runs + planner_runs(budget, PLANNER_VARIANTS, budget["ablation_seeds"]))
+    """Every ingredient's row, each changing one from the planner's, on a few validation seeds: the planner's
+    design is chosen on this table."""
+    seeds = validation_seeds(budget["ablation_seeds"])
+    runs = simulator_runs(budget, planning_settings(budget)[0], seeds)
+    return _specs(runs + planner_runs(budget, PLANNER_VARIANTS, seeds))
 
 
 def execute_planner_run(run, out):
     """Train the planner's SMAWM and heads, measure prediction and action sensitivity, then plan."""
     c, rid, t0 = run["config"], run["id"], time.perf_counter()
-    result, eval_seed, p, seed = new_result(run), EVAL_SEED_BASE + c["seed"], c["planner"], c["seed"]
+    result, eval_seed, p, seed = new_result(run), ppo.eval_seed(c["seed"]), c["planner"], c["seed"]
     get = lambda d: get_dataset(out, d["setting"], d["n_episodes"], d["seed"], c["physics"])
     raws = [get(d) for d in p["data"]]
     data = {k: np.concatenate([model_data(raw)[k] for raw in raws]) for k in ("obs", "actions", "next_obs")}
@@ -565,6 +598,7 @@ def execute_planner_run(run, out):
         reward = mpc.fit_reward(model, {**data, "rewards": np.concatenate([r["rewards"] for r in raws])},
                                 head_train, seed=seed)
     result["times"]["planner_training"] = time.perf_counter() - t0          # SMAWM and its heads
+    result["n_params_heads"] = sum(int(h.P.size()) for h in (others, reward) if isinstance(h, mpc.Head))
     h = c["heldout"]["horizon"]
     result["kstep"] = prediction_error(model.predict, heldout, h, history=model.cfg.state_input == "markov")
     result["kstep_persistence"] = prediction_error(lambda o, a: np.repeat(o[:, None], h, 1), heldout, h)
@@ -582,6 +616,11 @@ def execute_planner_run(run, out):
     returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed, physics=c["physics"])
     result["times"]["planning"] = time.perf_counter() - t1
     result["eval"] = eval_result(returns, c["eval_episodes"], eval_seed, c["physics"])
+    if p["compare_history"]:                     # the same model and episodes with the others' true a_{t-1}
+        peek = mpc.SMAWMModel(model, others, seed=seed, reward=reward, true_history=True)
+        controller = mpc.MPC(peek, mpc.MPCConfig(**{**c["mpc"], "seed": seed}))
+        returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed, physics=c["physics"])
+        result["eval_true_history"] = eval_result(returns, c["eval_episodes"], eval_seed, c["physics"])
     return finish_run(out, result, t0)
 
 
@@ -623,9 +662,9 @@ def execute_study_run(run, out):
     if not (c["model"].startswith("mpc_") or c["model"] == "others_kstep"):
         return run_all.execute_run(run, out)
     t0 = time.perf_counter()
-    result, eval_seed = new_result(run), EVAL_SEED_BASE + c["seed"]
-    if c["model"] == "mpc_sim":
-        model_for_mpc = mpc.SimulatorModel(seed=c["seed"])            # plans in the benchmark's own world
+    result, eval_seed = new_result(run), ppo.eval_seed(c["seed"])
+    if c["model"] in SIMULATORS:                                       # plans in the benchmark's own world
+        model_for_mpc = mpc.SimulatorModel(eps=SIMULATORS[c["model"]], seed=c["seed"])
     else:                          # train the run's world model (the WM or an SMAWM with its opponent head)
         raw = get_dataset(out, c["data"]["setting"], c["data"]["n_episodes"], c["data"]["seed"], c["physics"])
         model, hist = (train_wm if c["model"] == "mpc_wm" else train_smawm_run)(c, model_data(raw), rid)
@@ -735,23 +774,35 @@ def planning_returns_md(g):
 
 def planner_md(g):
     """The planner's rows with their measurements (kind "return" joins the summary CSV)."""
-    sim = seed_means(g[("mpc_sim", "-")]).mean() if ("mpc_sim", "-") in g else np.nan
+    best = best_simulator(g)
     ablation = sum(m in PLANNER_VARIANTS for m, _ in g) > 1
     md = ["", "## The planner and its ablation (one ingredient changed per row)" if ablation else
           "## The planner", "",
-          *md_head("controller", "data", "parameters", "seeds", "return", "/ simulator", "opponent accuracy",
+          *md_head("controller", "data", "parameters (with heads)", "seeds", "return", "/ best simulator",
+                   "opponent accuracy",
                    "spread / simulator's", "correlation", "first action", "step-10 MSE: model / copy / WM",
                    "train s", "ms / MPC step")]
     rows = []
     for name in PLANNER_VARIANTS:
         grp = next((v for (m, _), v in g.items() if m == name), None)
         if grp:
-            x = seed_means(grp)
-            md.append(md_row(PLANNER_TITLES[name], grp[0]["config"]["setting"], grp[0]["n_params"], len(x),
-                             ci_text(x, 1), f"{x.mean() / sim:.2f}", *planner_cells(grp)))
-            rows.append(ci_row(x, kind="return", model=name, setting=grp[0]["config"]["setting"],
+            x, r = seed_means(grp), grp[0]
+            ratio = "-" if best is None else f"{np.mean(x / on_seeds(best, grp)):.2f}"   # paired on seeds
+            params = f"{r['n_params']:,} ({r['n_params'] + r.get('n_params_heads', 0):,})"
+            md.append(md_row(PLANNER_TITLES[name], r["config"]["setting"], params, len(x), ci_text(x, 1),
+                             ratio, *planner_cells(grp)))
+            rows.append(ci_row(x, kind="return", model=name, setting=r["config"]["setting"],
                                n_seeds=len(x), what="return"))
-    md += ["", "Opponent accuracy: the adversary / agent_1 on held-out expert episodes (the eps-greedy bound "
+            if all("eval_true_history" in r for r in grp):        # the same model, a peek at the others
+                y = np.array([r["eval_true_history"]["mean"] for r in grp])
+                md.append(md_row(PLANNER_TITLES[name] + ", the others' true a_{t-1}", r["config"]["setting"],
+                                 params, len(y), ci_text(y, 1), "-" if best is None else
+                                 f"{np.mean(y / on_seeds(best, grp)):.2f}", *["-"] * 7))
+                rows.append(ci_row(y, kind="return", model=name + "_true_history",
+                                   setting=r["config"]["setting"], n_seeds=len(y), what="return"))
+    md += ["", "Parameters: SMAWM's (with its opponent and reward heads). / best simulator: the mean of the "
+           "per-seed ratios to the strongest simulator reference. "
+           "Opponent accuracy: the adversary / agent_1 on held-out expert episodes (the eps-greedy bound "
            "is about 0.84). Spread, correlation and first action: mpc.action_sensitivity (first action: how "
            "often the model's best first action is the simulator's; chance 20%). "
            "Step-10 MSE: open loop on held-out expert episodes, against copying the last "
@@ -899,14 +950,14 @@ def paired_text(d, rng):
 def planner_finding(g, rng):
     """The planner against MPC-simulator, and the ablation row that loses most against the planner (both
     paired on seeds)."""
-    runs = {m: v for (m, _), v in g.items() if m in PLANNER_VARIANTS}
-    if not runs or ("mpc_sim", "-") not in g:
+    runs, best = {m: v for (m, _), v in g.items() if m in PLANNER_VARIANTS}, best_simulator(g)
+    if not runs or best is None:
         return ""
-    sim = seed_means(g[("mpc_sim", "-")])
+    sim, sim_name = seed_means(best), PLANNING_TITLES[best[0]["config"]["model"]]
     shown = [m for m in PLANNERS if m in runs]
     text = "; ".join(f"{PLANNER_TITLES[m]} scores {seed_means(runs[m]).mean():.1f} on {len(runs[m])} seeds, "
-                     f"{seed_means(runs[m]).mean() / sim.mean():.2f} x MPC-simulator's {sim.mean():.1f}, "
-                     f"a paired difference of {paired_text(seed_means(runs[m]) - sim[:len(runs[m])], rng)}"
+                     f"{seed_means(runs[m]).mean() / sim.mean():.2f} x {sim_name}'s {sim.mean():.1f}, "
+                     f"a paired difference of {paired_text(seed_means(runs[m]) - on_seeds(best, runs[m]), rng)}"
                      for m in shown)
     x = seed_means(runs["mpc_plan"]) if "mpc_plan" in runs else np.array([])
     drops = {m: x[:len(v)] - seed_means(v) for m, v in runs.items() if m != "mpc_plan" and len(v) <= len(x)}
@@ -930,9 +981,9 @@ def planning_figure(g, out):
             ax1.bar(pos, x.mean(), width, color=colors[model], label=MODEL_TITLES[model] if i == 0 else None)
             if np.isfinite(lo):
                 ax1.errorbar(pos, x.mean(), [[x.mean() - lo], [hi - x.mean()]], color="k", capsize=2)
-    if ("mpc_sim", "-") in g:
-        ax1.axhline(seed_means(g[("mpc_sim", "-")]).mean(), color="tab:green", ls="--",
-                    label=MODEL_TITLES["mpc_sim"])
+    for m, style in zip(SIMULATORS, ("--", ":")):
+        if (m, "-") in g:
+            ax1.axhline(seed_means(g[(m, "-")]).mean(), color="tab:green", ls=style, label=MODEL_TITLES[m])
     ax1.set_xticks(range(len(SETTINGS)), [SETTING_TITLES[s] for s in SETTINGS], fontsize=7)
     ax1.set_ylabel("benchmark return")
     ax1.set_title("MPC returns (trained on)")
@@ -956,11 +1007,11 @@ def planner_figure(g, out, name):
     """Left: each planner row's return beside MPC-simulator's. Right: the k-step error of each row that
     has one, with copying the last frame and the WM on the same data (of the first row)."""
     fig, (ax1, ax2) = _plt().subplots(1, 2, figsize=(10.4, 4.2))
-    rows = [(m, grp) for m in ("mpc_sim", *PLANNER_VARIANTS) for (k, _), grp in g.items() if k == m]
+    rows = [(m, grp) for m in (*SIMULATORS, *PLANNER_VARIANTS) for (k, _), grp in g.items() if k == m]
     for i, (m, grp) in enumerate(rows):
         x = seed_means(grp)
         lo, hi = t_interval(x)
-        ax1.barh(i, x.mean(), color="tab:green" if m == "mpc_sim" else "tab:purple")
+        ax1.barh(i, x.mean(), color="tab:green" if m in SIMULATORS else "tab:purple")
         if np.isfinite(lo):
             ax1.errorbar(x.mean(), i, xerr=[[x.mean() - lo], [hi - x.mean()]], color="k", capsize=2)
     ax1.set_yticks(range(len(rows)), [PLANNING_TITLES.get(m) or PLANNER_TITLES[m] for m, _ in rows],
@@ -968,7 +1019,7 @@ def planner_figure(g, out, name):
     ax1.invert_yaxis()
     ax1.set_xlabel("benchmark return (mean over seeds, 95% t-interval)")
     ax1.set_title("MPC returns")
-    planners = [(m, grp) for m, grp in rows if m != "mpc_sim" and all("kstep" in r for r in grp)]
+    planners = [(m, grp) for m, grp in rows if m not in SIMULATORS and all("kstep" in r for r in grp)]
     colors = [c for i, c in enumerate(_plt().cm.tab10.colors) if i != 7]     # gray is the WM's
     for (m, grp), color in zip(planners, colors):
         plot_kstep(ax2, np.array([r["kstep"] for r in grp]), color, PLANNER_TITLES[m])
@@ -981,6 +1032,83 @@ def planner_figure(g, out, name):
     ax2.set_ylabel("MSE, learner's observation (held-out expert episodes)")
     ax2.set_title("open-loop prediction error")
     save_figure(fig, os.path.join(out, f"study_{name}.png"))
+
+
+# --- PPO on raw observations tuned per real-step budget: a grid on validation runs ---
+# At each budget every config of the grid (worlds x rollout length, making `updates` updates of the budget;
+# epochs; learning rate, annealed to 0 or constant) trains on validation seeds and plays validation episodes.
+# The best mean return is that budget's winner, which PPO_TUNED holds and test runs measure.
+
+GRID_KEYS = ("num_envs", "rollout_len", "epochs", "lr", "anneal_lr")
+
+
+def ppo_grid(steps, grid, updates):
+    """Every PPO config (a GRID_KEYS dict) of the grid at a budget of `steps` real steps, in grid order."""
+    return [dict(zip(GRID_KEYS, v)) for v in product(*(grid[k] for k in GRID_KEYS))
+            if updates[0] <= steps // (v[0] * v[1]) <= updates[1]]
+
+
+def grid_variant(steps, v):
+    """A grid run's name: '5k-8x16-e3-lr0.0025-anneal'."""
+    return (f"{steps / 1000:g}k-{v['num_envs']}x{v['rollout_len']}-e{v['epochs']}-lr{v['lr']:g}-"
+            f"{'anneal' if v['anneal_lr'] else 'constant'}")
+
+
+def plan_ppo_tuning(budget):
+    b, runs = budget["ppo_tuning"], []
+    tag = dict(setting="-", eval_episodes=budget["eval_episodes"], budget=budget["name"],
+               physics=budget["physics"])
+    for steps, seed in product(b["budgets"], validation_seeds(b["seeds"])):
+        for v in ppo_grid(steps, b["grid"], b["updates"]):
+            cfg = asdict(replace(ppo.PPOConfig(), **v, total_steps=steps))
+            runs.append(dict(model="ppo_raw", variant=grid_variant(steps, v), seed=seed, ppo=cfg,
+                             real_steps=steps, **tag))
+    return _specs(runs)
+
+
+TUNING_COLS = ["real_steps", *GRID_KEYS, "updates", "n_seeds", "mean", "ci_lo", "ci_hi"]
+
+
+def tuning_rows(results):
+    """One row per (budget, config), seeds pooled; each budget's rows best first."""
+    rows = []
+    for (steps, _), grp in study_groups(results, lambda c: (c["real_steps"], c["variant"])).items():
+        cfg = ppo.PPOConfig(**grp[0]["config"]["ppo"])
+        rows.append(ci_row(seed_means(grp), real_steps=steps, **{k: getattr(cfg, k) for k in GRID_KEYS},
+                           updates=cfg.num_updates, n_seeds=len(grp)))
+    return sorted(rows, key=lambda r: (r["real_steps"], -r["mean"]))
+
+
+def report_ppo_tuning(results, out):
+    """study_ppo_tuning.csv (every config) and ppo_tuning_winners.csv (each budget's best), with a table."""
+    rows = tuning_rows(results)
+    winners = [r for i, r in enumerate(rows) if i == 0 or rows[i - 1]["real_steps"] != r["real_steps"]]
+    world = sweep_world(out) or "-"
+    lines = [",".join(["physics", *TUNING_COLS])] + [",".join([world, *(
+        fmt(r[c], 5) if isinstance(r[c], float) else str(r[c]) for c in TUNING_COLS)]) for r in winners]
+    write_atomic(os.path.join(out, "ppo_tuning_winners.csv"), "\n".join(lines) + "\n")
+    md = ["# Study: PPO on raw observations tuned per real-step budget (validation runs)", "",
+          *md_head(*TUNING_COLS[:-3], "return [95% t-interval]", "configs tried")]
+    for w in winners:
+        tried = sum(r["real_steps"] == w["real_steps"] for r in rows)
+        md.append(md_row(*(w[c] for c in TUNING_COLS[:-3]), f"{w['mean']:.1f} [{fmt(w['ci_lo'], 1)}, "
+                         f"{fmt(w['ci_hi'], 1)}]", tried))
+    tuning_figure(rows, winners, out)
+    return write_study_files(out, "ppo_tuning", TUNING_COLS, rows, md)
+
+
+def tuning_figure(rows, winners, out):
+    """Every config's validation return at its budget (gray), each budget's winner (black)."""
+    fig, ax = _plt().subplots(figsize=(6.4, 4.0))
+    ax.plot([r["real_steps"] for r in rows], [r["mean"] for r in rows], ".", color="0.6", ms=3,
+            label="a config of the grid")
+    ax.plot([w["real_steps"] for w in winners], [w["mean"] for w in winners], "D-", color="k", ms=4,
+            label="the budget's winner")
+    ax.set(xscale="log", xlabel="real environment steps", ylabel="validation return (mean over seeds)",
+           title="PPO on raw observations, tuned per budget")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    save_figure(fig, os.path.join(out, "study_ppo_tuning.png"))
 
 
 # --- Learning in imagination: the Dyna loop against PPO on raw observations ---
@@ -1025,7 +1153,7 @@ def plan_imagination(budget):
 def execute_dyna_run(run, out):
     """A Dyna loop's run: train it, then evaluate its policy on the held-out episodes."""
     c, rid, t0 = run["config"], run["id"], time.perf_counter()
-    result, eval_seed = new_result(run), EVAL_SEED_BASE + c["seed"]
+    result, eval_seed = new_result(run), ppo.eval_seed(c["seed"])
     cfg = dream.DynaConfig(**c["dyna"])
     if cfg.model == "smawm":
         models = dream.Models(smawm.SMAWMConfig(**c["smawm"]), smawm.TrainConfig(**c["train"]))
@@ -1226,7 +1354,8 @@ STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_s
            "planning": (plan_planning, partial(report_planner, "planning")),
            "planning_ablation": (plan_planning_ablation, partial(report_planner, "planning_ablation")),
            "planning_paper": (plan_planning_paper, report_planning_paper),
-           "imagination": (plan_imagination, report_imagination)}
+           "imagination": (plan_imagination, report_imagination),
+           "ppo_tuning": (plan_ppo_tuning, report_ppo_tuning)}
 
 
 def run_study(name, quick=False, physics=envs.DEFAULT_PHYSICS, out=None, workers=None, fresh=False):

@@ -108,3 +108,28 @@ def test_a_policy_trained_in_imagination_beats_random():
     random = envs.evaluate_scripted("random", 100, seed=123).mean()
     assert hist["real_steps"] == [3000]
     assert ours > random + 10, (ours, random)
+
+
+def test_test_and_validation_episodes_never_meet_each_other_or_training_data():
+    """Every episode seed a run may reset with, by its use: final numbers come from test episodes used for
+    nothing else, choices from validation episodes, and neither is ever learned from."""
+    import run_all
+    import studies
+    test_runs = range(ppo.VALIDATION_SEED)
+    validation_runs = range(ppo.VALIDATION_SEED, ppo.MAX_RUN_SEED + 1)
+    iterations = range(envs.BENCH_STEPS)          # a loop collects at most one episode batch per iteration
+
+    def uses(seeds):
+        return {"final": {ppo.eval_seed(s) for s in seeds},
+                "curve": {ppo.CURVE_SEED_BASE + s for s in seeds},
+                "collect": {dream.COLLECT_SEED_BASE + 1000 * s + i for s in seeds for i in iterations}}
+    datasets = {*run_all.DATA_SEEDS.values(), studies.PLANNER_DATA_SEED, run_all.HELDOUT_SEED}
+    test, validation = uses(test_runs), uses(validation_runs)
+    named = {"datasets": datasets, **{f"test {k}": v for k, v in test.items()},
+             **{f"validation {k}": v for k, v in validation.items()}}
+    for (a, sa), (b, sb) in [(x, y) for i, x in enumerate(named.items()) for y in list(named.items())[i + 1:]]:
+        assert not sa & sb, f"{a} and {b} share episode seeds {sorted(sa & sb)[:5]}"
+    assert ppo.eval_seed(0) == ppo.TEST_SEED_BASE and ppo.eval_seed(100) == ppo.VALIDATION_SEED_BASE + 100
+    for bad in (-1, ppo.MAX_RUN_SEED + 1, 1.5):
+        with pytest.raises(ValueError, match="seed"):
+            ppo.eval_seed(bad)

@@ -395,22 +395,28 @@ def test_planning_study_plan():
     import run_all
     import studies
     full = run_all.in_world(studies.STUDY_FULL, "paper")
-    for plan, n_seeds, names in ((studies.plan_planning, 10, studies.PLANNERS),
-                                 (studies.plan_planning_ablation, 3, list(studies.PLANNER_VARIANTS))):
+    # the planner's final numbers on test runs, its design chosen on validation runs: never the same seeds
+    for plan, seeds, names in ((studies.plan_planning, list(range(10)), studies.PLANNERS),
+                               (studies.plan_planning_ablation, [100, 101, 102], list(studies.PLANNER_VARIANTS))):
         planned = [r["config"] for r in plan(full)]
-        assert [c["seed"] for c in planned if c["model"] == "mpc_sim"] == list(range(n_seeds))
-        check_planner_runs([c for c in planned if c["model"] != "mpc_sim"], n_seeds, names)
+        for sim in studies.SIMULATORS:
+            assert [c["seed"] for c in planned if c["model"] == sim] == seeds
+        check_planner_runs([c for c in planned if c["model"] not in studies.SIMULATORS], seeds, names)
+        peek = {c["planner"]["compare_history"] for c in planned if "planner" in c}
+        assert peek == {plan is studies.plan_planning}             # what the peek was worth: on test runs
+    assert studies.SIMULATORS == {"mpc_sim": envs.EPS, "mpc_sim_greedy": 0.0}
     runs = studies.plan_planning_paper(full)
     models = [r["config"]["model"] for r in runs]
-    assert len(runs) == 130 and models.count("mpc_sim") == 10 and models.count("others_kstep") == 30
-    assert {m for m in models} == {"mpc_sim", "mpc_smawm", "mpc_smawm_none", "mpc_wm", "others_kstep"}
+    assert len(runs) == 140 and models.count("mpc_sim") == 10 and models.count("others_kstep") == 30
+    assert {m for m in models} == {"mpc_sim", "mpc_sim_greedy", "mpc_smawm", "mpc_smawm_none", "mpc_wm",
+                                   "others_kstep"}
     assert len({r["id"] for r in runs}) == len(runs)
     assert {r["config"]["physics"] for r in runs} == {"paper"}      # every run in the world it was planned for
     main = {(r["config"]["model"], r["config"]["setting"], r["config"]["seed"]): r["config"]
             for r in run_all.plan_runs(run_all.SETTINGS, range(10), run_all.in_world(run_all.FULL, "paper"))}
     for r in runs:
         c = r["config"]
-        if c["model"] not in ("mpc_sim", "mpc_wm"):   # the same data and models as Table 1's runs of that seed
+        if c["model"] not in ("mpc_sim", "mpc_sim_greedy", "mpc_wm"):   # Table 1's data and models of that seed
             sweep = main[("smawm", c["setting"], c["seed"])]
             assert c["data"] == sweep["data"] and c["smawm"] == sweep["smawm"] and c["train"] == sweep["train"]
         if c["model"] in ("others_kstep", "mpc_wm"):
@@ -425,36 +431,38 @@ def test_planning_study_plan():
             assert bl.VAEConfig(**c["vae"]) == bl.VAEConfig() and bl.MDRNNConfig(**c["mdrnn"]) == bl.MDRNNConfig()
         else:
             assert mpc.MPCConfig(**c["mpc"]) == mpc.MPCConfig()
-        if c["model"] not in ("mpc_sim", "mpc_wm"):
+        if c["model"] not in ("mpc_sim", "mpc_sim_greedy", "mpc_wm"):
             assert OpponentConfig(**c["opponent"]) == OpponentConfig()
             assert SMAWMConfig(**c["smawm"]) == SMAWMConfig()          # the paper's 1590-parameter model
             assert c["heldout"].get("setting", "expert") == c["setting"]
             assert "ppo" not in c
 
 
-def check_planner_runs(configs, n_seeds, names):
-    """The planner rows `names`, n_seeds each, each changing one ingredient from the base's."""
+def check_planner_runs(configs, seeds, names):
+    """The planner rows `names` on `seeds`, each changing one ingredient from the base's."""
     import studies
     by_model = {}
     for c in configs:
         by_model.setdefault(c["model"], []).append(c)
-    assert {m: len(v) for m, v in by_model.items()} == {m: n_seeds for m in names}
+    assert {m: len(v) for m, v in by_model.items()} == {m: len(seeds) for m in names}
     import run_all
     full = run_all.in_world(studies.STUDY_FULL, "paper")
-    base = studies._specs(studies.planner_runs(full, ["mpc_plan"], 1))[0]["config"]      # as planned (JSON)
+    base = studies._specs(studies.planner_runs(full, ["mpc_plan"], [0]))[0]["config"]    # as planned (JSON)
     assert SMAWMConfig(**base["smawm"]).hidden == (32, 32) and base["train"]["rollout_steps"] == 10
     cfg = SMAWMConfig(**base["smawm"])
     assert (cfg.latent_dim, cfg.state_input, cfg.action_encoding) == (12, "markov", "onehot")
     assert [d["setting"] for d in base["planner"]["data"]] == ["random", "explore"]
     assert base["planner"]["opponent_data"]["setting"] == "explore" and base["planner"]["reward"] == "obs"
     assert base["eval_episodes"] == 200 and mpc.MPCConfig(**base["mpc"]) == mpc.MPCConfig()
+    assert base["train"]["epochs"] == base["planner"]["epochs"] == 12 and base["planner"]["head_epochs"] == 20
     for name, grp in by_model.items():
         c = grp[0]
-        changed = {k for k in c["planner"] if c["planner"][k] != base["planner"][k]}
+        changed = {k for k in c["planner"] if c["planner"][k] != base["planner"][k]} - {"compare_history"}
         assert changed == set(studies.PLANNER_VARIANTS[name]), (name, changed)     # one ingredient
         assert (c["smawm"] == base["smawm"]) == (name not in ("mpc_plan_narrow", "mpc_plan_frame",
                                                                "mpc_plan_index", "mpc_plan_latent5"))
-        assert [g["seed"] for g in grp] == list(range(len(grp)))
+        assert [g["seed"] for g in grp] == seeds
+        assert c["train"]["epochs"] == c["planner"]["epochs"]
 
 
 # ----------------------------------------------------------------------------------
@@ -534,7 +542,7 @@ def test_planners_use_the_opponent_head_and_the_reward_head():
         mpc.SMAWMModel(model, "none", reward=opp)
 
 
-def test_a_markov_planner_reads_the_benchmark_history():
+def test_a_markov_planner_reads_the_last_step_as_the_learner_saw_it():
     bench = envs.Benchmark(num_envs=4)
     obs0 = bench.reset(0)
     assert bench.history is None
@@ -545,8 +553,20 @@ def test_a_markov_planner_reads_the_benchmark_history():
     prev, joint = bench.history
     np.testing.assert_array_equal(prev, obs0)
     np.testing.assert_array_equal(joint, info["joint_action"])
-    np.testing.assert_allclose(planner.context(obs1, bench)[0], model.encode(obs1, obs0, joint))
+    own = np.zeros_like(joint)                           # its own a_{t-1}; the others "none" without a head
+    own[:, mpc.LEARNER_INDEX] = [1, 2, 3, 4]
+    np.testing.assert_allclose(planner.context(obs1, bench)[0], model.encode(obs1, obs0, own))
     assert not np.allclose(planner.context(obs1, bench)[0], model.encode(obs1))
+    opp = mpc.Head(10, "ce", n_groups=2, others=[0, 2], seed=1)
+    guessed = own.copy()
+    guessed[:, [0, 2]] = opp.act(obs0)                   # the others' a_{t-1}: the head's guess on o_{t-1}
+    assert (guessed != own).any() and (guessed != joint).any()
+    np.testing.assert_allclose(mpc.SMAWMModel(model, opp).context(obs1, bench)[0],
+                               model.encode(obs1, obs0, guessed))
+    peek = mpc.SMAWMModel(model, opp, true_history=True)            # the true joint action: a peek
+    np.testing.assert_allclose(peek.context(obs1, bench)[0], model.encode(obs1, obs0, joint))
+    bench.history = (prev, np.where(own > 0, joint, (joint + 1) % 5))   # other true actions: no change
+    np.testing.assert_allclose(planner.context(obs1, bench)[0], model.encode(obs1, obs0, own))
     with pytest.raises(ValueError, match="bench"):
         planner.context(obs1)
     short = envs.Benchmark(num_envs=2, max_steps=1)

@@ -174,7 +174,8 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
     assert (out / f"study_{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (out / f"study_{name}.md").read_text()
     assert md.startswith("# Study") and "|---|" in md and "nan [" not in md
-    assert "## Finding" in md and re.search(r"\[[-0-9.]+, [-0-9.]+\].*p [=<] [0-9]", md.split("## Finding")[1])
+    if name != "ppo_tuning":            # (a grid's table: no finding to write)
+        assert "## Finding" in md and re.search(r"\[[-0-9.]+, [-0-9.]+\].*p [=<] [0-9]", md.split("## Finding")[1])
     with open(out / f"study_{name}.csv") as f:
         rows = list(csv.DictReader(f))
     assert rows and all(v != "" for r in rows for k, v in r.items() if k != "seeds_returns")
@@ -194,14 +195,16 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         want = {(v, "+".join(dict(studies.PLANNER, **studies.PLANNER_VARIANTS[v])["data"])) for v in planners}
         if name == "planning_paper":
             want = {(c, s) for c in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS}
-        assert {(r["controller"], r["setting"]) for r in summary} == want | {("mpc_sim", "-")}
+        if name == "planning":           # the same planner with the others' true a_{t-1}, a peek
+            want |= {(v + "_true_history", setting) for v, setting in want}
+        assert {(r["controller"], r["setting"]) for r in summary} == want | {(m, "-") for m in studies.SIMULATORS}
         assert all(r["physics"] == "paper" and float(r["ci_lo"]) <= float(r["mean"]) <= float(r["ci_hi"])
                    for r in summary)
     if name == "planning_ablation":     # every ingredient's row, and the planner against the simulator
         ablation = md.split("## The planner and its ablation")[1].split("##")[0]
         assert all(f"| {title} |" in ablation for title in studies.PLANNER_TITLES.values())
     if name == "planning":
-        assert "x MPC-simulator's" in md.split("## Finding")[1] and "step-10 MSE" in md
+        assert "x MPC-simulator" in md.split("## Finding")[1] and "step-10 MSE" in md
         parts = md.split("## Where the correlation is lost")[1].split("##")[0]   # each half swapped for the truth
         assert all(sum(f"| {t} |" in l for l in parts.splitlines()) == 1 for t in studies.SENSITIVITY_PARTS.values())
         assert sum(r["kind"] == "sensitivity" for r in rows) == len(studies.SENSITIVITY_PARTS)
