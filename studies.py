@@ -41,13 +41,21 @@ from run_all import (COLORS, DATA_SEEDS, DEFAULT_SCENARIO, HELDOUT_SEED, MODEL_T
                      seed_means, study_folder, sweep_world, t_interval, train_smawm_run, train_wm,
                      world_model_run, write_atomic)
 
+# The Dyna loop's settings of study dyna_settings: each row changes DynaConfig's defaults (the first).
+DYNA_SETTINGS = {"defaults": {}, "9 x 50 episodes, 100k imagined, 6 epochs":
+                 dict(episodes=50, dream_steps=100_000, epochs=6),
+                 "100k imagined steps": dict(dream_steps=100_000), "horizon 30": dict(horizon=30),
+                 "explore eps 0.3": dict(explore_eps=0.3)}
+
 STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, eval_episodes=200,
                   ppo=dict(total_steps=500_000), smawm_train={}, vae_train={}, mdrnn_train={},
                   markov_seeds=10, markov_horizon=10, small_seeds=5, small_ppo=dict(total_steps=300_000),
                   small_sizes=(1000, 300, 100, 30), tag_horizon=5, planning_mpc={},
                   planner_seeds=10, ablation_seeds=3, planner_epochs=12, head_epochs=20,
                   imagination=dict(seeds=10, reward_head_seeds=3, dyna={}, ppo={},
-                                   ppo_steps=(50_000, 500_000), curve_every=8192),
+                                   ppo_steps=(50_000, 500_000), curve_every=8192,
+                                   tuned_steps=(2_500, 5_000, 10_000, 20_000, 50_000, 500_000),
+                                   settings_seeds=3, settings=tuple(DYNA_SETTINGS)),
                   ppo_tuning=dict(seeds=5, budgets=(2_500, 5_000, 10_000, 20_000, 50_000, 500_000),
                                   grid=dict(num_envs=(4, 8, 16, 32, 64, 128, 256), rollout_len=(16, 32, 64),
                                             epochs=(3, 10), lr=(1e-3, 2.5e-3, 5e-3), anneal_lr=(True, False)),
@@ -60,7 +68,8 @@ STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, ev
                    planning_sensitivity=dict(n_worlds=8, n_seqs=16), planner_seeds=2, ablation_seeds=2,
                    planner_epochs=1, head_epochs=1,
                    imagination=dict(seeds=2, reward_head_seeds=2, ppo=dict(num_envs=32, rollout_len=128),
-                                    ppo_steps=(4096, 8192), curve_every=4096,
+                                    ppo_steps=(4096, 8192), curve_every=4096, tuned_steps=(2_500,),
+                                    settings_seeds=2, settings=("defaults", "horizon 30"),
                                     dyna=dict(real_steps=1000, first_episodes=4, episodes=3, dream_steps=512,
                                               first_epochs=1, epochs=1, head_epochs=1, gap_episodes=4,
                                               ppo_cfg=dict(num_envs=16, rollout_len=16, minibatches=2))),
@@ -185,16 +194,20 @@ def md_head(*cells):
     return [md_row(*cells), "|" + "---|" * len(cells)]
 
 
+def write_csv(path, cols, rows):
+    """A CSV of the dicts `rows` in the columns `cols` (floats to 5 decimals), written atomically."""
+    cell = lambda v: fmt(v, 5) if isinstance(v, float) else str(v)
+    write_atomic(path, "\n".join([",".join(cols)] + [",".join(cell(r[c]) for c in cols) for r in rows]) + "\n")
+
+
 def write_study_files(out, name, cols, rows, md):
     """study_NAME.csv (rows: dicts with cols) and .md, the world named under the md's title."""
     world = sweep_world(out)
     if world:
         md = md[:1] + ["", f"In the {world} world (physics \"{world}\": {PHYSICS_SOURCES[world]})."] + md[1:]
         cols, rows = ["physics", *cols], [dict(r, physics=world) for r in rows]
-    lines = [",".join(cols)] + [",".join(fmt(r[c], 5) if isinstance(r[c], float) else str(r[c]) for c in cols)
-                                for r in rows]
-    for ext, text in (("csv", "\n".join(lines)), ("md", "\n".join(md))):
-        write_atomic(os.path.join(out, f"study_{name}.{ext}"), text + "\n")
+    write_csv(os.path.join(out, f"study_{name}.csv"), cols, rows)
+    write_atomic(os.path.join(out, f"study_{name}.md"), "\n".join(md) + "\n")
     return "\n".join(md)
 
 
@@ -748,10 +761,8 @@ SUMMARY_COLS = ("controller", "setting", "physics", "n_seeds", "mean", "ci_lo", 
 def write_planning_summary(out, name, rows):
     """NAME_summary.csv: the returns, one row per controller and setting (MPC-simulator's setting is "-")."""
     world = sweep_world(out) or "-"
-    lines = [",".join(SUMMARY_COLS)] + [",".join([r["model"], r["setting"], world, str(r["n_seeds"]),
-                                                   *(fmt(r[k], 5) for k in ("mean", "ci_lo", "ci_hi"))])
-                                         for r in rows if r["kind"] == "return"]
-    write_atomic(os.path.join(out, f"{name}_summary.csv"), "\n".join(lines) + "\n")
+    write_csv(os.path.join(out, f"{name}_summary.csv"), SUMMARY_COLS,
+              [dict(r, controller=r["model"], physics=world) for r in rows if r["kind"] == "return"])
 
 
 def planning_returns_md(g):
@@ -1084,9 +1095,8 @@ def report_ppo_tuning(results, out):
     rows = tuning_rows(results)
     winners = [r for i, r in enumerate(rows) if i == 0 or rows[i - 1]["real_steps"] != r["real_steps"]]
     world = sweep_world(out) or "-"
-    lines = [",".join(["physics", *TUNING_COLS])] + [",".join([world, *(
-        fmt(r[c], 5) if isinstance(r[c], float) else str(r[c]) for c in TUNING_COLS)]) for r in winners]
-    write_atomic(os.path.join(out, "ppo_tuning_winners.csv"), "\n".join(lines) + "\n")
+    write_csv(os.path.join(out, "ppo_tuning_winners.csv"), ["physics", *TUNING_COLS],
+              [dict(w, physics=world) for w in winners])
     md = ["# Study: PPO on raw observations tuned per real-step budget (validation runs)", "",
           *md_head(*TUNING_COLS[:-3], "return [95% t-interval]", "configs tried")]
     for w in winners:
@@ -1120,33 +1130,45 @@ DYNA_AGENTS = {"dyna_smawm": dict(model="smawm"), "dyna_wm": dict(model="wm"),
                "dyna_smawm_reward_head": dict(model="smawm", reward="head")}
 AGENT_TITLES = {"dyna_smawm": "Dyna-SMAWM", "dyna_wm": "Dyna-WM",
                 "dyna_smawm_reward_head": "Dyna-SMAWM, learned reward head",
-                "ppo_raw": "PPO on raw observations"}
+                "ppo_raw": "PPO on raw observations", "ppo_tuned": "PPO on raw observations, tuned per budget"}
 AGENT_COLORS = {"dyna_smawm": "tab:blue", "dyna_wm": "tab:orange", "dyna_smawm_reward_head": "tab:cyan",
-                "ppo_raw": "k"}
+                "ppo_raw": "k", "ppo_tuned": "tab:red"}
+
+
+def dyna_run(name, dyna, seed, budget, variant=None):
+    """A Dyna loop's run config: DynaConfig `dyna` (a dict) with the planner's SMAWM or the WM baseline."""
+    c = dict(model=name, seed=seed, dyna=asdict(dream.DynaConfig(**dyna)), setting="-",
+             eval_episodes=budget["eval_episodes"], budget=budget["name"], physics=budget["physics"])
+    if variant:
+        c["variant"] = variant
+    if c["dyna"]["model"] == "smawm":
+        train = smawm.TrainConfig(rollout_steps=10, batch_size=52, seed=seed)         # epochs: the loop's
+        return dict(c, smawm=asdict(planner_config(PLANNER)), train=asdict(train))
+    return dict(c, **{k: v for k, v in world_model_run("wm", "-", seed, {}, {}, budget).items() if k in WM_KEYS})
+
+
+def ppo_raw_run(model, steps, cfg, seed, budget, **extra):
+    """PPO on raw observations with `cfg` (PPOConfig fields) for a real-step budget of `steps`."""
+    return dict(model=model, variant=f"{steps / 1000:g}k", seed=seed, real_steps=steps, setting="-",
+                ppo=asdict(replace(ppo.PPOConfig(), **cfg, total_steps=steps)), eval_episodes=budget["eval_episodes"],
+                budget=budget["name"], physics=budget["physics"], **extra)
 
 
 def plan_imagination(budget):
-    """Every agent on every seed: the Dyna loops, PPO on raw observations at two budgets."""
+    """Every agent on every test seed: the Dyna loops, PPO on raw observations with the main table's settings
+    at two budgets, and PPO tuned for each budget (PPO_TUNED)."""
     runs, b = [], budget["imagination"]
-    tag = dict(setting="-", eval_episodes=budget["eval_episodes"], budget=budget["name"],
-               physics=budget["physics"])
     gap = dream.DynaConfig(**b["dyna"]).gap_episodes           # PPO's held-out curve: the loops' episodes
+    tuned = PPO_TUNED[budget["physics"]]
     for seed in range(b["seeds"]):
         for name, change in DYNA_AGENTS.items():
             if change.get("reward") == "head" and seed >= b["reward_head_seeds"]:
                 continue                                        # the reward head: a comparison on a few seeds
-            c = dict(model=name, seed=seed, dyna=asdict(dream.DynaConfig(**{**b["dyna"], **change})), **tag)
-            if change["model"] == "smawm":
-                train = smawm.TrainConfig(rollout_steps=10, batch_size=52, seed=seed)   # epochs: the loop's
-                c.update(smawm=asdict(planner_config(PLANNER)), train=asdict(train))
-            else:
-                c.update({k: v for k, v in world_model_run("wm", "-", seed, {}, {}, budget).items()
-                          if k in WM_KEYS})
-            runs.append(c)
+            runs.append(dyna_run(name, {**b["dyna"], **change}, seed, budget))
         for steps in b["ppo_steps"]:
-            ppo_cfg = asdict(replace(ppo.PPOConfig(), **b["ppo"], total_steps=steps))
-            runs.append(dict(model="ppo_raw", variant=f"{steps // 1000}k", seed=seed, ppo=ppo_cfg,
-                             curve_every=b["curve_every"], curve_episodes=gap, **tag))
+            runs.append(ppo_raw_run("ppo_raw", steps, b["ppo"], seed, budget, curve_every=b["curve_every"],
+                                    curve_episodes=gap))
+        runs += [ppo_raw_run("ppo_tuned", steps, tuned[steps], seed, budget) for steps in b["tuned_steps"]]
     return _specs(runs)
 
 
@@ -1171,6 +1193,28 @@ def execute_dyna_run(run, out):
     result["n_params"] = int(smawm.SMAWM(models.smawm_cfg).param_breakdown()["total"] if cfg.model == "smawm"
                              else baselines.param_breakdown(models.vae_cfg, models.mdrnn_cfg)["total"])
     return finish_run(out, result, t0)
+
+
+def nominal_steps(r):
+    """The real-step budget a run was given (PPO may use less of it: whole updates only)."""
+    c = r["config"]
+    return c["dyna"]["real_steps"] if "dyna" in c else c["real_steps"]
+
+
+SAMPLE_COLS = ("agent", "physics", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi", "p_vs_ppo_tuned")
+
+
+def sample_efficiency_rows(g, rng):
+    """Every agent's return per real-step budget; a learned-model agent's p: the exact sign-flip test of its
+    per-seed difference from PPO tuned for the same budget (empty for PPO, or with no such PPO)."""
+    tuned = {nominal_steps(grp[0]): grp for (m, _), grp in g.items() if m == "ppo_tuned"}
+    rows = []
+    for (m, _), grp in sorted(g.items(), key=lambda kv: (nominal_steps(kv[1][0]), kv[0])):
+        x, steps = seed_means(grp), nominal_steps(grp[0])
+        p = "" if m.startswith("ppo") or steps not in tuned else \
+            paired_permutation_test(x - on_seeds(tuned[steps], grp), rng)
+        rows.append(dict(ci_row(x, agent=m, real_steps=steps, n_seeds=len(x)), p_vs_ppo_tuned=p))
+    return rows
 
 
 def agent_steps(r):
@@ -1307,10 +1351,11 @@ def report_imagination(results, out):
     md += ["", "## Finding", "", imagination_finding(g, np.random.default_rng(0))]
     imagination_figure(g, out)
     world = sweep_world(out) or "-"
-    summary = [",".join(("agent", "physics", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi"))]
-    summary += [",".join([r["agent"], world, str(r["real_steps"]), str(r["n_seeds"]),
-                          *(fmt(r[k], 5) for k in ("mean", "ci_lo", "ci_hi"))]) for r in rows]
-    write_atomic(os.path.join(out, "imagination_summary.csv"), "\n".join(summary) + "\n")
+    write_csv(os.path.join(out, "imagination_summary.csv"),
+              ("agent", "physics", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi"),
+              [dict(r, physics=world) for r in rows])
+    write_csv(os.path.join(out, "sample_efficiency.csv"), SAMPLE_COLS,
+              [dict(r, physics=world) for r in sample_efficiency_rows(g, np.random.default_rng(0))])
     return write_study_files(out, "imagination", IMAGINATION_COLS, rows + gap_rows, md)
 
 
@@ -1338,6 +1383,12 @@ def imagination_figure(g, out):
         if m == "ppo_raw":
             ax1.plot(agent_steps(grp[0]), seed_means(grp).mean(), "D" if smallest else "s", color=color, ms=5,
                      label=f"{AGENT_TITLES[m]}, {v} (final, 200 episodes)")
+    tuned = sorted((grp for (m, _), grp in g.items() if m == "ppo_tuned"), key=lambda grp: nominal_steps(grp[0]))
+    if tuned:                                       # one run per budget: the budgets' returns as a line
+        x, y = [nominal_steps(grp[0]) for grp in tuned], [seed_means(grp) for grp in tuned]
+        ax1.plot(x, [v.mean() for v in y], "^-", color=AGENT_COLORS["ppo_tuned"], ms=4,
+                 label=AGENT_TITLES["ppo_tuned"])
+        ax1.fill_between(x, *np.array([t_interval(v) for v in y]).T, color=AGENT_COLORS["ppo_tuned"], alpha=0.15)
     ax1.set(xscale="log", xlabel="real environment steps learned from", title="return against real steps",
             ylabel="held-out return (mean over seeds)")
     ax2.set(xlabel="real environment steps learned from", ylabel="return of the same policy",
@@ -1348,6 +1399,59 @@ def imagination_figure(g, out):
     save_figure(fig, os.path.join(out, "study_imagination.png"))
 
 
+# --- The Dyna loop's settings, chosen on validation runs ---
+# Each row changes the loop's settings from DynaConfig's defaults (the first row); Dyna-SMAWM on validation
+# seeds, scored on validation episodes.
+
+SETTINGS_COLS = ["settings", "n_seeds", "mean", "ci_lo", "ci_hi", "diff", "diff_lo", "diff_hi", "p", "time"]
+
+
+def plan_dyna_settings(budget):
+    b = budget["imagination"]
+    return _specs([dyna_run("dyna_smawm", {**b["dyna"], **change}, seed, budget, variant=f"v{i}")
+                   for i, (name, change) in enumerate(DYNA_SETTINGS.items()) if name in b["settings"]
+                   for seed in validation_seeds(b["settings_seeds"])])
+
+
+def report_dyna_settings(results, out):
+    """study_dyna_settings.{md,csv}: each row's validation return, and its paired difference from the first."""
+    g = study_groups(results, lambda c: c["variant"])
+    names, rng = list(DYNA_SETTINGS), np.random.default_rng(0)
+    base = g.get("v0")
+    md = ["# Study: the Dyna loop's settings (Dyna-SMAWM, validation runs)", "",
+          *md_head("settings", "seeds", "return", "- defaults (paired)", "s / run")]
+    rows = []
+    for i, name in enumerate(names):
+        grp = g.get(f"v{i}")
+        if not grp:
+            continue
+        x = seed_means(grp)
+        d = x - on_seeds(base, grp) if base else np.full(len(x), np.nan)
+        row = ci_row(x, settings=name, n_seeds=len(x), time=float(np.mean([r["times"]["total"] for r in grp])))
+        lo, hi = t_interval(d)
+        row.update(diff=float(d.mean()), diff_lo=lo, diff_hi=hi, p=paired_permutation_test(d, rng))
+        rows.append(row)
+        md.append(md_row(name, len(x), ci_text(x, 1), "-" if i == 0 else
+                         f"{d.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}], {p_text(row['p'])}", f"{row['time']:.0f}"))
+    settings_figure(g, names, out)
+    return write_study_files(out, "dyna_settings", SETTINGS_COLS, rows, md)
+
+
+def settings_figure(g, names, out):
+    """Each row's real return per iteration, mean over its seeds."""
+    fig, ax = _plt().subplots(figsize=(6.4, 4.0))
+    for i, name in enumerate(names):
+        grp = g.get(f"v{i}")
+        if grp:
+            x = np.mean([r["dyna"]["real_steps"] for r in grp], 0)
+            ax.plot(x, np.mean([r["dyna"]["real_return"] for r in grp], 0), "o-", ms=3, label=name)
+    ax.set(xlabel="real environment steps learned from", ylabel="real return (curve episodes)",
+           title="Dyna-SMAWM: the loop's settings")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6)
+    save_figure(fig, os.path.join(out, "study_dyna_settings.png"))
+
+
 STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_sample, report_small_sample),
            "action_encoding": (plan_action_encoding, report_action_encoding),
            "four_agents": (plan_four_agents, report_four_agents),
@@ -1355,7 +1459,8 @@ STUDIES = {"markov": (plan_markov, report_markov), "small_sample": (plan_small_s
            "planning_ablation": (plan_planning_ablation, partial(report_planner, "planning_ablation")),
            "planning_paper": (plan_planning_paper, report_planning_paper),
            "imagination": (plan_imagination, report_imagination),
-           "ppo_tuning": (plan_ppo_tuning, report_ppo_tuning)}
+           "ppo_tuning": (plan_ppo_tuning, report_ppo_tuning),
+           "dyna_settings": (plan_dyna_settings, report_dyna_settings)}
 
 
 def run_study(name, quick=False, physics=envs.DEFAULT_PHYSICS, out=None, workers=None, fresh=False):

@@ -174,7 +174,7 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
     assert (out / f"study_{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (out / f"study_{name}.md").read_text()
     assert md.startswith("# Study") and "|---|" in md and "nan [" not in md
-    if name != "ppo_tuning":            # (a grid's table: no finding to write)
+    if name not in ("ppo_tuning", "dyna_settings"):     # (a table to choose from: no finding to write)
         assert "## Finding" in md and re.search(r"\[[-0-9.]+, [-0-9.]+\].*p [=<] [0-9]", md.split("## Finding")[1])
     with open(out / f"study_{name}.csv") as f:
         rows = list(csv.DictReader(f))
