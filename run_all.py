@@ -245,7 +245,7 @@ def execute_run(run, out):
         result["eval"] = eval_result(returns, c["eval_episodes"], eval_seed, physics)
         return finish_run(out, result, t0)
     model, features = None, lambda n_worlds: ppo.RawFeatures(envs.Benchmark.obs_dim)
-    if c["model"] != "ppo_raw":
+    if "data" in c:                      # a world model on its dataset; else PPO on raw observations
         d, h = c["data"], c["heldout"]        # a study may add scenario, frames, first; a heldout setting
         scenario, frames = d.get("scenario", DEFAULT_SCENARIO), d.get("frames", 1)
         data = model_data(get_dataset(out, d["setting"], d["n_episodes"], d["seed"], physics, scenario),

@@ -197,7 +197,8 @@ def md_head(*cells):
 def write_csv(path, cols, rows):
     """A CSV of the dicts `rows` in the columns `cols` (floats to 5 decimals), written atomically."""
     cell = lambda v: fmt(v, 5) if isinstance(v, float) else str(v)
-    write_atomic(path, "\n".join([",".join(cols)] + [",".join(cell(r[c]) for c in cols) for r in rows]) + "\n")
+    lines = [",".join(cols)] + [",".join(cell(r[c]) for c in cols) for r in rows]
+    write_atomic(path, "\n".join(lines) + "\n")
 
 
 def write_study_files(out, name, cols, rows, md):
@@ -968,7 +969,8 @@ def planner_finding(g, rng):
     shown = [m for m in PLANNERS if m in runs]
     text = "; ".join(f"{PLANNER_TITLES[m]} scores {seed_means(runs[m]).mean():.1f} on {len(runs[m])} seeds, "
                      f"{seed_means(runs[m]).mean() / sim.mean():.2f} x {sim_name}'s {sim.mean():.1f}, "
-                     f"a paired difference of {paired_text(seed_means(runs[m]) - on_seeds(best, runs[m]), rng)}"
+                     "a paired difference of "
+                     f"{paired_text(seed_means(runs[m]) - on_seeds(best, runs[m]), rng)}"
                      for m in shown)
     x = seed_means(runs["mpc_plan"]) if "mpc_plan" in runs else np.array([])
     drops = {m: x[:len(v)] - seed_means(v) for m, v in runs.items() if m != "mpc_plan" and len(v) <= len(x)}
@@ -1053,6 +1055,28 @@ def planner_figure(g, out, name):
 GRID_KEYS = ("num_envs", "rollout_len", "epochs", "lr", "anneal_lr")
 
 
+# Each world's winners of `study ppo_tuning` (validation runs), by real-step budget; a test checks them
+# against docs/data/ppo_tuning_winners_WORLD.csv, the study's own file.
+PPO_TUNED = {
+    "paper": {
+        2_500: dict(num_envs=8, rollout_len=16, epochs=10, lr=0.001, anneal_lr=False),
+        5_000: dict(num_envs=4, rollout_len=16, epochs=3, lr=0.001, anneal_lr=False),
+        10_000: dict(num_envs=32, rollout_len=16, epochs=3, lr=0.0025, anneal_lr=False),
+        20_000: dict(num_envs=16, rollout_len=16, epochs=3, lr=0.001, anneal_lr=False),
+        50_000: dict(num_envs=32, rollout_len=64, epochs=3, lr=0.0025, anneal_lr=True),
+        500_000: dict(num_envs=256, rollout_len=32, epochs=10, lr=0.005, anneal_lr=True),
+    },
+    "mpe2": {
+        2_500: dict(num_envs=4, rollout_len=16, epochs=3, lr=0.001, anneal_lr=False),
+        5_000: dict(num_envs=4, rollout_len=16, epochs=3, lr=0.001, anneal_lr=False),
+        10_000: dict(num_envs=32, rollout_len=16, epochs=3, lr=0.0025, anneal_lr=False),
+        20_000: dict(num_envs=16, rollout_len=16, epochs=3, lr=0.001, anneal_lr=True),
+        50_000: dict(num_envs=64, rollout_len=32, epochs=3, lr=0.001, anneal_lr=False),
+        500_000: dict(num_envs=256, rollout_len=32, epochs=10, lr=0.005, anneal_lr=False),
+    },
+}
+
+
 def ppo_grid(steps, grid, updates):
     """Every PPO config (a GRID_KEYS dict) of the grid at a budget of `steps` real steps, in grid order."""
     return [dict(zip(GRID_KEYS, v)) for v in product(*(grid[k] for k in GRID_KEYS))
@@ -1130,7 +1154,8 @@ DYNA_AGENTS = {"dyna_smawm": dict(model="smawm"), "dyna_wm": dict(model="wm"),
                "dyna_smawm_reward_head": dict(model="smawm", reward="head")}
 AGENT_TITLES = {"dyna_smawm": "Dyna-SMAWM", "dyna_wm": "Dyna-WM",
                 "dyna_smawm_reward_head": "Dyna-SMAWM, learned reward head",
-                "ppo_raw": "PPO on raw observations", "ppo_tuned": "PPO on raw observations, tuned per budget"}
+                "ppo_raw": "PPO on raw observations",
+                "ppo_tuned": "PPO on raw observations, tuned per budget"}
 AGENT_COLORS = {"dyna_smawm": "tab:blue", "dyna_wm": "tab:orange", "dyna_smawm_reward_head": "tab:cyan",
                 "ppo_raw": "k", "ppo_tuned": "tab:red"}
 
@@ -1144,14 +1169,16 @@ def dyna_run(name, dyna, seed, budget, variant=None):
     if c["dyna"]["model"] == "smawm":
         train = smawm.TrainConfig(rollout_steps=10, batch_size=52, seed=seed)         # epochs: the loop's
         return dict(c, smawm=asdict(planner_config(PLANNER)), train=asdict(train))
-    return dict(c, **{k: v for k, v in world_model_run("wm", "-", seed, {}, {}, budget).items() if k in WM_KEYS})
+    wm = world_model_run("wm", "-", seed, {}, {}, budget)
+    return dict(c, **{k: wm[k] for k in WM_KEYS})
 
 
 def ppo_raw_run(model, steps, cfg, seed, budget, **extra):
     """PPO on raw observations with `cfg` (PPOConfig fields) for a real-step budget of `steps`."""
     return dict(model=model, variant=f"{steps / 1000:g}k", seed=seed, real_steps=steps, setting="-",
-                ppo=asdict(replace(ppo.PPOConfig(), **cfg, total_steps=steps)), eval_episodes=budget["eval_episodes"],
-                budget=budget["name"], physics=budget["physics"], **extra)
+                ppo=asdict(replace(ppo.PPOConfig(), **cfg, total_steps=steps)),
+                eval_episodes=budget["eval_episodes"], budget=budget["name"], physics=budget["physics"],
+                **extra)
 
 
 def plan_imagination(budget):
@@ -1383,12 +1410,14 @@ def imagination_figure(g, out):
         if m == "ppo_raw":
             ax1.plot(agent_steps(grp[0]), seed_means(grp).mean(), "D" if smallest else "s", color=color, ms=5,
                      label=f"{AGENT_TITLES[m]}, {v} (final, 200 episodes)")
-    tuned = sorted((grp for (m, _), grp in g.items() if m == "ppo_tuned"), key=lambda grp: nominal_steps(grp[0]))
+    tuned = sorted((grp for (m, _), grp in g.items() if m == "ppo_tuned"),
+                   key=lambda grp: nominal_steps(grp[0]))
     if tuned:                                       # one run per budget: the budgets' returns as a line
         x, y = [nominal_steps(grp[0]) for grp in tuned], [seed_means(grp) for grp in tuned]
         ax1.plot(x, [v.mean() for v in y], "^-", color=AGENT_COLORS["ppo_tuned"], ms=4,
                  label=AGENT_TITLES["ppo_tuned"])
-        ax1.fill_between(x, *np.array([t_interval(v) for v in y]).T, color=AGENT_COLORS["ppo_tuned"], alpha=0.15)
+        ax1.fill_between(x, *np.array([t_interval(v) for v in y]).T, color=AGENT_COLORS["ppo_tuned"],
+                         alpha=0.15)
     ax1.set(xscale="log", xlabel="real environment steps learned from", title="return against real steps",
             ylabel="held-out return (mean over seeds)")
     ax2.set(xlabel="real environment steps learned from", ylabel="return of the same policy",
@@ -1414,7 +1443,7 @@ def plan_dyna_settings(budget):
 
 
 def report_dyna_settings(results, out):
-    """study_dyna_settings.{md,csv}: each row's validation return, and its paired difference from the first."""
+    """study_dyna_settings.{md,csv}: each row's validation return and its paired difference from the first."""
     g = study_groups(results, lambda c: c["variant"])
     names, rng = list(DYNA_SETTINGS), np.random.default_rng(0)
     base = g.get("v0")
@@ -1427,12 +1456,13 @@ def report_dyna_settings(results, out):
             continue
         x = seed_means(grp)
         d = x - on_seeds(base, grp) if base else np.full(len(x), np.nan)
-        row = ci_row(x, settings=name, n_seeds=len(x), time=float(np.mean([r["times"]["total"] for r in grp])))
+        t = float(np.mean([r["times"]["total"] for r in grp]))
+        row = ci_row(x, settings=name, n_seeds=len(x), time=t)
         lo, hi = t_interval(d)
         row.update(diff=float(d.mean()), diff_lo=lo, diff_hi=hi, p=paired_permutation_test(d, rng))
         rows.append(row)
         md.append(md_row(name, len(x), ci_text(x, 1), "-" if i == 0 else
-                         f"{d.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}], {p_text(row['p'])}", f"{row['time']:.0f}"))
+                         f"{d.mean():+.1f} [{fmt(lo, 1)}, {fmt(hi, 1)}], {p_text(row['p'])}", f"{t:.0f}"))
     settings_figure(g, names, out)
     return write_study_files(out, "dyna_settings", SETTINGS_COLS, rows, md)
 

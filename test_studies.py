@@ -3,12 +3,14 @@ four-agent models (shapes and float64 gradient checks, like every other model), 
 study data views, and every study's --quick form end to end (table, CSV, figure)."""
 import csv
 import re
+from dataclasses import asdict
 
 import numpy as np
 import pytest
 
 import baselines as bl
 import envs
+import ppo
 import run_all
 import studies
 import smawm
@@ -213,7 +215,12 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
             summary = list(csv.DictReader(f))
         assert list(summary[0]) == ["agent", "physics", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi"]
         assert sorted((r["agent"], int(r["real_steps"])) for r in summary) == sorted(
-            [(a, 1000) for a in studies.DYNA_AGENTS] + [("ppo_raw", 4096), ("ppo_raw", 8192)])
+            [(a, 1000) for a in studies.DYNA_AGENTS] + [("ppo_raw", 4096), ("ppo_raw", 8192), ("ppo_tuned", 2432)])
+        sample = _csv(out / "sample_efficiency.csv")        # by budget, p only against PPO tuned for it
+        assert list(sample[0]) == list(studies.SAMPLE_COLS)
+        assert sorted((r["agent"], int(r["real_steps"])) for r in sample) == sorted(
+            [(a, 1000) for a in studies.DYNA_AGENTS] + [("ppo_raw", 4096), ("ppo_raw", 8192), ("ppo_tuned", 2500)])
+        assert all(r["p_vs_ppo_tuned"] == "" for r in sample)                  # no agent at 2,500 steps
         assert "imagined" in md.split("## Finding")[1] and "## The model-exploitation gap" in md
         curve = md.split("## Against PPO's own curve")[1].split("##")[0]       # on the same curve episodes
         assert all(f"| {studies.AGENT_TITLES[a]} | 1,000 |" in curve for a in studies.DYNA_AGENTS)
@@ -228,3 +235,108 @@ def test_run_all_runs_a_study_with_its_options(monkeypatch):
     monkeypatch.setattr(studies, "main", lambda argv: seen.append(argv) or 0)
     assert run_all.main(["study", "imagination", "--quick", "--physics", "mpe2"]) == 0
     assert seen == [["imagination", "--quick", "--physics", "mpe2"]]
+
+
+# ---------------------------------------------------------------- reports: numbers on made-up results
+
+def _fake(model, seed, mean, **config):
+    """A finished run as a report reads it: its config, its evaluation's mean, its times."""
+    return {"config": dict(dict(model=model, seed=seed, setting="-"), **config), "eval": {"mean": float(mean)},
+            "times": {"total": 1.0, "planning": 1.0}}
+
+
+def _csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_sample_efficiency_pairs_each_agent_with_ppo_tuned_at_its_budget(tmp_path):
+    ppo_cfg = lambda steps: dict(ppo=dict(total_steps=steps, num_envs=4, rollout_len=16), real_steps=steps)
+    results = []
+    for s in range(6):
+        results += [_fake("ppo_tuned", s, 40 + s, variant="5k", **ppo_cfg(5000)),
+                    _fake("ppo_tuned", s, 60 + 2 * s, variant="50k", **ppo_cfg(50_000)),
+                    _fake("ppo_raw", s, 50, variant="50k", **ppo_cfg(50_000)),
+                    _fake("dyna_smawm", s, 60 + 2 * s + (3 if s < 5 else -1), dyna=dict(real_steps=50_000))]
+    g = studies.study_groups(results, lambda c: (c["model"], c.get("variant", "")))
+    rows = {(r["agent"], r["real_steps"]): r for r in studies.sample_efficiency_rows(g, np.random.default_rng(0))}
+    assert set(rows) == {("ppo_tuned", 5000), ("ppo_tuned", 50_000), ("ppo_raw", 50_000), ("dyna_smawm", 50_000)}
+    dyna = rows[("dyna_smawm", 50_000)]
+    # paired on seeds with PPO tuned at 50k (differences +3 x 5, -1): 4 of 64 sign patterns are as extreme
+    assert dyna["p_vs_ppo_tuned"] == pytest.approx(4 / 64)
+    assert dyna["mean"] == pytest.approx(np.mean([60 + 2 * s + (3 if s < 5 else -1) for s in range(6)]))
+    assert dyna["ci_lo"] < dyna["mean"] < dyna["ci_hi"]
+    assert all(rows[k]["p_vs_ppo_tuned"] == "" for k in rows if k[0].startswith("ppo"))
+    assert rows[("ppo_tuned", 5000)]["mean"] == pytest.approx(42.5) and rows[("ppo_tuned", 5000)]["n_seeds"] == 6
+
+
+def test_ppo_tuning_keeps_each_budgets_best_config(tmp_path):
+    grid = dict(num_envs=(4, 8), rollout_len=(16,), epochs=(3,), lr=(1e-3,), anneal_lr=(True,))
+    results = []
+    for steps in (2500, 5000):
+        for v in studies.ppo_grid(steps, grid, (8, 80)):
+            for s in (100, 101):                   # the 8-world config wins at 5k, the 4-world one at 2.5k
+                mean = 30 + s - 100 + (5 if (v["num_envs"] == 8) == (steps == 5000) else 0)
+                cfg = {**asdict(ppo.PPOConfig()), **v, "total_steps": steps}
+                results.append(_fake("ppo_raw", s, mean, variant=studies.grid_variant(steps, v), ppo=cfg,
+                                     real_steps=steps))
+    studies.report_ppo_tuning(results, str(tmp_path))
+    winners = _csv(tmp_path / "ppo_tuning_winners.csv")
+    assert [(int(w["real_steps"]), int(w["num_envs"])) for w in winners] == [(2500, 4), (5000, 8)]
+    assert [float(w["mean"]) for w in winners] == [35.5, 35.5]
+    assert all(float(w["ci_lo"]) < float(w["mean"]) < float(w["ci_hi"]) for w in winners)
+    assert [int(w["updates"]) for w in winners] == [2500 // 64, 5000 // 128]
+
+
+def test_dyna_settings_differences_are_each_row_minus_the_defaults(tmp_path):
+    results = [_fake("dyna_smawm", s, m + s - 100, variant=v) for v, m in (("v0", 50), ("v3", 47)) for s in (100, 101, 102)]
+    for r in results:                                    # the loop's history, which the figure draws
+        r["dyna"] = {"real_steps": [1000], "real_return": [r["eval"]["mean"]]}
+    studies.report_dyna_settings(results, str(tmp_path))
+    rows = {r["settings"]: r for r in _csv(tmp_path / "study_dyna_settings.csv")}
+    names = list(studies.DYNA_SETTINGS)
+    assert float(rows[names[3]]["diff"]) == pytest.approx(-3.0) and float(rows[names[0]]["diff"]) == 0.0
+    assert float(rows[names[3]]["mean"]) == pytest.approx(48.0)
+
+
+def test_planner_table_ratio_and_summary_use_the_strongest_simulator(tmp_path):
+    sims = [_fake("mpc_sim", s, 70 + s) for s in (0, 1, 2)] + [_fake("mpc_sim_greedy", s, 80) for s in (0, 1, 2)]
+    planner = []
+    for s in (0, 1, 2):
+        r = _fake("mpc_plan", s, 60 + s, setting="random+explore", eval_episodes=200)
+        r.update(n_params=100, n_params_heads=20, eval_true_history={"mean": 64.0 + s},
+                 sensitivity=dict(spread_model=1.0, spread_sim=1.0, corr=0.5, first_agree=0.5))
+        r["times"]["planner_training"] = 1.0
+        planner.append(r)
+    g = studies.study_groups(sims + planner, lambda c: (c["model"], c["setting"]))
+    assert studies.best_simulator(g)[0]["config"]["model"] == "mpc_sim_greedy"
+    md, rows = studies.planner_md(g)
+    line = next(l for l in md if l.startswith("| MPC-planner | random+explore"))
+    assert "| 0.76 |" in line and "100 (120)" in line                 # mean of 60/80, 61/80, 62/80
+    peek = next(l for l in md if "true a_{t-1}" in l)
+    assert "| 0.81 |" in peek                                          # 65 / 80
+    studies.write_planning_summary(str(tmp_path), "planning", rows)
+    summary = {r["controller"]: r for r in _csv(tmp_path / "planning_summary.csv")}
+    assert float(summary["mpc_plan_true_history"]["mean"]) == pytest.approx(65.0)
+    assert float(summary["mpc_plan"]["ci_lo"]) < 61 < float(summary["mpc_plan"]["ci_hi"])
+
+
+def test_ppo_tuned_holds_the_winners_of_each_worlds_grid():
+    """PPO_TUNED is copied from the committed winners of `study ppo_tuning`, chosen on validation runs."""
+    for world in envs.PHYSICS:
+        winners = _csv(f"docs/data/ppo_tuning_winners_{world}.csv")
+        assert {w["physics"] for w in winners} == {world}
+        table = {int(w["real_steps"]): dict(num_envs=int(w["num_envs"]), rollout_len=int(w["rollout_len"]),
+                                             epochs=int(w["epochs"]), lr=float(w["lr"]),
+                                             anneal_lr=w["anneal_lr"] == "True") for w in winners}
+        assert studies.PPO_TUNED[world] == table, world
+        assert sorted(table) == list(studies.STUDY_FULL["ppo_tuning"]["budgets"])
+        assert sorted(table) == list(studies.STUDY_FULL["imagination"]["tuned_steps"])
+    full = run_all.in_world(studies.STUDY_FULL, "mpe2")
+    tuned = [r["config"] for r in studies.plan_imagination(full) if r["config"]["model"] == "ppo_tuned"]
+    assert {c["seed"] for c in tuned} == set(range(10))                      # final numbers: test runs
+    for c in tuned:
+        assert {k: c["ppo"][k] for k in studies.GRID_KEYS} == studies.PPO_TUNED["mpe2"][c["real_steps"]]
+        assert c["ppo"]["total_steps"] == c["real_steps"]
+    for plan in (studies.plan_ppo_tuning, studies.plan_dyna_settings, studies.plan_planning_ablation):
+        assert min(r["config"]["seed"] for r in plan(full)) >= ppo.VALIDATION_SEED     # choices: validation
