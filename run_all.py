@@ -1,9 +1,8 @@
-"""run_all.py -- the paper's whole experiment in one command, and the speed report.
+"""run_all.py -- the paper's whole experiment in one command.
 
     python run_all.py                  # datasets -> world models -> PPO -> evaluation -> table, figures
     python run_all.py --physics mpe2   # the same in MPE2's world (default: the paper's, PettingZoo <= 1.22)
     python run_all.py --quick          # the same pipeline, tiny: a smoke run of every stage
-    python run_all.py bench [NAME]     # every throughput figure of the project
     python run_all.py params           # every model's parameter breakdown
     python run_all.py aggregate --out DIR   # the table and figures from the result files in DIR
 
@@ -63,7 +62,6 @@ SMAWM_VARIANTS = {"smawm": smawm.PAPER_CONFIGS[1590], "smawm_1850": smawm.PAPER_
 # alone; "wm_z15": the WM baseline with 15 latents, as many values as SMAWM's state.
 WM_LATENTS = {"wm": 5, "wm_z15": 15}
 TABLE1_MODELS = ("wm", "wm_z15", "ae", "smawm")
-PLANNING_MODELS = ("mpc_smawm", "mpc_smawm_none", "mpc_wm")
 # The two integration orders of envs.integrate, and the packages each one reproduces.
 PHYSICS_SOURCES = {"paper": "PettingZoo <= 1.22 (simple_adversary_v2; checked against pettingzoo==1.22.3)",
                    "mpe2": "PettingZoo >= 1.23 and MPE2 (simple_adversary_v3; checked against mpe2)"}
@@ -71,13 +69,7 @@ MODEL_TITLES = {"wm": "WM", "wm_z15": "WM-z15", "ae": "AE", "smawm": "SMAWM", "s
                 "smawm_2110": "SMAWM-2110", "persistence": "persistence (o_{t+k} = o_t)",
                 "ppo_raw": "PPO on raw observations", "scripted_random": "scripted: random",
                 "scripted_still": "scripted: still", "scripted_follow_goal": "scripted: follow(goal)",
-                "scripted_follow_goal_eps0.5": "scripted: follow(goal), eps 0.5",
-                "mpc_sim": "MPC-simulator", "mpc_sim_greedy": "MPC-simulator, greedy experts",
-                "mpc_smawm": "MPC-SMAWM (opponent model)",
-                "mpc_smawm_none": "MPC-SMAWM, others 'none'", "mpc_wm": "MPC-WM, others 'none'",
-                "mpc_plan": "MPC-planner"}
-# the planning studies' MPC runs that join the main table, by study
-PLANNING_STUDIES = {"planning": ("mpc_sim", "mpc_sim_greedy", "mpc_plan"), "planning_paper": PLANNING_MODELS}
+                "scripted_follow_goal_eps0.5": "scripted: follow(goal), eps 0.5"}
 COLORS = {"wm": "tab:orange", "wm_z15": "tab:red", "ae": "tab:green", "smawm": "tab:blue",
           "smawm_1850": "tab:cyan", "smawm_2110": "tab:purple", "ppo_raw": "tab:gray"}
 MAX_EXACT = 200_000    # enumerate every split / sign pattern up to this many (C(20, 10) = 184,756)
@@ -437,14 +429,8 @@ def infer_sweep(out):
 
 
 def study_folder(out, name):
-    """Where `python studies.py NAME` keeps its runs: beside the main sweep's."""
+    """Where `python -m extensions NAME` keeps a study's runs: beside the main sweep's."""
     return os.path.join(out, "studies", name)
-
-
-def planning_results(out, physics):
-    """The planning studies' MPC runs of this world beside this sweep: their rows join the main table."""
-    return [r for name, models in PLANNING_STUDIES.items() for r in load_results(study_folder(out, name))
-            if r["config"]["model"] in models and r["config"].get("physics") == physics]
 
 
 # --- The sweep: worker processes, resume ---
@@ -472,10 +458,6 @@ def run_cost(run):
     model = run["config"]["model"]
     if model.startswith("scripted_"):
         return 0.02
-    if model.startswith("dyna_"):         # the Dyna loop: SMAWM's ~60 s, the WM's ~25 s
-        return 2.5 if model == "dyna_wm" else 6.0
-    if model.startswith("mpc_"):         # simulator ~10 s, planner ~170 s (training and 200 episodes)
-        return 1.0 if model.startswith("mpc_sim") else 17.0 if model.startswith("mpc_plan") else 4.0
     return 0.35 if model == "ppo_raw" else 1.0 if "ppo" in run["config"] else 0.5
 
 
@@ -493,10 +475,11 @@ def fmt_time(s):
     return f"{s:.0f}s" if s < 90 else f"{s / 60:.1f}min"
 
 
-def run_sweep(runs, out, workers, execute=None):
+def run_sweep(runs, out, workers, execute=None, cost=None):
     """Run the unfinished specs with execute(run, out) (default execute_run), `workers` processes
-    at a time, one BLAS thread each. -> (results by id, failures {id: message})"""
-    execute = execute or execute_run
+    at a time, one BLAS thread each; cost(run): its relative cost for the ETA (default run_cost).
+    -> (results by id, failures {id: message})"""
+    execute, cost_of = execute or execute_run, cost or run_cost
     done, todo = split_done(runs, out)
     remove_stale_temps(out, todo)
     print(f"[runs] {len(runs)} in the sweep: {len(done)} already finished, {len(todo)} to run "
@@ -506,7 +489,7 @@ def run_sweep(runs, out, workers, execute=None):
         return done, failures
     for var in _BLAS_VARS:
         os.environ[var] = "1"     # inherited by the spawned workers before they import numpy
-    cost = {r["id"]: run_cost(r) for r in todo}
+    cost = {r["id"]: cost_of(r) for r in todo}
     total = left = sum(cost.values())
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [pool.submit(_worker, run, out, execute) for run in todo]
@@ -753,7 +736,6 @@ def write_tables(rows, pred, out, physics, info=None):
     md += ["", "## Reference learners (same evaluation)", "", "| learner | return | seeds |", "|---|---|---|"]
     md += [f"| {MODEL_TITLES[m]} | {_ci(get[(m, '-')])} | {get[(m, '-')]['n_seeds']} |"
            for m in ["scripted_" + name for name in SCRIPTED] + ["ppo_raw"] if (m, "-") in get]
-    md += planning_table(get)
     study = [get[(m, "random")] for m in ("smawm", "smawm_1850", "smawm_2110", "ae", "wm", "wm_z15")
              if (m, "random") in get]
     if study:
@@ -782,38 +764,6 @@ def prediction_table(pred):
             steps_text([k + 1 for k in range(len(mean)) if mean[k] < persistence[k]])
         md.append(f"| {MODEL_TITLES[model]} | {SETTING_TITLES.get(setting, '-')} | "
                   + " | ".join(f"{v:.4f}" for v in mean) + f" | {beats} |")
-    return md
-
-
-def planning_table(get):
-    """The planning study's MPC rows (SMAWM with and without its opponent model, WM, the simulator)."""
-    md = ["", "## Planning with the world model (MPC) beside the PPO agents", ""]
-    if not any(m.startswith("mpc_") for m, _ in get):
-        return md + ["No planning runs beside this sweep: `python studies.py planning` (the planner and "
-                     "MPC-simulator, about 15 minutes at full size) and `python studies.py planning_paper` "
-                     "(the paper's SMAWM, about 17 minutes), then `python run_all.py aggregate`, add the "
-                     "MPC rows here."]
-    cols = ["wm", "smawm", *PLANNING_MODELS]
-    md += ["| setting | PPO-WM | PPO-SMAWM | " + " | ".join(MODEL_TITLES[m] for m in PLANNING_MODELS)
-           + " | seeds (MPC) |",
-           "|---|---|---|" + "---|" * len(PLANNING_MODELS) + "---|"]
-    for s in SETTINGS:
-        cells = [_ci(get[(m, s)]) if (m, s) in get else "" for m in cols]
-        n = get[("mpc_smawm", s)]["n_seeds"] if ("mpc_smawm", s) in get else ""
-        md.append(f"| {SETTING_TITLES[s]} | " + " | ".join(cells) + f" | {n} |")
-    for m in ("mpc_sim", "mpc_sim_greedy", "ppo_raw"):
-        if (m, "-") in get:
-            r = get[(m, "-")]
-            md += ["", f"{MODEL_TITLES[m]} (no world model to learn): {_ci(r)} over {r['n_seeds']} seeds."]
-    for (m, s), r in get.items():
-        if m == "mpc_plan":
-            md += ["", f"{MODEL_TITLES[m]}, the Markov input with one-hot actions, width 32, 12 latent "
-                   f"units, a 10-step loss on the {s} data, an opponent head: {_ci(r)} over "
-                   f"{r['n_seeds']} seeds."]
-    md += ["", "MPC re-plans every step with the study's MPCConfig; the others' actions come from SMAWM's "
-           "opponent model (or are held at 'none'; WM has no opponent model); MPC-simulator plans with the "
-           "true environment, the upper bound at that horizon. Details: studies/planning_paper/"
-           "study_planning_paper.md and studies/planning/study_planning.md."]
     return md
 
 
@@ -991,8 +941,7 @@ def aggregate(out, runs=None, gif=True):
         raise SweepMismatch(f"no result files of this sweep in {os.path.join(out, 'runs')}")
     t0 = time.perf_counter()
     physics = results[0]["config"]["physics"]
-    # the planning rows summarized apart: the sweep's CIs and p-values never depend on them
-    rows = summarize(results) + summarize(planning_results(out, physics))
+    rows = summarize(results)
     pred = prediction_summary(results, out)
     md = write_tables(rows, pred, out, physics, read_json(os.path.join(out, "environment.json")))
     steps = [("fig3_returns.png", lambda p: fig3_returns(results, p, physics)),
@@ -1075,16 +1024,6 @@ def positive_int(text):
         v = 0
     _need(v >= 1, f"expected a positive integer, got {text!r}")
     return v
-
-
-def cmd_bench(args):
-    import bench                     # only here: it times every module
-    return bench.main(args.names)
-
-
-def cmd_study(args):
-    import studies                   # only here: the studies build on this module
-    return studies.main(args.args)
 
 
 def cmd_params(args):
@@ -1172,14 +1111,7 @@ def main(argv=None):
     add("--shard", type=parse_shard, default=(0, 1),
         help="i/n: run only every n-th run of the sweep, starting at i (SLURM arrays)")
     sub = parser.add_subparsers(dest="command")
-    bench = sub.add_parser("bench", help="every throughput figure of the project, in one report")
-    bench.add_argument("names", nargs="*",
-                       help="benchmarks to run: envs, smawm, baselines, ppo, mpc (default: all)")
-    bench.set_defaults(func=cmd_bench)
     sub.add_parser("params", help="every model's parameter breakdown").set_defaults(func=cmd_params)
-    study = sub.add_parser("study", help="a follow-up study, as python studies.py NAME [options]")
-    study.add_argument("args", nargs=argparse.REMAINDER, help="NAME [--quick] [--physics P] [--out DIR] ...")
-    study.set_defaults(func=cmd_study)
     agg = sub.add_parser("aggregate", help="build the table and figures from the result files in --out")
     agg.add_argument("--out", default=argparse.SUPPRESS,
                      help="the folder holding runs/*.json (default: results/PHYSICS)")

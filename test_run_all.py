@@ -175,40 +175,6 @@ def test_persistence_error_is_copying_the_last_frame():
     assert run_all.persistence_error(held, 5) == pytest.approx(by_hand, rel=1e-6)
 
 
-def test_planning_rows_join_the_main_table(tmp_path):
-    main = [fake_result(m, s, k, base + k) for m, base in (("wm", 30.0), ("smawm", 40.0))
-            for s in run_all.SETTINGS for k in range(3)]
-    md = run_all.write_tables(run_all.summarize(main), {}, str(tmp_path), "paper")
-    assert "No planning runs beside this sweep" in md and "mpc_" not in (tmp_path / "table.csv").read_text()
-    paper = [fake_result(m, s, k, base + k) for m, base in (("mpc_smawm", 5.0), ("mpc_smawm_none", 6.0),
-                                                              ("mpc_wm", 8.0))
-             for s in run_all.SETTINGS for k in range(3)]
-    planner = [fake_result("mpc_sim", "-", k, 60.0 + k) for k in range(3)] + \
-        [fake_result("mpc_plan", "random+explore", k, 50.0 + k) for k in range(3)]
-    stray = [fake_result("mpc_sim", "-", k, 0.0) for k in range(3)]     # the paper study's own simulator runs
-    for study, runs in (("planning_paper", paper + stray), ("planning", planner)):    # beside the sweep's
-        for r in runs:
-            run_all.write_json_atomic(os.path.join(run_all.study_folder(str(tmp_path), study), "runs",
-                                                   r["id"] + ".json"), r)
-    got = run_all.planning_results(str(tmp_path), "paper")
-    assert sorted(r["id"] for r in got) == sorted(r["id"] for r in paper + planner)
-    assert all(r["eval"]["mean"] >= 50 for r in got if r["config"]["model"] == "mpc_sim")
-    md = run_all.write_tables(run_all.summarize(main + got), {}, str(tmp_path), "paper")
-    section = md[md.index("## Planning"):]
-    for s in run_all.SETTINGS:      # PPO-WM, PPO-SMAWM, MPC-SMAWM, MPC-SMAWM-none, MPC-WM: seed means
-        cells = next(l for l in section.splitlines() if l.startswith(f"| {run_all.SETTING_TITLES[s]} |")).split(" | ")
-        assert [c.split(" [")[0] for c in cells[1:6]] == ["31.0", "41.0", "6.0", "7.0", "9.0"] and cells[6] == "3 |"
-    assert "MPC-simulator (no world model to learn): 61.0" in md
-    assert ("MPC-planner, the Markov input with one-hot actions, width 32, 12 latent "
-            "units, a 10-step loss on the random+explore data") in md
-    rows = list(csv.DictReader(open(tmp_path / "table.csv")))
-    assert {(r["model"], r["setting"]) for r in rows if r["model"].startswith("mpc_")} == \
-        {(m, s) for m in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS} | \
-        {("mpc_sim", "-"), ("mpc_plan", "random+explore")}
-
-
-# ---------------------------------------------------------------- the results folder
-
 def write_results(out, results):
     for r in results:
         run_all.write_json_atomic(os.path.join(out, "runs", r["id"] + ".json"), r)
@@ -460,13 +426,6 @@ def test_a_failing_run_is_reported_and_the_others_kept(tmp_path):
     assert (out / "table.md").exists()
 
 
-def test_bench_names_its_sections_and_refuses_unknown_ones(capsys):
-    import bench
-    assert set(bench.BENCHES) == {"envs", "smawm", "baselines", "ppo", "mpc"}
-    assert run_all.main(["bench", "nope"]) == 2
-    assert "unknown benchmark(s) ['nope']" in capsys.readouterr().err
-
-
 @pytest.mark.parametrize("tool, args, package", [("compare_mpe2.py", [], "mpe2"), ("compare_torch.py", [], "torch"),
                                                  ("compare_sb3.py", [], "stable_baselines3"),
                                                  ("record_fixtures.py", ["mpe2"], "mpe2")])
@@ -479,3 +438,31 @@ def test_dev_tools_skip_cleanly_without_their_package(tool, args, package):
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "not installed" in done.stdout and "skipped" in done.stdout
+
+
+def test_the_core_imports_no_extension_and_no_module_imports_in_a_circle():
+    """The five core files are the paper: they import none of extensions/; nothing imports in a circle."""
+    import ast
+    root = Path(__file__).parent
+    core = ("envs", "smawm", "baselines", "ppo", "run_all")
+    files = {p.stem: p for p in root.glob("*.py") if not p.stem.startswith("test_")}
+    files.update({f"extensions.{p.stem}": p for p in (root / "extensions").glob("*.py")
+                  if not p.stem.startswith("test_")})
+    assert set(core) <= set(files) and "extensions.__main__" in files
+    assert not set(files) - set(core) - {m for m in files if m.startswith("extensions.")}, "a module outside both"
+    imports = {}
+    for name, path in files.items():
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                found |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                found |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        imports[name] = {m for m in found if m in files}
+    for name in core:
+        assert not any(m.startswith("extensions") for m in imports[name]), (name, imports[name])
+
+    def reaches(start, target, seen=()):
+        return any(m == target or (m not in seen and reaches(m, target, seen + (m,))) for m in imports[start])
+    circles = [name for name in files if reaches(name, name)]
+    assert not circles, f"modules that import themselves through others: {circles}"

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))   # the project's root
-import bench  # noqa: E402  (after the path: bench.py lives at the root)
+from extensions import bench  # noqa: E402  (after the path: the project's root)
 
 SCENARIOS = {"simple_adversary": "simple_adversary_v3", "simple_tag": "simple_tag_v4"}
 

@@ -53,7 +53,7 @@ def main():
         print("compare_torch: torch is not installed; nothing to compare (skipped)")
         return 0
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))   # the project's root
-    import bench
+    from extensions import bench
     import smawm
 
     torch.manual_seed(0)

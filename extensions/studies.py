@@ -1,24 +1,23 @@
-"""studies.py -- the follow-up studies: small sweeps of the protocol's own runs.
+"""studies.py -- the studies beyond the paper: small sweeps of the protocol's own runs.
 
-    python studies.py markov            # one frame vs two ([o_t, o_t - o_{t-1}]): 1-10-step error
-    python studies.py small_sample      # 1000 / 300 / 100 / 30 episodes: return and 1-step error
-    python studies.py action_encoding   # the action id as one number ("index") or five ("onehot")
-    python studies.py four_agents       # simple_tag (K = 4): SMAWM vs WM, 1-5-step error
-    python studies.py planning          # MPC with the planner (a SMAWM built to plan) vs the simulator
-    python studies.py planning_ablation # the planner with one ingredient changed per row
-    python studies.py planning_paper    # MPC with the paper's SMAWM (opponent model) and WM
-    python studies.py imagination       # PPO inside SMAWM (the Dyna loop) vs PPO on raw observations
+    python -m extensions markov            # one frame vs two ([o_t, o_t - o_{t-1}]): 1-10-step error
+    python -m extensions small_sample      # 1000 / 300 / 100 / 30 episodes: return and 1-step error
+    python -m extensions action_encoding   # the action id as one number ("index") or five ("onehot")
+    python -m extensions four_agents       # simple_tag (K = 4): SMAWM vs WM, 1-5-step error
+    python -m extensions planning          # MPC with the planner (a SMAWM built to plan) vs the simulator
+    python -m extensions planning_ablation # the planner with one ingredient changed per row (validation)
+    python -m extensions planning_paper    # MPC with the paper's SMAWM (opponent model) and WM
+    python -m extensions imagination       # PPO inside SMAWM (the Dyna loop) vs PPO on raw observations
+    python -m extensions ppo_tuning        # PPO's grid per real-step budget (validation)
+    python -m extensions dyna_settings     # the Dyna loop's settings (validation)
     add --quick (tiny), --physics mpe2, --out DIR, --workers N, --fresh
 
 Each study plans runs with run_all.world_model_run, runs them with run_all.run_sweep
 (resumable, one JSON file per run), then writes OUT/study_NAME.{md,csv,png}: a table, a
 per-seed CSV, a figure and a one-line finding; the planning studies also NAME_summary.csv.
-The MPC rows of `planning` and `planning_paper` join the main results table.
 """
-import argparse
 import os
 import shutil
-import sys
 import time
 from dataclasses import asdict, replace
 from functools import partial
@@ -27,19 +26,18 @@ from itertools import product
 import numpy as np
 
 import baselines
-import dream
 import envs
-import mpc
 import ppo
 import run_all
 import smawm
 from run_all import (COLORS, DATA_SEEDS, DEFAULT_SCENARIO, HELDOUT_SEED, MODEL_TITLES,
-                     PHYSICS_SOURCES, PLANNING_MODELS, QUICK, SETTING_TITLES, SETTINGS, _plt, aggregate,
+                     PHYSICS_SOURCES, QUICK, SETTING_TITLES, SETTINGS, _plt,
                      default_out, eval_result, finish_run, fmt, fmt_p, fmt_time, get_dataset, in_world,
                      jsonable, model_data, new_result, paired_permutation_test, permutation_test, plot_kstep,
                      prediction_error, prepare_folder, report_failures, run_id, run_sweep, save_figure,
                      seed_means, study_folder, sweep_world, t_interval, train_smawm_run, train_wm,
                      world_model_run, write_atomic)
+from extensions import dream, mpc
 
 # The Dyna loop's settings of study dyna_settings: each row changes DynaConfig's defaults (the first).
 DYNA_SETTINGS = {"defaults": {}, "9 x 50 episodes, 100k imagined, 6 epochs":
@@ -453,7 +451,10 @@ PLANNING_HORIZON = 10        # steps of the k-step prediction error
 OTHERS_CONDITIONS = {"smawm": ("given", "predicted", "expected", "none"),
                      "wm": ("given", "predicted", "none")}
 WM_KEYS = ("vae", "mdrnn", "vae_train", "mdrnn_train")
-PLANNING_TITLES = {m: MODEL_TITLES[m] for m in ("mpc_sim", "mpc_sim_greedy", *PLANNING_MODELS)}
+PLANNING_MODELS = ("mpc_smawm", "mpc_smawm_none", "mpc_wm")
+PLANNING_TITLES = {"mpc_sim": "MPC-simulator", "mpc_sim_greedy": "MPC-simulator, greedy experts",
+                   "mpc_smawm": "MPC-SMAWM (opponent model)", "mpc_smawm_none": "MPC-SMAWM, others 'none'",
+                   "mpc_wm": "MPC-WM, others 'none'"}
 CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's most likely)",
                     "expected": "predicted (expected one-hot, SMAWM only)", "none": "none"}
 
@@ -528,7 +529,7 @@ PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_frame": dict(state_input="frame"),
                     "mpc_plan_explore_data": dict(data=("explore",)), "mpc_plan_epochs8": dict(epochs=8),
                     "mpc_plan_head128": dict(opponent_hidden=(128, 128))}
 PLANNERS = ("mpc_plan",)      # `study planning`'s planner, on every seed
-PLANNER_TITLES = {"mpc_plan": MODEL_TITLES["mpc_plan"],
+PLANNER_TITLES = {"mpc_plan": "MPC-planner",
                   "mpc_plan_frame": "one frame o_t (not the Markov input)",
                   "mpc_plan_index": "each action as one index number (not one-hot)",
                   "mpc_plan_narrow": "hidden width 10 (not 32)",
@@ -991,12 +992,12 @@ def planning_figure(g, out):
             x = seed_means(g[(model, setting)])
             lo, hi = t_interval(x)
             pos = i + (k - (len(PLANNING_MODELS) - 1) / 2) * width
-            ax1.bar(pos, x.mean(), width, color=colors[model], label=MODEL_TITLES[model] if i == 0 else None)
+            ax1.bar(pos, x.mean(), width, color=colors[model], label=PLANNING_TITLES[model] if i == 0 else None)
             if np.isfinite(lo):
                 ax1.errorbar(pos, x.mean(), [[x.mean() - lo], [hi - x.mean()]], color="k", capsize=2)
     for m, style in zip(SIMULATORS, ("--", ":")):
         if (m, "-") in g:
-            ax1.axhline(seed_means(g[(m, "-")]).mean(), color="tab:green", ls=style, label=MODEL_TITLES[m])
+            ax1.axhline(seed_means(g[(m, "-")]).mean(), color="tab:green", ls=style, label=PLANNING_TITLES[m])
     ax1.set_xticks(range(len(SETTINGS)), [SETTING_TITLES[s] for s in SETTINGS], fontsize=7)
     ax1.set_ylabel("benchmark return")
     ax1.set_title("MPC returns (trained on)")
@@ -1509,33 +1510,20 @@ def run_study(name, quick=False, physics=envs.DEFAULT_PHYSICS, out=None, workers
     for setting, n_ep, seed, scenario in need:          # made once, before the workers read them
         get_dataset(out, setting, n_ep, seed, physics, scenario)
     print(f"[study {name}] {len(need)} datasets ready ({physics} physics)", flush=True)
-    done, failures = run_sweep(runs, out, workers or os.cpu_count() or 1, execute=execute_study_run)
+    done, failures = run_sweep(runs, out, workers or os.cpu_count() or 1, execute_study_run, study_run_cost)
     results = [done[r["id"]] for r in runs if r["id"] in done]
     if results:
         print(report(results, out))
     print(f"\n[study {name}] wall time {fmt_time(time.perf_counter() - t_start)}; "
           f"study_{name}.md / .csv / .png in {out}/")
-    if name in run_all.PLANNING_STUDIES and out == study_folder(main_out, name) and \
-            os.path.exists(os.path.join(main_out, "sweep.json")):
-        aggregate(main_out, gif=False)                      # the MPC rows join the main table
-        print(f"[study {name}] MPC rows added to {os.path.join(main_out, 'table.md')}")
     return report_failures(failures)
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("name", choices=list(STUDIES))
-    parser.add_argument("--quick", action="store_true", help="tiny: a smoke run")
-    parser.add_argument("--physics", choices=envs.PHYSICS, default=envs.DEFAULT_PHYSICS,
-                        help="the world (default: paper)")
-    parser.add_argument("--out", default=None, help="results folder (default: results/PHYSICS/studies/NAME)")
-    parser.add_argument("--workers", type=run_all.positive_int, default=None,
-                        help="worker processes (default: all cores)")
-    parser.add_argument("--fresh", action="store_true", help="delete the study's folder first")
-    a = parser.parse_args(argv)
-    return run_study(a.name, a.quick, a.physics, a.out, a.workers, a.fresh)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+def study_run_cost(run):
+    """Rough relative cost of a study's run, for the ETA."""
+    model = run["config"]["model"]
+    if model.startswith("dyna_"):         # the Dyna loop: SMAWM's ~25 s, the WM's ~10 s
+        return 2.5 if model == "dyna_wm" else 6.0
+    if model.startswith("mpc_"):         # simulator ~15 s, planner ~4 min (training and 200 episodes)
+        return 1.0 if model in SIMULATORS else 17.0 if model.startswith("mpc_plan") else 4.0
+    return run_all.run_cost(run)

@@ -2,11 +2,10 @@
 import numpy as np
 import pytest
 
-import dream
 import envs
-import mpc
 import ppo
 import smawm
+from extensions import dream, mpc
 
 
 def _random_data(n_episodes=6, seed=0, physics="paper"):
@@ -114,7 +113,7 @@ def test_test_and_validation_episodes_never_meet_each_other_or_training_data():
     """Every episode seed a run may reset with, by its use: final numbers come from test episodes used for
     nothing else, choices from validation episodes, and neither is ever learned from."""
     import run_all
-    import studies
+    from extensions import studies
     test_runs = range(ppo.VALIDATION_SEED)
     validation_runs = range(ppo.VALIDATION_SEED, ppo.MAX_RUN_SEED + 1)
     iterations = range(envs.BENCH_STEPS)          # a loop collects at most one episode batch per iteration

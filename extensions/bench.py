@@ -1,4 +1,4 @@
-"""Every speed figure of the project, one section per module: python bench.py [envs|smawm|baselines|ppo|mpc].
+"""Every speed figure of the project, one section per module: python -m extensions bench [envs|smawm|...|mpc].
 
 Each section returns rows {"what", "value", "unit", "note"}; timings take the best of a few repeats, the least
 noisy estimate on a shared machine. The MPE2 and PyTorch anchors were recorded on a 2-core machine.
@@ -15,9 +15,9 @@ import numpy as np
 
 import baselines
 import envs
-import mpc
 import ppo
 import smawm
+from extensions import mpc
 
 
 def _timings(fn, repeats):
@@ -139,9 +139,9 @@ def _in_fresh_python(expr, blas_threads):
     `blas_threads` threads: the thread count is fixed when NumPy loads."""
     n = str(blas_threads)
     env = dict(os.environ, OPENBLAS_NUM_THREADS=n, OMP_NUM_THREADS=n, MKL_NUM_THREADS=n)
-    out = subprocess.run([sys.executable, "-c", f"import bench; print(repr({expr}))"], env=env,
+    out = subprocess.run([sys.executable, "-c", f"from extensions import bench; print(repr({expr}))"], env=env,
                          capture_output=True, text=True, check=True,
-                         cwd=os.path.dirname(os.path.abspath(__file__)), timeout=600)
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), timeout=600)
     return ast.literal_eval(out.stdout.strip().splitlines()[-1])
 
 
@@ -264,7 +264,7 @@ def planning_time(model, cfg=mpc.MPCConfig(), n_worlds=100, n_steps=10, seed=0, 
 
 def planner_model():
     """The planning study's planner, untrained: SMAWM at its width and input with the opponent head."""
-    from studies import PLANNER, PLANNER_VARIANTS, PLANNERS, planner_config
+    from extensions.studies import PLANNER, PLANNER_VARIANTS, PLANNERS, planner_config
     p = dict(PLANNER, **PLANNER_VARIANTS[PLANNERS[0]])
     model = smawm.SMAWM(planner_config(p), seed=0)
     opponent = mpc.Head(10, "ce", n_groups=2, hidden=p["opponent_hidden"], others=[0, 2])
@@ -310,5 +310,3 @@ def main(names=None):
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

@@ -166,7 +166,7 @@ def test_plain_training_returns_plain_smawm():
 # ----------------------------------------------------------------------------------
 # The observation reward
 # ----------------------------------------------------------------------------------
-import mpc   # noqa: E402
+from extensions import mpc   # noqa: E402
 
 
 def random_states(rng, B):
@@ -271,7 +271,7 @@ class _Spy:
 
 @pytest.mark.parametrize("physics", envs.PHYSICS)
 def test_mpc_functions_hand_the_physics_on(physics):
-    import bench as bench_py        # the timing harness (its name would shadow the tests' `bench` envs)
+    from extensions import bench as bench_py        # the timing harness (its name would shadow the tests' `bench` envs)
     runs = {"evaluate": lambda spy: mpc.evaluate(spy, n_episodes=2, max_steps=3, physics=physics),
             "action_sensitivity": lambda spy: mpc.action_sensitivity(spy, n_worlds=2, n_seqs=2, horizon=2,
                                                                      physics=physics),
@@ -393,7 +393,7 @@ def test_smawm_model_shapes_and_bad_input():
 
 def test_planning_study_plan():
     import run_all
-    import studies
+    from extensions import studies
     full = run_all.in_world(studies.STUDY_FULL, "paper")
     # the planner's final numbers on test runs, its design chosen on validation runs: never the same seeds
     for plan, seeds, names in ((studies.plan_planning, list(range(10)), studies.PLANNERS),
@@ -440,7 +440,7 @@ def test_planning_study_plan():
 
 def check_planner_runs(configs, seeds, names):
     """The planner rows `names` on `seeds`, each changing one ingredient from the base's."""
-    import studies
+    from extensions import studies
     by_model = {}
     for c in configs:
         by_model.setdefault(c["model"], []).append(c)

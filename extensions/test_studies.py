@@ -1,4 +1,4 @@
-"""Tests of the studies (python studies.py NAME): the two-frame input and the
+"""Tests of the studies (python -m extensions NAME): the two-frame input and the
 four-agent models (shapes and float64 gradient checks, like every other model), the
 study data views, and every study's --quick form end to end (table, CSV, figure)."""
 import csv
@@ -12,10 +12,10 @@ import baselines as bl
 import envs
 import ppo
 import run_all
-import studies
 import smawm
 from smawm import SMAWM, SMAWMConfig, grad_check
 from test_smawm import smawm_loss_check
+from extensions import studies
 
 GRAD_TOL = 1e-6
 SUBSET = 40                     # entries checked per large array (a seeded random subset)
@@ -170,7 +170,7 @@ def test_study_plans_have_unique_ids_and_the_asked_for_variants():
 @pytest.mark.parametrize("name", list(studies.STUDIES))
 def test_study_quick_end_to_end(name, tmp_path, capsys):
     out = tmp_path / name
-    assert studies.main([name, "--quick", "--out", str(out), "--workers", "2"]) == 0
+    assert studies.run_study(name, quick=True, out=str(out), workers=2) == 0
     for ext in ("md", "csv", "png"):
         assert (out / f"study_{name}.{ext}").stat().st_size > 0, ext
     assert (out / f"study_{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -226,15 +226,19 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         assert all(f"| {studies.AGENT_TITLES[a]} | 1,000 |" in curve for a in studies.DYNA_AGENTS)
     if name == "four_agents":       # resumable: a rerun finds every run finished
         capsys.readouterr()
-        assert studies.main([name, "--quick", "--out", str(out), "--workers", "1"]) == 0
+        assert studies.run_study(name, quick=True, out=str(out), workers=1) == 0
         assert "0 to run" in capsys.readouterr().out
 
 
-def test_run_all_runs_a_study_with_its_options(monkeypatch):
+def test_the_command_runs_a_study_with_its_options_and_bench_by_name(monkeypatch, capsys):
+    from extensions import __main__ as cli, bench
     seen = []
-    monkeypatch.setattr(studies, "main", lambda argv: seen.append(argv) or 0)
-    assert run_all.main(["study", "imagination", "--quick", "--physics", "mpe2"]) == 0
-    assert seen == [["imagination", "--quick", "--physics", "mpe2"]]
+    monkeypatch.setattr(studies, "run_study", lambda *a: seen.append(a) or 0)
+    assert cli.main(["imagination", "--quick", "--physics", "mpe2"]) == 0
+    assert seen == [("imagination", True, "mpe2", None, None, False)]
+    assert set(bench.BENCHES) == {"envs", "smawm", "baselines", "ppo", "mpc"}
+    assert cli.main(["bench", "nope"]) == 2
+    assert "unknown benchmark(s) ['nope']" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------- reports: numbers on made-up results

@@ -16,9 +16,9 @@ import numpy as np
 
 import baselines
 import envs
-import mpc
 import ppo
 import smawm
+from extensions import mpc
 
 OBS_DIM = envs.Benchmark.obs_dim
 

@@ -1,0 +1,9 @@
+"""extensions -- what goes beyond the paper, on top of the core's five files (which never import it).
+
+    mpc.py       model-predictive control: the simulator, SMAWM and WM as models, opponent and reward heads
+    dream.py     learning in imagination: the benchmark inside a world model, and the Dyna loop
+    studies.py   the studies: follow-ups, planning, imagination, PPO tuned per budget
+    bench.py     every speed figure, one section per module
+
+python -m extensions NAME [--quick] [--physics mpe2]   (a study; `python -m extensions bench` for speed)
+"""
