@@ -293,12 +293,10 @@ def train_wm(c, data, rid):
 
 
 def train_smawm_run(c, data, rid):
-    """The SMAWM of a run config (with its opponent head if any), or the "ae" control -> (model, history)"""
+    """The SMAWM of a run config, or the "ae" control -> (model, history)"""
     cfg, tcfg = smawm.SMAWMConfig(**c["smawm"]), smawm.TrainConfig(**c["train"])
-    if c["model"] == "ae":
-        return smawm.train_autoencoder(data, cfg, tcfg, verbose=False, run_name=rid)
-    opponent = smawm.OpponentConfig(**c["opponent"]) if "opponent" in c else None
-    return smawm.train_smawm(data, cfg, tcfg, verbose=False, run_name=rid, opponent=opponent)
+    train = smawm.train_autoencoder if c["model"] == "ae" else smawm.train_smawm
+    return train(data, cfg, tcfg, verbose=False, run_name=rid)
 
 
 def finish_run(out, result, t0):

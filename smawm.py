@@ -393,9 +393,9 @@ def save_params(path, P, kind, config):
             os.remove(tmp)
 
 
-def load_params(path, kind, config, upgrade=None):
+def load_params(path, kind, config):
     """Read a file of save_params; a ValueError if it is unreadable, corrupted, or of another format
-    version, kind or config. upgrade(file config) -> config: fills in fields older files lack."""
+    version, kind or config (an older file is refused with its reason, not migrated)."""
     try:
         with np.load(os.fspath(path), allow_pickle=False) as f:
             meta = json.loads(str(f["__meta__"]))
@@ -409,8 +409,6 @@ def load_params(path, kind, config, upgrade=None):
     _check(meta.get("kind") == kind, path, f"holds a {meta.get('kind')!r} model, expected {kind!r}")
     want = json.loads(json.dumps(config, sort_keys=True))
     got = meta.get("config")
-    if upgrade is not None and isinstance(got, dict):
-        got = upgrade(got)
     _check(got == want, path, f"config {got} does not match the expected {want}")
     try:      # [[name, shape], ...] in the order of the flat vector (a JSON dict would get sorted)
         P = Params({str(k): tuple(int(d) for d in v) for k, v in meta["shapes"]}, np.dtype(meta["dtype"]))
@@ -624,7 +622,7 @@ class Autoencoder:
 
     def __init__(self, cfg=SMAWMConfig(), seed=0, dtype=np.float32):
         _check(isinstance(cfg, SMAWMConfig), "cfg", f"expected an SMAWMConfig, got {type(cfg).__name__}")
-        self.cfg, self._cfgs = cfg, (cfg,)
+        self.cfg = cfg
         self.nets = self._networks(cfg)
         self.enc, self.dec = self.nets["encoder"], self.nets["decoder"]
         self.P = Params(merge_shapes(*(net.shapes() for net in self.nets.values())), dtype)
@@ -734,27 +732,14 @@ class Autoencoder:
             return HistoryFeatures(self)
         return StatelessFeatures(self.encode, self.cfg.n_agents * self.cfg.latent_dim)
 
-    @staticmethod
-    def _file_config(cfg):
-        return asdict(cfg)
-
-    @staticmethod
-    def _older_config(config):
-        """A file's config as of today: one written before state_input existed is a "frame" model's."""
-        return dict({"state_input": "frame"}, **config)
-
     def save(self, path):
-        save_params(path, self.P, self.KIND, self._file_config(*self._cfgs))
+        save_params(path, self.P, self.KIND, asdict(self.cfg))
 
     @classmethod
     def load(cls, path, cfg=SMAWMConfig()):
         """A model from a file written by save(); refuses another kind, config or shapes."""
-        return cls._load(path, cfg)
-
-    @classmethod
-    def _load(cls, path, *cfgs):
-        P = load_params(path, cls.KIND, cls._file_config(*cfgs), cls._older_config)
-        model = cls(*cfgs, dtype=P.dtype)
+        P = load_params(path, cls.KIND, asdict(cfg))
+        model = cls(cfg, dtype=P.dtype)
         _check(list(P.shapes.items()) == list(model.P.shapes.items()), path,      # names, shapes AND order
                f"parameter shapes {P.shapes} do not match the model's {model.P.shapes}")
         model.P.flat[...] = P.flat
@@ -955,189 +940,12 @@ class HistoryFeatures:
         self.prev_obs, self.first = self.obs, np.zeros_like(self.first)
 
 
-# --- The opponent model: SMAWM that also predicts the other agents' actions ---
-# SMAWM needs every agent's action to step, so a learner who knows only its own cannot roll it out. The
-# head a_hat_{2:K} = f(s_t), a categorical over each other agent's actions trained with SMAWM by
-# cross-entropy, fills in the others: their expected action code under it, a sample, or "none".
-
-OTHERS_MODES = ("expected", "sample", "none")
-
-
-@dataclass(frozen=True)
-class OpponentConfig:
-    """The opponent head and its weight in the loss recon + pred + weight * CE(f(s_t), the others' a_t);
-    learner: the learner's index in world order (agent_0 = 1), the others are every other agent."""
-    hidden: tuple = (32,)
-    weight: float = 1.0
-    learner: int = 1
-
-    def __post_init__(self):
-        object.__setattr__(self, "hidden", tuple(self.hidden))
-        _check(_ints(self.hidden), "OpponentConfig.hidden", f"must be positive ints, got {self.hidden!r}")
-        _check(np.isfinite(self.weight) and self.weight >= 0, "OpponentConfig.weight",
-               f"must be a finite number >= 0, got {self.weight!r}")
-        _check(_ints([self.learner], 0), "OpponentConfig.learner", f"must be an int >= 0, got {self.learner}")
-
+# --- Losses of categoricals ---
 
 def log_softmax(logits):
     """logits (C, ...) -> log-probabilities over axis 0; the shift by the max makes exp safe."""
     z = logits - logits.max(axis=0)
     return z - np.log(np.exp(z).sum(axis=0))
-
-
-def cross_entropy(logits, targets):
-    """Mean cross-entropy of logits (C, N) against integer targets (N,). -> (loss, dlogits (C, N))"""
-    cols = np.arange(len(targets))
-    log_p = log_softmax(logits)                                      # (C, N)
-    loss = float(-log_p[targets, cols].mean())
-    d = np.exp(log_p)                                                # softmax - onehot(target)
-    d[targets, cols] -= 1.0
-    return loss, d / len(targets)
-
-
-class SMAWMOpponent(SMAWM):
-    """SMAWM plus the opponent head `opp`: s_t (B, K*D) -> logits (B, K-1, n_actions). The world model is
-    initialized as SMAWM(cfg, seed); the head from its own generator (seed, 1). self.others: world-order
-    indices of the agents the head predicts."""
-    KIND = "smawm_opponent"
-    MULTI_STEP = False            # the head's cross-entropy is a one-step term: fit() refuses k > 1
-
-    def __init__(self, cfg=SMAWMConfig(), ocfg=OpponentConfig(), seed=0, dtype=np.float32):
-        _check(isinstance(ocfg, OpponentConfig), "ocfg",
-               f"expected an OpponentConfig, got {type(ocfg).__name__}")
-        super().__init__(cfg, seed=seed, dtype=dtype)
-        _check(cfg.state_input == "frame", "SMAWMConfig.state_input",
-               f"SMAWMOpponent reads one frame, got {cfg.state_input!r}")
-        K = cfg.n_agents
-        _check(ocfg.learner < K, "OpponentConfig.learner", f"must be < n_agents={K}, got {ocfg.learner}")
-        self.ocfg, self._cfgs = ocfg, (cfg, ocfg)
-        self.others = np.array([k for k in range(K) if k != ocfg.learner])     # (K-1,)
-        self.opp = MLP("opp", (K * cfg.latent_dim, *ocfg.hidden, (K - 1) * cfg.n_actions))
-        base = self.P
-        self.P = Params(merge_shapes(base.shapes, self.opp.shapes()), dtype)
-        for name in base.names():
-            self.P[name] = base[name]
-        self.opp.init(self.P, np.random.default_rng([seed, 1]))
-        self.nets["opponent"] = self.opp
-
-    @staticmethod
-    def _file_config(cfg, ocfg):
-        return {"smawm": asdict(cfg), "opponent": asdict(ocfg)}
-
-    @staticmethod
-    def _older_config(config):
-        smawm_cfg = config.get("smawm")
-        return dict(config, smawm=SMAWM._older_config(smawm_cfg)) if isinstance(smawm_cfg, dict) else config
-
-    @classmethod
-    def load(cls, path, cfg=SMAWMConfig(), ocfg=OpponentConfig()):
-        return cls._load(path, cfg, ocfg)
-
-    def describe(self):
-        c = self.param_breakdown()
-        return (f"{self._describe_parts()} = {c['total'] - c['opponent']} + opponent head {c['opponent']} "
-                f"(weight {self.ocfg.weight}) = {c['total']} parameters")
-
-    def _opp_forward(self, s):
-        """s (K*D, B) -> logits (C, K-1, B), cache"""
-        logits, cache = self.opp.forward(self.P, s)                       # ((K-1)*C, B), other-major
-        return logits.reshape(len(self.others), self.cfg.n_actions, -1).transpose(1, 0, 2), cache
-
-    def _forward(self, obs, a, next_obs):
-        """As SMAWM._forward; the cross-entropy is left in self._ce, so evaluate() and the best-epoch
-        choice keep seeing the world model's two MSEs."""
-        recon, pred, cache = super()._forward(obs, a, next_obs)
-        logits, cache["opp"] = self._opp_forward(cache["s"])              # (C, K-1, B)
-        code = a[:, self.others].transpose(1, 2, 0)                       # (K-1, B, A)
-        targets = action_ids(code, self.cfg.action_encoding, self.cfg.n_actions)   # (K-1, B)
-        C = self.cfg.n_actions
-        self._ce, cache["d_logits"] = cross_entropy(logits.reshape(C, -1), targets.reshape(-1))
-        return recon, pred, cache
-
-    def _loss(self, obs, a, next_obs):
-        self.P.zero_grad()
-        recon, pred, cache = self._forward(obs, a, next_obs)
-        w, C, B = self.ocfg.weight, self.cfg.n_actions, obs.shape[1]
-        d_logits = (w * cache["d_logits"]).reshape(C, -1, B).transpose(1, 0, 2)   # (K-1, C, B)
-        extra_ds = self.opp.backward(self.P, d_logits.reshape(-1, B), cache["opp"])  # (K*D, B)
-        self._backward(cache, extra_ds=extra_ds)
-        return recon + pred + w * self._ce, recon, pred
-
-    def loss(self, obs, actions, next_obs):
-        """As SMAWM.loss, with loss = recon + pred + weight * CE; self.terms["opponent"] is the CE."""
-        total, grad = super().loss(obs, actions, next_obs)
-        self.terms["opponent"] = self._ce
-        return total, grad
-
-    def opponent_probs(self, s):
-        """s (B, K*D) -> (B, K-1, n_actions): the predicted action distribution of each other agent"""
-        logits, _ = self._opp_forward(self._check_state(s).T)            # (C, K-1, B)
-        return np.exp(log_softmax(logits)).transpose(2, 1, 0)
-
-    def predict_actions(self, obs):
-        """obs (B, obs_dim) -> the most likely action of each other agent (B, K-1)"""
-        return self.opponent_probs(self.encode(obs)).argmax(-1)
-
-    def _joint_code(self, s, learner_action, others, rng):
-        """The transition's action input (A, K, B) from s (B, K*D), the learner's action ids (B,) and the
-        others' predicted (or "none") actions."""
-        cfg, B = self.cfg, len(s)
-        code_of = lambda a: action_code(a, cfg.action_encoding, cfg.n_actions, self.P.dtype)
-        _check(others in OTHERS_MODES, "others", f"expected one of {OTHERS_MODES}, got {others!r}")
-        code = np.empty((cfg.n_agents, B, cfg.action_dim), self.P.dtype)     # (K, B, A), agent by agent
-        code[self.ocfg.learner] = code_of(learner_action)
-        p = None if others == "none" else self.opponent_probs(s).transpose(1, 0, 2)   # (K-1, B, C)
-        if others == "none":
-            code[self.others] = code_of(np.zeros(B, np.int64))
-        elif others == "sample":
-            _check(isinstance(rng, np.random.Generator), "rng", "others='sample' needs a np.random.Generator")
-            u = rng.random(p.shape[:2])[..., None]                          # (K-1, B, 1)
-            a = np.minimum((p.cumsum(-1) < u).sum(-1), cfg.n_actions - 1)   # inverse-CDF draw
-            code[self.others] = code_of(a)
-        else:      # the expected one-hot, pushed through the (linear) action code
-            code[self.others] = p @ code_of(np.arange(cfg.n_actions))       # (K-1, B, A)
-        return code.transpose(2, 0, 1)                                      # (A, K, B)
-
-    def transition_learner(self, s, learner_action, others="expected", rng=None):
-        """One step knowing only the learner's action: s (B, K*D), learner_action (B,) ints -> s_{t+1}
-        (B, K*D); the others' actions "expected" or "sample"d (with rng) from the head, or held at "none"."""
-        s = self._check_state(s)
-        learner_action = _check_actions(learner_action, "learner_action", (len(s),), self.cfg.n_actions)
-        return self._step(s.T, self._joint_code(s, learner_action, others, rng))[0].T
-
-    def _check_rollout(self, obs0, learner_actions):
-        obs0 = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype)
-        learner_actions = np.asarray(learner_actions)
-        _check(learner_actions.ndim == 2 and learner_actions.shape[0] == len(obs0), "learner_actions",
-               f"expected shape ({len(obs0)}, k), got {learner_actions.shape}")
-        return obs0, learner_actions
-
-    def predict_learner(self, obs0, learner_actions, others="expected", rng=None):
-        """Open-loop rollout from the learner's actions alone: obs0 (B, obs_dim), learner_actions (B, k)
-        -> predicted observations (B, k, obs_dim)"""
-        obs0, learner_actions = self._check_rollout(obs0, learner_actions)
-        B, k = learner_actions.shape
-        if k == 0:
-            return np.zeros((B, 0, self.cfg.obs_dim), self.P.dtype)
-        s, states = self.encode(obs0), []
-        for t in range(k):
-            s = self.transition_learner(s, learner_actions[:, t], others, rng)
-            states.append(s)
-        return self.decode(np.concatenate(states)).reshape(k, B, -1).transpose(1, 0, 2)
-
-    def predicted_actions(self, obs0, learner_actions):
-        """The joint actions (B, k, K) along the model's own rollout (others "expected"): the learner's as
-        given, every other agent's most likely one at each predicted s_t; fed to any world model's predict,
-        they put it under one condition: the others' actions predicted from the state, not given."""
-        obs0, learner_actions = self._check_rollout(obs0, learner_actions)
-        B, k = learner_actions.shape
-        joint = np.empty((B, k, self.cfg.n_agents), np.int64)
-        joint[:, :, self.ocfg.learner] = learner_actions
-        s = self.encode(obs0)
-        for t in range(k):
-            joint[:, t, self.others] = self.opponent_probs(s).argmax(-1)
-            s = self.transition_learner(s, learner_actions[:, t], "expected")
-        return joint
 
 
 # --- Training ---
@@ -1268,13 +1076,9 @@ def _model_seed(tcfg, model_seed):
     return tcfg.seed if model_seed is None else model_seed
 
 
-def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="smawm", model_seed=None,
-                opponent=None):
-    """Train one SMAWM (see fit), initialized with model_seed (default tcfg.seed); opponent: an
-    OpponentConfig trains an SMAWMOpponent (its CE is in train_loss, not in val_loss). -> (model, history)"""
-    seed = _model_seed(tcfg, model_seed)
-    model = SMAWM(cfg, seed=seed) if opponent is None else SMAWMOpponent(cfg, opponent, seed=seed)
-    return fit(model, data, tcfg, verbose, run_name)
+def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="smawm", model_seed=None):
+    """Train one SMAWM (see fit), initialized with model_seed (default tcfg.seed). -> (model, history)"""
+    return fit(SMAWM(cfg, seed=_model_seed(tcfg, model_seed)), data, tcfg, verbose, run_name)
 
 
 def train_autoencoder(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="ae",
@@ -1339,7 +1143,7 @@ def train_epoch(model, train, opt, n_steps, tcfg, rng, step, run_name):
 
 
 def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
-    """Train a fresh SMAWM, SMAWMOpponent or Autoencoder in place on a dataset (see split_batches),
+    """Train a fresh SMAWM or Autoencoder in place on a dataset (see split_batches),
     keeping the best-validation epoch if tcfg.keep_best. -> (model, history): per epoch train_loss,
     train_recon, train_pred (minibatch means), val_loss, val_recon, val_pred, lr, time (s); and best_epoch
     (1-based), baselines (the no-learning predictors), n_train, n_val, param_breakdown, objective."""

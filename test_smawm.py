@@ -653,9 +653,6 @@ def test_rollout_steps_beyond_an_episode_or_a_one_step_model_raise_value_error()
     smawm.train_smawm(data, tcfg=TrainConfig(epochs=1, rollout_steps=6), verbose=False)    # one window each
     with pytest.raises(ValueError, match=r"TrainConfig\.rollout_steps: Autoencoder trains on one-step"):
         smawm.train_autoencoder(data, tcfg=TrainConfig(rollout_steps=2), verbose=False)
-    with pytest.raises(ValueError, match=r"TrainConfig\.rollout_steps: SMAWMOpponent trains on one-step"):
-        smawm.train_smawm(data, tcfg=TrainConfig(rollout_steps=2), verbose=False,
-                          opponent=smawm.OpponentConfig())
     model = SMAWM(SMAWMConfig())
     obs, act, nxt = random_windows(np.random.default_rng(0), k=3)
     with pytest.raises(ValueError, match=r"next_obs: expected shape \(5, 3, 10\)"):
@@ -1025,8 +1022,6 @@ def test_default_state_input_is_the_frame_model_bit_for_bit():
 def test_bad_state_input_and_history_raise_value_error(model):
     with pytest.raises(ValueError, match="SMAWMConfig.state_input"):
         SMAWMConfig(state_input="velocity")
-    with pytest.raises(ValueError, match="SMAWMConfig.state_input"):
-        smawm.SMAWMOpponent(MARKOV)
     obs, (prev_obs, prev_act) = np.zeros((5, 10)), random_history(np.random.default_rng(0))
     with pytest.raises(ValueError, match="prev_obs, prev_actions: a 'frame' model reads o_t alone"):
         model.encode(obs, prev_obs, prev_act)
@@ -1039,7 +1034,7 @@ def test_bad_state_input_and_history_raise_value_error(model):
         markov.predict(obs, np.zeros((5, 2, 3), int), prev_obs, prev_act + 5)
 
 
-def test_markov_save_load_round_trip_and_older_files_load_as_frame(model, tmp_path):
+def test_markov_save_load_round_trip_and_older_files_are_refused(model, tmp_path):
     markov = SMAWM(SMAWMConfig(state_input="markov", action_encoding="onehot"), seed=8)
     path = tmp_path / "markov.npz"
     markov.save(path)
@@ -1057,14 +1052,8 @@ def test_markov_save_load_round_trip_and_older_files_load_as_frame(model, tmp_pa
         SMAWM.load(path, SMAWMConfig(action_encoding="onehot"))
     older = {k: v for k, v in asdict(SMAWMConfig()).items() if k != "state_input"}   # a header of before
     save_params(tmp_path / "older.npz", model.P, "smawm", older)
-    older_model = SMAWM.load(tmp_path / "older.npz")                           # a "frame" model
-    np.testing.assert_array_equal(older_model.predict(obs, act), model.predict(obs, act))
-    with pytest.raises(ValueError, match="config"):
-        SMAWM.load(tmp_path / "older.npz", SMAWMConfig(state_input="markov"))
-    opp = smawm.SMAWMOpponent(seed=1)
-    save_params(tmp_path / "opp.npz", opp.P, "smawm_opponent",
-                {"smawm": older, "opponent": asdict(smawm.OpponentConfig())})
-    np.testing.assert_array_equal(smawm.SMAWMOpponent.load(tmp_path / "opp.npz").P.flat, opp.P.flat)
+    with pytest.raises(ValueError, match="older.npz: config .* does not match"):       # refused, with why
+        SMAWM.load(tmp_path / "older.npz")
 
 
 def test_markov_feature_extractor_remembers_each_worlds_last_frame_and_joint_action():

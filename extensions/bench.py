@@ -276,9 +276,10 @@ def bench_mpc():
     rng, vcfg, mcfg = np.random.default_rng(0), baselines.VAEConfig(), baselines.MDRNNConfig()
     wm = baselines.WorldModel(baselines.VAE(vcfg, baselines.init_vae(vcfg, rng)),
                               baselines.MDRNN(mcfg, baselines.init_mdrnn(mcfg, rng)))
+    paper_head = mpc.Head(10, "ce", n_groups=2, others=[0, 2])
     models = {"MPC-simulator": mpc.SimulatorModel(),         # untrained: the cost is the same for any weights
-              "MPC-SMAWM (opponent model)": mpc.SMAWMModel(smawm.SMAWMOpponent(seed=0), "expected"),
-              "MPC-SMAWM (others none)": mpc.SMAWMModel(smawm.SMAWM(seed=0), "none"),
+              "MPC-SMAWM (opponent head)": mpc.SMAWMModel(smawm.SMAWM(seed=0), paper_head),
+              "MPC-SMAWM (others none)": mpc.SMAWMModel(smawm.SMAWM(seed=0)),
               "MPC-WM (others none)": mpc.WMModel(wm), "MPC-planner": planner_model()}
     rows = []
     for what, model in models.items():

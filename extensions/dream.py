@@ -46,10 +46,6 @@ class Dream:
         self.n_starts = n.pop()
         _check(shuffle or self.n_starts == num_envs, "shuffle",
                f"starting in order needs one row per world: {self.n_starts} rows, {num_envs} worlds")
-        # an SMAWMOpponent's own head ("expected", "sample") steps without a joint action to report
-        others = getattr(model, "others", None)
-        _check(not isinstance(others, str) or others == "none", "model",
-               "the others' actions must come from an opponent head")
         self.model, self.starts, self.num_envs, self.horizon = model, starts, num_envs, horizon
         self.shuffle, self.rng = shuffle, np.random.default_rng([seed, 29])
 
@@ -188,7 +184,7 @@ def dream_model(model, data, cfg, seed):
     if cfg.model == "wm":
         return mpc.WMModel(model, others)
     reward = mpc.fit_reward(model, data, head_train, seed=seed) if cfg.reward == "head" else None
-    return mpc.SMAWMModel(model, others, seed=seed, reward=reward)
+    return mpc.SMAWMModel(model, others, reward=reward)
 
 
 def real_and_imagined(policy, stepper, n, seed, physics):

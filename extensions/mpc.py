@@ -3,7 +3,7 @@
 Each step a model rolls C sequences of the learner's actions H steps ahead, scored with the benchmark
 reward; the best one's first action is taken, then it re-plans (receding horizon). Random shooting draws
 uniformly; CEM redraws from per-step categoricals refitted to the elite. All batched over worlds x candidates.
-The controller USES any model with `returns(context, seqs)`; SMAWM's opponent model lives in smawm.py.
+The controller uses any model with `returns(context, seqs)`; the others' policies are an opponent Head.
 """
 from dataclasses import dataclass
 
@@ -107,6 +107,17 @@ class MPC:
 
 # --- Heads learned for planning: the others' policies and the learner's reward ---
 
+def cross_entropy(logits, targets):
+    """Mean cross-entropy of logits (C, N) against integer targets (N,). -> (loss, dlogits (C, N))"""
+    cols = np.arange(len(targets))
+    log_p = smawm.log_softmax(logits)                                      # (C, N)
+    loss = float(-log_p[targets, cols].mean())
+    d = np.exp(log_p)                                                # softmax - onehot(target)
+    d[targets, cols] -= 1.0
+    return loss, d / len(targets)
+
+
+
 HEAD_TRAIN = smawm.TrainConfig(epochs=10, batch_size=256, lr=3e-3, lr_final=3e-4)
 
 
@@ -144,7 +155,7 @@ class Head:
         else:
             C = self.n_classes                                                  # (G*C, B) -> (C, G*B)
             logits = out.reshape(self.n_groups, C, -1).transpose(1, 0, 2).reshape(C, -1)
-            loss, d = smawm.cross_entropy(logits, y.reshape(-1))
+            loss, d = cross_entropy(logits, y.reshape(-1))
             d_out = d.reshape(C, self.n_groups, -1).transpose(1, 0, 2).reshape(out.shape)
         self.net.backward(self.P, d_out, caches)
         return loss
@@ -234,6 +245,17 @@ def _is_opponent(x):
 # action (B,)) -> (state, obs, joint action (B, K), reward (B,)). MPC sums the rewards of candidate
 # sequences (rollout_returns); dream.Dream steps the same models as an environment.
 
+def rollout_obs(model, obs0, learner_actions):
+    """The observations a model predicts open loop from obs0 (B, 10) under the learner's actions (B, k), the
+    others' actions its own (an opponent head's on each predicted step): (B, k, 10)."""
+    state, _ = model.start(obs0)
+    predicted = []
+    for t in range(learner_actions.shape[1]):
+        state, obs, _, _ = model.step(state, learner_actions[:, t])
+        predicted.append(obs)
+    return np.stack(predicted, 1)
+
+
 def repeat_rows(arrays, C):
     """Each of W worlds' rows repeated for its C candidates: arrays (W, ...) -> (W*C, ...)"""
     return tuple(np.repeat(x, C, 0) for x in arrays)
@@ -306,23 +328,17 @@ def _others_from(opponent, obs, learner_action, n_agents):
 
 class SMAWMModel:
     """A trained SMAWM: s = enc(o_t), then latent steps; the others' actions from an opponent head
-    (fit_opponent) on each decoded step, from an SMAWMOpponent's own head ("expected", "sample"; the joint
-    action is then None) or "none"; the reward obs_reward of each decoded step (the known reward function),
-    or a reward head on s. true_history: a "markov" SMAWM reads the others' true a_{t-1} (a peek)."""
+    (fit_opponent, or ExpertOpponent) on each decoded step, or "none" (others None); the reward obs_reward
+    of each decoded step (the known reward function), or a reward head on s. true_history: a "markov"
+    SMAWM reads the others' true a_{t-1} (a peek)."""
 
-    def __init__(self, model, others="expected", seed=0, reward=None, true_history=False):
+    def __init__(self, model, others=None, reward=None, true_history=False):
         _check(isinstance(model, smawm.SMAWM), "model", f"expected an SMAWM, got {type(model).__name__}")
-        if isinstance(others, (Head, ExpertOpponent)):
-            _check(_is_opponent(others), "others", "expected an opponent head (fit_opponent)")
-        else:
-            _check(others in smawm.OTHERS_MODES, "others",
-                   f"expected an opponent Head or one of {smawm.OTHERS_MODES}: {others!r}")
-            _check(others == "none" or isinstance(model, smawm.SMAWMOpponent), f"others={others!r}",
-                   "needs an SMAWMOpponent (a model with an opponent head)")
+        _check(others is None or _is_opponent(others), "others",
+               "expected None (the others at 'none') or an opponent head (fit_opponent)")
         _check(reward is None or (isinstance(reward, Head) and reward.loss_kind == "mse"), "reward",
                "expected None (obs_reward) or a reward Head (fit_reward)")
         self.model, self.others, self.reward, self.true_history = model, others, reward, true_history
-        self.rng = np.random.default_rng([seed, 13])
 
     def context(self, obs, bench=None):
         """-> (s (W, K*D), obs (W, 10)); a "markov" SMAWM also reads the last step as the learner saw it:
@@ -336,8 +352,7 @@ class SMAWMModel:
             return self.start(obs)[0]
         prev_obs, joint = bench.history
         if not self.true_history:
-            opponent = self.others if _is_opponent(self.others) else None
-            joint = _others_from(opponent, prev_obs, joint[:, LEARNER_INDEX], self.model.cfg.n_agents)
+            joint = _others_from(self.others, prev_obs, joint[:, LEARNER_INDEX], self.model.cfg.n_agents)
         return self.start(obs, prev_obs, joint)[0]
 
     def returns(self, context, seqs):
@@ -350,12 +365,8 @@ class SMAWMModel:
 
     def step(self, state, learner_action):
         (s, o), m = state, self.model
-        if isinstance(self.others, str) and self.others != "none":
-            s, joint = m.transition_learner(s, learner_action, self.others, self.rng), None
-        else:
-            opponent = self.others if _is_opponent(self.others) else None
-            joint = _others_from(opponent, o, learner_action, m.cfg.n_agents)
-            s = m.transition(s, joint)
+        joint = _others_from(self.others, o, learner_action, m.cfg.n_agents)
+        s = m.transition(s, joint)
         o = m.decode(s)
         reward = obs_reward(o.astype(np.float64)) if self.reward is None else self.reward.forward(s)
         return (s, o), o, joint, reward

@@ -440,23 +440,21 @@ def report_four_agents(results, out):
 
 
 # --- planning: the opponent model and MPC with SMAWM or the simulator ---
-# mpc_sim plans with the simulator (the upper bound), mpc_smawm with SMAWM and its opponent model,
-# mpc_smawm_none with the others at "none", mpc_wm with WM (others "none": SMAWM's failure or any model's?).
-# others_kstep plans nothing: the opponent model's held-out accuracy, SMAWM's and WM's k-step error with
-# the others' actions given, predicted or "none", and how each predicted return responds to the learner's
-# actions. "Predicted" is one condition for both: the opponent model's most likely actions along SMAWM's
-# learner-only rollout (WM has no opponent model); SMAWM also with the expected one-hot ("expected").
+# mpc_sim plans with the simulator (the upper bound), mpc_smawm with the paper's SMAWM and an opponent head
+# (mpc.fit_opponent on the same data), mpc_smawm_none with the others at "none", mpc_wm with WM (others
+# "none": SMAWM's failure or any model's?). others_kstep plans nothing: the head's held-out accuracy,
+# SMAWM's and WM's k-step error with the others' actions given, predicted (the head's most likely action on
+# each of the model's own predicted steps) or "none", and how each predicted return responds to the
+# learner's actions.
 
 PLANNING_HORIZON = 10        # steps of the k-step prediction error
-OTHERS_CONDITIONS = {"smawm": ("given", "predicted", "expected", "none"),
-                     "wm": ("given", "predicted", "none")}
+OTHERS_CONDITIONS = {"smawm": ("given", "predicted", "none"), "wm": ("given", "predicted", "none")}
 WM_KEYS = ("vae", "mdrnn", "vae_train", "mdrnn_train")
 PLANNING_MODELS = ("mpc_smawm", "mpc_smawm_none", "mpc_wm")
 PLANNING_TITLES = {"mpc_sim": "MPC-simulator", "mpc_sim_greedy": "MPC-simulator, greedy experts",
                    "mpc_smawm": "MPC-SMAWM (opponent model)", "mpc_smawm_none": "MPC-SMAWM, others 'none'",
                    "mpc_wm": "MPC-WM, others 'none'"}
-CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's most likely)",
-                    "expected": "predicted (expected one-hot, SMAWM only)", "none": "none"}
+CONDITION_TITLES = {"given": "given", "predicted": "predicted (opponent model's most likely)", "none": "none"}
 
 
 def planning_settings(budget):
@@ -498,7 +496,7 @@ def plan_planning_paper(budget):
             data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
             heldout = _heldout(budget, PLANNING_HORIZON, setting=setting)
             smawm_run = lambda: dict(world_model_run("smawm", setting, seed, data, heldout, budget),
-                                     opponent=asdict(smawm.OpponentConfig()))
+                                     opponent=dict(hidden=PLANNER["opponent_hidden"], epochs=budget["head_epochs"]))
             wm = world_model_run("wm", setting, seed, data, heldout, budget)
             for model in PLANNING_MODELS:
                 base = wm if model == "mpc_wm" else smawm_run()
@@ -605,7 +603,7 @@ def execute_planner_run(run, out):
     result["times"]["smawm"] = time.perf_counter() - t0
     head_train = smawm.TrainConfig(epochs=p["head_epochs"], seed=seed)
     heldout = get(dict(c["heldout"], setting=c["heldout"].get("setting", "expert")))
-    others, reward = "none", None
+    others, reward = None, None
     if p["opponent"]:
         others = mpc.fit_opponent(get(p["opponent_data"]), head_train, p["opponent_hidden"], seed)
         result["opponent_accuracy"] = mpc.opponent_accuracy(others, heldout).tolist()
@@ -619,7 +617,7 @@ def execute_planner_run(run, out):
     result["kstep_persistence"] = prediction_error(lambda o, a: np.repeat(o[:, None], h, 1), heldout, h)
     result["kstep_wm"] = prediction_error(train_wm(c, data, rid)[0].predict, heldout, h)
     result["times"]["world_model"] = time.perf_counter() - t0
-    planner = mpc.SMAWMModel(model, others, seed=seed, reward=reward)
+    planner = mpc.SMAWMModel(model, others, reward=reward)
     sensitivity = lambda m: mpc.action_sensitivity(m, seed=seed, physics=c["physics"], **c["sensitivity"])
     result["sensitivity"] = sensitivity(planner)
     if p["opponent"] and p["reward"] == "obs":          # which half loses the correlation: swap in the truth
@@ -632,39 +630,41 @@ def execute_planner_run(run, out):
     result["times"]["planning"] = time.perf_counter() - t1
     result["eval"] = eval_result(returns, c["eval_episodes"], eval_seed, c["physics"])
     if p["compare_history"]:                     # the same model and episodes with the others' true a_{t-1}
-        peek = mpc.SMAWMModel(model, others, seed=seed, reward=reward, true_history=True)
+        peek = mpc.SMAWMModel(model, others, reward=reward, true_history=True)
         controller = mpc.MPC(peek, mpc.MPCConfig(**{**c["mpc"], "seed": seed}))
         returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed, physics=c["physics"])
         result["eval_true_history"] = eval_result(returns, c["eval_episodes"], eval_seed, c["physics"])
     return finish_run(out, result, t0)
 
 
-def opponent_accuracy(model, train_actions, heldout):
+def opponent_accuracy(head, train_actions, heldout):
     """Per other agent: held-out accuracy of the most likely action, and of the training majority class."""
     obs, actions, _ = smawm.transitions(model_data(heldout))
-    target = actions[:, model.others]                                    # (N, K-1)
-    acc = (model.predict_actions(obs) == target).mean(0)
+    target = actions[:, head.others]                                     # (N, K-1)
     majority = [np.bincount(train_actions[..., k].ravel(), minlength=smawm.N_ACTIONS).argmax()
-                for k in model.others]
+                for k in head.others]
     base = [(target[:, i] == m).mean() for i, m in enumerate(majority)]
-    return {"agents": [envs.SimpleAdversary.agents[k] for k in model.others],
-            "accuracy": np.asarray(acc).tolist(), "majority": np.asarray(base, np.float64).tolist()}
+    return {"agents": [envs.SimpleAdversary.agents[k] for k in head.others],
+            "accuracy": mpc.opponent_accuracy(head, model_data(heldout)).tolist(),
+            "majority": np.asarray(base, np.float64).tolist()}
 
 
-def others_predictors(opp, model):
-    """{condition: predict(obs0, joint actions)} for `model`: the SMAWMOpponent itself or a WM."""
-    L = opp.ocfg.learner
-
+def others_predictors(head, model, stepper):
+    """{condition: predict(obs0, joint actions)} for a SMAWM or WM `model`; stepper: the same model as mpc's
+    stepper with the opponent head, for the "predicted" condition."""
     def none(a):
         a = a.copy()
-        a[..., opp.others] = 0
+        a[..., head.others] = 0
         return a
-    predictors = {"given": model.predict,
-                  "predicted": lambda o, a: model.predict(o, opp.predicted_actions(o, a[..., L])),
-                  "none": lambda o, a: model.predict(o, none(a))}
-    if model is opp:
-        predictors["expected"] = lambda o, a: opp.predict_learner(o, a[..., L], "expected")
-    return predictors
+    return {"given": model.predict,
+            "predicted": lambda o, a: mpc.rollout_obs(stepper, o, a[..., mpc.LEARNER_INDEX]),
+            "none": lambda o, a: model.predict(o, none(a))}
+
+
+def paper_opponent(c, raw):
+    """The opponent head of a planning_paper run: fitted on the run's own dataset."""
+    train = smawm.TrainConfig(epochs=c["opponent"]["epochs"], seed=c["seed"])
+    return mpc.fit_opponent(raw, train, tuple(c["opponent"]["hidden"]), c["seed"])
 
 
 def execute_study_run(run, out):
@@ -690,9 +690,8 @@ def execute_study_run(run, out):
         result["times"]["world_model"] = time.perf_counter() - t0
         if c["model"] == "others_kstep":
             return measure_others(c, out, result, model, raw, t0)
-        others = "expected" if c["model"] == "mpc_smawm" else "none"
-        model_for_mpc = (mpc.WMModel(model) if c["model"] == "mpc_wm" else
-                         mpc.SMAWMModel(model, others, seed=c["seed"]))
+        others = paper_opponent(c, raw) if c["model"] == "mpc_smawm" else None
+        model_for_mpc = mpc.WMModel(model) if c["model"] == "mpc_wm" else mpc.SMAWMModel(model, others)
     t1 = time.perf_counter()
     controller = mpc.MPC(model_for_mpc, mpc.MPCConfig(**{**c["mpc"], "seed": c["seed"]}))
     returns = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed, physics=c["physics"])
@@ -702,19 +701,21 @@ def execute_study_run(run, out):
     return finish_run(out, result, t0)
 
 
-def measure_others(c, out, result, opp, raw, t0):
-    """The others_kstep run: train the WM too, then measure both (see the section comment)."""
+def measure_others(c, out, result, model, raw, t0):
+    """The others_kstep run: train the WM and the opponent head too, then measure (see the section comment)."""
     wm, wm_hist = train_wm(c, model_data(raw), result["id"])
     result["wm_baseline_history"] = jsonable(wm_hist)
     result["n_params_wm"] = int(wm.param_breakdown()["total"])
+    head = paper_opponent(c, raw)
     h = c["heldout"]
     heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"], c["physics"])
-    result["opponent"] = opponent_accuracy(opp, raw["actions"], heldout)
+    result["opponent"] = opponent_accuracy(head, raw["actions"], heldout)
+    steppers = {"smawm": mpc.SMAWMModel(model, head), "wm": mpc.WMModel(wm, head)}
     result["kstep"] = {name: {cond: prediction_error(fn, heldout, h["horizon"])
-                              for cond, fn in others_predictors(opp, model).items()}
-                       for name, model in (("smawm", opp), ("wm", wm))}
+                              for cond, fn in others_predictors(head, m, steppers[name]).items()}
+                       for name, m in (("smawm", model), ("wm", wm))}
     sens = {k: v for k, v in c["sensitivity"].items() if k != "models"}
-    planners = {"smawm": mpc.SMAWMModel(opp, "expected"), "wm": mpc.WMModel(wm)}
+    planners = {"smawm": steppers["smawm"], "wm": mpc.WMModel(wm)}
     result["sensitivity"] = {name: mpc.action_sensitivity(planners[name], seed=c["seed"],
                                                           physics=c["physics"], **sens)
                              for name in c["sensitivity"]["models"]}
@@ -910,7 +911,7 @@ def sensitivity_md(measured):
     md = ["", "## Does a model's predicted return respond to the learner's actions?", "",
           f"From {sens['n_worlds']} benchmark states (after 5 follow-goal steps), the same "
           f"{sens['n_seqs']} random sequences of {sens['horizon']} learner actions scored by the model "
-          "(SMAWM: others 'expected'; WM: others 'none') and by the simulator (experts greedy): std of the "
+          "(SMAWM: others from the opponent head; WM: others 'none') and by the simulator (experts greedy): std of the "
           "return over sequences, and their correlation per state (mpc.action_sensitivity).", "",
           *md_head("setting", "model", "spread, model", "spread, simulator", "correlation")]
     rows = []

@@ -36,7 +36,7 @@ def test_dream_of_the_simulator_is_the_benchmark(physics):
 def _planner(seed=0):
     cfg = smawm.SMAWMConfig(state_input="markov", action_encoding="onehot")
     model = smawm.SMAWM(cfg, seed=seed)
-    return mpc.SMAWMModel(model, mpc.Head(10, "ce", n_groups=2, others=[0, 2], seed=seed), seed=seed)
+    return mpc.SMAWMModel(model, mpc.Head(10, "ce", n_groups=2, others=[0, 2], seed=seed))
 
 
 def test_dream_reward_is_obs_reward_of_its_observation_and_starts_are_real():
@@ -65,8 +65,6 @@ def test_ppo_trains_in_the_dream_and_bad_input_is_refused():
     assert again is net and hist["episodes"][-1] > 0
     with pytest.raises(ValueError, match="shuffle"):
         dream.Dream(_planner(), dream.starts_from(_random_data(2)), 16, shuffle=False)
-    with pytest.raises(ValueError, match="opponent head"):
-        dream.Dream(mpc.SMAWMModel(smawm.SMAWMOpponent(seed=0), "expected"), {"obs": np.zeros((2, 10))}, 2)
     with pytest.raises(ValueError, match="DynaConfig.reward"):
         dream.DynaConfig(model="wm", reward="head")
     with pytest.raises(ValueError, match="first_episodes"):

@@ -1,13 +1,12 @@
-"""Tests of the planning pieces: the opponent model (smawm.SMAWMOpponent), the observation
-reward and the model-predictive controller (mpc.py). Seeded, small, ~20 s."""
+"""Tests of the planning pieces: the observation reward, the model-predictive controller, the models it
+plans with and the opponent and reward heads (mpc.py). Seeded, small, ~20 s."""
 import numpy as np
 import pytest
 
 import baselines as bl
 import envs
 import smawm
-from smawm import (OpponentConfig, SMAWM, SMAWMConfig, SMAWMOpponent, TrainConfig, grad_check,
-                   train_smawm, transitions)
+from smawm import SMAWM, SMAWMConfig, grad_check
 
 GRAD_TOL = 1e-6
 
@@ -18,52 +17,21 @@ def random_batch(rng, B=7, K=3, obs_dim=10):
 
 
 # ----------------------------------------------------------------------------------
-# The opponent model
+# The observation reward
 # ----------------------------------------------------------------------------------
-
-@pytest.mark.parametrize("encoding", ["index", "onehot"])
-def test_joint_loss_with_opponent_term_grad_check(encoding):
-    model = SMAWMOpponent(SMAWMConfig(action_encoding=encoding), OpponentConfig(weight=0.7), seed=5,
-                          dtype=np.float64)
-    obs, act, nxt = random_batch(np.random.default_rng(5))
-    total, _ = model.loss(obs, act, nxt)
-    t = model.terms
-    assert total == pytest.approx(t["recon"] + t["pred"] + 0.7 * t["opponent"], rel=1e-12)
-    grads = {k: v.copy() for k, v in model.P.grad.items()}
-    assert np.abs(grads["opp.0.W"]).sum() > 0 and np.abs(grads["enc.0.W"]).sum() > 0
-    checked = model._check_batch(obs, act, nxt)
-
-    def f(P):
-        recon, pred, _ = model._forward(*checked)
-        return recon + pred + 0.7 * model._ce, grads
-    errors = grad_check(f, model.P)
-    assert max(errors.values()) < GRAD_TOL, errors
+from extensions import mpc   # noqa: E402
 
 
 def test_cross_entropy_value_and_gradient():
     rng = np.random.default_rng(0)
     logits, y = rng.standard_normal((5, 6)), rng.integers(0, 5, 6)      # (C, N)
-    loss, d = smawm.cross_entropy(logits, y)
+    loss, d = mpc.cross_entropy(logits, y)
     p = np.exp(logits) / np.exp(logits).sum(0)
     assert loss == pytest.approx(-np.log(p[y, np.arange(6)]).mean(), rel=1e-12)
     P = smawm.Params({"z": (5, 6)}, np.float64)
     P["z"] = logits
-    errors = grad_check(lambda P: (lambda l, g: (l, {"z": g}))(*smawm.cross_entropy(P["z"], y)), P)
+    errors = grad_check(lambda P: (lambda l, g: (l, {"z": g}))(*mpc.cross_entropy(P["z"], y)), P)
     assert errors["z"] < GRAD_TOL
-
-
-def test_default_smawm_unchanged_and_world_model_init_shared():
-    assert SMAWM().param_breakdown()["total"] == 1590
-    assert "= 1590 + opponent head 906 (weight 1.0) = 2496 parameters" in SMAWMOpponent().describe()
-    base, opp = SMAWM(seed=4), SMAWMOpponent(seed=4)
-    for name in base.P.names():
-        np.testing.assert_array_equal(base.P[name], opp.P[name])
-    assert set(opp.P.names()) - set(base.P.names()) == {n for n in opp.P.names() if n.startswith("opp.")}
-    # the plain loss of the same batch is the same number: the head adds to it, changes nothing
-    obs, act, nxt = random_batch(np.random.default_rng(1))
-    b, _ = base.loss(obs, act, nxt)
-    opp.loss(obs, act, nxt)
-    assert b == pytest.approx(opp.terms["recon"] + opp.terms["pred"], rel=1e-6)
 
 
 def test_action_ids_invert_action_code():
@@ -73,100 +41,6 @@ def test_action_ids_invert_action_code():
         np.testing.assert_array_equal(smawm.action_ids(code, enc, 5), a)
 
 
-def test_transition_modes_and_bad_input():
-    model = SMAWMOpponent(seed=0, dtype=np.float64)
-    rng = np.random.default_rng(2)
-    obs, act, _ = random_batch(rng)
-    s = model.encode(obs)
-    none = model.transition_learner(s, act[:, 1], others="none")
-    np.testing.assert_allclose(none, model.transition(s, np.stack([0 * act[:, 0], act[:, 1], 0 * act[:, 2]], 1)),
-                               rtol=1e-12)
-    # expected one-hot under a point mass = that action: compare with the argmax action
-    # only where the head is confident would be flaky; instead check the expected code is
-    # the probability-weighted mean of the codes
-    code = model._joint_code(s, act[:, 1], "expected", None)
-    p = model.opponent_probs(s)
-    np.testing.assert_allclose(code[0, model.others].T, (p * (np.arange(5) - 2) / 2).sum(-1), rtol=1e-12)
-    s1 = model.transition_learner(s, act[:, 1], "sample", np.random.default_rng(9))
-    s2 = model.transition_learner(s, act[:, 1], "sample", np.random.default_rng(9))
-    np.testing.assert_array_equal(s1, s2)
-    assert model.predict_learner(obs, act[:, :2], "expected").shape == (7, 2, 10)
-    with pytest.raises(ValueError, match="others"):
-        model.transition_learner(s, act[:, 1], others="given")
-    with pytest.raises(ValueError, match="rng"):
-        model.transition_learner(s, act[:, 1], others="sample")
-    with pytest.raises(ValueError, match="learner_action"):
-        model.transition_learner(s, act[:, :2])
-    with pytest.raises(ValueError, match="ocfg"):
-        SMAWMOpponent(ocfg={"weight": 1.0})
-    with pytest.raises(ValueError, match="weight"):
-        OpponentConfig(weight=-1.0)
-
-
-def test_predicted_actions_follow_the_models_own_rollout():
-    model = SMAWMOpponent(seed=1, dtype=np.float64)
-    obs, act, _ = random_batch(np.random.default_rng(4))
-    learner = np.random.default_rng(5).integers(0, 5, (7, 3))
-    joint = model.predicted_actions(obs, learner)
-    assert joint.shape == (7, 3, 3) and joint.dtype == np.int64
-    np.testing.assert_array_equal(joint[:, :, 1], learner)
-    s = model.encode(obs)
-    for t in range(3):       # each step's others = the head's argmax at the state rolled so far
-        np.testing.assert_array_equal(joint[:, t, model.others], model.opponent_probs(s).argmax(-1))
-        s = model.transition_learner(s, learner[:, t], "expected")
-    with pytest.raises(ValueError, match="learner_actions"):
-        model.predicted_actions(obs, learner[:3])
-
-
-def test_save_load_roundtrip(tmp_path):
-    model = SMAWMOpponent(seed=3)
-    model.save(tmp_path / "m.npz")
-    back = SMAWMOpponent.load(tmp_path / "m.npz")
-    np.testing.assert_array_equal(back.P.flat, model.P.flat)
-    with pytest.raises(ValueError):
-        SMAWM.load(tmp_path / "m.npz")
-
-
-@pytest.fixture(scope="module", params=envs.PHYSICS)
-def expert_model(request):
-    data = envs.make_dataset("expert", n_episodes=300, seed=0, physics=request.param)
-    model, history = train_smawm(data, tcfg=TrainConfig(epochs=4), opponent=OpponentConfig(), verbose=False)
-    return model, data, history
-
-
-# How far the head beats the majority class (adversary, agent_1) after a small run (300
-# episodes, 4 epochs); the full run is measured in `studies.py planning`.
-#   mpe2:  ~0.36 / 0.43 against majority ~0.25 (3 seeds: margins 0.09-0.15 / 0.15-0.19).
-#   paper: ~0.34 / 0.27 against ~0.23 / 0.25 (3 seeds: 0.05-0.11 / 0.02-0.05, and no more
-#          with 8 or 16 epochs). agent_1 is harder there, not broken: without MPE2's one-step
-#          delay the experts hover ~3x closer to their landmarks (median distance over an
-#          episode's second half 0.06 against 0.20), so its action hinges on deltas of a few
-#          hundredths that the 1590-parameter encoder barely resolves.
-OPPONENT_MARGIN = {"mpe2": (0.08, 0.08), "paper": (0.05, 0.01)}
-
-
-def test_trained_opponent_beats_majority_class(expert_model):
-    model, data, history = expert_model
-    assert isinstance(model, SMAWMOpponent)
-    heldout = envs.make_dataset("expert", n_episodes=40, seed=1, physics=data["physics"])
-    obs, act, _ = transitions(heldout)
-    target = act[:, model.others]                                   # (N, 2)
-    acc = (model.predict_actions(obs) == target).mean(0)
-    majority = [np.bincount(data["actions"][..., k].ravel(), minlength=5).argmax() for k in model.others]
-    base = np.array([(target[:, i] == majority[i]).mean() for i in range(2)])
-    assert np.all(acc > base + OPPONENT_MARGIN[data["physics"]]), (acc, base)
-
-
-def test_plain_training_returns_plain_smawm():
-    data = envs.make_dataset("random", n_episodes=20, seed=0)
-    model, _ = train_smawm(data, tcfg=TrainConfig(epochs=1), verbose=False)
-    assert type(model) is SMAWM and model.P.flat.size == 1590
-
-
-# ----------------------------------------------------------------------------------
-# The observation reward
-# ----------------------------------------------------------------------------------
-from extensions import mpc   # noqa: E402
 
 
 def random_states(rng, B):
@@ -362,25 +236,34 @@ def test_wm_model_scores_what_the_wm_predicts():
 
 
 def test_smawm_model_shapes_and_bad_input():
-    opp, plain = SMAWMOpponent(seed=0), SMAWM(seed=0)
+    plain = SMAWM(seed=0)
     obs = envs.Benchmark(num_envs=3).reset(0)
     seqs = np.random.default_rng(0).integers(0, 5, (3, 4, 6))
-    for model in (mpc.SMAWMModel(opp, "expected"), mpc.SMAWMModel(opp, "none"), mpc.SMAWMModel(plain, "none")):
+    head = mpc.Head(10, "ce", n_groups=2, others=[0, 2], seed=1)
+    for model in (mpc.SMAWMModel(plain), mpc.SMAWMModel(plain, head)):
         assert model.returns(model.context(obs), seqs).shape == (3, 4)
-    # the opponent model's "none" is the plain transition with the others' actions at 0
-    a = mpc.SMAWMModel(opp, "none")
-    s = opp.encode(obs)
+    # "none" (no opponent head) is the plain transition with the others' actions at 0
+    a = mpc.SMAWMModel(plain)
+    s = plain.encode(obs)
     joint = np.zeros((3, 3), np.int64)
     joint[:, 1] = seqs[:, 0, 0]
     (s1, o1), obs1, joint1, reward = a.step(a.start(obs)[0], seqs[:, 0, 0])
-    np.testing.assert_allclose(s1, opp.transition(s, joint), rtol=1e-6)
+    np.testing.assert_allclose(s1, plain.transition(s, joint), rtol=1e-6)
     np.testing.assert_array_equal(joint1, joint)
-    np.testing.assert_allclose(obs1, opp.decode(s1), rtol=1e-6)
+    np.testing.assert_allclose(obs1, plain.decode(s1), rtol=1e-6)
     np.testing.assert_allclose(reward, mpc.obs_reward(obs1.astype(np.float64)))
-    with pytest.raises(ValueError, match="SMAWMOpponent"):
-        mpc.SMAWMModel(plain, "expected")
+    # with a head, the others' actions are its most likely ones on each decoded step; rollout_obs steps it
+    b = mpc.SMAWMModel(plain, head)
+    rolled = mpc.rollout_obs(b, obs, seqs[:, 0, :3])
+    state, o = b.start(obs)
+    for t in range(3):
+        joint = np.zeros((3, 3), np.int64)
+        joint[:, 1], joint[:, [0, 2]] = seqs[:, 0, t], head.act(o)
+        state, o, joint_t, _ = b.step(state, seqs[:, 0, t])
+        np.testing.assert_array_equal(joint_t, joint)
+        np.testing.assert_allclose(rolled[:, t], o)
     with pytest.raises(ValueError, match="others"):
-        mpc.SMAWMModel(opp, "given")
+        mpc.SMAWMModel(plain, "expected")
     with pytest.raises(ValueError, match="horizon"):
         mpc.MPCConfig(horizon=0)
     with pytest.raises(ValueError, match="bench"):
@@ -432,7 +315,7 @@ def test_planning_study_plan():
         else:
             assert mpc.MPCConfig(**c["mpc"]) == mpc.MPCConfig()
         if c["model"] not in ("mpc_sim", "mpc_sim_greedy", "mpc_wm"):
-            assert OpponentConfig(**c["opponent"]) == OpponentConfig()
+            assert c["opponent"] == dict(hidden=[64, 64], epochs=20)          # an mpc.Head on the run's data
             assert SMAWMConfig(**c["smawm"]) == SMAWMConfig()          # the paper's 1590-parameter model
             assert c["heldout"].get("setting", "expert") == c["setting"]
             assert "ppo" not in c
@@ -539,7 +422,7 @@ def test_planners_use_the_opponent_head_and_the_reward_head():
     with pytest.raises(ValueError, match="opponent head"):
         mpc.SMAWMModel(model, mpc.Head(10, "ce", n_groups=2))
     with pytest.raises(ValueError, match="reward"):
-        mpc.SMAWMModel(model, "none", reward=opp)
+        mpc.SMAWMModel(model, None, reward=opp)
 
 
 def test_a_markov_planner_reads_the_last_step_as_the_learner_saw_it():
@@ -547,7 +430,7 @@ def test_a_markov_planner_reads_the_last_step_as_the_learner_saw_it():
     obs0 = bench.reset(0)
     assert bench.history is None
     model = SMAWM(SMAWMConfig(state_input="markov"), seed=0)
-    planner = mpc.SMAWMModel(model, "none")
+    planner = mpc.SMAWMModel(model)
     np.testing.assert_allclose(planner.context(obs0, bench)[0], model.encode(obs0))
     obs1, _, _, info = bench.step(np.array([1, 2, 3, 4]))
     prev, joint = bench.history
