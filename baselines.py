@@ -9,7 +9,6 @@ The agent's features: [z_t, h_t] (15; 25 for wm_configs(15)). Float32 training, 
 """
 from collections import namedtuple
 from dataclasses import asdict, dataclass, replace
-from itertools import product
 
 import numpy as np
 
@@ -22,7 +21,6 @@ JOINT_OBS_DIM = 28           # a dataset's observation: adversary_0 (8) | agent_
 N_AGENTS = 3                 # joint action: adversary_0, agent_0, agent_1 (world order)
 VAE_BETA = 0.01              # beta = 1 collapses the latent (docs/choices.md)
 LOG_STD_MIN = -7.0           # mixture std >= exp(-7) ~ 1e-3: keeps the NLL finite
-LOG_2PI = float(np.log(2.0 * np.pi))
 ACTIVE_VAR = 0.01            # a latent dim is "active" when Var_o[mu_d(o)] exceeds this (Burda et al.)
 PAPER_WM_PARAMS = 2434
 PAPER_SMAWM_PARAMS = 1590
@@ -59,14 +57,12 @@ class MDRNNConfig:
     n_agents: int = N_AGENTS
     n_actions: int = N_ACTIONS
     action_encoding: str = "index"    # "index": the ids as n_agents numbers; "onehot": n_agents * n_actions
-    loss: str = "mse"                 # "mse" (mixture mean vs z_{t+1}, the paper's) | "nll"
     window: int = 10                  # truncated-BPTT window (10 tiles a 100-step episode)
     residual: bool = True             # mixture means = z_t + head output: the head predicts the change of z
 
     def __post_init__(self):
         _check(self.action_encoding in ("index", "onehot"), "MDRNNConfig.action_encoding",
                f"expected 'index' or 'onehot', got {self.action_encoding!r}")
-        _check(self.loss in ("mse", "nll"), "MDRNNConfig.loss", f"expected 'mse' or 'nll', got {self.loss!r}")
         sizes = (self.latent_dim, self.hidden, self.n_components, self.n_agents, self.n_actions, self.window)
         _check(min(sizes) >= 1, "MDRNNConfig", f"sizes and window must be positive, got {self}")
 
@@ -359,34 +355,16 @@ def mdn_head_backward(dlogits, dmu, dlog_std, cache, P, name=HEAD):
     return dh
 
 
-def mdn_loss(logits, mu, log_std, target, kind):
-    """The mixture's loss against target (D, N). -> loss, (dlogits, dmu, dlog_std)
-    "mse": MSE(sum_k pi_k mu_k, target), mean over every element; log_std gets no gradient.
-    "nll": -log sum_k pi_k N(target; mu_k, diag(std_k^2)), mean over the N columns, through log-softmax
-           and log-sum-exp: no probability is exponentiated on its own (it could under- or overflow)."""
-    log_pi = log_softmax(logits)                                      # (K, N)
-    pi = np.exp(log_pi)
-    if kind == "mse":
-        mean = (pi[:, None] * mu).sum(axis=0)                         # (D, N)
-        loss, dmean = mse_loss(mean, target)
-        dmu = pi[:, None] * dmean                                     # (K, D, N)
-        dpi = (dmean * mu).sum(axis=1)                                # (K, N)
-        dlogits = pi * (dpi - (pi * dpi).sum(axis=0))                 # softmax backward
-        return loss, (dlogits, dmu, np.zeros_like(log_std))
-    _check(kind == "nll", "kind", f"expected 'mse' or 'nll', got {kind!r}")
-    inv_std = np.exp(-log_std)
-    u = (target - mu) * inv_std                                       # (K, D, N) standardized error
-    log_n = (-0.5 * u * u - log_std).sum(axis=1) - 0.5 * LOG_2PI * mu.shape[1]   # (K, N)
-    s = log_pi + log_n                                                # log pi_k N_k
-    s_max = s.max(axis=0)
-    log_p = s_max + np.log(np.exp(s - s_max).sum(axis=0))            # (N,) log-sum-exp
-    n = log_p.size
-    resp = np.exp(s - log_p)                                          # posterior responsibility r_k
-    dlog_n = -resp / n                                                # d loss / d log N_k
-    dlogits = (pi - resp) / n
-    dmu = dlog_n[:, None] * u * inv_std
-    dlog_std = dlog_n[:, None] * (u * u - 1.0)
-    return float(-log_p.mean()), (dlogits, dmu, dlog_std)
+def mdn_loss(logits, mu, log_std, target):
+    """The mixture's loss against target (D, N): MSE(sum_k pi_k mu_k, target), mean over every element (the
+    paper's); log_std gets no gradient. -> loss, (dlogits, dmu, dlog_std)"""
+    pi = np.exp(log_softmax(logits))                                  # (K, N)
+    mean = (pi[:, None] * mu).sum(axis=0)                             # (D, N)
+    loss, dmean = mse_loss(mean, target)
+    dmu = pi[:, None] * dmean                                         # (K, D, N)
+    dpi = (dmean * mu).sum(axis=1)                                    # (K, N)
+    dlogits = pi * (dpi - (pi * dpi).sum(axis=0))                     # softmax backward
+    return loss, (dlogits, dmu, np.zeros_like(log_std))
 
 
 # --- MDRNN: LSTM + head ---
@@ -426,15 +404,15 @@ def _mdrnn_forward(P, z, actions, cfg, h0, c0):
     return (logits, mu, log_std), state, (lstm_caches, head_cache)
 
 
-def mdrnn_loss(P, z, actions, z_next, cfg, state=None, kind=None):
+def mdrnn_loss(P, z, actions, z_next, cfg, state=None):
     """The MDRNN's loss over one window, forward and backward through time. z, z_next (B, T, L),
-    actions (B, T, n_agents); state = (h0, c0) (B, H) carried in (zeros if None); kind defaults to
-    cfg.loss. Zeroes P.grad, then fills it. -> (loss, P.grad, (h_T, c_T)) to carry into the next window."""
+    actions (B, T, n_agents); state = (h0, c0) (B, H) carried in (zeros if None). Zeroes P.grad, then
+    fills it. -> (loss, P.grad, (h_T, c_T)) to carry into the next window."""
     B, T, _ = z.shape
     if state is None:
         state = (np.zeros((B, cfg.hidden), z.dtype), np.zeros((B, cfg.hidden), z.dtype))
     mixture, (h, c), (lstm_caches, head_cache) = _mdrnn_forward(P, z, actions, cfg, state[0].T, state[1].T)
-    loss, grads = mdn_loss(*mixture, time_major_columns(z_next), kind or cfg.loss)
+    loss, grads = mdn_loss(*mixture, time_major_columns(z_next))
     P.zero_grad()
     dhs = mdn_head_backward(*grads, head_cache, P)                   # (H, T*B)
     lstm_sequence_backward(dhs.reshape(cfg.hidden, T, B), lstm_caches, P)
@@ -460,20 +438,17 @@ class MDRNN:
 
 
 def mdrnn_evaluate(mdrnn, z, actions, z_next):
-    """Whole episodes from h = c = 0 (the state history of training with carried windows).
-    -> {"mse": MSE of the mixture mean, "nll": mixture NLL, "loss": the config's}"""
+    """Whole episodes from h = c = 0 (the state history of training with carried windows). -> {"loss"}"""
     cfg = mdrnn.cfg
     zeros = np.zeros((cfg.hidden, z.shape[0]), z.dtype)
     mixture, _, _ = _mdrnn_forward(mdrnn.P, z, actions, cfg, zeros, zeros)
-    out = {kind: mdn_loss(*mixture, time_major_columns(z_next), kind)[0] for kind in ("mse", "nll")}
-    out["loss"] = out[cfg.loss]
-    return out
+    return {"loss": mdn_loss(*mixture, time_major_columns(z_next))[0]}
 
 
 def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, run_name="wm"):
     """Train the MDRNN on the frozen VAE's latents, batches of episodes walked window by window, (h, c)
-    carried, one Adam step per window. -> (MDRNN, history): per-epoch train_loss / val_loss / val_mse /
-    val_nll; trivial_mse, trivial_nll: the validation scores of z_{t+1} ~ N(z_t, sd^2) (persistence)."""
+    carried, one Adam step per window. -> (MDRNN, history): per-epoch train_loss / val_loss; trivial_mse:
+    the validation score of z_{t+1} = z_t (persistence)."""
     check_latent_dims(vae.cfg, cfg)
     z = vae.encode(_learner_obs(data, "obs", vae.cfg.obs_dim))                   # (E, T, L)
     z_next = vae.encode(_learner_obs(data, "next_obs", vae.cfg.obs_dim))
@@ -485,11 +460,7 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
     tr, va = split_episodes(E, train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
     rng = np.random.default_rng([train.seed, STREAM_MDRNN])
     mdrnn = MDRNN(cfg, init_mdrnn(cfg, rng))
-    sd = (z_next[tr] - z[tr]).reshape(-1, cfg.latent_dim).std(axis=0) + 1e-12   # per dim, on the training set
-    u = (z_next[va] - z[va]) / sd
-    hist = {"train_loss": [], "val_loss": [], "val_mse": [], "val_nll": [],
-            "trivial_mse": mse_loss(z[va], z_next[va])[0],
-            "trivial_nll": float((0.5 * u * u + np.log(sd) + 0.5 * LOG_2PI).sum(axis=-1).mean())}
+    hist = {"train_loss": [], "val_loss": [], "trivial_mse": mse_loss(z[va], z_next[va])[0]}
 
     def steps(epoch):
         perm = rng.permutation(tr)
@@ -500,7 +471,7 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
                 loss, _, state = mdrnn_loss(mdrnn.P, z[ep, w], actions[ep, w], z_next[ep, w], cfg, state)
                 yield start / len(perm), loss, len(ep) * z[0, w].shape[0]
 
-    fit_loop(mdrnn.P, train, f"MDRNN ({cfg.loss})", run_name, verbose, steps,
+    fit_loop(mdrnn.P, train, "MDRNN", run_name, verbose, steps,
              lambda: mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va]), hist)
     return mdrnn, hist
 
@@ -634,19 +605,6 @@ def param_breakdown(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
     return d
 
 
-def param_readings():
-    """Natural readings of the paper's WM and their counts: (reading, count). The extra options are
-    counted, not built: PyTorch's second LSTM bias adds 4H, a head that also predicts reward and done
-    (as in the public MDRNN implementations) adds 2 (H + 1)."""
-    H, rows = MDRNNConfig().hidden, []
-    for enc, biases, reward_done in product(("index", "onehot"), (1, 2), (False, True)):
-        n = param_breakdown(mdrnn_cfg=MDRNNConfig(action_encoding=enc))["total"]
-        n += (biases - 1) * 4 * H + (2 * (H + 1) if reward_done else 0)
-        name = f"{enc} actions, {biases} LSTM bias{'es' if biases == 2 else ''}"
-        rows.append((name + (", head + reward & done" if reward_done else ""), n))
-    return rows
-
-
 def param_table(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
     d = param_breakdown(vae_cfg, mdrnn_cfg)
     lines = [f"WM parameters ({mdrnn_cfg.action_encoding} actions, one LSTM bias):"]
@@ -655,12 +613,5 @@ def param_table(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
     return "\n".join(lines)
 
 
-def readings_table():
-    lines = ["Readings of the paper's WM count (paper: 2434):"]
-    lines += [f"  {name:<48} {n:5d}  ({n - PAPER_WM_PARAMS:+d})" for name, n in param_readings()]
-    return "\n".join(lines)
-
-
 if __name__ == "__main__":
     print(param_table())
-    print(readings_table())

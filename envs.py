@@ -490,12 +490,6 @@ def evaluate(policy_fn, n_episodes=300, seed=0, max_steps=BENCH_STEPS, eps=EPS, 
     return returns
 
 
-def evaluate_scripted(name, n_episodes=300, seed=0, eps=0.0, physics=DEFAULT_PHYSICS):
-    """evaluate() of a scripted learner; the learner's random draws use their own generator."""
-    rng = np.random.default_rng([seed, 1])
-    return evaluate(scripted_policy(name, rng, eps), n_episodes, seed, physics=physics)
-
-
 def mean_ci(x):
     """(mean, half-width of the normal 95% confidence interval of the mean)."""
     x = np.asarray(x, dtype=np.float64)

@@ -74,7 +74,6 @@ class PPOConfig:
     gae_lambda: float = 0.95        # GAE lambda
     reward_scale: float = 0.1       # rewards are multiplied by this for learning (not for logging)
     clip_coef: float = 0.2          # ratio clip epsilon (also the value clip range)
-    clip_vloss: bool = False        # clip the value loss around the old values (CleanRL)
     epochs: int = 3                 # passes over each batch
     minibatches: int = 4            # minibatches per pass
     lr: float = 2.5e-3              # Adam learning rate at the start
@@ -86,7 +85,6 @@ class PPOConfig:
     norm_adv: bool = True           # normalize advantages per minibatch
     hidden: tuple = (32, 32)        # hidden sizes of both the actor and the critic
     n_actions: int = 5
-    truncation: str = "bootstrap"   # "bootstrap" (a time limit is no terminal state) or "terminal"
 
     def _need(self, ok, field, expected):
         _check(ok, f"PPOConfig.{field}", f"expected {expected}, got {getattr(self, field)!r}")
@@ -105,7 +103,6 @@ class PPOConfig:
             self._need(_is_num(getattr(self, f)) and getattr(self, f) >= 0, f, "a finite number >= 0")
         self._need(isinstance(self.hidden, tuple) and len(self.hidden) >= 1
                    and all(_is_int(h) and h >= 1 for h in self.hidden), "hidden", "a tuple of integers >= 1")
-        self._need(self.truncation in ("bootstrap", "terminal"), "truncation", "'bootstrap' or 'terminal'")
         self._need(self.batch_size % self.minibatches == 0, "minibatches",
                    f"a divisor of the batch num_envs * rollout_len = {self.batch_size}")
         self._need(self.total_steps >= self.batch_size, "total_steps",
@@ -207,21 +204,6 @@ class ActorCritic:
 
 # --- The PPO loss and its backward ---
 
-def value_loss(v, ret, v_old, c, clip):
-    """v, ret, v_old (N,) -> (loss, N * d loss / dV) of 0.5 mean((V - R)^2), or with clip of
-    0.5 mean(max((V - R)^2, (V_clip - R)^2)), V_clip = V_old + clip(V - V_old, -c, c)."""
-    err = v - ret
-    if not clip:
-        return 0.5 * (err * err).mean(), err
-    dv_old = v - v_old
-    v_clip = v_old + np.clip(dv_old, -c, c)
-    err_clip = v_clip - ret
-    use_clip = err_clip * err_clip > err * err                 # the clipped term is the max
-    loss = 0.5 * np.maximum(err * err, err_clip * err_clip).mean()
-    # the clipped branch passes the gradient only while V - V_old is inside the clip range
-    return loss, np.where(use_clip, err_clip * (np.abs(dv_old) < c), err)
-
-
 def ppo_loss(net, P, batch, cfg):
     """The PPO loss of a minibatch and its gradient (written into P.grad, zeroed first).
 
@@ -229,7 +211,7 @@ def ppo_loss(net, P, batch, cfg):
            "adv" (N,) GAE advantages, "ret" (N,) returns = adv + V_old.
     loss = pg_loss - ent_coef * entropy + vf_coef * v_loss, with
       pg_loss = mean(max(-A r, -A clip(r, 1-c, 1+c))),  r = exp(logp_new - logp_old)
-      v_loss  = value_loss(V, R, V_old),  entropy = mean(-sum_a p log p)
+      v_loss  = 0.5 mean((V - R)^2),  entropy = mean(-sum_a p log p)
     Returns (loss, P.grad, stats).
     """
     F, a = batch["feat"].T, batch["action"]                   # F (dim, N): columns
@@ -250,7 +232,8 @@ def ppo_loss(net, P, batch, cfg):
     pg_loss = np.maximum(pg1, pg2).mean()
     entropy_i = -(p * logp_all).sum(axis=0)                    # (N,)
     entropy = entropy_i.mean()
-    v_loss, dv = value_loss(v, batch["ret"], batch["value"], c, cfg.clip_vloss)
+    err = v - batch["ret"]                                     # (N,) V - R
+    v_loss = 0.5 * (err * err).mean()
     loss = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
 
     # backward. Where the clipped surrogate term is strictly larger, r lies outside
@@ -260,7 +243,7 @@ def ppo_loss(net, P, batch, cfg):
     dlogits = -dlogp_a * p                                     # d logp_a / d z = onehot(a) - p
     dlogits[a, cols] += dlogp_a
     dlogits += (cfg.ent_coef / N) * p * (logp_all + entropy_i)  # dH/dz = -p (log p + H)
-    dv = (cfg.vf_coef / N) * dv                                # value_loss gave N * d v_loss / d v
+    dv = (cfg.vf_coef / N) * err                               # d v_loss / d V = (V - R) / N
     P.zero_grad()
     net.backward(P, dlogits.astype(P.dtype, copy=False), dv.astype(P.dtype, copy=False), cache)
 
@@ -327,12 +310,11 @@ class Rollout:
             self.ep_return += r
             r = (cfg.reward_scale * r).astype(np.float32)
             if done.any():
-                if cfg.truncation == "bootstrap":
-                    # A time limit is not a property of the state: the return goes on
-                    # after it, so the TD target of a truncated step is r + gamma V(final).
-                    trunc = done & ~np.asarray(info.get("terminated", np.zeros_like(done)), bool)
-                    v_final = net.value(fx(info["final_obs"]))
-                    r = r + cfg.gamma * np.where(trunc, v_final, 0.0).astype(np.float32)
+                # A time limit is not a property of the state: the return goes on
+                # after it, so the TD target of a truncated step is r + gamma V(final).
+                trunc = done & ~np.asarray(info.get("terminated", np.zeros_like(done)), bool)
+                v_final = net.value(fx(info["final_obs"]))
+                r = r + cfg.gamma * np.where(trunc, v_final, 0.0).astype(np.float32)
                 self.finished.extend(self.ep_return[done].tolist())
                 self.ep_return[done] = 0.0
             self.reward[t], self.done[t] = r, done

@@ -1031,8 +1031,7 @@ def cmd_params(args):
         print("  " + smawm.SMAWM(cfg).describe())
     print("  " + smawm.SMAWM(replace(smawm.SMAWMConfig(), action_encoding="onehot")).describe())
     print()
-    print(baselines.param_table())
-    print(baselines.readings_table())
+    print(baselines.param_table() + "  (the paper's 2434: tools/param_readings.py tries its readings)")
     print()
     net = ppo.ActorCritic(15, ppo.PPOConfig().hidden)
     print(f"PPO actor-critic on 15 features, hidden {ppo.PPOConfig().hidden}: {net.P.flat.size} parameters "

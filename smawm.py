@@ -10,10 +10,9 @@ SMAWM: o_t (10) is encoded into K = 3 agent slots of D = 5, s_t (K*D, B); a one-
 agent pairs predicts delta_s_t = T(s_t, a_t); all of it trains on MSE(o_t, dec(s_t)) + MSE(o_{t+1},
 dec(s_t + delta_s_t)), or on k-step open-loop rollouts (TrainConfig.rollout_steps). With
 SMAWMConfig.state_input "markov" the encoder reads x_t = [o_t, o_t - o_{t-1}, code(a_{t-1})]
-(markov_inputs), which holds the velocity o_t lacks; its public methods then take prev_obs, prev_actions
-and its PPO features are HistoryFeatures. Autoencoder: the control without T; SMAWMOpponent: SMAWM plus a
-head predicting the other agents' actions. Training: TrainConfig (lr_at: the one schedule),
-split_episodes, fit, train_smawm.
+(markov_inputs), which holds the velocity o_t lacks; its public methods then take prev_obs, prev_actions.
+Autoencoder: the control without T. Training: TrainConfig (lr_at: the one schedule), split_episodes, fit,
+train_smawm.
 """
 import hashlib
 import json
@@ -726,10 +725,8 @@ class Autoencoder:
         return np.repeat(o_hat[:, None], actions.shape[1], axis=1)   # (B, k, obs_dim)
 
     def feature_extractor(self):
-        """The frozen encoder as PPO's feature extractor: f = s_t; stateless for "frame", and for
-        "markov" a HistoryFeatures that remembers each world's o_{t-1} and a_{t-1}."""
-        if self.cfg.state_input == "markov":
-            return HistoryFeatures(self)
+        """The frozen encoder as PPO's feature extractor: f = s_t."""
+        _check(self.cfg.state_input == "frame", "state_input", "PPO's features read one frame (o_t alone)")
         return StatelessFeatures(self.encode, self.cfg.n_agents * self.cfg.latent_dim)
 
     def save(self, path):
@@ -900,46 +897,6 @@ class SMAWM(Autoencoder):
         return o_hat
 
 
-class HistoryFeatures:
-    """PPO's feature extractor (see ppo.py) for a "markov" SMAWM: f = enc(x_t), x_t from o_t and each
-    world's remembered o_{t-1} and a_{t-1}. __call__(obs) keeps obs as o_t, observe(joint_action) makes
-    them o_{t-1} and a_{t-1}; reset(mask) makes those worlds' next step the first of an episode."""
-
-    def __init__(self, model):
-        self.model, self.dim = model, model.cfg.n_agents * model.cfg.latent_dim
-        self.first = self.prev_obs = self.prev_actions = self.obs = None
-
-    def reset(self, mask):
-        """mask (B,) bool; the first call (all True) sizes the extractor for B worlds."""
-        mask = np.asarray(mask)
-        B = len(mask) if self.first is None else len(self.first)
-        _check(mask.shape == (B,) and mask.dtype == bool, "mask", f"expected a ({B},) bool array, "
-               f"got {mask.shape} {mask.dtype}")
-        if self.first is None:
-            cfg = self.model.cfg
-            self.first = np.ones(B, bool)
-            self.prev_obs = np.zeros((B, cfg.obs_dim), self.model.P.dtype)
-            self.prev_actions = np.zeros((B, cfg.n_agents), np.int64)
-        self.first |= mask
-
-    def __call__(self, obs):
-        """obs (B, obs_dim) -> features (B, K*D) float32; a first step reads o_{-1} = o_t, a_{-1} = 0."""
-        _check(self.first is not None, "reset", "call reset(mask) before the first observation")
-        self.obs = _check_obs(obs, "obs", self.model.cfg.obs_dim, self.model.P.dtype, batch=len(self.first))
-        first = self.first[:, None]
-        prev_obs = np.where(first, self.obs, self.prev_obs)              # (B, obs_dim)
-        prev_actions = np.where(first, 0, self.prev_actions)             # (B, K)
-        return self.model.encode(self.obs, prev_obs, prev_actions).astype(np.float32)
-
-    def observe(self, joint_action):
-        """joint_action (B, K) ids, the actions applied after the last __call__."""
-        _check(self.obs is not None, "observe", "call the extractor on the observation before its action")
-        cfg = self.model.cfg
-        self.prev_actions = _check_actions(joint_action, "joint_action", (len(self.first), cfg.n_agents),
-                                           cfg.n_actions).astype(np.int64)
-        self.prev_obs, self.first = self.obs, np.zeros_like(self.first)
-
-
 # --- Losses of categoricals ---
 
 def log_softmax(logits):
@@ -1058,19 +1015,6 @@ def evaluate(model, batches, chunk=8192):
     return recon + pred, recon, pred
 
 
-def trivial_predictors(train, val):
-    """Validation losses of models that learn nothing: the training mean observation for o_t and o_{t+1}
-    (both terms, and o_t alone: the autoencoder's yardstick); o_{t+1} = o_t ("nothing moves"). On windows
-    (_Windows) the prediction terms are means over o_{t+1} .. o_{t+k}, as in the k-step loss."""
-    d = val.next_cols.shape[-2]                                   # obs_dim: o_t is obs_cols[:d]
-    mean_obs = train.obs_cols[:d].mean(axis=1, keepdims=True, dtype=np.float64)   # (obs_dim, 1)
-    mean_recon = float(((val.obs_cols[:d] - mean_obs) ** 2).mean())
-    mean_pred = float(((val.next_cols - mean_obs) ** 2).mean())
-    still = float(((val.next_cols - val.obs_cols[:d]).astype(np.float64) ** 2).mean())
-    return {"mean_obs_loss": mean_recon + mean_pred, "mean_obs_recon": mean_recon, "mean_obs_pred": mean_pred,
-            "nothing_moves_pred": still}
-
-
 def _model_seed(tcfg, model_seed):
     _check(isinstance(tcfg, TrainConfig), "tcfg", f"expected a TrainConfig, got {type(tcfg).__name__}")
     return tcfg.seed if model_seed is None else model_seed
@@ -1159,7 +1103,6 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
     keys = ("train_loss", "train_recon", "train_pred", "val_loss", "val_recon", "val_pred", "lr", "time")
     history = {k: [] for k in keys}
     history.update(best_epoch=None, n_train=train.n, n_val=0 if val is None else val.n,
-                   baselines=None if val is None else trivial_predictors(train, val),
                    param_breakdown=model.param_breakdown(), objective=model.OBJECTIVE)
     if verbose:
         print(f"{run_name}: {model.describe()}")
@@ -1183,43 +1126,6 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
                   f"{elapsed:.1f}s  ETA {eta:.1f}s", flush=True)
     if tcfg.keep_best and best_flat is not None:
         model.P.flat[...] = best_flat
-    if verbose and val is not None:
-        print(_summary(run_name, history, best_val), flush=True)
     return model, history
 
 
-def _summary(run_name, history, best_val):
-    """The last line of a verbose run: the best epoch against the no-learning predictors."""
-    b, best = history["baselines"], history["best_epoch"] - 1
-    head = f"{run_name}: best epoch {best + 1}, val {best_val:.5f}; mean-observation "
-    if history["objective"] == "recon":
-        return head + f"reconstruction {b['mean_obs_recon']:.5f}"
-    return head + (f"predictor {b['mean_obs_loss']:.5f}; nothing-moves one-step "
-                   f"{b['nothing_moves_pred']:.5f} vs ours {history['val_pred'][best]:.5f}")
-
-
-def plot_history(history, path, title="SMAWM training"):
-    """Loss curves against epoch with the no-learning baselines, as a PNG; an autoencoder's history
-    (objective "recon") has one term and is compared with the mean observation's reconstruction."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    joint = history.get("objective", "joint") == "joint"
-    epochs = np.arange(1, len(history["train_loss"]) + 1)
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    ax.plot(epochs, history["train_loss"], "o-", color="C0", label="train loss")
-    ax.plot(epochs, history["val_loss"], "o-", color="C1", label="validation loss")
-    if joint:           # with one term, val_recon is val_loss again
-        ax.plot(epochs, history["val_recon"], "--", color="C2", label="val  MSE(o_t, dec(s_t))")
-        ax.plot(epochs, history["val_pred"], "--", color="C3", label="val  MSE(o_t+1, dec(s_t+Δs_t))")
-    b = history.get("baselines")
-    if b and joint:
-        ax.axhline(b["mean_obs_loss"], color="grey", lw=1, label="predict the mean observation")
-        ax.axhline(b["nothing_moves_pred"], color="k", ls=":", lw=1, label="one-step: nothing moves")
-    elif b:
-        ax.axhline(b["mean_obs_recon"], color="grey", lw=1, label="reconstruct as the mean observation")
-    ax.set(yscale="log", xlabel="epoch", ylabel="loss (MSE)", title=title)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

@@ -81,9 +81,8 @@ def test_bptt_gradients_through_the_carried_cell():
     assert np.abs(grads["c0"]).max() > 1e-4 and np.abs(grads["h0"]).max() > 1e-4
 
 
-@pytest.mark.parametrize("kind", ["mse", "nll"])
 @pytest.mark.parametrize("residual", [True, False])
-def test_mixture_head_gradients(kind, residual):
+def test_mixture_head_gradients(residual):
     cfg = bl.MDRNNConfig(residual=residual)
     r = rng(4)
     B, T = 3, 4
@@ -96,7 +95,7 @@ def test_mixture_head_gradients(kind, residual):
 
     def f(P):
         logits, mu, log_std, cache = bl.mdn_head_forward(P["h"], P, cfg, base)
-        loss, (dl, dm, ds) = bl.mdn_loss(logits, mu, log_std, target, kind)
+        loss, (dl, dm, ds) = bl.mdn_loss(logits, mu, log_std, target)
         P.zero_grad()
         P.grad["h"][...] = bl.mdn_head_backward(dl, dm, ds, cache, P)
         return loss, P.grad
@@ -104,10 +103,9 @@ def test_mixture_head_gradients(kind, residual):
     assert_grads(grad_check(f, P))
 
 
-@pytest.mark.parametrize("kind", ["mse", "nll"])
 @pytest.mark.parametrize("encoding", ["index", "onehot"])
-def test_whole_mdrnn_window_gradients(kind, encoding):
-    cfg = bl.MDRNNConfig(loss=kind, action_encoding=encoding)
+def test_whole_mdrnn_window_gradients(encoding):
+    cfg = bl.MDRNNConfig(action_encoding=encoding)
     r = rng(5)
     B, T = 3, 6
     P = bl.init_mdrnn(cfg, r, np.float64)
@@ -123,57 +121,10 @@ def test_whole_mdrnn_window_gradients(kind, encoding):
 # Numerical stability and the losses' values
 # ----------------------------------------------------------------------------------
 
-def direct_nll(logits, mu, log_std, target):
-    """The mixture NLL the naive way (fine for moderate values), float64. Columns:
-    logits (K, N), mu and log_std (K, D, N), target (D, N)."""
-    pi = np.exp(logits) / np.exp(logits).sum(0)
-    std = np.exp(log_std)
-    dens = np.prod(np.exp(-0.5 * ((target - mu) / std) ** 2) / (np.sqrt(2 * np.pi) * std), axis=1)
-    return float(-np.log((pi * dens).sum(0)).mean())
-
-
-def test_nll_matches_the_direct_formula():
-    r = rng(6)
-    logits, mu = r.standard_normal((3, 5)), r.standard_normal((3, 5, 5))     # K = 3, D = 5, N = 5
-    log_std, target = r.uniform(-1, 0.5, (3, 5, 5)), r.standard_normal((5, 5))
-    loss, _ = bl.mdn_loss(logits, mu, log_std, target, "nll")
-    assert loss == pytest.approx(direct_nll(logits, mu, log_std, target), rel=1e-10)
-
-
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_nll_finite_for_extreme_logits_and_tiny_sigma(dtype):
-    cfg = bl.MDRNNConfig(residual=False)
-    K, D = cfg.n_components, cfg.latent_dim
-    B = 4
-    P = Params(bl.mdn_shapes(cfg), dtype)
-    P[f"{bl.HEAD}.W"] = 0.0
-    b = np.zeros(K * (1 + 2 * D))
-    b[:K] = [1e4, -1e4, 0.0]                       # extreme mixture logits
-    b[K + K * D:] = -1e4                           # raw log std: sigma would be exp(-1e4) = 0
-    P[f"{bl.HEAD}.b"] = b[:, None]                 # a column (out, 1)
-    h = np.zeros((cfg.hidden, B), dtype)
-    target = np.full((D, B), 3.0, dtype)           # far from every mean (0): the worst case
-    logits, mu, log_std, cache = bl.mdn_head_forward(h, P, cfg)
-    assert np.all(log_std >= bl.LOG_STD_MIN)
-    loss, grads = bl.mdn_loss(logits, mu, log_std, target, "nll")
-    dh = bl.mdn_head_backward(*grads, cache, P)
-    assert np.isfinite(loss) and loss > 0
-    assert all(np.all(np.isfinite(g)) for g in grads) and np.all(np.isfinite(dh))
-    assert np.all(np.isfinite(P.grad_flat))
-    # the +1e4 component has all the weight: the loss is its NLL at the floor std
-    s = np.exp(bl.LOG_STD_MIN)
-    expect = D * (0.5 * (3.0 / s) ** 2 + bl.LOG_STD_MIN + 0.5 * bl.LOG_2PI)
-    assert loss == pytest.approx(expect, rel=1e-3)
-    # and the other extreme: logits -1e4 everywhere but one of -1e4 + 1 (all underflow naively)
-    loss2, _ = bl.mdn_loss(np.array([[-1e4], [-1e4 + 1.0], [-1e4]], dtype), mu[..., :1], log_std[..., :1],
-                           target[:, :1], "nll")
-    assert np.isfinite(loss2)
-
-
 def test_mse_loss_uses_the_mixture_mean():
     logits = np.array([[0.0], [np.log(3.0)]])                           # pi = (1/4, 3/4), one column
     mu = np.array([[[1.0], [0.0]], [[5.0], [4.0]]])                     # (K, D, N)
-    loss, _ = bl.mdn_loss(logits, mu, np.zeros_like(mu), np.array([[4.0], [3.0]]), "mse")
+    loss, _ = bl.mdn_loss(logits, mu, np.zeros_like(mu), np.array([[4.0], [3.0]]))
     assert loss == pytest.approx(0.0)                                   # mean = (4, 3)
 
 
@@ -203,8 +154,8 @@ def test_training_beats_the_trivial_predictors(trained):
     v, m = hist["vae"], hist["mdrnn"]
     assert v["val_recon_mu"][-1] < 0.5 * v["trivial_recon"], v
     assert v["val_active_dims"][-1] >= 2                     # the latent is not collapsed
-    assert m["val_mse"][-1] < 0.5 * m["trivial_mse"], m
-    assert m["val_mse"][-1] < m["val_mse"][0]
+    assert m["val_loss"][-1] < 0.5 * m["trivial_mse"], m
+    assert m["val_loss"][-1] < m["val_loss"][0]
 
 
 def test_beta_one_collapses_the_latent(small_data):
@@ -337,7 +288,12 @@ def test_parameter_breakdown():
     assert random_wm().n_params() == 1813
     assert random_wm(action_encoding="onehot").n_params() == bl.param_breakdown(
         mdrnn_cfg=bl.MDRNNConfig(action_encoding="onehot"))["total"] == 2293
-    readings = dict(bl.param_readings())
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("param_readings", "tools/param_readings.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    readings = dict(tool.readings())           # one-hot counted, not built: it must equal the built model
+    assert readings["onehot actions, 1 LSTM bias"] == random_wm(action_encoding="onehot").n_params()
     assert readings["onehot actions, 2 LSTM biases, head + reward & done"] == 2355
     table = bl.param_table()
     assert "1813" in table and "2434" in table and "1590" in table
@@ -363,7 +319,7 @@ def test_save_load_round_trip_and_wrong_config(tmp_path):
     fa.observe(acts[:, 0]), fb.observe(acts[:, 0])
     np.testing.assert_allclose(fa(obs0), fb(obs0), rtol=1e-6, atol=1e-7)
     with pytest.raises(ValueError, match="config"):
-        bl.WorldModel.load(path, bl.VAEConfig(), bl.MDRNNConfig(loss="nll"))
+        bl.WorldModel.load(path, bl.VAEConfig(), bl.MDRNNConfig(window=5))
     with pytest.raises(ValueError, match="config"):
         bl.WorldModel.load(path, bl.VAEConfig(beta=1.0), bl.MDRNNConfig())
 
@@ -405,12 +361,8 @@ def test_bad_inputs_raise_value_error():
     vae = random_wm().vae
     with pytest.raises(ValueError, match="actions"):
         bl.train_mdrnn(bad, vae, verbose=False)
-    with pytest.raises(ValueError, match="loss"):
-        bl.MDRNNConfig(loss="l1")
     with pytest.raises(ValueError, match="action_encoding"):
         bl.MDRNNConfig(action_encoding="binary")
-    with pytest.raises(ValueError, match="kind"):
-        bl.mdn_loss(np.zeros((3, 1)), np.zeros((3, 5, 1)), np.zeros((3, 5, 1)), np.zeros((5, 1)), "l1")
 
 
 # ----------------------------------------------------------------------------------
@@ -442,17 +394,15 @@ def test_wm_z15_loss_gradients():
     z = r.standard_normal((B, T, 15))
     z_next = z + 0.3 * r.standard_normal(z.shape)
     actions = r.integers(0, bl.N_ACTIONS, (B, T, bl.N_AGENTS))
-    for kind in ("mse", "nll"):
-        P = bl.init_mdrnn(mcfg, r, np.float64)
-        assert_grads(grad_check(lambda P: bl.mdrnn_loss(P, z, actions, z_next, mcfg, kind=kind)[:2], P,
-                                max_per_array=SUBSET))
+    P = bl.init_mdrnn(mcfg, r, np.float64)
+    assert_grads(grad_check(lambda P: bl.mdrnn_loss(P, z, actions, z_next, mcfg)[:2], P, max_per_array=SUBSET))
 
 
 def test_wm_z15_trains_gives_25_features_predicts_and_round_trips(tmp_path):
     vcfg, mcfg = bl.wm_configs(15)
     data = tiny_data(seed=22)
     wm, hist = bl.train_world_model(data, vcfg, mcfg, bl.VAE_TRAIN, bl.MDRNN_TRAIN, verbose=False)
-    assert len(hist["vae"]["val_loss"]) == bl.VAE_TRAIN.epochs and np.isfinite(hist["mdrnn"]["val_mse"][-1])
+    assert len(hist["vae"]["val_loss"]) == bl.VAE_TRAIN.epochs and np.isfinite(hist["mdrnn"]["val_loss"][-1])
     obs = data["obs"][:4, 0]
     fx = wm.feature_extractor(4)
     feats = fx(obs)

@@ -21,6 +21,12 @@ RECORDINGS = [("mpe2", "mpe2_simple_adversary.npz"), ("mpe2", "mpe2_simple_tag.n
 OTHER_WORLD = {"paper": "mpe2", "mpe2": "paper"}
 
 
+def evaluate_scripted(name, n_episodes=300, seed=0, eps=0.0, physics=envs.DEFAULT_PHYSICS):
+    """envs.evaluate of a scripted learner; the learner's random draws use their own generator."""
+    return envs.evaluate(envs.scripted_policy(name, np.random.default_rng([seed, 1]), eps), n_episodes, seed,
+                         physics=physics)
+
+
 def load_fixture(name):
     with np.load(FIXTURES / name) as z:
         return {k: z[k] for k in z.files}
@@ -389,12 +395,12 @@ def test_scripted_learners_reproduce_reference_returns():
     # random and still reproduce them (300 episodes each, as measured there)
     for name in ("random", "still"):
         ref_mean, ref_ci = envs.REFERENCE_RETURNS[name]
-        mean, ci = envs.mean_ci(envs.evaluate_scripted(name, n_episodes=300, seed=0, physics="mpe2"))
+        mean, ci = envs.mean_ci(evaluate_scripted(name, n_episodes=300, seed=0, physics="mpe2"))
         assert same_mean(mean, ci, ref_mean, ref_ci), (name, mean, ci, ref_mean, ref_ci)
     # the reference follow(goal) figure is reproduced by the paper's code's follow(),
     # which takes a random action with probability 0.5 (its default eps)
     ref_mean, ref_ci = envs.REFERENCE_RETURNS["follow_goal"]
-    mean, ci = envs.mean_ci(envs.evaluate_scripted("follow_goal", n_episodes=300, seed=0, eps=0.5, physics="mpe2"))
+    mean, ci = envs.mean_ci(evaluate_scripted("follow_goal", n_episodes=300, seed=0, eps=0.5, physics="mpe2"))
     assert same_mean(mean, ci, ref_mean, ref_ci), (mean, ci)
 
 
@@ -402,11 +408,11 @@ def test_noiseless_follow_goal_is_below_the_reference():
     # A finding, pinned (in MPE2's world, where the reference was measured): always following
     # the goal exactly earns less than the reference 41.6 +- 3.6 (the adversary reads the
     # straight path); 36.6 +- 0.4 over 20,000 episodes.
-    mean, ci = envs.mean_ci(envs.evaluate_scripted("follow_goal", n_episodes=2000, seed=0, physics="mpe2"))
+    mean, ci = envs.mean_ci(evaluate_scripted("follow_goal", n_episodes=2000, seed=0, physics="mpe2"))
     ref_mean, ref_ci = envs.REFERENCE_RETURNS["follow_goal"]
     assert not same_mean(mean, ci, ref_mean, ref_ci)
     assert 35.0 < mean < 38.5
-    means = [envs.evaluate_scripted(n, 300, seed=1, physics="mpe2").mean() for n in ("random", "still", "follow_goal")]
+    means = [evaluate_scripted(n, 300, seed=1, physics="mpe2").mean() for n in ("random", "still", "follow_goal")]
     assert means[0] < means[1] < means[2]
 
 
@@ -416,7 +422,7 @@ def test_scripted_learners_in_the_paper_world_are_ordered(seed):
     # random < still < follow_goal, each gap well outside the confidence intervals
     # (measured, seeds 0-3: random 12.9-13.8 +- 1.5, still 21.0-22.2 +- 2.0, follow_goal
     # 29.6-32.5 +- 1.6; noiseless follow_goal earns ~6 less than in MPE2's world).
-    stats = [envs.mean_ci(envs.evaluate_scripted(n, 1000, seed=seed, physics="paper"))
+    stats = [envs.mean_ci(evaluate_scripted(n, 1000, seed=seed, physics="paper"))
              for n in ("random", "still", "follow_goal")]
     for (m0, ci0), (m1, ci1) in zip(stats, stats[1:]):
         assert m1 > m0 and not same_mean(m0, ci0, m1, ci1), stats
@@ -692,10 +698,8 @@ def test_bad_input_raises_clear_errors():
     lambda p: envs.make_dataset("random", n_episodes=2, n_steps=2, physics=p),
     lambda p: envs.load_or_make_dataset("never_written.npz", "random", 2, 2, physics=p),
     lambda p: envs.evaluate(envs.scripted_policy("still"), n_episodes=2, physics=p),
-    lambda p: envs.evaluate_scripted("still", n_episodes=2, physics=p),
     lambda p: envs.integrate(np.zeros((1, 2, 1)), np.zeros((1, 2, 1)), np.zeros((1, 2, 1)), physics=p),
-], ids=["make", "make_tag", "Benchmark", "make_dataset", "load_or_make_dataset", "evaluate",
-        "evaluate_scripted", "integrate"])
+], ids=["make", "make_tag", "Benchmark", "make_dataset", "load_or_make_dataset", "evaluate", "integrate"])
 @pytest.mark.parametrize("bad", ["newton", "MPE2", None, 1])
 def test_bad_physics_names_both_worlds(call, bad):
     with pytest.raises(ValueError, match=r"physics: expected one of 'paper', 'mpe2', got"):

@@ -101,19 +101,15 @@ def make_batch(net, P, rng, N=64):
             "ret": v + rng.standard_normal(N)}
 
 
-@pytest.mark.parametrize("clip_vloss", [False, True])
-def test_ppo_loss_grad_check(clip_vloss):
+def test_ppo_loss_grad_check():
     rng = np.random.default_rng(1)
-    cfg = small_cfg(clip_vloss=clip_vloss, ent_coef=0.05, vf_coef=0.7)
+    cfg = small_cfg(ent_coef=0.05, vf_coef=0.7)
     net = ppo.ActorCritic(6, (7, 5), 5, rng=rng)
     P = net.P.astype(np.float64)
     P.flat[...] += rng.normal(0, 0.3, P.flat.size)     # away from the near-uniform init
     batch = make_batch(net, P, rng)
     _, _, stats = ppo.ppo_loss(net, P, batch, cfg)
     assert 0.15 < stats["clipfrac"] < 0.85                # both sides of the ratio clip
-    if clip_vloss:
-        v = net.forward(P, batch["feat"].T)[1]
-        assert 0.15 < np.mean(np.abs(v - batch["value"]) > cfg.clip_coef) < 0.85
     errors = grad_check(lambda Q: ppo.ppo_loss(net, Q, batch, cfg)[:2], P)
     assert set(errors) == set(P.names())
     assert max(errors.values()) <= GRAD_TOL, errors
@@ -121,7 +117,7 @@ def test_ppo_loss_grad_check(clip_vloss):
 
 def test_ppo_loss_forward_matches_the_textbook_formula():
     rng = np.random.default_rng(2)
-    cfg = small_cfg(clip_vloss=True, ent_coef=0.03, norm_adv=False)
+    cfg = small_cfg(ent_coef=0.03, norm_adv=False)
     net = ppo.ActorCritic(4, (8,), 5, rng=rng)
     P = net.P.astype(np.float64)
     P.flat[...] += rng.normal(0, 0.5, P.flat.size)
@@ -136,8 +132,7 @@ def test_ppo_loss_forward_matches_the_textbook_formula():
         r = p[batch["action"][i]] / np.exp(batch["logp"][i])
         A = batch["adv"][i]
         surrogate = min(r * A, min(max(r, 1 - c), 1 + c) * A)
-        v_clip = batch["value"][i] + min(max(v[i] - batch["value"][i], -c), c)
-        v_loss = 0.5 * max((v[i] - batch["ret"][i]) ** 2, (v_clip - batch["ret"][i]) ** 2)
+        v_loss = 0.5 * (v[i] - batch["ret"][i]) ** 2
         entropy = -np.sum(p * np.log(p))
         total += -surrogate + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
     assert loss == pytest.approx(total / 32, rel=1e-12)
@@ -239,15 +234,17 @@ def test_rollout_follows_the_extractor_protocol():
 
 def test_truncation_bootstraps_from_the_final_observation():
     rollouts = {}
-    for mode in ("bootstrap", "terminal"):
-        cfg = small_cfg(num_envs=3, rollout_len=4, total_steps=12, minibatches=3, truncation=mode)
+    for mode in ("bootstrap", "no value at the cut"):
+        cfg = small_cfg(num_envs=3, rollout_len=4, total_steps=12, minibatches=3)
         rng = np.random.default_rng(6)
         net = ppo.ActorCritic(2, (4,), 5, rng=rng)
         env = ToyLine(3, max_steps=3)
         roll = ppo.Rollout(env, ppo.RawFeatures(2), net, cfg, seed=0, rng=rng)
+        if mode != "bootstrap":          # V(final_obs) = 0: the reward a terminal step would get
+            roll.net = type("NoFinalValue", (), {"act": net.act, "value": lambda self, f: np.zeros(len(f))})()
         roll.run()
         rollouts[mode] = (roll, net, env)
-    (rb, net, env), (rt, _, _) = rollouts["bootstrap"], rollouts["terminal"]
+    (rb, net, env), (rt, _, _) = rollouts["bootstrap"], rollouts["no value at the cut"]
     assert np.array_equal(rb.action, rt.action)          # the bootstrap draws nothing
     diff = rb.reward - rt.reward
     assert np.all(diff[[0, 1, 3]] == 0)
@@ -299,7 +296,7 @@ def test_training_is_deterministic_for_a_seed():
     (dict(num_envs=0), "num_envs"), (dict(num_envs=True), "num_envs"), (dict(lr=-1e-3), "lr"),
     (dict(num_envs=10, rollout_len=10, minibatches=3), "minibatches"), (dict(gamma=0.0), "gamma"),
     (dict(gae_lambda=1.5), "gae_lambda"), (dict(clip_coef=0.0), "clip_coef"), (dict(hidden=(32, 0)), "hidden"),
-    (dict(ent_coef=-0.1), "ent_coef"), (dict(truncation="never"), "truncation"),
+    (dict(ent_coef=-0.1), "ent_coef"),
     (dict(total_steps=100), "total_steps"), (dict(lr=float("nan")), "lr")])
 def test_bad_config_raises_naming_the_field(kw, field):
     with pytest.raises(ValueError, match=rf"PPOConfig\.{field}"):

@@ -442,10 +442,11 @@ def test_training_on_the_random_dataset_beats_the_mean_observation():
     assert len(h["val_loss"]) == 6 and h["n_train"] == 18000 and h["n_val"] == 2000
     best = min(h["val_loss"])
     assert h["val_loss"][h["best_epoch"] - 1] == best
-    assert best < h["baselines"]["mean_obs_loss"] / 3               # measured: 0.46 vs 3.27
+    obs, act, nxt = validation_transitions(data, tcfg)
+    mean_obs = ((obs - obs.mean(0)) ** 2).mean() + ((nxt - obs.mean(0)) ** 2).mean()   # learns nothing
+    assert best < mean_obs / 3                                        # measured: 0.46 vs 3.27
     assert h["val_loss"][-1] < h["val_loss"][0]
     # the returned (best-epoch) model reproduces the recorded validation loss
-    obs, act, nxt = validation_transitions(data, tcfg)
     total, _ = model.loss(obs, act, nxt)
     assert total == pytest.approx(best, rel=1e-4)
     # In MPE2 the position moves with the OLD velocity before the action acts, and the
@@ -465,7 +466,6 @@ def test_one_step_prediction_beats_nothing_moves_when_actions_move_things():
     o_t, o_next = model.decode(s), model.decode(model.transition(s, act))
     true_change = nxt - obs
     nothing_moves = (true_change ** 2).mean()                       # = MSE(o_{t+1}, o_t)
-    assert nothing_moves == pytest.approx(h["baselines"]["nothing_moves_pred"], rel=1e-5)
     # the predicted change (which cancels the autoencoder's own reconstruction error)
     assert (((o_next - o_t) - true_change) ** 2).mean() < 0.75 * nothing_moves   # measured 0.50x
     assert ((o_next - nxt) ** 2).mean() < ((o_t - nxt) ** 2).mean()
@@ -522,14 +522,6 @@ def test_validation_split_is_by_episode():
     train, val = smawm.split_episodes(50, 0.1, np.random.default_rng(0))
     assert len(val) == 5 and len(train) == 45 and not set(train) & set(val)
     assert sorted(np.concatenate([train, val]).tolist()) == list(range(50))
-
-
-def test_plot_history_writes_a_png(tmp_path):
-    _, h = smawm.train_smawm(action_driven_dataset(10, 10, seed=0), tcfg=TrainConfig(epochs=2, batch_size=32),
-                             verbose=False)
-    path = tmp_path / "loss.png"
-    smawm.plot_history(h, path)
-    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 # ----------------------------------------------------------------------------------
@@ -636,8 +628,6 @@ def test_kstep_training_keeps_the_best_epoch_by_the_kstep_validation_loss():
     windows = smawm.episode_windows(data["obs"][val], data["actions"][val], data["next_obs"][val], 3)
     total, _ = model.rollout_loss(*windows)
     assert total == pytest.approx(min(h["val_loss"]), rel=1e-5)
-    still = ((windows[2] - windows[0][:, None]) ** 2).mean()        # o_{t+j} = o_t over the window
-    assert h["baselines"]["nothing_moves_pred"] == pytest.approx(still, rel=1e-5)
 
 
 @pytest.mark.parametrize("rollout_steps", [0, -1, 2.5])
@@ -835,7 +825,8 @@ def test_trained_autoencoder_reconstructs_far_better_than_the_mean_observation(t
     ae, h = trained_ae
     assert isinstance(ae, smawm.Autoencoder) and not isinstance(ae, SMAWM)
     best = h["val_recon"][h["best_epoch"] - 1]
-    assert best < h["baselines"]["mean_obs_recon"] / 4                # measured: 0.23 vs 1.23
+    obs = validation_transitions(action_driven_dataset(200, 50, seed=0), TrainConfig(epochs=8, batch_size=64))[0]
+    assert best < ((obs - obs.mean(0)) ** 2).mean() / 4              # the mean observation's: measured 0.23 vs 1.23
     # reconstruction only: the same history keys as SMAWM's, with no prediction term
     assert h["objective"] == "recon" and h["param_breakdown"]["total"] == 845
     assert h["val_pred"] == [0.0] * 8 and h["train_pred"] == [0.0] * 8
@@ -896,13 +887,11 @@ def test_autoencoder_rejects_bad_arguments():
         smawm.train_autoencoder(action_driven_dataset(4, 5, seed=0), tcfg={"epochs": 1}, verbose=False)
 
 
-def test_autoencoder_training_prints_and_plots(tmp_path, capsys):
+def test_autoencoder_training_prints(capsys):
     _, h = smawm.train_autoencoder(action_driven_dataset(10, 10, seed=0), tcfg=TrainConfig(epochs=2, batch_size=32),
                                    verbose=True, run_name="aeX")
     out = capsys.readouterr().out
-    assert "aeX: Autoencoder" in out and "= 845 parameters" in out and "mean-observation reconstruction" in out
-    smawm.plot_history(h, tmp_path / "ae.png", title="ae")
-    assert (tmp_path / "ae.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "aeX: Autoencoder" in out and "= 845 parameters" in out and "epoch 2/2" in out
 
 
 def test_one_linear_schedule_for_every_trainer():
@@ -1054,31 +1043,6 @@ def test_markov_save_load_round_trip_and_older_files_are_refused(model, tmp_path
     save_params(tmp_path / "older.npz", model.P, "smawm", older)
     with pytest.raises(ValueError, match="older.npz: config .* does not match"):       # refused, with why
         SMAWM.load(tmp_path / "older.npz")
-
-
-def test_markov_feature_extractor_remembers_each_worlds_last_frame_and_joint_action():
-    """Fed as PPO feeds it (fx(o_t); env step; observe(a_t); reset(done); fx(o_{t+1})), the features are
-    the encoder on x_t of markov_inputs; world 1 starts a new episode at step 3 (a first step again)."""
-    model = SMAWM(MARKOV, seed=5)
-    data = action_driven_dataset(3, 6, seed=2)
-    obs, act = data["obs"].copy(), data["actions"]
-    obs[1, 3:] = action_driven_dataset(1, 3, seed=7)["obs"][0]                 # world 1's second episode
-    x = smawm.markov_inputs(obs, act, MARKOV, np.float32)                     # (3, 6, 23)
-    x[1, 3:] = smawm.markov_inputs(obs[1:2, 3:], act[1:2, 3:], MARKOV, np.float32)[0]
-    fx = model.feature_extractor()
-    assert fx.dim == 15
-    fx.reset(np.ones(3, bool))
-    for t in range(6):
-        if t == 3:
-            fx.reset(np.array([False, True, False]))
-        feats = fx(obs[:, t])
-        np.testing.assert_array_equal(fx(obs[:, t]), feats)                  # calling advances no state
-        want = model.enc.forward(model.P, x[:, t].T)[0].T
-        assert feats.dtype == np.float32
-        np.testing.assert_allclose(feats, want, rtol=1e-5, atol=1e-6)
-        fx.observe(act[:, t])
-    with pytest.raises(ValueError, match="mask"):
-        fx.reset(np.ones(2, bool))
 
 
 def test_markov_one_step_prediction_sees_the_velocity_a_frame_model_cannot():

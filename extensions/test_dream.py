@@ -102,7 +102,7 @@ def test_a_policy_trained_in_imagination_beats_random():
     models = dream.Models(net, smawm.TrainConfig(batch_size=32))
     policy, hist = dream.train(cfg, models, seed=0, verbose=False)
     ours = ppo.evaluate(policy, envs.Benchmark, ppo.RawFeatures(10), 100, seed=123)["mean"]
-    random = envs.evaluate_scripted("random", 100, seed=123).mean()
+    random = envs.evaluate(envs.scripted_policy("random", np.random.default_rng(1)), 100, seed=123).mean()
     assert hist["real_steps"] == [3000]
     assert ours > random + 10, (ours, random)
 
