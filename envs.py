@@ -11,7 +11,6 @@ float64, observations float32 (as in MPE); every random draw goes through an exp
 """
 import os
 import tempfile
-import warnings
 import zipfile
 
 import numpy as np
@@ -549,26 +548,38 @@ _ARRAY_KEYS = {"obs": np.float32, "next_obs": np.float32, "actions": np.int8, "r
 _META_KEYS = ("format_version", "scenario", "setting", "seed", "physics", "agents", "obs_dims")
 
 
+def write_atomic(path, write, binary=False):
+    """The project's one file writer: write(f) fills a temp file beside path (PATH.XXXX.tmp, so a sweep can
+    tell whose it is after a kill), then a rename puts it in place; readers never see half a file. The file
+    is readable by everyone (0644), as any file the user writes."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb" if binary else "w") as f:
+            write(f)
+        os.chmod(tmp, 0o644)                          # mkstemp's file is private (0600)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
 def save_dataset(path, data):
     """Write a dataset as .npz, atomically; fixed zip timestamps: the same data gives the same bytes."""
     path = os.fspath(path)
     _check_dataset(data, path)
     arrays = {k: np.ascontiguousarray(data[k]) for k in _ARRAY_KEYS}
     arrays.update({k: np.asarray(data[k]) for k in _META_KEYS})
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as zf:
+
+    def write(f):
+        with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as zf:
             for k, v in arrays.items():
                 info = zipfile.ZipInfo(k + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
                 with zf.open(info, "w", force_zip64=True) as member:
                     np.lib.format.write_array(member, v, allow_pickle=False)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    write_atomic(path, write, binary=True)
 
 
 def load_dataset(path):
@@ -633,9 +644,9 @@ def load_or_make_dataset(path, setting, n_episodes=1000, n_steps=BENCH_STEPS, se
             differ = [f"{k} {found[k]!r}, not {wanted[k]!r}" for k in wanted if found[k] != wanted[k]]
             if not differ:
                 return data
-            warnings.warn(f"{path}: made with other arguments ({'; '.join(differ)}); regenerating")
+            print(f"[data] {path}: made with other arguments ({'; '.join(differ)}); made again", flush=True)
         except ValueError as e:
-            warnings.warn(f"{e}; regenerating")
+            print(f"[data] {e}; made again", flush=True)
     data = make_dataset(setting, n_episodes, n_steps, seed, scenario, physics)
     save_dataset(path, data)
     return data
@@ -649,7 +660,8 @@ GOAL_COLOR = (0.15, 0.65, 0.15)
 
 
 def render_world(ax, p_pos, goal=None, scenario="simple_adversary", lim=1.5, title=None):
-    """Draw one world: p_pos (E, 2) in world order, goal landmark index or None."""
+    """Draw one world: p_pos (E, 2) in world order, goal landmark index or None; a black ring marks the
+    learner (agent_0)."""
     from matplotlib.patches import Circle
     cls = SCENARIOS[scenario]
     N = len(cls.agents)
@@ -657,27 +669,33 @@ def render_world(ax, p_pos, goal=None, scenario="simple_adversary", lim=1.5, tit
     colors += [GOAL_COLOR if l == goal else LANDMARK_COLOR for l in range(cls.n_landmarks)]
     for e, (x, y) in enumerate(np.asarray(p_pos)):
         ax.add_patch(Circle((x, y), cls.size[e], color=colors[e], alpha=0.9, zorder=2 if e < N else 1))
+    learner = cls.agents.index(LEARNER)
+    ax.add_patch(Circle(tuple(np.asarray(p_pos)[learner]), cls.size[learner], fill=False, edgecolor="k",
+                        linewidth=1.5, zorder=3))
     ax.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xticks=[], yticks=[])
     if title:
-        ax.set_title(title)
+        ax.set_title(title, fontsize=8)
 
 
 def save_episode_gif(path, positions, goal=None, scenario="simple_adversary", fps=10, lim=1.5, size=3.0,
                      physics=None):
     """Write an episode, positions (T, E, 2), as an animated GIF (matplotlib + Pillow, no display);
-    with physics ("paper" | "mpe2") each frame's title names the world."""
+    with physics ("paper" | "mpe2") each frame's title names the world; a key under the world names the
+    colours and the learner."""
     from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     positions = np.asarray(positions)
-    world = scenario if physics is None else f"{scenario} ({check_physics(physics)} physics)"
-    fig = Figure(figsize=(size, size))
+    world = scenario if physics is None else f"{scenario}, {check_physics(physics)} physics"
+    fig = Figure(figsize=(size, size * 1.15))
     FigureCanvasAgg(fig)                 # off-screen canvas: no pyplot, no display needed
-    ax = fig.add_subplot(1, 1, 1)
+    ax = fig.add_axes((0.05, 0.14, 0.9, 0.76))
+    fig.text(0.5, 0.02, "red: adversary, blue: good agents,\ngreen: goal, ring: the learner (agent_0)",
+             ha="center", va="bottom", fontsize=6)
 
     def draw(t):
         ax.clear()
-        render_world(ax, positions[t], goal, scenario, lim, title=f"{world} t={t}")
+        render_world(ax, positions[t], goal, scenario, lim, title=f"{world}, t = {t}")
         return []
 
     anim = FuncAnimation(fig, draw, frames=len(positions), blit=False)

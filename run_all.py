@@ -32,7 +32,6 @@ import platform
 import resource
 import shutil
 import sys
-import tempfile
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -246,7 +245,7 @@ def execute_run(run, out):
         # the WM's features carry an LSTM state per world: one extractor per number of worlds
         features = (lambda n_worlds: model.feature_extractor(n_worlds)) if c["model"] in WM_LATENTS else \
             (lambda n_worlds: model.feature_extractor())
-        model.save(os.path.join(out, "models", rid + ".model.npz"))
+        save_owned(out, result, model, ".model.npz")
         result["wm_history"] = jsonable(hist)
         result["times"]["world_model"] = time.perf_counter() - t0
         heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"], physics, scenario)
@@ -261,7 +260,7 @@ def execute_run(run, out):
     on_update = held_out_curve(c, result) if "curve_every" in c else None
     policy, curve = ppo.train(env, features(cfg.num_envs), cfg, seed=c["seed"], verbose=False, run_name=rid,
                               on_update=on_update)
-    policy.save(os.path.join(out, "models", rid + ".policy.npz"))
+    save_owned(out, result, policy, ".policy.npz")
     result["times"]["ppo"] = time.perf_counter() - t1
     result["curve"] = {k: curve[k] for k in ("env_steps", "mean_return", "entropy", "approx_kl")}
     fx = features(c["eval_episodes"])                # one world per held-out episode, all at once
@@ -308,22 +307,13 @@ def finish_run(out, result, t0):
 
 # --- Files: atomic writes, result files, the folder's one sweep ---
 
-def write_atomic(path, text):
-    """Write through a temp file beside it (PATH.XXXX.tmp) and a rename: readers never see half a file."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+def write_text(path, text):
+    """A text file, written atomically (envs.write_atomic)."""
+    envs.write_atomic(path, lambda f: f.write(text))
 
 
 def write_json_atomic(path, obj):
-    write_atomic(path, json.dumps(obj, allow_nan=True))
+    write_text(path, json.dumps(obj, allow_nan=True))
 
 
 def read_json(path):
@@ -380,12 +370,33 @@ def claim_folder(out, sweep):
     write_json_atomic(path, sweep)
 
 
+def save_owned(out, result, model, suffix):
+    """Save a run's model as OUT/models/ID+suffix; the result lists it, so a resume checks it reads."""
+    name = os.path.join("models", result["id"] + suffix)
+    model.save(os.path.join(out, name))
+    result.setdefault("files", []).append(name)
+
+
+def unreadable_file(out, result):
+    """The first file a result owns that does not read back (missing, truncated, corrupted), or None."""
+    for name in result.get("files", []):
+        try:
+            smawm.read_params(os.path.join(out, name))
+        except ValueError as e:
+            return f"{name} ({str(e).split(': ', 1)[-1][:80]})"
+    return None
+
+
 def split_done(runs, out):
-    """(finished results by id, runs to do): a result is reused only if it holds exactly the run's config."""
+    """(finished results by id, runs to do): a result is reused only if it holds exactly the run's config
+    and every file it owns reads back; a run whose model file is broken is redone, and says so."""
     done, todo = {}, []
     for run in runs:
         r = load_result(os.path.join(out, "runs", run["id"] + ".json"), run["config"])
-        if r is None:
+        broken = None if r is None else unreadable_file(out, r)
+        if broken:
+            print(f"[runs] {run['id']}: its file {broken} does not read back; the run is redone", flush=True)
+        if r is None or broken:
             todo.append(run)
         else:
             done[run["id"]] = r
@@ -698,7 +709,7 @@ def write_tables(rows, pred, out, physics, info=None):
     """table.csv and table.md of one world's sweep; returns the markdown."""
     lines = [",".join(TABLE_COLS)] + [",".join(fmt(r[c], 4) if isinstance(r[c], float) else str(r[c])
                                                for c in TABLE_COLS) for r in rows]
-    write_atomic(os.path.join(out, "table.csv"), "\n".join(lines) + "\n")
+    write_text(os.path.join(out, "table.csv"), "\n".join(lines) + "\n")
     get = {(r["model"], r["setting"]): r for r in rows}
     n = max((r["n_seeds"] for r in rows if r["model"] == "smawm"), default=0)
     how = "exact: every split enumerated" if permutation_is_exact(n, n) else \
@@ -742,7 +753,7 @@ def write_tables(rows, pred, out, physics, info=None):
         md += [f"| {MODEL_TITLES[r['model']]} | {r['n_params']} | {_ci(r)} | {r['n_seeds']} |" for r in study]
     md += prediction_table(pred) + (["", machine_line(info)] if info else [])
     text = "\n".join(md)
-    write_atomic(os.path.join(out, "table.md"), text + "\n")
+    write_text(os.path.join(out, "table.md"), text + "\n")
     return text
 
 
@@ -1116,7 +1127,14 @@ def main(argv=None):
                      help="which world's default folder")
     agg.set_defaults(func=cmd_aggregate)
     args = parser.parse_args(argv)
-    return run_experiment(args) if args.command is None else args.func(args)
+    if args.command is not None:          # a sweep's options before a command it does not use: refused
+        uses = {"params": (), "aggregate": ("quick", "out", "physics")}[args.command]
+        ignored = [f"--{k}" for k in ("quick", "seeds", "settings", "fresh", "shard", "out", "physics")
+                   if k not in uses and getattr(args, k) != parser.get_default(k)]
+        if ignored:
+            parser.error(f"{' '.join(ignored)} has no effect on '{args.command}'; leave it out")
+        return args.func(args)
+    return run_experiment(args)
 
 
 if __name__ == "__main__":

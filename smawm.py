@@ -18,12 +18,13 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import time
 from collections import namedtuple
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
+from envs import write_atomic
 
 LN_EPS = 1e-5          # LayerNorm's epsilon, as in PyTorch
 FORMAT_VERSION = 3     # of the parameter files written by save_params (3: W stored as (out, in))
@@ -379,22 +380,23 @@ def save_params(path, P, kind, config):
     meta = {"format_version": FORMAT_VERSION, "kind": kind, "config": config,
             "dtype": P.dtype.str, "shapes": [[k, list(v)] for k, v in P.shapes.items()],  # a list keeps order
             "sha256": _checksum(P)}
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    # the temp file is PATH.XXXX.tmp, so a sweep can tell whose it is after a kill
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, __meta__=np.array(json.dumps(meta, sort_keys=True)), flat=P.flat)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    header = np.array(json.dumps(meta, sort_keys=True))
+    write_atomic(path, lambda f: np.savez(f, __meta__=header, flat=P.flat), binary=True)
 
 
 def load_params(path, kind, config):
     """Read a file of save_params; a ValueError if it is unreadable, corrupted, or of another format
     version, kind or config (an older file is refused with its reason, not migrated)."""
+    meta, P = read_params(path)
+    _check(meta.get("kind") == kind, path, f"holds a {meta.get('kind')!r} model, expected {kind!r}")
+    want, got = json.loads(json.dumps(config, sort_keys=True)), meta.get("config")
+    _check(got == want, path, f"config {got} does not match the expected {want}")
+    return P
+
+
+def read_params(path):
+    """(header, Params) of a file of save_params, whatever model it holds; a ValueError if it is
+    unreadable, of another format version, or corrupted (its checksum)."""
     try:
         with np.load(os.fspath(path), allow_pickle=False) as f:
             meta = json.loads(str(f["__meta__"]))
@@ -405,10 +407,6 @@ def load_params(path, kind, config):
     older = isinstance(version, int) and version < FORMAT_VERSION
     hint = " (an older file, whose weights are stored (in, out): train the model again)" if older else ""
     _check(version == FORMAT_VERSION, path, f"format version {version!r}, expected {FORMAT_VERSION}{hint}")
-    _check(meta.get("kind") == kind, path, f"holds a {meta.get('kind')!r} model, expected {kind!r}")
-    want = json.loads(json.dumps(config, sort_keys=True))
-    got = meta.get("config")
-    _check(got == want, path, f"config {got} does not match the expected {want}")
     try:      # [[name, shape], ...] in the order of the flat vector (a JSON dict would get sorted)
         P = Params({str(k): tuple(int(d) for d in v) for k, v in meta["shapes"]}, np.dtype(meta["dtype"]))
     except (KeyError, TypeError, ValueError) as e:
@@ -418,7 +416,7 @@ def load_params(path, kind, config):
            f"parameter vector of shape {flat.shape} {flat.dtype}, expected {P.flat.shape} {P.dtype}")
     P.flat[...] = flat
     _check(_checksum(P) == meta.get("sha256"), path, "checksum mismatch, the file is corrupted")
-    return P
+    return meta, P
 
 
 

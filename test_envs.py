@@ -2,6 +2,7 @@
 MPE2), physics and rewards by hand in both integration orders, experts, the benchmark,
 datasets, bad input and rendering. Runs in a few seconds."""
 import time
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -545,13 +546,17 @@ def test_same_seed_same_bytes_and_roundtrip(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))
 
 
-def test_load_or_make_dataset(tmp_path):
+def test_load_or_make_dataset(tmp_path, capsys):
     path = tmp_path / "d.npz"
     a = envs.load_or_make_dataset(path, "random", n_episodes=5, n_steps=4, seed=0)
     b = envs.load_or_make_dataset(path, "random", n_episodes=5, n_steps=4, seed=0)
-    assert np.array_equal(a["obs"], b["obs"])
-    with pytest.warns(UserWarning, match="regenerating"):
+    assert np.array_equal(a["obs"], b["obs"]) and capsys.readouterr().out == ""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                     # one line of its own, not a raw warning
         c = envs.load_or_make_dataset(path, "random", n_episodes=5, n_steps=4, seed=1)
+    said = capsys.readouterr().out.splitlines()
+    assert len(said) == 1 and said[0].startswith("[data] ") and "seed 0, not 1" in said[0] and "made again" in said[0]
+    assert oct(path.stat().st_mode & 0o777) == "0o644"    # readable by the group and others
     assert c["seed"] == 1 and envs.load_dataset(path)["seed"] == 1
 
 
@@ -568,17 +573,17 @@ def test_dataset_records_its_physics(tmp_path):
         envs.save_dataset(tmp_path / "bad.npz", {**mpe2, "physics": "newton"})
 
 
-def test_load_or_make_dataset_regenerates_for_the_other_world(tmp_path):
+def test_load_or_make_dataset_regenerates_for_the_other_world(tmp_path, capsys):
     path = tmp_path / "d.npz"
     envs.load_or_make_dataset(path, "random", n_episodes=5, n_steps=4, seed=0, physics="mpe2")
-    with pytest.warns(UserWarning, match="physics 'mpe2', not 'paper'.*regenerating"):
-        data = envs.load_or_make_dataset(path, "random", n_episodes=5, n_steps=4, seed=0, physics="paper")
+    data = envs.load_or_make_dataset(path, "random", n_episodes=5, n_steps=4, seed=0, physics="paper")
+    assert "physics 'mpe2', not 'paper'" in capsys.readouterr().out
     assert data["physics"] == "paper" and envs.load_dataset(path)["physics"] == "paper"
     again = envs.load_or_make_dataset(path, "random", n_episodes=5, n_steps=4, seed=0)   # default: paper
     assert np.array_equal(again["next_obs"], data["next_obs"])
 
 
-def test_version_1_datasets_are_refused_and_regenerated(tmp_path):
+def test_version_1_datasets_are_refused_and_regenerated(tmp_path, capsys):
     # A file as version 1 wrote it: no physics entry (it was made in MPE2's order).
     data = envs.make_dataset("random", n_episodes=4, n_steps=3, seed=0)
     old = {k: np.asarray(v) for k, v in data.items() if k != "physics"}
@@ -587,8 +592,9 @@ def test_version_1_datasets_are_refused_and_regenerated(tmp_path):
     np.savez(path, **old)
     with pytest.raises(ValueError, match="format version 1 is not the supported version 2.*physics.*regenerate"):
         envs.load_dataset(path)
-    with pytest.warns(UserWarning, match="format version 1.*regenerating"):
-        new = envs.load_or_make_dataset(path, "random", n_episodes=4, n_steps=3, seed=0)
+    new = envs.load_or_make_dataset(path, "random", n_episodes=4, n_steps=3, seed=0)
+    said = capsys.readouterr().out
+    assert said.count("\n") == 1 and "format version 1" in said and "made again" in said
     assert new["format_version"] == 2 and envs.load_dataset(path)["physics"] == "paper"
 
 
@@ -715,13 +721,34 @@ def test_render_world_and_gif(tmp_path):
     fig = Figure()
     ax = fig.add_subplot()
     envs.render_world(ax, data["positions"][0, 0], goal=int(data["goal"][0]))
-    assert len(ax.patches) == 5
-    colors = [tuple(np.round(p.get_facecolor()[:3], 2)) for p in ax.patches]
+    assert len(ax.patches) == 6                                        # 5 entities and the learner's ring
+    assert ax.patches[5].get_center() == tuple(data["positions"][0, 0][1]) and not ax.patches[5].get_fill()
+    colors = [tuple(np.round(p.get_facecolor()[:3], 2)) for p in ax.patches[:5]]
     assert colors[0] == envs.ADVERSARY_COLOR and colors[3 + int(data["goal"][0])] == envs.GOAL_COLOR
     assert np.isclose(ax.patches[0].get_radius(), 0.15) and np.isclose(ax.patches[4].get_radius(), 0.08)
     path = tmp_path / "episode.gif"
     envs.save_episode_gif(path, data["positions"][0], goal=int(data["goal"][0]), fps=5, size=1.5)
     assert path.read_bytes()[:4] == b"GIF8" and path.stat().st_size > 100
+
+
+def test_the_gif_title_and_key_fit_in_the_frame(tmp_path, monkeypatch):
+    """At the size the protocol writes it (3 inches), every text of a frame lies inside the figure."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+    figures = []
+    monkeypatch.setattr(Figure, "__init__", lambda self, *a, _init=Figure.__init__, **k:
+                        (_init(self, *a, **k), figures.append(self))[0])
+    positions = envs.make_dataset("random", n_episodes=1, n_steps=3, seed=0)["positions"][0]
+    envs.save_episode_gif(tmp_path / "a.gif", positions, goal=0, size=3.0, physics="mpe2")
+    fig = figures[-1]
+    renderer = fig.canvas.get_renderer()
+    texts = [fig.axes[0].title, *fig.texts]
+    assert "mpe2 physics" in texts[0].get_text() and "learner (agent_0)" in texts[1].get_text()
+    box = fig.bbox
+    for text in texts:
+        e = text.get_window_extent(renderer)
+        assert box.x0 <= e.x0 and e.x1 <= box.x1 and box.y0 <= e.y0 and e.y1 <= box.y1, text.get_text()
 
 
 def test_gif_titles_name_the_physics_world(tmp_path, monkeypatch):
@@ -732,9 +759,9 @@ def test_gif_titles_name_the_physics_world(tmp_path, monkeypatch):
     monkeypatch.setattr(envs, "render_world", lambda *a, title=None, **k: (titles.append(title), draw(*a, title=title, **k)))
     positions = envs.make_dataset("random", n_episodes=1, n_steps=3, seed=0)["positions"][0]
     envs.save_episode_gif(tmp_path / "a.gif", positions, goal=0, size=1.0, physics="paper")
-    assert "simple_adversary (paper physics) t=3" in titles
+    assert "simple_adversary, paper physics, t = 3" in titles
     titles.clear()
     envs.save_episode_gif(tmp_path / "b.gif", positions, goal=0, size=1.0)       # no physics: not named
-    assert "simple_adversary t=3" in titles and not any("physics" in t for t in titles)
+    assert "simple_adversary, t = 3" in titles and not any("physics" in t for t in titles)
     with pytest.raises(ValueError, match="physics: expected one of"):
         envs.save_episode_gif(tmp_path / "c.gif", positions, physics="newton")

@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from itertools import combinations
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +47,25 @@ def test_permutation_test_monte_carlo_agrees_with_exact():
     a, b = rng.normal(0, 1, 20), rng.normal(0.5, 1, 20)          # C(40, 20): Monte Carlo only
     p = run_all.permutation_test(a, b, rng)
     assert 1 / 100_001 <= p <= 1
+
+
+def test_permutation_tests_on_unequal_groups_and_their_monte_carlo_branches():
+    rng = np.random.default_rng(5)
+    # 2 against 3: of the C(5, 2) = 10 splits, {1, 2} and {4, 5} are as extreme as the observed one
+    assert run_all.permutation_test([1, 2], [3, 4, 5], rng) == pytest.approx(2 / 10)
+    # 12 against 9 has C(21, 9) = 293,930 splits: sampled; the test enumerates them all itself
+    a, b = rng.normal(0, 1, 12), rng.normal(0.8, 1, 9)
+    assert not run_all.permutation_is_exact(12, 9)
+    pooled = np.concatenate([a, b])
+    idx = np.array(list(combinations(range(21), 12)))
+    diffs = np.abs(pooled[idx].mean(1) - (pooled.sum() - pooled[idx].sum(1)) / 9)
+    exact = np.mean(diffs >= abs(a.mean() - b.mean()) - 1e-9)
+    assert 0.01 < exact < 0.9 and run_all.permutation_test(a, b, rng) == pytest.approx(exact, abs=0.004)
+    # 18 paired differences have 2^18 = 262,144 sign patterns: sampled; enumerated here
+    d = rng.normal(0.5, 1, 18)
+    signs = 1 - 2 * ((np.arange(2 ** 18)[:, None] >> np.arange(18)) & 1)
+    exact = np.mean(np.abs(signs @ d / 18) >= abs(d.mean()) - 1e-9)
+    assert 0.01 < exact < 0.9 and run_all.paired_permutation_test(d, rng) == pytest.approx(exact, abs=0.004)
 
 
 def test_t_quantile_known_answers():
@@ -411,6 +431,23 @@ def test_a_corrupted_result_is_recomputed(quick_run, tmp_path):
     assert (out / "table.csv").read_text() == (out_full / "table.csv").read_text()
 
 
+def test_a_truncated_model_file_redoes_the_run_that_owns_it(quick_run, tmp_path):
+    import shutil
+    out_full, _ = quick_run
+    out = tmp_path / "copy"
+    shutil.copytree(out_full, out)
+    victim = out / "models" / "smawm-random-s0.model.npz"                # the GIF's SMAWM may be any seed's
+    victim.write_bytes(victim.read_bytes()[:200])
+    p = quick(out)
+    log, _ = p.communicate(timeout=600)
+    assert p.returncode == 0, log
+    assert "smawm-random-s0: its file models/smawm-random-s0.model.npz" in log and "the run is redone" in log
+    assert "1 to run" in log and "aggregate failed" not in log
+    assert (out / "table.csv").read_text() == (out_full / "table.csv").read_text()
+    for f in (out / "runs" / "smawm-random-s0.json", victim, out / "table.md"):
+        assert oct(f.stat().st_mode & 0o777) == "0o644", f            # readable by the group and others
+
+
 def test_a_failing_run_is_reported_and_the_others_kept(tmp_path):
     out = tmp_path / "failing"
     victim = "smawm-random-s0"
@@ -466,3 +503,11 @@ def test_the_core_imports_no_extension_and_no_module_imports_in_a_circle():
         return any(m == target or (m not in seen and reaches(m, target, seen + (m,))) for m in imports[start])
     circles = [name for name in files if reaches(name, name)]
     assert not circles, f"modules that import themselves through others: {circles}"
+
+
+@pytest.mark.parametrize("argv, flag", [(["--quick", "params"], "--quick"), (["--seeds", "3", "aggregate"], "--seeds"),
+                                        (["--fresh", "aggregate"], "--fresh")])
+def test_a_sweep_option_before_a_command_that_ignores_it_is_refused(argv, flag, capsys):
+    with pytest.raises(SystemExit) as e:
+        run_all.main(argv)
+    assert e.value.code == 2 and f"{flag} has no effect on '{argv[-1]}'" in capsys.readouterr().err

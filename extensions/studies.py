@@ -36,7 +36,7 @@ from run_all import (COLORS, DATA_SEEDS, DEFAULT_SCENARIO, HELDOUT_SEED, MODEL_T
                      jsonable, model_data, new_result, paired_permutation_test, permutation_test, plot_kstep,
                      prediction_error, prepare_folder, report_failures, run_id, run_sweep, save_figure,
                      seed_means, study_folder, sweep_world, t_interval, train_smawm_run, train_wm,
-                     world_model_run, write_atomic)
+                     world_model_run, write_text)
 from extensions import dream, mpc
 
 # The Dyna loop's settings of study dyna_settings: each row changes DynaConfig's defaults (the first).
@@ -196,7 +196,7 @@ def write_csv(path, cols, rows):
     """A CSV of the dicts `rows` in the columns `cols` (floats to 5 decimals), written atomically."""
     cell = lambda v: fmt(v, 5) if isinstance(v, float) else str(v)
     lines = [",".join(cols)] + [",".join(cell(r[c]) for c in cols) for r in rows]
-    write_atomic(path, "\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
 
 
 def write_study_files(out, name, cols, rows, md):
@@ -206,7 +206,7 @@ def write_study_files(out, name, cols, rows, md):
         md = md[:1] + ["", f"In the {world} world (physics \"{world}\": {PHYSICS_SOURCES[world]})."] + md[1:]
         cols, rows = ["physics", *cols], [dict(r, physics=world) for r in rows]
     write_csv(os.path.join(out, f"study_{name}.csv"), cols, rows)
-    write_atomic(os.path.join(out, f"study_{name}.md"), "\n".join(md) + "\n")
+    write_text(os.path.join(out, f"study_{name}.md"), "\n".join(md) + "\n")
     return "\n".join(md)
 
 
@@ -684,7 +684,7 @@ def execute_study_run(run, out):
         raw = get_dataset(out, c["data"]["setting"], c["data"]["n_episodes"], c["data"]["seed"], c["physics"])
         model, hist = (train_wm if c["model"] == "mpc_wm" else train_smawm_run)(c, model_data(raw), rid)
         if c["model"] != "mpc_wm":
-            model.save(os.path.join(out, "models", rid + ".model.npz"))
+            run_all.save_owned(out, result, model, ".model.npz")
         result["wm_history"] = jsonable(hist)
         result["n_params"] = int(model.param_breakdown()["total"])
         result["times"]["world_model"] = time.perf_counter() - t0
