@@ -511,3 +511,15 @@ def test_a_sweep_option_before_a_command_that_ignores_it_is_refused(argv, flag, 
     with pytest.raises(SystemExit) as e:
         run_all.main(argv)
     assert e.value.code == 2 and f"{flag} has no effect on '{argv[-1]}'" in capsys.readouterr().err
+
+
+def test_every_relative_link_in_the_readme_and_docs_resolves():
+    import re
+    root = Path(__file__).parent
+    broken = []
+    for md in [root / "README.md", *sorted((root / "docs").rglob("*.md"))]:
+        for target in re.findall(r"\]\(([^)\s]+)\)", md.read_text()):
+            path = target.split("#")[0]
+            if path and not re.match(r"[a-z]+://|mailto:", path) and not (md.parent / path).exists():
+                broken.append(f"{md.relative_to(root)} -> {target}")
+    assert not broken, broken

@@ -47,6 +47,10 @@ def test_dream_reward_is_obs_reward_of_its_observation_and_starts_are_real():
     assert len(starts["obs"]) == 6 * envs.BENCH_STEPS
     np.testing.assert_array_equal(starts["prev_obs"][1], data["obs"][0, 0])
     np.testing.assert_array_equal(starts["prev_actions"][1], data["actions"][0, 0])
+    first = np.arange(6) * envs.BENCH_STEPS                  # every episode's first step: o_{-1} = o_0, "none"
+    np.testing.assert_array_equal(starts["prev_obs"][first], data["obs"][:, 0])
+    np.testing.assert_array_equal(starts["prev_actions"][first], 0)
+    np.testing.assert_array_equal(starts["prev_obs"][first + 5], data["obs"][:, 4])
     world = dream.Dream(_planner(), starts, 5, horizon=3, seed=1)
     obs = world.reset(1)
     assert any(np.array_equal(o, row) for o in obs for row in starts["obs"][:600])   # a real observation
@@ -130,3 +134,23 @@ def test_test_and_validation_episodes_never_meet_each_other_or_training_data():
     for bad in (-1, ppo.MAX_RUN_SEED + 1, 1.5):
         with pytest.raises(ValueError, match="seed"):
             ppo.eval_seed(bad)
+
+
+def test_the_loop_warm_starts_on_all_data_so_far_caps_the_budget_and_measures_on_curve_episodes(monkeypatch):
+    """real_steps 950: 4 + 3 episodes, then only 2 fit the budget; SMAWM is built once and refitted on
+    every episode so far; the gap is measured on the curve's episodes, never the final ones."""
+    fits, gaps, built = [], [], []
+    fit = smawm.fit
+    monkeypatch.setattr(smawm, "fit", lambda model, data, *a, **k: fits.append((model, len(data["obs"])))
+                        or fit(model, data, *a, **k))
+    init = smawm.SMAWM.__init__
+    monkeypatch.setattr(smawm.SMAWM, "__init__", lambda self, *a, **k: built.append(self) or init(self, *a, **k))
+    monkeypatch.setattr(dream, "real_and_imagined", lambda policy, stepper, n, seed, physics:
+                        gaps.append(seed) or (0.0, 0.0))
+    cfg = dream.DynaConfig(**{**TINY.__dict__, "real_steps": 950})
+    _, hist = dream.train(cfg, seed=3, verbose=False)
+    assert hist["real_steps"] == [400, 700, 900]                      # the last collection capped
+    assert [n for _, n in fits] == [4, 7, 9]                          # all the episodes so far
+    assert len({id(m) for m, _ in fits}) == 1 and fits[0][0] in built   # one model, warm-started
+    assert sum(isinstance(m, smawm.SMAWM) for m in built) == 1
+    assert gaps == [ppo.CURVE_SEED_BASE + 3] * 3 and ppo.eval_seed(3) not in gaps

@@ -205,6 +205,24 @@ def test_action_sensitivity_tells_a_responsive_model_from_a_flat_one():
             mpc.action_sensitivity(_Flat(), **bad)
 
 
+class _StateOffsets:
+    """Each state's returns shifted by 10 x its index, the same spread within each: a spread over states
+    would be large, the spread over a state's sequences is that of the first action."""
+
+    def context(self, obs, bench):
+        return len(obs)
+
+    def returns(self, n_worlds, seqs):
+        return 10.0 * np.arange(n_worlds)[:, None] + seqs[:, :, 0]
+
+
+def test_action_sensitivity_spreads_over_each_states_sequences():
+    got = mpc.action_sensitivity(_StateOffsets(), n_worlds=6, n_seqs=16, horizon=4)
+    seqs = np.random.default_rng([0, 17]).integers(0, envs.N_ACTIONS, (6, 16, 4))    # the function's draw
+    assert got["spread_model"] == pytest.approx(seqs[:, :, 0].std(1).mean(), rel=1e-12)
+    assert got["spread_model"] < 2.0                              # not the spread across states (~17)
+
+
 class _Reversed(mpc.SimulatorModel):
     """The true returns, negated: every ranking, of sequences and of first actions, upside down."""
 
