@@ -714,7 +714,7 @@ def write_tables(rows, pred, out, physics, info=None):
     n = max((r["n_seeds"] for r in rows if r["model"] == "smawm"), default=0)
     how = "exact: every split enumerated" if permutation_is_exact(n, n) else \
         f"Monte Carlo, {N_MONTE_CARLO:,} permutations"
-    md = [f"# Results in the {physics} world", "",
+    md = [*smoke_line(out), f"# Results in the {physics} world", "",
           f"Physics \"{physics}\": {PHYSICS_SOURCES[physics]}.", "",
           "Mean benchmark return over seeds, with the 95% t-interval over seed means in brackets.",
           f"p: two-sided permutation test over seeds ({how}). p paired: sign-flip test over",
@@ -782,6 +782,15 @@ def sweep_world(out):
     """The physics of the sweep a folder holds (its sweep.json), or None."""
     held = read_json(os.path.join(out, "sweep.json"))
     return held.get("physics") if isinstance(held, dict) else None
+
+
+SMOKE = "**Smoke test** (`--quick`: tiny data and budgets): these numbers test the pipeline, they are no result."
+
+
+def smoke_line(out):
+    """A quick folder's tables open with SMOKE: ([SMOKE, ""] or [])."""
+    held = read_json(os.path.join(out, "sweep.json"))
+    return [SMOKE, ""] if isinstance(held, dict) and held.get("budget") == "quick" else []
 
 
 def save_figure(fig, path, world=None):

@@ -167,7 +167,7 @@ def test_table1_from_known_numbers(tmp_path):
     csv_rows = {(r["model"], r["setting"]): r for r in csv.DictReader(open(tmp_path / "table.csv"))}
     wm = csv_rows[("wm", "random")]
     assert wm["physics"] == "paper" and float(wm["improvement"]) == 10.0 and float(wm["p_value"]) == 0.1
-    assert "# Results in the paper world" in md
+    assert md.startswith("# Results in the paper world")          # a full sweep's table: no smoke line
 
 
 def test_policies_of_a_seed_must_play_the_same_episodes():
@@ -370,6 +370,7 @@ def test_quick_writes_every_output(quick_run):
     want = {(r["config"]["model"], r["config"]["setting"]) for r in runs}
     assert got == want
     md = (out / "table.md").read_text()
+    assert md.splitlines()[0] == run_all.SMOKE                  # a quick table says what it is, first
     for title in run_all.SETTING_TITLES.values():
         assert title in md
     for name in ("fig3_returns.png", "fig4_params.png", "fig5_prediction_error.png", "ppo_curves.png"):

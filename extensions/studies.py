@@ -205,6 +205,7 @@ def write_study_files(out, name, cols, rows, md):
     if world:
         md = md[:1] + ["", f"In the {world} world (physics \"{world}\": {PHYSICS_SOURCES[world]})."] + md[1:]
         cols, rows = ["physics", *cols], [dict(r, physics=world) for r in rows]
+    md = run_all.smoke_line(out) + md
     write_csv(os.path.join(out, f"study_{name}.csv"), cols, rows)
     write_text(os.path.join(out, f"study_{name}.md"), "\n".join(md) + "\n")
     return "\n".join(md)

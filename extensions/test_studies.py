@@ -175,13 +175,13 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         assert (out / f"study_{name}.{ext}").stat().st_size > 0, ext
     assert (out / f"study_{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (out / f"study_{name}.md").read_text()
-    assert md.startswith("# Study") and "|---|" in md and "nan [" not in md
+    assert md.startswith(run_all.SMOKE + "\n\n# Study") and "|---|" in md and "nan [" not in md   # a smoke test
     if name not in ("ppo_tuning", "dyna_settings"):     # (a table to choose from: no finding to write)
         assert "## Finding" in md and re.search(r"\[[-0-9.]+, [-0-9.]+\].*p [=<] [0-9]", md.split("## Finding")[1])
     with open(out / f"study_{name}.csv") as f:
         rows = list(csv.DictReader(f))
     assert rows and all(v != "" for r in rows for k, v in r.items() if k != "seeds_returns")
-    assert {r["physics"] for r in rows} == {"paper"} and "In the paper world" in md.splitlines()[2]
+    assert {r["physics"] for r in rows} == {"paper"} and "In the paper world" in md.splitlines()[4]
     if name == "planning_paper":    # both models under every condition, and the finding explains itself
         for cond in ("given", "predicted (opponent", "none"):
             for model in ("SMAWM", "WM"):
