@@ -129,10 +129,9 @@ def _check_state(x, shape, what):
 class ParticleEnv:
     """B independent worlds of one scenario. A scenario (subclass) sets name, agents (world order),
     n_adversaries, n_landmarks, size (E,), accel (N,), max_speed (N,) (np.inf: no limit) or None, collide
-    (E,) bool, and the hooks _obs_rows(i) (agent i's observation as [(plus_row, minus_row)]), _reset_state
-    and _rewards (B, N). State: p_pos, p_vel (B, E, 2), goal (B,) (read-only), t = steps this episode.
-    It lives world-last in one table (2E + 2, 2, B): positions (rows 0..E-1), velocities (E..2E-1), the
-    goal position (2E) and zeros (2E+1); every observation entry is a difference of two rows."""
+    (E,) bool, and the hooks _observe(i) (agent i's observation as its formula, (rows, 2, B)), _reset_state
+    and _rewards (B, N). State: p_pos, p_vel (B, E, 2), goal (B,) (read-only), t = steps this episode;
+    inside, world-last: _pos, _vel (E, 2, B) and the goal's position _goal_pos (2, B)."""
     n_actions = N_ACTIONS
 
     def __init__(self, num_envs=1, max_steps=25, physics=DEFAULT_PHYSICS):
@@ -146,9 +145,8 @@ class ParticleEnv:
         self.movable = np.arange(E) < N                                   # (E,) only agents move
         self.rng = np.random.default_rng()
         self.t = 0
-        self._table = np.zeros((2 * E + 2, 2, B))
-        self._pos, self._vel = self._table[:E], self._table[E:2 * E]      # (E, 2, B) views
-        self._goal_pos = self._table[2 * E]                               # (2, B) view
+        self._pos, self._vel = np.zeros((E, 2, B)), np.zeros((E, 2, B))   # world-last
+        self._goal_pos = np.zeros((2, B))
         self._goal = np.zeros(B, dtype=np.int64)
         self.p_pos = self._pos.transpose(2, 0, 1)                         # (B, E, 2) read-only views
         self.p_vel = self._vel.transpose(2, 0, 1)
@@ -168,10 +166,7 @@ class ParticleEnv:
         self._signs = (self._pair_a == agent) - (self._pair_b == agent).astype(float)   # (N, P)
         self._dmin = (self.size[self._pair_a] + self.size[self._pair_b])[:, None]   # (P, 1)
         self._geometry = None      # _pair_geometry of the current state, once computed
-        rows = [self._obs_rows(i) for i in range(N)]                      # all agents, world order
-        self._obs_plus = np.array([p for r in rows for p, _ in r])
-        self._obs_minus = np.array([m for r in rows for _, m in r])
-        self.observation_dims = {a: 2 * len(r) for a, r in zip(self.agents, rows)}
+        self.observation_dims = {a: 2 * len(self._observe(i)) for i, a in enumerate(self.agents)}
         self.obs_slices = obs_slices(self.name)
         self.obs_total = sum(self.observation_dims.values())
 
@@ -183,9 +178,8 @@ class ParticleEnv:
     # --- array interface ---
     def observe_joint(self):
         """Every agent's observation, world order: (B, obs_total) float32 (a transposed world-last array)."""
-        table = self._table
-        obs = (table[self._obs_plus] - table[self._obs_minus]).reshape(self.obs_total, self.num_envs)
-        return obs.astype(np.float32).T                                  # (B, obs_total)
+        obs = np.concatenate([self._observe(i) for i in range(self.n_agents)])   # (obs_total / 2, 2, B)
+        return obs.reshape(self.obs_total, self.num_envs).astype(np.float32).T
 
     def _pair_geometry(self):
         """delta = p_a - p_b (P, 2, B), dist = |delta| (P, B) of the colliding pairs, once per state."""
@@ -286,13 +280,14 @@ class SimpleAdversary(ParticleEnv):
     max_speed = None
     collide = np.zeros(5, dtype=bool)
 
-    def _obs_rows(self, i):
-        N = self.n_agents
-        lms = [(N + l, i) for l in range(self.n_landmarks)]
-        others = [(j, i) for j in range(N) if j != i]
-        if i < self.n_adversaries:
-            return lms + others                                  # [lm0, lm1, others] - self      (8)
-        return [(2 * self.n_entities, i)] + lms + others         # [goal, lm0, lm1, others] - self (10)
+    def _observe(self, i):
+        """Agent i's observation, everything relative to its own position p_i (rows, 2, B):
+             the adversary:  [landmarks - p_i, others - p_i]           (8 values)
+             a good agent:   [goal - p_i, landmarks - p_i, others - p_i] (10 values)"""
+        N, p = self.n_agents, self._pos
+        others = [p[j] for j in range(N) if j != i]
+        goal = [] if i < self.n_adversaries else [self._goal_pos]
+        return np.stack([*goal, *p[N:], *others]) - p[i]
 
     def _reset_state(self):
         B = self.num_envs
@@ -300,6 +295,8 @@ class SimpleAdversary(ParticleEnv):
         self._set_goal(self.rng.integers(0, self.n_landmarks, B))
 
     def _rewards(self):
+        """r_adversary = -|p_adv - goal|;  r_good = -min_{good i} |p_i - goal| + |p_adv - goal|, the same for
+        both good agents. -> (B, N)"""
         A, N = self.n_adversaries, self.n_agents
         d = self._pos[:N] - self._goal_pos                                 # (N, 2, B)
         dist = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)                        # (N, B) distance to the goal
@@ -329,13 +326,13 @@ class SimpleTag(ParticleEnv):
         self._touch_pairs = np.array([[index[a, g] for a in range(A)] for g in range(A, N)])
         self._touch_dmin = self._dmin[self._touch_pairs]                  # (G, A, 1)
 
-    def _obs_rows(self, i):
-        N, E, zero = self.n_agents, self.n_entities, 2 * self.n_entities + 1
-        rows = [(E + i, zero), (i, zero)]                                  # own velocity, position
-        rows += [(N + l, i) for l in range(self.n_landmarks)]              # landmarks - self
-        rows += [(j, i) for j in range(N) if j != i]                       # other agents - self
-        rows += [(E + j, zero) for j in range(self.n_adversaries, N) if j != i]   # good agents' velocities
-        return rows
+    def _observe(self, i):
+        """Agent i's observation (rows, 2, B):
+             [v_i, p_i, landmarks - p_i, others - p_i, the other good agents' v]   (4 agents: 16 or 14 values)"""
+        N, p, v = self.n_agents, self._pos, self._vel
+        others = [p[j] - p[i] for j in range(N) if j != i]
+        good_v = [v[j] for j in range(self.n_adversaries, N) if j != i]
+        return np.stack([v[i], p[i], *(p[N:] - p[i]), *others, *good_v])
 
     def _reset_state(self):
         B, N = self.num_envs, self.n_agents
@@ -343,6 +340,8 @@ class SimpleTag(ParticleEnv):
         self._pos[N:] = self.rng.uniform(-0.9, 0.9, (B, self.n_landmarks, 2)).transpose(1, 2, 0)
 
     def _rewards(self):
+        """r_good = -10 x (adversaries touching it) - sum over both axes of boundary_penalty(|p|);
+        r_adversary = 10 x (every touch of the good agent, by any adversary). -> (B, N)"""
         A, N = self.n_adversaries, self.n_agents
         _, dist = self._pair_geometry()                                    # (P, B), pairs (a, b), a < b
         touching = dist[self._touch_pairs] < self._touch_dmin              # (G, A, B) good/adversary pairs
