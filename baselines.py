@@ -12,7 +12,8 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from smawm import (LEARNER_COLS, MLP, N_ACTIONS, Params, TrainConfig, action_code, fit_loop, linear_backward,
+from envs import learner_obs
+from smawm import (MLP, N_ACTIONS, Params, TrainConfig, action_code, fit_loop, linear_backward,
                    linear_forward, load_params, log_softmax, merge_shapes, mse_loss, save_params, split_episodes,
                    tanh_backward, tanh_forward, torch_uniform)
 
@@ -56,19 +57,16 @@ class MDRNNConfig:
     n_components: int = 3             # Gaussians in the mixture
     n_agents: int = N_AGENTS
     n_actions: int = N_ACTIONS
-    action_encoding: str = "index"    # "index": the ids as n_agents numbers; "onehot": n_agents * n_actions
     window: int = 10                  # truncated-BPTT window (10 tiles a 100-step episode)
     residual: bool = True             # mixture means = z_t + head output: the head predicts the change of z
 
     def __post_init__(self):
-        _check(self.action_encoding in ("index", "onehot"), "MDRNNConfig.action_encoding",
-               f"expected 'index' or 'onehot', got {self.action_encoding!r}")
         sizes = (self.latent_dim, self.hidden, self.n_components, self.n_agents, self.n_actions, self.window)
         _check(min(sizes) >= 1, "MDRNNConfig", f"sizes and window must be positive, got {self}")
 
     @property
     def action_dim(self):
-        return self.n_agents * (self.n_actions if self.action_encoding == "onehot" else 1)
+        return self.n_agents                # each agent's action id as one number, as SMAWM's
 
     @property
     def input_dim(self):
@@ -125,7 +123,7 @@ def _learner_obs(data, key, obs_dim=OBS_DIM):
     if x.shape[-1] != obs_dim:                  # a simple_adversary joint observation: agent_0's columns
         _check(x.shape[-1] == JOINT_OBS_DIM and obs_dim == OBS_DIM, f"data[{key!r}]",
                f"expected (E, T, 28) joint or (E, T, {obs_dim}) learner observations, got {x.shape}")
-        x = x[..., LEARNER_COLS]
+        x = learner_obs(x)
     return x.astype(np.float32)
 
 
@@ -231,7 +229,7 @@ def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm
         for start in range(0, len(X), train.batch_size):
             batch = X[perm[start:start + train.batch_size]]
             eps = rng.standard_normal((len(batch), cfg.latent_dim)).astype(np.float32)
-            yield start / len(X), vae_loss(vae.P, batch, eps, cfg)[0], len(batch)
+            yield (epoch + start / len(X)) / train.epochs, vae_loss(vae.P, batch, eps, cfg)[0], len(batch)
 
     fit_loop(vae.P, train, "VAE", run_name, verbose, steps, lambda: vae_evaluate(vae, Xv, eps_val), hist)
     return vae, hist
@@ -390,7 +388,7 @@ def time_major_columns(x):
 
 def mdrnn_inputs(z, actions, cfg):
     """z (..., L), actions (..., n_agents) ids -> the LSTM's inputs [z_t, a_t] (..., input_dim)"""
-    code = action_code(actions, cfg.action_encoding, cfg.n_actions, z.dtype)    # (..., n_agents, A)
+    code = action_code(actions, cfg.n_actions, z.dtype)                          # (..., n_agents, 1)
     return np.concatenate([z, code.reshape(*actions.shape[:-1], cfg.action_dim)], axis=-1)
 
 
@@ -469,7 +467,7 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
             for t0 in range(0, T, cfg.window):
                 w = slice(t0, t0 + cfg.window)
                 loss, _, state = mdrnn_loss(mdrnn.P, z[ep, w], actions[ep, w], z_next[ep, w], cfg, state)
-                yield start / len(perm), loss, len(ep) * z[0, w].shape[0]
+                yield (epoch + start / len(perm)) / train.epochs, loss, len(ep) * z[0, w].shape[0]
 
     fit_loop(mdrnn.P, train, "MDRNN", run_name, verbose, steps,
              lambda: mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va]), hist)
@@ -607,7 +605,7 @@ def param_breakdown(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
 
 def param_table(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
     d = param_breakdown(vae_cfg, mdrnn_cfg)
-    lines = [f"WM parameters ({mdrnn_cfg.action_encoding} actions, one LSTM bias):"]
+    lines = ["WM parameters (index actions, one LSTM bias):"]
     lines += [f"  {k:<12} {v:5d}" for k, v in d.items()]
     lines.append(f"  paper's WM   {PAPER_WM_PARAMS:5d}   SMAWM {PAPER_SMAWM_PARAMS}")
     return "\n".join(lines)

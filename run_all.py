@@ -223,8 +223,9 @@ def new_result(run):
     return {"version": RESULT_VERSION, "id": run["id"], "config": run["config"], "times": {}}
 
 
-def execute_run(run, out):
-    """Run one planned run top-down and write its result file. Runs in a worker process."""
+def execute_run(run, out, train=None):
+    """Run one planned run top-down and write its result file. Runs in a worker process. train(c, data, rid)
+    -> (model, history) trains its world model (default: the WM's or SMAWM's trainer, by c["model"])."""
     c, rid = run["config"], run["id"]
     t0 = time.perf_counter()
     result = new_result(run)
@@ -241,7 +242,8 @@ def execute_run(run, out):
         scenario, frames = d.get("scenario", DEFAULT_SCENARIO), d.get("frames", 1)
         data = model_data(get_dataset(out, d["setting"], d["n_episodes"], d["seed"], physics, scenario),
                           scenario, frames, d.get("first"))
-        model, hist = train_wm(c, data, rid) if c["model"] in WM_LATENTS else train_smawm_run(c, data, rid)
+        train = train or (train_wm if c["model"] in WM_LATENTS else train_smawm_run)
+        model, hist = train(c, data, rid)
         # the WM's features carry an LSTM state per world: one extractor per number of worlds
         features = (lambda n_worlds: model.feature_extractor(n_worlds)) if c["model"] in WM_LATENTS else \
             (lambda n_worlds: model.feature_extractor())
@@ -1049,7 +1051,6 @@ def cmd_params(args):
     print("SMAWM (paper: 1590; the parameter-count study: 1850, 2110)")
     for cfg in SMAWM_VARIANTS.values():
         print("  " + smawm.SMAWM(cfg).describe())
-    print("  " + smawm.SMAWM(replace(smawm.SMAWMConfig(), action_encoding="onehot")).describe())
     print()
     print(baselines.param_table() + "  (the paper's 2434: tools/param_readings.py tries its readings)")
     print()

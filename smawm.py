@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from envs import write_atomic
+from envs import learner_obs, write_atomic
 
 LN_EPS = 1e-5          # LayerNorm's epsilon, as in PyTorch
 FORMAT_VERSION = 3     # of the parameter files written by save_params (3: W stored as (out, in))
@@ -330,33 +330,38 @@ def check_finite(value, what, step=None):
 
 
 def fit_loop(P, train, what, run_name, verbose, steps, evaluate, hist):
-    """The epoch loop of the WM's two stages and the planning heads: one Adam step per (progress in the
-    epoch, loss, samples) that steps(epoch) yields with P.grad filled; after each epoch, evaluate()'s
-    figures go to hist["val_" + name]."""
+    """The one epoch loop of every model (SMAWM and the AE, the WM's two stages, the planning heads): one
+    Adam step per (progress through training, loss, samples) that steps(epoch) yields with P.grad filled,
+    at the learning rate train.lr_at(progress); after each epoch, evaluate()'s figures go to
+    hist["val_" + name], the last step's rate to hist["lr"] if it has one, and the best epoch (1-based,
+    lowest validation loss) to hist["best_epoch"]."""
     opt = Adam(P, lr=train.lr)
-    step, best, t0 = 0, (np.inf, None), time.perf_counter()
+    step, best, t0 = 0, (np.inf, None, None), time.perf_counter()
     for epoch in range(train.epochs):
         total, count = 0.0, 0
         for progress, loss, n in steps(epoch):
             check_finite(loss, f"{run_name}: {what} loss", step)
             if train.max_grad_norm > 0:
                 clip_grad_norm(P, train.max_grad_norm)
-            opt.lr = train.lr_at((epoch + progress) / train.epochs)
+            opt.lr = train.lr_at(progress)
             opt.step()
             total, count, step = total + loss * n, count + n, step + 1
         val = evaluate()
         check_finite(val["loss"], f"{run_name}: {what} validation loss", step)
-        best = min(best, (val["loss"], P.flat.copy()), key=lambda b: b[0])
+        best = min(best, (val["loss"], P.flat.copy(), epoch + 1), key=lambda b: b[0])
         hist["train_loss"].append(total / count)
         for key in hist:
             if key.startswith("val_"):
                 hist[key].append(val[key[len("val_"):]])
+        if "lr" in hist:
+            hist["lr"].append(opt.lr)
         if verbose:
             trivial = {k: v for k, v in hist.items() if k.startswith("trivial")}
             figs = {"train": total / count, **val, **trivial}
             eta = (time.perf_counter() - t0) / (epoch + 1) * (train.epochs - epoch - 1)
             print(f"[{run_name}] {what} epoch {epoch + 1}/{train.epochs}  "
                   + "  ".join(f"{k} {v:.4g}" for k, v in figs.items()) + f"  (ETA {eta:.1f}s)", flush=True)
+    hist["best_epoch"] = best[2]
     if train.keep_best:
         P.flat[...] = best[1]
 
@@ -471,42 +476,29 @@ def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
     return errors
 
 
-# === SMAWM, the structured multi-agent world model ===
-#   o_t (10, B) --encoder--> s_t (K*D, B)          one D-vector per agent slot
-#   ("markov": x_t = [o_t, o_t - o_{t-1}, code(a_{t-1})] (20 + K*A, B) --encoder--> s_t; dec still gives o_t)
+# === SMAWM, the structured multi-agent world model: the paper's three equations and its loss ===
+#   s_t       = enc(o_t)                            (K*D, B): one D-vector per agent slot
 #   e_ij      = f_edge([s_i, s_j])                  every ordered pair i != j
 #   delta_s_j = f_node([s_j, a_j, sum_{i != j} e_ij])
 #   s_{t+1}   = s_t + delta_s_t
 #   loss      = MSE(o_t, dec(s_t)) + MSE(o_{t+1}, dec(s_{t+1}))
-# or, trained on k steps (TrainConfig.rollout_steps), open loop from s_t with the recorded actions:
-#   loss      = MSE(o_t, dec(s_t)) + (1/k) sum_{j=1..k} MSE(o_{t+j}, dec(s_{t+j}))
-# The transition sees s as nodes (D, K, B) and the edges as (., P, B), P = K(K-1) ordered pairs sorted by
-# receiver, so the K-1 edges into node j are adjacent and the message sum is a reshape + sum.
+# Inside, s is seen as nodes (D, K, B) and the edges as (., P, B), P = K(K-1) ordered pairs.
 
 N_ACTIONS = 5                  # MPE's discrete actions: none, left, right, down, up
-LEARNER_COLS = slice(8, 18)    # agent_0's 10 values in a dataset's 28-value joint observation
-ACTION_ENCODINGS = ("index", "onehot")
-STATE_INPUTS = ("frame", "markov")
-
-# one step of the k-step loss: the transition that made s_{t+j}, its decoder pass and d loss / d dec(s_{t+j})
-StepCache = namedtuple("StepCache", "tr dec_next d_o_next_hat")
 
 
 @dataclass(frozen=True)
 class SMAWMConfig:
     """SMAWM's architecture; the defaults are the paper's 1590-parameter model. hidden: encoder and
-    decoder; gnn_hidden: f_edge and f_node. action_encoding "index" feeds each agent's action id as ONE
-    number, (a - 2) / 2 in -1..1 like the observations; "onehot" feeds 5. state_input: what the encoder
-    reads, "frame" o_t alone or "markov" x_t = [o_t, o_t - o_{t-1}, code(a_{t-1})] (see markov_inputs)."""
+    decoder; gnn_hidden: f_edge and f_node. Each agent's action enters f_node as ONE number, (a - 2) / 2
+    in -1..1 like the observations."""
     latent_dim: int = 5            # D, per agent slot
     hidden: tuple = (10, 10)
     gnn_hidden: tuple = (10, 10)
     message_dim: int = 10          # size of an edge message e_ij
-    action_encoding: str = "index"
     n_agents: int = 3              # K: adversary_0, agent_0, agent_1 (world order)
     obs_dim: int = 10              # the learner's observation
     n_actions: int = N_ACTIONS
-    state_input: str = "frame"
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(self.hidden))          # also when read back from JSON
@@ -518,22 +510,13 @@ class SMAWMConfig:
         for name in ("hidden", "gnn_hidden"):
             _check(_ints(getattr(self, name)), f"SMAWMConfig.{name}",
                    f"must be a tuple of positive ints, got {getattr(self, name)!r}")
-        _check(self.action_encoding in ACTION_ENCODINGS, "SMAWMConfig.action_encoding",
-               f"must be one of {ACTION_ENCODINGS}, got {self.action_encoding!r}")
-        _check(self.state_input in STATE_INPUTS, "SMAWMConfig.state_input",
-               f"must be one of {STATE_INPUTS}, got {self.state_input!r}")
 
-    @property
-    def action_dim(self):
-        """A: what one agent's action takes in f_node's input."""
-        return 1 if self.action_encoding == "index" else self.n_actions
+    action_dim = 1                 # what one agent's action takes in f_node's input
 
     @property
     def input_dim(self):
-        """The encoder's input: obs_dim ("frame"), or 2 obs_dim + K A ("markov")."""
-        if self.state_input == "frame":
-            return self.obs_dim
-        return 2 * self.obs_dim + self.n_agents * self.action_dim
+        """What the encoder reads: o_t."""
+        return self.obs_dim
 
 
 # The three sizes the paper studies (Fig. 4), by parameter count; our reading of 1850: the extra layer
@@ -542,52 +525,10 @@ PAPER_CONFIGS = {1590: SMAWMConfig(), 1850: SMAWMConfig(hidden=(10, 10, 10)),
                  2110: SMAWMConfig(latent_dim=10)}
 
 
-def action_code(a, encoding, n_actions, dtype):
-    """Action ids (...) -> (..., A): "index", the id scaled from 0..4 to -1..1; "onehot". Also the WM's."""
-    if encoding == "index":
-        centre = (n_actions - 1) / 2
-        return ((a.astype(dtype) - centre) / centre)[..., None]
-    return np.eye(n_actions, dtype=dtype)[a]
-
-
-def action_ids(code, encoding, n_actions):
-    """The inverse of action_code: (..., A) -> action ids (...). Exact for both codes."""
-    if encoding == "index":
-        centre = (n_actions - 1) / 2
-        return np.rint(code[..., 0] * centre + centre).astype(np.int64)
-    return code.argmax(-1)
-
-
-def encode_actions(actions, cfg, dtype):
-    """Joint actions (B, K) ints -> (A, K, B): the transition's action input a_j per node."""
-    code = action_code(actions, cfg.action_encoding, cfg.n_actions, dtype)     # (B, K, A)
-    return code.transpose(2, 1, 0)
-
-
-def markov_inputs(obs, actions, cfg, dtype):
-    """Episode-major o_t (E, T, obs_dim) and joint a_t (E, T, K) ids -> the "markov" encoder input
-    x_t = [o_t, o_t - o_{t-1}, code(a_{t-1})] (E, T, 2 obs_dim + K A); the first step has o_{-1} = o_0
-    (difference 0) and a_{-1} = 0 ("none") for every agent."""
-    obs = np.asarray(obs, dtype=dtype)
-    E, T, K = actions.shape
-    prev_obs = np.concatenate([obs[:, :1], obs[:, :-1]], axis=1)                     # o_{t-1} (E, T, d)
-    prev_actions = np.concatenate([np.zeros((E, 1, K), np.int64), actions[:, :-1]], axis=1)   # a_{t-1}
-    code = action_code(prev_actions, cfg.action_encoding, cfg.n_actions, dtype)      # (E, T, K, A)
-    return np.concatenate([obs, obs - prev_obs, code.reshape(E, T, -1)], axis=-1)   # (E, T, 2d + K A)
-
-
-def window_columns(obs, actions, next_obs, cfg, dtype):
-    """Windows of k steps, batch-first -> the columns of the k-step loss. obs: the encoder's input at
-    the window's start, (B, cfg.input_dim); actions (B, k, K) ints, next_obs (B, k, obs_dim)
-    -> obs (input_dim, B), actions encoded (k, A, K, B), next_obs (k, obs_dim, B)"""
-    code = action_code(actions, cfg.action_encoding, cfg.n_actions, dtype)     # (B, k, K, A)
-    return (np.ascontiguousarray(obs.T, dtype=dtype), np.ascontiguousarray(code.transpose(1, 3, 2, 0)),
-            np.ascontiguousarray(next_obs.transpose(1, 2, 0), dtype=dtype))
-
-
-def _input_note(cfg):
-    """What describe() adds for a model whose encoder reads more than o_t."""
-    return "" if cfg.state_input == "frame" else f", input {cfg.state_input} ({cfg.input_dim})"
+def action_code(a, n_actions=N_ACTIONS, dtype=np.float32):
+    """Action ids (...) -> (..., 1): the id scaled from 0..n_actions-1 to -1..1. The WM's too."""
+    centre = (n_actions - 1) / 2
+    return ((a.astype(dtype) - centre) / centre)[..., None]
 
 
 def _check_obs(x, name, obs_dim, dtype, batch=None):
@@ -614,11 +555,13 @@ class Autoencoder:
     s_t = enc(o_t) (K*D, B), loss = MSE(o_t, dec(s_t)): the control that shows what the transition and the
     prediction term add. SMAWM is this class plus the transition; the same seed gives the same encoder."""
     KIND = "smawm_ae"             # written into saved parameter files
-    OBJECTIVE = "recon"           # recorded as history["objective"] by fit()
-    MULTI_STEP = False            # no transition: fit() refuses TrainConfig.rollout_steps > 1
+    CONFIG = SMAWMConfig
+    reads_history = False         # the encoder reads o_t alone (an extension's model may read o_{t-1}, a_{t-1})
 
-    def __init__(self, cfg=SMAWMConfig(), seed=0, dtype=np.float32):
-        _check(isinstance(cfg, SMAWMConfig), "cfg", f"expected an SMAWMConfig, got {type(cfg).__name__}")
+    def __init__(self, cfg=None, seed=0, dtype=np.float32):
+        cfg = self.CONFIG() if cfg is None else cfg
+        _check(isinstance(cfg, self.CONFIG), "cfg",
+               f"expected an instance of {self.CONFIG.__name__}, got {type(cfg).__name__}")
         self.cfg = cfg
         self.nets = self._networks(cfg)
         self.enc, self.dec = self.nets["encoder"], self.nets["decoder"]
@@ -630,74 +573,33 @@ class Autoencoder:
     @staticmethod
     def _networks(cfg):
         KD = cfg.n_agents * cfg.latent_dim
-        return {"encoder": MLP("enc", (cfg.input_dim, *cfg.hidden, KD)),     # o_t (or x_t) -> s_t
+        return {"encoder": MLP("enc", (cfg.input_dim, *cfg.hidden, KD)),     # o_t -> s_t
                 "decoder": MLP("dec", (KD, *cfg.hidden, cfg.obs_dim))}       # s -> o_hat
 
     def param_breakdown(self):
         """{network: parameters, ..., "total": their sum}; default encoder 425 + decoder 420 = 845"""
         counts = {name: net.n_params() for name, net in self.nets.items()}
         counts["total"] = sum(counts.values())
-        assert counts["total"] == self.P.flat.size
         return counts
 
     def describe(self):
-        return f"{self._describe_parts()} = {self.param_breakdown()['total']} parameters"
-
-    def _describe_parts(self):
         c, cfg = self.param_breakdown(), self.cfg
-        return (f"Autoencoder (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}"
-                f"{_input_note(cfg)}; no transition): encoder {c['encoder']} + decoder {c['decoder']}")
+        parts = " + ".join(f"{name} {n}" for name, n in c.items() if name != "total")
+        return f"{type(self).__name__} ({self._summary()}): {parts} = {c['total']} parameters"
 
-    def _forward(self, obs, a=None, next_obs=None):
-        """MSE(o_t, dec(enc(x_t))) on checked columns obs = x_t (input_dim, B), whose first obs_dim rows
-        are o_t; a and next_obs are not used. -> (reconstruction term, prediction term = 0.0, cache)"""
-        s, c_enc = self.enc.forward(self.P, obs)                     # (K*D, B)
-        o_hat, c_dec = self.dec.forward(self.P, s)                   # (obs_dim, B)
-        recon, d_o_hat = mse_loss(o_hat, obs[:self.cfg.obs_dim])
-        return recon, 0.0, {"enc": c_enc, "dec": c_dec, "d_o_hat": d_o_hat}
+    def _summary(self):
+        cfg = self.cfg
+        return f"K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}; no transition"
 
-    def _backward(self, cache):
-        ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])   # (K*D, B)
-        self.enc.backward(self.P, ds, cache["enc"])
+    # --- the public door: batch-first arrays, checked, transposed to columns ---
 
-    def _loss(self, obs, a=None, next_obs=None):
-        """Forward and backward on checked columns; P.grad is overwritten. -> (loss, recon, pred)"""
-        self.P.zero_grad()
-        recon, pred, cache = self._forward(obs, a, next_obs)
-        self._backward(cache)
-        return recon + pred, recon, pred
+    def _encoder_input(self, obs, name="obs"):
+        """The checked encoder input (B, input_dim): o_t."""
+        return _check_obs(obs, name, self.cfg.obs_dim, self.P.dtype)
 
-    def loss(self, obs, prev_obs=None, prev_actions=None):
-        """obs (B, obs_dim) -> (MSE(o_t, dec(enc(o_t))), P.grad). Forward AND backward."""
-        total, recon, _ = self._loss(self._encoder_input(obs, prev_obs, prev_actions).T)
-        self.terms = {"recon": recon}
-        return total, self.P.grad
-
-    def _encoder_input(self, obs, prev_obs=None, prev_actions=None, name="obs"):
-        """The checked encoder input (B, input_dim): o_t itself ("frame"), or x_t of markov_inputs from
-        o_t, o_{t-1} (B, obs_dim) and a_{t-1} (B, K), None meaning the first step of an episode."""
-        cfg, dtype = self.cfg, self.P.dtype
-        obs = _check_obs(obs, name, cfg.obs_dim, dtype)
-        if cfg.state_input == "frame":
-            _check(prev_obs is None and prev_actions is None, "prev_obs, prev_actions",
-                   "a 'frame' model reads o_t alone (SMAWMConfig.state_input='markov' reads the history)")
-            return obs
-        _check((prev_obs is None) == (prev_actions is None), "prev_obs, prev_actions",
-               "give both, or neither for the first step of an episode")
-        if prev_obs is None:         # a one-step episode: o_{-1} = o_0, a_{-1} = "none"
-            none = np.zeros((len(obs), 1, cfg.n_agents), np.int64)             # (B, 1, K)
-            return markov_inputs(obs[:, None], none, cfg, dtype)[:, 0]
-        prev_obs = _check_obs(prev_obs, "prev_obs", cfg.obs_dim, dtype, batch=len(obs))
-        prev_actions = _check_actions(prev_actions, "prev_actions", (len(obs), cfg.n_agents), cfg.n_actions)
-        pair = np.stack([prev_obs, obs], axis=1)                     # a two-step episode (B, 2, obs_dim)
-        acts = np.stack([prev_actions, prev_actions], axis=1)        # (B, 2, K): its step 1 reads a_{t-1}
-        return markov_inputs(pair, acts, cfg, dtype)[:, 1]
-
-    def encode(self, obs, prev_obs=None, prev_actions=None):
-        """obs (B, obs_dim) -> s (B, K*D): the agent-factored state, the agent's features. A "markov"
-        model also reads prev_obs o_{t-1} (B, obs_dim) and prev_actions a_{t-1} (B, K); None: a first step."""
-        obs = self._encoder_input(obs, prev_obs, prev_actions)
-        return self.enc.forward(self.P, obs.T)[0].T
+    def encode(self, obs):
+        """obs (B, obs_dim) -> s (B, K*D): the agent-factored state, the agent's features."""
+        return self.enc.forward(self.P, self._encoder_input(obs).T)[0].T
 
     def _check_state(self, s):
         s, KD = np.asarray(s), self.cfg.n_agents * self.cfg.latent_dim
@@ -708,31 +610,32 @@ class Autoencoder:
         """s (B, K*D) -> predicted observation (B, obs_dim)"""
         return self.dec.forward(self.P, self._check_state(s).T)[0].T
 
-    def _check_predict(self, obs0, actions):
-        """obs0 (B, obs_dim), joint actions (B, k, K) ids."""
-        obs0, K = _check_obs(obs0, "obs0", self.cfg.obs_dim, self.P.dtype), self.cfg.n_agents
-        actions = np.asarray(actions)
-        _check(actions.ndim == 3, "actions", f"expected shape (B, k, {K}), got {actions.shape}")
-        return obs0, _check_actions(actions, "actions", (len(obs0), actions.shape[1], K), self.cfg.n_actions)
+    def _check_actions(self, actions, batch, rollout=False):
+        """Joint actions (B, K), or with rollout a sequence of them (B, k, K), as integer ids."""
+        K, actions = self.cfg.n_agents, np.asarray(actions)
+        if rollout:
+            _check(actions.ndim == 3, "actions", f"expected shape (B, k, {K}), got {actions.shape}")
+        shape = (batch, actions.shape[1], K) if rollout else (batch, K)
+        return _check_actions(actions, "actions", shape, self.cfg.n_actions)
 
-    def predict(self, obs0, actions, prev_obs=None, prev_actions=None):
+    def predict(self, obs0, actions):
         """Without a transition, every later observation is predicted as dec(enc(o_0)) ("nothing moves");
         the actions are checked, then ignored. obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
-        obs0, actions = self._check_predict(obs0, actions)
-        o_hat = self.decode(self.encode(obs0, prev_obs, prev_actions))   # (B, obs_dim)
+        o_hat = self.decode(self.encode(obs0))                       # (B, obs_dim)
+        actions = self._check_actions(actions, len(o_hat), rollout=True)
         return np.repeat(o_hat[:, None], actions.shape[1], axis=1)   # (B, k, obs_dim)
 
     def feature_extractor(self):
         """The frozen encoder as PPO's feature extractor: f = s_t."""
-        _check(self.cfg.state_input == "frame", "state_input", "PPO's features read one frame (o_t alone)")
         return StatelessFeatures(self.encode, self.cfg.n_agents * self.cfg.latent_dim)
 
     def save(self, path):
         save_params(path, self.P, self.KIND, asdict(self.cfg))
 
     @classmethod
-    def load(cls, path, cfg=SMAWMConfig()):
+    def load(cls, path, cfg=None):
         """A model from a file written by save(); refuses another kind, config or shapes."""
+        cfg = cls.CONFIG() if cfg is None else cfg
         P = load_params(path, cls.KIND, asdict(cfg))
         model = cls(cfg, dtype=P.dtype)
         _check(list(P.shapes.items()) == list(model.P.shapes.items()), path,      # names, shapes AND order
@@ -740,21 +643,65 @@ class Autoencoder:
         model.P.flat[...] = P.flat
         return model
 
+    # --- the loss on columns, forward and backward ---
+
+    def _forward(self, obs, a=None, next_obs=None):
+        """MSE(o_t, dec(enc(o_t))) on columns obs (input_dim, B), whose first obs_dim rows are o_t; a and
+        next_obs are not used. -> (reconstruction term, prediction term = 0.0, cache)"""
+        s, c_enc = self.enc.forward(self.P, obs)                     # (K*D, B)
+        o_hat, c_dec = self.dec.forward(self.P, s)                   # (obs_dim, B)
+        recon, d_o_hat = mse_loss(o_hat, obs[:self.cfg.obs_dim])
+        return recon, 0.0, {"enc": c_enc, "dec": c_dec, "d_o_hat": d_o_hat}
+
+    def _backward(self, cache):
+        ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])   # (K*D, B)
+        self.enc.backward(self.P, ds, cache["enc"])
+
+    def _loss(self, obs, a=None, next_obs=None):
+        """Forward and backward on columns; P.grad is overwritten. -> (loss, recon, pred)"""
+        self.P.zero_grad()
+        recon, pred, cache = self._forward(obs, a, next_obs)
+        self._backward(cache)
+        return recon + pred, recon, pred
+
+    def loss(self, obs):
+        """obs (B, obs_dim) -> (MSE(o_t, dec(enc(o_t))), P.grad). Forward AND backward."""
+        total, recon, _ = self._loss(self._encoder_input(obs).T)
+        self.terms = {"recon": recon}
+        return total, self.P.grad
+
+    def batches(self, data, val_fraction, rng):
+        """A dataset split into training and validation EPISODES (see split_episodes), as Batches of
+        transitions: (train, val or None)."""
+        obs, actions, next_obs = dataset_arrays(data, self.cfg.obs_dim)
+        _check(obs.ndim == 3, "data", f"expected episode-major arrays (E, T, .) to split, got obs {obs.shape}")
+        E, T = obs.shape[:2]
+        _check_obs(obs.reshape(-1, self.cfg.obs_dim), "data obs", self.cfg.obs_dim, np.float32)
+        _check_obs(next_obs.reshape(-1, self.cfg.obs_dim), "data next_obs", self.cfg.obs_dim, np.float32)
+        _check_actions(actions, "data actions", (E, T, self.cfg.n_agents), self.cfg.n_actions)
+        train_ep, val_ep = split_episodes(E, val_fraction, rng)
+        flat = lambda x, ep: x[ep].reshape(len(ep) * T, -1)
+        make = lambda ep: Batches(flat(obs, ep).T, self._action_columns(flat(actions, ep)),
+                                  flat(next_obs, ep).T, self.P.dtype)
+        return make(train_ep), (make(val_ep) if len(val_ep) else None)
+
+    def _action_columns(self, actions):
+        """Joint actions (B, K) ints -> (A, K, B): the transition's action input a_j of each node."""
+        return action_code(actions, self.cfg.n_actions, self.P.dtype).transpose(2, 1, 0)
+
 
 class SMAWM(Autoencoder):
     """The world model: the autoencoder plus the GNN transition, trained on both terms. Default
     param_breakdown(): encoder 425, edge 370, node 375, decoder 420, total 1590. float64 for grad checks."""
     KIND = "smawm"
-    OBJECTIVE = "joint"
-    MULTI_STEP = True             # trains with the k-step loss of TrainConfig.rollout_steps
 
-    def __init__(self, cfg=SMAWMConfig(), seed=0, dtype=np.float32):
+    def __init__(self, cfg=None, seed=0, dtype=np.float32):
         super().__init__(cfg, seed, dtype)
         self.edge, self.node = self.nets["edge"], self.nets["node"]
-        # pair p is the edge sender[p] -> receiver[p]: every ordered pair i != j once, sorted by receiver
-        K = cfg.n_agents
-        self.receiver = np.repeat(np.arange(K), K - 1)                          # (P,)
-        self.sender = np.array([i for j in range(K) for i in range(K) if i != j])  # (P,)
+        K = self.cfg.n_agents           # pair p is the edge sender[p] -> receiver[p]: every i != j once
+        self.sender = np.array([i for j in range(K) for i in range(K) if i != j])     # (P,)
+        self.receiver = np.array([j for j in range(K) for i in range(K) if i != j])   # (P,)
+        self.into = [np.flatnonzero(self.receiver == j) for j in range(K)]          # the edges into node j
 
     @staticmethod
     def _networks(cfg):
@@ -762,11 +709,9 @@ class SMAWM(Autoencoder):
         return {"encoder": ae["encoder"], "edge": MLP("edge", (2 * D, *cfg.gnn_hidden, M)),
                 "node": MLP("node", (D + cfg.action_dim + M, *cfg.gnn_hidden, D)), "decoder": ae["decoder"]}
 
-    def _describe_parts(self):
-        c, cfg = self.param_breakdown(), self.cfg
-        return (f"SMAWM (K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}, "
-                f"gnn {cfg.gnn_hidden}, actions {cfg.action_encoding}{_input_note(cfg)}): "
-                f"encoder {c['encoder']} + edge {c['edge']} + node {c['node']} + decoder {c['decoder']}")
+    def _summary(self):
+        cfg = self.cfg
+        return f"K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}, gnn {cfg.gnn_hidden}"
 
     def _nodes(self, s):
         """(K*D, B) -> nodes (D, K, B), a view (when s is contiguous): nodes[:, k] is agent k's s_k."""
@@ -783,7 +728,8 @@ class SMAWM(Autoencoder):
         D, K, B = s.shape
         x_edge = np.concatenate([s[:, self.sender], s[:, self.receiver]])    # (2D, P, B) [s_i; s_j]
         e, c_edge = self.edge.forward(self.P, x_edge.reshape(2 * D, -1))     # (M, P*B) e_ij
-        messages = e.reshape(len(e), K, K - 1, B).sum(axis=2)                 # (M, K, B) sum_{i != j} e_ij
+        e = e.reshape(len(e), -1, B)                                         # (M, P, B)
+        messages = np.stack([e[:, p].sum(axis=1) for p in self.into], axis=1)   # (M, K, B) sum_{i != j} e_ij
         x_node = np.concatenate([s, a, messages])                            # (D + A + M, K, B)
         delta_s, c_node = self.node.forward(self.P, x_node.reshape(len(x_node), -1))   # (D, K*B)
         return delta_s.reshape(D, K, B), {"edge": c_edge, "node": c_node}
@@ -792,11 +738,11 @@ class SMAWM(Autoencoder):
         """d_delta_s (D, K, B) -> ds (D, K, B); parameter gradients added into P.grad."""
         D, K, B = d_delta_s.shape
         dx_node = self.node.backward(self.P, d_delta_s.reshape(D, -1), cache["node"]).reshape(-1, K, B)
-        d_messages = dx_node[D + self.cfg.action_dim:]                       # (M, K, B)
-        d_e = np.repeat(d_messages, K - 1, axis=1)                           # (M, P, B): every edge into j
+        d_e = dx_node[D + self.cfg.action_dim:][:, self.receiver]           # (M, P, B): each edge's receiver's
         dx_edge = self.edge.backward(self.P, d_e.reshape(len(d_e), -1), cache["edge"]).reshape(2 * D, -1, B)
-        ds = dx_node[:D] + dx_edge[D:].reshape(D, K, K - 1, B).sum(axis=2)    # as s_j, the receiver
-        for p, i in enumerate(self.sender):                                  # as s_i, the sender
+        as_receiver = np.stack([dx_edge[D:, p].sum(axis=1) for p in self.into], axis=1)   # (D, K, B)
+        ds = dx_node[:D] + as_receiver                                       # s_j in f_node and in e_ij
+        for p, i in enumerate(self.sender):                                  # s_i in e_ij
             ds[:, i] += dx_edge[:D, p]
         return ds
 
@@ -806,91 +752,53 @@ class SMAWM(Autoencoder):
         return s + self._flat(delta_s), cache
 
     def _forward(self, obs, a, next_obs):
-        """The joint loss on checked columns obs = x_t (input_dim, B), o_t its first obs_dim rows, and
-        one step, a (A, K, B) and next_obs (obs_dim, B), or a window of k steps, a (k, A, K, B) and
-        next_obs (k, obs_dim, B): encode once, s_{t+j} = s_{t+j-1} + T(s_{t+j-1}, a_{t+j-1}) open loop,
-        loss = MSE(o_t, dec(s_t)) + (1/k) sum_j MSE(o_{t+j}, dec(s_{t+j})); one step is the window k = 1.
-        -> recon, pred, cache"""
-        if a.ndim == 3:
-            a, next_obs = a[None], next_obs[None]                    # (1, A, K, B), (1, obs_dim, B)
-        k = len(a)
-        s, c_enc = self.enc.forward(self.P, obs)                     # s_t (K*D, B)
-        o_hat, c_dec = self.dec.forward(self.P, s)                   # (obs_dim, B)
+        """The paper's loss on columns obs (input_dim, B) (o_t its first obs_dim rows), a (A, K, B) and
+        next_obs (obs_dim, B). -> (recon, pred, cache)"""
+        s, c_enc = self.enc.forward(self.P, obs)                     # s_t = enc(o_t)            (K*D, B)
+        o_hat, c_dec = self.dec.forward(self.P, s)                   # dec(s_t)                  (obs_dim, B)
+        s_next, c_tr = self._step(s, a)                              # s_{t+1} = s_t + delta_s_t
+        o_next_hat, c_dec_next = self.dec.forward(self.P, s_next)    # dec(s_{t+1})
         recon, d_o_hat = mse_loss(o_hat, obs[:self.cfg.obs_dim])     # MSE(o_t, dec(s_t))
-        cache = {"s": s, "enc": c_enc, "dec": c_dec, "d_o_hat": d_o_hat, "steps": []}
-        pred, s_next = 0.0, s
-        for j in range(k):                                           # open loop: the recorded a_{t+j}
-            s_next, c_tr = self._step(s_next, a[j])                  # s_{t+j+1} (K*D, B)
-            o_next_hat, c_dec_next = self.dec.forward(self.P, s_next)            # (obs_dim, B)
-            mse, d_o_next_hat = mse_loss(o_next_hat, next_obs[j])    # MSE(o_{t+j+1}, dec(s_{t+j+1}))
-            pred += mse / k
-            cache["steps"].append(StepCache(c_tr, c_dec_next, d_o_next_hat / k))
-        return recon, pred, cache
+        pred, d_o_next_hat = mse_loss(o_next_hat, next_obs)          # MSE(o_{t+1}, dec(s_{t+1}))
+        return recon, pred, {"enc": c_enc, "dec": c_dec, "d_o_hat": d_o_hat, "tr": c_tr,
+                             "dec_next": c_dec_next, "d_o_next_hat": d_o_next_hat}
 
-    def _backward(self, cache, extra_ds=None):
-        """Back through time: add the loss's gradient into P.grad; extra_ds (K*D, B): one on s_t from a
-        further head."""
-        ds_later = None                  # d loss / d s_{t+j} through the later states (K*D, B)
-        for c in reversed(cache["steps"]):                           # j = k, .., 1
-            ds_next = self.dec.backward(self.P, c.d_o_next_hat, c.dec_next)      # via dec(s_{t+j})
-            if ds_later is not None:
-                ds_next += ds_later                                  # the whole d loss / d s_{t+j}
-            # s_{t+j} = s_{t+j-1} + T(s_{t+j-1}, a_{t+j-1}): to s_{t+j-1} directly and through T
-            ds_later = ds_next + self._flat(self._transition_backward(self._nodes(ds_next), c.tr))
-        ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])           # (K*D, B)
-        ds += ds_later                   # s_t reaches the loss decoded and through s_{t+1}
-        if extra_ds is not None:
-            ds += extra_ds
+    def _backward(self, cache):
+        """Add the loss's gradient into P.grad: s_{t+1} reaches it decoded; s_t decoded, directly through
+        s_{t+1} = s_t + delta_s_t, and through delta_s_t = T(s_t, a_t)."""
+        ds_next = self.dec.backward(self.P, cache["d_o_next_hat"], cache["dec_next"])          # (K*D, B)
+        ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])
+        ds += ds_next + self._flat(self._transition_backward(self._nodes(ds_next), cache["tr"]))
         self.enc.backward(self.P, ds, cache["enc"])
 
-    def _check_batch(self, obs, actions, next_obs=None, prev_obs=None, prev_actions=None):
-        cfg = self.cfg
-        obs = self._encoder_input(obs, prev_obs, prev_actions)
-        actions = _check_actions(actions, "actions", (len(obs), cfg.n_agents), cfg.n_actions)
-        if next_obs is not None:
-            next_obs = _check_obs(next_obs, "next_obs", cfg.obs_dim, self.P.dtype, batch=len(obs)).T
-        return obs.T, encode_actions(actions, cfg, self.P.dtype), next_obs      # columns
-
-    def loss(self, obs, actions, next_obs, prev_obs=None, prev_actions=None):
-        """obs (B, obs_dim), actions (B, K) ints, next_obs (B, obs_dim) -> (loss, P.grad); prev_*: as encode.
-        Forward AND backward: P.grad holds the gradient afterwards; `self.terms` the two parts."""
-        total, recon, pred = self._loss(*self._check_batch(obs, actions, next_obs, prev_obs, prev_actions))
-        self.terms = {"recon": recon, "pred": pred}
-        return total, self.P.grad
-
-    def rollout_loss(self, obs, actions, next_obs, prev_obs=None, prev_actions=None):
-        """The k-step open-loop loss (see _forward): obs (B, obs_dim) o_t, actions (B, k, K) ints a_t ..
-        a_{t+k-1}, next_obs (B, k, obs_dim) o_{t+1} .. o_{t+k} -> (loss, P.grad); `self.terms` the parts.
-        prev_obs, prev_actions: o_{t-1}, a_{t-1} as in encode."""
-        obs, actions = self._check_predict(obs, actions)
-        obs = self._encoder_input(obs, prev_obs, prev_actions)      # x_t (B, input_dim)
-        B, k, _ = actions.shape
-        _check(k >= 1, "actions", f"expected at least one step, got shape {actions.shape}")
-        next_obs = np.asarray(next_obs)
-        _check(next_obs.shape == (B, k, self.cfg.obs_dim), "next_obs",
-               f"expected shape ({B}, {k}, {self.cfg.obs_dim}), got {next_obs.shape}")
-        next_obs = _check_obs(next_obs.reshape(B * k, -1), "next_obs", self.cfg.obs_dim, self.P.dtype)
-        total, recon, pred = self._loss(*window_columns(obs, actions, next_obs.reshape(B, k, -1), self.cfg,
-                                                        self.P.dtype))
+    def loss(self, obs, actions, next_obs):
+        """obs (B, obs_dim), actions (B, K) ints, next_obs (B, obs_dim) -> (loss, P.grad). Forward AND
+        backward: P.grad holds the gradient afterwards; `self.terms` the two parts."""
+        x = self._encoder_input(obs)
+        a = self._action_columns(self._check_actions(actions, len(x)))
+        next_obs = _check_obs(next_obs, "next_obs", self.cfg.obs_dim, self.P.dtype, batch=len(x)).T
+        total, recon, pred = self._loss(x.T, a, next_obs)
         self.terms = {"recon": recon, "pred": pred}
         return total, self.P.grad
 
     def transition(self, s, actions):
         """s (B, K*D), actions (B, K) ints -> s_{t+1} = s + delta_s, (B, K*D)"""
         s = self._check_state(s)
-        actions = _check_actions(actions, "actions", (len(s), self.cfg.n_agents), self.cfg.n_actions)
-        return self._step(s.T, encode_actions(actions, self.cfg, self.P.dtype))[0].T
+        return self._step(s.T, self._action_columns(self._check_actions(actions, len(s))))[0].T
 
-    def predict(self, obs0, actions, prev_obs=None, prev_actions=None):
+    def predict(self, obs0, actions):
         """Open-loop rollout: encode o_0 once, step with each joint action, decode every step.
-        obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim); prev_obs, prev_actions: as in encode."""
-        obs0, actions = self._check_predict(obs0, actions)
+        obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
+        return self._rollout(self._encoder_input(obs0, "obs0"), actions)
+
+    def _rollout(self, x0, actions):
+        """From the checked encoder inputs x0 (B, input_dim): (B, k, obs_dim)."""
+        actions = self._check_actions(actions, len(x0), rollout=True)
         B, k = actions.shape[:2]
-        x = self._encoder_input(obs0, prev_obs, prev_actions, "obs0")    # (B, input_dim)
-        s = self.enc.forward(self.P, x.T)[0]                         # (K*D, B)
+        s = self.enc.forward(self.P, x0.T)[0]                        # (K*D, B)
         o_hat = np.empty((B, k, self.cfg.obs_dim), self.P.dtype)
         for t in range(k):
-            s, _ = self._step(s, encode_actions(actions[:, t], self.cfg, self.P.dtype))
+            s, _ = self._step(s, self._action_columns(actions[:, t]))
             o_hat[:, t] = self.dec.forward(self.P, s)[0].T
         return o_hat
 
@@ -907,9 +815,8 @@ def log_softmax(logits):
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """How one SMAWM (or Autoencoder) is trained: minibatch Adam in float32 for a FIXED number of epochs,
-    keeping the epoch of lowest validation loss; the validation split is by episode. rollout_steps k > 1
-    trains SMAWM on windows of k transitions with the k-step open-loop loss (see SMAWM._forward)."""
+    """How a model is trained: minibatch Adam in float32 for a FIXED number of epochs, keeping the epoch
+    of lowest validation loss; the validation split is by episode."""
     epochs: int = 7
     batch_size: int = 256
     lr: float = 3e-3
@@ -918,10 +825,9 @@ class TrainConfig:
     seed: int = 0                  # the split, the batch order, the init (unless model_seed)
     max_grad_norm: float = 0.0     # global gradient-norm clipping; 0 = off
     keep_best: bool = True         # restore the best-validation epoch at the end
-    rollout_steps: int = 1         # k: train on k-step open-loop rollouts (SMAWM only); 1 = one step
 
     def __post_init__(self):
-        for name in ("epochs", "batch_size", "rollout_steps"):
+        for name in ("epochs", "batch_size"):
             v = getattr(self, name)
             _check(_ints([v]), f"TrainConfig.{name}", f"must be a positive int, got {v!r}")
         _check(self.lr > 0 and self.lr_final > 0, "TrainConfig.lr and lr_final",
@@ -936,8 +842,8 @@ class TrainConfig:
 
 
 def dataset_arrays(data, obs_dim=10):
-    """A dataset dict of envs.make_dataset, or a tuple (obs, actions, next_obs) -> the learner's obs (a
-    28-value joint observation cut to LEARNER_COLS), the joint actions and next obs, leading axes kept."""
+    """A dataset dict of envs.make_dataset, or a tuple (obs, actions, next_obs) -> the learner's obs (of a
+    dataset's every-agent observation, envs.learner_obs), the joint actions and next obs, leading axes kept."""
     if isinstance(data, dict):
         missing = [k for k in ("obs", "actions", "next_obs") if k not in data]
         _check(not missing, "data", f"the dataset dict lacks {missing}")
@@ -946,7 +852,7 @@ def dataset_arrays(data, obs_dim=10):
            f"actions, next_obs) or a tuple (obs, actions, next_obs), got {type(data).__name__}")
     obs, actions, next_obs = (np.asarray(x) for x in data)
     if obs.shape[-1] == 28 and obs_dim == 10:
-        obs, next_obs = obs[..., LEARNER_COLS], next_obs[..., LEARNER_COLS]
+        obs, next_obs = learner_obs(obs), learner_obs(next_obs)
     _check(obs.shape == next_obs.shape and obs.shape[-1] == obs_dim and obs.shape[:-1] == actions.shape[:-1],
            "data", f"expected obs and next_obs (..., {obs_dim}) (or the 28-value joint observation) and "
            f"actions (..., K) with the same leading axes; got obs {obs.shape}, actions {actions.shape}, "
@@ -973,36 +879,21 @@ def split_episodes(n_episodes, val_fraction, rng):
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
-class _Batches:
-    """Transitions as the models take them: obs (obs_dim, N), the actions encoded (A, K, N), next_obs."""
+class Batches:
+    """A training or validation set as the models take it, in columns: obs (input_dim, N), the actions
+    encoded (..., N), next_obs (..., N); get(idx) -> the minibatch of columns idx."""
 
-    def __init__(self, obs, actions, next_obs, cfg, dtype):
-        self.n = len(obs)
-        self.obs_cols = np.ascontiguousarray(obs.T, dtype=dtype)                      # (obs_dim, N)
-        self.next_cols = np.ascontiguousarray(next_obs.T, dtype=dtype)                # (obs_dim, N)
-        self.a_cols = np.ascontiguousarray(encode_actions(actions, cfg, dtype))      # (A, K, N)
-
-    def get(self, idx):
-        """-> obs (obs_dim, b), a (A, K, b), next_obs (obs_dim, b)"""
-        return self.obs_cols[:, idx], self.a_cols[:, :, idx], self.next_cols[:, idx]
-
-
-class _Windows(_Batches):
-    """Windows of k transitions of one episode, as the k-step loss takes them: obs o_t (obs_dim, N), the
-    joint actions a_t .. a_{t+k-1} encoded (k, A, K, N), next_obs o_{t+1} .. o_{t+k} (k, obs_dim, N)."""
-
-    def __init__(self, obs, actions, next_obs, cfg, dtype):
-        """obs (N, obs_dim), actions (N, k, K), next_obs (N, k, obs_dim)"""
-        self.n = len(obs)
-        self.obs_cols, self.a_cols, self.next_cols = window_columns(obs, actions, next_obs, cfg, dtype)
+    def __init__(self, obs, actions, next_obs, dtype):
+        self.n = obs.shape[-1]
+        self.obs, self.actions, self.next_obs = (np.ascontiguousarray(x, dtype=dtype)
+                                                 for x in (obs, actions, next_obs))
 
     def get(self, idx):
-        """-> obs (obs_dim, b), a (k, A, K, b), next_obs (k, obs_dim, b)"""
-        return self.obs_cols[:, idx], self.a_cols[..., idx], self.next_cols[..., idx]
+        return self.obs[..., idx], self.actions[..., idx], self.next_obs[..., idx]
 
 
 def evaluate(model, batches, chunk=8192):
-    """Mean loss terms over a _Batches set (forward only). -> (total, recon, pred)"""
+    """Mean loss terms over Batches (forward only). -> {"loss", "recon", "pred"}"""
     recon = pred = 0.0
     for start in range(0, batches.n, chunk):
         obs, a, next_obs = batches.get(slice(start, start + chunk))
@@ -1010,7 +901,7 @@ def evaluate(model, batches, chunk=8192):
         recon += r * obs.shape[1]
         pred += p * obs.shape[1]
     recon, pred = recon / batches.n, pred / batches.n
-    return recon + pred, recon, pred
+    return {"loss": recon + pred, "recon": recon, "pred": pred}
 
 
 def _model_seed(tcfg, model_seed):
@@ -1025,105 +916,33 @@ def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_n
 
 def train_autoencoder(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="ae",
                       model_seed=None):
-    """Train the Autoencoder control exactly as train_smawm trains SMAWM; its train_pred and val_pred are
-    0 and val_loss = val_recon. -> (model, history)"""
+    """Train the Autoencoder control exactly as train_smawm trains SMAWM; its val_pred is 0 and
+    val_loss = val_recon. -> (model, history)"""
     return fit(Autoencoder(cfg, seed=_model_seed(tcfg, model_seed)), data, tcfg, verbose, run_name)
 
 
-def episode_windows(obs, actions, next_obs, k):
-    """Episode-major (E, T, .) arrays -> the windows of k steps that start at t = 0, k, 2k, .. (n = T // k
-    per episode): obs o_t (E*n, d), actions (E*n, k, K), next_obs o_{t+1} .. o_{t+k} (E*n, k, d)"""
-    E, T = obs.shape[:2]
-    n = T // k
-    # the windows do not overlap: an epoch steps through each transition once, as with k = 1
-    return (obs[:, :n * k:k].reshape(E * n, -1), actions[:, :n * k].reshape(E * n, k, -1),
-            next_obs[:, :n * k].reshape(E * n, k, -1))
-
-
-def split_batches(cfg, data, val_fraction, rng, rollout_steps=1):
-    """A dataset of episode-major (E, T, .) arrays, checked and split into training and validation
-    EPISODES. -> (train, val or None): _Batches of transitions, or _Windows of rollout_steps > 1; their
-    obs are the encoder's input, o_t or ("markov") x_t of markov_inputs."""
-    obs, actions, next_obs = dataset_arrays(data, cfg.obs_dim)
-    _check(obs.ndim == 3, "data", f"expected episode-major arrays (E, T, .) to split, got obs {obs.shape}")
-    E, T = obs.shape[:2]
-    _check_obs(obs.reshape(-1, cfg.obs_dim), "data obs", cfg.obs_dim, np.float32)
-    _check_obs(next_obs.reshape(-1, cfg.obs_dim), "data next_obs", cfg.obs_dim, np.float32)
-    _check_actions(actions, "data actions", (E, T, cfg.n_agents), cfg.n_actions)
-    k = rollout_steps
-    _check(k <= T, "TrainConfig.rollout_steps", f"{k} steps are longer than an episode ({T} steps)")
-    train_ep, val_ep = split_episodes(E, val_fraction, rng)
-    if cfg.state_input == "markov":
-        obs = markov_inputs(obs, actions, cfg, np.float32)          # x_t (E, T, input_dim)
-    flat = lambda x, ep: x[ep].reshape(len(ep) * T, -1)
-    batches = lambda ep: _Batches(*(flat(x, ep) for x in (obs, actions, next_obs)), cfg, np.float32)
-    if k > 1:
-        windows = lambda ep: episode_windows(obs[ep], actions[ep], next_obs[ep], k)
-        batches = lambda ep: _Windows(*windows(ep), cfg, np.float32)
-    return batches(train_ep), (batches(val_ep) if len(val_ep) else None)
-
-
-def train_epoch(model, train, opt, n_steps, tcfg, rng, step, run_name):
-    """One pass over the shuffled training set, one Adam step per minibatch at the learning rate
-    tcfg.lr_at(step / n_steps). -> (mean (loss, recon, pred) over the epoch, step)"""
-    what = type(model).__name__
-    sums = np.zeros(3)
-    perm = rng.permutation(train.n)
-    for start in range(0, train.n, tcfg.batch_size):
-        o, a, o2 = train.get(perm[start:start + tcfg.batch_size])
-        opt.lr = tcfg.lr_at(step / n_steps)
-        total, recon, pred = model._loss(o, a, o2)
-        check_finite(total, f"{run_name}: {what} loss", step)
-        if tcfg.max_grad_norm > 0:
-            clip_grad_norm(model.P, tcfg.max_grad_norm)
-        opt.step()
-        b = o.shape[1]
-        sums += (b * total, b * recon, b * pred)
-        step += 1
-    check_finite(model.P.flat, f"{run_name}: {what} parameters", step)
-    return sums / train.n, step
-
-
 def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
-    """Train a fresh SMAWM or Autoencoder in place on a dataset (see split_batches),
-    keeping the best-validation epoch if tcfg.keep_best. -> (model, history): per epoch train_loss,
-    train_recon, train_pred (minibatch means), val_loss, val_recon, val_pred, lr, time (s); and best_epoch
-    (1-based), baselines (the no-learning predictors), n_train, n_val, param_breakdown, objective."""
+    """Train a fresh SMAWM or Autoencoder (or an extension's subclass) in place on a dataset (model.batches
+    splits it), through fit_loop, keeping the best-validation epoch if tcfg.keep_best. -> (model, history):
+    per epoch train_loss (minibatch means), val_loss, val_recon, val_pred, lr; best_epoch, n_train, n_val."""
     _check(isinstance(tcfg, TrainConfig), "tcfg", f"expected a TrainConfig, got {type(tcfg).__name__}")
-    _check(tcfg.rollout_steps == 1 or model.MULTI_STEP, "TrainConfig.rollout_steps",
-           f"{type(model).__name__} trains on one-step transitions only, got {tcfg.rollout_steps}")
     rng = np.random.default_rng(tcfg.seed)
-    train, val = split_batches(model.cfg, data, tcfg.val_fraction, rng, tcfg.rollout_steps)
+    train, val = model.batches(data, tcfg.val_fraction, rng)
     keep_freed_memory()
-    opt = Adam(model.P, lr=tcfg.lr)
     steps_per_epoch = -(-train.n // tcfg.batch_size)
-    n_steps = tcfg.epochs * steps_per_epoch
-    keys = ("train_loss", "train_recon", "train_pred", "val_loss", "val_recon", "val_pred", "lr", "time")
-    history = {k: [] for k in keys}
-    history.update(best_epoch=None, n_train=train.n, n_val=0 if val is None else val.n,
-                   param_breakdown=model.param_breakdown(), objective=model.OBJECTIVE)
+    n_steps, what = tcfg.epochs * steps_per_epoch, type(model).__name__
     if verbose:
-        print(f"{run_name}: {model.describe()}")
-        unit = "transitions" if tcfg.rollout_steps == 1 else f"windows of {tcfg.rollout_steps} steps"
-        print(f"{run_name}: {train.n} training / {history['n_val']} validation {unit}, "
-              f"{tcfg.epochs} epochs of {steps_per_epoch} steps (batch {tcfg.batch_size})")
-    best_val, best_flat = np.inf, None
-    t0, step = time.perf_counter(), 0
-    for epoch in range(tcfg.epochs):
-        tr, step = train_epoch(model, train, opt, n_steps, tcfg, rng, step, run_name)
-        va = evaluate(model, val) if val is not None else (np.nan,) * 3
-        elapsed = time.perf_counter() - t0
-        for k, v in zip(keys, (*tr, *va, opt.lr, elapsed)):
-            history[k].append(float(v))
-        if val is not None and va[0] < best_val:
-            best_val, best_flat, history["best_epoch"] = va[0], model.P.flat.copy(), epoch + 1
-        if verbose:
-            eta = elapsed / (epoch + 1) * (tcfg.epochs - epoch - 1)
-            print(f"{run_name}: epoch {epoch + 1}/{tcfg.epochs}  train {tr[0]:.5f} (rec {tr[1]:.5f} "
-                  f"pred {tr[2]:.5f})  val {va[0]:.5f} (rec {va[1]:.5f} pred {va[2]:.5f})  "
-                  f"{elapsed:.1f}s  ETA {eta:.1f}s", flush=True)
-    if tcfg.keep_best and best_flat is not None:
-        model.P.flat[...] = best_flat
+        print(f"{run_name}: {model.describe()}\n{run_name}: {train.n} training / {0 if val is None else val.n} "
+              f"validation samples, {tcfg.epochs} epochs of {steps_per_epoch} steps (batch {tcfg.batch_size})")
+
+    def steps(epoch):
+        perm = rng.permutation(train.n)
+        for i, start in enumerate(range(0, train.n, tcfg.batch_size)):
+            o, a, o2 = train.get(perm[start:start + tcfg.batch_size])
+            yield (epoch * steps_per_epoch + i) / n_steps, model._loss(o, a, o2)[0], o.shape[1]
+        check_finite(model.P.flat, f"{run_name}: {what} parameters", (epoch + 1) * steps_per_epoch)
+
+    history = {"train_loss": [], "val_loss": [], "val_recon": [], "val_pred": [], "lr": []}
+    fit_loop(model.P, tcfg, what, run_name, verbose, steps, lambda: evaluate(model, val or train), history)
+    history.update(n_train=train.n, n_val=0 if val is None else val.n)
     return model, history
-
-

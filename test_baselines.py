@@ -103,9 +103,8 @@ def test_mixture_head_gradients(residual):
     assert_grads(grad_check(f, P))
 
 
-@pytest.mark.parametrize("encoding", ["index", "onehot"])
-def test_whole_mdrnn_window_gradients(encoding):
-    cfg = bl.MDRNNConfig(action_encoding=encoding)
+def test_whole_mdrnn_window_gradients():
+    cfg = bl.MDRNNConfig()
     r = rng(5)
     B, T = 3, 6
     P = bl.init_mdrnn(cfg, r, np.float64)
@@ -223,9 +222,8 @@ def random_wm(seed=0, dtype=np.float32, **mdrnn_kw):
     return bl.WorldModel(bl.VAE(vcfg, bl.init_vae(vcfg, r, dtype)), bl.MDRNN(mcfg, bl.init_mdrnn(mcfg, r, dtype)))
 
 
-@pytest.mark.parametrize("encoding", ["index", "onehot"])
-def test_online_features_equal_the_sequence_forward(encoding):
-    wm = random_wm(7, action_encoding=encoding)
+def test_online_features_equal_the_sequence_forward():
+    wm = random_wm(7)
     r = rng(8)
     B, T1, T2 = 5, 9, 6
     obs = r.standard_normal((B, T1 + T2, bl.OBS_DIM)).astype(np.float32)
@@ -286,14 +284,13 @@ def test_parameter_breakdown():
     d = bl.param_breakdown()
     assert d == {"vae encoder": 370, "vae decoder": 320, "mdrnn lstm": 760, "mdrnn head": 363, "total": 1813}
     assert random_wm().n_params() == 1813
-    assert random_wm(action_encoding="onehot").n_params() == bl.param_breakdown(
-        mdrnn_cfg=bl.MDRNNConfig(action_encoding="onehot"))["total"] == 2293
     import importlib.util
     spec = importlib.util.spec_from_file_location("param_readings", "tools/param_readings.py")
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
     readings = dict(tool.readings())           # one-hot counted, not built: it must equal the built model
-    assert readings["onehot actions, 1 LSTM bias"] == random_wm(action_encoding="onehot").n_params()
+    assert readings["index actions, 1 LSTM bias"] == random_wm().n_params() == 1813
+    assert readings["onehot actions, 1 LSTM bias"] == 2293           # the LSTM reads 3 x 4 more inputs
     assert readings["onehot actions, 2 LSTM biases, head + reward & done"] == 2355
     table = bl.param_table()
     assert "1813" in table and "2434" in table and "1590" in table
@@ -361,8 +358,6 @@ def test_bad_inputs_raise_value_error():
     vae = random_wm().vae
     with pytest.raises(ValueError, match="actions"):
         bl.train_mdrnn(bad, vae, verbose=False)
-    with pytest.raises(ValueError, match="action_encoding"):
-        bl.MDRNNConfig(action_encoding="binary")
 
 
 # ----------------------------------------------------------------------------------

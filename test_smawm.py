@@ -327,7 +327,7 @@ def smawm_loss_check(cfg, seed, max_per_array=None):
     obs, act, nxt = random_batch(np.random.default_rng(seed), K=cfg.n_agents, obs_dim=cfg.obs_dim)
     model.loss(obs, act, nxt)
     grads = {k: v.copy() for k, v in model.P.grad.items()}
-    checked = model._check_batch(obs, act, nxt)
+    checked = (model._encoder_input(obs).T, model._action_columns(act), nxt.T)     # the loss's columns
 
     def f(P):      # P is model.P, perturbed in place by grad_check
         recon, pred, _ = model._forward(*checked)
@@ -335,10 +335,9 @@ def smawm_loss_check(cfg, seed, max_per_array=None):
     return grad_check(f, model.P, max_per_array=max_per_array)
 
 
-@pytest.mark.parametrize("encoding", ["index", "onehot"])
-def test_smawm_full_loss_grad_check(encoding):
-    errors = smawm_loss_check(SMAWMConfig(action_encoding=encoding), seed=11)
-    assert len(errors) == len(SMAWM(SMAWMConfig(action_encoding=encoding)).P.names())
+def test_smawm_full_loss_grad_check():
+    errors = smawm_loss_check(SMAWMConfig(), seed=11)
+    assert len(errors) == len(SMAWM(SMAWMConfig()).P.names())
     assert max(errors.values()) < GRAD_TOL, sorted(errors.items(), key=lambda kv: -kv[1])[:3]
 
 
@@ -363,8 +362,6 @@ def test_smawm_loss_value_is_the_sum_of_the_two_mses():
     (1590, (425, 370, 375, 420), smawm.PAPER_CONFIGS[1590]),
     (1850, (555, 370, 375, 550), SMAWMConfig(hidden=(10, 10, 10))),
     (2110, (590, 470, 480, 570), SMAWMConfig(latent_dim=10)),
-    (1630, (425, 370, 415, 420), SMAWMConfig(action_encoding="onehot")),
-    (1720, (555, 370, 375, 420), SMAWMConfig(state_input="markov")),       # encoder input 10 + 10 + 3
 ])
 def test_parameter_counts(total, breakdown, cfg):
     model = SMAWM(cfg)
@@ -373,17 +370,6 @@ def test_parameter_counts(total, breakdown, cfg):
     assert model.P.flat.size == total
     assert f"encoder {breakdown[0]} + edge {breakdown[1]} + node {breakdown[2]} + decoder {breakdown[3]} " \
            f"= {total} parameters" in model.describe()
-
-
-def test_action_encodings():
-    actions = np.array([[0, 2, 4], [1, 3, 0]])                      # (B=2, K=3)
-    index = smawm.encode_actions(actions, SMAWMConfig(), np.float32)
-    assert index.shape == (1, 3, 2) and index.dtype == np.float32     # (A, K, B)
-    np.testing.assert_array_equal(index[0], [[-1, -0.5], [0, 0.5], [1, -1]])
-    onehot = smawm.encode_actions(actions, SMAWMConfig(action_encoding="onehot"), np.float64)
-    assert onehot.shape == (5, 3, 2)
-    np.testing.assert_array_equal(onehot.argmax(0), actions.T)
-    np.testing.assert_array_equal(onehot.sum(0), 1)
 
 
 def test_transition_is_equivariant_to_relabelling_the_agents():
@@ -457,24 +443,10 @@ def test_training_on_the_random_dataset_beats_the_mean_observation():
     assert ((model.decode(model.transition(s, act)) - nxt) ** 2).mean() < ((model.decode(s) - nxt) ** 2).mean()
 
 
-def test_one_step_prediction_beats_nothing_moves_when_actions_move_things():
-    data = action_driven_dataset(200, 50, seed=0)
-    tcfg = TrainConfig(epochs=6, batch_size=128, seed=0)
-    model, h = smawm.train_smawm(data, SMAWMConfig(action_encoding="onehot"), tcfg, verbose=False)
-    obs, act, nxt = validation_transitions(data, tcfg)
-    s = model.encode(obs)
-    o_t, o_next = model.decode(s), model.decode(model.transition(s, act))
-    true_change = nxt - obs
-    nothing_moves = (true_change ** 2).mean()                       # = MSE(o_{t+1}, o_t)
-    # the predicted change (which cancels the autoencoder's own reconstruction error)
-    assert (((o_next - o_t) - true_change) ** 2).mean() < 0.75 * nothing_moves   # measured 0.50x
-    assert ((o_next - nxt) ** 2).mean() < ((o_t - nxt) ** 2).mean()
-
-
 def validation_loss(model, data, tcfg):
     """The model's validation loss recomputed from scratch on train_smawm's own split."""
     obs, act, nxt = validation_transitions(data, tcfg)
-    return smawm.evaluate(model, smawm._Batches(obs, act, nxt, model.cfg, np.float32))[0]
+    return smawm.evaluate(model, smawm.Batches(obs.T, model._action_columns(act), nxt.T, np.float32))["loss"]
 
 
 @pytest.mark.parametrize("train", [smawm.train_smawm, smawm.train_autoencoder])
@@ -507,7 +479,7 @@ def test_training_prints_progress(capsys):
     smawm.train_smawm(action_driven_dataset(10, 10, seed=0), tcfg=TrainConfig(epochs=2, batch_size=32),
                       verbose=True, run_name="runX")
     out = capsys.readouterr().out
-    assert "runX: epoch 2/2" in out and "ETA" in out and "= 1590 parameters" in out
+    assert "[runX] SMAWM epoch 2/2" in out and "ETA" in out and "= 1590 parameters" in out
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered")
@@ -522,165 +494,6 @@ def test_validation_split_is_by_episode():
     train, val = smawm.split_episodes(50, 0.1, np.random.default_rng(0))
     assert len(val) == 5 and len(train) == 45 and not set(train) & set(val)
     assert sorted(np.concatenate([train, val]).tolist()) == list(range(50))
-
-
-# ----------------------------------------------------------------------------------
-# SMAWM: the k-step open-loop loss (TrainConfig.rollout_steps)
-# ----------------------------------------------------------------------------------
-
-def random_windows(rng, B=5, k=3, K=3, obs_dim=10):
-    """o_t (B, obs_dim), a_t .. a_{t+k-1} (B, k, K), o_{t+1} .. o_{t+k} (B, k, obs_dim)"""
-    return (rng.uniform(-2, 2, (B, obs_dim)), rng.integers(0, 5, (B, k, K)),
-            rng.uniform(-2, 2, (B, k, obs_dim)))
-
-
-def assert_window_gradients(model, columns, grads):
-    """The k-step loss on window columns against central finite differences (float64)."""
-    def f(P):
-        recon, pred, _ = model._forward(*columns)
-        return recon + pred, grads
-    errors = grad_check(f, model.P)
-    assert len(errors) == len(model.P.names())
-    assert max(errors.values()) < GRAD_TOL, sorted(errors.items(), key=lambda kv: -kv[1])[:3]
-
-
-@pytest.mark.parametrize("k,encoding", [(3, "index"), (3, "onehot"), (5, "index")])
-def test_kstep_loss_grad_check(k, encoding):
-    """Every parameter's gradient of the k-step loss, back through the k transitions."""
-    model = SMAWM(SMAWMConfig(action_encoding=encoding), seed=13, dtype=np.float64)
-    obs, act, nxt = random_windows(np.random.default_rng(k), k=k)
-    model.rollout_loss(obs, act, nxt)
-    grads = {name: g.copy() for name, g in model.P.grad.items()}
-    columns = smawm.window_columns(obs, act, nxt, model.cfg, np.float64)
-    assert columns[1].shape == (k, model.cfg.action_dim, 3, 5) and columns[2].shape == (k, 10, 5)
-    assert_window_gradients(model, columns, grads)
-
-
-def test_kstep_loss_value_is_recon_plus_the_mean_open_loop_mse():
-    """loss = MSE(o_t, dec(s_t)) + (1/k) sum_j MSE(o_{t+j}, dec(s_{t+j})), s_{t+j} the open-loop
-    rollout of predict() with the recorded actions."""
-    model = SMAWM(SMAWMConfig(), seed=3, dtype=np.float64)
-    obs, act, nxt = random_windows(np.random.default_rng(4), B=9, k=4)
-    total, _ = model.rollout_loss(obs, act, nxt)
-    recon = ((model.decode(model.encode(obs)) - obs) ** 2).mean()
-    per_step = ((model.predict(obs, act) - nxt) ** 2).mean(axis=(0, 2))            # (k,)
-    assert model.terms["recon"] == pytest.approx(recon, rel=1e-12)
-    assert model.terms["pred"] == pytest.approx(per_step.mean(), rel=1e-12)
-    assert total == pytest.approx(recon + per_step.mean(), rel=1e-12)
-
-
-def one_step_loss_as_before(model, obs, a, next_obs):
-    """The one-step joint loss and its backward as SMAWM computed them before the k-step loss."""
-    P = model.P
-    P.zero_grad()
-    s, c_enc = model.enc.forward(P, obs)
-    s_next, c_tr = model._step(s, a)
-    o_hat, c_dec = model.dec.forward(P, s)
-    o_next_hat, c_dec_next = model.dec.forward(P, s_next)
-    recon, d_o_hat = mse_loss(o_hat, obs)
-    pred, d_o_next_hat = mse_loss(o_next_hat, next_obs)
-    ds_next = model.dec.backward(P, d_o_next_hat, c_dec_next)
-    ds = model.dec.backward(P, d_o_hat, c_dec)
-    ds += ds_next + model._flat(model._transition_backward(model._nodes(ds_next), c_tr))
-    model.enc.backward(P, ds, c_enc)
-    return recon + pred, P.grad_flat.copy()
-
-
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_one_step_loss_is_bit_for_bit_the_loss_of_before(dtype):
-    """k = 1 is the window of one step: the same loss and gradient to the last bit, by loss()
-    (one transition) and by rollout_loss() (a window of k = 1; its columns are contiguous, and
-    a matrix product's last bits may depend on the memory layout, so the reference gets them too)."""
-    model = SMAWM(SMAWMConfig(), seed=6, dtype=dtype)
-    obs, act, nxt = random_batch(np.random.default_rng(6), B=33)
-    want_loss, want_grad = one_step_loss_as_before(model, *model._check_batch(obs, act, nxt))
-    total, _ = model.loss(obs, act, nxt)
-    assert total == want_loss and np.array_equal(model.P.grad_flat, want_grad)
-    o, a, o2 = smawm.window_columns(obs, act[:, None], nxt[:, None], model.cfg, model.P.dtype)
-    want_loss, want_grad = one_step_loss_as_before(model, o, a[0], o2[0])
-    total, _ = model.rollout_loss(obs, act[:, None], nxt[:, None])
-    assert total == want_loss and np.array_equal(model.P.grad_flat, want_grad)
-    tcfg = TrainConfig(epochs=2, batch_size=64)
-    data = action_driven_dataset(20, 20, seed=3)
-    default, explicit = (smawm.train_smawm(data, tcfg=t, verbose=False)[0]
-                         for t in (tcfg, TrainConfig(**dict(asdict(tcfg), rollout_steps=1))))
-    np.testing.assert_array_equal(default.P.flat, explicit.P.flat)
-
-
-def test_windows_are_non_overlapping_runs_of_k_steps_of_one_episode():
-    E, T, k = 3, 10, 4                                              # 2 windows per episode, t = 0 and 4
-    code = np.arange(E * T, dtype=np.float32).reshape(E, T, 1)      # 10 * episode + step
-    obs, nxt, act = code + 0.0, code + 1.0, code.astype(np.int64) % 5
-    w_obs, w_act, w_nxt = smawm.episode_windows(obs, act, nxt, k)
-    assert w_obs.shape == (E * 2, 1) and w_act.shape == (E * 2, k, 1) and w_nxt.shape == (E * 2, k, 1)
-    np.testing.assert_array_equal(w_obs[:, 0], [0, 4, 10, 14, 20, 24])
-    np.testing.assert_array_equal(w_nxt[:, :, 0], w_obs + 1 + np.arange(k))        # o_{t+1} .. o_{t+k}
-    np.testing.assert_array_equal(w_act[:, :, 0], (w_obs + np.arange(k)) % 5)      # a_t .. a_{t+k-1}
-
-
-def test_kstep_training_keeps_the_best_epoch_by_the_kstep_validation_loss():
-    data = action_driven_dataset(20, 12, seed=3)
-    tcfg = TrainConfig(epochs=4, batch_size=8, lr=3e-3, lr_final=100.0, seed=0, rollout_steps=3)
-    model, h = smawm.train_smawm(data, tcfg=tcfg, verbose=False)
-    assert h["n_train"] == 18 * 4 and h["n_val"] == 2 * 4           # 12 // 3 windows per episode
-    assert h["best_epoch"] < tcfg.epochs and h["val_loss"][-1] > 2 * min(h["val_loss"])
-    _, val = smawm.split_episodes(20, tcfg.val_fraction, np.random.default_rng(tcfg.seed))
-    windows = smawm.episode_windows(data["obs"][val], data["actions"][val], data["next_obs"][val], 3)
-    total, _ = model.rollout_loss(*windows)
-    assert total == pytest.approx(min(h["val_loss"]), rel=1e-5)
-
-
-@pytest.mark.parametrize("rollout_steps", [0, -1, 2.5])
-def test_bad_rollout_steps_raise_value_error(rollout_steps):
-    with pytest.raises(ValueError, match=r"TrainConfig\.rollout_steps: must be a positive int"):
-        TrainConfig(rollout_steps=rollout_steps)
-
-
-def test_rollout_steps_beyond_an_episode_or_a_one_step_model_raise_value_error():
-    data = action_driven_dataset(10, 6, seed=0)
-    with pytest.raises(ValueError, match=r"TrainConfig\.rollout_steps: 7 steps are longer than an episode"):
-        smawm.train_smawm(data, tcfg=TrainConfig(rollout_steps=7), verbose=False)
-    smawm.train_smawm(data, tcfg=TrainConfig(epochs=1, rollout_steps=6), verbose=False)    # one window each
-    with pytest.raises(ValueError, match=r"TrainConfig\.rollout_steps: Autoencoder trains on one-step"):
-        smawm.train_autoencoder(data, tcfg=TrainConfig(rollout_steps=2), verbose=False)
-    model = SMAWM(SMAWMConfig())
-    obs, act, nxt = random_windows(np.random.default_rng(0), k=3)
-    with pytest.raises(ValueError, match=r"next_obs: expected shape \(5, 3, 10\)"):
-        model.rollout_loss(obs, act, nxt[:, :2])
-    with pytest.raises(ValueError, match="actions: expected at least one step"):
-        model.rollout_loss(obs, act[:, :0], nxt[:, :0])
-
-
-def momentum_dataset(n_episodes, n_steps, seed, K=2, step=0.2, damping=0.5):
-    """K agents on a plane whose action pushes their velocity; the positions move with the OLD
-    velocity, as in MPE2, so a_t first shows in o_{t+2}. The observation is the K positions
-    (2K values), no velocity: a one-step loss cannot see what the actions do."""
-    rng = np.random.default_rng(seed)
-    pos, vel = rng.uniform(-1, 1, (n_episodes, K, 2)), np.zeros((n_episodes, K, 2))
-    actions = rng.integers(0, 5, (n_episodes, n_steps, K))
-    obs, nxt = [], []
-    for t in range(n_steps):
-        obs.append(pos.reshape(n_episodes, 2 * K))
-        pos = pos + vel
-        vel = damping * vel + step * MOVES[actions[:, t]]
-        nxt.append(pos.reshape(n_episodes, 2 * K))
-    return {"obs": np.stack(obs, 1).astype(np.float32), "next_obs": np.stack(nxt, 1).astype(np.float32),
-            "actions": actions}
-
-
-def test_ten_step_training_beats_one_step_training_when_actions_act_later():
-    """Trained alike (the same TrainConfig but k; k = 1 takes 10x the Adam steps), the k = 10
-    model's 10-step open-loop rollouts are far better: it has learnt what the actions do."""
-    cfg = SMAWMConfig(n_agents=2, obs_dim=4, action_encoding="onehot")
-    data, heldout = momentum_dataset(200, 10, seed=0), momentum_dataset(100, 10, seed=99)
-    errors = {}
-    for k in (1, 10):
-        tcfg = TrainConfig(epochs=60, batch_size=16, lr=1e-2, seed=0, rollout_steps=k)
-        model, _ = smawm.train_smawm(data, cfg, tcfg, verbose=False)
-        pred = model.predict(heldout["obs"][:, 0], heldout["actions"])                 # (100, 10, 4)
-        errors[k] = ((pred - heldout["next_obs"]) ** 2).mean()
-    persistence = ((heldout["next_obs"] - heldout["obs"][:, :1]) ** 2).mean()
-    assert errors[10] < 0.5 * errors[1] and errors[10] < 0.5 * persistence, (errors, persistence)  # 0.15x
 
 
 # ----------------------------------------------------------------------------------
@@ -759,8 +572,6 @@ def test_bad_shapes_and_values_raise_value_error(model, call, match):
 
 
 def test_bad_configs_and_datasets_raise_value_error():
-    with pytest.raises(ValueError, match="action_encoding"):
-        SMAWMConfig(action_encoding="binary")
     with pytest.raises(ValueError, match="latent_dim"):
         SMAWMConfig(latent_dim=0)
     with pytest.raises(ValueError, match="hidden"):
@@ -783,7 +594,6 @@ def test_transitions_reads_the_learner_columns_of_an_envs_dataset():
     assert obs.shape == (12, 10) and act.shape == (12, 3) and nxt.shape == (12, 10)
     np.testing.assert_array_equal(obs, envs.learner_obs(data["obs"]).reshape(12, 10))
     np.testing.assert_array_equal(nxt[:3], obs[1:4])                 # next_obs is the next step's obs
-    assert smawm.LEARNER_COLS == envs.obs_slices("simple_adversary")["agent_0"]
 
 
 # ----------------------------------------------------------------------------------
@@ -828,8 +638,7 @@ def test_trained_autoencoder_reconstructs_far_better_than_the_mean_observation(t
     obs = validation_transitions(action_driven_dataset(200, 50, seed=0), TrainConfig(epochs=8, batch_size=64))[0]
     assert best < ((obs - obs.mean(0)) ** 2).mean() / 4              # the mean observation's: measured 0.23 vs 1.23
     # reconstruction only: the same history keys as SMAWM's, with no prediction term
-    assert h["objective"] == "recon" and h["param_breakdown"]["total"] == 845
-    assert h["val_pred"] == [0.0] * 8 and h["train_pred"] == [0.0] * 8
+    assert ae.param_breakdown()["total"] == 845 and h["val_pred"] == [0.0] * 8
     assert h["val_loss"] == h["val_recon"]
 
 
@@ -879,7 +688,7 @@ def test_autoencoder_save_load_round_trip_and_refuses_other_kinds(trained_ae, tm
 
 
 def test_autoencoder_rejects_bad_arguments():
-    with pytest.raises(ValueError, match="cfg: expected an SMAWMConfig"):
+    with pytest.raises(ValueError, match="cfg: expected an instance of SMAWMConfig"):
         smawm.Autoencoder({"latent_dim": 5})
     with pytest.raises(ValueError, match=r"obs: expected shape \(B, 10\)"):
         smawm.Autoencoder().loss(np.zeros((3, 9)))
@@ -891,7 +700,7 @@ def test_autoencoder_training_prints(capsys):
     _, h = smawm.train_autoencoder(action_driven_dataset(10, 10, seed=0), tcfg=TrainConfig(epochs=2, batch_size=32),
                                    verbose=True, run_name="aeX")
     out = capsys.readouterr().out
-    assert "aeX: Autoencoder" in out and "= 845 parameters" in out and "epoch 2/2" in out
+    assert "aeX: Autoencoder" in out and "= 845 parameters" in out and "[aeX] Autoencoder epoch 2/2" in out
 
 
 def test_one_linear_schedule_for_every_trainer():
@@ -905,153 +714,3 @@ def test_one_linear_schedule_for_every_trainer():
     n_steps, per_epoch = 3 * 2, 2
     want = [tcfg.lr_at(((e + 1) * per_epoch - 1) / n_steps) for e in range(3)]
     assert np.allclose(h["lr"], want, rtol=1e-12, atol=0)
-
-
-# ----------------------------------------------------------------------------------
-# SMAWM with the Markov state input: x_t = [o_t, o_t - o_{t-1}, code(a_{t-1})]
-# ----------------------------------------------------------------------------------
-
-MARKOV = SMAWMConfig(state_input="markov")
-
-
-def random_history(rng, B=5, K=3, obs_dim=10):
-    """o_{t-1} (B, obs_dim) and a_{t-1} (B, K)"""
-    return rng.uniform(-2, 2, (B, obs_dim)), rng.integers(0, 5, (B, K))
-
-
-@pytest.mark.parametrize("k,encoding", [(1, "index"), (1, "onehot"), (3, "index"), (3, "onehot")])
-def test_markov_loss_grad_check(k, encoding):
-    """Every parameter's gradient of the markov model's loss, one step (loss) and k steps (rollout_loss)."""
-    cfg = SMAWMConfig(action_encoding=encoding, state_input="markov")
-    model = SMAWM(cfg, seed=17, dtype=np.float64)
-    rng = np.random.default_rng(k)
-    obs, act, nxt = random_windows(rng, k=k)
-    prev_obs, prev_act = random_history(rng)
-    x = model._encoder_input(obs, prev_obs, prev_act)                         # (5, input_dim)
-    if k == 1:
-        model.loss(obs, act[:, 0], nxt[:, 0], prev_obs, prev_act)
-        columns = model._check_batch(obs, act[:, 0], nxt[:, 0], prev_obs, prev_act)
-    else:
-        model.rollout_loss(obs, act, nxt, prev_obs, prev_act)
-        columns = smawm.window_columns(x, act, nxt, cfg, np.float64)
-    assert columns[0].shape == (cfg.input_dim, 5) and cfg.input_dim == 20 + 3 * cfg.action_dim
-    grads = {name: g.copy() for name, g in model.P.grad.items()}
-    assert_window_gradients(model, columns, grads)
-
-
-@pytest.mark.parametrize("encoding", ["index", "onehot"])
-def test_markov_inputs_are_the_frame_its_difference_and_the_last_joint_action(encoding):
-    cfg = SMAWMConfig(obs_dim=2, action_encoding=encoding, state_input="markov")
-    E, T, d, K = 2, 4, 2, 3
-    obs = (np.arange(E * T * d) ** 2 * 0.01).reshape(E, T, d)                 # distinct differences
-    actions = np.random.default_rng(0).integers(0, 5, (E, T, K))
-    x = smawm.markov_inputs(obs, actions, cfg, np.float64)
-    code = lambda a: smawm.action_code(a, encoding, 5, np.float64).reshape(*a.shape[:-1], -1)
-    assert x.shape == (E, T, 2 * d + K * cfg.action_dim) == (E, T, cfg.input_dim)
-    np.testing.assert_array_equal(x[..., :d], obs)                                       # o_t
-    np.testing.assert_array_equal(x[:, 1:, d:2 * d], obs[:, 1:] - obs[:, :-1])           # o_t - o_{t-1}
-    np.testing.assert_array_equal(x[:, 1:, 2 * d:], code(actions[:, :-1]))               # a_{t-1}
-    np.testing.assert_array_equal(x[:, 0, d:2 * d], 0.0)                                 # o_{-1} = o_0
-    np.testing.assert_array_equal(x[:, 0, 2 * d:], code(np.zeros((E, K), int)))          # a_{-1} = none
-    none = -1.0 if encoding == "index" else np.tile([1.0, 0, 0, 0, 0], K)
-    np.testing.assert_array_equal(x[0, 0, 2 * d:], none)
-
-
-def test_markov_history_reaches_the_encoder_in_the_api_and_the_training_windows():
-    """encode(o_t, o_{t-1}, a_{t-1}) and encode(o_0) (a first step) read the x_t of markov_inputs, and
-    so do the training windows, at each window's start."""
-    model = SMAWM(MARKOV, seed=4, dtype=np.float64)
-    data = action_driven_dataset(6, 8, seed=1)
-    obs, act = data["obs"].astype(np.float64), data["actions"]
-    x = smawm.markov_inputs(obs, act, MARKOV, np.float64)                    # (6, 8, 23)
-    enc = lambda x: model.enc.forward(model.P, x.T)[0].T
-    np.testing.assert_array_equal(model.encode(obs[:, 5], obs[:, 4], act[:, 4]), enc(x[:, 5]))
-    np.testing.assert_array_equal(model.encode(obs[:, 0]), enc(x[:, 0]))
-    assert not np.allclose(model.encode(obs[:, 5]), enc(x[:, 5]))             # the history matters
-    train, val = smawm.split_batches(MARKOV, data, 0.0, np.random.default_rng(0), rollout_steps=4)
-    assert val is None and train.obs_cols.shape == (23, 6 * 2)
-    np.testing.assert_allclose(train.obs_cols.T, x[:, ::4].reshape(12, 23), rtol=1e-6, atol=1e-7)
-    targets = data["next_obs"].reshape(12, 4, 10).transpose(1, 2, 0)          # o_{t+1} .. o_{t+4}
-    np.testing.assert_array_equal(train.next_cols, targets)                   # (4, obs_dim, 12)
-
-
-def test_markov_kstep_loss_is_recon_plus_the_open_loop_mse_of_predict_from_the_history():
-    model = SMAWM(MARKOV, seed=3, dtype=np.float64)
-    rng = np.random.default_rng(5)
-    obs, act, nxt = random_windows(rng, B=9, k=4)
-    prev_obs, prev_act = random_history(rng, B=9)
-    total, _ = model.rollout_loss(obs, act, nxt, prev_obs, prev_act)
-    recon = ((model.decode(model.encode(obs, prev_obs, prev_act)) - obs) ** 2).mean()
-    per_step = ((model.predict(obs, act, prev_obs, prev_act) - nxt) ** 2).mean(axis=(0, 2))   # (k,)
-    assert model.terms["recon"] == pytest.approx(recon, rel=1e-12)
-    assert total == pytest.approx(recon + per_step.mean(), rel=1e-12)
-    first, _ = model.rollout_loss(obs, act, nxt)                  # None: the first step of an episode
-    assert first == pytest.approx(model.rollout_loss(obs, act, nxt, obs, np.zeros((9, 3), int))[0], rel=1e-12)
-
-
-def test_default_state_input_is_the_frame_model_bit_for_bit():
-    """The default is "frame": a fixed-seed training run gives the parameters of the same run with
-    state_input="frame" given explicitly, its encoder reads o_t (obs_dim inputs) and its config says so."""
-    assert SMAWMConfig().state_input == "frame" and SMAWMConfig().input_dim == 10
-    data = action_driven_dataset(20, 20, seed=3)
-    tcfg = TrainConfig(epochs=2, batch_size=64)
-    default, explicit = (smawm.train_smawm(data, cfg, tcfg, verbose=False)[0]
-                         for cfg in (SMAWMConfig(), SMAWMConfig(state_input="frame")))
-    np.testing.assert_array_equal(default.P.flat, explicit.P.flat)
-    assert default.P.shapes["enc.0.W"] == (10, 10) and default.param_breakdown()["total"] == 1590
-    assert "input" not in default.describe()
-    obs, act, nxt = random_batch(np.random.default_rng(0), B=17)
-    o32 = obs.astype(np.float32)
-    np.testing.assert_array_equal(default.encode(obs), default.enc.forward(default.P, o32.T)[0].T)
-    want_loss, want_grad = one_step_loss_as_before(default, *default._check_batch(obs, act, nxt))
-    total, _ = default.loss(obs, act, nxt)
-    assert total == want_loss and np.array_equal(default.P.grad_flat, want_grad)
-
-
-def test_bad_state_input_and_history_raise_value_error(model):
-    with pytest.raises(ValueError, match="SMAWMConfig.state_input"):
-        SMAWMConfig(state_input="velocity")
-    obs, (prev_obs, prev_act) = np.zeros((5, 10)), random_history(np.random.default_rng(0))
-    with pytest.raises(ValueError, match="prev_obs, prev_actions: a 'frame' model reads o_t alone"):
-        model.encode(obs, prev_obs, prev_act)
-    markov = SMAWM(MARKOV)
-    with pytest.raises(ValueError, match="give both, or neither"):
-        markov.encode(obs, prev_obs)
-    with pytest.raises(ValueError, match=r"prev_obs: expected shape \(5, 10\)"):
-        markov.encode(obs, prev_obs[:4], prev_act)
-    with pytest.raises(ValueError, match=r"prev_actions: action ids must be in 0\.\.4"):
-        markov.predict(obs, np.zeros((5, 2, 3), int), prev_obs, prev_act + 5)
-
-
-def test_markov_save_load_round_trip_and_older_files_are_refused(model, tmp_path):
-    markov = SMAWM(SMAWMConfig(state_input="markov", action_encoding="onehot"), seed=8)
-    path = tmp_path / "markov.npz"
-    markov.save(path)
-    with np.load(path) as f:
-        assert json.loads(str(f["__meta__"]))["config"]["state_input"] == "markov"
-    loaded = SMAWM.load(path, markov.cfg)
-    rng = np.random.default_rng(2)
-    obs, act = rng.uniform(-2, 2, (6, 10)), rng.integers(0, 5, (6, 3, 3))
-    prev_obs, prev_act = random_history(rng, B=6)
-    np.testing.assert_array_equal(loaded.encode(obs, prev_obs, prev_act),
-                                  markov.encode(obs, prev_obs, prev_act))
-    np.testing.assert_array_equal(loaded.predict(obs, act, prev_obs, prev_act),
-                                  markov.predict(obs, act, prev_obs, prev_act))
-    with pytest.raises(ValueError, match="config"):
-        SMAWM.load(path, SMAWMConfig(action_encoding="onehot"))
-    older = {k: v for k, v in asdict(SMAWMConfig()).items() if k != "state_input"}   # a header of before
-    save_params(tmp_path / "older.npz", model.P, "smawm", older)
-    with pytest.raises(ValueError, match="older.npz: config .* does not match"):       # refused, with why
-        SMAWM.load(tmp_path / "older.npz")
-
-
-def test_markov_one_step_prediction_sees_the_velocity_a_frame_model_cannot():
-    """In momentum_dataset o_{t+1} = o_t + 0.9 (o_t - o_{t-1}) + 0.2 move(a_{t-1}): x_t determines it, o_t
-    does not. Trained alike on the one-step loss, the markov model predicts o_{t+1} far better."""
-    data = momentum_dataset(200, 10, seed=0, damping=0.9)
-    errors = {}
-    for state_input in ("frame", "markov"):
-        cfg = SMAWMConfig(n_agents=2, obs_dim=4, action_encoding="onehot", state_input=state_input)
-        _, h = smawm.train_smawm(data, cfg, TrainConfig(epochs=20, batch_size=32, lr=1e-2), verbose=False)
-        errors[state_input] = min(h["val_pred"])
-    assert errors["markov"] < 0.5 * errors["frame"], errors          # 0.3x; 0.7x without o_t - o_{t-1}

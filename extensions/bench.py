@@ -17,7 +17,7 @@ import baselines
 import envs
 import ppo
 import smawm
-from extensions import mpc
+from extensions import mpc, planner
 
 
 def _timings(fn, repeats):
@@ -266,7 +266,7 @@ def planner_model():
     """The planning study's planner, untrained: SMAWM at its width and input with the opponent head."""
     from extensions.studies import PLANNER, PLANNER_VARIANTS, PLANNERS, planner_config
     p = dict(PLANNER, **PLANNER_VARIANTS[PLANNERS[0]])
-    model = smawm.SMAWM(planner_config(p), seed=0)
+    model = planner.PlannerSMAWM(planner_config(p), seed=0)
     opponent = mpc.Head(10, "ce", n_groups=2, hidden=p["opponent_hidden"], others=[0, 2])
     return mpc.SMAWMModel(model, opponent)
 

@@ -18,7 +18,7 @@ import baselines
 import envs
 import ppo
 import smawm
-from extensions import mpc
+from extensions import mpc, planner
 
 OBS_DIM = envs.Benchmark.obs_dim
 
@@ -157,7 +157,7 @@ class DynaConfig:
 @dataclass(frozen=True)
 class Models:
     """What the loop's world model is built from: SMAWM's config and training, or the WM's four."""
-    smawm_cfg: smawm.SMAWMConfig = smawm.SMAWMConfig()
+    smawm_cfg: planner.PlannerConfig = planner.PlannerConfig()
     smawm_train: smawm.TrainConfig = smawm.TrainConfig()
     vae_cfg: baselines.VAEConfig = baselines.VAEConfig()
     mdrnn_cfg: baselines.MDRNNConfig = baselines.MDRNNConfig()
@@ -172,7 +172,7 @@ def update_model(model, data, cfg, models, seed, first):
                                                models.mdrnn_train, seed=seed, verbose=False)
         return wm, min(hist["mdrnn"]["val_loss"])
     tcfg = replace(models.smawm_train, epochs=cfg.first_epochs if first else cfg.epochs, seed=seed)
-    model = smawm.SMAWM(models.smawm_cfg, seed=seed) if first else model
+    model = planner.PlannerSMAWM(models.smawm_cfg, seed=seed) if first else model
     model, hist = smawm.fit(model, data, tcfg, verbose=False)
     return model, min(hist["val_loss"])
 

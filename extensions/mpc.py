@@ -176,7 +176,7 @@ class Head:
             for start in range(0, len(perm), train.batch_size):
                 b = perm[start:start + train.batch_size]
                 self.P.zero_grad()
-                yield start / len(perm), self.loss(X[:, b], Y[..., b]), len(b)
+                yield (epoch + start / len(perm)) / train.epochs, self.loss(X[:, b], Y[..., b]), len(b)
 
         if not Xv.shape[1]:                     # no validation episodes: report the training set's loss
             Xv, Yv = X, Y
@@ -201,7 +201,7 @@ def fit_reward(model, data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=F
     _check(isinstance(data, dict) and "rewards" in data, "data", "expected a dataset dict with 'rewards'")
     obs, actions, next_obs = smawm.dataset_arrays(data)
     flat = lambda x: x.reshape(-1, x.shape[-1])
-    history = () if model.cfg.state_input == "frame" else (flat(obs), flat(actions))
+    history = (flat(obs), flat(actions)) if model.reads_history else ()
     s = model.encode(flat(next_obs), *history).reshape(*next_obs.shape[:2], -1)     # (E, T, K*D)
     head = Head(s.shape[-1], "mse", hidden=hidden, seed=seed)
     r = np.asarray(data["rewards"], np.float32)                         # every agent's (E, T, K), or (E, T)
@@ -344,7 +344,7 @@ class SMAWMModel:
         """-> (s (W, K*D), obs (W, 10)); a "markov" SMAWM also reads the last step as the learner saw it:
         o_{t-1} and its own a_{t-1} from the Benchmark's history, the others' a_{t-1} guessed by the
         opponent head on o_{t-1} ("none" without one), or their true ones with true_history."""
-        if self.model.cfg.state_input == "frame":
+        if not self.model.reads_history:
             return self.start(obs)[0]
         _check(isinstance(bench, envs.Benchmark), "bench",
                "a 'markov' SMAWM reads the envs.Benchmark's history")
@@ -360,7 +360,7 @@ class SMAWMModel:
 
     def start(self, obs, prev_obs=None, prev_actions=None):
         """obs o_t (B, 10); a "markov" SMAWM also reads o_{t-1} and joint a_{t-1} (None: a first step)."""
-        history = () if self.model.cfg.state_input == "frame" else (prev_obs, prev_actions)
+        history = (prev_obs, prev_actions) if self.model.reads_history else ()
         return (self.model.encode(obs, *history), obs), obs
 
     def step(self, state, learner_action):

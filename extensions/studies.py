@@ -37,7 +37,7 @@ from run_all import (COLORS, DATA_SEEDS, DEFAULT_SCENARIO, HELDOUT_SEED, MODEL_T
                      prediction_error, prepare_folder, report_failures, run_id, run_sweep, save_figure,
                      seed_means, study_folder, sweep_world, t_interval, train_smawm_run, train_wm,
                      world_model_run, write_text)
-from extensions import dream, mpc
+from extensions import dream, mpc, planner
 
 # The Dyna loop's settings of study dyna_settings: each row changes DynaConfig's defaults (the first).
 DYNA_SETTINGS = {"defaults": {}, "9 x 50 episodes, 100k imagined, 6 epochs":
@@ -122,17 +122,19 @@ def plan_small_sample(budget):
 
 
 def plan_action_encoding(budget):
-    """SMAWM and WM with the action id as one number or one-hot, Random Actions."""
+    """SMAWM with the action id as one number (the paper's) or one-hot, Random Actions."""
     runs, heldout = [], _heldout(budget, 5)
     data = dict(setting="random", n_episodes=budget["n_episodes"], seed=DATA_SEEDS["random"])
-    for seed, enc in product(range(budget["seeds"]), smawm.ACTION_ENCODINGS):
-        runs.append(world_model_run("smawm", "random", seed, data, heldout, budget, variant=enc,
-                                    smawm_cfg=smawm.SMAWMConfig(action_encoding=enc),
-                                    **_study_common(budget)))
-        runs.append(world_model_run("wm", "random", seed, data, heldout, budget, variant=enc,
-                                    mdrnn_cfg=baselines.MDRNNConfig(action_encoding=enc),
+    for seed, enc in product(range(budget["seeds"]), planner.ACTION_ENCODINGS):
+        cfg = planner.PlannerConfig(action_encoding=enc, state_input="frame", rollout_steps=1)
+        runs.append(world_model_run("smawm", "random", seed, data, heldout, budget, variant=enc, smawm_cfg=cfg,
                                     **_study_common(budget)))
     return _specs(runs)
+
+
+def train_planner_run(c, data, rid):
+    """The PlannerSMAWM of a run config (a study's model with the planner's options) -> (model, history)"""
+    return planner.train(data, planner.PlannerConfig(**c["smawm"]), smawm.TrainConfig(**c["train"]))
 
 
 def plan_four_agents(budget):
@@ -350,7 +352,7 @@ def report_action_encoding(results, out):
           "Mean over seeds [95% t-interval]; return on the benchmark, open-loop MSE on held-out expert "
           "episodes; p: permutation test one-hot vs index over seeds.", "",
           *md_head("model", "actions", "parameters", "return", "step 1 MSE", f"step {H} MSE")]
-    for model, enc in product(("smawm", "wm"), smawm.ACTION_ENCODINGS):
+    for model, enc in product(("smawm",), planner.ACTION_ENCODINGS):
         grp = g.get((model, enc))
         if not grp:
             continue
@@ -363,7 +365,7 @@ def report_action_encoding(results, out):
                          ci_text(e[:, -1], 3)))
     md += ["", *md_head("model", "return, one-hot - index", "p", "step 1 MSE ratio (one-hot / index)", "p",
                         f"step {H} ratio", "p")]
-    for model in ("smawm", "wm"):
+    for model in ("smawm",):
         i, o = g.get((model, "index")), g.get((model, "onehot"))
         if not (i and o):
             continue
@@ -385,7 +387,7 @@ def report_action_encoding(results, out):
 
 def action_encoding_figure(g, out):
     fig, axes = _plt().subplots(1, 2, figsize=(9.0, 3.6), squeeze=False)
-    cells = list(product(("smawm", "wm"), smawm.ACTION_ENCODINGS))
+    cells = list(product(("smawm",), planner.ACTION_ENCODINGS))
     for k, (model, enc) in enumerate(cells):
         grp = g.get((model, enc))
         if not grp:
@@ -549,8 +551,9 @@ def planner_data(setting, budget):
 def planner_config(p):
     """The SMAWMConfig of a planner row p (PLANNER with one variant's change)."""
     w = p["width"]
-    return smawm.SMAWMConfig(latent_dim=p["latent"], hidden=(w, w), gnn_hidden=(w, w), message_dim=w,
-                             state_input=p["state_input"], action_encoding=p["actions"])
+    return planner.PlannerConfig(latent_dim=p["latent"], hidden=(w, w), gnn_hidden=(w, w), message_dim=w,
+                                 state_input=p["state_input"], action_encoding=p["actions"],
+                                 rollout_steps=p["rollout_steps"])
 
 
 def planner_runs(budget, names, seeds, compare_history=False):
@@ -561,8 +564,7 @@ def planner_runs(budget, names, seeds, compare_history=False):
     for name in names:
         p = dict(PLANNER, **PLANNER_VARIANTS[name])
         k, cfg = p["rollout_steps"], planner_config(p)
-        train = dict(epochs=min(p["epochs"], budget["planner_epochs"]), rollout_steps=k,
-                     batch_size=26 if k > 1 else 256)
+        train = dict(epochs=min(p["epochs"], budget["planner_epochs"]), batch_size=26 if k > 1 else 256)
         data = [planner_data(setting, budget) for setting in p["data"]]
         for seed in seeds:
             heldout = _heldout(budget, PLANNING_HORIZON)
@@ -599,7 +601,7 @@ def execute_planner_run(run, out):
     get = lambda d: get_dataset(out, d["setting"], d["n_episodes"], d["seed"], c["physics"])
     raws = [get(d) for d in p["data"]]
     data = {k: np.concatenate([model_data(raw)[k] for raw in raws]) for k in ("obs", "actions", "next_obs")}
-    model, hist = train_smawm_run(c, data, rid)
+    model, hist = train_planner_run(c, data, rid)
     result["wm_history"], result["n_params"] = jsonable(hist), int(model.param_breakdown()["total"])
     result["times"]["smawm"] = time.perf_counter() - t0
     head_train = smawm.TrainConfig(epochs=p["head_epochs"], seed=seed)
@@ -614,7 +616,7 @@ def execute_planner_run(run, out):
     result["times"]["planner_training"] = time.perf_counter() - t0          # SMAWM and its heads
     result["n_params_heads"] = sum(int(h.P.size()) for h in (others, reward) if isinstance(h, mpc.Head))
     h = c["heldout"]["horizon"]
-    result["kstep"] = prediction_error(model.predict, heldout, h, history=model.cfg.state_input == "markov")
+    result["kstep"] = prediction_error(model.predict, heldout, h, history=model.reads_history)
     result["kstep_persistence"] = prediction_error(lambda o, a: np.repeat(o[:, None], h, 1), heldout, h)
     result["kstep_wm"] = prediction_error(train_wm(c, data, rid)[0].predict, heldout, h)
     result["times"]["world_model"] = time.perf_counter() - t0
@@ -676,7 +678,8 @@ def execute_study_run(run, out):
     if c["model"] in DYNA_AGENTS:
         return execute_dyna_run(run, out)
     if not (c["model"].startswith("mpc_") or c["model"] == "others_kstep"):
-        return run_all.execute_run(run, out)
+        options = "state_input" in c.get("smawm", {})                  # a model with the planner's options
+        return run_all.execute_run(run, out, train_planner_run if options else None)
     t0 = time.perf_counter()
     result, eval_seed = new_result(run), ppo.eval_seed(c["seed"])
     if c["model"] in SIMULATORS:                                       # plans in the benchmark's own world
@@ -1170,7 +1173,7 @@ def dyna_run(name, dyna, seed, budget, variant=None):
     if variant:
         c["variant"] = variant
     if c["dyna"]["model"] == "smawm":
-        train = smawm.TrainConfig(rollout_steps=10, batch_size=52, seed=seed)         # epochs: the loop's
+        train = smawm.TrainConfig(batch_size=52, seed=seed)                          # epochs: the loop's
         return dict(c, smawm=asdict(planner_config(PLANNER)), train=asdict(train))
     wm = world_model_run("wm", "-", seed, {}, {}, budget)
     return dict(c, **{k: wm[k] for k in WM_KEYS})
@@ -1208,7 +1211,7 @@ def execute_dyna_run(run, out):
     result, eval_seed = new_result(run), ppo.eval_seed(c["seed"])
     cfg = dream.DynaConfig(**c["dyna"])
     if cfg.model == "smawm":
-        models = dream.Models(smawm.SMAWMConfig(**c["smawm"]), smawm.TrainConfig(**c["train"]))
+        models = dream.Models(planner.PlannerConfig(**c["smawm"]), smawm.TrainConfig(**c["train"]))
     else:
         models = dream.Models(vae_cfg=baselines.VAEConfig(**c["vae"]),
                               mdrnn_cfg=baselines.MDRNNConfig(**c["mdrnn"]),
@@ -1220,7 +1223,7 @@ def execute_dyna_run(run, out):
     bench = partial(envs.Benchmark, physics=c["physics"])
     ev = ppo.evaluate(policy, bench, ppo.RawFeatures(envs.Benchmark.obs_dim), c["eval_episodes"], eval_seed)
     result["eval"] = eval_result(ev["returns"], c["eval_episodes"], eval_seed, c["physics"])
-    result["n_params"] = int(smawm.SMAWM(models.smawm_cfg).param_breakdown()["total"] if cfg.model == "smawm"
+    result["n_params"] = int(planner.PlannerSMAWM(models.smawm_cfg).param_breakdown()["total"] if cfg.model == "smawm"
                              else baselines.param_breakdown(models.vae_cfg, models.mdrnn_cfg)["total"])
     return finish_run(out, result, t0)
 

@@ -5,7 +5,7 @@ import pytest
 import envs
 import ppo
 import smawm
-from extensions import dream, mpc
+from extensions import dream, mpc, planner
 
 
 def _random_data(n_episodes=6, seed=0, physics="paper"):
@@ -34,8 +34,7 @@ def test_dream_of_the_simulator_is_the_benchmark(physics):
 
 
 def _planner(seed=0):
-    cfg = smawm.SMAWMConfig(state_input="markov", action_encoding="onehot")
-    model = smawm.SMAWM(cfg, seed=seed)
+    model = planner.PlannerSMAWM(planner.PlannerConfig(rollout_steps=1), seed=seed)
     return mpc.SMAWMModel(model, mpc.Head(10, "ce", n_groups=2, others=[0, 2], seed=seed))
 
 
@@ -101,8 +100,7 @@ def test_a_policy_trained_in_imagination_beats_random():
                            head_epochs=5, gap_episodes=20, horizon=10,
                            ppo_cfg=ppo.PPOConfig(num_envs=64, rollout_len=32))
     w = 32
-    net = smawm.SMAWMConfig(hidden=(w, w), gnn_hidden=(w, w), message_dim=w, state_input="markov",
-                            action_encoding="onehot")
+    net = planner.PlannerConfig(hidden=(w, w), gnn_hidden=(w, w), message_dim=w, rollout_steps=1)
     models = dream.Models(net, smawm.TrainConfig(batch_size=32))
     policy, hist = dream.train(cfg, models, seed=0, verbose=False)
     ours = ppo.evaluate(policy, envs.Benchmark, ppo.RawFeatures(10), 100, seed=123)["mean"]

@@ -6,6 +6,8 @@ import pytest
 import baselines as bl
 import envs
 import smawm
+from extensions import planner
+from extensions.planner import PlannerConfig, PlannerSMAWM
 from smawm import SMAWM, SMAWMConfig, grad_check
 
 GRAD_TOL = 1e-6
@@ -32,13 +34,6 @@ def test_cross_entropy_value_and_gradient():
     P["z"] = logits
     errors = grad_check(lambda P: (lambda l, g: (l, {"z": g}))(*mpc.cross_entropy(P["z"], y)), P)
     assert errors["z"] < GRAD_TOL
-
-
-def test_action_ids_invert_action_code():
-    a = np.arange(5)
-    for enc in smawm.ACTION_ENCODINGS:
-        code = smawm.action_code(a, enc, 5, np.float32)
-        np.testing.assert_array_equal(smawm.action_ids(code, enc, 5), a)
 
 
 
@@ -349,8 +344,8 @@ def check_planner_runs(configs, seeds, names):
     import run_all
     full = run_all.in_world(studies.STUDY_FULL, "paper")
     base = studies._specs(studies.planner_runs(full, ["mpc_plan"], [0]))[0]["config"]    # as planned (JSON)
-    assert SMAWMConfig(**base["smawm"]).hidden == (32, 32) and base["train"]["rollout_steps"] == 10
-    cfg = SMAWMConfig(**base["smawm"])
+    cfg = PlannerConfig(**base["smawm"])
+    assert cfg.hidden == (32, 32) and cfg.rollout_steps == 10 and base["train"]["batch_size"] == 26
     assert (cfg.latent_dim, cfg.state_input, cfg.action_encoding) == (12, "markov", "onehot")
     assert [d["setting"] for d in base["planner"]["data"]] == ["random", "explore"]
     assert base["planner"]["opponent_data"]["setting"] == "explore" and base["planner"]["reward"] == "obs"
@@ -360,7 +355,7 @@ def check_planner_runs(configs, seeds, names):
         c = grp[0]
         changed = {k for k in c["planner"] if c["planner"][k] != base["planner"][k]} - {"compare_history"}
         assert changed == set(studies.PLANNER_VARIANTS[name]), (name, changed)     # one ingredient
-        assert (c["smawm"] == base["smawm"]) == (name not in ("mpc_plan_narrow", "mpc_plan_frame",
+        assert (c["smawm"] == base["smawm"]) == (name not in ("mpc_plan_narrow", "mpc_plan_frame", "mpc_plan_k1",
                                                                "mpc_plan_index", "mpc_plan_latent5"))
         assert [g["seed"] for g in grp] == seeds
         assert c["train"]["epochs"] == c["planner"]["epochs"]
@@ -408,14 +403,14 @@ def test_fit_opponent_imitates_the_experts_and_fit_reward_learns_the_reward():
 def test_fit_reward_reads_a_markov_models_next_state(monkeypatch):
     # s_{t+1} = enc(x_{t+1}), x_{t+1} = [o_{t+1}, o_{t+1} - o_t, a_t], the same x_t markov_inputs builds
     data = envs.make_dataset("explore", 6, 20, seed=3)
-    model = SMAWM(SMAWMConfig(state_input="markov", action_encoding="onehot"), seed=0)
+    model = PlannerSMAWM(PlannerConfig(), seed=0)
     seen = {}
     monkeypatch.setattr(mpc.Head, "fit", lambda self, x, y, *args: seen.update(x=x, y=y))
     mpc.fit_reward(model, data)
     obs, actions, next_obs = smawm.dataset_arrays(data)
     frames = np.concatenate([obs, next_obs[:, -1:]], axis=1)                      # o_0 .. o_T
-    x = smawm.markov_inputs(frames, np.concatenate([actions, actions[:, -1:]], axis=1), model.cfg,
-                            np.float32)[:, 1:]                                     # x_1 .. x_T
+    x = planner.markov_inputs(frames, np.concatenate([actions, actions[:, -1:]], axis=1), model.cfg,
+                              np.float32)[:, 1:]                                   # x_1 .. x_T
     s = model.enc.forward(model.P, x.reshape(-1, x.shape[-1]).T)[0].T
     np.testing.assert_allclose(seen["x"].reshape(-1, s.shape[1]), s, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(seen["y"], data["rewards"][..., 1])
@@ -447,7 +442,7 @@ def test_a_markov_planner_reads_the_last_step_as_the_learner_saw_it():
     bench = envs.Benchmark(num_envs=4)
     obs0 = bench.reset(0)
     assert bench.history is None
-    model = SMAWM(SMAWMConfig(state_input="markov"), seed=0)
+    model = PlannerSMAWM(PlannerConfig(action_encoding="index"), seed=0)
     planner = mpc.SMAWMModel(model)
     np.testing.assert_allclose(planner.context(obs0, bench)[0], model.encode(obs0))
     obs1, _, _, info = bench.step(np.array([1, 2, 3, 4]))

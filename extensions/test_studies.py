@@ -85,8 +85,7 @@ def test_prediction_error_counts_only_the_observation_values(small_adversary):
 
 # ---------------------------------------------------------------- shapes and gradients of the new models
 
-@pytest.mark.parametrize("cfg", [SMAWMConfig(obs_dim=TWO_FRAMES), SMAWMConfig(n_agents=TAG_K, obs_dim=TAG_DIM),
-                                 SMAWMConfig(n_agents=TAG_K, obs_dim=TAG_DIM, action_encoding="onehot")])
+@pytest.mark.parametrize("cfg", [SMAWMConfig(obs_dim=TWO_FRAMES), SMAWMConfig(n_agents=TAG_K, obs_dim=TAG_DIM)])
 def test_smawm_study_configs_full_loss_grad_check(cfg):
     errors = smawm_loss_check(cfg, seed=5, max_per_array=SUBSET)
     assert len(errors) == len(SMAWM(cfg).P.names())
@@ -118,9 +117,8 @@ def test_vae_two_frame_and_tag_loss_gradients():
         assert_grads(grad_check(lambda P: bl.vae_loss(P, obs, eps, cfg), P))
 
 
-@pytest.mark.parametrize("encoding", ["index", "onehot"])
-def test_mdrnn_four_agents_window_gradients(encoding):
-    cfg = bl.MDRNNConfig(n_agents=TAG_K, action_encoding=encoding)
+def test_mdrnn_four_agents_window_gradients():
+    cfg = bl.MDRNNConfig(n_agents=TAG_K)
     r = np.random.default_rng(7)
     B, T = 3, 5
     P = bl.init_mdrnn(cfg, r, np.float64)
