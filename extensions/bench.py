@@ -108,9 +108,9 @@ def train_step_rate(batch=BENCH_BATCH, steps=50, repeats=7, seed=0):
     cfg = smawm.SMAWMConfig()
     model = smawm.SMAWM(cfg, seed=seed)
     rng = np.random.default_rng(seed)
-    data = smawm._Batches(rng.uniform(-2, 2, (batch, cfg.obs_dim)),
-                          rng.integers(0, cfg.n_actions, (batch, cfg.n_agents)),
-                          rng.uniform(-2, 2, (batch, cfg.obs_dim)), cfg, np.float32)
+    actions = rng.integers(0, cfg.n_actions, (batch, cfg.n_agents))
+    data = smawm.Batches(rng.uniform(-2, 2, (cfg.obs_dim, batch)), model._action_columns(actions),
+                         rng.uniform(-2, 2, (cfg.obs_dim, batch)), np.float32)
     obs, a, next_obs = data.get(np.arange(batch))
     opt = smawm.Adam(model.P, lr=1e-3)
 
@@ -208,7 +208,7 @@ def bench_baselines(n_episodes=200, seconds=1.0):
     return [_row("WM VAE training", vae_rate, "samples/s",
                  f"batch {bs} observations, float32, forward+backward+Adam"),
             _row("WM MDRNN training", mdrnn_rate, "samples/s",
-                 f"batch {mbs} episodes x window {W} steps, {m_cfg.loss} loss, float32, BPTT+Adam; "
+                 f"batch {mbs} episodes x window {W} steps, MSE loss, float32, BPTT+Adam; "
                  f"a sample is one time step of one episode"),
             _row("WM online features", _rate(feature_step, B, seconds), "world-steps/s",
                  f"{B} worlds: encode + [z, h] + one LSTM step per call")]
