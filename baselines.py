@@ -14,8 +14,8 @@ import numpy as np
 
 from envs import learner_obs
 from smawm import (MLP, N_ACTIONS, Params, TrainConfig, action_code, fit_loop, linear_backward,
-                   linear_forward, load_params, log_softmax, merge_shapes, mse_loss, save_params, split_episodes,
-                   tanh_backward, tanh_forward, torch_uniform)
+                   linear_forward, load_params, log_softmax, merge_shapes, mse_loss, save_params,
+                   split_episodes, tanh_backward, tanh_forward, torch_uniform)
 
 OBS_DIM = 10                 # the learner's observation
 JOINT_OBS_DIM = 28           # a dataset's observation: adversary_0 (8) | agent_0 (10) | agent_1 (10)

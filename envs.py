@@ -328,7 +328,7 @@ class SimpleTag(ParticleEnv):
 
     def _observe(self, i):
         """Agent i's observation (rows, 2, B):
-             [v_i, p_i, landmarks - p_i, others - p_i, the other good agents' v]   (4 agents: 16 or 14 values)"""
+             [v_i, p_i, landmarks - p_i, others - p_i, the other good agents' v]   (16 or 14 values)"""
         N, p, v = self.n_agents, self._pos, self._vel
         others = [p[j] - p[i] for j in range(N) if j != i]
         good_v = [v[j] for j in range(self.n_adversaries, N) if j != i]

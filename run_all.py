@@ -786,7 +786,7 @@ def sweep_world(out):
     return held.get("physics") if isinstance(held, dict) else None
 
 
-SMOKE = "**Smoke test** (`--quick`: tiny data and budgets): these numbers test the pipeline, they are no result."
+SMOKE = "**Smoke test** (`--quick`: tiny data and budgets): its numbers test the pipeline, not the models."
 
 
 def smoke_line(out):

@@ -556,7 +556,7 @@ class Autoencoder:
     prediction term add. SMAWM is this class plus the transition; the same seed gives the same encoder."""
     KIND = "smawm_ae"             # written into saved parameter files
     CONFIG = SMAWMConfig
-    reads_history = False         # the encoder reads o_t alone (an extension's model may read o_{t-1}, a_{t-1})
+    reads_history = False         # the encoder reads o_t alone (an extension's may read o_{t-1}, a_{t-1})
 
     def __init__(self, cfg=None, seed=0, dtype=np.float32):
         cfg = self.CONFIG() if cfg is None else cfg
@@ -583,7 +583,7 @@ class Autoencoder:
         return counts
 
     def describe(self):
-        c, cfg = self.param_breakdown(), self.cfg
+        c = self.param_breakdown()
         parts = " + ".join(f"{name} {n}" for name, n in c.items() if name != "total")
         return f"{type(self).__name__} ({self._summary()}): {parts} = {c['total']} parameters"
 
@@ -674,7 +674,7 @@ class Autoencoder:
         """A dataset split into training and validation EPISODES (see split_episodes), as Batches of
         transitions: (train, val or None)."""
         obs, actions, next_obs = dataset_arrays(data, self.cfg.obs_dim)
-        _check(obs.ndim == 3, "data", f"expected episode-major arrays (E, T, .) to split, got obs {obs.shape}")
+        _check(obs.ndim == 3, "data", f"expected episode-major arrays (E, T, .), got obs {obs.shape}")
         E, T = obs.shape[:2]
         _check_obs(obs.reshape(-1, self.cfg.obs_dim), "data obs", self.cfg.obs_dim, np.float32)
         _check_obs(next_obs.reshape(-1, self.cfg.obs_dim), "data next_obs", self.cfg.obs_dim, np.float32)
@@ -738,7 +738,7 @@ class SMAWM(Autoencoder):
         """d_delta_s (D, K, B) -> ds (D, K, B); parameter gradients added into P.grad."""
         D, K, B = d_delta_s.shape
         dx_node = self.node.backward(self.P, d_delta_s.reshape(D, -1), cache["node"]).reshape(-1, K, B)
-        d_e = dx_node[D + self.cfg.action_dim:][:, self.receiver]           # (M, P, B): each edge's receiver's
+        d_e = dx_node[D + self.cfg.action_dim:][:, self.receiver]           # (M, P, B): its receiver's
         dx_edge = self.edge.backward(self.P, d_e.reshape(len(d_e), -1), cache["edge"]).reshape(2 * D, -1, B)
         as_receiver = np.stack([dx_edge[D:, p].sum(axis=1) for p in self.into], axis=1)   # (D, K, B)
         ds = dx_node[:D] + as_receiver                                       # s_j in f_node and in e_ij
@@ -843,7 +843,8 @@ class TrainConfig:
 
 def dataset_arrays(data, obs_dim=10):
     """A dataset dict of envs.make_dataset, or a tuple (obs, actions, next_obs) -> the learner's obs (of a
-    dataset's every-agent observation, envs.learner_obs), the joint actions and next obs, leading axes kept."""
+    dataset's every-agent observation, envs.learner_obs), the joint actions and next obs, leading axes
+    kept."""
     if isinstance(data, dict):
         missing = [k for k in ("obs", "actions", "next_obs") if k not in data]
         _check(not missing, "data", f"the dataset dict lacks {missing}")
@@ -932,8 +933,9 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
     steps_per_epoch = -(-train.n // tcfg.batch_size)
     n_steps, what = tcfg.epochs * steps_per_epoch, type(model).__name__
     if verbose:
-        print(f"{run_name}: {model.describe()}\n{run_name}: {train.n} training / {0 if val is None else val.n} "
-              f"validation samples, {tcfg.epochs} epochs of {steps_per_epoch} steps (batch {tcfg.batch_size})")
+        n_val = 0 if val is None else val.n
+        print(f"{run_name}: {model.describe()}\n{run_name}: {train.n} training / {n_val} validation samples, "
+              f"{tcfg.epochs} epochs of {steps_per_epoch} steps (batch {tcfg.batch_size})")
 
     def steps(epoch):
         perm = rng.permutation(train.n)

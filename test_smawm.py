@@ -3,7 +3,6 @@ differences, the checker catching a broken backward, Adam, clipping, initializat
 the checked save/load format) and the SMAWM world model (the gradient of the full
 loss, the parameter counts, training, rollouts, save/load, input checks)."""
 import json
-import os
 import zipfile
 from dataclasses import asdict
 

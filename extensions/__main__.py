@@ -1,4 +1,5 @@
-"""python -m extensions NAME [--quick] [--physics mpe2] [--out DIR] [--workers N] [--fresh]: one study;
+"""python -m extensions NAME [--quick] [--physics mpe2] [--out DIR] [--workers N] [--fresh] [--aggregate]:
+a study;
 python -m extensions bench [envs|smawm|baselines|ppo|mpc]: the speed figures."""
 import argparse
 import sys
@@ -22,7 +23,13 @@ def main(argv=None):
     parser.add_argument("--workers", type=run_all.positive_int, default=None,
                         help="worker processes (default: all cores)")
     parser.add_argument("--fresh", action="store_true", help="delete the study's folder first")
+    parser.add_argument("--aggregate", action="store_true",
+                        help="only write the report from the result files in --out (gathered from shards)")
     a = parser.parse_args(argv)
+    if a.aggregate:
+        out = a.out or run_all.study_folder(run_all.default_out(a.physics), a.name)
+        print(studies.aggregate_study(a.name, out))
+        return 0
     return studies.run_study(a.name, a.quick, a.physics, a.out, a.workers, a.fresh)
 
 

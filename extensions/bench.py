@@ -139,7 +139,8 @@ def _in_fresh_python(expr, blas_threads):
     `blas_threads` threads: the thread count is fixed when NumPy loads."""
     n = str(blas_threads)
     env = dict(os.environ, OPENBLAS_NUM_THREADS=n, OMP_NUM_THREADS=n, MKL_NUM_THREADS=n)
-    out = subprocess.run([sys.executable, "-c", f"from extensions import bench; print(repr({expr}))"], env=env,
+    code = f"from extensions import bench; print(repr({expr}))"
+    out = subprocess.run([sys.executable, "-c", code], env=env,
                          capture_output=True, text=True, check=True,
                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), timeout=600)
     return ast.literal_eval(out.stdout.strip().splitlines()[-1])
@@ -263,12 +264,10 @@ def planning_time(model, cfg=mpc.MPCConfig(), n_worlds=100, n_steps=10, seed=0, 
 
 
 def planner_model():
-    """The planning study's planner, untrained: SMAWM at its width and input with the opponent head."""
-    from extensions.studies import PLANNER, PLANNER_VARIANTS, PLANNERS, planner_config
-    p = dict(PLANNER, **PLANNER_VARIANTS[PLANNERS[0]])
-    model = planner.PlannerSMAWM(planner_config(p), seed=0)
-    opponent = mpc.Head(10, "ce", n_groups=2, hidden=p["opponent_hidden"], others=[0, 2])
-    return mpc.SMAWMModel(model, opponent)
+    """The planning study's planner, untrained: its SMAWM with the opponent head."""
+    from extensions.planning import PLANNER, planner_config
+    opponent = mpc.Head(10, "ce", n_groups=2, hidden=PLANNER["opponent_hidden"], others=[0, 2])
+    return mpc.SMAWMModel(planner.PlannerSMAWM(planner_config(PLANNER), seed=0), opponent)
 
 
 def bench_mpc():

@@ -47,7 +47,9 @@ class PlannerConfig(smawm.SMAWMConfig):
     @property
     def input_dim(self):
         """The encoder's input: obs_dim ("frame"), or 2 obs_dim + K A ("markov")."""
-        return self.obs_dim if self.state_input == "frame" else 2 * self.obs_dim + self.n_agents * self.action_dim
+        if self.state_input == "frame":
+            return self.obs_dim
+        return 2 * self.obs_dim + self.n_agents * self.action_dim
 
 
 def action_code(a, cfg, dtype):
@@ -149,7 +151,7 @@ class PlannerSMAWM(smawm.SMAWM):
         """Windows of rollout_steps transitions of one episode, split by episode: (train, val or None)."""
         cfg, k = self.cfg, self.cfg.rollout_steps
         obs, actions, next_obs = smawm.dataset_arrays(data, cfg.obs_dim)
-        _check(obs.ndim == 3, "data", f"expected episode-major arrays (E, T, .) to split, got obs {obs.shape}")
+        _check(obs.ndim == 3, "data", f"expected episode-major arrays (E, T, .), got obs {obs.shape}")
         E, T = obs.shape[:2]
         _check(k <= T, "PlannerConfig.rollout_steps", f"{k} steps are longer than an episode ({T} steps)")
         _check_obs(obs.reshape(-1, cfg.obs_dim), "data obs", cfg.obs_dim, np.float32)
@@ -196,5 +198,12 @@ class PlannerSMAWM(smawm.SMAWM):
 
 
 def train(data, cfg=PlannerConfig(), tcfg=smawm.TrainConfig(), seed=None, verbose=False, run_name="planner"):
-    """Train one PlannerSMAWM through smawm.fit, initialized with seed (default tcfg.seed). -> (model, history)"""
-    return smawm.fit(PlannerSMAWM(cfg, seed=tcfg.seed if seed is None else seed), data, tcfg, verbose, run_name)
+    """Train one PlannerSMAWM through smawm.fit, initialized with seed (default tcfg.seed).
+    -> (model, history)"""
+    model = PlannerSMAWM(cfg, seed=tcfg.seed if seed is None else seed)
+    return smawm.fit(model, data, tcfg, verbose, run_name)
+
+
+def train_run(c, data, rid):
+    """The PlannerSMAWM of a study's run config -> (model, history)"""
+    return train(data, PlannerConfig(**c["smawm"]), smawm.TrainConfig(**c["train"]), run_name=rid)

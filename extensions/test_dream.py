@@ -113,7 +113,7 @@ def test_test_and_validation_episodes_never_meet_each_other_or_training_data():
     """Every episode seed a run may reset with, by its use: final numbers come from test episodes used for
     nothing else, choices from validation episodes, and neither is ever learned from."""
     import run_all
-    from extensions import studies
+    from extensions import planning
     test_runs = range(ppo.VALIDATION_SEED)
     validation_runs = range(ppo.VALIDATION_SEED, ppo.MAX_RUN_SEED + 1)
     iterations = range(envs.BENCH_STEPS)          # a loop collects at most one episode batch per iteration
@@ -122,7 +122,7 @@ def test_test_and_validation_episodes_never_meet_each_other_or_training_data():
         return {"final": {ppo.eval_seed(s) for s in seeds},
                 "curve": {ppo.CURVE_SEED_BASE + s for s in seeds},
                 "collect": {dream.COLLECT_SEED_BASE + 1000 * s + i for s in seeds for i in iterations}}
-    datasets = {*run_all.DATA_SEEDS.values(), studies.PLANNER_DATA_SEED, run_all.HELDOUT_SEED}
+    datasets = {*run_all.DATA_SEEDS.values(), planning.PLANNER_DATA_SEED, run_all.HELDOUT_SEED}
     test, validation = uses(test_runs), uses(validation_runs)
     named = {"datasets": datasets, **{f"test {k}": v for k, v in test.items()},
              **{f"validation {k}": v for k, v in validation.items()}}

@@ -289,19 +289,19 @@ def test_smawm_model_shapes_and_bad_input():
 
 def test_planning_study_plan():
     import run_all
-    from extensions import studies
+    from extensions import planning, studies
     full = run_all.in_world(studies.STUDY_FULL, "paper")
     # the planner's final numbers on test runs, its design chosen on validation runs: never the same seeds
-    for plan, seeds, names in ((studies.plan_planning, list(range(10)), studies.PLANNERS),
-                               (studies.plan_planning_ablation, [100, 101, 102], list(studies.PLANNER_VARIANTS))):
+    for plan, seeds, names in ((planning.plan_planning, list(range(10)), ["mpc_plan"]),
+                               (planning.plan_planning_ablation, [100, 101, 102], list(planning.PLANNER_VARIANTS))):
         planned = [r["config"] for r in plan(full)]
-        for sim in studies.SIMULATORS:
+        for sim in planning.SIMULATORS:
             assert [c["seed"] for c in planned if c["model"] == sim] == seeds
-        check_planner_runs([c for c in planned if c["model"] not in studies.SIMULATORS], seeds, names)
+        check_planner_runs([c for c in planned if c["model"] not in planning.SIMULATORS], seeds, names)
         peek = {c["planner"]["compare_history"] for c in planned if "planner" in c}
-        assert peek == {plan is studies.plan_planning}             # what the peek was worth: on test runs
-    assert studies.SIMULATORS == {"mpc_sim": envs.EPS, "mpc_sim_greedy": 0.0}
-    runs = studies.plan_planning_paper(full)
+        assert peek == {plan is planning.plan_planning}             # what the peek was worth: on test runs
+    assert planning.SIMULATORS == {"mpc_sim": envs.EPS, "mpc_sim_greedy": 0.0}
+    runs = planning.plan_planning_paper(full)
     models = [r["config"]["model"] for r in runs]
     assert len(runs) == 140 and models.count("mpc_sim") == 10 and models.count("others_kstep") == 30
     assert {m for m in models} == {"mpc_sim", "mpc_sim_greedy", "mpc_smawm", "mpc_smawm_none", "mpc_wm",
@@ -317,13 +317,12 @@ def test_planning_study_plan():
             assert c["data"] == sweep["data"] and c["smawm"] == sweep["smawm"] and c["train"] == sweep["train"]
         if c["model"] in ("others_kstep", "mpc_wm"):
             sweep = main[("wm", c["setting"], c["seed"])]
-            assert c["data"] == sweep["data"] and all(c[k] == sweep[k] for k in studies.WM_KEYS)
+            assert c["data"] == sweep["data"] and all(c[k] == sweep[k] for k in planning.WM_KEYS)
     for r in runs:
         c = r["config"]
         if c["model"] == "others_kstep":         # the measurements: SMAWM and the WM on the same data, no MPC
             assert "mpc" not in c and "eval_episodes" not in c
-            assert c["sensitivity"] == dict(n_worlds=50, n_seqs=64, horizon=mpc.MPCConfig().horizon,
-                                            models=["smawm", "wm"])
+            assert c["sensitivity"] == dict(n_worlds=50, n_seqs=64, horizon=mpc.MPCConfig().horizon)
             assert bl.VAEConfig(**c["vae"]) == bl.VAEConfig() and bl.MDRNNConfig(**c["mdrnn"]) == bl.MDRNNConfig()
         else:
             assert mpc.MPCConfig(**c["mpc"]) == mpc.MPCConfig()
@@ -336,14 +335,14 @@ def test_planning_study_plan():
 
 def check_planner_runs(configs, seeds, names):
     """The planner rows `names` on `seeds`, each changing one ingredient from the base's."""
-    from extensions import studies
+    from extensions import common, planning, studies
     by_model = {}
     for c in configs:
         by_model.setdefault(c["model"], []).append(c)
     assert {m: len(v) for m, v in by_model.items()} == {m: len(seeds) for m in names}
     import run_all
     full = run_all.in_world(studies.STUDY_FULL, "paper")
-    base = studies._specs(studies.planner_runs(full, ["mpc_plan"], [0]))[0]["config"]    # as planned (JSON)
+    base = common.specs(planning.planner_runs(full, ["mpc_plan"], [0]))[0]["config"]    # as planned (JSON)
     cfg = PlannerConfig(**base["smawm"])
     assert cfg.hidden == (32, 32) and cfg.rollout_steps == 10 and base["train"]["batch_size"] == 26
     assert (cfg.latent_dim, cfg.state_input, cfg.action_encoding) == (12, "markov", "onehot")
@@ -354,7 +353,7 @@ def check_planner_runs(configs, seeds, names):
     for name, grp in by_model.items():
         c = grp[0]
         changed = {k for k in c["planner"] if c["planner"][k] != base["planner"][k]} - {"compare_history"}
-        assert changed == set(studies.PLANNER_VARIANTS[name]), (name, changed)     # one ingredient
+        assert changed == set(planning.PLANNER_VARIANTS[name]), (name, changed)     # one ingredient
         assert (c["smawm"] == base["smawm"]) == (name not in ("mpc_plan_narrow", "mpc_plan_frame", "mpc_plan_k1",
                                                                "mpc_plan_index", "mpc_plan_latent5"))
         assert [g["seed"] for g in grp] == seeds

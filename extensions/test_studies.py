@@ -2,7 +2,6 @@
 four-agent models (shapes and float64 gradient checks, like every other model), the
 study data views, and every study's --quick form end to end (table, CSV, figure)."""
 import csv
-import re
 from dataclasses import asdict
 
 import numpy as np
@@ -15,7 +14,7 @@ import run_all
 import smawm
 from smawm import SMAWM, SMAWMConfig, grad_check
 from test_smawm import smawm_loss_check
-from extensions import studies
+from extensions import common, followups, imagination, planning, studies
 
 GRAD_TOL = 1e-6
 SUBSET = 40                     # entries checked per large array (a seeded random subset)
@@ -147,18 +146,18 @@ def test_wm_trains_and_predicts_on_two_frames_and_on_four_agents(small_adversary
 
 def test_study_plans_have_unique_ids_and_the_asked_for_variants():
     full = run_all.in_world(studies.STUDY_FULL, "paper")
-    for name, (plan, _) in studies.STUDIES.items():
+    for name, (plan, _, _) in studies.STUDIES.items():
         runs = plan(full)
         assert len({r["id"] for r in runs}) == len(runs), name
-    markov = studies.plan_markov(full)
+    markov = followups.plan_markov(full)
     assert {(r["config"]["model"], r["config"]["data"].get("frames", 1)) for r in markov} == \
         {("smawm", 1), ("smawm", 2), ("wm", 1), ("wm", 2)}
     assert all(r["config"]["heldout"]["horizon"] == 10 and "ppo" not in r["config"] for r in markov)
-    small = studies.plan_small_sample(full)
+    small = followups.plan_small_sample(full)
     assert sorted({r["config"]["data"]["first"] for r in small}) == [30, 100, 300, 1000]
     n30 = next(r["config"] for r in small if r["config"]["data"]["first"] == 30 and r["config"]["model"] == "smawm")
     assert n30["train"]["epochs"] == round(smawm.TrainConfig().epochs * 1000 / 30)   # equal gradient steps
-    tag = studies.plan_four_agents(full)
+    tag = followups.plan_four_agents(full)
     assert {r["config"]["smawm"]["n_agents"] for r in tag if r["config"]["model"] == "smawm"} == {4}
     assert len({r["config"]["seed"] for r in tag}) == 10
 
@@ -173,55 +172,42 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         assert (out / f"study_{name}.{ext}").stat().st_size > 0, ext
     assert (out / f"study_{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (out / f"study_{name}.md").read_text()
-    assert md.startswith(run_all.SMOKE + "\n\n# Study") and "|---|" in md and "nan [" not in md   # a smoke test
-    if name not in ("ppo_tuning", "dyna_settings"):     # (a table to choose from: no finding to write)
-        assert "## Finding" in md and re.search(r"\[[-0-9.]+, [-0-9.]+\].*p [=<] [0-9]", md.split("## Finding")[1])
-    with open(out / f"study_{name}.csv") as f:
-        rows = list(csv.DictReader(f))
-    assert rows and all(v != "" for r in rows for k, v in r.items() if k != "seeds_returns")
-    assert {r["physics"] for r in rows} == {"paper"} and "In the paper world" in md.splitlines()[4]
-    if name == "planning_paper":    # both models under every condition, and the finding explains itself
-        for cond in ("given", "predicted (opponent", "none"):
-            for model in ("SMAWM", "WM"):
-                assert sum(f"| {cond}" in l and f"| {model} |" in l for l in md.splitlines()) == 3, (cond, model)
-        finding = md.split("## Finding")[1]
-        assert "spreads" in finding and "against WM's" in finding
-        assert {r["kind"] for r in rows} >= {"return", "opponent", "sensitivity", "kstep_predicted"}
+    assert md.startswith(run_all.SMOKE + "\n\n# Study") and "|---|" in md and "nan" not in md   # a smoke test
+    prose = [l for l in md.splitlines()[3:] if l and not l.startswith(("|", "#", "physics: "))]
+    assert not prose, prose                                    # tables only, no generated sentences
+    rows = _csv(out / f"study_{name}.csv")
+    assert rows and list(rows[0]) == ["physics", *common.ROW_COLS] and {r["physics"] for r in rows} == {"paper"}
+    kinds = {r["kind"] for r in rows}
+    assert all(f"## {k}" in md for k in kinds)
     if name.startswith("planning"):     # the machine-readable returns: one row per controller and setting
-        with open(out / f"{name}_summary.csv") as f:
-            summary = list(csv.DictReader(f))
+        summary = _csv(out / f"{name}_summary.csv")
         assert list(summary[0]) == ["controller", "setting", "physics", "n_seeds", "mean", "ci_lo", "ci_hi"]
-        planners = studies.PLANNERS if name == "planning" else studies.PLANNER_VARIANTS
-        want = {(v, "+".join(dict(studies.PLANNER, **studies.PLANNER_VARIANTS[v])["data"])) for v in planners}
+        planners = ["mpc_plan"] if name == "planning" else planning.PLANNER_VARIANTS
+        want = {(v, "+".join(dict(planning.PLANNER, **planning.PLANNER_VARIANTS[v])["data"])) for v in planners}
         if name == "planning_paper":
-            want = {(c, s) for c in ("mpc_smawm", "mpc_smawm_none", "mpc_wm") for s in run_all.SETTINGS}
+            want = {(c, s) for c in planning.PAPER_MODELS for s in run_all.SETTINGS}
+            assert {"opponent head - none", "opponent accuracy", "mse (others predicted)", "corr"} <= kinds
         if name == "planning":           # the same planner with the others' true a_{t-1}, a peek
             want |= {(v + "_true_history", setting) for v, setting in want}
-        assert {(r["controller"], r["setting"]) for r in summary} == want | {(m, "-") for m in studies.SIMULATORS}
+            assert {"true a_{t-1} - the learner's view", "/ best simulator", "- best simulator", "correlation",
+                    "step-10 mse", "ms per MPC step (100 worlds)"} <= kinds
+            assert {r["what"] for r in rows if r["kind"] == "correlation"} == {"planner", *planning.PARTS}
+        if name == "planning_ablation":
+            assert {r["model"] for r in rows if r["kind"] == "- the planner"} == set(planning.PLANNER_VARIANTS) - {
+                "mpc_plan"}
+        assert {(r["controller"], r["setting"]) for r in summary} == want | {(m, "-") for m in planning.SIMULATORS}
         assert all(r["physics"] == "paper" and float(r["ci_lo"]) <= float(r["mean"]) <= float(r["ci_hi"])
                    for r in summary)
-    if name == "planning_ablation":     # every ingredient's row, and the planner against the simulator
-        ablation = md.split("## The planner and its ablation")[1].split("##")[0]
-        assert all(f"| {title} |" in ablation for title in studies.PLANNER_TITLES.values())
-    if name == "planning":
-        assert "x MPC-simulator" in md.split("## Finding")[1] and "step-10 MSE" in md
-        parts = md.split("## Where the correlation is lost")[1].split("##")[0]   # each half swapped for the truth
-        assert all(sum(f"| {t} |" in l for l in parts.splitlines()) == 1 for t in studies.SENSITIVITY_PARTS.values())
-        assert sum(r["kind"] == "sensitivity" for r in rows) == len(studies.SENSITIVITY_PARTS)
-    if name == "imagination":       # every agent and budget, PPO at both, in the asked-for columns
-        with open(out / "imagination_summary.csv") as f:
-            summary = list(csv.DictReader(f))
-        assert list(summary[0]) == ["agent", "physics", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi"]
-        assert sorted((r["agent"], int(r["real_steps"])) for r in summary) == sorted(
-            [(a, 1000) for a in studies.DYNA_AGENTS] + [("ppo_raw", 4096), ("ppo_raw", 8192), ("ppo_tuned", 2432)])
-        sample = _csv(out / "sample_efficiency.csv")        # by budget, p only against PPO tuned for it
-        assert list(sample[0]) == list(studies.SAMPLE_COLS)
+    if name == "imagination":       # every agent and budget, p only against PPO tuned for it
+        sample = _csv(out / "sample_efficiency.csv")
+        assert list(sample[0]) == list(imagination.SAMPLE_COLS)
         assert sorted((r["agent"], int(r["real_steps"])) for r in sample) == sorted(
-            [(a, 1000) for a in studies.DYNA_AGENTS] + [("ppo_raw", 4096), ("ppo_raw", 8192), ("ppo_tuned", 2500)])
+            [(a, 1000) for a in imagination.DYNA_AGENTS] + [("ppo_raw", 4096), ("ppo_raw", 8192), ("ppo_tuned", 2500)])
         assert all(r["p_vs_ppo_tuned"] == "" for r in sample)                  # no agent at 2,500 steps
-        assert "imagined" in md.split("## Finding")[1] and "## The model-exploitation gap" in md
-        curve = md.split("## Against PPO's own curve")[1].split("##")[0]       # on the same curve episodes
-        assert all(f"| {studies.AGENT_TITLES[a]} | 1,000 |" in curve for a in studies.DYNA_AGENTS)
+        assert {"real return", "imagined return", "- PPO's own curve", "seconds"} <= kinds
+        assert {r["model"] for r in rows if r["kind"] == "- PPO's own curve"} == set(imagination.DYNA_AGENTS)
+    if name == "ppo_tuning":
+        assert len(_csv(out / "ppo_tuning_winners.csv")) == 2                  # one per budget
     if name == "four_agents":       # resumable: a rerun finds every run finished
         capsys.readouterr()
         assert studies.run_study(name, quick=True, out=str(out), workers=1) == 0
@@ -252,6 +238,27 @@ def _csv(path):
         return list(csv.DictReader(f))
 
 
+def _row(rows, kind, **keys):
+    """The one row of `kind` whose fields match keys."""
+    found = [r for r in rows if r["kind"] == kind and all(r[k] == v for k, v in keys.items())]
+    assert len(found) == 1, (kind, keys, found)
+    return found[0]
+
+
+def test_the_report_rows_are_each_statistic_of_its_seeds(tmp_path):
+    x, y = np.array([1.0, 2.0, 4.0]), np.array([2.0, 2.0, 2.0])
+    r = common.stat("return", x, model="m")
+    assert (r["mean"], r["n_seeds"]) == (pytest.approx(7 / 3), 3) and r["ci_lo"] < 7 / 3 < r["ci_hi"]
+    assert (r["ci_lo"], r["ci_hi"]) == pytest.approx(run_all.t_interval(x))         # not swapped
+    d = common.paired("- ref", x, y)
+    assert d["mean"] == pytest.approx(1 / 3) and d["p"] == pytest.approx(1.0)      # x - y, not y - x
+    assert common.paired("- ref", x + 10, y)["p"] == pytest.approx(2 / 8)          # 3 positive differences
+    assert common.ratio("/ ref", x, y)["mean"] == pytest.approx(7 / 6)              # x / y, not y / x
+    md = common.write_report(str(tmp_path), "t", "a test", [r, d])
+    assert "## return" in md and "## - ref" in md and "| m | 3 | 2.3333 |" in md
+    assert _csv(tmp_path / "study_t.csv")[1]["kind"] == "- ref"
+
+
 def test_sample_efficiency_pairs_each_agent_with_ppo_tuned_at_its_budget(tmp_path):
     ppo_cfg = lambda steps: dict(ppo=dict(total_steps=steps, num_envs=4, rollout_len=16), real_steps=steps)
     results = []
@@ -260,8 +267,8 @@ def test_sample_efficiency_pairs_each_agent_with_ppo_tuned_at_its_budget(tmp_pat
                     _fake("ppo_tuned", s, 60 + 2 * s, variant="50k", **ppo_cfg(50_000)),
                     _fake("ppo_raw", s, 50, variant="50k", **ppo_cfg(50_000)),
                     _fake("dyna_smawm", s, 60 + 2 * s + (3 if s < 5 else -1), dyna=dict(real_steps=50_000))]
-    g = studies.study_groups(results, lambda c: (c["model"], c.get("variant", "")))
-    rows = {(r["agent"], r["real_steps"]): r for r in studies.sample_efficiency_rows(g, np.random.default_rng(0))}
+    g = common.groups(results, lambda c: (c["model"], c.get("variant", "")))
+    rows = {(r["agent"], r["real_steps"]): r for r in imagination.sample_efficiency_rows(g, np.random.default_rng(0))}
     assert set(rows) == {("ppo_tuned", 5000), ("ppo_tuned", 50_000), ("ppo_raw", 50_000), ("dyna_smawm", 50_000)}
     dyna = rows[("dyna_smawm", 50_000)]
     # paired on seeds with PPO tuned at 50k (differences +3 x 5, -1): 4 of 64 sign patterns are as extreme
@@ -276,13 +283,13 @@ def test_ppo_tuning_keeps_each_budgets_best_config(tmp_path):
     grid = dict(num_envs=(4, 8), rollout_len=(16,), epochs=(3,), lr=(1e-3,), anneal_lr=(True,))
     results = []
     for steps in (2500, 5000):
-        for v in studies.ppo_grid(steps, grid, (8, 80)):
+        for v in imagination.ppo_grid(steps, grid, (8, 80)):
             for s in (100, 101):                   # the 8-world config wins at 5k, the 4-world one at 2.5k
                 mean = 30 + s - 100 + (5 if (v["num_envs"] == 8) == (steps == 5000) else 0)
                 cfg = {**asdict(ppo.PPOConfig()), **v, "total_steps": steps}
-                results.append(_fake("ppo_raw", s, mean, variant=studies.grid_variant(steps, v), ppo=cfg,
+                results.append(_fake("ppo_raw", s, mean, variant=imagination.grid_variant(steps, v), ppo=cfg,
                                      real_steps=steps))
-    studies.report_ppo_tuning(results, str(tmp_path))
+    imagination.report_ppo_tuning(results, str(tmp_path))
     winners = _csv(tmp_path / "ppo_tuning_winners.csv")
     assert [(int(w["real_steps"]), int(w["num_envs"])) for w in winners] == [(2500, 4), (5000, 8)]
     assert [float(w["mean"]) for w in winners] == [35.5, 35.5]
@@ -294,30 +301,33 @@ def test_dyna_settings_differences_are_each_row_minus_the_defaults(tmp_path):
     results = [_fake("dyna_smawm", s, m + s - 100, variant=v) for v, m in (("v0", 50), ("v3", 47)) for s in (100, 101, 102)]
     for r in results:                                    # the loop's history, which the figure draws
         r["dyna"] = {"real_steps": [1000], "real_return": [r["eval"]["mean"]]}
-    studies.report_dyna_settings(results, str(tmp_path))
-    rows = {r["settings"]: r for r in _csv(tmp_path / "study_dyna_settings.csv")}
-    names = list(studies.DYNA_SETTINGS)
-    assert float(rows[names[3]]["diff"]) == pytest.approx(-3.0) and float(rows[names[0]]["diff"]) == 0.0
-    assert float(rows[names[3]]["mean"]) == pytest.approx(48.0)
+    rows = imagination.report_dyna_settings(results, str(tmp_path))
+    name = list(imagination.DYNA_SETTINGS)[3]
+    assert _row(rows, "- defaults", variant=name)["mean"] == pytest.approx(-3.0)
+    assert _row(rows, "return", variant=name)["mean"] == pytest.approx(48.0)
 
 
-def test_planner_table_ratio_and_summary_use_the_strongest_simulator(tmp_path):
+def test_planner_rows_use_the_strongest_simulator_and_the_summary_its_returns(tmp_path):
     sims = [_fake("mpc_sim", s, 70 + s) for s in (0, 1, 2)] + [_fake("mpc_sim_greedy", s, 80) for s in (0, 1, 2)]
-    planner = []
+    planners = []
     for s in (0, 1, 2):
         r = _fake("mpc_plan", s, 60 + s, setting="random+explore", eval_episodes=200)
         r.update(n_params=100, n_params_heads=20, eval_true_history={"mean": 64.0 + s},
-                 sensitivity=dict(spread_model=1.0, spread_sim=1.0, corr=0.5, first_agree=0.5))
+                 sensitivity=dict(spread_model=1.0, spread_sim=2.0, corr=0.5, first_agree=0.5),
+                 kstep=[0.1], kstep_persistence=[0.2], kstep_wm=[0.3])
         r["times"]["planner_training"] = 1.0
-        planner.append(r)
-    g = studies.study_groups(sims + planner, lambda c: (c["model"], c["setting"]))
-    assert studies.best_simulator(g)[0]["config"]["model"] == "mpc_sim_greedy"
-    md, rows = studies.planner_md(g)
-    line = next(l for l in md if l.startswith("| MPC-planner | random+explore"))
-    assert "| 0.76 |" in line and "100 (120)" in line                 # mean of 60/80, 61/80, 62/80
-    peek = next(l for l in md if "true a_{t-1}" in l)
-    assert "| 0.81 |" in peek                                          # 65 / 80
-    studies.write_planning_summary(str(tmp_path), "planning", rows)
+        planners.append(r)
+    g = common.groups(sims + planners, lambda c: (c["model"], c["setting"]))
+    assert planning.best_simulator(g)[0]["config"]["model"] == "mpc_sim_greedy"
+    rows = planning.return_rows(g) + planning.planner_rows(g)
+    keys = dict(model="mpc_plan", setting="random+explore")
+    assert _row(rows, "/ best simulator", **keys)["mean"] == pytest.approx(np.mean([60 / 80, 61 / 80, 62 / 80]))
+    assert _row(rows, "- best simulator", **keys)["mean"] == pytest.approx(-19.0)
+    assert _row(rows, "true a_{t-1} - the learner's view", **keys)["mean"] == pytest.approx(4.0)
+    assert _row(rows, "parameters (with heads)", **keys)["mean"] == 120
+    assert _row(rows, "spread / simulator's", what="planner", **keys)["mean"] == pytest.approx(0.5)
+    assert _row(rows, "ms per MPC step (100 worlds)", **keys)["mean"] == pytest.approx(1000 / 200)
+    planning.write_summary(str(tmp_path), "planning", rows)
     summary = {r["controller"]: r for r in _csv(tmp_path / "planning_summary.csv")}
     assert float(summary["mpc_plan_true_history"]["mean"]) == pytest.approx(65.0)
     assert float(summary["mpc_plan"]["ci_lo"]) < 61 < float(summary["mpc_plan"]["ci_hi"])
@@ -331,14 +341,14 @@ def test_ppo_tuned_holds_the_winners_of_each_worlds_grid():
         table = {int(w["real_steps"]): dict(num_envs=int(w["num_envs"]), rollout_len=int(w["rollout_len"]),
                                              epochs=int(w["epochs"]), lr=float(w["lr"]),
                                              anneal_lr=w["anneal_lr"] == "True") for w in winners}
-        assert studies.PPO_TUNED[world] == table, world
+        assert imagination.PPO_TUNED[world] == table, world
         assert sorted(table) == list(studies.STUDY_FULL["ppo_tuning"]["budgets"])
         assert sorted(table) == list(studies.STUDY_FULL["imagination"]["tuned_steps"])
     full = run_all.in_world(studies.STUDY_FULL, "mpe2")
-    tuned = [r["config"] for r in studies.plan_imagination(full) if r["config"]["model"] == "ppo_tuned"]
+    tuned = [r["config"] for r in imagination.plan_imagination(full) if r["config"]["model"] == "ppo_tuned"]
     assert {c["seed"] for c in tuned} == set(range(10))                      # final numbers: test runs
     for c in tuned:
-        assert {k: c["ppo"][k] for k in studies.GRID_KEYS} == studies.PPO_TUNED["mpe2"][c["real_steps"]]
+        assert {k: c["ppo"][k] for k in imagination.GRID_KEYS} == imagination.PPO_TUNED["mpe2"][c["real_steps"]]
         assert c["ppo"]["total_steps"] == c["real_steps"]
-    for plan in (studies.plan_ppo_tuning, studies.plan_dyna_settings, studies.plan_planning_ablation):
+    for plan in (imagination.plan_ppo_tuning, imagination.plan_dyna_settings, planning.plan_planning_ablation):
         assert min(r["config"]["seed"] for r in plan(full)) >= ppo.VALIDATION_SEED     # choices: validation

@@ -1,0 +1,103 @@
+"""common.py -- what every study shares: its runs' plan, its rows of numbers and the one writer of its files.
+
+A study's report returns rows, one number each with its interval over seeds (`stat`, `paired`); the runner
+writes them as study_NAME.csv and, by `write_report`, as tables in study_NAME.md: no sentences.
+"""
+import csv
+import io
+import os
+
+import numpy as np
+
+import ppo
+import run_all
+from run_all import (HELDOUT_SEED, jsonable, paired_permutation_test, run_id, sweep_world, t_interval,
+                     write_text)
+
+ROW_COLS = ("kind", "model", "setting", "variant", "what", "n_seeds", "mean", "ci_lo", "ci_hi", "p")
+
+
+def validation_seeds(n):
+    """The first n validation runs' seeds: every choice is made on these, never on test runs."""
+    return list(range(ppo.VALIDATION_SEED, ppo.VALIDATION_SEED + n))
+
+
+def specs(configs):
+    return [{"id": run_id(c), "config": jsonable(c)} for c in configs]
+
+
+def heldout(budget, horizon, setting="expert"):
+    """The held-out episodes a study's prediction error is measured on."""
+    h = dict(n_episodes=budget["heldout_episodes"], seed=HELDOUT_SEED, horizon=horizon)
+    return h if setting == "expert" else dict(h, setting=setting)
+
+
+def groups(results, key):
+    """{key(config): [results sorted by seed]}"""
+    out = {}
+    for r in results:
+        out.setdefault(key(r["config"]), []).append(r)
+    return {k: sorted(v, key=lambda r: r["config"]["seed"]) for k, v in out.items()}
+
+
+def returns(group):
+    """Each run's mean return, in the group's (seed) order."""
+    return np.array([r["eval"]["mean"] for r in group])
+
+
+def on_seeds(group, like):
+    """group's returns on the seeds of the group `like` (in its order), for paired comparisons."""
+    means = {r["config"]["seed"]: r["eval"]["mean"] for r in group}
+    return np.array([means[r["config"]["seed"]] for r in like])
+
+
+def pred_errors(group):
+    return np.array([r["pred_error"] for r in group], np.float64)     # (seeds, horizon)
+
+
+def stat(kind, x, p="", **keys):
+    """One row: the mean of the per-seed values x with its 95% t-interval (and a p); `keys` name it."""
+    x = np.asarray(x, np.float64)
+    lo, hi = t_interval(x)
+    return {**dict.fromkeys(ROW_COLS, ""), **keys, "kind": kind, "n_seeds": len(x), "mean": float(x.mean()),
+            "ci_lo": lo, "ci_hi": hi, "p": p}
+
+
+def paired(kind, x, y, **keys):
+    """x - y over the same seeds, with the exact sign-flip test's p."""
+    d = np.asarray(x, np.float64) - np.asarray(y, np.float64)
+    return stat(kind, d, paired_permutation_test(d, np.random.default_rng(0)), **keys)
+
+
+def ratio(kind, x, y, **keys):
+    """The mean of the per-seed ratios x / y, with its interval."""
+    return stat(kind, np.asarray(x, np.float64) / np.asarray(y, np.float64), **keys)
+
+
+def cell(v):
+    return run_all.fmt(v, 5) if isinstance(v, float) else str(v)
+
+
+def write_csv(path, cols, rows):
+    """A CSV of the dicts `rows` in the columns `cols` (floats to 5 decimals), written atomically."""
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerows([cols] + [[cell(r[c]) for c in cols] for r in rows])
+    write_text(path, text.getvalue())
+
+
+def write_report(out, name, title, rows):
+    """study_NAME.csv (every row, with the world) and study_NAME.md: one table per kind of row, its
+    columns those any of its rows fill. -> the markdown"""
+    world = sweep_world(out) or "-"
+    rows = [dict(r, physics=world) for r in rows]
+    write_csv(os.path.join(out, f"study_{name}.csv"), ("physics", *ROW_COLS), rows)
+    md = run_all.smoke_line(out) + [f"# Study {name}: {title}", "", f"physics: {world}"]
+    for kind in dict.fromkeys(r["kind"] for r in rows):
+        these = [r for r in rows if r["kind"] == kind]
+        cols = [c for c in ROW_COLS[1:] if any(r[c] != "" for r in these)]
+        md += ["", f"## {kind}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+        md += ["| " + " | ".join(run_all.fmt(r[c], 4) if isinstance(r[c], float) else str(r[c])
+                                 for c in cols) + " |" for r in these]
+    write_text(os.path.join(out, f"study_{name}.md"), "\n".join(md) + "\n")
+    return "\n".join(md)
