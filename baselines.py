@@ -3,10 +3,8 @@
 1. VAE: o_t (10) -> q(z | o) = N(mu, exp(logvar)), z (5) = mu + std * eps decoded back to o_t;
    loss MSE(o, dec(z)) + beta * KL(q(z | o) || N(0, I)).
 2. MDRNN on the frozen z_t = mu(o_t): an LSTM (10) reads [z_t, a_t], a linear head turns h_{t+1} into a
-   3-Gaussian mixture over z_{t+1}; loss MSE(sum_k pi_k mu_k, z_{t+1}) ("mse", the paper's) or the NLL,
-   backprop through time step by step, truncated to windows.
-The agent's features: [z_t, h_t] (15; 25 for wm_configs(15)). Float32 training, float64 gradient checks.
-"""
+   3-Gaussian mixture over z_{t+1}; loss MSE(sum_k pi_k mu_k, z_{t+1}) (the paper's), by truncated BPTT.
+The agent's features: [z_t, h_t] (15; 25 for wm_configs(15)). Float32 training, float64 gradient checks."""
 from collections import namedtuple
 from dataclasses import asdict, dataclass, replace
 
@@ -21,20 +19,18 @@ OBS_DIM = 10                 # the learner's observation
 JOINT_OBS_DIM = 28           # a dataset's observation: adversary_0 (8) | agent_0 (10) | agent_1 (10)
 N_AGENTS = 3                 # joint action: adversary_0, agent_0, agent_1 (world order)
 VAE_BETA = 0.01              # beta = 1 collapses the latent (docs/choices.md)
-LOG_STD_MIN = -7.0           # mixture std >= exp(-7) ~ 1e-3: keeps the NLL finite
 ACTIVE_VAR = 0.01            # a latent dim is "active" when Var_o[mu_d(o)] exceeds this (Burda et al.)
-PAPER_WM_PARAMS = 2434
-PAPER_SMAWM_PARAMS = 1590
+PAPER_WM_PARAMS, PAPER_SMAWM_PARAMS = 2434, 1590
 ENCODER, DECODER, LSTM, HEAD = "vae.enc", "vae.dec", "mdrnn.lstm", "mdrnn.head"
 STREAM_SPLIT, STREAM_VAE, STREAM_MDRNN, STREAM_VAL = 0, 1, 2, 3   # independent random streams per seed
+VAE_TRAIN = TrainConfig(epochs=6, batch_size=512, lr=3e-3, lr_final=9e-4, keep_best=False)
+MDRNN_TRAIN = TrainConfig(epochs=9, batch_size=64, lr=2e-2, lr_final=2e-3, max_grad_norm=1.0, keep_best=False)
 
 
 def _check(ok, arg, msg, *args):
     if not ok:                              # msg.format(*args) only on failure: the checks run every step
         raise ValueError(f"{arg}: {msg.format(*args) if args else msg}")
 
-
-# --- Configs ---
 
 @dataclass(frozen=True)
 class VAEConfig:
@@ -65,12 +61,8 @@ class MDRNNConfig:
         _check(min(sizes) >= 1, "MDRNNConfig", f"sizes and window must be positive, got {self}")
 
     @property
-    def action_dim(self):
-        return self.n_agents                # each agent's action id as one number, as SMAWM's
-
-    @property
-    def input_dim(self):
-        return self.latent_dim + self.action_dim
+    def input_dim(self):                  # [z_t, a_t]: each agent's action id as one number, as SMAWM's
+        return self.latent_dim + self.n_agents
 
 
 def wm_configs(latent_dim=5):
@@ -87,12 +79,6 @@ def check_latent_dims(vae_cfg, mdrnn_cfg):
            f"mdrnn_cfg.latent_dim = {mdrnn_cfg.latent_dim} differs from vae_cfg.latent_dim = "
            f"{vae_cfg.latent_dim}: the MDRNN models the VAE's latent (see wm_configs)")
 
-
-VAE_TRAIN = TrainConfig(epochs=6, batch_size=512, lr=3e-3, lr_final=9e-4, keep_best=False)
-MDRNN_TRAIN = TrainConfig(epochs=9, batch_size=64, lr=2e-2, lr_final=2e-3, max_grad_norm=1.0, keep_best=False)
-
-
-# --- Input checks, and the epoch loop of both stages ---
 
 def _array(x, arg, ndim, last=None, first=None, ints=False):
     """x as an array of ndim axes (first and last of the sizes given): finite reals, or (ints) action ids."""
@@ -129,52 +115,42 @@ def _learner_obs(data, key, obs_dim=OBS_DIM):
 
 # --- VAE ---
 
-def vae_encoder(cfg):
-    # one output layer of 2L values split into (mu, logvar): the same count as two heads of L
-    return MLP(ENCODER, (cfg.obs_dim, *cfg.hidden, 2 * cfg.latent_dim))
-
-
-def vae_decoder(cfg):
-    return MLP(DECODER, (cfg.latent_dim, *cfg.hidden, cfg.obs_dim))
-
-
-def vae_shapes(cfg):
-    return merge_shapes(vae_encoder(cfg).shapes(), vae_decoder(cfg).shapes())
+def vae_nets(cfg):
+    """(encoder, decoder) MLPs; the encoder's 2L outputs are (mu, logvar): as many as two heads of L."""
+    return (MLP(ENCODER, (cfg.obs_dim, *cfg.hidden, 2 * cfg.latent_dim)),
+            MLP(DECODER, (cfg.latent_dim, *cfg.hidden, cfg.obs_dim)))
 
 
 def init_vae(cfg, rng, dtype=np.float32):
-    P = Params(vae_shapes(cfg), dtype)
-    vae_encoder(cfg).init(P, rng)
-    vae_decoder(cfg).init(P, rng)
+    """The VAE's parameters, PyTorch's default init (rng None: zeros, for WorldModel.load to fill)."""
+    P = Params(merge_shapes(*(net.shapes() for net in vae_nets(cfg))), dtype)
+    if rng is not None:
+        for net in vae_nets(cfg):                 # the encoder's draws, then the decoder's
+            net.init(P, rng)
     return P
-
-
-def vae_encode(P, obs, cfg):
-    """obs (obs_dim, N) -> mu (L, N), logvar (L, N), cache"""
-    out, cache = vae_encoder(cfg).forward(P, obs)                    # (2L, N)
-    return out[:cfg.latent_dim], out[cfg.latent_dim:], cache
 
 
 def vae_loss(P, obs, eps, cfg=VAEConfig(), stats=None):
     """MSE(obs, dec(mu + std * eps)) + beta * KL, obs (N, obs_dim) and the noise eps (N, L) given.
     Zeroes P.grad, then fills it. -> (loss, P.grad); `stats` (a dict) receives "recon" and "kl"."""
+    encoder, decoder = vae_nets(cfg)
     obs, eps = obs.T, eps.T                                          # columns: (obs_dim, N), (L, N)
-    mu, logvar, enc_cache = vae_encode(P, obs, cfg)                  # (L, N) each
+    out, enc_cache = encoder.forward(P, obs)                         # (2L, N)
+    mu, logvar = out[:cfg.latent_dim], out[cfg.latent_dim:]          # (L, N) each
     std = np.exp(0.5 * logvar)
     z = mu + std * eps                                               # the reparameterized sample
-    rec, dec_cache = vae_decoder(cfg).forward(P, z)                  # (obs_dim, N)
+    rec, dec_cache = decoder.forward(P, z)                           # (obs_dim, N)
     recon, drec = mse_loss(rec, obs)
     n = obs.shape[1]
     var = std * std
     kl = float(-0.5 * (1.0 + logvar - mu * mu - var).sum() / n)     # summed over L, mean over the batch
     if stats is not None:
         stats["recon"], stats["kl"] = recon, kl
-
-    P.zero_grad()
-    dz = vae_decoder(cfg).backward(P, drec, dec_cache)               # (L, N)
+    P.zero_grad()                                                    # backward
+    dz = decoder.backward(P, drec, dec_cache)                        # (L, N)
     dmu = dz + (cfg.beta / n) * mu
     dlogvar = dz * eps * (0.5 * std) + (cfg.beta / n) * 0.5 * (var - 1.0)
-    vae_encoder(cfg).backward(P, np.concatenate([dmu, dlogvar]), enc_cache)
+    encoder.backward(P, np.concatenate([dmu, dlogvar]), enc_cache)
     return recon + cfg.beta * kl, P.grad
 
 
@@ -188,19 +164,18 @@ class VAE:
         """obs (..., obs_dim) -> mu (..., L): the deterministic latent the MDRNN and the agent use."""
         obs = _array(obs, "obs", np.ndim(obs), self.cfg.obs_dim)
         flat = obs.reshape(-1, self.cfg.obs_dim).astype(self.P.dtype, copy=False)
-        mu, _, _ = vae_encode(self.P, flat.T, self.cfg)
-        return mu.T.reshape(*obs.shape[:-1], self.cfg.latent_dim)
+        out, _ = vae_nets(self.cfg)[0].forward(self.P, flat.T)       # (2L, N): mu, then logvar
+        return out[:self.cfg.latent_dim].T.reshape(*obs.shape[:-1], self.cfg.latent_dim)
 
     def decode(self, z):
         """z (..., L) -> reconstructed observation (..., obs_dim)"""
         z = _array(z, "z", np.ndim(z), self.cfg.latent_dim)
-        out, _ = vae_decoder(self.cfg).forward(self.P, z.reshape(-1, self.cfg.latent_dim).T)
+        out, _ = vae_nets(self.cfg)[1].forward(self.P, z.reshape(-1, self.cfg.latent_dim).T)
         return out.T.reshape(*z.shape[:-1], self.cfg.obs_dim)
 
 
 def vae_evaluate(vae, obs, eps):
-    """Figures on obs (N, obs_dim) with fixed noise eps: the loss and its terms, the reconstruction MSE
-    from the mean (recon_mu) and the number of active latent dims."""
+    """On obs (N, obs_dim), noise eps fixed: the loss and its terms, MSE from mu (recon_mu), active dims."""
     stats = {}
     loss, _ = vae_loss(vae.P, obs, eps, vae.cfg, stats)
     mu = vae.encode(obs)
@@ -210,9 +185,8 @@ def vae_evaluate(vae, obs, eps):
 
 
 def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm"):
-    """Train the VAE on the learner's observations data["obs"] (E, T, 28 or 10). -> (VAE, history):
-    per-epoch train_loss / val_loss / val_recon_mu / val_kl / val_active_dims, and trivial_recon
-    (the validation MSE of predicting the training mean observation)."""
+    """Train the VAE on the learner's observations data["obs"] (E, T, 28 or 10). -> (VAE, history): per epoch
+    train_loss and val_ loss, recon_mu, kl, active_dims; trivial_recon: val MSE of the mean observation."""
     obs = _learner_obs(data, "obs", cfg.obs_dim)
     tr, va = split_episodes(len(obs), train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
     X, Xv = obs[tr].reshape(-1, cfg.obs_dim), obs[va].reshape(-1, cfg.obs_dim)
@@ -236,11 +210,6 @@ def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm
 
 
 # --- LSTM, gate by gate ---
-
-def sigmoid(x):
-    return 0.5 * (1.0 + np.tanh(0.5 * x))        # never overflows, unlike 1 / (1 + exp(-x))
-
-
 LSTMCache = namedtuple("LSTMCache", "linear gates c tanh_c")
 
 
@@ -249,24 +218,22 @@ def lstm_shapes(input_dim, hidden, name=LSTM):
     return {f"{name}.W": (4 * hidden, input_dim + hidden), f"{name}.b": (4 * hidden, 1)}
 
 
-def lstm_init(P, rng, name=LSTM):
-    H4, IH = P[f"{name}.W"].shape
-    H = H4 // 4                                # PyTorch: bound 1/sqrt(hidden); drawn as (in, out), transposed
-    P[f"{name}.W"] = torch_uniform(rng, H, (IH, H4), P.dtype).T
-    P[f"{name}.b"] = torch_uniform(rng, H, (H4,), P.dtype)[:, None]
+def torch_init(P, rng, name, fan_in):
+    """PyTorch's default init of an nn.Linear or nn.LSTM: W and b ~ U(+-1/sqrt(fan_in)), W drawn (in, out)."""
+    out, n_in = P[f"{name}.W"].shape
+    P[f"{name}.W"] = torch_uniform(rng, fan_in, (n_in, out), P.dtype).T
+    P[f"{name}.b"] = torch_uniform(rng, fan_in, (out,), P.dtype)[:, None]
 
 
 def lstm_step_forward(x, h, c, P, name=LSTM):
     """One LSTM step.  x (I, B), h (H, B), c (H, B) -> h_next (H, B), c_next (H, B), cache
-
         [i; f; g; o] = W [x; h] + b          one matmul for all four gates
         i, f, o = sigmoid(.)  g = tanh(.)    input, forget, output gates; candidate cell
         c_next = f * c + i * g               the cell: a gated running sum, so its gradient
-        h_next = o * tanh(c_next)            flows back through time multiplied only by f
-    """
+        h_next = o * tanh(c_next)            flows back through time multiplied only by f"""
     H = len(h)
     a, lin_cache = linear_forward(np.concatenate([x, h]), P[f"{name}.W"], P[f"{name}.b"])   # (4H, B)
-    gates = sigmoid(a)                                               # i, f, o (and g, overwritten:
+    gates = 0.5 * (1.0 + np.tanh(0.5 * a))     # sigmoid, never overflowing: i, f, o (and g, overwritten:
     gates[2 * H:3 * H] = np.tanh(a[2 * H:3 * H])                     # one call on the block is cheaper)
     i, f, g, o = gates[:H], gates[H:2 * H], gates[2 * H:3 * H], gates[3 * H:]
     c_next = f * c + i * g
@@ -276,8 +243,7 @@ def lstm_step_forward(x, h, c, P, name=LSTM):
 
 
 def lstm_step_backward(dh, dc, cache, P, name=LSTM):
-    """dh, dc (H, B): gradients w.r.t. h_next and c_next -> dx (I, B), dh_prev (H, B), dc_prev (H, B).
-    The gradients of W and b are ADDED into P.grad."""
+    """dh, dc (H, B) w.r.t. h_next, c_next -> dx (I, B), dh_prev, dc_prev (H, B); dW, db ADDED into P.grad."""
     H = len(cache.c)
     i, f, g, o = (cache.gates[k * H:(k + 1) * H] for k in range(4))
     dc = dc + tanh_backward(dh * o, cache.tanh_c)                    # c_next feeds h_next too
@@ -308,104 +274,87 @@ def lstm_sequence_backward(dhs, caches, P, dh_T=None, dc_T=None, name=LSTM):
     H, T, B = dhs.shape
     dh_next = np.zeros((H, B), dhs.dtype) if dh_T is None else dh_T   # from the future: through h_{t+1}
     dc_next = np.zeros((H, B), dhs.dtype) if dc_T is None else dc_T   # ... and through the carried cell
-    dxs = None
+    dxs = [None] * T
     for t in reversed(range(T)):
-        dx, dh_next, dc_next = lstm_step_backward(dhs[:, t] + dh_next, dc_next, caches[t], P, name)
-        if dxs is None:
-            dxs = np.empty((len(dx), T, B), dx.dtype)
-        dxs[:, t] = dx
-    return dxs, dh_next, dc_next
+        dxs[t], dh_next, dc_next = lstm_step_backward(dhs[:, t] + dh_next, dc_next, caches[t], P, name)
+    return np.stack(dxs, axis=1), dh_next, dc_next
 
 
-# --- Mixture density head and its two losses ---
+# --- MDRNN: the mixture density head, its loss, the LSTM + head ---
 
 def mdn_shapes(cfg, name=HEAD):
-    out = cfg.n_components * (1 + 2 * cfg.latent_dim)                 # logits, means, log std
+    out = cfg.n_components * (1 + 2 * cfg.latent_dim)     # logits, means, log std (the MSE reads no std)
     return {f"{name}.W": (out, cfg.hidden), f"{name}.b": (out, 1)}
 
 
-MDNCache = namedtuple("MDNCache", "linear raw")
-
-
 def mdn_head_forward(h, P, cfg, base=None, name=HEAD):
-    """h (H, N) -> logits (K, N), mu (K, D, N), log_std (K, D, N), cache. base (D, N), if given, is added
-    to every component's mean (the residual head; d mu / d out stays the identity)."""
+    """h (H, N) -> logits (K, N), mu (K, D, N), cache. base (D, N), if given, is added to every
+    component's mean (the residual head; d mu / d out stays the identity)."""
     K, D = cfg.n_components, cfg.latent_dim
     out, lin_cache = linear_forward(h, P[f"{name}.W"], P[f"{name}.b"])   # (K + 2KD, N)
-    N = out.shape[1]
     logits = out[:K]
-    mu = out[K:K + K * D].reshape(K, D, N)
+    mu = out[K:K + K * D].reshape(K, D, out.shape[1])
     if base is not None:
         mu = mu + base
-    raw = out[K + K * D:].reshape(K, D, N) - LOG_STD_MIN
-    log_std = LOG_STD_MIN + (np.maximum(raw, 0) + np.log1p(np.exp(-np.abs(raw))))   # softplus: a smooth floor
-    return logits, mu, log_std, MDNCache(lin_cache, raw)
+    return logits, mu, lin_cache
 
 
-def mdn_head_backward(dlogits, dmu, dlog_std, cache, P, name=HEAD):
+def mdn_head_backward(dlogits, dmu, cache, P, name=HEAD):
     """-> dh (H, N); the head's W and b gradients are ADDED into P.grad."""
     N = dlogits.shape[1]
-    draw = dlog_std * sigmoid(cache.raw)                              # softplus' = sigmoid
-    dout = np.concatenate([dlogits, dmu.reshape(-1, N), draw.reshape(-1, N)])   # (K + 2KD, N)
-    dh, dW, db = linear_backward(dout, cache.linear)
+    dlog_std = np.zeros_like(dmu).reshape(-1, N)                      # the unread log std rows
+    dout = np.concatenate([dlogits, dmu.reshape(-1, N), dlog_std])    # (K + 2KD, N)
+    dh, dW, db = linear_backward(dout, cache)
     P.grad[f"{name}.W"] += dW
     P.grad[f"{name}.b"] += db
     return dh
 
 
-def mdn_loss(logits, mu, log_std, target):
+def mdn_loss(logits, mu, target):
     """The mixture's loss against target (D, N): MSE(sum_k pi_k mu_k, target), mean over every element (the
-    paper's); log_std gets no gradient. -> loss, (dlogits, dmu, dlog_std)"""
+    paper's). -> loss, (dlogits, dmu)"""
     pi = np.exp(log_softmax(logits))                                  # (K, N)
     mean = (pi[:, None] * mu).sum(axis=0)                             # (D, N)
     loss, dmean = mse_loss(mean, target)
     dmu = pi[:, None] * dmean                                         # (K, D, N)
     dpi = (dmean * mu).sum(axis=1)                                    # (K, N)
     dlogits = pi * (dpi - (pi * dpi).sum(axis=0))                     # softmax backward
-    return loss, (dlogits, dmu, np.zeros_like(log_std))
-
-
-# --- MDRNN: LSTM + head ---
-
-def mdrnn_shapes(cfg):
-    return merge_shapes(lstm_shapes(cfg.input_dim, cfg.hidden), mdn_shapes(cfg))
+    return loss, (dlogits, dmu)
 
 
 def init_mdrnn(cfg, rng, dtype=np.float32):
-    P = Params(mdrnn_shapes(cfg), dtype)
-    lstm_init(P, rng)
-    out = P[f"{HEAD}.W"].shape[0]                    # nn.Linear's default, drawn as (in, out) and transposed
-    P[f"{HEAD}.W"] = torch_uniform(rng, cfg.hidden, (cfg.hidden, out), P.dtype).T
-    P[f"{HEAD}.b"] = torch_uniform(rng, cfg.hidden, (out,), P.dtype)[:, None]
+    """The MDRNN's parameters, PyTorch's default init (rng None: zeros, for WorldModel.load to fill)."""
+    P = Params(merge_shapes(lstm_shapes(cfg.input_dim, cfg.hidden), mdn_shapes(cfg)), dtype)
+    if rng is not None:
+        torch_init(P, rng, LSTM, cfg.hidden)         # nn.LSTM's bound is 1/sqrt(hidden), not 1/sqrt(in)
+        torch_init(P, rng, HEAD, cfg.hidden)
     return P
 
 
 def time_major_columns(x):
     """(B, T, F) -> (F, T*B): one column per (t, b), in the order of the LSTM's hs (H, T, B)."""
-    B, T, F = x.shape
-    return x.transpose(2, 1, 0).reshape(F, T * B)
+    return x.transpose(2, 1, 0).reshape(x.shape[2], -1)
 
 
 def mdrnn_inputs(z, actions, cfg):
     """z (..., L), actions (..., n_agents) ids -> the LSTM's inputs [z_t, a_t] (..., input_dim)"""
     code = action_code(actions, cfg.n_actions, z.dtype)                          # (..., n_agents, 1)
-    return np.concatenate([z, code.reshape(*actions.shape[:-1], cfg.action_dim)], axis=-1)
+    return np.concatenate([z, code.reshape(*actions.shape[:-1], cfg.n_agents)], axis=-1)
 
 
 def _mdrnn_forward(P, z, actions, cfg, h0, c0):
-    """z (B, T, L), actions (B, T, n_agents), h0, c0 (H, B) -> the mixtures over every z_{t+1}
-    (logits, mu, log_std) in time-major columns, (h_T, c_T), caches."""
+    """z (B, T, L), actions (B, T, n_agents), h0, c0 (H, B) -> the mixtures over every z_{t+1} (logits, mu)
+    in time-major columns, (h_T, c_T), caches."""
     xs = mdrnn_inputs(z, actions, cfg).transpose(2, 1, 0)           # (I, T, B), the LSTM's columns
     hs, state, lstm_caches = lstm_sequence_forward(xs, h0, c0, P)   # (H, T, B): h_{t+1}
     base = time_major_columns(z) if cfg.residual else None          # (L, T*B)
-    logits, mu, log_std, head_cache = mdn_head_forward(hs.reshape(cfg.hidden, -1), P, cfg, base)
-    return (logits, mu, log_std), state, (lstm_caches, head_cache)
+    logits, mu, head_cache = mdn_head_forward(hs.reshape(cfg.hidden, -1), P, cfg, base)
+    return (logits, mu), state, (lstm_caches, head_cache)
 
 
 def mdrnn_loss(P, z, actions, z_next, cfg, state=None):
-    """The MDRNN's loss over one window, forward and backward through time. z, z_next (B, T, L),
-    actions (B, T, n_agents); state = (h0, c0) (B, H) carried in (zeros if None). Zeroes P.grad, then
-    fills it. -> (loss, P.grad, (h_T, c_T)) to carry into the next window."""
+    """The loss over one window, forward and backward through time (P.grad zeroed, then filled). z, z_next
+    (B, T, L), actions (B, T, n_agents), state (h0, c0) (B, H) or None (zeros) -> loss, P.grad, (h_T, c_T)"""
     B, T, _ = z.shape
     if state is None:
         state = (np.zeros((B, cfg.hidden), z.dtype), np.zeros((B, cfg.hidden), z.dtype))
@@ -430,30 +379,20 @@ class MDRNN:
 
     def predict_mean(self, h, z):
         """h (B, H), the state after reading z_t (B, L) -> sum_k pi_k mu_k, the mean of z_{t+1} (B, L)"""
-        logits, mu, _, _ = mdn_head_forward(h.T, self.P, self.cfg, z.T if self.cfg.residual else None)
+        logits, mu, _ = mdn_head_forward(h.T, self.P, self.cfg, z.T if self.cfg.residual else None)
         pi = np.exp(log_softmax(logits))                                 # (K, B)
         return (pi[:, None] * mu).sum(axis=0).T
 
 
-def mdrnn_evaluate(mdrnn, z, actions, z_next):
-    """Whole episodes from h = c = 0 (the state history of training with carried windows). -> {"loss"}"""
-    cfg = mdrnn.cfg
-    zeros = np.zeros((cfg.hidden, z.shape[0]), z.dtype)
-    mixture, _, _ = _mdrnn_forward(mdrnn.P, z, actions, cfg, zeros, zeros)
-    return {"loss": mdn_loss(*mixture, time_major_columns(z_next))[0]}
-
-
 def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, run_name="wm"):
-    """Train the MDRNN on the frozen VAE's latents, batches of episodes walked window by window, (h, c)
-    carried, one Adam step per window. -> (MDRNN, history): per-epoch train_loss / val_loss; trivial_mse:
-    the validation score of z_{t+1} = z_t (persistence)."""
+    """Train the MDRNN on the frozen VAE's latents: episodes walked window by window, (h, c) carried, one Adam
+    step per window. -> (MDRNN, history): train_loss, val_loss; trivial_mse: val MSE of z_{t+1} = z_t."""
     check_latent_dims(vae.cfg, cfg)
     z = vae.encode(_learner_obs(data, "obs", vae.cfg.obs_dim))                   # (E, T, L)
     z_next = vae.encode(_learner_obs(data, "next_obs", vae.cfg.obs_dim))
-    actions = _array(_get(data, "actions"), "data['actions']", 3, cfg.n_agents, ints=True)
+    actions = _array(_get(data, "actions"), "data['actions']", 3, cfg.n_agents, ints=True).astype(np.int64)
     _check(actions.shape[:2] == z.shape[:2], "data['actions']",
            f"shape {actions.shape} does not match data['obs'] {z.shape[:2]}")
-    actions = actions.astype(np.int64)
     E, T, _ = z.shape
     tr, va = split_episodes(E, train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
     rng = np.random.default_rng([train.seed, STREAM_MDRNN])
@@ -469,8 +408,12 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
                 loss, _, state = mdrnn_loss(mdrnn.P, z[ep, w], actions[ep, w], z_next[ep, w], cfg, state)
                 yield (epoch + start / len(perm)) / train.epochs, loss, len(ep) * z[0, w].shape[0]
 
-    fit_loop(mdrnn.P, train, "MDRNN", run_name, verbose, steps,
-             lambda: mdrnn_evaluate(mdrnn, z[va], actions[va], z_next[va]), hist)
+    def evaluate():              # whole episodes from h = c = 0: the state history of carried windows
+        zeros = np.zeros((cfg.hidden, len(va)), z.dtype)
+        mixture, _, _ = _mdrnn_forward(mdrnn.P, z[va], actions[va], cfg, zeros, zeros)
+        return {"loss": mdn_loss(*mixture, time_major_columns(z_next[va]))[0]}
+
+    fit_loop(mdrnn.P, train, "MDRNN", run_name, verbose, steps, evaluate, hist)
     return mdrnn, hist
 
 
@@ -482,11 +425,9 @@ class WMFeatures:
 
     def __init__(self, wm, num_envs):
         _check(int(num_envs) >= 1, "num_envs", f"expected a positive int, got {num_envs}")
-        self.wm, self.num_envs = wm, int(num_envs)
-        self.dim = wm.feature_dim
+        self.wm, self.num_envs, self.dim = wm, int(num_envs), wm.feature_dim
         self.h = np.zeros((self.num_envs, wm.mdrnn.cfg.hidden), wm.mdrnn.P.dtype)
-        self.c = np.zeros_like(self.h)
-        self.z = None
+        self.c, self.z = np.zeros_like(self.h), None               # z: the z_t of the last __call__
 
     def reset(self, mask):
         """mask (B,) bool: zero h and c of the worlds whose episode ended."""
@@ -511,7 +452,6 @@ class WMFeatures:
 
 class WorldModel:
     """The VAE and the MDRNN together."""
-
     KIND = "wm"
 
     def __init__(self, vae, mdrnn):
@@ -529,15 +469,13 @@ class WorldModel:
         return WMFeatures(self, num_envs)                 # h = c = 0, no z yet
 
     def predict(self, obs0, actions):
-        """Open-loop rollout: obs0 (B, obs_dim), actions (B, k, n_agents) -> predicted observations
-        (B, k, obs_dim). z_0 = mu(obs0), h = c = 0 (nothing seen before obs0); each step z_{t+1} =
-        the mixture mean, decoded to an observation."""
+        """Open-loop rollout: obs0 (B, obs_dim), actions (B, k, n_agents) -> predicted observations (B, k,
+        obs_dim). z_0 = mu(obs0), h = c = 0; each step z_{t+1} = the mixture mean, decoded."""
         obs0 = _array(obs0, "obs0", 2, self.vae.cfg.obs_dim)
         actions = _array(actions, "actions", 3, self.mdrnn.cfg.n_agents, first=obs0.shape[0], ints=True)
         B, k, _ = actions.shape
         z = self.encode(obs0)
-        h = np.zeros((B, self.mdrnn.cfg.hidden), z.dtype)
-        c = np.zeros_like(h)
+        h = c = np.zeros((B, self.mdrnn.cfg.hidden), z.dtype)    # mdrnn.step returns new arrays
         zs = np.empty((B, k, z.shape[1]), z.dtype)
         for t in range(k):
             h, c = self.mdrnn.step(z, actions[:, t], h, c)
@@ -552,22 +490,17 @@ class WorldModel:
         return param_breakdown(self.vae.cfg, self.mdrnn.cfg)
 
     # Save / load: one file of kind "wm", both parameter vectors (the VAE's, then the MDRNN's) and configs
-    @staticmethod
-    def _config(vae_cfg, mdrnn_cfg):
-        return {"vae": asdict(vae_cfg), "mdrnn": asdict(mdrnn_cfg)}
-
     def save(self, path):
         both = Params(merge_shapes(self.vae.P.shapes, self.mdrnn.P.shapes), self.vae.P.dtype)
         both.flat[...] = np.concatenate([self.vae.P.flat, self.mdrnn.P.flat])
-        save_params(path, both, self.KIND, self._config(self.vae.cfg, self.mdrnn.cfg))
+        save_params(path, both, self.KIND, {"vae": asdict(self.vae.cfg), "mdrnn": asdict(self.mdrnn.cfg)})
 
     @classmethod
     def load(cls, path, vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
         """Raises ValueError if the file is not a WM of exactly these configs."""
         check_latent_dims(vae_cfg, mdrnn_cfg)
-        loaded = load_params(path, cls.KIND, cls._config(vae_cfg, mdrnn_cfg))
-        vae_P = Params(vae_shapes(vae_cfg), loaded.dtype)
-        mdrnn_P = Params(mdrnn_shapes(mdrnn_cfg), loaded.dtype)
+        loaded = load_params(path, cls.KIND, {"vae": asdict(vae_cfg), "mdrnn": asdict(mdrnn_cfg)})
+        vae_P, mdrnn_P = init_vae(vae_cfg, None, loaded.dtype), init_mdrnn(mdrnn_cfg, None, loaded.dtype)
         _check(list(loaded.shapes.items()) == list(merge_shapes(vae_P.shapes, mdrnn_P.shapes).items()), path,
                "parameter shapes do not match the configs")
         vae_P.flat[...] = loaded.flat[:vae_P.flat.size]
@@ -589,14 +522,11 @@ def train_world_model(data, vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig(), vae_tr
     return WorldModel(vae, mdrnn), {"vae": vae_hist, "mdrnn": mdrnn_hist}
 
 
-# --- Parameter count ---
-
 def param_breakdown(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
-    """{part: number of parameters} and the total. The default WM: 370 + 320 + 760 + 363
-    = 1813; wm_configs(15): 590 + 420 + 1160 + 1023 = 3193."""
+    """{part: number of parameters} and the total: 370 + 320 + 760 + 363 = 1813; wm_configs(15): 3193."""
     check_latent_dims(vae_cfg, mdrnn_cfg)
-    d = {"vae encoder": vae_encoder(vae_cfg).n_params(),
-         "vae decoder": vae_decoder(vae_cfg).n_params(),
+    encoder, decoder = vae_nets(vae_cfg)
+    d = {"vae encoder": encoder.n_params(), "vae decoder": decoder.n_params(),
          "mdrnn lstm": Params(lstm_shapes(mdrnn_cfg.input_dim, mdrnn_cfg.hidden)).size(),
          "mdrnn head": Params(mdn_shapes(mdrnn_cfg)).size()}
     d["total"] = sum(d.values())
@@ -604,11 +534,9 @@ def param_breakdown(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
 
 
 def param_table(vae_cfg=VAEConfig(), mdrnn_cfg=MDRNNConfig()):
-    d = param_breakdown(vae_cfg, mdrnn_cfg)
-    lines = ["WM parameters (index actions, one LSTM bias):"]
-    lines += [f"  {k:<12} {v:5d}" for k, v in d.items()]
-    lines.append(f"  paper's WM   {PAPER_WM_PARAMS:5d}   SMAWM {PAPER_SMAWM_PARAMS}")
-    return "\n".join(lines)
+    rows = [f"  {k:<12} {v:5d}" for k, v in param_breakdown(vae_cfg, mdrnn_cfg).items()]
+    return "\n".join(["WM parameters (index actions, one LSTM bias):", *rows,
+                      f"  paper's WM   {PAPER_WM_PARAMS:5d}   SMAWM {PAPER_SMAWM_PARAMS}"])
 
 
 if __name__ == "__main__":

@@ -1,14 +1,9 @@
 """Batched particle worlds: MPE's simple_adversary and simple_tag in NumPy, B worlds at once.
 
-A step runs MPE's phases: action force -> contact force -> integrate -> observe -> reward. Here: the
-physics; the two scenarios (``make``; a dict interface ``reset``/``step``, an array one ``*_joint``);
-the scripted experts; ``Benchmark`` (agent_0's view, PPO's environment) and ``evaluate``; the offline
-datasets (make/save/load); rendering. Two physics worlds (``physics=``) differ only in the integration order
-(see ``integrate``): "paper" (the default: PettingZoo <= 1.22, the paper's) and "mpe2" (PettingZoo >= 1.23).
-Entities are in MPE's world order: agents (adversaries first), then landmarks. The state reads as (B, E, 2)
-but is kept world-last, (E, 2, B), so each operation is one long vector operation over the worlds. State is
-float64, observations float32 (as in MPE); every random draw goes through an explicit np.random.Generator.
-"""
+A step runs MPE's phases, action force -> contact force -> integrate -> observe -> reward, in the "paper"
+world (PettingZoo <= 1.22, the default) or "mpe2" (>= 1.23). Entities, in MPE's order (agents, adversaries
+first, then landmarks), are kept world-last, (E, 2, B): each operation is one long vector operation over the
+worlds. State float64, observations float32 (as in MPE); every draw uses an explicit np.random.Generator."""
 import os
 import tempfile
 import zipfile
@@ -30,7 +25,6 @@ NONE, LEFT, RIGHT, DOWN, UP = range(5)
 N_ACTIONS = 5
 ACTION_VECTORS = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.float64)  # (5, 2)
 
-# --- Experts, benchmark and datasets ---
 EPS = 0.2              # probability that an expert takes a uniform random action
 COPY_PROB = 0.95       # spurious dataset: agent_1 copies agent_0's action this often
 BENCH_STEPS = 100      # benchmark / dataset episode length
@@ -56,24 +50,22 @@ def check_physics(physics):
 
 
 # --- Physics: arrays are world-last, (entities, 2, B) ---
-def contact_forces(delta, dist, dmin, signs):
-    """Soft contact forces on the M movable entities (M, 2, B). delta (P, 2, B) = p_a - p_b, dist (P, B) of
-    the colliding pairs (a, b), a < b; dmin (P, 1) = size_a + size_b; signs (M, P) = +1 where m is pair p's
-    a, -1 its b. Penetration = k * softplus((dmin - dist) / k), as np.logaddexp(0, x) like MPE."""
-    k = CONTACT_MARGIN
-    x = (dmin - dist) / k                                              # (P, B)
-    pen = np.zeros(x.shape)                                            # (P, B) soft penetration depth
-    near = x > SOFTPLUS_CUTOFF                                         # else softplus(x) < 5e-18: no contact
-    pen[near] = np.logaddexp(0.0, x[near]) * k
+def contact_forces(delta, dmin, signs):
+    """Soft contact forces (M, 2, B) on the M movable entities from the colliding pairs (a, b), a < b: delta
+    (P, 2, B) = p_a - p_b, dmin (P, 1) = size_a + size_b, signs (M, P) +1 where m is pair p's a, -1 its b."""
+    dist = np.sqrt(delta[:, 0] ** 2 + delta[:, 1] ** 2)                # (P, B)
+    x = (dmin - dist) / CONTACT_MARGIN                                 # (P, B)
+    # penetration k * softplus(x), softplus as np.logaddexp like MPE; below the cutoff, < 5e-18: no contact
+    pen = np.where(x > SOFTPLUS_CUTOFF, np.logaddexp(0.0, x) * CONTACT_MARGIN, 0.0)   # (P, B)
     # Two entities at the same point have no direction to push along: MPE gives NaN, we give zero force.
     f = CONTACT_FORCE * delta / np.maximum(dist, TINY)[:, None] * pen[:, None]  # (P, 2, B) force on a
     return np.einsum("mp,pcb->mcb", signs, f)                          # +f on a, -f on b
 
 
 def integrate(pos, vel, force, max_speed=None, physics=DEFAULT_PHYSICS):
-    """One Euler step of the movable entities, in place: pos, vel, force (M, 2, B); max_speed (M, 1, 1)
-    (np.inf: no limit) or None. "paper" moves p with the NEW velocity (semi-implicit Euler: a_t already
-    moves o_{t+1}); "mpe2" with the OLD one first (explicit Euler: a_t first shows in o_{t+2})."""
+    """One Euler step of the movable entities in place: pos, vel, force (M, 2, B), max_speed (M, 1, 1)|None.
+    "paper" moves p with the NEW velocity (semi-implicit Euler: a_t already moves o_{t+1}), "mpe2" with the
+    OLD one (explicit Euler: a_t first shows in o_{t+2})."""
     check_physics(physics)
     if physics == "mpe2":
         pos += vel * DT                                                # p += v_old * dt
@@ -91,47 +83,25 @@ def integrate(pos, vel, force, max_speed=None, physics=DEFAULT_PHYSICS):
 
 def boundary_penalty(x):
     """simple_tag's penalty for leaving the arena, per coordinate x = |pos|:
-    0 below 0.9, (x - 0.9) * 10 below 1.0, else min(exp(2x - 2), 10)."""
-    pen = np.zeros(x.shape)
-    out = x >= 0.9
-    if out.any():                                    # usually nobody is near the edge
-        xo = x[out]
-        # (the exponent is capped at 3: e^3 > 10 already, and it avoids overflow warnings)
-        pen[out] = np.where(xo < 1.0, (xo - 0.9) * 10.0,
-                            np.minimum(np.exp(np.minimum(2.0 * xo - 2.0, 3.0)), 10.0))
-    return pen
+    0 below 0.9, (x - 0.9) * 10 below 1.0, else min(exp(2x - 2), 10) (exponent capped at 3: no overflow)."""
+    outside = np.where(x < 1.0, (x - 0.9) * 10.0, np.minimum(np.exp(np.minimum(2.0 * x - 2.0, 3.0)), 10.0))
+    return np.where(x >= 0.9, outside, 0.0)
 
 
-def _in_range(a):
-    """Whether the integer action ids a are all in 0..4 (as unsigned, negatives wrap to huge numbers)."""
-    return not a.size or a.view(a.dtype.str.replace("i", "u")).max() < N_ACTIONS
-
-
-def _check_actions(a, shape, what, check_range=True):
+def _check_actions(a, shape, what):
     """a as an array of integer action ids (in 0..4) of the given shape; ValueError naming what otherwise."""
     a = np.asarray(a)
     _check(a.dtype.kind in "iu", what, lambda: f"expected integer action ids, got dtype {a.dtype}")
     _check(a.shape == shape, what, lambda: f"expected shape {shape}, got {a.shape}")
-    _check(not check_range or _in_range(a), what,
+    _check(not a.size or (a.min() >= 0 and a.max() < N_ACTIONS), what,
            lambda: f"action ids must be in 0..{N_ACTIONS - 1}, got values in {a.min()}..{a.max()}")
     return a
 
 
-def _check_state(x, shape, what):
-    x = np.asarray(x)
-    _check(x.dtype.kind in "iuf", what, f"expected real numbers, got dtype {x.dtype}")
-    _check(x.shape == shape, what, f"expected shape {shape} (num_envs, entities, 2), got {x.shape}")
-    _check(np.all(np.isfinite(x)), what, "contains NaN or inf")
-    return x
-
-
-# --- Environments ---
 class ParticleEnv:
-    """B independent worlds of one scenario. A scenario (subclass) sets name, agents (world order),
-    n_adversaries, n_landmarks, size (E,), accel (N,), max_speed (N,) (np.inf: no limit) or None, collide
-    (E,) bool, and the hooks _observe(i) (agent i's observation as its formula, (rows, 2, B)), _reset_state
-    and _rewards (B, N). State: p_pos, p_vel (B, E, 2), goal (B,) (read-only), t = steps this episode;
-    inside, world-last: _pos, _vel (E, 2, B) and the goal's position _goal_pos (2, B)."""
+    """B worlds of one scenario; a subclass sets name, agents, n_adversaries, n_landmarks, size (E,), accel
+    (N,), max_speed (N,) or None, collide (E,) and the hooks _observe(i) (rows, 2, B), _reset_state, _rewards
+    (B, N). State: read-only p_pos, p_vel (B, E, 2), goal (B,), views of _pos, _vel (E, 2, B), _goal; t."""
     n_actions = N_ACTIONS
 
     def __init__(self, num_envs=1, max_steps=25, physics=DEFAULT_PHYSICS):
@@ -143,20 +113,13 @@ class ParticleEnv:
         self.n_agents = N = len(self.agents)
         self.n_entities = E = N + self.n_landmarks
         self.movable = np.arange(E) < N                                   # (E,) only agents move
-        self.rng = np.random.default_rng()
-        self.t = 0
+        self.rng, self.t = np.random.default_rng(), 0
         self._pos, self._vel = np.zeros((E, 2, B)), np.zeros((E, 2, B))   # world-last
-        self._goal_pos = np.zeros((2, B))
-        self._goal = np.zeros(B, dtype=np.int64)
-        self.p_pos = self._pos.transpose(2, 0, 1)                         # (B, E, 2) read-only views
-        self.p_vel = self._vel.transpose(2, 0, 1)
+        self._goal_pos, self._goal = np.zeros((2, B)), np.zeros(B, dtype=np.int64)
+        self.p_pos, self.p_vel = self._pos.transpose(2, 0, 1), self._vel.transpose(2, 0, 1)   # (B, E, 2)
         self.goal = self._goal[:]                                         # (B,) (0 in simple_tag)
         for view in (self.p_pos, self.p_vel, self.goal):
             view.flags.writeable = False
-        # Action forces: _fx[5 n + a], _fy[5 n + a] = force on agent n under action a.
-        self._fx = (self.accel[:, None] * ACTION_VECTORS[None, :, 0]).ravel()   # (N * 5,)
-        self._fy = (self.accel[:, None] * ACTION_VECTORS[None, :, 1]).ravel()
-        self._action_offset = (N_ACTIONS * np.arange(N))[:, None]              # (N, 1)
         self._max_speed = None if self.max_speed is None else self.max_speed[:, None, None]
         # Colliding pairs a < b with at least one movable end, and who gets +f / -f.
         a, b = np.triu_indices(E, k=1)
@@ -165,7 +128,6 @@ class ParticleEnv:
         agent = np.arange(N)[:, None]
         self._signs = (self._pair_a == agent) - (self._pair_b == agent).astype(float)   # (N, P)
         self._dmin = (self.size[self._pair_a] + self.size[self._pair_b])[:, None]   # (P, 1)
-        self._geometry = None      # _pair_geometry of the current state, once computed
         self.observation_dims = {a: 2 * len(self._observe(i)) for i, a in enumerate(self.agents)}
         self.obs_slices = obs_slices(self.name)
         self.obs_total = sum(self.observation_dims.values())
@@ -175,18 +137,10 @@ class ParticleEnv:
         # Landmarks never move, so the goal row is set once per episode.
         self._goal_pos[:] = self._pos[self.n_agents + self._goal, :, np.arange(self.num_envs)].T
 
-    # --- array interface ---
     def observe_joint(self):
         """Every agent's observation, world order: (B, obs_total) float32 (a transposed world-last array)."""
         obs = np.concatenate([self._observe(i) for i in range(self.n_agents)])   # (obs_total / 2, 2, B)
         return obs.reshape(self.obs_total, self.num_envs).astype(np.float32).T
-
-    def _pair_geometry(self):
-        """delta = p_a - p_b (P, 2, B), dist = |delta| (P, B) of the colliding pairs, once per state."""
-        if self._geometry is None:
-            delta = self._pos[self._pair_a] - self._pos[self._pair_b]
-            self._geometry = delta, np.sqrt(delta[:, 0] ** 2 + delta[:, 1] ** 2)
-        return self._geometry
 
     def reset_joint(self, seed=None):
         """New episode in every world; returns observe_joint(). seed=None continues the current generator."""
@@ -194,7 +148,6 @@ class ParticleEnv:
             self.rng = np.random.default_rng(seed)
         self._vel[:] = 0.0
         self._reset_state()
-        self._geometry = None
         self.t = 0
         return self.observe_joint()
 
@@ -206,19 +159,15 @@ class ParticleEnv:
         if self.t >= self.max_steps:
             raise RuntimeError(f"episode over after max_steps={self.max_steps} steps; call reset()")
         N = self.n_agents
-        ids = actions.T + self._action_offset                             # (N, B) rows of _fx/_fy
-        force = np.empty((N, 2, self.num_envs))                           # (N, 2, B) action force
-        force[:, 0] = self._fx.take(ids)
-        force[:, 1] = self._fy.take(ids)
-        if len(self._pair_a):                                             # + contact force
-            force += contact_forces(*self._pair_geometry(), self._dmin, self._signs)
+        # the action force accel_n * direction(a_n) (N, 2, B), + the contact force
+        force = self.accel[:, None, None] * ACTION_VECTORS[actions.T].transpose(0, 2, 1)
+        if len(self._pair_a):
+            delta = self._pos[self._pair_a] - self._pos[self._pair_b]      # (P, 2, B) p_a - p_b
+            force += contact_forces(delta, self._dmin, self._signs)
         integrate(self._pos[:N], self._vel[:N], force, self._max_speed, self.physics)  # landmarks stay
-        self._geometry = None                                             # positions changed
         self.t += 1
-        truncated = np.full(self.num_envs, self.t >= self.max_steps)
-        return self.observe_joint(), self._rewards(), truncated
+        return self.observe_joint(), self._rewards(), np.full(self.num_envs, self.t >= self.max_steps)
 
-    # --- PettingZoo-parallel-style dict interface ---
     def split(self, joint):
         """(B, obs_total) -> {agent: (B, obs_dim)} (views)."""
         return {a: joint[:, s] for a, s in self.obs_slices.items()}
@@ -228,20 +177,15 @@ class ParticleEnv:
         return self.split(self.reset_joint(seed)), {a: {} for a in self.agents}
 
     def step(self, actions):
-        """actions {agent: (B,) int} -> (obs, rewards, terminations, truncations, infos), dicts by agent."""
+        """PettingZoo-parallel style: actions {agent: (B,) int} -> (obs, rewards, terms, truncs, infos)."""
         _check(isinstance(actions, dict), "actions",
                lambda: f"expected a dict {{agent name: (B,) int array}}, got {type(actions).__name__}")
         _check(actions.keys() == set(self.agents), "actions",
                lambda: f"keys must be exactly {list(self.agents)}; "
                        f"missing {[a for a in self.agents if a not in actions]}, "
                        f"unknown {[a for a in actions if a not in self.agents]}")
-        shape = (self.num_envs,)
-        joint = np.array([_check_actions(actions[a], shape, f"actions[{a!r}]", check_range=False)
-                          for a in self.agents]).T                        # (B, N)
-        if not _in_range(joint):                                          # one range check, then the culprit
-            for i, a in enumerate(self.agents):
-                _check_actions(joint[:, i], shape, f"actions[{a!r}]")
-        obs, rew, trunc = self._step(joint)
+        joint = [_check_actions(actions[a], (self.num_envs,), f"actions[{a!r}]") for a in self.agents]
+        obs, rew, trunc = self._step(np.array(joint).T)                   # (B, N) world order
         return (self.split(obs), {a: rew[:, i] for i, a in enumerate(self.agents)},
                 {a: np.zeros(self.num_envs, dtype=bool) for a in self.agents},
                 {a: trunc.copy() for a in self.agents}, {a: {} for a in self.agents})
@@ -250,8 +194,11 @@ class ParticleEnv:
         """Put every world in a state, restart the clock; -> observation dict. p_pos, p_vel (B, E, 2) world
         order (landmark velocities 0); goal (B,) landmark index (simple_adversary), None keeps it."""
         B, shape = self.num_envs, (self.num_envs, self.n_entities, 2)
-        p_pos = _check_state(p_pos, shape, "p_pos")
-        p_vel = np.zeros(shape) if p_vel is None else _check_state(p_vel, shape, "p_vel")
+        p_pos, p_vel = np.asarray(p_pos), np.zeros(shape) if p_vel is None else np.asarray(p_vel)
+        for what, x in (("p_pos", p_pos), ("p_vel", p_vel)):
+            _check(x.dtype.kind in "iuf", what, f"expected real numbers, got dtype {x.dtype}")
+            _check(x.shape == shape, what, f"expected shape {shape} (num_envs, entities, 2), got {x.shape}")
+            _check(np.all(np.isfinite(x)), what, "contains NaN or inf")
         _check(not np.any(p_vel[:, ~self.movable]), "p_vel", "landmarks are fixed; their velocity must be 0")
         if goal is not None:
             _check(self.name == "simple_adversary", "goal", f"{self.name} has no goal; pass goal=None")
@@ -263,22 +210,16 @@ class ParticleEnv:
         self._pos[:] = p_pos.transpose(1, 2, 0)
         self._vel[:] = p_vel.transpose(1, 2, 0)
         self._set_goal(self._goal if goal is None else goal)
-        self._geometry = None
         self.t = 0
         return self.split(self.observe_joint())
 
 
 class SimpleAdversary(ParticleEnv):
-    """Two good agents know which of two landmarks is the goal, the adversary does not. Good agents gain
-    by being near the goal and by the adversary being far from it; the adversary by being near it."""
-    name = "simple_adversary"
-    agents = ("adversary_0", "agent_0", "agent_1")
-    n_adversaries = 1
-    n_landmarks = 2
+    """Two good agents know which of two landmarks is the goal; the adversary does not and must guess it."""
+    name, agents = "simple_adversary", ("adversary_0", "agent_0", "agent_1")
+    n_adversaries, n_landmarks = 1, 2
     size = np.array([0.15, 0.15, 0.15, 0.08, 0.08])
-    accel = np.full(3, DEFAULT_ACCEL)
-    max_speed = None
-    collide = np.zeros(5, dtype=bool)
+    accel, max_speed, collide = np.full(3, DEFAULT_ACCEL), None, np.zeros(5, dtype=bool)
 
     def _observe(self, i):
         """Agent i's observation, everything relative to its own position p_i (rows, 2, B):
@@ -290,13 +231,11 @@ class SimpleAdversary(ParticleEnv):
         return np.stack([*goal, *p[N:], *others]) - p[i]
 
     def _reset_state(self):
-        B = self.num_envs
-        self._pos[:] = self.rng.uniform(-1.0, 1.0, (B, self.n_entities, 2)).transpose(1, 2, 0)
-        self._set_goal(self.rng.integers(0, self.n_landmarks, B))
+        self._pos[:] = self.rng.uniform(-1.0, 1.0, (self.num_envs, self.n_entities, 2)).transpose(1, 2, 0)
+        self._set_goal(self.rng.integers(0, self.n_landmarks, self.num_envs))
 
     def _rewards(self):
-        """r_adversary = -|p_adv - goal|;  r_good = -min_{good i} |p_i - goal| + |p_adv - goal|, the same for
-        both good agents. -> (B, N)"""
+        """r_adversary = -|p_adv - goal|;  r_good = -min_{good i} |p_i - goal| + |p_adv - goal|.  -> (B, N)"""
         A, N = self.n_adversaries, self.n_agents
         d = self._pos[:N] - self._goal_pos                                 # (N, 2, B)
         dist = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)                        # (N, B) distance to the goal
@@ -307,24 +246,12 @@ class SimpleAdversary(ParticleEnv):
 
 
 class SimpleTag(ParticleEnv):
-    """Three slower adversaries chase one faster good agent among two obstacles. Every touch costs the good
-    agent 10 and pays every adversary 10; leaving the arena costs the good agent too. Everything collides."""
-    name = "simple_tag"
-    agents = ("adversary_0", "adversary_1", "adversary_2", "agent_0")
-    n_adversaries = 3
-    n_landmarks = 2
+    """Three slower adversaries chase one faster good agent among two obstacles; everything collides."""
+    name, agents = "simple_tag", ("adversary_0", "adversary_1", "adversary_2", "agent_0")
+    n_adversaries, n_landmarks = 3, 2
     size = np.array([0.075, 0.075, 0.075, 0.05, 0.2, 0.2])
-    accel = np.array([3.0, 3.0, 3.0, 4.0])
-    max_speed = np.array([1.0, 1.0, 1.0, 1.3])
+    accel, max_speed = np.array([3.0, 3.0, 3.0, 4.0]), np.array([1.0, 1.0, 1.0, 1.3])
     collide = np.ones(6, dtype=bool)
-
-    def __init__(self, num_envs=1, max_steps=25, physics=DEFAULT_PHYSICS):
-        super().__init__(num_envs, max_steps, physics)
-        A, N = self.n_adversaries, self.n_agents
-        # _touch_pairs[g, a]: index in the pair list of (adversary a, good agent A + g).
-        index = {(a, b): p for p, (a, b) in enumerate(zip(self._pair_a, self._pair_b))}
-        self._touch_pairs = np.array([[index[a, g] for a in range(A)] for g in range(A, N)])
-        self._touch_dmin = self._dmin[self._touch_pairs]                  # (G, A, 1)
 
     def _observe(self, i):
         """Agent i's observation (rows, 2, B):
@@ -343,8 +270,9 @@ class SimpleTag(ParticleEnv):
         """r_good = -10 x (adversaries touching it) - sum over both axes of boundary_penalty(|p|);
         r_adversary = 10 x (every touch of the good agent, by any adversary). -> (B, N)"""
         A, N = self.n_adversaries, self.n_agents
-        _, dist = self._pair_geometry()                                    # (P, B), pairs (a, b), a < b
-        touching = dist[self._touch_pairs] < self._touch_dmin              # (G, A, B) good/adversary pairs
+        d = self._pos[None, :A] - self._pos[A:N, None]                     # (G, A, 2, B) p_a - p_g
+        touch_dmin = self.size[:A, None] + self.size[A:N, None, None]      # (G, A, 1) size_a + size_g
+        touching = np.sqrt(d[:, :, 0] ** 2 + d[:, :, 1] ** 2) < touch_dmin  # (G, A, B) good/adversary pairs
         touch = touching.sum(1)                                            # (G, B) adversaries touching g
         bound = boundary_penalty(np.abs(self._pos[A:N]))                   # (G, 2, B)
         rew = np.empty((N, self.num_envs))
@@ -371,8 +299,7 @@ def obs_slices(scenario):
     """{agent: slice} of each agent's columns in the concatenated (world-order) observation."""
     agents = _scenario(scenario).agents
     dims = {"simple_adversary": (8, 10, 10), "simple_tag": (16, 16, 16, 14)}[scenario]
-    ends = np.cumsum(dims)
-    return {a: slice(int(e - d), int(e)) for a, d, e in zip(agents, dims, ends)}
+    return {a: slice(int(e - d), int(e)) for a, d, e in zip(agents, dims, np.cumsum(dims))}
 
 
 def learner_obs(joint_obs, scenario="simple_adversary"):
@@ -400,14 +327,12 @@ def epsilon_random(actions, rng, eps=EPS):
 
 def cooperative_expert(p_pos, agent, landmark, rng, eps=EPS, n_agents=3):
     """Agent ``agent`` (entity index) heads for its landmark (B,); eps-random. p_pos (B, E, 2) -> (B,)."""
-    B = p_pos.shape[0]
-    target = p_pos[np.arange(B), n_agents + np.asarray(landmark)]        # (B, 2)
+    target = p_pos[np.arange(len(p_pos)), n_agents + np.asarray(landmark)]   # (B, 2)
     return epsilon_random(follow(target - p_pos[:, agent]), rng, eps)
 
 
 def adversarial_expert(p_pos, rng, eps=EPS, adversary=0, n_adversaries=1, n_agents=3):
-    """The adversary heads for the landmark nearest to any good agent (it guesses the
-    goal is the landmark some good agent is closest to); eps-random. (B, E, 2) -> (B,)."""
+    """The adversary heads for the landmark nearest a good agent (its guess); eps-random. (B, E, 2) -> (B,)"""
     good = p_pos[:, n_adversaries:n_agents]                              # (B, G, 2)
     lms = p_pos[:, n_agents:]                                            # (B, L, 2)
     d = good[:, :, None] - lms[:, None]                                  # (B, G, L, 2)
@@ -417,11 +342,9 @@ def adversarial_expert(p_pos, rng, eps=EPS, adversary=0, n_adversaries=1, n_agen
     return epsilon_random(follow(target - p_pos[:, adversary]), rng, eps)
 
 
-# --- The benchmark: simple_adversary from the learner's (agent_0's) point of view ---
 class Benchmark:
-    """simple_adversary as a batched single-agent environment: the learner agent_0 has the goal, agent_1
-    runs the cooperative expert to the other landmark, the adversary the adversarial expert; one
-    generator (env.rng) drives both. Fixed-length episodes: all worlds end together and are auto-reset."""
+    """simple_adversary as a batched single-agent environment for the learner agent_0; agent_1 and the
+    adversary run their experts on env.rng. Fixed-length episodes: all worlds end together, auto-reset."""
     obs_dim = 10
     n_actions = N_ACTIONS
 
@@ -432,8 +355,7 @@ class Benchmark:
         self._learner = obs_slices("simple_adversary")[LEARNER]
 
     def reset(self, seed=None):
-        """-> obs (B, 10) float32. self.history: (o_{t-1}, joint a_{t-1}) of the last step (None at a
-        start), the history a "markov" model reads."""
+        """-> obs (B, 10) float32; history: (o_{t-1}, joint a_{t-1}) of the last step, None at a start."""
         self.obs, self.history = self.env.reset_joint(seed)[:, self._learner], None
         return self.obs
 
@@ -446,17 +368,15 @@ class Benchmark:
         other = cooperative_expert(env.p_pos, 2, 1 - env.goal, env.rng, self.eps)
         joint = np.stack([adv, action, other], axis=1)                   # (B, 3) world order
         obs, rew, done = env._step(joint)
-        obs = obs[:, self._learner]
+        self.history, self.obs = (self.obs, joint), obs[:, self._learner]
         info = {"joint_action": joint}
-        self.history, self.obs = (self.obs, joint), obs
         if done[0]:
-            info["final_obs"] = obs
-            obs = self.reset()
-        return obs, rew[:, 1].copy(), done, info
+            info["final_obs"] = self.obs
+            self.reset()                                                 # self.obs: the new episode's first
+        return self.obs, rew[:, 1].copy(), done, info
 
 
-# Mean return +- 95% CI of scripted learners over 300 episodes, measured on MPE2 itself:
-# they hold for physics="mpe2" (the paper's world has no measured reference).
+# Mean return +- 95% CI of scripted learners over 300 episodes, measured on MPE2: for physics="mpe2".
 REFERENCE_RETURNS = {"random": (12.1, 2.4), "still": (20.4, 3.3), "follow_goal": (41.6, 3.6)}
 
 
@@ -470,9 +390,7 @@ def scripted_policy(name, rng=None, eps=0.0):
         return lambda obs: rng.integers(0, N_ACTIONS, len(obs))
     if name == "still":
         return lambda obs: np.zeros(len(obs), dtype=np.int64)
-    if eps > 0:
-        return lambda obs: epsilon_random(follow(obs[:, 0:2]), rng, eps)
-    return lambda obs: follow(obs[:, 0:2])
+    return lambda obs: epsilon_random(follow(obs[:, 0:2]), rng, eps) if eps > 0 else follow(obs[:, 0:2])
 
 
 def evaluate(policy_fn, n_episodes=300, seed=0, max_steps=BENCH_STEPS, eps=EPS, physics=DEFAULT_PHYSICS,
@@ -480,8 +398,7 @@ def evaluate(policy_fn, n_episodes=300, seed=0, max_steps=BENCH_STEPS, eps=EPS, 
     """Per-episode returns (n_episodes,) of one episode in n_episodes benchmark worlds at once.
     policy_fn: obs (B, 10) -> actions (B,), or policy_fn(obs, bench) with pass_bench (a planner)."""
     bench = Benchmark(num_envs=n_episodes, max_steps=max_steps, eps=eps, physics=physics)
-    obs = bench.reset(seed)
-    returns = np.zeros(n_episodes)
+    obs, returns = bench.reset(seed), np.zeros(n_episodes)
     for _ in range(max_steps):
         obs, reward, done, _ = bench.step(policy_fn(obs, bench) if pass_bench else policy_fn(obs))
         returns += reward
@@ -495,42 +412,32 @@ def mean_ci(x):
 
 
 # --- Offline datasets ---
-def _dataset_actions(setting, env, rng):
-    """The joint action (B, n_agents) of one dataset step."""
-    B, N = env.num_envs, env.n_agents
-    if setting == "random":
-        return rng.integers(0, N_ACTIONS, (B, N))
-    if setting == "spurious":
-        a = rng.integers(0, N_ACTIONS, (B, N))                           # adversary, agent_0, agent_1
-        copy = rng.random(B) < COPY_PROB
-        a[:, 2] = np.where(copy, a[:, 1], a[:, 2])
-        return a
-    adv = adversarial_expert(env.p_pos, rng)                   # "expert", "explore": the benchmark's others
-    a0 = cooperative_expert(env.p_pos, 1, env.goal, rng, EXPLORE_EPS if setting == "explore" else EPS)
-    a1 = cooperative_expert(env.p_pos, 2, 1 - env.goal, rng)
-    return np.stack([adv, a0, a1], axis=1)
-
-
 def make_dataset(setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0, scenario="simple_adversary",
                  physics=DEFAULT_PHYSICS):
-    """n_episodes episodes of n_steps steps, all at once: obs, next_obs (E, T, obs_total) float32 (all
-    agents), actions (E, T, N) int8, rewards (E, T, N) float32, episode (E,) int32, goal (E,) int8 (-1:
-    none), positions (E, T+1, entities, 2) float32; metadata (format_version, scenario, setting, seed,
-    physics, agents, obs_dims)."""
+    """n_episodes episodes of n_steps, all at once: obs, next_obs (E, T, obs_total) (every agent's), actions,
+    rewards (E, T, N), episode, goal (E,) (-1: none), positions (E, T+1, entities, 2), dtypes _ARRAY_KEYS."""
     _scenario(scenario)
     _check(setting in DATASET_SETTINGS, "setting",
            f"unknown dataset setting {setting!r}; expected one of {list(DATASET_SETTINGS)}")
     env = make(scenario, num_envs=n_episodes, max_steps=n_steps, physics=physics)
     _check(setting == "random" or scenario == "simple_adversary", "setting",
            f"{setting!r} is defined for simple_adversary only; {scenario} has 'random'")
-    o = env.reset_joint(seed)
+    o, rng = env.reset_joint(seed), env.rng
+    learner_eps = EXPLORE_EPS if setting == "explore" else EPS           # the learner's, with experts
     E, T, N, D = n_episodes, n_steps, env.n_agents, env.obs_total
     obs, next_obs = np.empty((E, T, D), np.float32), np.empty((E, T, D), np.float32)
     actions, rewards = np.empty((E, T, N), np.int8), np.empty((E, T, N), np.float32)
     positions = np.empty((E, T + 1, env.n_entities, 2), np.float32)
     positions[:, 0] = env.p_pos
     for t in range(T):
-        a = _dataset_actions(setting, env, env.rng)
+        if setting in ("random", "spurious"):
+            a = rng.integers(0, N_ACTIONS, (E, N))                       # adversary, agent_0, agent_1
+            if setting == "spurious":                                     # agent_1 copies agent_0
+                a[:, 2] = np.where(rng.random(E) < COPY_PROB, a[:, 1], a[:, 2])
+        else:                                                             # the benchmark's experts
+            a = np.stack([adversarial_expert(env.p_pos, rng),
+                          cooperative_expert(env.p_pos, 1, env.goal, rng, learner_eps),
+                          cooperative_expert(env.p_pos, 2, 1 - env.goal, rng)], axis=1)
         obs[:, t] = o
         o, r, _ = env._step(a)
         next_obs[:, t], actions[:, t], rewards[:, t], positions[:, t + 1] = o, a, r, env.p_pos
@@ -544,13 +451,13 @@ def make_dataset(setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0, scenario
 
 _ARRAY_KEYS = {"obs": np.float32, "next_obs": np.float32, "actions": np.int8, "rewards": np.float32,
                "episode": np.int32, "goal": np.int8, "positions": np.float32}
-_META_KEYS = ("format_version", "scenario", "setting", "seed", "physics", "agents", "obs_dims")
+_META = {"format_version": int, "scenario": str, "setting": str, "seed": int, "physics": str,  # as read back
+         "agents": lambda a: tuple(map(str, a)), "obs_dims": lambda d: tuple(map(int, d))}
 
 
 def write_atomic(path, write, binary=False):
-    """The project's one file writer: write(f) fills a temp file beside path (PATH.XXXX.tmp, so a sweep can
-    tell whose it is after a kill), then a rename puts it in place; readers never see half a file. The file
-    is readable by everyone (0644), as any file the user writes."""
+    """The project's one file writer: write(f) fills PATH.XXXX.tmp beside path (a sweep can tell whose it is
+    after a kill), then a rename puts it in place, readable by all (0644): no reader sees half a file."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
@@ -570,7 +477,7 @@ def save_dataset(path, data):
     path = os.fspath(path)
     _check_dataset(data, path)
     arrays = {k: np.ascontiguousarray(data[k]) for k in _ARRAY_KEYS}
-    arrays.update({k: np.asarray(data[k]) for k in _META_KEYS})
+    arrays.update({k: np.asarray(data[k]) for k in _META})
 
     def write(f):
         with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as zf:
@@ -592,15 +499,12 @@ def load_dataset(path):
     _check("format_version" in raw, path, "no format_version; not a dataset written by save_dataset")
     version = raw["format_version"]
     ok = version.shape == () and version.dtype.kind in "iu" and int(version) == DATASET_FORMAT_VERSION
-    _check(ok, path,
-           f"dataset format version {version} is not the supported version {DATASET_FORMAT_VERSION} "
-           f"(which records the physics world that made the data); regenerate the dataset")
-    missing = [k for k in (*_ARRAY_KEYS, *_META_KEYS) if k not in raw]
+    _check(ok, path, f"dataset format version {version} is not the supported version {DATASET_FORMAT_VERSION}"
+                     " (which records the physics world that made the data); regenerate the dataset")
+    missing = [k for k in (*_ARRAY_KEYS, *_META) if k not in raw]
     _check(not missing, path, f"dataset lacks keys {missing}")
     data = {k: raw[k] for k in _ARRAY_KEYS}
-    data.update(format_version=int(version), scenario=str(raw["scenario"]), setting=str(raw["setting"]),
-                seed=int(raw["seed"]), physics=str(raw["physics"]),
-                agents=tuple(str(a) for a in raw["agents"]), obs_dims=tuple(int(d) for d in raw["obs_dims"]))
+    data.update({k: read(raw[k]) for k, read in _META.items()})
     _check_dataset(data, path)
     return data
 
@@ -613,9 +517,8 @@ def _check_dataset(data, where):
     need(scenario in SCENARIOS, f"unknown scenario {scenario!r}")
     need(physics in PHYSICS, f"physics {physics!r} is not one of {PHYSICS}")
     cls = SCENARIOS[scenario]
-    agents = cls.agents
-    N, D = len(agents), obs_slices(scenario)[agents[-1]].stop
-    need(tuple(data["agents"]) == agents, f"agents {data['agents']} are not {agents}")
+    N, D = len(cls.agents), obs_slices(scenario)[cls.agents[-1]].stop
+    need(tuple(data["agents"]) == cls.agents, f"agents {data['agents']} are not {cls.agents}")
     for k, dtype in _ARRAY_KEYS.items():
         found = np.asarray(data[k]).dtype
         need(found == dtype, f"{k} has dtype {found}, expected {np.dtype(dtype)}")
@@ -625,9 +528,8 @@ def _check_dataset(data, where):
                 "episode": (E,), "goal": (E,), "positions": (E, T + 1, N + cls.n_landmarks, 2)}
     for k, shape in expected.items():
         need(data[k].shape == shape, f"{k} has shape {data[k].shape}, expected {shape}")
-    actions = data["actions"]
-    in_range = not actions.size or (actions.min() >= 0 and actions.max() < N_ACTIONS)
-    need(in_range, f"actions outside 0..{N_ACTIONS - 1}")
+    a = data["actions"]
+    need(not a.size or (a.min() >= 0 and a.max() < N_ACTIONS), f"actions outside 0..{N_ACTIONS - 1}")
 
 
 def load_or_make_dataset(path, setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0,
@@ -639,7 +541,7 @@ def load_or_make_dataset(path, setting, n_episodes=1000, n_steps=BENCH_STEPS, se
             data = load_dataset(path)
             wanted = {"setting": setting, "seed": int(seed), "scenario": scenario, "physics": physics,
                       "size": (n_episodes, n_steps)}
-            found = {**{k: data[k] for k in wanted if k != "size"}, "size": data["obs"].shape[:2]}
+            found = {**data, "size": data["obs"].shape[:2]}
             differ = [f"{k} {found[k]!r}, not {wanted[k]!r}" for k in wanted if found[k] != wanted[k]]
             if not differ:
                 return data
@@ -652,25 +554,22 @@ def load_or_make_dataset(path, setting, n_episodes=1000, n_steps=BENCH_STEPS, se
 
 
 # --- Rendering (matplotlib imported lazily: it is slow to import and only needed here) ---
-GOOD_COLOR = (0.35, 0.35, 0.85)      # MPE's colours
-ADVERSARY_COLOR = (0.85, 0.35, 0.35)
-LANDMARK_COLOR = (0.15, 0.15, 0.15)
-GOAL_COLOR = (0.15, 0.65, 0.15)
+GOOD_COLOR, ADVERSARY_COLOR = (0.35, 0.35, 0.85), (0.85, 0.35, 0.35)      # MPE's colours
+LANDMARK_COLOR, GOAL_COLOR = (0.15, 0.15, 0.15), (0.15, 0.65, 0.15)
 
 
 def render_world(ax, p_pos, goal=None, scenario="simple_adversary", lim=1.5, title=None):
-    """Draw one world: p_pos (E, 2) in world order, goal landmark index or None; a black ring marks the
-    learner (agent_0)."""
+    """Draw one world: p_pos (E, 2) in world order, goal landmark index or None; a ring marks agent_0."""
     from matplotlib.patches import Circle
-    cls = SCENARIOS[scenario]
+    cls, p_pos = SCENARIOS[scenario], np.asarray(p_pos)
     N = len(cls.agents)
     colors = [ADVERSARY_COLOR] * cls.n_adversaries + [GOOD_COLOR] * (N - cls.n_adversaries)
     colors += [GOAL_COLOR if l == goal else LANDMARK_COLOR for l in range(cls.n_landmarks)]
-    for e, (x, y) in enumerate(np.asarray(p_pos)):
+    for e, (x, y) in enumerate(p_pos):
         ax.add_patch(Circle((x, y), cls.size[e], color=colors[e], alpha=0.9, zorder=2 if e < N else 1))
     learner = cls.agents.index(LEARNER)
-    ax.add_patch(Circle(tuple(np.asarray(p_pos)[learner]), cls.size[learner], fill=False, edgecolor="k",
-                        linewidth=1.5, zorder=3))
+    ax.add_patch(Circle(tuple(p_pos[learner]), cls.size[learner], fill=False, edgecolor="k", linewidth=1.5,
+                        zorder=3))
     ax.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xticks=[], yticks=[])
     if title:
         ax.set_title(title, fontsize=8)
@@ -678,9 +577,7 @@ def render_world(ax, p_pos, goal=None, scenario="simple_adversary", lim=1.5, tit
 
 def save_episode_gif(path, positions, goal=None, scenario="simple_adversary", fps=10, lim=1.5, size=3.0,
                      physics=None):
-    """Write an episode, positions (T, E, 2), as an animated GIF (matplotlib + Pillow, no display);
-    with physics ("paper" | "mpe2") each frame's title names the world; a key under the world names the
-    colours and the learner."""
+    """Write an episode, positions (T, E, 2), as an animated GIF (matplotlib + Pillow, no display)."""
     from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -696,6 +593,5 @@ def save_episode_gif(path, positions, goal=None, scenario="simple_adversary", fp
         ax.clear()
         render_world(ax, positions[t], goal, scenario, lim, title=f"{world}, t = {t}")
         return []
-
     anim = FuncAnimation(fig, draw, frames=len(positions), blit=False)
     anim.save(os.fspath(path), writer=PillowWriter(fps=fps))

@@ -1,17 +1,10 @@
 """ppo.py -- Proximal Policy Optimization in NumPy, backward pass by hand.
 
-A CleanRL-style single file (Schulman et al. 2017; Huang et al. 2022, "The 37
-implementation details of PPO"): PPOConfig, the frozen feature extractor (RawFeatures),
-ActorCritic (two tanh MLPs: f -> logits, f -> V(f)), ppo_loss (forward AND backward),
-compute_gae, Rollout and train, evaluate (mean and 95% CI over held-out episodes), save_curve.
-
-PPO collects a batch with the current policy pi_old, then takes several gradient steps
-on it, clipping the probability ratio r = pi(a|f) / pi_old(a|f) in the objective
-    L_clip = E[ min(r A, clip(r, 1 - eps, 1 + eps) A) ],
-so that a sample whose r has left the trust region stops pulling. A is the advantage
-(GAE), normalized per minibatch.
-
-Choices and their measurements: README (one line each) and docs/choices.md.
+CleanRL-style (Schulman et al. 2017; Huang et al. 2022, "The 37 implementation details of PPO"). PPO
+collects a batch with the current policy pi_old, then takes several gradient steps on it, clipping the
+ratio r = pi(a|f) / pi_old(a|f) in the objective L_clip = E[ min(r A, clip(r, 1 - eps, 1 + eps) A) ], so
+that a sample whose r has left the trust region stops pulling. A is the advantage (GAE), normalized per
+minibatch. Choices and their measurements: README (one line each) and docs/choices.md.
 """
 import functools
 import json
@@ -22,20 +15,16 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from envs import mean_ci
 from smawm import (MLP, Adam, Params, StatelessFeatures, check_finite, clip_grad_norm, linear_schedule,
                    load_params, log_softmax, merge_shapes, save_params)
 
-# Reference returns on this benchmark, drawn as lines on the learning curve.
 REFERENCES = {"follow(goal) scripted 41.6": 41.6, "SB3 PPO @300k 50": 50.0, "SB3 PPO @1M 54": 54.0}
-ACTOR_OUT_GAIN = 0.01      # near-uniform initial policy (CleanRL / "37 details")
-CRITIC_OUT_GAIN = 1.0
-HIDDEN_GAIN = math.sqrt(2.0)
+HIDDEN_GAIN, ACTOR_OUT_GAIN, CRITIC_OUT_GAIN = math.sqrt(2.0), 0.01, 1.0   # 0.01: a near-uniform first policy
 ADV_EPS = 1e-8             # advantage normalization: std + ADV_EPS
-CI_Z = 1.96                # normal 95% confidence interval of a mean
-# Held-out episodes. A run of seed s plays its final episodes reset(eval_seed(s)). Test runs (s below
-# VALIDATION_SEED) give every final number; validation runs (s from VALIDATION_SEED on) make every choice
-# (a design, a loop setting, a grid's winner), with training seeds and episodes of their own; a test
-# checks that no two uses of episode seeds meet.
+# Held-out episodes: run s plays its final ones reset(eval_seed(s)). Test runs (s < VALIDATION_SEED) give
+# every final number; validation runs make every choice (a design, a loop setting, a grid's winner), with
+# training seeds and episodes of their own; a test checks that no two uses of episode seeds meet.
 TEST_SEED_BASE = 1_000_000         # test run s plays reset(1_000_000 + s)
 VALIDATION_SEED_BASE = 3_000_000   # validation run s plays reset(3_000_000 + s)
 VALIDATION_SEED = 100              # test runs are seeds 0 .. 99, validation runs 100 .. 199
@@ -63,8 +52,6 @@ def _is_num(v):
     return (_is_int(v) or isinstance(v, (float, np.floating))) and math.isfinite(v)
 
 
-# --- Config ---
-
 @dataclass(frozen=True)
 class PPOConfig:
     num_envs: int = 128             # parallel worlds stepped together
@@ -73,7 +60,7 @@ class PPOConfig:
     gamma: float = 0.99             # discount
     gae_lambda: float = 0.95        # GAE lambda
     reward_scale: float = 0.1       # rewards are multiplied by this for learning (not for logging)
-    clip_coef: float = 0.2          # ratio clip epsilon (also the value clip range)
+    clip_coef: float = 0.2          # ratio clip epsilon
     epochs: int = 3                 # passes over each batch
     minibatches: int = 4            # minibatches per pass
     lr: float = 2.5e-3              # Adam learning rate at the start
@@ -118,13 +105,11 @@ class PPOConfig:
 
 
 # --- Feature extractors ---
-# The env (envs.Benchmark): obs = reset(seed) (B, obs_dim); obs, reward, done, info = step(action (B,)),
-# auto-reset; info: "joint_action" (B, n_agents), "final_obs" (B, obs_dim) when some world is done,
-# optional "terminated" (B,) bool (done by the task; otherwise every done is a time-limit truncation).
-# An extractor (the SMAWM and WM ones live with their models): dim; optional num_envs (the worlds a
-# stateful one is sized for); reset(mask (B,) bool), all True at a run's start; __call__(obs) -> (B, dim)
-# float32, advancing no state (it may see info["final_obs"], then the new obs); observe(joint_action).
-# One step of every loop below, features always for all B worlds at once:
+# The env (envs.Benchmark): reset(seed) -> obs (B, obs_dim); step(action (B,)) -> obs, reward, done, info,
+# auto-reset; info: "joint_action" (B, n_agents), "final_obs" when some world is done, optional "terminated"
+# (B,) bool (else a done is a time-limit truncation). An extractor (SMAWM's and WM's live with their models):
+# dim; optional num_envs (the worlds it is sized for); reset(mask (B,) bool), all True at a run's start;
+# __call__(obs) -> (B, dim) float32, advancing no state; observe(joint_action). One step of every loop below:
 #     a ~ pi(f); obs, r, done, info = env.step(a); fx.observe(info["joint_action"])
 #     [f_final = fx(info["final_obs"]) if any done]; fx.reset(done); f = fx(obs)
 
@@ -135,8 +120,6 @@ class RawFeatures(StatelessFeatures):
         super().__init__(lambda obs: obs, obs_dim)
 
 
-# --- Actor-critic ---
-
 def sample_categorical(p, rng):
     """One draw per column of p (A, N) by inverting the CDF with a single uniform per column."""
     u = rng.random(p.shape[1], dtype=p.dtype)                 # p is float32 or float64
@@ -145,10 +128,8 @@ def sample_categorical(p, rng):
 
 
 class ActorCritic:
-    """Separate actor and critic tanh MLPs (no shared trunk, as CleanRL), on columns F (dim, N):
-    actor F -> logits (n_actions, N), critic F -> V (N,). Orthogonal init, gains sqrt(2) / 0.01 / 1.
-    P (one flat vector) is passed explicitly, so that a float64 copy can be gradient-checked."""
-
+    """Separate tanh MLPs (as CleanRL), orthogonal init: on columns F (dim, N), actor F -> logits (A, N),
+    critic F -> V (N,). P is passed explicitly, so that a float64 copy can be gradient-checked."""
     KIND = "ppo_actor_critic"
 
     def __init__(self, obs_dim, hidden=PPOConfig.hidden, n_actions=5, dtype=np.float32, rng=None):
@@ -181,14 +162,11 @@ class ActorCritic:
 
     def act(self, f, rng=None, deterministic=False):
         """f (B, dim) -> action (B,), log pi(action) (B,), V(f) (B,); the argmax or a sample."""
+        _check(deterministic or rng is not None, "rng",
+               "a stochastic policy (act) needs an np.random.Generator")
         logits, value, _ = self.forward(self.P, f.T)              # (A, B), (B,)
         logp = log_softmax(logits)
-        p = np.exp(logp)
-        if deterministic:
-            a = logits.argmax(axis=0)
-        else:
-            _check(rng is not None, "rng", "a stochastic policy (act) needs an np.random.Generator")
-            a = sample_categorical(p, rng)
+        a = logits.argmax(axis=0) if deterministic else sample_categorical(np.exp(logp), rng)
         return a, logp[a, np.arange(len(a))], value
 
     def save(self, path):
@@ -202,42 +180,28 @@ class ActorCritic:
         return net
 
 
-# --- The PPO loss and its backward ---
-
 def ppo_loss(net, P, batch, cfg):
-    """The PPO loss of a minibatch and its gradient (written into P.grad, zeroed first).
-
-    batch: "feat" (N, dim), "action" (N,), "logp" (N,) log pi_old(a), "value" (N,) V_old,
-           "adv" (N,) GAE advantages, "ret" (N,) returns = adv + V_old.
-    loss = pg_loss - ent_coef * entropy + vf_coef * v_loss, with
-      pg_loss = mean(max(-A r, -A clip(r, 1-c, 1+c))),  r = exp(logp_new - logp_old)
-      v_loss  = 0.5 mean((V - R)^2),  entropy = mean(-sum_a p log p)
-    Returns (loss, P.grad, stats).
-    """
+    """The PPO loss of a minibatch, its gradient into P.grad (zeroed first) -> (loss, P.grad, stats). batch:
+    "feat" (N, dim), "action" (N,), "logp" (N,) log pi_old(a), "adv" (N,) advantages, "ret" (N,) returns."""
     F, a = batch["feat"].T, batch["action"]                   # F (dim, N): columns
-    N, c = len(a), cfg.clip_coef
-    cols = np.arange(N)
+    N, c, cols = len(a), cfg.clip_coef, np.arange(len(a))
     logits, v, cache = net.forward(P, F)                       # (A, N), (N,)
-
-    # forward
     logp_all = log_softmax(logits)                             # (A, N)
     p = np.exp(logp_all)
     logratio = logp_all[a, cols] - batch["logp"]               # (N,)
-    ratio = np.exp(logratio)
+    ratio = np.exp(logratio)                                   # r = pi / pi_old
     adv = batch["adv"]
     if cfg.norm_adv:
         adv = (adv - adv.mean()) / (adv.std() + ADV_EPS)
     pg1 = -adv * ratio
     pg2 = -adv * np.clip(ratio, 1 - c, 1 + c)
-    pg_loss = np.maximum(pg1, pg2).mean()
+    pg_loss = np.maximum(pg1, pg2).mean()                      # -L_clip
     entropy_i = -(p * logp_all).sum(axis=0)                    # (N,)
     entropy = entropy_i.mean()
     err = v - batch["ret"]                                     # (N,) V - R
     v_loss = 0.5 * (err * err).mean()
     loss = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
-
-    # backward. Where the clipped surrogate term is strictly larger, r lies outside
-    # [1-c, 1+c] and the sample has no gradient; elsewhere d/dr = -A.
+    # backward: where the clipped term is larger, r is outside [1-c, 1+c] and has no gradient; else d/dr = -A
     dratio = np.where(pg1 >= pg2, -adv, 0.0) / N               # (N,)
     dlogp_a = dratio * ratio                                   # d r / d logp = r
     dlogits = -dlogp_a * p                                     # d logp_a / d z = onehot(a) - p
@@ -246,18 +210,14 @@ def ppo_loss(net, P, batch, cfg):
     dv = (cfg.vf_coef / N) * err                               # d v_loss / d V = (V - R) / N
     P.zero_grad()
     net.backward(P, dlogits.astype(P.dtype, copy=False), dv.astype(P.dtype, copy=False), cache)
-
-    stats = {"loss": float(loss), "pg_loss": float(pg_loss), "v_loss": float(v_loss),
-             "entropy": float(entropy),
-             "approx_kl": float(((ratio - 1) - logratio).mean()),   # k3 estimator (Schulman)
-             "clipfrac": float((np.abs(ratio - 1) > c).mean())}
+    stats = dict(loss=float(loss), pg_loss=float(pg_loss), v_loss=float(v_loss), entropy=float(entropy),
+                 approx_kl=float(((ratio - 1) - logratio).mean()),   # k3 estimator (Schulman)
+                 clipfrac=float((np.abs(ratio - 1) > c).mean()))
     return float(loss), P.grad, stats
 
 
-# --- Generalized advantage estimation ---
-
 def compute_gae(rewards, values, dones, last_value, gamma, lam):
-    """rewards, values, dones (T, B), last_value (B,) -> advantages (T, B), returns = adv + values.
+    """GAE: rewards, values, dones (T, B), last_value (B,) -> advantages (T, B), returns = adv + values.
       delta_t = r_t + gamma * V_{t+1} * (1 - done_t) - V_t
       A_t     = delta_t + gamma * lam * (1 - done_t) * A_{t+1}
     done_t cuts the chain; a truncated step's bootstrap value is already folded into r_t."""
@@ -277,26 +237,21 @@ def compute_gae(rewards, values, dones, last_value, gamma, lam):
     return adv, adv + values
 
 
-# --- Rollout and training ---
-
 class Rollout:
-    """Runs the worlds, T steps at a time, keeping the state between rollouts
-    (current features, running episode returns) and the storage of one batch."""
+    """Runs the worlds T steps at a time; keeps the state between rollouts (features, episode returns)."""
 
     def __init__(self, env, extractor, net, cfg, seed, rng):
         self.env, self.fx, self.net, self.cfg, self.rng = env, extractor, net, cfg, rng
         obs = env.reset(seed)
-        B = len(obs)
+        T, B = cfg.rollout_len, len(obs)
         _check(B == cfg.num_envs, "env", f"has {B} worlds but cfg.num_envs is {cfg.num_envs}")
         extractor.reset(np.ones(B, dtype=bool))
         self.f = extractor(obs)                                   # (B, dim)
-        T, D = cfg.rollout_len, extractor.dim
-        self.feat = np.zeros((T, B, D), np.float32)
+        self.feat = np.zeros((T, B, extractor.dim), np.float32)
         self.action = np.zeros((T, B), np.int64)
         self.logp, self.value, self.reward = (np.zeros((T, B), np.float32) for _ in range(3))
         self.done = np.zeros((T, B), bool)
-        self.ep_return = np.zeros(B)
-        self.finished = []                                        # returns of episodes ended in this rollout
+        self.ep_return, self.finished = np.zeros(B), []          # finished: episodes ended in this rollout
 
     def run(self):
         """Collect T steps; returns the flat batch dict for the update (advantages included)."""
@@ -310,8 +265,7 @@ class Rollout:
             self.ep_return += r
             r = (cfg.reward_scale * r).astype(np.float32)
             if done.any():
-                # A time limit is not a property of the state: the return goes on
-                # after it, so the TD target of a truncated step is r + gamma V(final).
+                # A time limit is no property of the state: a truncated step's TD target is r + gamma V(final)
                 trunc = done & ~np.asarray(info.get("terminated", np.zeros_like(done)), bool)
                 v_final = net.value(fx(info["final_obs"]))
                 r = r + cfg.gamma * np.where(trunc, v_final, 0.0).astype(np.float32)
@@ -330,9 +284,8 @@ class Rollout:
 def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo", curve_path=None, policy=None,
           on_update=None):
     """Train a fresh actor-critic (or go on training `policy`, as the Dyna loop does) on the features
-    `extractor` makes of env (cfg.num_envs worlds). `seed` resets env and drives the init, the action
-    sampling and the minibatch shuffling. on_update(net, row): called after every update.
-    -> (policy: ActorCritic, history: per-update columns, run, seed, config); curve_path: save_curve too."""
+    `extractor` makes of env (cfg.num_envs worlds); `seed` resets env and drives init, sampling, shuffling.
+    on_update(net, row) after every update. -> (policy, history: per-update columns, run, seed, config)"""
     _check(isinstance(cfg, PPOConfig), "cfg", f"expected a PPOConfig, got {type(cfg).__name__}")
     _check(policy is None or (isinstance(policy, ActorCritic) and policy.obs_dim == extractor.dim), "policy",
            f"expected None or an ActorCritic on {extractor.dim} features, got {policy!r}")
@@ -359,15 +312,12 @@ def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo",
                 stats["grad_norm"] = clip_grad_norm(net.P, cfg.max_grad_norm)
                 check_finite(stats["grad_norm"], f"{run_name}: PPO gradient norm", u)
                 opt.step()
-                for key, val in stats.items():
-                    sums[key] = sums.get(key, 0.0) + val
+                sums = {key: sums.get(key, 0.0) + val for key, val in stats.items()}
         ret = batch["ret"]                   # explained variance: 1 is a perfect critic, 0 a constant
         ev = float("nan") if ret.var() == 0 else float(1 - (ret - batch["value"]).var() / ret.var())
-        row = {"env_steps": (u + 1) * cfg.batch_size,
+        row = {"env_steps": (u + 1) * cfg.batch_size, "episodes": len(roll.finished),
                "mean_return": float(np.mean(roll.finished)) if roll.finished else float("nan"),
-               "episodes": len(roll.finished),
-               "explained_variance": ev,
-               "lr": opt.lr, "time": time.perf_counter() - t0,
+               "explained_variance": ev, "lr": opt.lr, "time": time.perf_counter() - t0,
                **{key: val / (cfg.epochs * cfg.minibatches) for key, val in sums.items()}}
         for k in cols:
             history[k].append(row[k])
@@ -384,107 +334,62 @@ def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo",
     return net, history
 
 
-# --- Evaluation ---
-
 def evaluate(policy, env, extractor, n_episodes=200, seed=12345, deterministic=True):
-    """Mean return of n_episodes held-out episodes (env reset with `seed`) in the order they end.
+    """n_episodes held-out returns (env reset with `seed`, in the order they end), argmax or sampled actions.
     env: a batched env or a factory num_envs -> env (one world per episode, or extractor.num_envs).
-    deterministic: argmax actions, else sampled. -> {"mean", "ci95" (normal half-width), "returns" (n,)}"""
+    -> {"mean", "ci95" (normal half-width), "returns" (n,)}"""
     _check(_is_int(n_episodes) and n_episodes >= 2, "n_episodes", f"expected an integer >= 2: {n_episodes!r}")
     if isinstance(env, type) or not hasattr(env, "step"):     # a class or a factory
         env = env(int(getattr(extractor, "num_envs", n_episodes)))
     rng = np.random.default_rng([seed, 1])
     obs = env.reset(seed)
-    B = len(obs)
-    extractor.reset(np.ones(B, dtype=bool))
-    f = extractor(obs)
-    ep_return, returns = np.zeros(B), []
+    extractor.reset(np.ones(len(obs), dtype=bool))
+    f, ep_return, returns = extractor(obs), np.zeros(len(obs)), []
     while len(returns) < n_episodes:
-        a, _, _ = policy.act(f, rng, deterministic)
-        obs, r, done, info = env.step(a)
+        obs, r, done, info = env.step(policy.act(f, rng, deterministic)[0])
         extractor.observe(info["joint_action"])
         ep_return += r
-        if done.any():
-            returns.extend(ep_return[done].tolist())
-            ep_return[done] = 0.0
+        returns.extend(ep_return[done].tolist())              # the episodes that ended (maybe none)
+        ep_return[done] = 0.0
         extractor.reset(done)
         f = extractor(obs)
     returns = np.array(returns[:n_episodes])
-    return {"mean": float(returns.mean()),
-            "ci95": float(CI_Z * returns.std(ddof=1) / np.sqrt(n_episodes)),
-            "returns": returns}
+    mean, ci95 = mean_ci(returns)
+    return {"mean": mean, "ci95": ci95, "returns": returns}
 
 
 def held_out_return(policy, n_episodes, seed, physics):
     """The mean return of a policy on raw observations in n_episodes benchmark episodes reset(seed)."""
     import envs
-    bench = lambda num_envs: envs.Benchmark(num_envs, physics=physics)
+    bench = functools.partial(envs.Benchmark, physics=physics)
     return evaluate(policy, bench, RawFeatures(envs.Benchmark.obs_dim), n_episodes, seed)["mean"]
 
 
-# --- Learning curve ---
-
 def save_curve(history, path, references=REFERENCES):
-    """Write one history from train() (or a list of them) to path .json, .png, or both
-    (any other ending: path + ".json" and path + ".png"). Returns the paths written."""
+    """Write train()'s history (or a list) to path .json, .png (with the reference lines), or both (any other
+    ending: path + ".json" and path + ".png"). Returns the paths written."""
     path = os.fspath(path)
     paths = [path] if os.path.splitext(path)[1] in (".json", ".png") else [path + ".json", path + ".png"]
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    for p in paths:
-        if p.endswith(".json"):
-            with open(p, "w") as fh:
-                json.dump(history, fh, indent=1, default=float)
-        else:
-            _plot_curve(history, p, references)
+    if paths[0].endswith(".json"):
+        with open(paths[0], "w") as fh:
+            json.dump(history, fh, indent=1, default=float)
+    if paths[-1].endswith(".png"):
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(7, 4.2))
+        for h in [history] if isinstance(history, dict) else history:
+            x, y = np.array(h["env_steps"], float), np.array(h["mean_return"], float)
+            ok = np.isfinite(y)                  # updates in which no episode ended have no return
+            ax.plot(x[ok], y[ok], lw=1.0, alpha=0.85, label=f"{h['run']} (seed {h['seed']})")
+        for (name, y), style in zip(references.items(), (":", "--", "-.", "-")):
+            ax.axhline(y, color="k", ls=style, lw=1, label=name)
+        ax.set(xlabel="environment steps", ylabel="mean return of the episodes ending in the update")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+        fig.tight_layout()
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
     return paths
 
-
-def _plot_curve(histories, path, references):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    for h in [histories] if isinstance(histories, dict) else histories:
-        x, y = np.array(h["env_steps"], float), np.array(h["mean_return"], float)
-        ok = np.isfinite(y)                  # updates in which no episode ended have no return
-        ax.plot(x[ok], y[ok], lw=1.0, alpha=0.85, label=f"{h['run']} (seed {h['seed']})")
-    for (name, y), style in zip(references.items(), (":", "--", "-.", "-")):
-        ax.axhline(y, color="k", ls=style, lw=1, label=name)
-    ax.set(xlabel="environment steps", ylabel="mean return of the episodes ending in the update")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def main(argv=None):
-    """Train on raw observations at 300k and 1M steps, evaluate, save the curves."""
-    import argparse
-    import envs
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="0", help="comma-separated training seeds")
-    ap.add_argument("--steps", default="300000,1000000", help="comma-separated total_steps")
-    ap.add_argument("--episodes", type=int, default=1000, help="held-out evaluation episodes")
-    ap.add_argument("--physics", choices=envs.PHYSICS, default=envs.DEFAULT_PHYSICS)
-    ap.add_argument("--curve", default="results/ppo_raw_curve", help="writes CURVE.json and CURVE.png")
-    args = ap.parse_args(argv)
-    bench = functools.partial(envs.Benchmark, physics=args.physics)
-    fx = RawFeatures(envs.Benchmark.obs_dim)
-    histories = []
-    for steps in (int(x) for x in args.steps.split(",")):
-        for seed in (int(x) for x in args.seeds.split(",")):
-            cfg = PPOConfig(total_steps=steps)
-            name = f"ppo raw {steps // 1000}k ({args.physics} physics)"
-            net, hist = train(bench(num_envs=cfg.num_envs), fx, cfg, seed=seed, run_name=name)
-            histories.append(hist)
-            for det in (True, False):
-                res = evaluate(net, bench, fx, args.episodes, seed=eval_seed(seed), deterministic=det)
-                print(f"{name} seed {seed} {'deterministic' if det else 'stochastic   '}: "
-                      f"{res['mean']:.2f} +- {res['ci95']:.2f} (95% CI, {args.episodes} held-out episodes)")
-    paths = save_curve(histories, args.curve)
-    print(f"learning curves -> {', '.join(paths)}")
-
-
-if __name__ == "__main__":
-    main()

@@ -95,6 +95,11 @@ def jsonable(x):
     return json.loads(json.dumps(x))
 
 
+# A run's config is a dict, as its result file holds it. Every run has model, setting ("-" for a reference
+# learner), seed, budget, physics and eval_episodes; a scripted learner adds eps; an agent adds ppo (a
+# PPOConfig); a world-model run adds data {setting, n_episodes, seed; a study's scenario, frames, first},
+# heldout {n_episodes, seed, horizon; a study's setting} and its model's configs: smawm and train, or vae,
+# mdrnn, vae_train and mdrnn_train. A study's run adds its variant and its own keys (extensions/).
 def plan_runs(settings, seeds, budget):
     """Every run of the sweep as {"id", "config"}: the config is all a run needs, and what a
     result file must match to be reused. budget: from in_world()."""
@@ -186,23 +191,18 @@ def prediction_error(predict, heldout, horizon, scenario=DEFAULT_SCENARIO, frame
     """Open-loop MSE per step (h,): from o_t and a_t..a_{t+h-1}, predict o_{t+1}..o_{t+h}, windows every
     `horizon` steps. predict(obs0 (N, frames*d), actions (N, h, K)) -> (N, h, frames*d); scored on d.
     history: predict(obs0, actions, o_{t-1}, a_{t-1}) for a Markov model (at t = 0: o_0 and "none")."""
-    T = heldout["obs"].shape[1]
-    starts = np.arange(0, T - horizon + 1, horizon)
+    starts = np.arange(0, heldout["obs"].shape[1] - horizon + 1, horizon)
     view = model_data(heldout, scenario, frames)
-    obs, nxt = view["obs"], view["next_obs"]                   # (E, T, frames*d)
+    obs, nxt, a = view["obs"], view["next_obs"], heldout["actions"].astype(np.int64)   # (E, T, .)
     d = nxt.shape[-1] // frames
-    o0 = obs[:, starts].reshape(-1, obs.shape[-1])             # (E*S, frames*d)
     steps = starts[:, None] + np.arange(horizon)               # (S, h)
-    acts = heldout["actions"][:, steps].reshape(-1, horizon, heldout["actions"].shape[-1])
-    target = nxt[:, steps, :d].reshape(-1, horizon, d)         # (E*S, h, d)
-    args = (o0, acts.astype(np.int64))
+    args = (obs[:, starts].reshape(-1, obs.shape[-1]), a[:, steps].reshape(-1, horizon, a.shape[-1]))
     if history:
-        prev = np.concatenate([obs[:, :1], obs[:, :-1]], axis=1)[:, starts].reshape(-1, obs.shape[-1])
-        a = heldout["actions"].astype(np.int64)
+        prev = np.concatenate([obs[:, :1], obs[:, :-1]], axis=1)[:, starts]
         prev_a = np.concatenate([np.zeros_like(a[:, :1]), a[:, :-1]], axis=1)[:, starts]
-        args += (prev, prev_a.reshape(-1, a.shape[-1]))
-    pred = predict(*args)[..., :d]
-    return ((pred - target) ** 2).mean(axis=(0, 2)).tolist()
+        args += (prev.reshape(-1, obs.shape[-1]), prev_a.reshape(-1, a.shape[-1]))
+    target = nxt[:, steps, :d].reshape(-1, horizon, d)         # (E*S, h, d)
+    return ((predict(*args)[..., :d] - target) ** 2).mean(axis=(0, 2)).tolist()
 
 
 def episodes_fingerprint(n_worlds, seed, physics):
@@ -223,9 +223,10 @@ def new_result(run):
     return {"version": RESULT_VERSION, "id": run["id"], "config": run["config"], "times": {}}
 
 
-def execute_run(run, out, train=None):
+def execute_run(run, out, train=None, curve=None):
     """Run one planned run top-down and write its result file. Runs in a worker process. train(c, data, rid)
-    -> (model, history) trains its world model (default: the WM's or SMAWM's trainer, by c["model"])."""
+    -> (model, history) trains its world model (default: the WM's or SMAWM's trainer, by c["model"]);
+    curve(c, result) -> ppo.train's on_update, for a study's held-out learning curve."""
     c, rid = run["config"], run["id"]
     t0 = time.perf_counter()
     result = new_result(run)
@@ -259,7 +260,7 @@ def execute_run(run, out, train=None):
     t1 = time.perf_counter()
     cfg = ppo.PPOConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c["ppo"].items()})
     env = envs.Benchmark(num_envs=cfg.num_envs, physics=physics)
-    on_update = held_out_curve(c, result) if "curve_every" in c else None
+    on_update = curve(c, result) if curve else None
     policy, curve = ppo.train(env, features(cfg.num_envs), cfg, seed=c["seed"], verbose=False, run_name=rid,
                               on_update=on_update)
     save_owned(out, result, policy, ".policy.npz")
@@ -271,19 +272,6 @@ def execute_run(run, out, train=None):
                       n_episodes=c["eval_episodes"], seed=eval_seed)
     result["eval"] = eval_result(ev["returns"], n_worlds, eval_seed, physics)
     return finish_run(out, result, t0)
-
-
-def held_out_curve(c, result):
-    """ppo.train's on_update for a raw-observation run with a curve (the imagination study): every
-    c["curve_every"] steps, the held-out return of c["curve_episodes"] episodes: result["curve_held_out"]."""
-    curve = result["curve_held_out"] = {"env_steps": [], "return": []}
-
-    def on_update(net, row):
-        if row["env_steps"] // c["curve_every"] > len(curve["env_steps"]):
-            curve["env_steps"].append(row["env_steps"])
-            seed = ppo.CURVE_SEED_BASE + c["seed"]
-            curve["return"].append(ppo.held_out_return(net, c["curve_episodes"], seed, c["physics"]))
-    return on_update
 
 
 def train_wm(c, data, rid):
@@ -330,10 +318,9 @@ def read_json(path):
 def load_result(path, config=None):
     """The result at path if it is a result file of this version (and of `config`, if given); else None."""
     r = read_json(path)
-    if not (isinstance(r, dict) and r.get("version") == RESULT_VERSION and isinstance(r.get("config"), dict)
-            and "eval" in r and isinstance(r.get("id"), str)):
-        return None
-    return r if config is None or r["config"] == config else None
+    ok = isinstance(r, dict) and r.get("version") == RESULT_VERSION and isinstance(r.get("config"), dict) \
+        and "eval" in r and isinstance(r.get("id"), str)
+    return r if ok and (config is None or r["config"] == config) else None
 
 
 def _result_names(out):
@@ -413,35 +400,12 @@ def planned_results(out, runs):
 
 
 def sweep_plan(out):
-    """The runs of the sweep OUT holds, from OUT/sweep.json, or else from its result files."""
+    """The runs of the sweep OUT holds, re-planned from OUT/sweep.json (every shard writes it)."""
     m = read_json(os.path.join(out, "sweep.json"))
     if not (isinstance(m, dict) and m.get("kind") == "sweep" and m.get("budget") in BUDGETS):
-        m = infer_sweep(out)
+        raise SweepMismatch(f"{out} has no sweep.json of a sweep: copy it in beside the runs/ gathered from "
+                            "the shards")
     return plan_runs(m["settings"], m["seeds"], in_world(BUDGETS[m["budget"]], m["physics"]))
-
-
-def infer_sweep(out):
-    """The sweep of a folder gathered from several machines; one that mixes budgets or worlds is refused."""
-    results = load_results(out)
-    kinds = {}
-    for r in results:
-        kinds.setdefault((r["config"].get("budget"), r["config"].get("physics")), []).append(r)
-    if len(kinds) > 1:
-        mix = ", ".join(f"{b} budget in the {p} world ({len(g)} files)"
-                        for (b, p), g in sorted(kinds.items(), key=str))
-        raise SweepMismatch(f"{out}/runs mixes {len(kinds)} sweeps: {mix}; "
-                            "aggregate each in a folder of its own")
-    if not results or next(iter(kinds))[0] not in BUDGETS:
-        raise SweepMismatch(f"{out}: no sweep.json and no result files of a known sweep in {out}/runs")
-    (budget, physics), = kinds
-    seeds = sorted({r["config"]["seed"] for r in results})
-    return dict(kind="sweep", budget=budget, physics=physics, seeds=seeds,
-                settings=[s for s in SETTINGS if any(r["config"]["setting"] == s for r in results)])
-
-
-def study_folder(out, name):
-    """Where `python -m extensions NAME` keeps a study's runs: beside the main sweep's."""
-    return os.path.join(out, "studies", name)
 
 
 # --- The sweep: worker processes, resume ---
@@ -458,10 +422,7 @@ def run_summary(result):
     """One number to print as a run finishes: its return, else its 1-step error."""
     if result["eval"] is not None:
         return f"return {result['eval']['mean']:.1f}"
-    if "kstep" in result:
-        k = result["kstep"]
-        return f"1-step error {k['smawm']['given'][0]:.3f} (WM {k['wm']['given'][0]:.3f})"
-    return f"1-step error {result['pred_error'][0]:.3f}"
+    return f"1-step error {result['pred_error'][0]:.3f}" if "pred_error" in result else "measured"
 
 
 def run_cost(run):
@@ -662,12 +623,11 @@ def prediction_summary(results, out):
 
 def machine_info():
     """What the numbers were measured on: Python, NumPy and its BLAS, the CPU, the cores."""
-    blas = "unknown"
     try:
-        deps = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
-        blas = f"{deps.get('name', '?')} {deps.get('version', '')}".strip()
+        blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+        blas = f"{blas.get('name', '?')} {blas.get('version', '')}".strip()
     except Exception:            # older NumPy: no dict form
-        pass
+        blas = "unknown"
     try:
         with open("/proc/cpuinfo") as f:
             cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
@@ -707,6 +667,12 @@ def _vs(r):
     return f"{r['improvement']:+.1f} | {fmt_p(r['p_value'])} | {fmt_p(r['p_paired'])}"
 
 
+def md_table(header, rows):
+    """A markdown table: the header's cells, the rule, one line of cells per row."""
+    return [f"| {' | '.join(header)} |", "|" + "---|" * len(header)] + \
+        [f"| {' | '.join(map(str, cells))} |" for cells in rows]
+
+
 def write_tables(rows, pred, out, physics, info=None):
     """table.csv and table.md of one world's sweep; returns the markdown."""
     lines = [",".join(TABLE_COLS)] + [",".join(fmt(r[c], 4) if isinstance(r[c], float) else str(r[c])
@@ -722,37 +688,33 @@ def write_tables(rows, pred, out, physics, info=None):
           f"p: two-sided permutation test over seeds ({how}). p paired: sign-flip test over",
           "seeds (every policy of a seed plays the same held-out episodes). The paper's Table 1 is",
           "beside (its first improvement is printed as 16.525; 48.504 - 31.529 = 16.975).", "",
-          "## Table 1", "",
-          "| setting | WM | SMAWM | SMAWM - WM | p | p paired | seeds | paper WM | paper SMAWM "
-          "| paper improvement |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
-    for s in SETTINGS:
-        w, m = get.get(("wm", s)), get.get(("smawm", s))
-        if w is None or m is None:
-            continue
-        pw, pm = PAPER_TABLE1[s]
-        md.append(f"| {SETTING_TITLES[s]} | {_ci(w)} | {_ci(m)} | {_vs(w)} | {m['n_seeds']} | {pw:.3f} "
-                  f"| {pm:.3f} | {pm - pw:+.3f} |")
+          "## Table 1", ""]
+    table1 = []
+    for s in [s for s in SETTINGS if ("wm", s) in get and ("smawm", s) in get]:
+        w, m, (pw, pm) = get[("wm", s)], get[("smawm", s)], PAPER_TABLE1[s]
+        table1.append([SETTING_TITLES[s], _ci(w), _ci(m), _vs(w), m["n_seeds"], f"{pw:.3f}", f"{pm:.3f}",
+                       f"{pm - pw:+.3f}"])
+    md += md_table(["setting", "WM", "SMAWM", "SMAWM - WM", "p", "p paired", "seeds", "paper WM",
+                    "paper SMAWM", "paper improvement"], table1)
     md += ["", "## Controls: structure or size?", "",
            "AE: SMAWM's encoder and decoder trained on reconstruction alone (no transition, no prediction",
            "term), features s_t. WM-z15: the WM baseline with 15 latents, as many values as SMAWM's state.",
-           "",
-           "| setting | AE | WM-z15 | SMAWM - AE | p | p paired | SMAWM - WM-z15 | p | p paired |",
-           "|---|---|---|---|---|---|---|---|---|"]
-    for s in SETTINGS:
-        a, z = get.get(("ae", s)), get.get(("wm_z15", s))
-        if a is None or z is None or a["improvement"] == "" or z["improvement"] == "":
-            continue
-        md.append(f"| {SETTING_TITLES[s]} | {_ci(a)} | {_ci(z)} | {_vs(a)} | {_vs(z)} |")
-    md += ["", "## Reference learners (same evaluation)", "", "| learner | return | seeds |", "|---|---|---|"]
-    md += [f"| {MODEL_TITLES[m]} | {_ci(get[(m, '-')])} | {get[(m, '-')]['n_seeds']} |"
-           for m in ["scripted_" + name for name in SCRIPTED] + ["ppo_raw"] if (m, "-") in get]
+           ""]
+    compared = lambda m, s: (m, s) in get and get[(m, s)]["improvement"] != ""
+    controls = [[SETTING_TITLES[s], _ci(get[("ae", s)]), _ci(get[("wm_z15", s)]), _vs(get[("ae", s)]),
+                 _vs(get[("wm_z15", s)])] for s in SETTINGS if compared("ae", s) and compared("wm_z15", s)]
+    md += md_table(["setting", "AE", "WM-z15", "SMAWM - AE", "p", "p paired", "SMAWM - WM-z15", "p",
+                    "p paired"], controls)
+    refs = [get[(m, "-")] for m in ["scripted_" + name for name in SCRIPTED] + ["ppo_raw"] if (m, "-") in get]
+    md += ["", "## Reference learners (same evaluation)", ""]
+    md += md_table(["learner", "return", "seeds"],
+                   [[MODEL_TITLES[r["model"]], _ci(r), r["n_seeds"]] for r in refs])
     study = [get[(m, "random")] for m in ("smawm", "smawm_1850", "smawm_2110", "ae", "wm", "wm_z15")
              if (m, "random") in get]
     if study:
-        md += ["", "## Parameter count (Random Actions)", "", "| model | parameters | return | seeds |",
-               "|---|---|---|---|"]
-        md += [f"| {MODEL_TITLES[r['model']]} | {r['n_params']} | {_ci(r)} | {r['n_seeds']} |" for r in study]
+        md += ["", "## Parameter count (Random Actions)", ""]
+        md += md_table(["model", "parameters", "return", "seeds"],
+                       [[MODEL_TITLES[r["model"]], r["n_params"], _ci(r), r["n_seeds"]] for r in study])
     md += prediction_table(pred) + (["", machine_line(info)] if info else [])
     text = "\n".join(md)
     write_text(os.path.join(out, "table.md"), text + "\n")
@@ -765,17 +727,16 @@ def prediction_table(pred):
         return []
     horizon = next(iter(pred.values())).shape[1]
     persistence = pred[("persistence", "-")].mean(0) if ("persistence", "-") in pred else None
-    md = ["", "## Open-loop prediction error on held-out expert episodes (MSE per step)", "",
-          "| model | trained on | " + " | ".join(f"step {k + 1}" for k in range(horizon))
-          + " | beats persistence at steps |",
-          "|---|---|" + "---|" * (horizon + 1)]
+    rows = []
     for (model, setting), errs in pred.items():
         mean = errs.mean(0)
         beats = "" if persistence is None or model == "persistence" else \
             steps_text([k + 1 for k in range(len(mean)) if mean[k] < persistence[k]])
-        md.append(f"| {MODEL_TITLES[model]} | {SETTING_TITLES.get(setting, '-')} | "
-                  + " | ".join(f"{v:.4f}" for v in mean) + f" | {beats} |")
-    return md
+        rows.append([MODEL_TITLES[model], SETTING_TITLES.get(setting, "-"), *(f"{v:.4f}" for v in mean),
+                     beats])
+    header = ["model", "trained on", *(f"step {k + 1}" for k in range(horizon)), "beats persistence at steps"]
+    return ["", "## Open-loop prediction error on held-out expert episodes (MSE per step)", ""] + \
+        md_table(header, rows)
 
 
 # --- Figures 3-5, the PPO curves, one episode as a GIF ---

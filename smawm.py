@@ -1,19 +1,9 @@
 """smawm.py -- a hand-written NumPy layer kit, and the SMAWM world model built on it.
 
-Array convention (here, baselines.py, ppo.py): inside a model an activation is (features, batch), one
-column per example; a Linear layer is Z = W @ X + b, W (out, in), b (out, 1). Public methods take and
-return batch-first arrays, (B, obs_dim) and so on, and transpose at the door.
-
-The kit: layers as `*_forward(X, ...) -> (out, cache)` and `*_backward(dout, cache)`; Params (named views
-into ONE flat vector), MLP, Adam, clip_grad_norm, check_finite, grad_check, save_params / load_params.
-SMAWM: o_t (10) is encoded into K = 3 agent slots of D = 5, s_t (K*D, B); a one-round GNN over all ordered
-agent pairs predicts delta_s_t = T(s_t, a_t); all of it trains on MSE(o_t, dec(s_t)) + MSE(o_{t+1},
-dec(s_t + delta_s_t)), or on k-step open-loop rollouts (TrainConfig.rollout_steps). With
-SMAWMConfig.state_input "markov" the encoder reads x_t = [o_t, o_t - o_{t-1}, code(a_{t-1})]
-(markov_inputs), which holds the velocity o_t lacks; its public methods then take prev_obs, prev_actions.
-Autoencoder: the control without T. Training: TrainConfig (lr_at: the one schedule), split_episodes, fit,
-train_smawm.
-"""
+Inside a model an activation is (features, batch), one column per example (here, baselines.py, ppo.py): a
+Linear layer is Z = W @ X + b, W (out, in), b (out, 1); public methods take batch-first arrays, (B, obs_dim),
+and transpose at the door. SMAWM encodes o_t into K agent slots s_t and predicts delta_s_t = T(s_t, a_t) with
+a one-round GNN over all ordered agent pairs; the Autoencoder is the control without T."""
 import hashlib
 import json
 import math
@@ -24,35 +14,24 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from envs import learner_obs, write_atomic
+from envs import N_ACTIONS, _check, learner_obs, write_atomic     # _check: a ValueError "arg: msg" unless ok
 
 LN_EPS = 1e-5          # LayerNorm's epsilon, as in PyTorch
 FORMAT_VERSION = 3     # of the parameter files written by save_params (3: W stored as (out, in))
-
-
-def _check(ok, arg, msg):
-    """Every input check of this module: a ValueError that names the argument."""
-    if not ok:
-        raise ValueError(f"{arg}: {msg}")
 
 
 def _ints(values, least=1):
     return all(isinstance(v, (int, np.integer)) and v >= least for v in values)
 
 
-# --- Layers: forward -> (out, cache), backward(dout, cache); every array is 2-D, (features, N) ---
-# Columns suit NumPy here: the layers are narrow and the batches long, so each feature's N values
-# sit side by side and the elementwise loops and LayerNorm's means over axis 0 run N long.
-
+# --- Layers: forward -> (out, cache), backward(dout, cache); arrays (features, N): loops run N long ---
 LinearCache = namedtuple("LinearCache", "X W")
 LayerNormCache = namedtuple("LayerNormCache", "Zhat rstd g")
 
 
 def linear_forward(X, W, b):
     """Z = W X + b.   X (I, N), W (O, I), b (O, 1) -> Z (O, N)"""
-    Z = W @ X
-    Z += b                                         # in place: one (O, N) temporary fewer
-    return Z, LinearCache(X, W)
+    return W @ X + b, LinearCache(X, W)
 
 
 def linear_backward(dZ, cache):
@@ -65,16 +44,13 @@ def linear_backward(dZ, cache):
 
 
 def layernorm_forward(Z, g, b, eps=LN_EPS):
-    """out = g * (Z - mean) / std + b, mean and std over each column's features.
-    Z (F, N), g (F, 1), b (F, 1) -> out (F, N)"""
+    """out = g * (Z - mean) / std + b, over each column's features.   Z (F, N), g, b (F, 1) -> out (F, N)"""
     mu = Z.mean(axis=0)                            # (N,)
     Zhat = Z - mu                                  # (F, N) centred
     var = np.einsum("fn,fn->n", Zhat, Zhat) / len(Z)     # (N,) mean of squares, with no (F, N) temporary
     rstd = 1.0 / np.sqrt(var + eps)                # (N,) 1 / std
     Zhat *= rstd                                   # (F, N) normalized, in place (a fresh array)
-    out = Zhat * g
-    out += b
-    return out, LayerNormCache(Zhat, rstd, g)
+    return Zhat * g + b, LayerNormCache(Zhat, rstd, g)
 
 
 def layernorm_backward(dout, cache):
@@ -88,24 +64,24 @@ def layernorm_backward(dout, cache):
     return dZ, dg, db
 
 
-def relu_forward(Z, out=None):
-    """out= may be Z itself (the MLP owns its intermediate arrays). The cache is the mask Z > 0."""
+def relu_forward(Z):
+    """The cache is the mask Z > 0."""
     mask = Z > 0
-    return np.multiply(Z, mask, out=out), mask    # as np.maximum(Z, 0), twice as fast here
+    return Z * mask, mask                          # as np.maximum(Z, 0), twice as fast here
 
 
-def relu_backward(dout, mask, out=None):
-    return np.multiply(dout, mask, out=out)
+def relu_backward(dout, mask):
+    return dout * mask
 
 
-def tanh_forward(Z, out=None):
+def tanh_forward(Z):
     """The cache is the output A = tanh(Z)."""
-    A = np.tanh(Z, out=out)
+    A = np.tanh(Z)
     return A, A
 
 
-def tanh_backward(dout, A, out=None):
-    return np.multiply(dout, 1.0 - A * A, out=out)   # tanh' = 1 - tanh^2
+def tanh_backward(dout, A):
+    return dout * (1.0 - A * A)                    # tanh' = 1 - tanh^2
 
 
 ACTIVATIONS = {"relu": (relu_forward, relu_backward), "tanh": (tanh_forward, tanh_backward)}
@@ -117,7 +93,11 @@ def mse_loss(pred, target):
     return float(np.mean(diff * diff)), (2.0 / diff.size) * diff
 
 
-# --- Params: named views into one flat vector ---
+def log_softmax(logits):
+    """logits (C, ...) -> log-probabilities over axis 0; the shift by the max makes exp safe."""
+    z = logits - logits.max(axis=0)
+    return z - np.log(np.exp(z).sum(axis=0))
+
 
 class Params:
     """Named arrays back to back in one flat vector: P["enc.0.W"] views P.flat, P.grad["enc.0.W"] views
@@ -129,8 +109,7 @@ class Params:
         sizes = [int(np.prod(s)) for s in self.shapes.values()]
         self.flat = np.zeros(sum(sizes), dtype=self.dtype)
         self.grad_flat = np.zeros_like(self.flat)
-        self._views, self.grad = {}, {}
-        start = 0
+        self._views, self.grad, start = {}, {}, 0
         for (name, shape), n in zip(self.shapes.items(), sizes):
             self._views[name] = self.flat[start:start + n].reshape(shape)
             self.grad[name] = self.grad_flat[start:start + n].reshape(shape)
@@ -148,15 +127,13 @@ class Params:
     def names(self):
         return list(self.shapes)
 
-    def size(self, prefix=""):
-        """Number of scalars in the arrays whose names start with `prefix`."""
+    def size(self, prefix=""):             # scalars in the arrays whose names start with prefix
         return sum(int(np.prod(s)) for n, s in self.shapes.items() if n.startswith(prefix))
 
     def zero_grad(self):
         self.grad_flat[...] = 0
 
-    def astype(self, dtype):
-        """A copy in another dtype (float64 for gradient checks)."""
+    def astype(self, dtype):               # a copy in another dtype (float64 for gradient checks)
         other = Params(self.shapes, dtype)
         other.flat[...] = self.flat
         return other
@@ -172,8 +149,6 @@ def merge_shapes(*dicts):
     return out
 
 
-# --- Initialization ---
-
 def torch_uniform(rng, fan_in, shape, dtype):
     """PyTorch's nn.Linear default for both weight and bias: U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
     bound = 1.0 / np.sqrt(fan_in)
@@ -183,15 +158,11 @@ def torch_uniform(rng, fan_in, shape, dtype):
 def orthogonal(rng, shape, gain, dtype):
     """A (rows, cols) matrix with orthonormal rows or columns, times `gain` (Saxe et al.)."""
     rows, cols = shape
-    a = rng.standard_normal((max(rows, cols), min(rows, cols)))
-    q, r = np.linalg.qr(a)
+    q, r = np.linalg.qr(rng.standard_normal((max(rows, cols), min(rows, cols))))
     q = q * np.sign(np.diag(r))              # make the decomposition unique
-    if rows < cols:
-        q = q.T
+    q = q.T if rows < cols else q
     return (gain * q[:rows, :cols]).astype(dtype)
 
-
-# --- MLP ---
 
 LayerCache = namedtuple("LayerCache", "linear norm act")     # norm / act: None where the layer has none
 
@@ -210,14 +181,11 @@ class MLP:
                f"sizes must be at least two positive ints, got {self.sizes}")
         _check(self.act in ACTIVATIONS, f"MLP {self.name!r}",
                f"act must be one of {list(ACTIVATIONS)}, got {self.act!r}")
+        object.__setattr__(self, "n_layers", len(self.sizes) - 1)
         # layer i's parameter names (W, b, g, beta), spelled once: forward and backward run often
         names = tuple(tuple(f"{self.name}.{i}.{p}" for p in ("W", "b", "g", "beta"))
                       for i in range(self.n_layers))
         object.__setattr__(self, "param_names", names)
-
-    @property
-    def n_layers(self):
-        return len(self.sizes) - 1
 
     def shapes(self):
         s = {}
@@ -232,9 +200,7 @@ class MLP:
         return sum(int(np.prod(v)) for v in self.shapes().values())
 
     def init(self, P, rng, init="torch", gains=None, out_gain=None):
-        """Fill this MLP's arrays in P: "torch" (PyTorch default) or "orthogonal" (hidden gain `gains`,
-        default sqrt(2); output `out_gain`, default 1). W is drawn (in, out) and stored transposed, so the
-        draws and their order are those of the earlier batch-first kit."""
+        """Fill its arrays in P: "torch" (PyTorch default) or "orthogonal" (gains: sqrt(2), out_gain: 1)."""
         _check(init in ("torch", "orthogonal"), "init", f"must be 'torch' or 'orthogonal', got {init!r}")
         hidden_gain = np.sqrt(2.0) if gains is None else gains
         out_gain = 1.0 if out_gain is None else out_gain
@@ -254,25 +220,22 @@ class MLP:
         """X (in, N) -> out (out, N), caches (one LayerCache per layer)"""
         act_forward = ACTIVATIONS[self.act][0]
         caches = []
-        for i in range(self.n_layers):
-            W, b, g, beta = self.param_names[i]
+        for i, (W, b, g, beta) in enumerate(self.param_names):
             X, c_lin = linear_forward(X, P[W], P[b])
             c_norm = c_act = None
             if i < self.n_layers - 1:
                 if self.norm:
                     X, c_norm = layernorm_forward(X, P[g], P[beta])
-                X, c_act = act_forward(X, out=X)     # in place: X is a fresh array no cache holds
+                X, c_act = act_forward(X)
             caches.append(LayerCache(c_lin, c_norm, c_act))
         return X, caches
 
     def backward(self, P, dout, caches):
         """dout (out, N) -> dX (in, N); parameter gradients are ADDED into P.grad."""
         act_backward = ACTIVATIONS[self.act][1]
-        for i in reversed(range(self.n_layers)):
-            W, b, g, beta = self.param_names[i]
-            c = caches[i]
-            if c.act is not None:             # dout came fresh from the Linear above: reuse it
-                dout = act_backward(dout, c.act, out=dout)
+        for (W, b, g, beta), c in zip(reversed(self.param_names), reversed(caches)):
+            if c.act is not None:
+                dout = act_backward(dout, c.act)
             if c.norm is not None:
                 dout, dg, dbeta = layernorm_backward(dout, c.norm)
                 P.grad[g] += dg
@@ -283,8 +246,6 @@ class MLP:
         return dout
 
 
-# --- Optimization ---
-
 class Adam:
     """Adam (Kingma & Ba) with bias correction on the whole flat vector; `lr` may change between steps."""
 
@@ -292,25 +253,20 @@ class Adam:
         _check(lr > 0, "lr", f"must be > 0, got {lr}")
         self.P, self.lr, self.eps = P, lr, eps
         self.b1, self.b2 = betas
-        self.m = np.zeros_like(P.flat)
-        self.v = np.zeros_like(P.flat)
-        self.t = 0
+        self.m, self.v, self.t = np.zeros_like(P.flat), np.zeros_like(P.flat), 0   # moments, step count
 
     def step(self):
         g = self.P.grad_flat
         self.t += 1
-        self.m *= self.b1
-        self.m += (1 - self.b1) * g
-        self.v *= self.b2
-        self.v += (1 - self.b2) * (g * g)
+        self.m = self.b1 * self.m + (1 - self.b1) * g
+        self.v = self.b2 * self.v + (1 - self.b2) * (g * g)
         m_hat_scale = 1.0 / (1 - self.b1 ** self.t)
         v_hat_scale = 1.0 / (1 - self.b2 ** self.t)
         self.P.flat -= (self.lr * m_hat_scale) * self.m / (np.sqrt(self.v * v_hat_scale) + self.eps)
 
 
 def linear_schedule(lr, lr_final, progress):
-    """The one learning-rate schedule of every model (world models and PPO): linear from lr
-    at progress 0 to lr_final at progress 1."""
+    """The one learning-rate schedule of every model: linear, from lr at progress 0 to lr_final at 1."""
     return lr * (1.0 - progress) + lr_final * progress
 
 
@@ -330,11 +286,8 @@ def check_finite(value, what, step=None):
 
 
 def fit_loop(P, train, what, run_name, verbose, steps, evaluate, hist):
-    """The one epoch loop of every model (SMAWM and the AE, the WM's two stages, the planning heads): one
-    Adam step per (progress through training, loss, samples) that steps(epoch) yields with P.grad filled,
-    at the learning rate train.lr_at(progress); after each epoch, evaluate()'s figures go to
-    hist["val_" + name], the last step's rate to hist["lr"] if it has one, and the best epoch (1-based,
-    lowest validation loss) to hist["best_epoch"]."""
+    """The one epoch loop of every model: an Adam step per (progress, loss, n) that steps(epoch) yields;
+    after each epoch evaluate()'s figures go to hist["val_" + name], the rate to hist["lr"] if present."""
     opt = Adam(P, lr=train.lr)
     step, best, t0 = 0, (np.inf, None, None), time.perf_counter()
     for epoch in range(train.epochs):
@@ -350,9 +303,8 @@ def fit_loop(P, train, what, run_name, verbose, steps, evaluate, hist):
         check_finite(val["loss"], f"{run_name}: {what} validation loss", step)
         best = min(best, (val["loss"], P.flat.copy(), epoch + 1), key=lambda b: b[0])
         hist["train_loss"].append(total / count)
-        for key in hist:
-            if key.startswith("val_"):
-                hist[key].append(val[key[len("val_"):]])
+        for key in [k for k in hist if k.startswith("val_")]:
+            hist[key].append(val[key[len("val_"):]])
         if "lr" in hist:
             hist["lr"].append(opt.lr)
         if verbose:
@@ -367,31 +319,26 @@ def fit_loop(P, train, what, run_name, verbose, steps, evaluate, hist):
 
 
 def keep_freed_memory():
-    """Make glibc malloc keep freed memory for reuse: freeing one large mmap'ed block raises its dynamic
-    mmap threshold (and the heap's trim threshold to twice that), so a training step's and a planning
-    step's few-MB arrays come from the heap, not fresh pages."""
-    block = np.ones(3_900_000)     # 31 MB: just below glibc's 32 MB cap for the dynamic threshold
-    del block
+    """Make glibc keep freed memory for reuse: freeing a large mmap'ed block raises its mmap threshold (and
+    the heap's trim threshold), so a training step's few-MB arrays come from the heap, not fresh pages."""
+    np.ones(3_900_000)             # 31 MB, freed at once: below glibc's 32 MB cap for the threshold
 
 
 # --- Saving and loading, refusing anything that does not match ---
-
 def _checksum(P):
     return hashlib.sha256(np.ascontiguousarray(P.flat).tobytes()).hexdigest()
 
 
 def save_params(path, P, kind, config):
     """Write P to an .npz with a header (format version, kind, config, shapes, checksum); atomic."""
-    meta = {"format_version": FORMAT_VERSION, "kind": kind, "config": config,
-            "dtype": P.dtype.str, "shapes": [[k, list(v)] for k, v in P.shapes.items()],  # a list keeps order
-            "sha256": _checksum(P)}
+    meta = {"format_version": FORMAT_VERSION, "kind": kind, "config": config, "dtype": P.dtype.str,
+            "shapes": [[k, list(v)] for k, v in P.shapes.items()], "sha256": _checksum(P)}   # list: ordered
     header = np.array(json.dumps(meta, sort_keys=True))
     write_atomic(path, lambda f: np.savez(f, __meta__=header, flat=P.flat), binary=True)
 
 
 def load_params(path, kind, config):
-    """Read a file of save_params; a ValueError if it is unreadable, corrupted, or of another format
-    version, kind or config (an older file is refused with its reason, not migrated)."""
+    """A file of save_params; ValueError if unreadable, corrupted, or of another version, kind or config."""
     meta, P = read_params(path)
     _check(meta.get("kind") == kind, path, f"holds a {meta.get('kind')!r} model, expected {kind!r}")
     want, got = json.loads(json.dumps(config, sort_keys=True)), meta.get("config")
@@ -400,12 +347,10 @@ def load_params(path, kind, config):
 
 
 def read_params(path):
-    """(header, Params) of a file of save_params, whatever model it holds; a ValueError if it is
-    unreadable, of another format version, or corrupted (its checksum)."""
+    """(header, Params) of any save_params file; ValueError if unreadable, of another version, corrupted."""
     try:
         with np.load(os.fspath(path), allow_pickle=False) as f:
-            meta = json.loads(str(f["__meta__"]))
-            flat = f["flat"]
+            meta, flat = json.loads(str(f["__meta__"])), f["flat"]
     except Exception as e:      # a truncated zip, a missing key, bad JSON ...
         raise ValueError(f"{path}: not a readable parameter file ({type(e).__name__}: {e})") from None
     version = meta.get("format_version")
@@ -424,10 +369,8 @@ def read_params(path):
     return meta, P
 
 
-
 class StatelessFeatures:
-    """PPO's feature-extractor protocol (see ppo.py) for features of the current observation
-    only: f = fn(obs), fn (B, obs_dim) -> (B, dim), batched; reset() and observe() do nothing."""
+    """PPO's feature-extractor protocol (ppo.py) for f = fn(obs) (B, obs_dim) -> (B, dim) of this obs only."""
 
     def __init__(self, fn, dim):
         self.fn, self.dim = fn, int(dim)
@@ -445,16 +388,11 @@ class StatelessFeatures:
         return f
 
 
-# --- Gradient check ---
-
 def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
-    """Analytic gradients against central finite differences (float64); f(P) -> (loss, {name: grad}).
-    Every entry is perturbed (or a random `max_per_array` per array). -> {name: relative error}, the
-    error |g_analytic - g_numeric| / (|g_analytic| + |g_numeric|) over the entries checked (0 if both 0)."""
+    """Gradients of f(P) -> (loss, {name: grad}) vs central differences (float64) -> {name: rel. error}"""
     _check(P.dtype == np.float64, "P", f"grad_check needs float64 parameters, got {P.dtype}")
     rng = np.random.default_rng(0) if rng is None else rng
-    _, grads = f(P)
-    analytic = {k: np.array(v, dtype=np.float64, copy=True) for k, v in grads.items()}
+    analytic = {k: np.array(v, dtype=np.float64, copy=True) for k, v in f(P)[1].items()}
     errors = {}
     for name in P.names():
         x = P[name].reshape(-1)                       # a view: writing it perturbs P
@@ -484,17 +422,13 @@ def grad_check(f, P, h=1e-6, max_per_array=None, rng=None):
 #   loss      = MSE(o_t, dec(s_t)) + MSE(o_{t+1}, dec(s_{t+1}))
 # Inside, s is seen as nodes (D, K, B) and the edges as (., P, B), P = K(K-1) ordered pairs.
 
-N_ACTIONS = 5                  # MPE's discrete actions: none, left, right, down, up
-
 
 @dataclass(frozen=True)
 class SMAWMConfig:
-    """SMAWM's architecture; the defaults are the paper's 1590-parameter model. hidden: encoder and
-    decoder; gnn_hidden: f_edge and f_node. Each agent's action enters f_node as ONE number, (a - 2) / 2
-    in -1..1 like the observations."""
+    """SMAWM's architecture, by default the paper's 1590-parameter model; actions enter f_node as (a-2)/2."""
     latent_dim: int = 5            # D, per agent slot
-    hidden: tuple = (10, 10)
-    gnn_hidden: tuple = (10, 10)
+    hidden: tuple = (10, 10)       # encoder and decoder
+    gnn_hidden: tuple = (10, 10)   # f_edge and f_node
     message_dim: int = 10          # size of an edge message e_ij
     n_agents: int = 3              # K: adversary_0, agent_0, agent_1 (world order)
     obs_dim: int = 10              # the learner's observation
@@ -515,12 +449,10 @@ class SMAWMConfig:
 
     @property
     def input_dim(self):
-        """What the encoder reads: o_t."""
-        return self.obs_dim
+        return self.obs_dim        # the encoder reads o_t
 
 
-# The three sizes the paper studies (Fig. 4), by parameter count; our reading of 1850: the extra layer
-# goes into encoder and decoder.
+# The paper's three sizes (Fig. 4), by parameter count; our reading of 1850: a third layer in enc and dec.
 PAPER_CONFIGS = {1590: SMAWMConfig(), 1850: SMAWMConfig(hidden=(10, 10, 10)),
                  2110: SMAWMConfig(latent_dim=10)}
 
@@ -535,8 +467,7 @@ def _check_obs(x, name, obs_dim, dtype, batch=None):
     x = np.asarray(x)
     _check(x.ndim == 2 and x.shape[1] == obs_dim and batch in (None, x.shape[0]), name,
            f"expected shape ({'B' if batch is None else batch}, {obs_dim}), got {x.shape}")
-    _check(np.issubdtype(x.dtype, np.number) and not np.issubdtype(x.dtype, np.complexfloating), name,
-           f"expected real numbers, got dtype {x.dtype}")
+    _check(x.dtype.kind in "iuf", name, f"expected real numbers, got dtype {x.dtype}")
     _check(np.all(np.isfinite(x)), name, "contains NaN or inf")
     return x.astype(dtype, copy=False)
 
@@ -551,9 +482,7 @@ def _check_actions(a, name, shape, n_actions):
 
 
 class Autoencoder:
-    """SMAWM's encoder and decoder alone (an SMAWMConfig's transition fields unused), trained on
-    s_t = enc(o_t) (K*D, B), loss = MSE(o_t, dec(s_t)): the control that shows what the transition and the
-    prediction term add. SMAWM is this class plus the transition; the same seed gives the same encoder."""
+    """SMAWM's encoder and decoder alone, on MSE(o_t, dec(enc(o_t))): the control that shows what T adds."""
     KIND = "smawm_ae"             # written into saved parameter files
     CONFIG = SMAWMConfig
     reads_history = False         # the encoder reads o_t alone (an extension's may read o_{t-1}, a_{t-1})
@@ -562,8 +491,7 @@ class Autoencoder:
         cfg = self.CONFIG() if cfg is None else cfg
         _check(isinstance(cfg, self.CONFIG), "cfg",
                f"expected an instance of {self.CONFIG.__name__}, got {type(cfg).__name__}")
-        self.cfg = cfg
-        self.nets = self._networks(cfg)
+        self.cfg, self.nets = cfg, self._networks(cfg)
         self.enc, self.dec = self.nets["encoder"], self.nets["decoder"]
         self.P = Params(merge_shapes(*(net.shapes() for net in self.nets.values())), dtype)
         rng = np.random.default_rng(seed)
@@ -579,8 +507,7 @@ class Autoencoder:
     def param_breakdown(self):
         """{network: parameters, ..., "total": their sum}; default encoder 425 + decoder 420 = 845"""
         counts = {name: net.n_params() for name, net in self.nets.items()}
-        counts["total"] = sum(counts.values())
-        return counts
+        return {**counts, "total": sum(counts.values())}
 
     def describe(self):
         c = self.param_breakdown()
@@ -588,13 +515,10 @@ class Autoencoder:
         return f"{type(self).__name__} ({self._summary()}): {parts} = {c['total']} parameters"
 
     def _summary(self):
-        cfg = self.cfg
-        return f"K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}; no transition"
-
-    # --- the public door: batch-first arrays, checked, transposed to columns ---
+        return f"K={self.cfg.n_agents}, latent {self.cfg.latent_dim}, hidden {self.cfg.hidden}; no transition"
 
     def _encoder_input(self, obs, name="obs"):
-        """The checked encoder input (B, input_dim): o_t."""
+        """The checked encoder input (B, input_dim): o_t (public methods take batch-first arrays)."""
         return _check_obs(obs, name, self.cfg.obs_dim, self.P.dtype)
 
     def encode(self, obs):
@@ -619,8 +543,7 @@ class Autoencoder:
         return _check_actions(actions, "actions", shape, self.cfg.n_actions)
 
     def predict(self, obs0, actions):
-        """Without a transition, every later observation is predicted as dec(enc(o_0)) ("nothing moves");
-        the actions are checked, then ignored. obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
+        """Nothing moves: every o_t predicted as dec(enc(o_0)); (B, obs_dim), (B, k, K) -> (B, k, obs_dim)"""
         o_hat = self.decode(self.encode(obs0))                       # (B, obs_dim)
         actions = self._check_actions(actions, len(o_hat), rollout=True)
         return np.repeat(o_hat[:, None], actions.shape[1], axis=1)   # (B, k, obs_dim)
@@ -643,11 +566,8 @@ class Autoencoder:
         model.P.flat[...] = P.flat
         return model
 
-    # --- the loss on columns, forward and backward ---
-
     def _forward(self, obs, a=None, next_obs=None):
-        """MSE(o_t, dec(enc(o_t))) on columns obs (input_dim, B), whose first obs_dim rows are o_t; a and
-        next_obs are not used. -> (reconstruction term, prediction term = 0.0, cache)"""
+        """MSE(o_t, dec(enc(o_t))) on columns obs (input_dim, B), o_t its first rows -> (recon, 0.0, cache)"""
         s, c_enc = self.enc.forward(self.P, obs)                     # (K*D, B)
         o_hat, c_dec = self.dec.forward(self.P, s)                   # (obs_dim, B)
         recon, d_o_hat = mse_loss(o_hat, obs[:self.cfg.obs_dim])
@@ -671,8 +591,7 @@ class Autoencoder:
         return total, self.P.grad
 
     def batches(self, data, val_fraction, rng):
-        """A dataset split into training and validation EPISODES (see split_episodes), as Batches of
-        transitions: (train, val or None)."""
+        """A dataset split by EPISODE (split_episodes) into Batches of transitions: (train, val or None)."""
         obs, actions, next_obs = dataset_arrays(data, self.cfg.obs_dim)
         _check(obs.ndim == 3, "data", f"expected episode-major arrays (E, T, .), got obs {obs.shape}")
         E, T = obs.shape[:2]
@@ -691,8 +610,7 @@ class Autoencoder:
 
 
 class SMAWM(Autoencoder):
-    """The world model: the autoencoder plus the GNN transition, trained on both terms. Default
-    param_breakdown(): encoder 425, edge 370, node 375, decoder 420, total 1590. float64 for grad checks."""
+    """The world model: the autoencoder plus the GNN transition, trained on both terms (1590 parameters)."""
     KIND = "smawm"
 
     def __init__(self, cfg=None, seed=0, dtype=np.float32):
@@ -710,8 +628,7 @@ class SMAWM(Autoencoder):
                 "node": MLP("node", (D + cfg.action_dim + M, *cfg.gnn_hidden, D)), "decoder": ae["decoder"]}
 
     def _summary(self):
-        cfg = self.cfg
-        return f"K={cfg.n_agents}, latent {cfg.latent_dim}, hidden {cfg.hidden}, gnn {cfg.gnn_hidden}"
+        return super()._summary().replace("; no transition", f", gnn {self.cfg.gnn_hidden}")
 
     def _nodes(self, s):
         """(K*D, B) -> nodes (D, K, B), a view (when s is contiguous): nodes[:, k] is agent k's s_k."""
@@ -720,8 +637,7 @@ class SMAWM(Autoencoder):
     @staticmethod
     def _flat(nodes):
         """nodes (D, K, B) -> (K*D, B), the inverse of _nodes."""
-        D, K, B = nodes.shape
-        return nodes.transpose(1, 0, 2).reshape(K * D, B)
+        return nodes.transpose(1, 0, 2).reshape(-1, nodes.shape[2])
 
     def _transition_forward(self, s, a):
         """s (D, K, B), a (A, K, B) -> delta_s (D, K, B), cache"""
@@ -787,8 +703,7 @@ class SMAWM(Autoencoder):
         return self._step(s.T, self._action_columns(self._check_actions(actions, len(s))))[0].T
 
     def predict(self, obs0, actions):
-        """Open-loop rollout: encode o_0 once, step with each joint action, decode every step.
-        obs0 (B, obs_dim), actions (B, k, K) -> (B, k, obs_dim)"""
+        """Open loop: encode o_0 once, then step and decode.  (B, obs_dim), (B, k, K) -> (B, k, obs_dim)"""
         return self._rollout(self._encoder_input(obs0, "obs0"), actions)
 
     def _rollout(self, x0, actions):
@@ -803,20 +718,9 @@ class SMAWM(Autoencoder):
         return o_hat
 
 
-# --- Losses of categoricals ---
-
-def log_softmax(logits):
-    """logits (C, ...) -> log-probabilities over axis 0; the shift by the max makes exp safe."""
-    z = logits - logits.max(axis=0)
-    return z - np.log(np.exp(z).sum(axis=0))
-
-
-# --- Training ---
-
 @dataclass(frozen=True)
 class TrainConfig:
-    """How a model is trained: minibatch Adam in float32 for a FIXED number of epochs, keeping the epoch
-    of lowest validation loss; the validation split is by episode."""
+    """Minibatch Adam in float32 for a FIXED number of epochs, keeping the lowest-validation-loss epoch."""
     epochs: int = 7
     batch_size: int = 256
     lr: float = 3e-3
@@ -827,8 +731,7 @@ class TrainConfig:
     keep_best: bool = True         # restore the best-validation epoch at the end
 
     def __post_init__(self):
-        for name in ("epochs", "batch_size"):
-            v = getattr(self, name)
+        for name, v in (("epochs", self.epochs), ("batch_size", self.batch_size)):
             _check(_ints([v]), f"TrainConfig.{name}", f"must be a positive int, got {v!r}")
         _check(self.lr > 0 and self.lr_final > 0, "TrainConfig.lr and lr_final",
                f"must be > 0, got {self.lr}, {self.lr_final}")
@@ -842,9 +745,7 @@ class TrainConfig:
 
 
 def dataset_arrays(data, obs_dim=10):
-    """A dataset dict of envs.make_dataset, or a tuple (obs, actions, next_obs) -> the learner's obs (of a
-    dataset's every-agent observation, envs.learner_obs), the joint actions and next obs, leading axes
-    kept."""
+    """A dataset (make_dataset's dict, or a tuple) -> the learner's obs, joint actions, next obs (E, T, .)."""
     if isinstance(data, dict):
         missing = [k for k in ("obs", "actions", "next_obs") if k not in data]
         _check(not missing, "data", f"the dataset dict lacks {missing}")
@@ -881,8 +782,7 @@ def split_episodes(n_episodes, val_fraction, rng):
 
 
 class Batches:
-    """A training or validation set as the models take it, in columns: obs (input_dim, N), the actions
-    encoded (..., N), next_obs (..., N); get(idx) -> the minibatch of columns idx."""
+    """A training or validation set in columns: obs (input_dim, N), the actions encoded (..., N), next_obs."""
 
     def __init__(self, obs, actions, next_obs, dtype):
         self.n = obs.shape[-1]
@@ -917,15 +817,13 @@ def train_smawm(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_n
 
 def train_autoencoder(data, cfg=SMAWMConfig(), tcfg=TrainConfig(), verbose=True, run_name="ae",
                       model_seed=None):
-    """Train the Autoencoder control exactly as train_smawm trains SMAWM; its val_pred is 0 and
-    val_loss = val_recon. -> (model, history)"""
+    """Train the Autoencoder control exactly as train_smawm trains SMAWM (val_pred 0). -> (model, history)"""
     return fit(Autoencoder(cfg, seed=_model_seed(tcfg, model_seed)), data, tcfg, verbose, run_name)
 
 
 def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
-    """Train a fresh SMAWM or Autoencoder (or an extension's subclass) in place on a dataset (model.batches
-    splits it), through fit_loop, keeping the best-validation epoch if tcfg.keep_best. -> (model, history):
-    per epoch train_loss (minibatch means), val_loss, val_recon, val_pred, lr; best_epoch, n_train, n_val."""
+    """Train a fresh SMAWM, Autoencoder or subclass in place on model.batches(data), through fit_loop. ->
+    (model, history): per epoch train_loss, val_loss, val_recon, val_pred, lr; best_epoch, n_train, n_val."""
     _check(isinstance(tcfg, TrainConfig), "tcfg", f"expected a TrainConfig, got {type(tcfg).__name__}")
     rng = np.random.default_rng(tcfg.seed)
     train, val = model.batches(data, tcfg.val_fraction, rng)
@@ -943,7 +841,6 @@ def fit(model, data, tcfg=TrainConfig(), verbose=True, run_name="smawm"):
             o, a, o2 = train.get(perm[start:start + tcfg.batch_size])
             yield (epoch * steps_per_epoch + i) / n_steps, model._loss(o, a, o2)[0], o.shape[1]
         check_finite(model.P.flat, f"{run_name}: {what} parameters", (epoch + 1) * steps_per_epoch)
-
     history = {"train_loss": [], "val_loss": [], "val_recon": [], "val_pred": [], "lr": []}
     fit_loop(model.P, tcfg, what, run_name, verbose, steps, lambda: evaluate(model, val or train), history)
     history.update(n_train=train.n, n_val=0 if val is None else val.n)

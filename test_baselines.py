@@ -39,7 +39,7 @@ def lstm_io_params(B, I, H, T=None, seed=2):
     r = rng(seed)
     x_shape = (I, B) if T is None else (I, T, B)        # columns: one per sequence
     P = Params(merge_shapes(bl.lstm_shapes(I, H), {"x": x_shape, "h0": (H, B), "c0": (H, B)}), np.float64)
-    bl.lstm_init(P, r)
+    bl.torch_init(P, r, bl.LSTM, H)
     P["x"], P["h0"], P["c0"] = r.standard_normal(x_shape), r.uniform(-1, 1, (H, B)), r.standard_normal((H, B))
     return P, r
 
@@ -94,10 +94,10 @@ def test_mixture_head_gradients(residual):
     target = r.standard_normal((cfg.latent_dim, B * T))
 
     def f(P):
-        logits, mu, log_std, cache = bl.mdn_head_forward(P["h"], P, cfg, base)
-        loss, (dl, dm, ds) = bl.mdn_loss(logits, mu, log_std, target)
+        logits, mu, cache = bl.mdn_head_forward(P["h"], P, cfg, base)
+        loss, (dl, dm) = bl.mdn_loss(logits, mu, target)
         P.zero_grad()
-        P.grad["h"][...] = bl.mdn_head_backward(dl, dm, ds, cache, P)
+        P.grad["h"][...] = bl.mdn_head_backward(dl, dm, cache, P)
         return loss, P.grad
 
     assert_grads(grad_check(f, P))
@@ -123,7 +123,7 @@ def test_whole_mdrnn_window_gradients():
 def test_mse_loss_uses_the_mixture_mean():
     logits = np.array([[0.0], [np.log(3.0)]])                           # pi = (1/4, 3/4), one column
     mu = np.array([[[1.0], [0.0]], [[5.0], [4.0]]])                     # (K, D, N)
-    loss, _ = bl.mdn_loss(logits, mu, np.zeros_like(mu), np.array([[4.0], [3.0]]))
+    loss, _ = bl.mdn_loss(logits, mu, np.array([[4.0], [3.0]]))
     assert loss == pytest.approx(0.0)                                   # mean = (4, 3)
 
 
@@ -269,7 +269,7 @@ def test_predict_open_loop():
     h = c = np.zeros((4, 10), np.float32)
     for t in range(5):
         h, c = wm.mdrnn.step(z, acts[:, t], h, c)
-        logits, mu, _, _ = bl.mdn_head_forward(h.T, wm.mdrnn.P, wm.mdrnn.cfg, z.T)   # columns
+        logits, mu, _ = bl.mdn_head_forward(h.T, wm.mdrnn.P, wm.mdrnn.cfg, z.T)   # columns
         pi = np.exp(logits - logits.max(0))
         z = ((pi / pi.sum(0))[:, None] * mu).sum(0).T
         np.testing.assert_allclose(pred[:, t], wm.vae.decode(z), atol=1e-5)

@@ -257,14 +257,17 @@ def test_a_folder_holds_one_sweep(tmp_path):
     assert run_all.default_out("paper", quick=True) != run_all.default_out("paper")
 
 
-def test_aggregate_refuses_a_folder_that_mixes_sweeps(tmp_path):
+def test_aggregate_refuses_a_folder_without_its_sweep_and_leaves_out_another_sweeps_files(tmp_path, capsys):
     out = str(tmp_path)
     runs = run_all.plan_runs(["random"], [0], run_all.in_world(run_all.QUICK, "paper"))
     write_results(out, planned(runs, lambda c: 1.0))
     other = planned(run_all.plan_runs(["random"], [1], run_all.in_world(run_all.FULL, "paper")), lambda c: 2.0)
-    write_results(out, other)                        # copied in from another machine, no sweep.json
-    with pytest.raises(run_all.SweepMismatch, match="mixes 2 sweeps: full budget in the paper world"):
+    write_results(out, other)                        # copied in from another machine
+    with pytest.raises(run_all.SweepMismatch, match="has no sweep.json of a sweep"):
         run_all.aggregate(out, gif=False)
+    run_all.claim_folder(out, dict(kind="sweep", budget="quick", physics="paper", seeds=[0], settings=["random"]))
+    run_all.aggregate(out, gif=False)
+    assert f"left out {len(other)} file(s)" in capsys.readouterr().out
 
 
 def test_stale_temps_of_the_runs_to_redo_are_removed(tmp_path):
@@ -524,3 +527,11 @@ def test_every_relative_link_in_the_readme_and_docs_resolves():
             if path and not re.match(r"[a-z]+://|mailto:", path) and not (md.parent / path).exists():
                 broken.append(f"{md.relative_to(root)} -> {target}")
     assert not broken, broken
+
+
+def test_the_readmes_python_api_runs_and_its_gradient_check_passes(capsys, monkeypatch, tmp_path):
+    import re
+    code = re.search(r"```python\n(.*?)```", (Path(__file__).parent / "README.md").read_text(), re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "README.md", "exec"), {})
+    assert float(capsys.readouterr().out.strip().splitlines()[-1]) < 1e-6

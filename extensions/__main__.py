@@ -27,7 +27,7 @@ def main(argv=None):
                         help="only write the report from the result files in --out (gathered from shards)")
     a = parser.parse_args(argv)
     if a.aggregate:
-        out = a.out or run_all.study_folder(run_all.default_out(a.physics), a.name)
+        out = a.out or studies.study_folder(run_all.default_out(a.physics), a.name)
         print(studies.aggregate_study(a.name, out))
         return 0
     return studies.run_study(a.name, a.quick, a.physics, a.out, a.workers, a.fresh)

@@ -56,16 +56,22 @@ MPE2_STEPS_PER_S = {"simple_adversary": 5_000, "simple_tag": 2_500}   # MPE2's p
 TARGET_SPEEDUP = {1: 2, 1024: 500}                                      # ours / MPE2's, by number of worlds
 
 
-def env_steps_per_second(scenario, num_envs, interface="joint", repeats=5):
-    """Worlds x steps per second of the raw environment with uniform random actions."""
-    n_steps = 400 if num_envs == 1 else 40
+def env_steps_per_second(scenario, num_envs, interface="joint", repeats=5, episode=None):
+    """Worlds x steps per second of the raw environment with uniform random actions: a short burst without
+    resets, or (episode=T) two episodes of T steps, each begun by a reset."""
+    n_steps = 2 * episode if episode else 400 if num_envs == 1 else 40
     env = envs.make(scenario, num_envs=num_envs, max_steps=10 ** 9)
     env.reset(seed=0)
     actions = np.random.default_rng(0).integers(0, env.n_actions, (n_steps, num_envs, env.n_agents))
-    if interface == "joint":
-        run = _each(env.step_joint, actions)
-    else:
-        run = _each(env.step, [{name: a[:, i] for i, name in enumerate(env.agents)} for a in actions])
+    step, reset = (env.step_joint, env.reset_joint) if interface == "joint" else (env.step, env.reset)
+    if interface != "joint":
+        actions = [{name: a[:, i] for i, name in enumerate(env.agents)} for a in actions]
+
+    def run():
+        for t, a in enumerate(actions):
+            if episode and t % episode == 0:
+                reset(seed=t)
+            step(a)
     return num_envs * n_steps / best_time(run, repeats)
 
 

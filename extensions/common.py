@@ -96,8 +96,7 @@ def write_report(out, name, title, rows):
     for kind in dict.fromkeys(r["kind"] for r in rows):
         these = [r for r in rows if r["kind"] == kind]
         cols = [c for c in ROW_COLS[1:] if any(r[c] != "" for r in these)]
-        md += ["", f"## {kind}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-        md += ["| " + " | ".join(run_all.fmt(r[c], 4) if isinstance(r[c], float) else str(r[c])
-                                 for c in cols) + " |" for r in these]
+        md += ["", f"## {kind}", ""] + run_all.md_table(
+            cols, [[run_all.fmt(r[c], 4) if isinstance(r[c], float) else r[c] for c in cols] for r in these])
     write_text(os.path.join(out, f"study_{name}.md"), "\n".join(md) + "\n")
     return "\n".join(md)

@@ -1,8 +1,7 @@
-"""followups.py -- four follow-up studies of the paper's models, on run_all's runs:
+"""followups.py -- three follow-up studies of the paper's models, on run_all's runs:
 
     markov           one frame against two ([o_t, o_t - o_{t-1}]): the 1..10-step error, no agent
     small_sample     the first 1000 / 300 / 100 / 30 episodes of a dataset, equal gradient steps
-    action_encoding  SMAWM with the action id as one number (the paper's) or one-hot
     four_agents      simple_tag: SMAWM with K = 4 slots against the WM, the 1..5-step error
 """
 import os
@@ -15,7 +14,6 @@ import baselines
 import envs
 import ppo
 import smawm
-from extensions import planner
 from extensions.common import groups, heldout, pred_errors, returns, specs, stat
 from run_all import (COLORS, DATA_SEEDS, MODEL_TITLES, SETTING_TITLES, SETTINGS, _plt, permutation_test,
                      plot_kstep, save_figure, world_model_run)
@@ -54,17 +52,6 @@ def plan_small_sample(budget):
         runs += [world_model_run(model, setting, seed, data, held, budget, variant=f"n{n}",
                                  epochs_scale=largest / n, **with_agent(budget, budget["small_ppo"]))
                  for model in ("smawm", "wm")]
-    return specs(runs)
-
-
-def plan_action_encoding(budget):
-    """SMAWM with the action id as one number (the paper's) or one-hot, Random Actions."""
-    runs, held = [], heldout(budget, 5)
-    data = dict(setting="random", n_episodes=budget["n_episodes"], seed=DATA_SEEDS["random"])
-    for seed, enc in product(range(budget["seeds"]), planner.ACTION_ENCODINGS):
-        cfg = planner.PlannerConfig(action_encoding=enc, state_input="frame", rollout_steps=1)
-        runs.append(world_model_run("smawm", "random", seed, data, held, budget, variant=enc, smawm_cfg=cfg,
-                                    **with_agent(budget)))
     return specs(runs)
 
 
@@ -126,24 +113,6 @@ def report_small_sample(results, out):
     return rows
 
 
-def report_action_encoding(results, out):
-    """Return and error of each action code; one-hot - index (the difference of means, permutation p)."""
-    g = groups(results, lambda c: c["variant"])
-    rows, rng = [], np.random.default_rng(0)
-    for enc, grp in g.items():
-        e = pred_errors(grp)
-        rows += [stat("return", returns(grp), model="smawm", variant=enc),
-                 stat("mse", e[:, 0], model="smawm", variant=enc, what="step 1"),
-                 stat("mse", e[:, -1], model="smawm", variant=enc, what=f"step {e.shape[1]}")]
-    if "index" in g and "onehot" in g:
-        i, o = returns(g["index"]), returns(g["onehot"])
-        rows.append(dict(stat("onehot - index", [o.mean() - i.mean()], permutation_test(o, i, rng)),
-                         model="smawm", what="return", n_seeds=len(o), ci_lo="", ci_hi=""))
-    by_code = {("random", "smawm", enc): grp for enc, grp in g.items()}
-    kstep_figure(by_code, out, "action_encoding", ["random"])
-    return rows
-
-
 def report_four_agents(results, out):
     """The error per step of SMAWM (K = 4) and WM on simple_tag; SMAWM / WM per step (permutation p)."""
     g = groups(results, lambda c: ("random", c["model"], "simple_tag"))
@@ -193,5 +162,4 @@ def sizes_figure(g, out):
 
 FOLLOWUPS = {"markov": (plan_markov, report_markov, "one frame or two"),
              "small_sample": (plan_small_sample, report_small_sample, "fewer training episodes"),
-             "action_encoding": (plan_action_encoding, report_action_encoding, "index or one-hot actions"),
              "four_agents": (plan_four_agents, report_four_agents, "simple_tag, four agents")}

@@ -24,6 +24,20 @@ from extensions.planning import PLANNER, WM_KEYS, planner_config
 from run_all import (_plt, eval_result, finish_run, new_result, paired_permutation_test, save_figure,
                      sweep_world, t_interval, world_model_run)
 
+
+def held_out_curve(c, result):
+    """ppo.train's on_update for a raw-observation run with a curve: every c["curve_every"] steps, the
+    held-out return of c["curve_episodes"] episodes: result["curve_held_out"]."""
+    curve = result["curve_held_out"] = {"env_steps": [], "return": []}
+
+    def on_update(net, row):
+        if row["env_steps"] // c["curve_every"] > len(curve["env_steps"]):
+            curve["env_steps"].append(row["env_steps"])
+            seed = ppo.CURVE_SEED_BASE + c["seed"]
+            curve["return"].append(ppo.held_out_return(net, c["curve_episodes"], seed, c["physics"]))
+    return on_update
+
+
 # --- PPO tuned per real-step budget: a grid on validation runs ---
 # At each budget every config of the grid (worlds x rollout length, making `updates` updates of the budget;
 # epochs; learning rate, annealed to 0 or constant) trains on validation seeds and plays validation episodes.
@@ -84,9 +98,10 @@ def report_ppo_tuning(results, out):
     """Every config's validation return; ppo_tuning_winners.csv: each budget's best."""
     rows = []
     for (steps, variant), grp in groups(results, lambda c: (c["real_steps"], c["variant"])).items():
-        cfg = ppo.PPOConfig(**grp[0]["config"]["ppo"])
+        cfg = grp[0]["config"]["ppo"]                            # as the result file holds it
         rows.append(dict(stat("return", returns(grp), variant=variant), real_steps=steps,
-                         updates=cfg.num_updates, **{k: getattr(cfg, k) for k in GRID_KEYS}))
+                         updates=cfg["total_steps"] // (cfg["num_envs"] * cfg["rollout_len"]),
+                         **{k: cfg[k] for k in GRID_KEYS}))
     rows.sort(key=lambda r: (r["real_steps"], -r["mean"]))
     winners = [r for i, r in enumerate(rows) if i == 0 or rows[i - 1]["real_steps"] != r["real_steps"]]
     cols = ("physics", "real_steps", *GRID_KEYS, "updates", "n_seeds", "mean", "ci_lo", "ci_hi")

@@ -1,6 +1,6 @@
 """studies.py -- the studies beyond the paper: their budgets, one registry and one runner.
 
-    python -m extensions markov | small_sample | action_encoding | four_agents     (followups.py)
+    python -m extensions markov | small_sample | four_agents                       (followups.py)
     python -m extensions planning | planning_ablation | planning_paper             (planning.py)
     python -m extensions ppo_tuning | dyna_settings | imagination                  (imagination.py)
     add --quick (tiny), --physics mpe2, --out DIR, --workers N, --fresh
@@ -18,8 +18,7 @@ import run_all
 from extensions import followups, imagination, planner, planning
 from extensions.common import write_report
 from run_all import _check
-from run_all import (default_out, fmt_time, get_dataset, in_world, prepare_folder, report_failures,
-                     study_folder)
+from run_all import default_out, fmt_time, get_dataset, in_world, prepare_folder, report_failures
 
 TUNED_STEPS = (2_500, 5_000, 10_000, 20_000, 50_000, 500_000)
 # Every study's budget, at full size and quick (a smoke test); the protocol's own in run_all.FULL / QUICK.
@@ -56,6 +55,11 @@ STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, ev
 STUDIES = {**followups.FOLLOWUPS, **planning.PLANNING, **imagination.IMAGINATION}
 
 
+def study_folder(out, name):
+    """Where `python -m extensions NAME` keeps a study's runs: beside the main sweep's."""
+    return os.path.join(out, "studies", name)
+
+
 def execute_study_run(run, out):
     """run_sweep's worker: each kind of run by its executor; a world model and a PPO agent by run_all's."""
     c = run["config"]
@@ -66,7 +70,8 @@ def execute_study_run(run, out):
     if c["model"].startswith("mpc_") or c["model"] == "others_kstep":
         return planning.execute_mpc_run(run, out)
     options = "state_input" in c.get("smawm", {})                  # a model with the planner's options
-    return run_all.execute_run(run, out, planner.train_run if options else None)
+    curve = imagination.held_out_curve if "curve_every" in c else None     # PPO's held-out learning curve
+    return run_all.execute_run(run, out, planner.train_run if options else None, curve)
 
 
 def study_run_cost(run):

@@ -89,7 +89,7 @@ def test_mpc_simulator_beats_random_and_follow_goal():
 
 def test_cem_is_no_worse_than_its_first_draw_on_the_same_state():
     bench = envs.Benchmark(num_envs=8)
-    obs = bench.reset(3)
+    bench.reset(3)
     model = mpc.SimulatorModel(eps=0.0, seed=0)        # deterministic experts: returns comparable
     _, shoot = mpc.MPC(model, mpc.MPCConfig(horizon=5, candidates=16, iterations=1, seed=2)).plan(bench, 8)
     _, cem = mpc.MPC(model, mpc.MPCConfig(horizon=5, candidates=16, iterations=4, seed=2)).plan(bench, 8)

@@ -20,8 +20,11 @@ from extensions import bench  # noqa: E402  (after the path: the project's root)
 SCENARIOS = {"simple_adversary": "simple_adversary_v3", "simple_tag": "simple_tag_v4"}
 
 
+EPISODE = 100      # the benchmark's episode: both sides reset every 100 steps
+
+
 def mpe2_steps_per_second(module, n_steps=2000, seed=0):
-    """One MPE2 world, dict API, random actions, resetting at the end of each episode."""
+    """One MPE2 world, dict API, random actions, a reset every EPISODE steps."""
     env = module.parallel_env(max_cycles=10 ** 9, continuous_actions=False)
     env.reset(seed=seed)
     rng = np.random.default_rng(seed)
@@ -29,7 +32,9 @@ def mpe2_steps_per_second(module, n_steps=2000, seed=0):
                for _ in range(n_steps)]
 
     def run():
-        for a in actions:
+        for t, a in enumerate(actions):
+            if t % EPISODE == 0:
+                env.reset(seed=seed + t)
             env.step(a)
     return n_steps / bench.best_time(run, repeats=3)
 
@@ -42,10 +47,12 @@ def main():
         return 0
     for scenario, name in SCENARIOS.items():
         theirs = mpe2_steps_per_second(importlib.import_module(f"mpe2.{name}"))
-        for num_envs in (1, 1024):
-            ours = bench.env_steps_per_second(scenario, num_envs, "dict")
-            print(f"{scenario:17s} B={num_envs:<5d} dict API: ours {ours:12,.0f} env-steps/s, "
-                  f"MPE2 {theirs:8,.0f} (one world): {ours / theirs:7,.1f}x")
+        for num_envs, episode, how in ((1, EPISODE, "resets every 100 steps"),
+                                       (1024, EPISODE, "resets every 100 steps"),
+                                       (1024, None, "a burst of 40 steps, no reset")):
+            ours = bench.env_steps_per_second(scenario, num_envs, "dict", episode=episode)
+            print(f"{scenario:17s} B={num_envs:<5d} dict API, {how:29s}: ours {ours:12,.0f} env-steps/s, "
+                  f"MPE2 {theirs:8,.0f} (one world, resets every 100 steps): {ours / theirs:7,.1f}x")
     return 0
 
 
