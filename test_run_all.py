@@ -535,3 +535,14 @@ def test_the_readmes_python_api_runs_and_its_gradient_check_passes(capsys, monke
     monkeypatch.chdir(tmp_path)
     exec(compile(code, "README.md", "exec"), {})
     assert float(capsys.readouterr().out.strip().splitlines()[-1]) < 1e-6
+
+
+def test_the_readme_is_at_most_300_lines_and_no_function_is_over_60():
+    import ast
+    root = Path(__file__).parent
+    assert len((root / "README.md").read_text().splitlines()) <= 300
+    long = [f"{path.name}:{node.name} ({node.end_lineno - node.lineno + 1})"
+            for path in [*root.glob("*.py"), *(root / "extensions").glob("*.py")] if not path.name.startswith("test_")
+            for node in ast.walk(ast.parse(path.read_text())) if isinstance(node, ast.FunctionDef)
+            and node.end_lineno - node.lineno + 1 > 60]
+    assert not long, long
