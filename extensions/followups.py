@@ -72,12 +72,12 @@ def plan_four_agents(budget):
 
 
 def error_rows(g):
-    """Each group's open-loop error per step (kind "mse"); keys of g: (setting, model, variant)."""
+    """Each group's parameters and open-loop error per step; keys of g: (setting, model, variant)."""
     rows = []
     for (setting, model, variant), grp in g.items():
-        e = pred_errors(grp)
-        rows += [stat("mse", e[:, k], model=model, setting=setting, variant=variant, what=f"step {k + 1}")
-                 for k in range(e.shape[1])]
+        e, keys = pred_errors(grp), dict(model=model, setting=setting, variant=variant)
+        rows.append(stat("parameters", [r["n_params"] for r in grp], **keys))
+        rows += [stat("mse", e[:, k], what=f"step {k + 1}", **keys) for k in range(e.shape[1])]
     return rows
 
 
