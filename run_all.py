@@ -482,6 +482,7 @@ def run_sweep(runs, out, workers, execute=None, cost=None):
 
 # --- Statistics: the t-interval, exact permutation tests ---
 
+@functools.lru_cache(maxsize=None)     # a pure function of (p, df): every interval of n seeds asks for one
 def t_quantile(p, df):
     """The p-quantile of Student's t: bisection on its CDF, the density integrated by Simpson's rule."""
     log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
