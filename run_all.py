@@ -174,6 +174,14 @@ def get_dataset(out, setting, n_episodes, seed, physics, scenario=DEFAULT_SCENAR
                                      seed, scenario, physics=physics)
 
 
+def previous_step(obs, actions):
+    """Episode-major o_t (E, T, d) and joint a_t (E, T, K) -> o_{t-1} and a_{t-1} at every step; an episode's
+    first step has o_{-1} = o_0 and a_{-1} = 0 ("none") for every agent. The one builder of the history."""
+    prev_obs = np.concatenate([obs[:, :1], obs[:, :-1]], axis=1)
+    prev_actions = np.concatenate([np.zeros_like(actions[:, :1]), actions[:, :-1]], axis=1)
+    return prev_obs, prev_actions
+
+
 def model_data(data, scenario=DEFAULT_SCENARIO, frames=1, first=None):
     """What a world model trains on: the learner's columns (envs.obs_slices) of the first `first`
     episodes (all if None); frames=2 appends o_t - o_{t-1} (0 at t = 0), the velocity one frame
@@ -182,7 +190,7 @@ def model_data(data, scenario=DEFAULT_SCENARIO, frames=1, first=None):
     obs = envs.learner_obs(data["obs"][:first], scenario)        # (E, T, d)
     nxt = envs.learner_obs(data["next_obs"][:first], scenario)   # (E, T, d); nxt[:, t] = obs[:, t + 1]
     if frames == 2:
-        prev = np.concatenate([obs[:, :1], obs[:, :-1]], axis=1)  # o_{t-1}, o_0 at t = 0
+        prev = previous_step(obs, data["actions"][:first])[0]    # o_{t-1}, o_0 at t = 0
         obs, nxt = np.concatenate([obs, obs - prev], -1), np.concatenate([nxt, nxt - obs], -1)  # (E, T, 2d)
     return {"obs": obs, "actions": data["actions"][:first], "next_obs": nxt}
 
@@ -198,8 +206,7 @@ def prediction_error(predict, heldout, horizon, scenario=DEFAULT_SCENARIO, frame
     steps = starts[:, None] + np.arange(horizon)               # (S, h)
     args = (obs[:, starts].reshape(-1, obs.shape[-1]), a[:, steps].reshape(-1, horizon, a.shape[-1]))
     if history:
-        prev = np.concatenate([obs[:, :1], obs[:, :-1]], axis=1)[:, starts]
-        prev_a = np.concatenate([np.zeros_like(a[:, :1]), a[:, :-1]], axis=1)[:, starts]
+        prev, prev_a = (x[:, starts] for x in previous_step(obs, a))
         args += (prev.reshape(-1, obs.shape[-1]), prev_a.reshape(-1, a.shape[-1]))
     target = nxt[:, steps, :d].reshape(-1, horizon, d)         # (E*S, h, d)
     return ((predict(*args)[..., :d] - target) ** 2).mean(axis=(0, 2)).tolist()

@@ -19,6 +19,7 @@ import envs
 import ppo
 import smawm
 from extensions import mpc, planner
+from run_all import previous_step
 
 OBS_DIM = envs.Benchmark.obs_dim
 
@@ -73,8 +74,7 @@ def starts_from(data):
     """Episode-major real data (obs, actions (E, T, .)) -> Dream starts for a learned model: every o_t
     with its o_{t-1} and joint a_{t-1} (a first step: o_{-1} = o_0 and "none", as the encoder defines)."""
     obs, actions, _ = smawm.dataset_arrays(data)
-    prev_obs = np.concatenate([obs[:, :1], obs[:, :-1]], 1)
-    prev_actions = np.concatenate([np.zeros_like(actions[:, :1]), actions[:, :-1]], 1)
+    prev_obs, prev_actions = previous_step(obs, actions)
     flat = lambda x: x.reshape(-1, x.shape[-1])
     return {"obs": flat(obs).astype(np.float32), "prev_obs": flat(prev_obs).astype(np.float32),
             "prev_actions": flat(prev_actions).astype(np.int64)}
