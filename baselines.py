@@ -22,7 +22,7 @@ VAE_BETA = 0.01              # beta = 1 collapses the latent (docs/choices.md)
 ACTIVE_VAR = 0.01            # a latent dim is "active" when Var_o[mu_d(o)] exceeds this (Burda et al.)
 PAPER_WM_PARAMS, PAPER_SMAWM_PARAMS = 2434, 1590
 ENCODER, DECODER, LSTM, HEAD = "vae.enc", "vae.dec", "mdrnn.lstm", "mdrnn.head"
-STREAM_SPLIT, STREAM_VAE, STREAM_MDRNN, STREAM_VAL = 0, 1, 2, 3   # independent random streams per seed
+STREAM_VAE, STREAM_MDRNN, STREAM_VAL = 1, 2, 3   # independent random streams per seed
 VAE_TRAIN = TrainConfig(epochs=6, batch_size=512, lr=3e-3, lr_final=9e-4, keep_best=False)
 MDRNN_TRAIN = TrainConfig(epochs=9, batch_size=64, lr=2e-2, lr_final=2e-3, max_grad_norm=1.0, keep_best=False)
 
@@ -188,7 +188,7 @@ def train_vae(data, cfg=VAEConfig(), train=VAE_TRAIN, verbose=True, run_name="wm
     """Train the VAE on the learner's observations data["obs"] (E, T, 28 or 10). -> (VAE, history): per epoch
     train_loss and val_ loss, recon_mu, kl, active_dims; trivial_recon: val MSE of the mean observation."""
     obs = _learner_obs(data, "obs", cfg.obs_dim)
-    tr, va = split_episodes(len(obs), train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
+    tr, va = split_episodes(len(obs), train.val_fraction, np.random.default_rng(train.seed))
     X, Xv = obs[tr].reshape(-1, cfg.obs_dim), obs[va].reshape(-1, cfg.obs_dim)
     rng = np.random.default_rng([train.seed, STREAM_VAE])
     eps_val = np.random.default_rng([train.seed, STREAM_VAL]).standard_normal((len(Xv), cfg.latent_dim))
@@ -394,7 +394,7 @@ def train_mdrnn(data, vae, cfg=MDRNNConfig(), train=MDRNN_TRAIN, verbose=True, r
     _check(actions.shape[:2] == z.shape[:2], "data['actions']",
            f"shape {actions.shape} does not match data['obs'] {z.shape[:2]}")
     E, T, _ = z.shape
-    tr, va = split_episodes(E, train.val_fraction, np.random.default_rng([train.seed, STREAM_SPLIT]))
+    tr, va = split_episodes(E, train.val_fraction, np.random.default_rng(train.seed))
     rng = np.random.default_rng([train.seed, STREAM_MDRNN])
     mdrnn = MDRNN(cfg, init_mdrnn(cfg, rng))
     hist = {"train_loss": [], "val_loss": [], "trivial_mse": mse_loss(z[va], z_next[va])[0]}

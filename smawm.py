@@ -771,7 +771,8 @@ def transitions(data, obs_dim=10):
 
 
 def split_episodes(n_episodes, val_fraction, rng):
-    """-> (train episode ids, validation episode ids), a random split of whole episodes."""
+    """-> (train ids, validation ids), whole episodes; rng: a fresh default_rng(train seed), its first draw,
+    so the WM and SMAWM of a seed hold out the same episodes."""
     n_val = int(round(val_fraction * n_episodes))
     if val_fraction > 0:
         n_val = max(n_val, 1)

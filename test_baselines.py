@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import baselines as bl
+import smawm
 from smawm import Params, grad_check, merge_shapes
 
 TOL = 1e-6                      # relative error of every gradient check
@@ -190,6 +191,23 @@ def test_non_finite_training_stops_naming_run_and_step():
                      verbose=False, run_name="blowup")
 
 
+def test_every_model_of_a_seed_holds_out_the_same_episodes(monkeypatch):
+    """One split seeding: the VAE, the MDRNN and SMAWM of seed 3 validate on the same episodes."""
+    held = []
+    def record(split):
+        def recorded(*args):
+            held.append(split(*args))
+            return held[-1]
+        return recorded
+    monkeypatch.setattr(bl, "split_episodes", record(bl.split_episodes))
+    monkeypatch.setattr(smawm, "split_episodes", record(smawm.split_episodes))
+    data, tc = tiny_data(E=20), bl.TrainConfig(epochs=1, batch_size=64, val_fraction=0.25, seed=3)
+    bl.train_world_model(data, bl.VAEConfig(), bl.MDRNNConfig(), tc, tc, verbose=False)
+    smawm.train_smawm(data, smawm.SMAWMConfig(), smawm.TrainConfig(epochs=1, val_fraction=0.25, seed=3),
+                      verbose=False)
+    assert len(held) == 3 and all(np.array_equal(held[0][1], v[1]) for v in held[1:])
+
+
 def test_split_is_by_episode():
     tr, va = bl.split_episodes(50, 0.2, np.random.default_rng(1))
     assert len(va) == 10 and len(np.intersect1d(tr, va)) == 0 and len(tr) + len(va) == 50
@@ -201,7 +219,7 @@ def test_keep_best_restores_the_best_validation_epoch():
     the best epoch's VAE, keep_best=False the last one's."""
     data = tiny_data()
     x = bl._learner_obs(data, "obs")
-    _, va = bl.split_episodes(len(x), 0.25, np.random.default_rng([0, bl.STREAM_SPLIT]))
+    _, va = bl.split_episodes(len(x), 0.25, np.random.default_rng(0))
     eps = np.random.default_rng([0, bl.STREAM_VAL]).standard_normal((len(va) * x.shape[1], 5)).astype(np.float32)
     val = lambda vae: bl.vae_evaluate(vae, x[va].reshape(-1, 10), eps)["loss"]
     for keep in (True, False):
