@@ -1,9 +1,8 @@
 """Batched particle worlds: MPE's simple_adversary and simple_tag in NumPy, B worlds at once.
 
-A step runs MPE's phases, action force -> contact force -> integrate -> observe -> reward, in the "paper"
-world (PettingZoo <= 1.22, the default) or "mpe2" (>= 1.23). Entities, in MPE's order (agents, adversaries
-first, then landmarks), are kept world-last, (E, 2, B): each operation is one long vector operation over the
-worlds. State float64, observations float32 (as in MPE); every draw uses an explicit np.random.Generator."""
+A step runs MPE's phases (action force -> contact force -> integrate -> observe -> reward) in the "paper" world
+(PettingZoo <= 1.22, the default) or "mpe2" (>= 1.23) on entities in MPE's order (adversaries, agents, landmarks)
+kept world-last, (E, 2, B): each operation is one vector operation over all worlds."""
 import os
 import tempfile
 import zipfile
@@ -32,8 +31,7 @@ LEARNER = "agent_0"    # the agent whose observation the world models and PPO se
 DATASET_SETTINGS = ("random", "spurious", "expert", "explore")
 EXPLORE_EPS = 0.5      # "explore" dataset: the learner follows its goal, and acts at random this often
 DATASET_FORMAT_VERSION = 2   # 2: datasets record the physics that made them
-PHYSICS = ("paper", "mpe2")  # the two integration orders (see integrate)
-DEFAULT_PHYSICS = "paper"
+PHYSICS, DEFAULT_PHYSICS = ("paper", "mpe2"), "paper"  # the two integration orders (see integrate)
 
 
 def _check(ok, arg, msg):
@@ -63,29 +61,26 @@ def contact_forces(delta, dmin, signs):
 
 
 def integrate(pos, vel, force, max_speed=None, physics=DEFAULT_PHYSICS):
-    """One Euler step of the movable entities in place: pos, vel, force (M, 2, B), max_speed (M, 1, 1)|None.
-    "paper" moves p with the NEW velocity (semi-implicit Euler: a_t already moves o_{t+1}), "mpe2" with the
-    OLD one (explicit Euler: a_t first shows in o_{t+2})."""
+    """One Euler step, in place, of the movable entities: pos, vel, force (M, 2, B), max_speed (M, 1, 1)|None.
+    "paper" moves p with the NEW v (semi-implicit: a_t moves o_{t+1}), "mpe2" the OLD (a_t shows in o_{t+2})."""
     check_physics(physics)
     if physics == "mpe2":
         pos += vel * DT                                                # p += v_old * dt
     vel *= 1.0 - DAMPING
     vel += force * (DT / MASS)
-    if max_speed is not None:
+    if max_speed is not None:                                          # rescale to max_speed, MPE's formula
         speed2 = vel[:, 0] ** 2 + vel[:, 1] ** 2                       # (M, B) squared speed
         over = speed2 > max_speed[:, 0] ** 2
-        if over.any():                                                 # rescale to max_speed, MPE's formula
-            speed = np.sqrt(np.where(over, speed2, 1.0))[:, None]
-            vel[...] = np.where(over[:, None], vel / speed * max_speed, vel)
+        speed = np.sqrt(np.where(over, speed2, 1.0))[:, None]
+        vel[...] = np.where(over[:, None], vel / speed * max_speed, vel)
     if physics == "paper":
         pos += vel * DT                                                # p += v_new * dt
 
 
 def boundary_penalty(x):
-    """simple_tag's penalty for leaving the arena, per coordinate x = |pos|:
-    0 below 0.9, (x - 0.9) * 10 below 1.0, else min(exp(2x - 2), 10) (exponent capped at 3: no overflow)."""
-    outside = np.where(x < 1.0, (x - 0.9) * 10.0, np.minimum(np.exp(np.minimum(2.0 * x - 2.0, 3.0)), 10.0))
-    return np.where(x >= 0.9, outside, 0.0)
+    """simple_tag's penalty per coordinate x = |pos|: 0 below 0.9, (x - 0.9) * 10 below 1, else min(e^(2x-2), 10)."""
+    far = np.minimum(np.exp(np.minimum(2.0 * x - 2.0, 3.0)), 10.0)  # exponent capped at 3 (e^3 > 10): no overflow
+    return np.where(x >= 0.9, np.where(x < 1.0, (x - 0.9) * 10.0, far), 0.0)
 
 
 def _check_actions(a, shape, what):
@@ -99,20 +94,18 @@ def _check_actions(a, shape, what):
 
 
 class ParticleEnv:
-    """B worlds of one scenario; a subclass sets name, agents, n_adversaries, n_landmarks, size (E,), accel
-    (N,), max_speed (N,) or None, collide (E,) and the hooks _observe(i) (rows, 2, B), _reset_state, _rewards
-    (B, N). State: read-only p_pos, p_vel (B, E, 2), goal (B,), views of _pos, _vel (E, 2, B), _goal; t."""
+    """B worlds of one scenario; a subclass sets name, agents, n_adversaries, n_landmarks, size (E,), accel (N,),
+    max_speed (N, 1, 1) or None, collide (E,) and the hooks _observe(i) (rows, 2, B), _reset_state, _rewards ->
+    (adversaries', good agents'). State: read-only p_pos, p_vel (B, E, 2), goal (B,), views of _pos, _vel, _goal; t."""
     n_actions = N_ACTIONS
 
     def __init__(self, num_envs=1, max_steps=25, physics=DEFAULT_PHYSICS):
         for arg, n in (("num_envs", num_envs), ("max_steps", max_steps)):
             _check(isinstance(n, (int, np.integer)) and n >= 1, arg, f"expected an integer >= 1, got {n!r}")
         self.num_envs = B = int(num_envs)
-        self.max_steps = int(max_steps)
-        self.physics = check_physics(physics)                            # "paper" | "mpe2"
+        self.max_steps, self.physics = int(max_steps), check_physics(physics)   # physics: "paper" | "mpe2"
         self.n_agents = N = len(self.agents)
         self.n_entities = E = N + self.n_landmarks
-        self.movable = np.arange(E) < N                                   # (E,) only agents move
         self.rng, self.t = np.random.default_rng(), 0
         self._pos, self._vel = np.zeros((E, 2, B)), np.zeros((E, 2, B))   # world-last
         self._goal_pos, self._goal = np.zeros((2, B)), np.zeros(B, dtype=np.int64)
@@ -120,13 +113,10 @@ class ParticleEnv:
         self.goal = self._goal[:]                                         # (B,) (0 in simple_tag)
         for view in (self.p_pos, self.p_vel, self.goal):
             view.flags.writeable = False
-        self._max_speed = None if self.max_speed is None else self.max_speed[:, None, None]
-        # Colliding pairs a < b with at least one movable end, and who gets +f / -f.
         a, b = np.triu_indices(E, k=1)
-        keep = self.collide[a] & self.collide[b] & (self.movable[a] | self.movable[b])
+        keep = self.collide[a] & self.collide[b] & (a < N)   # colliding pairs a < b, a movable end: a an agent
         self._pair_a, self._pair_b = a[keep], b[keep]
-        agent = np.arange(N)[:, None]
-        self._signs = (self._pair_a == agent) - (self._pair_b == agent).astype(float)   # (N, P)
+        self._signs = np.eye(N, E)[:, self._pair_a] - np.eye(N, E)[:, self._pair_b]   # (N, P) +1 on a, -1 on b
         self._dmin = (self.size[self._pair_a] + self.size[self._pair_b])[:, None]   # (P, 1)
         self.observation_dims = {a: 2 * len(self._observe(i)) for i, a in enumerate(self.agents)}
         self.obs_slices = obs_slices(self.name)
@@ -144,8 +134,7 @@ class ParticleEnv:
 
     def reset_joint(self, seed=None):
         """New episode in every world; returns observe_joint(). seed=None continues the current generator."""
-        if seed is not None:
-            self.rng = np.random.default_rng(seed)
+        self.rng = self.rng if seed is None else np.random.default_rng(seed)
         self._vel[:] = 0.0
         self._reset_state()
         self.t = 0
@@ -159,14 +148,13 @@ class ParticleEnv:
         if self.t >= self.max_steps:
             raise RuntimeError(f"episode over after max_steps={self.max_steps} steps; call reset()")
         N = self.n_agents
-        # the action force accel_n * direction(a_n) (N, 2, B), + the contact force
-        force = self.accel[:, None, None] * ACTION_VECTORS[actions.T].transpose(0, 2, 1)
-        if len(self._pair_a):
-            delta = self._pos[self._pair_a] - self._pos[self._pair_b]      # (P, 2, B) p_a - p_b
-            force += contact_forces(delta, self._dmin, self._signs)
-        integrate(self._pos[:N], self._vel[:N], force, self._max_speed, self.physics)  # landmarks stay
+        force = self.accel[:, None, None] * ACTION_VECTORS[actions.T].transpose(0, 2, 1)  # accel_n dir(a_n) (N, 2, B)
+        force += contact_forces(self._pos[self._pair_a] - self._pos[self._pair_b], self._dmin, self._signs)
+        integrate(self._pos[:N], self._vel[:N], force, self.max_speed, self.physics)  # landmarks stay
         self.t += 1
-        return self.observe_joint(), self._rewards(), np.full(self.num_envs, self.t >= self.max_steps)
+        rew = np.empty((N, self.num_envs))
+        rew[:self.n_adversaries], rew[self.n_adversaries:] = self._rewards()   # each broadcast over its agents
+        return self.observe_joint(), rew.T.copy(), np.full(self.num_envs, self.t >= self.max_steps)
 
     def split(self, joint):
         """(B, obs_total) -> {agent: (B, obs_dim)} (views)."""
@@ -191,15 +179,14 @@ class ParticleEnv:
                 {a: trunc.copy() for a in self.agents}, {a: {} for a in self.agents})
 
     def set_state(self, p_pos, p_vel=None, goal=None):
-        """Put every world in a state, restart the clock; -> observation dict. p_pos, p_vel (B, E, 2) world
-        order (landmark velocities 0); goal (B,) landmark index (simple_adversary), None keeps it."""
+        """Set p_pos, p_vel (B, E, 2) (landmarks' v = 0), goal (B,) (None: kept) in every world, t = 0; -> obs dict."""
         B, shape = self.num_envs, (self.num_envs, self.n_entities, 2)
         p_pos, p_vel = np.asarray(p_pos), np.zeros(shape) if p_vel is None else np.asarray(p_vel)
         for what, x in (("p_pos", p_pos), ("p_vel", p_vel)):
             _check(x.dtype.kind in "iuf", what, f"expected real numbers, got dtype {x.dtype}")
             _check(x.shape == shape, what, f"expected shape {shape} (num_envs, entities, 2), got {x.shape}")
             _check(np.all(np.isfinite(x)), what, "contains NaN or inf")
-        _check(not np.any(p_vel[:, ~self.movable]), "p_vel", "landmarks are fixed; their velocity must be 0")
+        _check(not np.any(p_vel[:, self.n_agents:]), "p_vel", "landmarks are fixed; their velocity must be 0")
         if goal is not None:
             _check(self.name == "simple_adversary", "goal", f"{self.name} has no goal; pass goal=None")
             goal = np.asarray(goal)
@@ -207,8 +194,7 @@ class ParticleEnv:
                    f"expected integer landmark indices of shape ({B},), got {goal.dtype}, shape {goal.shape}")
             _check(not np.any((goal < 0) | (goal >= self.n_landmarks)), "goal",
                    lambda: f"landmark indices must be in {{0, 1}}, got {np.unique(goal)}")
-        self._pos[:] = p_pos.transpose(1, 2, 0)
-        self._vel[:] = p_vel.transpose(1, 2, 0)
+        self._pos[:], self._vel[:] = p_pos.transpose(1, 2, 0), p_vel.transpose(1, 2, 0)
         self._set_goal(self._goal if goal is None else goal)
         self.t = 0
         return self.split(self.observe_joint())
@@ -218,8 +204,8 @@ class SimpleAdversary(ParticleEnv):
     """Two good agents know which of two landmarks is the goal; the adversary does not and must guess it."""
     name, agents = "simple_adversary", ("adversary_0", "agent_0", "agent_1")
     n_adversaries, n_landmarks = 1, 2
-    size = np.array([0.15, 0.15, 0.15, 0.08, 0.08])
-    accel, max_speed, collide = np.full(3, DEFAULT_ACCEL), None, np.zeros(5, dtype=bool)
+    size, collide = np.array([0.15, 0.15, 0.15, 0.08, 0.08]), np.zeros(5, dtype=bool)
+    accel, max_speed = np.full(3, DEFAULT_ACCEL), None
 
     def _observe(self, i):
         """Agent i's observation, everything relative to its own position p_i (rows, 2, B):
@@ -235,27 +221,22 @@ class SimpleAdversary(ParticleEnv):
         self._set_goal(self.rng.integers(0, self.n_landmarks, self.num_envs))
 
     def _rewards(self):
-        """r_adversary = -|p_adv - goal|;  r_good = -min_{good i} |p_i - goal| + |p_adv - goal|.  -> (B, N)"""
+        """-> r_adversary = -|p_adv - goal| (A, B);  r_good = -min_{good i} |p_i - goal| + |p_adv - goal| (B,)"""
         A, N = self.n_adversaries, self.n_agents
         d = self._pos[:N] - self._goal_pos                                 # (N, 2, B)
         dist = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)                        # (N, B) distance to the goal
-        rew = np.empty((N, self.num_envs))
-        rew[:A] = -dist[:A]
-        rew[A:] = -dist[A:].min(0) + dist[:A].sum(0)                      # the same for every good agent
-        return rew.T.copy()                                                # (B, N)
+        return -dist[:A], -dist[A:].min(0) + dist[:A].sum(0)              # the same for every good agent
 
 
 class SimpleTag(ParticleEnv):
     """Three slower adversaries chase one faster good agent among two obstacles; everything collides."""
     name, agents = "simple_tag", ("adversary_0", "adversary_1", "adversary_2", "agent_0")
     n_adversaries, n_landmarks = 3, 2
-    size = np.array([0.075, 0.075, 0.075, 0.05, 0.2, 0.2])
-    accel, max_speed = np.array([3.0, 3.0, 3.0, 4.0]), np.array([1.0, 1.0, 1.0, 1.3])
-    collide = np.ones(6, dtype=bool)
+    size, collide = np.array([0.075, 0.075, 0.075, 0.05, 0.2, 0.2]), np.ones(6, dtype=bool)
+    accel, max_speed = np.array([3.0, 3.0, 3.0, 4.0]), np.array([1.0, 1.0, 1.0, 1.3])[:, None, None]   # (N, 1, 1)
 
     def _observe(self, i):
-        """Agent i's observation (rows, 2, B):
-             [v_i, p_i, landmarks - p_i, others - p_i, the other good agents' v]   (16 or 14 values)"""
+        """Agent i's observation (rows, 2, B): [v_i, p_i, landmarks - p_i, others - p_i, the other good agents' v]"""
         N, p, v = self.n_agents, self._pos, self._vel
         others = [p[j] - p[i] for j in range(N) if j != i]
         good_v = [v[j] for j in range(self.n_adversaries, N) if j != i]
@@ -267,18 +248,14 @@ class SimpleTag(ParticleEnv):
         self._pos[N:] = self.rng.uniform(-0.9, 0.9, (B, self.n_landmarks, 2)).transpose(1, 2, 0)
 
     def _rewards(self):
-        """r_good = -10 x (adversaries touching it) - sum over both axes of boundary_penalty(|p|);
-        r_adversary = 10 x (every touch of the good agent, by any adversary). -> (B, N)"""
+        """-> r_adversary = 10 x (every touch of a good agent, by any adversary) (B,);
+        r_good = -10 x (adversaries touching it) - sum over both axes of boundary_penalty(|p|) (G, B)"""
         A, N = self.n_adversaries, self.n_agents
         d = self._pos[None, :A] - self._pos[A:N, None]                     # (G, A, 2, B) p_a - p_g
         touch_dmin = self.size[:A, None] + self.size[A:N, None, None]      # (G, A, 1) size_a + size_g
-        touching = np.sqrt(d[:, :, 0] ** 2 + d[:, :, 1] ** 2) < touch_dmin  # (G, A, B) good/adversary pairs
-        touch = touching.sum(1)                                            # (G, B) adversaries touching g
+        touch = (np.sqrt(d[:, :, 0] ** 2 + d[:, :, 1] ** 2) < touch_dmin).sum(1)   # (G, B) adversaries touching g
         bound = boundary_penalty(np.abs(self._pos[A:N]))                   # (G, 2, B)
-        rew = np.empty((N, self.num_envs))
-        rew[A:] = -10.0 * touch - bound[:, 0] - bound[:, 1]
-        rew[:A] = 10.0 * touch.sum(0)                                      # every touch, to every adversary
-        return rew.T.copy()                                                # (B, N)
+        return 10.0 * touch.sum(0), -10.0 * touch - bound[:, 0] - bound[:, 1]
 
 
 SCENARIOS = {"simple_adversary": SimpleAdversary, "simple_tag": SimpleTag}
@@ -297,9 +274,8 @@ def make(name, num_envs=1, max_steps=25, physics=DEFAULT_PHYSICS):
 
 def obs_slices(scenario):
     """{agent: slice} of each agent's columns in the concatenated (world-order) observation."""
-    agents = _scenario(scenario).agents
-    dims = {"simple_adversary": (8, 10, 10), "simple_tag": (16, 16, 16, 14)}[scenario]
-    return {a: slice(int(e - d), int(e)) for a, d, e in zip(agents, dims, np.cumsum(dims))}
+    dims = {"simple_adversary": (8, 10, 10), "simple_tag": (16, 16, 16, 14)}[_scenario(scenario).name]
+    return {a: slice(int(e - d), int(e)) for a, d, e in zip(SCENARIOS[scenario].agents, dims, np.cumsum(dims))}
 
 
 def learner_obs(joint_obs, scenario="simple_adversary"):
@@ -309,20 +285,15 @@ def learner_obs(joint_obs, scenario="simple_adversary"):
 
 # --- Scripted experts (functions of the positions only: the same in both physics worlds) ---
 def follow(delta):
-    """The action that reduces the larger-magnitude axis of delta = target - self.  (..., 2) -> (...,)
-    Ties go to x; along y, dy = 0 goes down; delta = (0, 0) gives "none"."""
+    """The action reducing delta = target - self's larger axis (ties: x; dy = 0: down; 0: none). (..., 2) -> (...,)"""
     dx, dy = delta[..., 0], delta[..., 1]
-    on_x = np.abs(dx) >= np.abs(dy)
     act_x = np.where(dx > 0, RIGHT, np.where(dx < 0, LEFT, NONE))
-    act_y = np.where(dy > 0, UP, DOWN)
-    return np.where(on_x, act_x, act_y).astype(np.int64)
+    return np.where(np.abs(dx) >= np.abs(dy), act_x, np.where(dy > 0, UP, DOWN)).astype(np.int64)
 
 
 def epsilon_random(actions, rng, eps=EPS):
     """Each action replaced by a uniform random one with probability eps (both draws made whatever eps is)."""
-    explore = rng.random(actions.shape) < eps
-    random = rng.integers(0, N_ACTIONS, actions.shape)
-    return np.where(explore, random, actions)
+    return np.where(rng.random(actions.shape) < eps, rng.integers(0, N_ACTIONS, actions.shape), actions)
 
 
 def cooperative_expert(p_pos, agent, landmark, rng, eps=EPS, n_agents=3):
@@ -333,42 +304,33 @@ def cooperative_expert(p_pos, agent, landmark, rng, eps=EPS, n_agents=3):
 
 def adversarial_expert(p_pos, rng, eps=EPS, adversary=0, n_adversaries=1, n_agents=3):
     """The adversary heads for the landmark nearest a good agent (its guess); eps-random. (B, E, 2) -> (B,)"""
-    good = p_pos[:, n_adversaries:n_agents]                              # (B, G, 2)
-    lms = p_pos[:, n_agents:]                                            # (B, L, 2)
+    good, lms = p_pos[:, n_adversaries:n_agents], p_pos[:, n_agents:]    # (B, G, 2), (B, L, 2)
     d = good[:, :, None] - lms[:, None]                                  # (B, G, L, 2)
-    dist = np.einsum("bglc,bglc->bgl", d, d)                             # squared: same argmin
-    nearest = dist.min(1).argmin(1)                                      # (B,) landmark index
-    target = lms[np.arange(len(lms)), nearest]                           # (B, 2)
-    return epsilon_random(follow(target - p_pos[:, adversary]), rng, eps)
+    nearest = np.einsum("bglc,bglc->bgl", d, d).min(1).argmin(1)         # (B,) landmark; squared: same argmin
+    return epsilon_random(follow(lms[np.arange(len(lms)), nearest] - p_pos[:, adversary]), rng, eps)
 
 
 class Benchmark:
-    """simple_adversary as a batched single-agent environment for the learner agent_0; agent_1 and the
-    adversary run their experts on env.rng. Fixed-length episodes: all worlds end together, auto-reset."""
-    obs_dim = 10
-    n_actions = N_ACTIONS
+    """simple_adversary for the learner agent_0 alone; the others run experts on env.rng; all worlds auto-reset."""
+    obs_dim, n_actions = 10, N_ACTIONS
 
     def __init__(self, num_envs=1, max_steps=BENCH_STEPS, eps=EPS, physics=DEFAULT_PHYSICS):
         self.env = make("simple_adversary", num_envs=num_envs, max_steps=max_steps, physics=physics)
-        self.num_envs, self.max_steps, self.eps = self.env.num_envs, max_steps, eps
-        self.physics = self.env.physics
-        self._learner = obs_slices("simple_adversary")[LEARNER]
+        self.num_envs, self.max_steps, self.eps, self.physics = self.env.num_envs, max_steps, eps, self.env.physics
 
     def reset(self, seed=None):
         """-> obs (B, 10) float32; history: (o_{t-1}, joint a_{t-1}) of the last step, None at a start."""
-        self.obs, self.history = self.env.reset_joint(seed)[:, self._learner], None
+        self.obs, self.history = learner_obs(self.env.reset_joint(seed)), None
         return self.obs
 
     def step(self, action):
-        """action (B,) int -> (obs (B, 10) float32, reward (B,), done (B,), info); info["joint_action"]
-        (B, 3); when done, info["final_obs"] (B, 10) and obs is the new episode's first."""
+        """action (B,) int -> (obs (B, 10) float32, reward (B,), done (B,), info {joint_action (B, 3)[, final_obs]})."""
         env = self.env
         action = _check_actions(action, (self.num_envs,), "action")
-        adv = adversarial_expert(env.p_pos, env.rng, self.eps)
-        other = cooperative_expert(env.p_pos, 2, 1 - env.goal, env.rng, self.eps)
-        joint = np.stack([adv, action, other], axis=1)                   # (B, 3) world order
+        joint = np.stack([adversarial_expert(env.p_pos, env.rng, self.eps), action,   # (B, 3) world order
+                          cooperative_expert(env.p_pos, 2, 1 - env.goal, env.rng, self.eps)], axis=1)
         obs, rew, done = env._step(joint)
-        self.history, self.obs = (self.obs, joint), obs[:, self._learner]
+        self.history, self.obs = (self.obs, joint), learner_obs(obs)
         info = {"joint_action": joint}
         if done[0]:
             info["final_obs"] = self.obs
@@ -381,22 +343,19 @@ REFERENCE_RETURNS = {"random": (12.1, 2.4), "still": (20.4, 3.3), "follow_goal":
 
 
 def scripted_policy(name, rng=None, eps=0.0):
-    """A scripted learner obs (B, 10) -> actions (B,): "random", "still" (always none) or "follow_goal"
-    (follow(obs[:, 0:2]), goal - self; eps-random from rng when eps > 0)."""
+    """obs (B, 10) -> actions (B,): "random", "still" (none) or "follow_goal" (follow(goal - self), eps-random)."""
     _check(name in REFERENCE_RETURNS, "name",
            f"unknown scripted policy {name!r}; expected one of {list(REFERENCE_RETURNS)}")
     rng = np.random.default_rng() if rng is None else rng
-    if name == "random":
-        return lambda obs: rng.integers(0, N_ACTIONS, len(obs))
-    if name == "still":
-        return lambda obs: np.zeros(len(obs), dtype=np.int64)
-    return lambda obs: epsilon_random(follow(obs[:, 0:2]), rng, eps) if eps > 0 else follow(obs[:, 0:2])
+    if name == "follow_goal":
+        return lambda obs: epsilon_random(follow(obs[:, 0:2]), rng, eps) if eps > 0 else follow(obs[:, 0:2])
+    return {"random": lambda obs: rng.integers(0, N_ACTIONS, len(obs)),
+            "still": lambda obs: np.zeros(len(obs), dtype=np.int64)}[name]
 
 
 def evaluate(policy_fn, n_episodes=300, seed=0, max_steps=BENCH_STEPS, eps=EPS, physics=DEFAULT_PHYSICS,
              pass_bench=False):
-    """Per-episode returns (n_episodes,) of one episode in n_episodes benchmark worlds at once.
-    policy_fn: obs (B, 10) -> actions (B,), or policy_fn(obs, bench) with pass_bench (a planner)."""
+    """Returns (n_episodes,), one episode per world, of policy_fn(obs (B, 10)[, bench if pass_bench]) -> actions."""
     bench = Benchmark(num_envs=n_episodes, max_steps=max_steps, eps=eps, physics=physics)
     obs, returns = bench.reset(seed), np.zeros(n_episodes)
     for _ in range(max_steps):
@@ -422,13 +381,11 @@ def make_dataset(setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0, scenario
     env = make(scenario, num_envs=n_episodes, max_steps=n_steps, physics=physics)
     _check(setting == "random" or scenario == "simple_adversary", "setting",
            f"{setting!r} is defined for simple_adversary only; {scenario} has 'random'")
-    o, rng = env.reset_joint(seed), env.rng
-    learner_eps = EXPLORE_EPS if setting == "explore" else EPS           # the learner's, with experts
     E, T, N, D = n_episodes, n_steps, env.n_agents, env.obs_total
-    obs, next_obs = np.empty((E, T, D), np.float32), np.empty((E, T, D), np.float32)
+    obs = np.empty((E, T + 1, D), np.float32)                             # o_0 .. o_T
     actions, rewards = np.empty((E, T, N), np.int8), np.empty((E, T, N), np.float32)
     positions = np.empty((E, T + 1, env.n_entities, 2), np.float32)
-    positions[:, 0] = env.p_pos
+    obs[:, 0], positions[:, 0], rng = env.reset_joint(seed), env.p_pos, env.rng   # o_0 and the start
     for t in range(T):
         if setting in ("random", "spurious"):
             a = rng.integers(0, N_ACTIONS, (E, N))                       # adversary, agent_0, agent_1
@@ -436,13 +393,12 @@ def make_dataset(setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0, scenario
                 a[:, 2] = np.where(rng.random(E) < COPY_PROB, a[:, 1], a[:, 2])
         else:                                                             # the benchmark's experts
             a = np.stack([adversarial_expert(env.p_pos, rng),
-                          cooperative_expert(env.p_pos, 1, env.goal, rng, learner_eps),
+                          cooperative_expert(env.p_pos, 1, env.goal, rng, EXPLORE_EPS if setting == "explore" else EPS),
                           cooperative_expert(env.p_pos, 2, 1 - env.goal, rng)], axis=1)
-        obs[:, t] = o
-        o, r, _ = env._step(a)
-        next_obs[:, t], actions[:, t], rewards[:, t], positions[:, t + 1] = o, a, r, env.p_pos
+        obs[:, t + 1], rewards[:, t], _ = env._step(a)
+        actions[:, t], positions[:, t + 1] = a, env.p_pos
     goal = env.goal.astype(np.int8) if scenario == "simple_adversary" else np.full(E, -1, np.int8)
-    return {"obs": obs, "next_obs": next_obs, "actions": actions, "rewards": rewards,
+    return {"obs": obs[:, :-1].copy(), "next_obs": obs[:, 1:].copy(), "actions": actions, "rewards": rewards,
             "episode": np.arange(E, dtype=np.int32), "goal": goal, "positions": positions,
             "format_version": DATASET_FORMAT_VERSION, "scenario": scenario, "setting": setting,
             "seed": int(seed), "physics": env.physics, "agents": tuple(env.agents),
@@ -458,7 +414,6 @@ _META = {"format_version": int, "scenario": str, "setting": str, "seed": int, "p
 def write_atomic(path, write, binary=False):
     """The project's one file writer: write(f) fills PATH.XXXX.tmp beside path (a sweep can tell whose it is
     after a kill), then a rename puts it in place, readable by all (0644): no reader sees half a file."""
-    path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
@@ -474,23 +429,19 @@ def write_atomic(path, write, binary=False):
 
 def save_dataset(path, data):
     """Write a dataset as .npz, atomically; fixed zip timestamps: the same data gives the same bytes."""
-    path = os.fspath(path)
     _check_dataset(data, path)
-    arrays = {k: np.ascontiguousarray(data[k]) for k in _ARRAY_KEYS}
-    arrays.update({k: np.asarray(data[k]) for k in _META})
+    arrays = {k: np.asarray(data[k], order="C") for k in (*_ARRAY_KEYS, *_META)}   # C order: the same bytes
 
     def write(f):
         with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as zf:
             for k, v in arrays.items():
-                info = zipfile.ZipInfo(k + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
-                with zf.open(info, "w", force_zip64=True) as member:
+                with zf.open(zipfile.ZipInfo(f"{k}.npy", (1980, 1, 1, 0, 0, 0)), "w", force_zip64=True) as member:
                     np.lib.format.write_array(member, v, allow_pickle=False)
     write_atomic(path, write, binary=True)
 
 
 def load_dataset(path):
     """A dataset written by save_dataset; ValueError if unreadable, of another version or inconsistent."""
-    path = os.fspath(path)
     try:
         with np.load(path, allow_pickle=False) as z:
             raw = {k: z[k] for k in z.files}
@@ -503,8 +454,7 @@ def load_dataset(path):
                      " (which records the physics world that made the data); regenerate the dataset")
     missing = [k for k in (*_ARRAY_KEYS, *_META) if k not in raw]
     _check(not missing, path, f"dataset lacks keys {missing}")
-    data = {k: raw[k] for k in _ARRAY_KEYS}
-    data.update({k: read(raw[k]) for k, read in _META.items()})
+    data = {**{k: raw[k] for k in _ARRAY_KEYS}, **{k: read(raw[k]) for k, read in _META.items()}}
     _check_dataset(data, path)
     return data
 
@@ -528,8 +478,7 @@ def _check_dataset(data, where):
                 "episode": (E,), "goal": (E,), "positions": (E, T + 1, N + cls.n_landmarks, 2)}
     for k, shape in expected.items():
         need(data[k].shape == shape, f"{k} has shape {data[k].shape}, expected {shape}")
-    a = data["actions"]
-    need(not a.size or (a.min() >= 0 and a.max() < N_ACTIONS), f"actions outside 0..{N_ACTIONS - 1}")
+    need(np.isin(data["actions"], range(N_ACTIONS)).all(), f"actions outside 0..{N_ACTIONS - 1}")
 
 
 def load_or_make_dataset(path, setting, n_episodes=1000, n_steps=BENCH_STEPS, seed=0,
@@ -543,10 +492,9 @@ def load_or_make_dataset(path, setting, n_episodes=1000, n_steps=BENCH_STEPS, se
                       "size": (n_episodes, n_steps)}
             found = {**data, "size": data["obs"].shape[:2]}
             differ = [f"{k} {found[k]!r}, not {wanted[k]!r}" for k in wanted if found[k] != wanted[k]]
-            if not differ:
-                return data
-            print(f"[data] {path}: made with other arguments ({'; '.join(differ)}); made again", flush=True)
-        except ValueError as e:
+            _check(not differ, path, lambda: f"made with other arguments ({'; '.join(differ)})")
+            return data
+        except ValueError as e:                                          # unreadable, or made otherwise
             print(f"[data] {e}; made again", flush=True)
     data = make_dataset(setting, n_episodes, n_steps, seed, scenario, physics)
     save_dataset(path, data)
@@ -568,20 +516,17 @@ def render_world(ax, p_pos, goal=None, scenario="simple_adversary", lim=1.5, tit
     for e, (x, y) in enumerate(p_pos):
         ax.add_patch(Circle((x, y), cls.size[e], color=colors[e], alpha=0.9, zorder=2 if e < N else 1))
     learner = cls.agents.index(LEARNER)
-    ax.add_patch(Circle(tuple(p_pos[learner]), cls.size[learner], fill=False, edgecolor="k", linewidth=1.5,
-                        zorder=3))
+    ax.add_patch(Circle(tuple(p_pos[learner]), cls.size[learner], fill=False, edgecolor="k", linewidth=1.5, zorder=3))
     ax.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xticks=[], yticks=[])
     if title:
         ax.set_title(title, fontsize=8)
 
 
-def save_episode_gif(path, positions, goal=None, scenario="simple_adversary", fps=10, lim=1.5, size=3.0,
-                     physics=None):
+def save_episode_gif(path, positions, goal=None, scenario="simple_adversary", fps=10, lim=1.5, size=3.0, physics=None):
     """Write an episode, positions (T, E, 2), as an animated GIF (matplotlib + Pillow, no display)."""
     from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    positions = np.asarray(positions)
     world = scenario if physics is None else f"{scenario}, {check_physics(physics)} physics"
     fig = Figure(figsize=(size, size * 1.15))
     FigureCanvasAgg(fig)                 # off-screen canvas: no pyplot, no display needed
@@ -592,6 +537,4 @@ def save_episode_gif(path, positions, goal=None, scenario="simple_adversary", fp
     def draw(t):
         ax.clear()
         render_world(ax, positions[t], goal, scenario, lim, title=f"{world}, t = {t}")
-        return []
-    anim = FuncAnimation(fig, draw, frames=len(positions), blit=False)
-    anim.save(os.fspath(path), writer=PillowWriter(fps=fps))
+    FuncAnimation(fig, draw, frames=len(positions)).save(os.fspath(path), writer=PillowWriter(fps=fps))
