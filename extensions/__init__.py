@@ -3,9 +3,6 @@
     mpc.py       model-predictive control: the simulator, SMAWM and WM as models, opponent and reward heads
     dream.py     learning in imagination: the benchmark inside a world model, and the Dyna loop
     planner.py   the SMAWM that plans: the Markov input, one-hot actions and the k-step loss on top
-    studies.py   the studies' budgets, registry and runner; common.py what they share; followups.py,
-                 planning.py and imagination.py the studies by topic
-    bench.py     every speed figure, one section per module
-
-python -m extensions NAME [--quick] [--physics mpe2]   (a study; `python -m extensions bench` for speed)
+    studies.py   the studies' budgets, registry and runner (common.py: what they share; planning.py, imagination.py)
+    bench.py     every speed figure, one section per module (`python -m extensions NAME | bench`: __main__.py)
 """

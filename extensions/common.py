@@ -1,8 +1,5 @@
-"""common.py -- what every study shares: its runs' plan, its rows of numbers and the one writer of its files.
-
-A study's report returns rows, one number each with its interval over seeds (`stat`, `paired`); the runner
-writes them as study_NAME.csv and, by `write_report`, as tables in study_NAME.md: no sentences.
-"""
+"""common.py -- what every study shares: its report's rows, one number each with its interval over seeds (`stat`),
+and `write_report`, which writes them as study_NAME.csv and as tables in study_NAME.md: no sentences."""
 import csv
 import io
 import os
@@ -11,8 +8,7 @@ import numpy as np
 
 import ppo
 import run_all
-from run_all import (HELDOUT_SEED, jsonable, paired_permutation_test, run_id, sweep_world, t_interval,
-                     write_text)
+from run_all import jsonable, paired_permutation_test, run_id, sweep_world, t_interval, write_text
 
 ROW_COLS = ("kind", "model", "setting", "variant", "what", "n_seeds", "mean", "ci_lo", "ci_hi", "p")
 
@@ -26,12 +22,6 @@ def specs(configs):
     return [{"id": run_id(c), "config": jsonable(c)} for c in configs]
 
 
-def heldout(budget, horizon, setting="expert"):
-    """The held-out episodes a study's prediction error is measured on."""
-    h = dict(n_episodes=budget["heldout_episodes"], seed=HELDOUT_SEED, horizon=horizon)
-    return h if setting == "expert" else dict(h, setting=setting)
-
-
 def groups(results, key):
     """{key(config): [results sorted by seed]}"""
     out = {}
@@ -40,55 +30,32 @@ def groups(results, key):
     return {k: sorted(v, key=lambda r: r["config"]["seed"]) for k, v in out.items()}
 
 
-def returns(group):
-    """Each run's mean return, in the group's (seed) order."""
-    return np.array([r["eval"]["mean"] for r in group])
-
-
-def on_seeds(group, like):
-    """group's returns on the seeds of the group `like` (in its order), for paired comparisons."""
+def returns(group, like=None):
+    """Each run's mean return in the group's (seed) order, or on the seeds of the group `like` (to pair them)."""
     means = {r["config"]["seed"]: r["eval"]["mean"] for r in group}
-    return np.array([means[r["config"]["seed"]] for r in like])
+    return np.array([means[r["config"]["seed"]] for r in (group if like is None else like)])
 
 
-def pred_errors(group):
-    return np.array([r["pred_error"] for r in group], np.float64)     # (seeds, horizon)
-
-
-def stat(kind, x, p="", **keys):
-    """One row: the mean of the per-seed values x with its 95% t-interval (and a p); `keys` name it."""
-    x = np.asarray(x, np.float64)
+def stat(kind, x, minus=None, **keys):
+    """One row: the mean of the per-seed values x (or of x - minus over the same seeds, with the exact sign-flip
+    test's p) and its 95% t-interval; `keys` name it."""
+    x = np.asarray(x, np.float64) - (0.0 if minus is None else np.asarray(minus, np.float64))
     lo, hi = t_interval(x)
+    p = "" if minus is None else paired_permutation_test(x, np.random.default_rng(0))
     return {**dict.fromkeys(ROW_COLS, ""), **keys, "kind": kind, "n_seeds": len(x), "mean": float(x.mean()),
             "ci_lo": lo, "ci_hi": hi, "p": p}
-
-
-def paired(kind, x, y, **keys):
-    """x - y over the same seeds, with the exact sign-flip test's p."""
-    d = np.asarray(x, np.float64) - np.asarray(y, np.float64)
-    return stat(kind, d, paired_permutation_test(d, np.random.default_rng(0)), **keys)
-
-
-def ratio(kind, x, y, **keys):
-    """The mean of the per-seed ratios x / y, with its interval."""
-    return stat(kind, np.asarray(x, np.float64) / np.asarray(y, np.float64), **keys)
-
-
-def cell(v):
-    return run_all.fmt(v, 5) if isinstance(v, float) else str(v)
 
 
 def write_csv(path, cols, rows):
     """A CSV of the dicts `rows` in the columns `cols` (floats to 5 decimals), written atomically."""
     text = io.StringIO()
-    writer = csv.writer(text, lineterminator="\n")
-    writer.writerows([cols] + [[cell(r[c]) for c in cols] for r in rows])
+    cell = lambda v: run_all.fmt(v, 5) if isinstance(v, float) else str(v)
+    csv.writer(text, lineterminator="\n").writerows([cols] + [[cell(r[c]) for c in cols] for r in rows])
     write_text(path, text.getvalue())
 
 
 def write_report(out, name, title, rows):
-    """study_NAME.csv (every row, with the world) and study_NAME.md: one table per kind of row, its
-    columns those any of its rows fill. -> the markdown"""
+    """study_NAME.csv (every row, with the world) and .md (a table per kind of row, in the columns it fills)."""
     world = sweep_world(out) or "-"
     rows = [dict(r, physics=world) for r in rows]
     write_csv(os.path.join(out, f"study_{name}.csv"), ("physics", *ROW_COLS), rows)

@@ -1,11 +1,9 @@
 """dream.py -- learning in imagination: PPO inside a trained world model, and the Dyna loop around it.
 
-    Dream          envs.Benchmark's interface inside a model (mpc's SMAWMModel, WMModel or SimulatorModel):
-                   reset starts from real observations, step runs the model on the learner's action,
-                   the others' actions come from the opponent head, the reward from the decoded step
-    collect        real benchmark episodes with the current policy: the only real steps the loop takes
-    train          the Dyna loop: collect -> update the model on all real data so far -> PPO in the
-                   Dream -> repeat, until the real-step budget is spent
+    Dream      envs.Benchmark's interface inside a model (mpc's SMAWMModel, WMModel or SimulatorModel): reset
+               starts from real observations, step runs the model on the learner's action and the opponent head's
+    collect    real benchmark episodes with the current policy: the only real steps the loop takes
+    train      the Dyna loop: collect -> update the model on all real data so far -> PPO in the Dream -> repeat
 
 The policy reads observations (RawFeatures): decoded ones in the Dream, real ones in the benchmark.
 """
@@ -20,23 +18,17 @@ import ppo
 import smawm
 from extensions import mpc, planner
 from run_all import previous_step
+from smawm import _check
 
 OBS_DIM = envs.Benchmark.obs_dim
 
 
-def _check(ok, arg, msg):
-    if not ok:
-        raise ValueError(f"{arg}: {msg}")
-
-
 # --- The environment inside a model ---
-
 class Dream:
-    """A batched environment with envs.Benchmark's interface (reset(seed) -> obs (B, 10); step(action
-    (B,)) -> obs, reward, done, info with "joint_action" and, at the cut, "final_obs"), so ppo.train runs
-    on it unchanged. Every `horizon` steps all worlds are cut, a time limit PPO bootstraps through, and
-    start again from rows of `starts` (a dict of arrays (N, ...): model.start's arguments), drawn at
-    random, or in order when `shuffle` is False (one row per world)."""
+    """A batched environment with envs.Benchmark's interface (reset(seed) -> obs (B, 10); step(action (B,)) -> obs,
+    reward, done, info with "joint_action" and, at the cut, "final_obs"), so ppo.train runs on it unchanged. Every
+    `horizon` steps all worlds are cut, a time limit PPO bootstraps through, and start again from rows of `starts`
+    (a dict of arrays (N, ...): model.start's arguments), at random, or in order if not `shuffle` (a row a world)."""
     obs_dim, n_actions = OBS_DIM, envs.N_ACTIONS
 
     def __init__(self, model, starts, num_envs, horizon=15, seed=0, shuffle=True):
@@ -81,7 +73,6 @@ def starts_from(data):
 
 
 # --- Real episodes ---
-
 def collect(policy, n_episodes, seed, physics, eps=0.0, counter=None):
     """n_episodes real benchmark episodes (one world each) with the policy's sampled actions, each replaced
     by a uniform one with probability eps. -> the data {obs, actions, next_obs (E, T, .), rewards (E, T)}
@@ -103,23 +94,17 @@ def collect(policy, n_episodes, seed, physics, eps=0.0, counter=None):
     return data, data["rewards"].sum(1)
 
 
-def concat(datasets):
-    return {k: np.concatenate([d[k] for d in datasets]) for k in datasets[0]}
-
-
 # --- The Dyna loop ---
-
-DREAM_PPO = ppo.PPOConfig(num_envs=256, rollout_len=30, total_steps=50_000)
 COLLECT_SEED_BASE = 500_000   # iteration i of seed s collects the episodes reset(500_000 + 1000 s + i)
 
 
 @dataclass(frozen=True)
 class DynaConfig:
-    """The Dyna loop: real_steps counts every real step, the first episodes included; each iteration
-    collects `episodes` (the first `first_episodes`), updates the model on all real data so far
-    (SMAWM warm-started, `epochs`; the first fit `first_epochs`; the WM retrained from scratch), fits the
-    opponent head (and a reward head if reward == "head"), then trains the policy for dream_steps
-    imagined steps of horizon-step episodes, and measures it on gap_episodes real and imagined episodes."""
+    """The Dyna loop: real_steps counts every real step, the first episodes included; each iteration collects
+    `episodes` (the first `first_episodes`), updates the model on all real data so far (SMAWM warm-started,
+    `epochs`; the first fit `first_epochs`; the WM retrained from scratch), fits the opponent head (and a reward
+    head if reward == "head"), trains the policy for dream_steps imagined steps of horizon-step episodes, and
+    measures it on gap_episodes real and imagined episodes."""
     model: str = "smawm"                # "smawm" or "wm"
     real_steps: int = 50_000
     first_episodes: int = 100
@@ -132,7 +117,7 @@ class DynaConfig:
     epochs: int = 3
     head_epochs: int = 10
     gap_episodes: int = 100
-    ppo_cfg: ppo.PPOConfig = DREAM_PPO
+    ppo_cfg: ppo.PPOConfig = ppo.PPOConfig(num_envs=256, rollout_len=30, total_steps=50_000)
 
     def __post_init__(self):
         if isinstance(self.ppo_cfg, dict):                                 # as it comes back from JSON
@@ -201,22 +186,18 @@ HISTORY_COLS = ("real_steps", "collected_return", "val_loss", "real_return", "im
                 "time_collect", "time_model", "time_dream", "time")
 
 
-def train(cfg=DynaConfig(), models=Models(), seed=0, physics=envs.DEFAULT_PHYSICS, verbose=True,
-          run_name="dyna"):
+def train(cfg=DynaConfig(), models=Models(), seed=0, physics=envs.DEFAULT_PHYSICS, verbose=True, run_name="dyna"):
     """The Dyna loop (see DynaConfig) -> (policy, history: HISTORY_COLS, one entry per iteration)"""
     _check(isinstance(cfg, DynaConfig), "cfg", f"expected a DynaConfig, got {type(cfg).__name__}")
     policy = ppo.ActorCritic(OBS_DIM, cfg.ppo_cfg.hidden, rng=np.random.default_rng([seed, 37]))
-    counter, datasets, model = {"real_steps": 0}, [], None
-    history = {k: [] for k in HISTORY_COLS}
+    counter, data, model, history = {"real_steps": 0}, None, None, {k: [] for k in HISTORY_COLS}
     t0, n_it = time.perf_counter(), cfg.n_iterations
     for it in range(n_it):
         t = time.perf_counter()
         n_ep = min(cfg.first_episodes if it == 0 else cfg.episodes,
                    (cfg.real_steps - counter["real_steps"]) // envs.BENCH_STEPS)
-        new, returns = collect(policy, n_ep, COLLECT_SEED_BASE + 1000 * seed + it, physics, cfg.explore_eps,
-                               counter)
-        datasets.append(new)
-        data = concat(datasets)
+        new, returns = collect(policy, n_ep, COLLECT_SEED_BASE + 1000 * seed + it, physics, cfg.explore_eps, counter)
+        data = new if data is None else {k: np.concatenate([data[k], new[k]]) for k in new}    # all real data so far
         t_collect, t = time.perf_counter() - t, time.perf_counter()
         model, val_loss = update_model(model, data, cfg, models, seed, first=it == 0)
         stepper = dream_model(model, data, cfg, seed)
@@ -225,8 +206,7 @@ def train(cfg=DynaConfig(), models=Models(), seed=0, physics=envs.DEFAULT_PHYSIC
         agent = replace(cfg.ppo_cfg, total_steps=cfg.dream_steps)
         policy, _ = ppo.train(world, ppo.RawFeatures(OBS_DIM), agent, 1000 * seed + it, False, policy=policy)
         t_dream = time.perf_counter() - t
-        gap_seed = ppo.CURVE_SEED_BASE + seed
-        real, imagined = real_and_imagined(policy, stepper, cfg.gap_episodes, gap_seed, physics)
+        real, imagined = real_and_imagined(policy, stepper, cfg.gap_episodes, ppo.CURVE_SEED_BASE + seed, physics)
         row = dict(real_steps=counter["real_steps"], collected_return=returns.mean(), val_loss=val_loss,
                    real_return=real, imagined_return=imagined, time_collect=t_collect, time_model=t_model,
                    time_dream=t_dream, time=time.perf_counter() - t0)

@@ -1,10 +1,9 @@
 """imagination.py -- learning in imagination against PPO tuned for the same real steps.
 
-    ppo_tuning     PPO on raw observations: a grid per real-step budget on validation runs; PPO_TUNED holds
-                   the winners
-    dyna_settings  the Dyna loop's settings on validation runs
-    imagination    the Dyna loops (SMAWM, WM, SMAWM with a learned reward) and PPO, test runs; its summary
-                   sample_efficiency.csv pairs every agent with PPO tuned for its budget
+    ppo_tuning     PPO on raw observations: a grid per real-step budget, validation runs (PPO_TUNED: the winners)
+    dyna_settings  the Dyna loop's settings, validation runs
+    imagination    the Dyna loops (SMAWM, WM, SMAWM with a learned reward) and PPO, test runs; sample_efficiency.csv
+                   pairs every agent with PPO tuned for its budget
 """
 import os
 import time
@@ -19,79 +18,56 @@ import envs
 import ppo
 import smawm
 from extensions import dream, planner
-from extensions.common import groups, on_seeds, paired, returns, specs, stat, validation_seeds, write_csv
+from extensions.common import groups, returns, specs, stat, validation_seeds, write_csv
 from extensions.planning import PLANNER, WM_KEYS, planner_config
-from run_all import (_plt, eval_result, finish_run, new_result, paired_permutation_test, save_figure,
-                     sweep_world, t_interval, world_model_run)
+from run_all import (_plt, eval_result, finish_run, new_result, paired_permutation_test, save_figure, sweep_world,
+                     world_model_run)
 
 
 def held_out_curve(c, result):
-    """ppo.train's on_update for a raw-observation run with a curve: every c["curve_every"] steps, the
-    held-out return of c["curve_episodes"] episodes: result["curve_held_out"]."""
+    """ppo.train's on_update: every c["curve_every"] steps, the held-out return into result["curve_held_out"]."""
     curve = result["curve_held_out"] = {"env_steps": [], "return": []}
+    seed = ppo.CURVE_SEED_BASE + c["seed"]
 
     def on_update(net, row):
         if row["env_steps"] // c["curve_every"] > len(curve["env_steps"]):
             curve["env_steps"].append(row["env_steps"])
-            seed = ppo.CURVE_SEED_BASE + c["seed"]
             curve["return"].append(ppo.held_out_return(net, c["curve_episodes"], seed, c["physics"]))
     return on_update
 
 
-# --- PPO tuned per real-step budget: a grid on validation runs ---
-# At each budget every config of the grid (worlds x rollout length, making `updates` updates of the budget;
-# epochs; learning rate, annealed to 0 or constant) trains on validation seeds and plays validation episodes.
-# The best mean return is that budget's winner, which PPO_TUNED holds and test runs measure.
-
+# --- PPO tuned per real-step budget: every config of the grid (worlds x rollout length, making `updates` updates;
+# epochs; learning rate, annealed to 0 or constant) trains on validation seeds, and the best mean return is the
+# budget's winner. PPO_TUNED: each world's (a test checks them against docs/data/ppo_tuning_winners_WORLD.csv).
 GRID_KEYS = ("num_envs", "rollout_len", "epochs", "lr", "anneal_lr")
-# Each world's winners of `study ppo_tuning` (validation runs), by real-step budget; a test checks them
-# against docs/data/ppo_tuning_winners_WORLD.csv, the study's own file.
-PPO_TUNED = {
-    "paper": {
-        2_500: dict(num_envs=8, rollout_len=16, epochs=10, lr=0.001, anneal_lr=False),
-        5_000: dict(num_envs=4, rollout_len=16, epochs=3, lr=0.001, anneal_lr=False),
-        10_000: dict(num_envs=32, rollout_len=16, epochs=3, lr=0.0025, anneal_lr=False),
-        20_000: dict(num_envs=16, rollout_len=16, epochs=3, lr=0.001, anneal_lr=False),
-        50_000: dict(num_envs=32, rollout_len=64, epochs=3, lr=0.0025, anneal_lr=True),
-        500_000: dict(num_envs=256, rollout_len=32, epochs=10, lr=0.005, anneal_lr=True),
-    },
-    "mpe2": {
-        2_500: dict(num_envs=4, rollout_len=16, epochs=3, lr=0.001, anneal_lr=False),
-        5_000: dict(num_envs=4, rollout_len=16, epochs=3, lr=0.001, anneal_lr=False),
-        10_000: dict(num_envs=32, rollout_len=16, epochs=3, lr=0.0025, anneal_lr=False),
-        20_000: dict(num_envs=16, rollout_len=16, epochs=3, lr=0.001, anneal_lr=True),
-        50_000: dict(num_envs=64, rollout_len=32, epochs=3, lr=0.001, anneal_lr=False),
-        500_000: dict(num_envs=256, rollout_len=32, epochs=10, lr=0.005, anneal_lr=False),
-    },
-}
+PPO_TUNED = {world: {steps: dict(zip(GRID_KEYS, v)) for steps, v in winners.items()} for world, winners in {
+    "paper": {2_500: (8, 16, 10, 1e-3, False), 5_000: (4, 16, 3, 1e-3, False), 10_000: (32, 16, 3, 2.5e-3, False),
+              20_000: (16, 16, 3, 1e-3, False), 50_000: (32, 64, 3, 2.5e-3, True), 500_000: (256, 32, 10, 5e-3, True)},
+    "mpe2": {2_500: (4, 16, 3, 1e-3, False), 5_000: (4, 16, 3, 1e-3, False), 10_000: (32, 16, 3, 2.5e-3, False),
+             20_000: (16, 16, 3, 1e-3, True), 50_000: (64, 32, 3, 1e-3, False), 500_000: (256, 32, 10, 5e-3, False)}
+}.items()}
 
 
 def ppo_grid(steps, grid, updates):
-    """Every PPO config (a GRID_KEYS dict) of the grid at a budget of `steps` real steps, in grid order."""
-    return [dict(zip(GRID_KEYS, v)) for v in product(*(grid[k] for k in GRID_KEYS))
-            if updates[0] <= steps // (v[0] * v[1]) <= updates[1]]
-
-
-def grid_variant(steps, v):
-    """A grid run's name: '5k-8x16-e3-lr0.0025-anneal'."""
-    return (f"{steps / 1000:g}k-{v['num_envs']}x{v['rollout_len']}-e{v['epochs']}-lr{v['lr']:g}-"
-            f"{'anneal' if v['anneal_lr'] else 'constant'}")
+    """{name ('5k-8x16-e3-lr0.0025-anneal'): PPO config (GRID_KEYS)} of the grid at a budget of `steps`."""
+    configs = [dict(zip(GRID_KEYS, v)) for v in product(*(grid[k] for k in GRID_KEYS))]
+    return {f"{steps / 1000:g}k-{v['num_envs']}x{v['rollout_len']}-e{v['epochs']}-lr{v['lr']:g}-"
+            f"{'anneal' if v['anneal_lr'] else 'constant'}": v
+            for v in configs if updates[0] <= steps // (v["num_envs"] * v["rollout_len"]) <= updates[1]}
 
 
 def ppo_raw_run(model, steps, cfg, seed, budget, variant=None, **extra):
     """PPO on raw observations with `cfg` (PPOConfig fields) for a real-step budget of `steps`."""
-    return dict(model=model, variant=variant or f"{steps / 1000:g}k", seed=seed, real_steps=steps,
-                setting="-",
+    return dict(model=model, variant=variant or f"{steps / 1000:g}k", seed=seed, real_steps=steps, setting="-",
                 ppo=asdict(replace(ppo.PPOConfig(), **cfg, total_steps=steps)),
-                eval_episodes=budget["eval_episodes"], budget=budget["name"], physics=budget["physics"],
-                **extra)
+                eval_episodes=budget["eval_episodes"], budget=budget["name"], physics=budget["physics"], **extra)
 
 
 def plan_ppo_tuning(budget):
     b = budget["ppo_tuning"]
-    return specs([ppo_raw_run("ppo_raw", steps, v, seed, budget, grid_variant(steps, v))
+    return specs([ppo_raw_run("ppo_raw", steps, v, seed, budget, name)
                   for steps, seed in product(b["budgets"], validation_seeds(b["seeds"]))
-                  for v in ppo_grid(steps, b["grid"], b["updates"])])
+                  for name, v in ppo_grid(steps, b["grid"], b["updates"]).items()])
 
 
 def report_ppo_tuning(results, out):
@@ -108,10 +84,8 @@ def report_ppo_tuning(results, out):
     write_csv(os.path.join(out, "ppo_tuning_winners.csv"), cols, [dict(w, physics=sweep_world(out) or "-")
                                                                    for w in winners])
     fig, ax = _plt().subplots(figsize=(6.4, 4.0))
-    ax.plot([r["real_steps"] for r in rows], [r["mean"] for r in rows], ".", color="0.6", ms=3,
-            label="a config")
-    ax.plot([w["real_steps"] for w in winners], [w["mean"] for w in winners], "D-", color="k", ms=4,
-            label="the budget's winner")
+    ax.plot([r["real_steps"] for r in rows], [r["mean"] for r in rows], ".", color="0.6", ms=3, label="a config")
+    ax.plot([w["real_steps"] for w in winners], [w["mean"] for w in winners], "D-", color="k", ms=4, label="the winner")
     ax.set(xscale="log", xlabel="real environment steps", ylabel="validation return (mean over seeds)",
            title="PPO on raw observations, tuned per budget")
     ax.legend(fontsize=7)
@@ -119,11 +93,9 @@ def report_ppo_tuning(results, out):
     return [{k: v for k, v in r.items() if k not in (*GRID_KEYS, "real_steps", "updates")} for r in rows]
 
 
-# --- The Dyna loop's agents and settings ---
-
+# --- The Dyna loop's agents, and its settings: each row changes DynaConfig's defaults (the first) ---
 DYNA_AGENTS = {"dyna_smawm": dict(model="smawm"), "dyna_wm": dict(model="wm"),
                "dyna_smawm_reward_head": dict(model="smawm", reward="head")}
-# Each row changes DynaConfig's defaults (the first).
 DYNA_SETTINGS = {"defaults": {}, "9 x 50 episodes, 100k imagined, 6 epochs":
                  dict(episodes=50, dream_steps=100_000, epochs=6),
                  "100k imagined steps": dict(dream_steps=100_000), "horizon 30": dict(horizon=30),
@@ -133,14 +105,11 @@ DYNA_SETTINGS = {"defaults": {}, "9 x 50 episodes, 100k imagined, 6 epochs":
 def dyna_run(name, dyna, seed, budget, variant=None):
     """A Dyna loop's run config: DynaConfig `dyna` (a dict) with the planner's SMAWM or the WM baseline."""
     c = dict(model=name, seed=seed, dyna=asdict(dream.DynaConfig(**dyna)), setting="-",
-             eval_episodes=budget["eval_episodes"], budget=budget["name"], physics=budget["physics"])
-    if variant:
-        c["variant"] = variant
-    if c["dyna"]["model"] == "smawm":
-        train = smawm.TrainConfig(batch_size=52, seed=seed)                         # epochs: the loop's
-        return dict(c, smawm=asdict(planner_config(PLANNER)), train=asdict(train))
-    wm = world_model_run("wm", "-", seed, {}, {}, budget)
-    return dict(c, **{k: wm[k] for k in WM_KEYS})
+             eval_episodes=budget["eval_episodes"], budget=budget["name"], physics=budget["physics"],
+             **({"variant": variant} if variant else {}))
+    if c["dyna"]["model"] == "smawm":                               # its epochs: the loop's
+        return dict(c, smawm=asdict(planner_config(PLANNER)), train=asdict(smawm.TrainConfig(batch_size=52, seed=seed)))
+    return dict(c, **{k: v for k, v in world_model_run("wm", "-", seed, {}, {}, budget).items() if k in WM_KEYS})
 
 
 def plan_dyna_settings(budget):
@@ -152,17 +121,14 @@ def plan_dyna_settings(budget):
 
 def report_dyna_settings(results, out):
     """Each row's validation return and its paired difference from the first."""
-    g, names = groups(results, lambda c: c["variant"]), list(DYNA_SETTINGS)
-    rows = []
+    g, name = groups(results, lambda c: c["variant"]), lambda variant: list(DYNA_SETTINGS)[int(variant[1:])]
+    rows, (fig, ax) = [], _plt().subplots(figsize=(6.4, 4.0))
     for variant, grp in g.items():
-        name = names[int(variant[1:])]
-        rows.append(stat("return", returns(grp), variant=name))
+        rows.append(stat("return", returns(grp), variant=name(variant)))
         if variant != "v0" and "v0" in g:
-            rows.append(paired("- defaults", returns(grp), on_seeds(g["v0"], grp), variant=name))
-    fig, ax = _plt().subplots(figsize=(6.4, 4.0))
-    for variant, grp in g.items():
+            rows.append(stat("- defaults", returns(grp), minus=returns(g["v0"], grp), variant=name(variant)))
         mean = lambda key: np.mean([r["dyna"][key] for r in grp], 0)
-        ax.plot(mean("real_steps"), mean("real_return"), "o-", ms=3, label=names[int(variant[1:])])
+        ax.plot(mean("real_steps"), mean("real_return"), "o-", ms=3, label=name(variant))
     ax.set(xlabel="real environment steps learned from", ylabel="real return (curve episodes)",
            title="Dyna-SMAWM: the loop's settings")
     ax.legend(fontsize=6)
@@ -171,17 +137,13 @@ def report_dyna_settings(results, out):
 
 
 # --- The imagination study: the loops and PPO, test runs ---
-
 def plan_imagination(budget):
-    """Every agent on every test seed: the Dyna loops, PPO on raw observations with the main table's settings
-    at two budgets, and PPO tuned for each budget (PPO_TUNED)."""
+    """Every test seed: the Dyna loops, PPO with the main table's settings at two budgets, and PPO_TUNED's."""
     runs, b = [], budget["imagination"]
     gap = dream.DynaConfig(**b["dyna"]).gap_episodes           # PPO's held-out curve: the loops' episodes
     for seed in range(b["seeds"]):
-        for name, change in DYNA_AGENTS.items():
-            if change.get("reward") == "head" and seed >= b["reward_head_seeds"]:
-                continue                                        # the reward head: a comparison on a few seeds
-            runs.append(dyna_run(name, {**b["dyna"], **change}, seed, budget))
+        runs += [dyna_run(name, {**b["dyna"], **change}, seed, budget) for name, change in DYNA_AGENTS.items()
+                 if change.get("reward") != "head" or seed < b["reward_head_seeds"]]   # the head: a few seeds
         runs += [ppo_raw_run("ppo_raw", steps, b["ppo"], seed, budget, curve_every=b["curve_every"],
                              curve_episodes=gap) for steps in b["ppo_steps"]]
         runs += [ppo_raw_run("ppo_tuned", steps, PPO_TUNED[budget["physics"]][steps], seed, budget)
@@ -192,18 +154,15 @@ def plan_imagination(budget):
 def execute_dyna_run(run, out):
     """A Dyna loop's run: train it, then evaluate its policy on the held-out episodes."""
     c, t0 = run["config"], time.perf_counter()
-    result, eval_seed = new_result(run), ppo.eval_seed(c["seed"])
-    cfg = dream.DynaConfig(**c["dyna"])
+    result, eval_seed, cfg = new_result(run), ppo.eval_seed(c["seed"]), dream.DynaConfig(**c["dyna"])
     if cfg.model == "smawm":
         models = dream.Models(planner.PlannerConfig(**c["smawm"]), smawm.TrainConfig(**c["train"]))
     else:
-        models = dream.Models(vae_cfg=baselines.VAEConfig(**c["vae"]),
-                              mdrnn_cfg=baselines.MDRNNConfig(**c["mdrnn"]),
+        models = dream.Models(vae_cfg=baselines.VAEConfig(**c["vae"]), mdrnn_cfg=baselines.MDRNNConfig(**c["mdrnn"]),
                               vae_train=baselines.TrainConfig(**c["vae_train"]),
                               mdrnn_train=baselines.TrainConfig(**c["mdrnn_train"]))
     policy, result["dyna"] = dream.train(cfg, models, c["seed"], c["physics"], run_name=run["id"])
-    for part in ("collect", "model", "dream"):
-        result["times"][part] = float(np.sum(result["dyna"]["time_" + part]))
+    result["times"].update({k: float(np.sum(result["dyna"]["time_" + k])) for k in ("collect", "model", "dream")})
     bench = partial(envs.Benchmark, physics=c["physics"])
     ev = ppo.evaluate(policy, bench, ppo.RawFeatures(envs.Benchmark.obs_dim), c["eval_episodes"], eval_seed)
     result["eval"] = eval_result(ev["returns"], c["eval_episodes"], eval_seed, c["physics"])
@@ -215,81 +174,61 @@ def execute_dyna_run(run, out):
 
 def nominal_steps(r):
     """The real-step budget a run was given (PPO may use less of it: whole updates only)."""
-    c = r["config"]
-    return c["dyna"]["real_steps"] if "dyna" in c else c["real_steps"]
+    return r["config"]["dyna"]["real_steps"] if "dyna" in r["config"] else r["config"]["real_steps"]
 
 
 SAMPLE_COLS = ("agent", "physics", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi", "p_vs_ppo_tuned")
 
 
 def sample_efficiency_rows(g, rng):
-    """Every agent's return per real-step budget; a learned-model agent's p: the exact sign-flip test of its
-    per-seed difference from PPO tuned for the same budget (empty for PPO, or with no such PPO)."""
-    tuned = {nominal_steps(grp[0]): grp for (m, _), grp in g.items() if m == "ppo_tuned"}
-    rows = []
+    """Every agent's return per real-step budget; a loop's p: the sign-flip test against PPO tuned for it."""
+    tuned, rows = {nominal_steps(grp[0]): grp for (m, _), grp in g.items() if m == "ppo_tuned"}, []
     for (m, _), grp in sorted(g.items(), key=lambda kv: (nominal_steps(kv[1][0]), kv[0])):
         x, steps = returns(grp), nominal_steps(grp[0])
         p = "" if m.startswith("ppo") or steps not in tuned else \
-            paired_permutation_test(x - on_seeds(tuned[steps], grp), rng)
+            paired_permutation_test(x - returns(tuned[steps], grp), rng)
         rows.append(dict(stat("return", x, model=m), agent=m, real_steps=steps, p_vs_ppo_tuned=p))
     return rows
 
 
 def report_imagination(results, out):
-    """Returns by budget (sample_efficiency.csv), each loop's real and imagined return per iteration, its
-    last policy against PPO's own curve, and where the time goes."""
+    """Returns by budget (sample_efficiency.csv and the figure's left), each loop's real and imagined return per
+    iteration (its right), its last policy against PPO's own curve, and where the time goes."""
     g = groups(results, lambda c: (c["model"], c.get("variant", "")))
     summary = sample_efficiency_rows(g, np.random.default_rng(0))
     write_csv(os.path.join(out, "sample_efficiency.csv"), SAMPLE_COLS,
               [dict(r, physics=sweep_world(out) or "-") for r in summary])
     rows = [dict(r, variant=f"{r['real_steps']:,} steps") for r in summary]
-    longest = sorted((grp for (m, _), grp in g.items() if m == "ppo_raw"),
-                     key=lambda grp: nominal_steps(grp[0]))
-    curve = longest[-1] if longest else None                # PPO's own curve: its longest run's
-    for (m, _), grp in g.items():
-        if m not in DYNA_AGENTS:
-            continue
-        h = {k: np.array([r["dyna"][k] for r in grp])
-             for k in ("real_steps", "real_return", "imagined_return")}
-        for i, steps in enumerate(h["real_steps"][0]):
-            at_steps = f"{int(steps):,} steps"
-            rows += [stat(f"{key.split('_')[0]} return", h[key][:, i], model=m, variant=at_steps)
-                     for key in ("real_return", "imagined_return")]
-        if curve and all(r.get("curve_held_out", {}).get("env_steps") for r in curve):
-            steps, at = nominal_steps(grp[0]), curve[0]["curve_held_out"]["env_steps"]
-            i = at.index(max([s for s in at if s <= steps] or at[:1]))     # the last point not past them
-            ppo_at = {r["config"]["seed"]: r["curve_held_out"]["return"][i] for r in curve}
-            ppo_x = [ppo_at[r["config"]["seed"]] for r in grp]
-            rows.append(paired("- PPO's own curve", h["real_return"][:, -1], ppo_x, model=m,
-                               variant=f"PPO after {at[i]:,} steps"))
-        rows += [stat("seconds", [r["times"][part] for r in grp], model=m, what=part)
-                 for part in ("collect", "model", "dream", "total")]
-    figure(g, out)
-    return rows
-
-
-def figure(g, out):
-    """Left: the held-out return against the real steps learned from. Right: each Dyna loop's real and
-    imagined return of the same policy, per iteration."""
+    has_curve = lambda grp: all(r.get("curve_held_out", {}).get("env_steps") for r in grp)
+    curve = max((grp for (m, _), grp in g.items() if m == "ppo_raw"), key=lambda grp: nominal_steps(grp[0]),
+                default=None)                                   # PPO's own curve: its longest run's
     fig, (ax1, ax2) = _plt().subplots(1, 2, figsize=(10.4, 4.2))
     colors = {"dyna_smawm": "tab:blue", "dyna_wm": "tab:orange", "dyna_smawm_reward_head": "tab:cyan"}
-    for (m, v), grp in sorted(g.items()):
-        if m in DYNA_AGENTS:
-            x = np.mean([r["dyna"]["real_steps"] for r in grp], 0)
-            for ax, key, style in ((ax1, "real_return", "o-"), (ax2, "real_return", "o-"),
-                                   (ax2, "imagined_return", "s--")):
-                y = np.array([r["dyna"][key] for r in grp])
-                ax.plot(x, y.mean(0), style, color=colors[m], ms=3, label=f"{m}, {key.split('_')[0]}")
-        elif m == "ppo_raw" and all(r.get("curve_held_out", {}).get("env_steps") for r in grp):
-            y = np.array([r["curve_held_out"]["return"] for r in grp])
-            ax1.plot(grp[0]["curve_held_out"]["env_steps"], y.mean(0), ":" if v == "50k" else "-", color="k",
-                     lw=1, label=f"PPO, main table's settings, {v}: held-out curve")
-    tuned = sorted((grp for (m, _), grp in g.items() if m == "ppo_tuned"),
-                   key=lambda grp: nominal_steps(grp[0]))
-    if tuned:                                       # one run per budget: the budgets' returns as a line
-        x, y = [nominal_steps(grp[0]) for grp in tuned], [returns(grp) for grp in tuned]
-        ax1.plot(x, [v.mean() for v in y], "^-", color="tab:red", ms=4, label="PPO tuned per budget")
-        ax1.fill_between(x, *np.array([t_interval(v) for v in y]).T, color="tab:red", alpha=0.15)
+    for (m, v), grp in g.items():
+        if m == "ppo_raw" and has_curve(grp):
+            ax1.plot(grp[0]["curve_held_out"]["env_steps"], np.mean([r["curve_held_out"]["return"] for r in grp], 0),
+                     ":" if v == "50k" else "-", color="k", lw=1, label=f"PPO, main table's settings, {v}: held out")
+        if m not in DYNA_AGENTS:
+            continue
+        h = {k: np.array([r["dyna"][k] for r in grp]) for k in ("real_steps", "real_return", "imagined_return")}
+        rows += [stat(f"{key.split('_')[0]} return", h[key][:, i], model=m, variant=f"{int(steps):,} steps")
+                 for i, steps in enumerate(h["real_steps"][0]) for key in ("real_return", "imagined_return")]
+        for ax, key, style in ((ax1, "real_return", "o-"), (ax2, "real_return", "o-"), (ax2, "imagined_return", "s--")):
+            ax.plot(h["real_steps"].mean(0), h[key].mean(0), style, color=colors[m], ms=3,
+                    label=f"{m}, {key.split('_')[0]}")
+        if curve and has_curve(curve):
+            steps, at = nominal_steps(grp[0]), curve[0]["curve_held_out"]["env_steps"]
+            i = at.index(max([s for s in at if s <= steps] or at[:1]))     # the last point not past them
+            ppo_at = {r["config"]["seed"]: r["curve_held_out"]["return"][i] for r in curve}      # minus, by seed
+            rows.append(stat("- PPO's own curve", h["real_return"][:, -1], [ppo_at[r["config"]["seed"]] for r in grp],
+                             model=m, variant=f"PPO after {at[i]:,} steps"))
+        rows += [stat("seconds", [r["times"][part] for r in grp], model=m, what=part)
+                 for part in ("collect", "model", "dream", "total")]
+    tuned = [r for r in summary if r["agent"] == "ppo_tuned"]       # one run per budget: its returns as a line
+    if tuned:
+        x = [r["real_steps"] for r in tuned]
+        ax1.plot(x, [r["mean"] for r in tuned], "^-", color="tab:red", ms=4, label="PPO tuned per budget")
+        ax1.fill_between(x, [r["ci_lo"] for r in tuned], [r["ci_hi"] for r in tuned], color="tab:red", alpha=0.15)
     ax1.set(xscale="log", xlabel="real environment steps learned from", ylabel="held-out return",
             title="return against real steps")
     ax2.set(xlabel="real environment steps learned from", ylabel="return of the same policy",
@@ -297,6 +236,7 @@ def figure(g, out):
     for ax in (ax1, ax2):
         ax.legend(fontsize=6)
     save_figure(fig, os.path.join(out, "study_imagination.png"))
+    return rows
 
 
 IMAGINATION = {"ppo_tuning": (plan_ppo_tuning, report_ppo_tuning, "PPO tuned per budget, validation runs"),

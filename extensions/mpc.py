@@ -1,9 +1,9 @@
 """Model-predictive control for the benchmark's learner (the planning the paper left out).
 
-Each step a model rolls C sequences of the learner's actions H steps ahead, scored with the benchmark
-reward; the best one's first action is taken, then it re-plans (receding horizon). Random shooting draws
-uniformly; CEM redraws from per-step categoricals refitted to the elite. All batched over worlds x candidates.
-The controller uses any model with `returns(context, seqs)`; the others' policies are an opponent Head.
+Each step a model rolls C sequences of the learner's actions H steps ahead, scored with the benchmark reward;
+the best one's first action is taken, then it re-plans (receding horizon). Random shooting draws uniformly; CEM
+redraws from per-step categoricals refitted to the elite, batched over worlds x candidates. The controller uses
+any model with `returns(context, seqs)`; the others' policies are an opponent Head.
 """
 from dataclasses import dataclass
 
@@ -12,13 +12,9 @@ import numpy as np
 import baselines
 import envs
 import smawm
+from smawm import _check
 
 LEARNER_INDEX = envs.SimpleAdversary.agents.index(envs.LEARNER)     # 1: agent_0 in world order
-
-
-def _check(ok, arg, msg):
-    if not ok:
-        raise ValueError(f"{arg}: {msg}")
 
 
 def _check_int(value, arg, least):
@@ -26,13 +22,10 @@ def _check_int(value, arg, least):
     _check(ok, arg, f"expected an int >= {least}, got {value!r}")
 
 
-# --- The benchmark reward from the learner's observation ---
-# The good agents' reward is -min(|goal - p_0|, |goal - p_1|) + |goal - p_adv|; agent_0 sees
-# [goal, lm0, lm1, adversary, agent_1] - self, so goal - self = o[0:2], goal - adversary = o[0:2] - o[6:8],
-# goal - other = o[0:2] - o[8:10].
-
 def obs_reward(obs):
     """The benchmark reward of the learner from its observation: (..., 10) -> (...)"""
+    # -min(|goal - p_0|, |goal - p_1|) + |goal - p_adv|; agent_0 sees [goal, lm0, lm1, adversary, agent_1] - self,
+    # so goal - self = o[0:2], goal - adversary = o[0:2] - o[6:8], goal - other = o[0:2] - o[8:10]
     obs = np.asarray(obs)
     _check(obs.shape[-1] == 10, "obs", f"expected the learner's 10 values (..., 10), got {obs.shape}")
     goal_self = obs[..., 0:2]
@@ -43,7 +36,6 @@ def obs_reward(obs):
 
 
 # --- The controller ---
-
 @dataclass(frozen=True)
 class MPCConfig:
     """horizon H, candidates C per world, iterations (1 = random shooting, > 1 = CEM), elite_frac refitted on;
@@ -84,8 +76,7 @@ class MPC:
         cfg = self.cfg
         probs = np.full((W, cfg.horizon, envs.N_ACTIONS), 1.0 / envs.N_ACTIONS)
         n_elite = max(1, int(round(cfg.elite_frac * cfg.candidates)))
-        best_ret = np.full(W, -np.inf)
-        best_first = np.zeros(W, dtype=np.int64)
+        best_ret, best_first = np.full(W, -np.inf), np.zeros(W, dtype=np.int64)     # the best so far per world
         rows = np.arange(W)
         for _ in range(cfg.iterations):
             seqs = sample_sequences(probs, cfg.candidates, self.rng)         # (W, C, H)
@@ -106,7 +97,6 @@ class MPC:
 
 
 # --- Heads learned for planning: the others' policies and the learner's reward ---
-
 def cross_entropy(logits, targets):
     """Mean cross-entropy of logits (C, N) against integer targets (N,). -> (loss, dlogits (C, N))"""
     cols = np.arange(len(targets))
@@ -115,7 +105,6 @@ def cross_entropy(logits, targets):
     d = np.exp(log_p)                                                # softmax - onehot(target)
     d[targets, cols] -= 1.0
     return loss, d / len(targets)
-
 
 
 HEAD_TRAIN = smawm.TrainConfig(epochs=10, batch_size=256, lr=3e-3, lr_final=3e-4)
@@ -143,9 +132,7 @@ class Head:
     def forward(self, x):
         """x (B, n_in) -> logits (B, n_groups, n_classes) or values (B,)"""
         out = self.net.forward(self.P, np.asarray(x, self.P.dtype).T)[0]        # (n_out, B)
-        if self.loss_kind == "mse":
-            return out[0]
-        return out.reshape(self.n_groups, self.n_classes, -1).transpose(2, 0, 1)
+        return out[0] if self.loss_kind == "mse" else out.reshape(self.n_groups, self.n_classes, -1).transpose(2, 0, 1)
 
     def loss(self, X, y):
         """X (n_in, B), y (n_groups, B) ints or (B,) floats -> loss; its gradient is added into P.grad."""
@@ -169,7 +156,8 @@ class Head:
         X, Y, Xv, Yv = rows(tr, x).T.copy(), rows(tr, y).T.copy(), rows(va, x).T.copy(), rows(va, y).T.copy()
         if self.loss_kind == "ce":
             Y, Yv = Y.astype(np.int64), Yv.astype(np.int64)
-        hist = {"train_loss": [], "val_loss": []}
+        if not Xv.shape[1]:                     # no validation episodes: report the training set's loss
+            Xv, Yv = X, Y
 
         def steps(epoch):
             perm = rng.permutation(X.shape[1])
@@ -178,10 +166,8 @@ class Head:
                 self.P.zero_grad()
                 yield (epoch + start / len(perm)) / train.epochs, self.loss(X[:, b], Y[..., b]), len(b)
 
-        if not Xv.shape[1]:                     # no validation episodes: report the training set's loss
-            Xv, Yv = X, Y
-        evaluate = lambda: {"loss": self.loss(Xv, Yv)}
-        smawm.fit_loop(self.P, train, run_name, run_name, verbose, steps, evaluate, hist)
+        hist = {"train_loss": [], "val_loss": []}
+        smawm.fit_loop(self.P, train, run_name, run_name, verbose, steps, lambda: {"loss": self.loss(Xv, Yv)}, hist)
         return hist
 
 
@@ -217,9 +203,8 @@ def opponent_accuracy(head, data):
 
 
 class ExpertOpponent:
-    """The benchmark's experts made greedy, read off the learner's observation: they depend only on
-    relative positions, which o_t holds with the learner at the origin. Not learned: it isolates what a
-    learned transition loses when the others' policies are known exactly."""
+    """The benchmark's experts made greedy, read off the learner's observation (they depend only on relative
+    positions): not learned, it isolates what a learned transition loses when the others' policies are known."""
     others = np.array([0, 2])                                        # adversary_0, agent_1
 
     def __init__(self):
@@ -241,10 +226,9 @@ def _is_opponent(x):
 
 
 # --- Models ---
-# Each model steps B worlds: start(...) -> (state, the learner's obs (B, 10)) and step(state, learner
-# action (B,)) -> (state, obs, joint action (B, K), reward (B,)). MPC sums the rewards of candidate
-# sequences (rollout_returns); dream.Dream steps the same models as an environment.
-
+# Each model steps B worlds: start(...) -> (state, the learner's obs (B, 10)) and step(state, learner action
+# (B,)) -> (state, obs, joint action (B, K), reward (B,)). MPC sums the rewards of candidate sequences
+# (rollout_returns); dream.Dream steps the same models as an environment.
 def rollout_obs(model, obs0, learner_actions):
     """The observations a model predicts open loop from obs0 (B, 10) under the learner's actions (B, k), the
     others' actions its own (an opponent head's on each predicted step): (B, k, 10)."""
@@ -254,11 +238,6 @@ def rollout_obs(model, obs0, learner_actions):
         state, obs, _, _ = model.step(state, learner_actions[:, t])
         predicted.append(obs)
     return np.stack(predicted, 1)
-
-
-def repeat_rows(arrays, C):
-    """Each of W worlds' rows repeated for its C candidates: arrays (W, ...) -> (W*C, ...)"""
-    return tuple(np.repeat(x, C, 0) for x in arrays)
 
 
 def rollout_returns(model, state, seqs):
@@ -274,14 +253,13 @@ def rollout_returns(model, state, seqs):
 
 class SimulatorModel:
     """The true simple_adversary (the upper bound): each world's state copied into scratch worlds of the
-    Benchmark's own physics (another would be a subtly wrong model); the others play eps-greedy experts,
-    or, given `others` (an opponent Head), that head's actions on the learner's observation."""
+    Benchmark's own physics (another would be a subtly wrong model); the others play eps-greedy experts, or,
+    given `others` (an opponent Head), that head's actions on the learner's observation."""
 
     def __init__(self, eps=envs.EPS, seed=0, others=None, physics=envs.DEFAULT_PHYSICS):
         _check(others is None or _is_opponent(others), "others", "expected None or an opponent head")
         self.eps, self.others, self.physics = eps, others, envs.check_physics(physics)
-        self.rng = np.random.default_rng([seed, 11])
-        self.env = None
+        self.rng, self.env = np.random.default_rng([seed, 11]), None          # env: scratch worlds, made on use
 
     def context(self, obs, bench):
         _check(isinstance(bench, envs.Benchmark), "bench",
@@ -290,12 +268,11 @@ class SimulatorModel:
 
     def returns(self, bench, seqs):
         src = bench.env
-        rows = repeat_rows((src.p_pos, src.p_vel, src.goal), seqs.shape[1])
+        rows = (np.repeat(x, seqs.shape[1], 0) for x in (src.p_pos, src.p_vel, src.goal))     # (W*C, ...)
         return rollout_returns(self, self.start(*rows, physics=bench.physics)[0], seqs)
 
     def start(self, p_pos, p_vel, goal, physics=None):
-        """World states p_pos, p_vel (B, E, 2), goal (B,) of `physics` (default the model's) -> (state,
-        obs (B, 10))"""
+        """World states p_pos, p_vel (B, E, 2), goal (B,) of `physics` (default the model's) -> (state, obs (B, 10))"""
         physics = physics or self.physics
         if self.env is None or self.env.num_envs != len(goal) or self.env.physics != physics:
             # no time limit of its own: MPC and the Dream decide when a rollout ends
@@ -310,8 +287,7 @@ class SimulatorModel:
             other = envs.cooperative_expert(env.p_pos, 2, 1 - env.goal, self.rng, self.eps)
             joint = np.stack([adv, learner_action, other], 1)
         else:
-            obs = envs.learner_obs(env.observe_joint())
-            joint = _others_from(self.others, obs, learner_action, env.n_agents)
+            joint = _others_from(self.others, envs.learner_obs(env.observe_joint()), learner_action, env.n_agents)
         obs, rew, _ = env.step_joint(joint)
         return state, envs.learner_obs(obs), joint, rew[:, LEARNER_INDEX]
 
@@ -326,11 +302,20 @@ def _others_from(opponent, obs, learner_action, n_agents):
     return joint
 
 
-class SMAWMModel:
-    """A trained SMAWM: s = enc(o_t), then latent steps; the others' actions from an opponent head
-    (fit_opponent, or ExpertOpponent) on each decoded step, or "none" (others None); the reward obs_reward
-    of each decoded step (the known reward function), or a reward head on s. true_history: a "markov"
-    SMAWM reads the others' true a_{t-1} (a peek)."""
+class _Learned:
+    """What SMAWMModel and WMModel share: the context is W worlds' state, repeated for each world's C candidates."""
+
+    def context(self, obs, bench=None):
+        return self.start(obs)[0]
+
+    def returns(self, context, seqs):
+        return rollout_returns(self, tuple(np.repeat(x, seqs.shape[1], 0) for x in context), seqs)
+
+
+class SMAWMModel(_Learned):
+    """A trained SMAWM: s = enc(o_t), then latent steps; the others' actions from an opponent head (fit_opponent,
+    or ExpertOpponent) on each decoded step, or "none" (others None); the reward obs_reward of each decoded step
+    (the known reward function), or a reward head on s. true_history: the others' true a_{t-1} (a peek)."""
 
     def __init__(self, model, others=None, reward=None, true_history=False):
         _check(isinstance(model, smawm.SMAWM), "model", f"expected an SMAWM, got {type(model).__name__}")
@@ -341,22 +326,18 @@ class SMAWMModel:
         self.model, self.others, self.reward, self.true_history = model, others, reward, true_history
 
     def context(self, obs, bench=None):
-        """-> (s (W, K*D), obs (W, 10)); a "markov" SMAWM also reads the last step as the learner saw it:
-        o_{t-1} and its own a_{t-1} from the Benchmark's history, the others' a_{t-1} guessed by the
-        opponent head on o_{t-1} ("none" without one), or their true ones with true_history."""
+        """-> (s (W, K*D), obs (W, 10)); a "markov" SMAWM also reads the last step as the learner saw it: o_{t-1}
+        and its own a_{t-1} from the Benchmark's history, the others' a_{t-1} guessed by the opponent head on
+        o_{t-1} ("none" without one), or their true ones with true_history."""
         if not self.model.reads_history:
             return self.start(obs)[0]
-        _check(isinstance(bench, envs.Benchmark), "bench",
-               "a 'markov' SMAWM reads the envs.Benchmark's history")
+        _check(isinstance(bench, envs.Benchmark), "bench", "a 'markov' SMAWM reads the envs.Benchmark's history")
         if bench.history is None:                                            # an episode's first step
             return self.start(obs)[0]
         prev_obs, joint = bench.history
         if not self.true_history:
             joint = _others_from(self.others, prev_obs, joint[:, LEARNER_INDEX], self.model.cfg.n_agents)
         return self.start(obs, prev_obs, joint)[0]
-
-    def returns(self, context, seqs):
-        return rollout_returns(self, repeat_rows(context, seqs.shape[1]), seqs)
 
     def start(self, obs, prev_obs=None, prev_actions=None):
         """obs o_t (B, 10); a "markov" SMAWM also reads o_{t-1} and joint a_{t-1} (None: a first step)."""
@@ -372,22 +353,15 @@ class SMAWMModel:
         return (s, o), o, joint, reward
 
 
-class WMModel:
+class WMModel(_Learned):
     """The WM baseline: z = mu(o_t), h = c = 0 (as WorldModel.predict), LSTM steps with the others from an
     opponent head on each decoded step (None: "none"); obs_reward of each decoded mixture mean."""
 
     def __init__(self, model, others=None):
         _check(isinstance(model, baselines.WorldModel), "model",
                f"expected a baselines.WorldModel, got {type(model).__name__}")
-        _check(others is None or _is_opponent(others), "others",
-               "expected None or an opponent head (fit_opponent)")
+        _check(others is None or _is_opponent(others), "others", "expected None or an opponent head (fit_opponent)")
         self.model, self.others = model, others
-
-    def context(self, obs, bench=None):
-        return self.start(obs)[0]
-
-    def returns(self, context, seqs):
-        return rollout_returns(self, repeat_rows(context, seqs.shape[1]), seqs)
 
     def start(self, obs, prev_obs=None, prev_actions=None):
         """obs (B, 10) -> ((z, h, c, obs), obs); the WM reads no history (h = c = 0)."""
@@ -405,14 +379,11 @@ class WMModel:
 
 
 # --- Why a model plans well or badly: a planner can only choose among sequences its model tells apart
-
-def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed=0,
-                       physics=envs.DEFAULT_PHYSICS):
+def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed=0, physics=envs.DEFAULT_PHYSICS):
     """Random sequences scored by the model and the simulator (greedy experts) from n_worlds states `warmup`
     follow-goal steps in -> {"spread_model", "spread_sim": mean over states of the std over sequences of the
-    predicted / true return; "corr": mean over states of their correlation; "first_agree": over the states
-    where one first action has the best true mean return over its sequences, the share where the model's
-    best is the same, the choice MPC executes (chance 1/5)}."""
+    predicted / true return; "corr": mean over states of their correlation; "first_agree": over the states where
+    one first action has the best true mean return, the share where the model's is the same (chance 1/5)}."""
     for name, value, least in (("n_worlds", n_worlds, 1), ("n_seqs", n_seqs, 2), ("horizon", horizon, 1),
                                ("warmup", warmup, 0)):
         _check_int(value, name, least)
@@ -429,18 +400,13 @@ def action_sensitivity(model, n_worlds=50, n_seqs=64, horizon=12, warmup=5, seed
     first = seqs[:, :, 0, None] == np.arange(envs.N_ACTIONS)              # (W, C, 5) which first action
     by_first = lambda ret: np.where(first.any(1), (ret[..., None] * first).sum(1) / first.sum(1).clip(1),
                                     -np.inf)                      # (W, 5) the mean return per first action
+    pred_first, true_first = by_first(pred), by_first(true)
+    top2 = np.sort(true_first, axis=1)[:, -2:]
+    decided = top2[:, 1] > top2[:, 0] + 1e-9                      # one best true first action: actions matter
+    same = pred_first.argmax(1) == true_first.argmax(1)
     return {"spread_model": float(pred.std(1).mean()), "spread_sim": float(true.std(1).mean()),
             "corr": float(np.nanmean(corr)) if np.isfinite(corr).any() else float("nan"),
-            "first_agree": first_action_agreement(by_first(pred), by_first(true))}
-
-
-def first_action_agreement(pred, true):
-    """pred, true (W, 5) mean returns per first action -> the share of the states with one best true first
-    action (where the learner's actions matter) where pred's best is that one; nan if there is none."""
-    top2 = np.sort(true, axis=1)[:, -2:]
-    decided = top2[:, 1] > top2[:, 0] + 1e-9
-    same = pred.argmax(1) == true.argmax(1)
-    return float(same[decided].mean()) if decided.any() else float("nan")
+            "first_agree": float(same[decided].mean()) if decided.any() else float("nan")}
 
 
 def evaluate(controller, n_episodes=100, seed=0, max_steps=envs.BENCH_STEPS, eps=envs.EPS,

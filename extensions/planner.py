@@ -5,10 +5,8 @@ imagination studies use it; the paper's model stays in smawm.py).
                        o_t lacks (in MPE2's world o_{t+1} = o_t + dt v_t does not depend on a_t)
     one-hot actions    each agent's action enters f_node as 5 values, not one number
     the k-step loss    open loop from s_t with the recorded actions, on windows of k steps of one episode:
-                       loss = MSE(o_t, dec(s_t)) + (1/k) sum_{j=1..k} MSE(o_{t+j}, dec(s_{t+j}))
-                       (k = 1 is the paper's loss)
+                       loss = MSE(o_t, dec(s_t)) + (1/k) sum_{j=1..k} MSE(o_{t+j}, dec(s_{t+j}))   (k = 1: the paper's)
 """
-from collections import namedtuple
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,12 +14,6 @@ import numpy as np
 import smawm
 from run_all import previous_step
 from smawm import _check, _check_actions, _check_obs, mse_loss
-
-ACTION_ENCODINGS = ("index", "onehot")
-STATE_INPUTS = ("frame", "markov")
-
-# one step of the k-step loss: the transition that made s_{t+j}, its decoder pass and d loss / d dec(s_{t+j})
-StepCache = namedtuple("StepCache", "tr dec_next d_o_next_hat")
 
 
 @dataclass(frozen=True)
@@ -34,10 +26,10 @@ class PlannerConfig(smawm.SMAWMConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        _check(self.action_encoding in ACTION_ENCODINGS, "PlannerConfig.action_encoding",
-               f"must be one of {ACTION_ENCODINGS}, got {self.action_encoding!r}")
-        _check(self.state_input in STATE_INPUTS, "PlannerConfig.state_input",
-               f"must be one of {STATE_INPUTS}, got {self.state_input!r}")
+        _check(self.action_encoding in ("index", "onehot"), "PlannerConfig.action_encoding",
+               f"must be 'index' or 'onehot', got {self.action_encoding!r}")
+        _check(self.state_input in ("frame", "markov"), "PlannerConfig.state_input",
+               f"must be 'frame' or 'markov', got {self.state_input!r}")
         _check(smawm._ints([self.rollout_steps]), "PlannerConfig.rollout_steps",
                f"must be a positive int, got {self.rollout_steps!r}")
 
@@ -48,9 +40,7 @@ class PlannerConfig(smawm.SMAWMConfig):
     @property
     def input_dim(self):
         """The encoder's input: obs_dim ("frame"), or 2 obs_dim + K A ("markov")."""
-        if self.state_input == "frame":
-            return self.obs_dim
-        return 2 * self.obs_dim + self.n_agents * self.action_dim
+        return self.obs_dim if self.state_input == "frame" else 2 * self.obs_dim + self.n_agents * self.action_dim
 
 
 def action_code(a, cfg, dtype):
@@ -135,8 +125,7 @@ class PlannerSMAWM(smawm.SMAWM):
         return total, self.P.grad
 
     def _window_columns(self, x, actions, next_obs):
-        """Windows batch-first -> columns: x (input_dim, B), actions encoded (k, A, K, B), next_obs
-        (k, obs_dim, B)."""
+        """Windows batch-first -> columns: x (input_dim, B), actions encoded (k, A, K, B), next_obs (k, obs_dim, B)"""
         code = action_code(actions, self.cfg, self.P.dtype)                          # (B, k, K, A)
         return x.T, code.transpose(1, 3, 2, 0), next_obs.transpose(1, 2, 0)
 
@@ -173,26 +162,26 @@ class PlannerSMAWM(smawm.SMAWM):
             o_next_hat, c_dec_next = self.dec.forward(self.P, s_next)            # (obs_dim, B)
             mse, d_o_next_hat = mse_loss(o_next_hat, next_obs[j])    # MSE(o_{t+j+1}, dec(s_{t+j+1}))
             pred += mse / k
-            cache["steps"].append(StepCache(c_tr, c_dec_next, d_o_next_hat / k))
+            # the transition that made s_{t+j+1}, its decoder pass and d loss / d dec(s_{t+j+1})
+            cache["steps"].append((c_tr, c_dec_next, d_o_next_hat / k))
         return recon, pred, cache
 
     def _backward(self, cache):
         """Back through time: add the loss's gradient into P.grad."""
         ds_later = None                  # d loss / d s_{t+j} through the later states (K*D, B)
-        for c in reversed(cache["steps"]):                           # j = k, .., 1
-            ds_next = self.dec.backward(self.P, c.d_o_next_hat, c.dec_next)      # via dec(s_{t+j})
+        for c_tr, c_dec_next, d_o_next_hat in reversed(cache["steps"]):          # j = k, .., 1
+            ds_next = self.dec.backward(self.P, d_o_next_hat, c_dec_next)        # via dec(s_{t+j})
             if ds_later is not None:
                 ds_next += ds_later                                  # the whole d loss / d s_{t+j}
             # s_{t+j} = s_{t+j-1} + T(s_{t+j-1}, a_{t+j-1}): to s_{t+j-1} directly and through T
-            ds_later = ds_next + self._flat(self._transition_backward(self._nodes(ds_next), c.tr))
+            ds_later = ds_next + self._flat(self._transition_backward(self._nodes(ds_next), c_tr))
         ds = self.dec.backward(self.P, cache["d_o_hat"], cache["dec"])           # (K*D, B)
         ds += ds_later                   # s_t reaches the loss decoded and through s_{t+1}
         self.enc.backward(self.P, ds, cache["enc"])
 
 
 def train(data, cfg=PlannerConfig(), tcfg=smawm.TrainConfig(), seed=None, verbose=False, run_name="planner"):
-    """Train one PlannerSMAWM through smawm.fit, initialized with seed (default tcfg.seed).
-    -> (model, history)"""
+    """Train one PlannerSMAWM through smawm.fit, initialized with seed (default tcfg.seed) -> (model, history)"""
     model = PlannerSMAWM(cfg, seed=tcfg.seed if seed is None else seed)
     return smawm.fit(model, data, tcfg, verbose, run_name)
 

@@ -1,5 +1,5 @@
-"""planning.py -- the planning studies: MPC with the true simulator, with the planner (a SMAWM built to plan,
-extensions/planner.py) and with the paper's models.
+"""planning.py -- the planning studies: MPC with the true simulator, the planner (a SMAWM built to plan,
+extensions/planner.py) and the paper's models.
 
     planning           the planner against the simulator references, test runs
     planning_ablation  the planner with one ingredient changed per row, validation runs: its design
@@ -9,6 +9,7 @@ import itertools
 import os
 import time
 from dataclasses import asdict
+from functools import partial
 
 import numpy as np
 
@@ -17,53 +18,42 @@ import ppo
 import run_all
 import smawm
 from extensions import mpc, planner
-from extensions.common import (groups, heldout, on_seeds, paired, ratio, returns, specs, stat,
-                               validation_seeds, write_csv)
-from run_all import (DATA_SEEDS, SETTINGS, _plt, eval_result, finish_run, get_dataset, jsonable, model_data,
-                     new_result, prediction_error, sweep_world, train_smawm_run, train_wm, world_model_run)
+from extensions.common import groups, returns, specs, stat, validation_seeds, write_csv
+from run_all import (DATA_SEEDS, HELDOUT_SEED, SETTINGS, _plt, eval_result, finish_run, get_dataset, jsonable,
+                     model_data, new_result, prediction_error, sweep_world, train_smawm_run, train_wm, world_model_run)
 
 PLANNING_HORIZON = 10        # steps of the k-step prediction error
 WM_KEYS = ("vae", "mdrnn", "vae_train", "mdrnn_train")
-# The simulator references: MPC with the true simple_adversary, the experts eps-greedy as the benchmark plays
-# them (one draw per candidate) or greedy (the planner's own assumption: the opponent head's most likely
-# actions), at the same CEM budget. A planner is reported against the best of them.
+# The simulator references: MPC with the true simple_adversary, the experts eps-greedy as the benchmark plays them
+# (a draw per candidate) or greedy (the planner's own assumption), at the same CEM budget; a planner meets the best.
 SIMULATORS = {"mpc_sim": envs.EPS, "mpc_sim_greedy": 0.0}       # the experts' eps inside the simulator
 PAPER_MODELS = ("mpc_smawm", "mpc_smawm_none", "mpc_wm")       # the paper's models in MPC
-CONDITIONS = ("given", "predicted", "none")                    # the others' actions in a k-step prediction
-
-# The planner: the Markov input with one-hot actions, width 32, 12 latent units per agent slot and the
-# 10-step loss, trained on the Random dataset together with the "explore" one (the learner follows its goal
-# with eps 0.5, the others act as in the benchmark); an opponent head fitted on the explore data; the known
-# reward function (obs_reward) of each decoded step. Each ablation row changes one ingredient.
-PLANNER_DATA_SEED = 3        # the "explore" dataset (the protocol's three settings use 0, 1, 2)
+# The planner: the Markov input with one-hot actions, width 32, 12 latent units per agent slot and the 10-step
+# loss, trained on the Random dataset together with the "explore" one (the learner follows its goal with eps 0.5,
+# the others act as in the benchmark); an opponent head fitted on the explore data; the known reward function
+# (obs_reward) of each decoded step. Each ablation row changes one ingredient.
+PLANNER_DATA_SEEDS = {**DATA_SEEDS, "explore": 3}     # the protocol's three settings, and the planner's own data
+PLANNER_DATA_SEED = PLANNER_DATA_SEEDS["explore"]
 PLANNER = dict(data=("random", "explore"), width=32, latent=12, rollout_steps=10, state_input="markov",
                actions="onehot", opponent=True, reward="obs", opponent_hidden=(64, 64), epochs=12)
-PLANNER_VARIANTS = {"mpc_plan": {}, "mpc_plan_frame": dict(state_input="frame"),
-                    "mpc_plan_index": dict(actions="index"), "mpc_plan_narrow": dict(width=10),
-                    "mpc_plan_latent5": dict(latent=5), "mpc_plan_k1": dict(rollout_steps=1),
-                    "mpc_plan_no_opponent": dict(opponent=False), "mpc_plan_reward_head": dict(reward="head"),
-                    "mpc_plan_random_data": dict(data=("random",)),
-                    "mpc_plan_explore_data": dict(data=("explore",)), "mpc_plan_epochs8": dict(epochs=8),
-                    "mpc_plan_head128": dict(opponent_hidden=(128, 128))}
+PLANNER_VARIANTS = {
+    "mpc_plan": {}, "mpc_plan_frame": dict(state_input="frame"), "mpc_plan_index": dict(actions="index"),
+    "mpc_plan_narrow": dict(width=10), "mpc_plan_latent5": dict(latent=5), "mpc_plan_k1": dict(rollout_steps=1),
+    "mpc_plan_no_opponent": dict(opponent=False), "mpc_plan_reward_head": dict(reward="head"),
+    "mpc_plan_random_data": dict(data=("random",)), "mpc_plan_explore_data": dict(data=("explore",)),
+    "mpc_plan_epochs8": dict(epochs=8), "mpc_plan_head128": dict(opponent_hidden=(128, 128))}
 
 
-def planning_settings(budget):
-    """The MPCConfig every planning study plans with, and its action-sensitivity measurement."""
-    mpc_cfg = asdict(mpc.MPCConfig(**budget.get("planning_mpc", {})))
-    sensitivity = dict(budget.get("planning_sensitivity", dict(n_worlds=50, n_seqs=64)),
-                       horizon=mpc_cfg["horizon"])
-    return mpc_cfg, sensitivity
-
-
-def simulator_runs(budget, mpc_cfg, seeds):
-    """MPC with the true simulator, every reference, on `seeds`."""
-    return [dict(model=name, setting="-", seed=seed, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"],
-                 budget=budget["name"], physics=budget["physics"]) for name in SIMULATORS for seed in seeds]
+def mpc_settings(budget, seeds=()):
+    """Every planning study's MPCConfig and action-sensitivity measurement; the simulator references on `seeds`."""
+    mpc_cfg = asdict(mpc.MPCConfig(**budget["planning_mpc"]))
+    simulators = [dict(model=name, setting="-", seed=seed, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"],
+                       budget=budget["name"], physics=budget["physics"]) for name in SIMULATORS for seed in seeds]
+    return mpc_cfg, dict(budget["planning_sensitivity"], horizon=mpc_cfg["horizon"]), simulators
 
 
 def planner_data(setting, budget):
-    seed = PLANNER_DATA_SEED if setting == "explore" else DATA_SEEDS[setting]
-    return dict(setting=setting, n_episodes=budget["n_episodes"], seed=seed)
+    return dict(setting=setting, n_episodes=budget["n_episodes"], seed=PLANNER_DATA_SEEDS[setting])
 
 
 def planner_config(p):
@@ -75,77 +65,64 @@ def planner_config(p):
 
 
 def planner_runs(budget, names, seeds, compare_history=False):
-    """The planner rows `names` on `seeds` (planner_epochs caps the epochs: the quick budget's 1);
-    compare_history: also plan with the others' true a_{t-1}, a peek, to measure what it was worth."""
-    mpc_cfg, sensitivity = planning_settings(budget)
-    runs = []
-    for name in names:
+    """The planner rows `names` on `seeds`; compare_history: also plan with the others' true a_{t-1} (a peek)."""
+    mpc_cfg, sensitivity, _ = mpc_settings(budget)
+    runs, held = [], dict(n_episodes=budget["heldout_episodes"], seed=HELDOUT_SEED, horizon=PLANNING_HORIZON)
+    for name, seed in itertools.product(names, seeds):
         p = dict(PLANNER, **PLANNER_VARIANTS[name])
-        k, cfg = p["rollout_steps"], planner_config(p)
-        train = dict(epochs=min(p["epochs"], budget["planner_epochs"]), batch_size=26 if k > 1 else 256)
         data = [planner_data(setting, budget) for setting in p["data"]]
-        for seed in seeds:
-            held = heldout(budget, PLANNING_HORIZON)
-            c = world_model_run("smawm", "+".join(p["data"]), seed, data[0], held, budget, cfg)
-            c["train"].update(train)
-            wm = world_model_run("wm", c["setting"], seed, data[0], held, budget)   # the same data
-            c.update({key: wm[key] for key in WM_KEYS})
-            runs.append(dict(c, model=name, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"],
-                             planner=dict(p, data=data, opponent_data=planner_data("explore", budget),
-                                          head_epochs=budget["head_epochs"], compare_history=compare_history),
-                             sensitivity=sensitivity))
+        c = world_model_run("smawm", "+".join(p["data"]), seed, data[0], held, budget, planner_config(p))
+        c["train"].update(epochs=min(p["epochs"], budget["planner_epochs"]),
+                          batch_size=26 if p["rollout_steps"] > 1 else 256)
+        wm = world_model_run("wm", c["setting"], seed, data[0], held, budget)   # the same data
+        runs.append(dict(c, **{key: wm[key] for key in WM_KEYS}, model=name, mpc=mpc_cfg,
+                         eval_episodes=budget["eval_episodes"],
+                         planner=dict(p, data=data, opponent_data=planner_data("explore", budget),
+                                      head_epochs=budget["head_epochs"], compare_history=compare_history),
+                         sensitivity=sensitivity))
     return runs
 
 
-def plan_planning(budget):
-    """The planner against the simulator references on every test seed."""
-    seeds = range(budget["planner_seeds"])
-    runs = simulator_runs(budget, planning_settings(budget)[0], seeds)
-    return specs(runs + planner_runs(budget, ["mpc_plan"], seeds, compare_history=True))
+def plan_planning(budget, ablation=False):
+    """The planner and the simulator references on every test seed; ablation: the budget's ablation rows (each
+    changes one of the planner's ingredients) on a few validation seeds, the table its design is chosen on."""
+    seeds = validation_seeds(budget["ablation_seeds"]) if ablation else range(budget["planner_seeds"])
+    names = budget["ablation_rows"] if ablation else ["mpc_plan"]
+    return specs(mpc_settings(budget, seeds)[2] + planner_runs(budget, names, seeds, not ablation))
 
 
-def plan_planning_ablation(budget):
-    """Every ingredient's row, each changing one from the planner's, on a few validation seeds: the planner's
-    design is chosen on this table."""
-    seeds = validation_seeds(budget["ablation_seeds"])
-    runs = simulator_runs(budget, planning_settings(budget)[0], seeds)
-    return specs(runs + planner_runs(budget, PLANNER_VARIANTS, seeds))
+plan_planning_ablation = partial(plan_planning, ablation=True)
 
 
 def plan_planning_paper(budget):
-    """Per seed and setting: the paper's SMAWM in MPC with and without an opponent head, the WM, and a run
-    measuring why (k-step errors with the others' actions given / predicted / none, action sensitivity)."""
-    mpc_cfg, sensitivity = planning_settings(budget)
-    runs = simulator_runs(budget, mpc_cfg, range(budget["seeds"]))
+    """Per seed and setting: the paper's SMAWM in MPC with and without an opponent head, the WM, and others_kstep."""
+    mpc_cfg, sensitivity, runs = mpc_settings(budget, range(budget["seeds"]))
     opponent = dict(hidden=PLANNER["opponent_hidden"], epochs=budget["head_epochs"])
-    for seed in range(budget["seeds"]):
-        for setting in SETTINGS:
-            data = dict(setting=setting, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[setting])
-            held = heldout(budget, PLANNING_HORIZON, setting=setting)
-            smawm_run = world_model_run("smawm", setting, seed, data, held, budget)
-            wm = world_model_run("wm", setting, seed, data, held, budget)
-            for model in PAPER_MODELS:
-                base = wm if model == "mpc_wm" else dict(smawm_run, opponent=opponent)
-                runs.append(dict(base, model=model, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"]))
-            runs.append(dict(smawm_run, model="others_kstep", sensitivity=sensitivity, opponent=opponent,
-                             **{k: wm[k] for k in WM_KEYS}))
+    for seed, setting in itertools.product(range(budget["seeds"]), SETTINGS):
+        held = dict(n_episodes=budget["heldout_episodes"], seed=HELDOUT_SEED, horizon=PLANNING_HORIZON)
+        data, held = planner_data(setting, budget), held if setting == "expert" else dict(held, setting=setting)
+        smawm_run = world_model_run("smawm", setting, seed, data, held, budget)
+        wm = world_model_run("wm", setting, seed, data, held, budget)
+        for model in PAPER_MODELS:
+            base = wm if model == "mpc_wm" else dict(smawm_run, opponent=opponent)
+            runs.append(dict(base, model=model, mpc=mpc_cfg, eval_episodes=budget["eval_episodes"]))
+        runs.append(dict(smawm_run, model="others_kstep", sensitivity=sensitivity, opponent=opponent,
+                         **{k: wm[k] for k in WM_KEYS}))
     return specs(runs)
 
 
-# --- The runs ---
-
-def plan_with(model, c, physics, eval_seed):
+def plan_with(model, c):
     """MPC with a model on the run's held-out episodes -> (eval result, seconds)"""
-    t = time.perf_counter()
+    t, eval_seed = time.perf_counter(), ppo.eval_seed(c["seed"])
     controller = mpc.MPC(model, mpc.MPCConfig(**{**c["mpc"], "seed": c["seed"]}))
-    returns_ = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed, physics=physics)
-    return eval_result(returns_, c["eval_episodes"], eval_seed, physics), time.perf_counter() - t
+    returns_ = mpc.evaluate(controller, c["eval_episodes"], seed=eval_seed, physics=c["physics"])
+    return eval_result(returns_, c["eval_episodes"], eval_seed, c["physics"]), time.perf_counter() - t
 
 
 def execute_planner_run(run, out):
     """Train the planner's SMAWM and heads, measure prediction and action sensitivity, then plan."""
     c, rid, t0 = run["config"], run["id"], time.perf_counter()
-    result, eval_seed, p, seed = new_result(run), ppo.eval_seed(c["seed"]), c["planner"], c["seed"]
+    result, p, seed = new_result(run), c["planner"], c["seed"]
     get = lambda d: get_dataset(out, d["setting"], d["n_episodes"], d["seed"], c["physics"])
     raws = [get(d) for d in p["data"]]
     data = {k: np.concatenate([model_data(raw)[k] for raw in raws]) for k in ("obs", "actions", "next_obs")}
@@ -170,28 +147,19 @@ def execute_planner_run(run, out):
     sensitivity = lambda m: mpc.action_sensitivity(m, seed=seed, physics=c["physics"], **c["sensitivity"])
     result["sensitivity"] = sensitivity(plan)
     if p["opponent"] and p["reward"] == "obs":          # which half loses the correlation: swap in the truth
-        experts = mpc.SMAWMModel(model, mpc.ExpertOpponent())
         result["sensitivity_parts"] = {"physics_head": sensitivity(mpc.SimulatorModel(others=others)),
-                                       "model_experts": sensitivity(experts)}
-    result["eval"], result["times"]["planning"] = plan_with(plan, c, c["physics"], eval_seed)
+                                       "model_experts": sensitivity(mpc.SMAWMModel(model, mpc.ExpertOpponent()))}
+    result["eval"], result["times"]["planning"] = plan_with(plan, c)
     if p["compare_history"]:                     # the same model and episodes with the others' true a_{t-1}
         peek = mpc.SMAWMModel(model, others, reward=reward, true_history=True)
-        result["eval_true_history"] = plan_with(peek, c, c["physics"], eval_seed)[0]
+        result["eval_true_history"] = plan_with(peek, c)[0]
     return finish_run(out, result, t0)
 
 
-def paper_opponent(c, raw):
-    """The opponent head of a planning_paper run: fitted on the run's own dataset."""
-    train = smawm.TrainConfig(epochs=c["opponent"]["epochs"], seed=c["seed"])
-    return mpc.fit_opponent(raw, train, tuple(c["opponent"]["hidden"]), c["seed"])
-
-
 def execute_mpc_run(run, out):
-    """MPC with a simulator, or with the paper's SMAWM or WM trained on the run's data; or the measuring
-    run others_kstep."""
+    """MPC with a simulator, or with the paper's SMAWM or WM trained on the run's data; or others_kstep."""
     c, rid, t0 = run["config"], run["id"], time.perf_counter()
-    result, eval_seed = new_result(run), ppo.eval_seed(c["seed"])
-    result["n_params"] = 0
+    result = dict(new_result(run), n_params=0)
     if c["model"] in SIMULATORS:                                       # plans in the benchmark's own world
         model_for_mpc = mpc.SimulatorModel(eps=SIMULATORS[c["model"]], seed=c["seed"])
     else:
@@ -200,63 +168,47 @@ def execute_mpc_run(run, out):
         if c["model"] != "mpc_wm":
             run_all.save_owned(out, result, model, ".model.npz")
         result["wm_history"], result["n_params"] = jsonable(hist), int(model.param_breakdown()["total"])
+        head = None
+        if c["model"] in ("mpc_smawm", "others_kstep"):           # the opponent head, fitted on the run's own data
+            train = smawm.TrainConfig(epochs=c["opponent"]["epochs"], seed=c["seed"])
+            head = mpc.fit_opponent(raw, train, tuple(c["opponent"]["hidden"]), c["seed"])
         if c["model"] == "others_kstep":
-            return measure_others(c, out, result, model, raw, t0)
-        others = paper_opponent(c, raw) if c["model"] == "mpc_smawm" else None
-        model_for_mpc = mpc.WMModel(model) if c["model"] == "mpc_wm" else mpc.SMAWMModel(model, others)
-    result["eval"], result["times"]["planning"] = plan_with(model_for_mpc, c, c["physics"], eval_seed)
+            return measure_others(c, out, result, model, raw, head, t0)
+        model_for_mpc = mpc.WMModel(model) if c["model"] == "mpc_wm" else mpc.SMAWMModel(model, head)
+    result["eval"], result["times"]["planning"] = plan_with(model_for_mpc, c)
     return finish_run(out, result, t0)
 
 
-def measure_others(c, out, result, model, raw, t0):
-    """The others_kstep run: the head's held-out accuracy (and the training majority class's), SMAWM's and
-    the WM's k-step errors with the others' actions given, predicted (the head's most likely action on each
-    of the model's own predicted steps) or "none", and each model's action sensitivity."""
-    wm, _ = train_wm(c, model_data(raw), result["id"])
-    head = paper_opponent(c, raw)
-    h = c["heldout"]
+def measure_others(c, out, result, model, raw, head, t0):
+    """Why the paper's models fail: the head's held-out accuracy (and the majority class's), each model's k-step
+    errors with the others' actions given, predicted (by the head, step by step) or "none", its sensitivity."""
+    wm, h = train_wm(c, model_data(raw), result["id"])[0], c["heldout"]
     held = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"], c["physics"])
     target = smawm.transitions(model_data(held))[1][:, head.others]                  # (N, K-1)
-    majority = [np.bincount(raw["actions"][..., k].ravel(), minlength=smawm.N_ACTIONS).argmax()
-                for k in head.others]
+    majority = [np.bincount(raw["actions"][..., k].ravel(), minlength=smawm.N_ACTIONS).argmax() for k in head.others]
     result["opponent"] = {"accuracy": mpc.opponent_accuracy(head, model_data(held)).tolist(),
                           "majority": [float((target[:, i] == m).mean()) for i, m in enumerate(majority)]}
-    steppers = {"smawm": mpc.SMAWMModel(model, head), "wm": mpc.WMModel(wm, head)}
-
-    def predictors(m, stepper):
-        def none(a):
-            a = a.copy()
-            a[..., head.others] = 0
-            return a
-        return {"given": m.predict, "none": lambda o, a: m.predict(o, none(a)),
-                "predicted": lambda o, a: mpc.rollout_obs(stepper, o, a[..., mpc.LEARNER_INDEX])}
-    result["kstep"] = {name: {cond: prediction_error(fn, held, h["horizon"])
-                              for cond, fn in predictors(m, steppers[name]).items()}
-                       for name, m in (("smawm", model), ("wm", wm))}
-    result["sensitivity"] = {name: mpc.action_sensitivity(m, seed=c["seed"], physics=c["physics"],
-                                                          **c["sensitivity"])
-                             for name, m in (("smawm", steppers["smawm"]), ("wm", mpc.WMModel(wm)))}
+    none = lambda a: np.where(np.isin(np.arange(a.shape[-1]), head.others), 0, a)     # the others' action 0
+    models = {"smawm": (model, mpc.SMAWMModel(model, head)), "wm": (wm, mpc.WMModel(wm, head))}
+    conditions = lambda m, stepper: {"given": m.predict, "none": lambda o, a: m.predict(o, none(a)),
+                                     "predicted": lambda o, a: mpc.rollout_obs(stepper, o, a[..., mpc.LEARNER_INDEX])}
+    result["kstep"] = {name: {cond: prediction_error(f, held, h["horizon"]) for cond, f in conditions(*ms).items()}
+                       for name, ms in models.items()}
+    result["sensitivity"] = {name: mpc.action_sensitivity(m, seed=c["seed"], physics=c["physics"], **c["sensitivity"])
+                             for name, m in (("smawm", models["smawm"][1]), ("wm", mpc.WMModel(wm)))}
     result["eval"] = None
     return finish_run(out, result, t0)
 
 
 # --- The reports: rows of numbers, a summary CSV and a figure ---
-
 SUMMARY_COLS = ("controller", "setting", "physics", "n_seeds", "mean", "ci_lo", "ci_hi")
 PARTS = ("physics_head", "model_experts")      # each half of the planner swapped for the truth
 
 
-def best_simulator(g):
-    """The strongest simulator reference among the study's groups g: its runs, or None."""
-    sims = [g[(m, "-")] for m in SIMULATORS if (m, "-") in g]
-    return max(sims, key=lambda grp: returns(grp).mean()) if sims else None
-
-
 def return_rows(g):
-    """Every controller's return; each planner's against the best simulator (ratio and paired difference),
-    against the base planner, and with the others' true a_{t-1}."""
-    best, rows = best_simulator(g), []
-    base = g.get(("mpc_plan", "+".join(PLANNER["data"])))
+    """Every controller's return; a planner's against the best simulator, the base planner, and with a peek."""
+    best = max((g[(m, "-")] for m in SIMULATORS if (m, "-") in g), key=lambda grp: returns(grp).mean(), default=None)
+    base, rows = g.get(("mpc_plan", "+".join(PLANNER["data"]))), []
     for (model, setting), grp in g.items():
         if model == "others_kstep":                             # a measuring run: it plans nothing
             continue
@@ -265,14 +217,14 @@ def return_rows(g):
         if model in SIMULATORS:
             continue
         if best is not None:
-            sim = on_seeds(best, grp)
-            rows += [ratio("/ best simulator", x, sim, **keys), paired("- best simulator", x, sim, **keys)]
+            sim = returns(best, grp)
+            rows += [stat("/ best simulator", x / sim, **keys), stat("- best simulator", x, minus=sim, **keys)]
         if base is not None and model in PLANNER_VARIANTS and model != "mpc_plan":
-            rows.append(paired("- the planner", x, on_seeds(base, grp), **keys))
+            rows.append(stat("- the planner", x, minus=returns(base, grp), **keys))
         if all("eval_true_history" in r for r in grp):          # the same model, a peek at the others
             y = np.array([r["eval_true_history"]["mean"] for r in grp])
             rows += [stat("return", y, model=model + "_true_history", setting=setting),
-                     paired("true a_{t-1} - the learner's view", y, x, **keys)]
+                     stat("true a_{t-1} - the learner's view", y, minus=x, **keys)]
     return rows
 
 
@@ -283,43 +235,37 @@ def planner_rows(g):
         if model not in PLANNER_VARIANTS:
             continue
         keys, each = dict(model=model, setting=setting), lambda f: [f(r) for r in grp]
-        params = each(lambda r: r["n_params"] + r.get("n_params_heads", 0))
-        rows.append(stat("parameters (with heads)", params, **keys))
+        rows.append(stat("parameters (with heads)", each(lambda r: r["n_params"] + r.get("n_params_heads", 0)), **keys))
         if all("opponent_accuracy" in r for r in grp):
             rows += [stat("opponent accuracy", each(lambda r: r["opponent_accuracy"][i]), what=who, **keys)
                      for i, who in enumerate(("adversary_0", "agent_1"))]
-        sens = lambda part: [r["sensitivity"] if part == "planner" else r["sensitivity_parts"][part]
-                             for r in grp]
         for part in ("planner", *PARTS) if all("sensitivity_parts" in r for r in grp) else ("planner",):
-            s = sens(part)
+            s = each(lambda r: r["sensitivity"] if part == "planner" else r["sensitivity_parts"][part])
             rows += [stat("correlation", [v["corr"] for v in s], what=part, **keys),
                      stat("first action", [v["first_agree"] for v in s], what=part, **keys),
-                     stat("spread / simulator's", [v["spread_model"] / v["spread_sim"] for v in s], what=part,
-                          **keys)]
+                     stat("spread / simulator's", [v["spread_model"] / v["spread_sim"] for v in s], what=part, **keys)]
         rows += [stat("step-10 mse", each(lambda r: r[k][-1]), what=k, **keys)
                  for k in ("kstep", "kstep_persistence", "kstep_wm")]
         steps = lambda r: envs.BENCH_STEPS * r["config"]["eval_episodes"] / 100      # in units of 100 worlds
         rows += [stat("train s", each(lambda r: r["times"]["planner_training"]), **keys),
-                 stat("ms per MPC step (100 worlds)",
-                      each(lambda r: 1000 * r["times"]["planning"] / steps(r)), **keys)]
+                 stat("ms per MPC step (100 worlds)", each(lambda r: 1000 * r["times"]["planning"] / steps(r)), **keys)]
     return rows
 
 
 def paper_rows(g):
-    """The paper's models: with against without the opponent head, the head's accuracy, the k-step errors
-    under each condition, the action sensitivity."""
+    """The paper's models: the opponent head's worth and accuracy, the k-step errors, the action sensitivity."""
     rows = []
     for setting in SETTINGS:
         a, b = g.get(("mpc_smawm", setting)), g.get(("mpc_smawm_none", setting))
         if a and b:
-            rows.append(paired("opponent head - none", returns(a), on_seeds(b, a), model="mpc_smawm",
-                               setting=setting))
+            rows.append(stat("opponent head - none", returns(a), minus=returns(b, a), model="mpc_smawm",
+                             setting=setting))
         grp = g.get(("others_kstep", setting), [])
         for i, who in enumerate(("adversary_0", "agent_1") if grp else ()):
             rows += [stat(kind, [r["opponent"][key][i] for r in grp], what=who, setting=setting)
                      for kind, key in (("opponent accuracy", "accuracy"), ("majority class", "majority"))]
         for name in ("smawm", "wm") if grp else ():
-            for cond in CONDITIONS:
+            for cond in ("given", "predicted", "none"):             # the others' actions in the prediction
                 e = np.array([r["kstep"][name][cond] for r in grp])
                 rows += [stat(f"mse (others {cond})", e[:, k], model=name, setting=setting,
                               what=f"step {k + 1}") for k in (0, e.shape[1] - 1)]
@@ -328,56 +274,39 @@ def paper_rows(g):
     return rows
 
 
-def write_summary(out, name, rows):
-    """NAME_summary.csv: the returns, one row per controller and setting (a simulator's setting is "-")."""
-    world = sweep_world(out) or "-"
-    write_csv(os.path.join(out, f"{name}_summary.csv"), SUMMARY_COLS,
-              [dict(r, controller=r["model"], physics=world) for r in rows if r["kind"] == "return"])
-
-
 def report(name, results, out):
-    """The rows of a planning study, its summary CSV and its figure."""
+    """A planning study's rows; NAME_summary.csv: the returns per controller and setting (a simulator's is "-");
+    its figure: the returns, and the open-loop errors (of the planners, or of the paper's models per condition)."""
     g = groups(results, lambda c: (c["model"], c["setting"]))
     rows = return_rows(g) + (paper_rows(g) if name == "planning_paper" else planner_rows(g))
-    write_summary(out, name, rows)
-    figure(g, out, name)
-    return rows
-
-
-def figure(g, out, name):
-    """Left: each controller's return. Right: the open-loop error of every planner row (and of copying the
-    last frame), or the paper's models' under each condition."""
+    write_csv(os.path.join(out, f"{name}_summary.csv"), SUMMARY_COLS,
+              [dict(r, controller=r["model"], physics=sweep_world(out) or "-") for r in rows if r["kind"] == "return"])
     fig, (ax1, ax2) = _plt().subplots(1, 2, figsize=(10.4, 4.2))
-    shown = [(k, grp) for k, grp in sorted(g.items()) if k[0] != "others_kstep"]
-    for i, ((model, setting), grp) in enumerate(shown):
-        x = returns(grp)
-        lo, hi = run_all.t_interval(x)
-        ax1.barh(i, x.mean(), color="tab:green" if model in SIMULATORS else "tab:purple")
-        if np.isfinite(lo):
-            ax1.errorbar(x.mean(), i, xerr=[[x.mean() - lo], [hi - x.mean()]], color="k", capsize=2)
-    ax1.set_yticks(range(len(shown)), [f"{m} {s}" if s != "-" else m for (m, s), _ in shown], fontsize=6)
+    shown = sorted((r for r in rows if r["kind"] == "return"), key=lambda r: (r["model"], r["setting"]))
+    means = np.array([r["mean"] for r in shown])
+    err = np.nan_to_num([means - [r["ci_lo"] for r in shown], [r["ci_hi"] for r in shown] - means])   # 1 seed: none
+    ax1.barh(range(len(shown)), means, xerr=err, capsize=2,
+             color=["tab:green" if r["model"] in SIMULATORS else "tab:purple" for r in shown])
+    ax1.set_yticks(range(len(shown)), [r["model"] if r["setting"] == "-" else f"{r['model']} {r['setting']}"
+                                       for r in shown], fontsize=6)
     ax1.invert_yaxis()
     ax1.set(xlabel="benchmark return (mean over seeds, 95% t-interval)", title="MPC returns")
-    colors = itertools.cycle(_plt().cm.tab10.colors)
-    for (model, setting), grp in sorted(g.items()):
-        if model in PLANNER_VARIANTS:
-            run_all.plot_kstep(ax2, np.array([r["kstep"] for r in grp]), next(colors), model)
-        elif model == "others_kstep":
-            for name_, cond in ((m, c) for c in ("given", "predicted") for m in ("smawm", "wm")):
-                run_all.plot_kstep(ax2, np.array([r["kstep"][name_][cond] for r in grp]), next(colors),
-                                   f"{name_} {cond}, {setting}")
-    planners = [grp for (m, _), grp in g.items() if m in PLANNER_VARIANTS]
-    if planners:
-        run_all.plot_kstep(ax2, np.array([r["kstep_persistence"] for r in planners[0]]), "k",
-                           "copy the last frame", "--")
+    planners = [(model, grp) for (model, _), grp in sorted(g.items()) if model in PLANNER_VARIANTS]
+    curves = [([r["kstep"] for r in grp], model) for model, grp in planners]
+    curves += [([r["kstep"][m][cond] for r in grp], f"{m} {cond}, {setting}") for (model, setting), grp in
+               sorted(g.items()) if model == "others_kstep" for cond in ("given", "predicted") for m in ("smawm", "wm")]
+    for (errors, label), color in zip(curves, itertools.cycle(_plt().cm.tab10.colors)):
+        run_all.plot_kstep(ax2, np.array(errors), color, label)
+    if planners:               # the same held-out episodes for every planner row
+        persistence = np.array([r["kstep_persistence"] for r in planners[0][1]])
+        run_all.plot_kstep(ax2, persistence, "k", "copy the last frame", "--")
     ax2.set(ylabel="MSE, the learner's observation (held-out episodes)", title="open-loop prediction error")
     ax2.legend(fontsize=5)
     run_all.save_figure(fig, os.path.join(out, f"study_{name}.png"))
+    return rows
 
 
-PLANNING = {"planning": (plan_planning, lambda r, o: report("planning", r, o),
-                         "the planner against the simulator"),
-            "planning_ablation": (plan_planning_ablation, lambda r, o: report("planning_ablation", r, o),
-                                  "the planner's ablation, validation runs"),
-            "planning_paper": (plan_planning_paper, lambda r, o: report("planning_paper", r, o),
-                               "the paper's SMAWM and WM in MPC")}
+PLANNING = {name: (plan, partial(report, name), title) for name, plan, title in (
+    ("planning", plan_planning, "the planner against the simulator"),
+    ("planning_ablation", plan_planning_ablation, "the planner's ablation, validation runs"),
+    ("planning_paper", plan_planning_paper, "the paper's SMAWM and WM in MPC"))}

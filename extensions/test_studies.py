@@ -1,6 +1,7 @@
 """Tests of the studies (python -m extensions NAME): the two-frame input and the
 four-agent models (shapes and float64 gradient checks, like every other model), the
-study data views, and every study's --quick form end to end (table, CSV, figure)."""
+study data views, every study's --quick form end to end (table, CSV, figure), and the
+reports' numbers on made-up results."""
 import csv
 from dataclasses import asdict
 
@@ -11,10 +12,9 @@ import baselines as bl
 import envs
 import ppo
 import run_all
-import smawm
 from smawm import SMAWM, SMAWMConfig, grad_check
 from test_smawm import smawm_loss_check
-from extensions import common, followups, imagination, planning, studies
+from extensions import common, imagination, planning, studies
 
 GRAD_TOL = 1e-6
 SUBSET = 40                     # entries checked per large array (a seeded random subset)
@@ -144,22 +144,11 @@ def test_wm_trains_and_predicts_on_two_frames_and_on_four_agents(small_adversary
 
 # ---------------------------------------------------------------- the plans
 
-def test_study_plans_have_unique_ids_and_the_asked_for_variants():
-    full = run_all.in_world(studies.STUDY_FULL, "paper")
-    for name, (plan, _, _) in studies.STUDIES.items():
-        runs = plan(full)
-        assert len({r["id"] for r in runs}) == len(runs), name
-    markov = followups.plan_markov(full)
-    assert {(r["config"]["model"], r["config"]["data"].get("frames", 1)) for r in markov} == \
-        {("smawm", 1), ("smawm", 2), ("wm", 1), ("wm", 2)}
-    assert all(r["config"]["heldout"]["horizon"] == 10 and "ppo" not in r["config"] for r in markov)
-    small = followups.plan_small_sample(full)
-    assert sorted({r["config"]["data"]["first"] for r in small}) == [30, 100, 300, 1000]
-    n30 = next(r["config"] for r in small if r["config"]["data"]["first"] == 30 and r["config"]["model"] == "smawm")
-    assert n30["train"]["epochs"] == round(smawm.TrainConfig().epochs * 1000 / 30)   # equal gradient steps
-    tag = followups.plan_four_agents(full)
-    assert {r["config"]["smawm"]["n_agents"] for r in tag if r["config"]["model"] == "smawm"} == {4}
-    assert len({r["config"]["seed"] for r in tag}) == 10
+def test_study_plans_have_unique_ids():
+    for budget in (studies.STUDY_FULL, studies.STUDY_QUICK):
+        for name, (plan, _, _) in studies.STUDIES.items():
+            runs = plan(run_all.in_world(budget, "paper"))
+            assert runs and len({r["id"] for r in runs}) == len(runs), name
 
 
 # ---------------------------------------------------------------- every study's --quick form, end to end
@@ -182,7 +171,7 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
     if name.startswith("planning"):     # the machine-readable returns: one row per controller and setting
         summary = _csv(out / f"{name}_summary.csv")
         assert list(summary[0]) == ["controller", "setting", "physics", "n_seeds", "mean", "ci_lo", "ci_hi"]
-        planners = ["mpc_plan"] if name == "planning" else planning.PLANNER_VARIANTS
+        planners = ["mpc_plan"] if name == "planning" else studies.STUDY_QUICK["ablation_rows"]
         want = {(v, "+".join(dict(planning.PLANNER, **planning.PLANNER_VARIANTS[v])["data"])) for v in planners}
         if name == "planning_paper":
             want = {(c, s) for c in planning.PAPER_MODELS for s in run_all.SETTINGS}
@@ -192,9 +181,8 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
             assert {"true a_{t-1} - the learner's view", "/ best simulator", "- best simulator", "correlation",
                     "step-10 mse", "ms per MPC step (100 worlds)"} <= kinds
             assert {r["what"] for r in rows if r["kind"] == "correlation"} == {"planner", *planning.PARTS}
-        if name == "planning_ablation":
-            assert {r["model"] for r in rows if r["kind"] == "- the planner"} == set(planning.PLANNER_VARIANTS) - {
-                "mpc_plan"}
+        if name == "planning_ablation":     # the quick form: the rows whose runs and report take their own paths
+            assert {r["model"] for r in rows if r["kind"] == "- the planner"} == set(planners) - {"mpc_plan"}
         assert {(r["controller"], r["setting"]) for r in summary} == want | {(m, "-") for m in planning.SIMULATORS}
         assert all(r["physics"] == "paper" and float(r["ci_lo"]) <= float(r["mean"]) <= float(r["ci_hi"])
                    for r in summary)
@@ -208,7 +196,7 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
         assert {r["model"] for r in rows if r["kind"] == "- PPO's own curve"} == set(imagination.DYNA_AGENTS)
     if name == "ppo_tuning":
         assert len(_csv(out / "ppo_tuning_winners.csv")) == 2                  # one per budget
-    if name == "four_agents":       # resumable: a rerun finds every run finished
+    if name == "dyna_settings":     # resumable: a rerun finds every run finished
         capsys.readouterr()
         assert studies.run_study(name, quick=True, out=str(out), workers=1) == 0
         assert "0 to run" in capsys.readouterr().out
@@ -219,8 +207,10 @@ def test_the_command_runs_a_study_with_its_options_and_bench_by_name(monkeypatch
     seen = []
     monkeypatch.setattr(studies, "run_study", lambda *a: seen.append(a) or 0)
     assert cli.main(["imagination", "--quick", "--physics", "mpe2"]) == 0
-    assert seen == [("imagination", True, "mpe2", None, None, False)]
-    assert set(bench.BENCHES) == {"envs", "smawm", "baselines", "ppo", "mpc"}
+    assert seen == [("imagination", True, "mpe2", None, None, False, False)]
+    assert cli.main(["planning", "--aggregate", "--out", "somewhere"]) == 0
+    assert seen[1] == ("planning", False, "paper", "somewhere", None, False, True)
+    assert set(bench.BENCHES) == {"envs", "smawm", "mpc"}
     assert cli.main(["bench", "nope"]) == 2
     assert "unknown benchmark(s) ['nope']" in capsys.readouterr().err
 
@@ -250,10 +240,11 @@ def test_the_report_rows_are_each_statistic_of_its_seeds(tmp_path):
     r = common.stat("return", x, model="m")
     assert (r["mean"], r["n_seeds"]) == (pytest.approx(7 / 3), 3) and r["ci_lo"] < 7 / 3 < r["ci_hi"]
     assert (r["ci_lo"], r["ci_hi"]) == pytest.approx(run_all.t_interval(x))         # not swapped
-    d = common.paired("- ref", x, y)
+    assert r["p"] == ""                                                          # no pair, no test
+    d = common.stat("- ref", x, minus=y)
     assert d["mean"] == pytest.approx(1 / 3) and d["p"] == pytest.approx(1.0)      # x - y, not y - x
-    assert common.paired("- ref", x + 10, y)["p"] == pytest.approx(2 / 8)          # 3 positive differences
-    assert common.ratio("/ ref", x, y)["mean"] == pytest.approx(7 / 6)              # x / y, not y / x
+    assert common.stat("- ref", x + 10, minus=y)["p"] == pytest.approx(2 / 8)      # 3 positive differences
+    assert (d["ci_lo"], d["ci_hi"]) == pytest.approx(run_all.t_interval(x - y))    # the differences' interval
     md = common.write_report(str(tmp_path), "t", "a test", [r, d])
     assert "## return" in md and "## - ref" in md and "| m | 3 | 2.3333 |" in md
     assert _csv(tmp_path / "study_t.csv")[1]["kind"] == "- ref"
@@ -283,12 +274,13 @@ def test_ppo_tuning_keeps_each_budgets_best_config(tmp_path):
     grid = dict(num_envs=(4, 8), rollout_len=(16,), epochs=(3,), lr=(1e-3,), anneal_lr=(True,))
     results = []
     for steps in (2500, 5000):
-        for v in imagination.ppo_grid(steps, grid, (8, 80)):
+        for name, v in imagination.ppo_grid(steps, grid, (8, 80)).items():
             for s in (100, 101):                   # the 8-world config wins at 5k, the 4-world one at 2.5k
                 mean = 30 + s - 100 + (5 if (v["num_envs"] == 8) == (steps == 5000) else 0)
                 cfg = {**asdict(ppo.PPOConfig()), **v, "total_steps": steps}
-                results.append(_fake("ppo_raw", s, mean, variant=imagination.grid_variant(steps, v), ppo=cfg,
-                                     real_steps=steps))
+                results.append(_fake("ppo_raw", s, mean, variant=name, ppo=cfg, real_steps=steps))
+    assert list(imagination.ppo_grid(5000, grid, (8, 80))) == ["5k-4x16-e3-lr0.001-anneal", "5k-8x16-e3-lr0.001-anneal"]
+    assert list(imagination.ppo_grid(10_000, grid, (8, 80))) == ["10k-8x16-e3-lr0.001-anneal"]   # 4x16: 156 updates
     imagination.report_ppo_tuning(results, str(tmp_path))
     winners = _csv(tmp_path / "ppo_tuning_winners.csv")
     assert [(int(w["real_steps"]), int(w["num_envs"])) for w in winners] == [(2500, 4), (5000, 8)]
@@ -298,7 +290,8 @@ def test_ppo_tuning_keeps_each_budgets_best_config(tmp_path):
 
 
 def test_dyna_settings_differences_are_each_row_minus_the_defaults(tmp_path):
-    results = [_fake("dyna_smawm", s, m + s - 100, variant=v) for v, m in (("v0", 50), ("v3", 47)) for s in (100, 101, 102)]
+    results = [_fake("dyna_smawm", s, m + s - 100, variant=v) for v, m in (("v0", 50), ("v3", 47))
+               for s in (100, 101, 102)]
     for r in results:                                    # the loop's history, which the figure draws
         r["dyna"] = {"real_steps": [1000], "real_return": [r["eval"]["mean"]]}
     rows = imagination.report_dyna_settings(results, str(tmp_path))
@@ -318,7 +311,6 @@ def test_planner_rows_use_the_strongest_simulator_and_the_summary_its_returns(tm
         r["times"]["planner_training"] = 1.0
         planners.append(r)
     g = common.groups(sims + planners, lambda c: (c["model"], c["setting"]))
-    assert planning.best_simulator(g)[0]["config"]["model"] == "mpc_sim_greedy"
     rows = planning.return_rows(g) + planning.planner_rows(g)
     keys = dict(model="mpc_plan", setting="random+explore")
     assert _row(rows, "/ best simulator", **keys)["mean"] == pytest.approx(np.mean([60 / 80, 61 / 80, 62 / 80]))
@@ -327,7 +319,7 @@ def test_planner_rows_use_the_strongest_simulator_and_the_summary_its_returns(tm
     assert _row(rows, "parameters (with heads)", **keys)["mean"] == 120
     assert _row(rows, "spread / simulator's", what="planner", **keys)["mean"] == pytest.approx(0.5)
     assert _row(rows, "ms per MPC step (100 worlds)", **keys)["mean"] == pytest.approx(1000 / 200)
-    planning.write_summary(str(tmp_path), "planning", rows)
+    assert planning.report("planning", sims + planners, str(tmp_path)) == rows       # and writes its summary:
     summary = {r["controller"]: r for r in _csv(tmp_path / "planning_summary.csv")}
     assert float(summary["mpc_plan_true_history"]["mean"]) == pytest.approx(65.0)
     assert float(summary["mpc_plan"]["ci_lo"]) < 61 < float(summary["mpc_plan"]["ci_hi"])
