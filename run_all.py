@@ -1,18 +1,15 @@
 """run_all.py -- the paper's whole experiment in one command.
 
-    python run_all.py                  # datasets -> world models -> PPO -> evaluation -> table, figures
+    python run_all.py                  # datasets -> world models -> PPO -> evaluation -> Table 1, Figs 3-5
     python run_all.py --physics mpe2   # the same in MPE2's world (default: the paper's, PettingZoo <= 1.22)
     python run_all.py --quick          # the same pipeline, tiny: a smoke run of every stage
     python run_all.py params           # every model's parameter breakdown
     python run_all.py aggregate --out DIR   # the table and figures from the result files in DIR
 
-A run is one (model, setting, seed): dataset -> world model -> PPO on its frozen features ->
-evaluation on held-out benchmark episodes (and the world model's open-loop prediction error on
-held-out expert episodes) -> one result JSON, written atomically, so a rerun skips what is done.
-Reference runs (scripted learners, PPO on raw observations) share the evaluation. `--shard i/n`
-splits the sweep between machines (`--shard $SLURM_ARRAY_TASK_ID/8`, then `run_all.py aggregate`).
-A folder holds one sweep (OUT/sweep.json names its budget and world; another is refused).
-Below: the plan, one run, the sweep, the statistics, Table 1, Figs 3-5, the CLI.
+A run is one (model, setting, seed): dataset -> world model -> PPO on its frozen features -> evaluation on
+held-out benchmark episodes (and the world model's open-loop error on held-out expert episodes) -> one result
+JSON, written atomically, so a rerun skips what is done. `--shard i/n` splits the sweep between machines
+(then `run_all.py aggregate`). A folder holds one sweep: OUT/sweep.json names its budget and world.
 """
 import os
 
@@ -28,7 +25,6 @@ import itertools
 import json
 import math
 import multiprocessing
-import platform
 import resource
 import shutil
 import sys
@@ -46,7 +42,6 @@ import smawm
 
 RESULT_VERSION = 2
 RESULTS = "results"
-DEFAULT_SCENARIO = "simple_adversary"
 SETTINGS = ("random", "spurious", "expert")
 SETTING_TITLES = {"random": "Random Actions", "spurious": "Spurious Correlations",
                   "expert": "Expert Demonstrations"}
@@ -97,29 +92,29 @@ def jsonable(x):
 
 # A run's config is a dict, as its result file holds it. Every run has model, setting ("-" for a reference
 # learner), seed, budget, physics and eval_episodes; a scripted learner adds eps; an agent adds ppo (a
-# PPOConfig); a world-model run adds data {setting, n_episodes, seed; a study's scenario, frames, first},
-# heldout {n_episodes, seed, horizon; a study's setting} and its model's configs: smawm and train, or vae,
-# mdrnn, vae_train and mdrnn_train. A study's run adds its variant and its own keys (extensions/).
+# PPOConfig); a world-model run adds data {setting, n_episodes, seed}, heldout {n_episodes, seed, horizon;
+# a study's setting} and its model's configs: smawm and train, or vae, mdrnn, vae_train and mdrnn_train.
+# A study's run adds its variant and its own keys (extensions/).
 def plan_runs(settings, seeds, budget):
-    """Every run of the sweep as {"id", "config"}: the config is all a run needs, and what a
-    result file must match to be reused. budget: from in_world()."""
+    """Every run of the sweep as {"id", "config"}: the config is all a run needs, and what a result file
+    must match to be reused. budget: from in_world()."""
     ppo_cfg = asdict(replace(ppo.PPOConfig(), **budget["ppo"]))
     common = dict(eval_episodes=budget["eval_episodes"], ppo=ppo_cfg)
     data = lambda s: dict(setting=s, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[s])
     heldout = dict(n_episodes=budget["heldout_episodes"], seed=HELDOUT_SEED, horizon=budget["horizon"])
-    tag = dict(budget=budget["name"], physics=budget["physics"])
     runs = []
     for seed in seeds:
         for name, eps in SCRIPTED.items():
             runs.append(dict(model="scripted_" + name, setting="-", seed=seed, eps=eps,
-                             eval_episodes=budget["eval_episodes"], **tag))
-        runs.append(dict(model="ppo_raw", setting="-", seed=seed, **common, **tag))
+                             eval_episodes=budget["eval_episodes"], budget=budget["name"],
+                             physics=budget["physics"]))
+        runs.append(dict(model="ppo_raw", setting="-", seed=seed, **common, budget=budget["name"],
+                         physics=budget["physics"]))
         for setting in settings:
             variants = list(SMAWM_VARIANTS) if setting == "random" else ["smawm"]
             for name in variants + ["ae"]:
                 cfg = SMAWM_VARIANTS.get(name, smawm.SMAWMConfig())
-                runs.append(world_model_run(name, setting, seed, data(setting), heldout, budget,
-                                            smawm_cfg=cfg, **common))
+                runs.append(world_model_run(name, setting, seed, data(setting), heldout, budget, cfg, **common))
             for name, z in WM_LATENTS.items():
                 vae_cfg, mdrnn_cfg = baselines.wm_configs(z)
                 runs.append(world_model_run(name, setting, seed, data(setting), heldout, budget,
@@ -128,19 +123,14 @@ def plan_runs(settings, seeds, budget):
 
 
 def world_model_run(model, setting, seed, data, heldout, budget, smawm_cfg=smawm.SMAWMConfig(),
-                    vae_cfg=baselines.VAEConfig(), mdrnn_cfg=baselines.MDRNNConfig(), epochs_scale=1.0,
-                    variant=None, **common):
-    """The config of one WM, SMAWM or "ae" run (training epochs: the budget's times epochs_scale);
-    with `common` (eval_episodes, ppo) also a PPO agent on its features, else prediction only."""
+                    vae_cfg=baselines.VAEConfig(), mdrnn_cfg=baselines.MDRNNConfig(), **common):
+    """The config of one WM, SMAWM or "ae" run; with `common` (eval_episodes, ppo) also a PPO agent on its
+    features, else prediction only."""
     c = dict(model=model, setting=setting, seed=seed, data=data, heldout=heldout, **common,
              budget=budget["name"], physics=budget["physics"])
-    if variant:
-        c["variant"] = variant
-    scaled = lambda tc: replace(tc, epochs=max(1, int(round(tc.epochs * epochs_scale))))
-    train = lambda tc, key: asdict(scaled(replace(tc, seed=seed, **budget[key])))
+    train = lambda tc, key: asdict(replace(tc, seed=seed, **budget[key]))
     if model in WM_LATENTS:
-        c.update(vae=asdict(vae_cfg), mdrnn=asdict(mdrnn_cfg),
-                 vae_train=train(baselines.VAE_TRAIN, "vae_train"),
+        c.update(vae=asdict(vae_cfg), mdrnn=asdict(mdrnn_cfg), vae_train=train(baselines.VAE_TRAIN, "vae_train"),
                  mdrnn_train=train(baselines.MDRNN_TRAIN, "mdrnn_train"))
     else:
         c.update(smawm=asdict(smawm_cfg), train=train(smawm.TrainConfig(), "smawm_train"))
@@ -166,12 +156,11 @@ def default_out(physics, quick=False):
     return os.path.join(RESULTS, "quick", physics) if quick else os.path.join(RESULTS, physics)
 
 
-def get_dataset(out, setting, n_episodes, seed, physics, scenario=DEFAULT_SCENARIO):
+def get_dataset(out, setting, n_episodes, seed, physics):
     """One dataset, cached under everything that makes it: OUT/data/paper_random_1000x100_seed0.npz"""
-    prefix = "" if scenario == DEFAULT_SCENARIO else scenario + "_"
-    name = f"{physics}_{prefix}{setting}_{n_episodes}x{envs.BENCH_STEPS}_seed{seed}.npz"
+    name = f"{physics}_{setting}_{n_episodes}x{envs.BENCH_STEPS}_seed{seed}.npz"
     return envs.load_or_make_dataset(os.path.join(out, "data", name), setting, n_episodes, envs.BENCH_STEPS,
-                                     seed, scenario, physics=physics)
+                                     seed, physics=physics)
 
 
 def previous_step(obs, actions):
@@ -182,48 +171,37 @@ def previous_step(obs, actions):
     return prev_obs, prev_actions
 
 
-def model_data(data, scenario=DEFAULT_SCENARIO, frames=1, first=None):
-    """What a world model trains on: the learner's columns (envs.obs_slices) of the first `first`
-    episodes (all if None); frames=2 appends o_t - o_{t-1} (0 at t = 0), the velocity one frame
-    lacks. -> {"obs", "actions", "next_obs"}, episode-major (E, T, .)"""
-    _check(frames in (1, 2), "frames", f"expected 1 or 2, got {frames!r}")
-    obs = envs.learner_obs(data["obs"][:first], scenario)        # (E, T, d)
-    nxt = envs.learner_obs(data["next_obs"][:first], scenario)   # (E, T, d); nxt[:, t] = obs[:, t + 1]
-    if frames == 2:
-        prev = previous_step(obs, data["actions"][:first])[0]    # o_{t-1}, o_0 at t = 0
-        obs, nxt = np.concatenate([obs, obs - prev], -1), np.concatenate([nxt, nxt - obs], -1)  # (E, T, 2d)
-    return {"obs": obs, "actions": data["actions"][:first], "next_obs": nxt}
+def model_data(data):
+    """What a world model trains on: the learner's columns (envs.obs_slices) -> {"obs", "actions",
+    "next_obs"}, episode-major (E, T, .)"""
+    return {"obs": envs.learner_obs(data["obs"]), "actions": data["actions"],
+            "next_obs": envs.learner_obs(data["next_obs"])}
 
 
-def prediction_error(predict, heldout, horizon, scenario=DEFAULT_SCENARIO, frames=1, history=False):
+def prediction_error(predict, heldout, horizon, history=False):
     """Open-loop MSE per step (h,): from o_t and a_t..a_{t+h-1}, predict o_{t+1}..o_{t+h}, windows every
-    `horizon` steps. predict(obs0 (N, frames*d), actions (N, h, K)) -> (N, h, frames*d); scored on d.
-    history: predict(obs0, actions, o_{t-1}, a_{t-1}) for a Markov model (at t = 0: o_0 and "none")."""
-    starts = np.arange(0, heldout["obs"].shape[1] - horizon + 1, horizon)
-    view = model_data(heldout, scenario, frames)
+    `horizon` steps. predict(obs0 (N, d), actions (N, h, K)) -> (N, h, d); with history, a Markov model's
+    predict(obs0, actions, o_{t-1}, a_{t-1}) (at t = 0: o_0 and "none")."""
+    view = model_data(heldout)
     obs, nxt, a = view["obs"], view["next_obs"], heldout["actions"].astype(np.int64)   # (E, T, .)
-    d = nxt.shape[-1] // frames
+    starts = np.arange(0, obs.shape[1] - horizon + 1, horizon)
     steps = starts[:, None] + np.arange(horizon)               # (S, h)
     args = (obs[:, starts].reshape(-1, obs.shape[-1]), a[:, steps].reshape(-1, horizon, a.shape[-1]))
     if history:
-        prev, prev_a = (x[:, starts] for x in previous_step(obs, a))
-        args += (prev.reshape(-1, obs.shape[-1]), prev_a.reshape(-1, a.shape[-1]))
-    target = nxt[:, steps, :d].reshape(-1, horizon, d)         # (E*S, h, d)
-    return ((predict(*args)[..., :d] - target) ** 2).mean(axis=(0, 2)).tolist()
-
-
-def episodes_fingerprint(n_worlds, seed, physics):
-    """A hash of the starts and goals of the held-out episodes n_worlds worlds reset with `seed` play."""
-    bench = envs.Benchmark(num_envs=n_worlds, physics=physics)
-    bench.reset(seed)
-    return hashlib.sha256(bench.env.p_pos.tobytes() + bench.env.goal.tobytes()).hexdigest()[:16]
+        args += tuple(x[:, starts].reshape(-1, x.shape[-1]) for x in previous_step(obs, a))
+    target = nxt[:, steps].reshape(-1, horizon, nxt.shape[-1])  # (E*S, h, d)
+    return ((predict(*args) - target) ** 2).mean(axis=(0, 2)).tolist()
 
 
 def eval_result(returns, n_worlds, eval_seed, physics):
-    """result["eval"]: mean, normal 95% CI over episodes, the returns, and which episodes."""
+    """result["eval"]: mean, normal 95% CI over episodes, the returns, and which episodes: a hash of the
+    starts and goals n_worlds worlds reset with eval_seed play."""
     mean, ci = envs.mean_ci(returns)
+    bench = envs.Benchmark(num_envs=n_worlds, physics=physics)
+    bench.reset(eval_seed)
+    episodes = hashlib.sha256(bench.env.p_pos.tobytes() + bench.env.goal.tobytes()).hexdigest()[:16]
     return {"mean": mean, "ci95": ci, "returns": np.asarray(returns).tolist(), "seed": eval_seed,
-            "episodes": episodes_fingerprint(n_worlds, eval_seed, physics)}
+            "episodes": episodes}
 
 
 def new_result(run):
@@ -231,12 +209,11 @@ def new_result(run):
 
 
 def execute_run(run, out, train=None, curve=None):
-    """Run one planned run top-down and write its result file. Runs in a worker process. train(c, data, rid)
-    -> (model, history) trains its world model (default: the WM's or SMAWM's trainer, by c["model"]);
-    curve(c, result) -> ppo.train's on_update, for a study's held-out learning curve."""
+    """Run one planned run top-down and write its result file, in a worker process. train(c, data, rid) ->
+    (model, history) trains its world model (default: the WM's or SMAWM's, by c["model"]); curve(c, result)
+    -> ppo.train's on_update, for a study's held-out learning curve."""
     c, rid = run["config"], run["id"]
-    t0 = time.perf_counter()
-    result = new_result(run)
+    t0, result = time.perf_counter(), new_result(run)
     eval_seed, physics = ppo.eval_seed(c["seed"]), c["physics"]
     if c["model"].startswith("scripted_"):
         rng = np.random.default_rng([eval_seed, 7])
@@ -246,10 +223,8 @@ def execute_run(run, out, train=None, curve=None):
         return finish_run(out, result, t0)
     model, features = None, lambda n_worlds: ppo.RawFeatures(envs.Benchmark.obs_dim)
     if "data" in c:                      # a world model on its dataset; else PPO on raw observations
-        d, h = c["data"], c["heldout"]        # a study may add scenario, frames, first; a heldout setting
-        scenario, frames = d.get("scenario", DEFAULT_SCENARIO), d.get("frames", 1)
-        data = model_data(get_dataset(out, d["setting"], d["n_episodes"], d["seed"], physics, scenario),
-                          scenario, frames, d.get("first"))
+        d, h = c["data"], c["heldout"]
+        data = model_data(get_dataset(out, d["setting"], d["n_episodes"], d["seed"], physics))
         train = train or (train_wm if c["model"] in WM_LATENTS else train_smawm_run)
         model, hist = train(c, data, rid)
         # the WM's features carry an LSTM state per world: one extractor per number of worlds
@@ -258,8 +233,8 @@ def execute_run(run, out, train=None, curve=None):
         save_owned(out, result, model, ".model.npz")
         result["wm_history"] = jsonable(hist)
         result["times"]["world_model"] = time.perf_counter() - t0
-        heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"], physics, scenario)
-        result["pred_error"] = prediction_error(model.predict, heldout, h["horizon"], scenario, frames)
+        heldout = get_dataset(out, h.get("setting", "expert"), h["n_episodes"], h["seed"], physics)
+        result["pred_error"] = prediction_error(model.predict, heldout, h["horizon"])
     result["n_params"] = 0 if model is None else int(model.param_breakdown()["total"])
     if "ppo" not in c:           # a prediction-only study run: no agent
         result["eval"] = None
@@ -267,17 +242,15 @@ def execute_run(run, out, train=None, curve=None):
     t1 = time.perf_counter()
     cfg = ppo.PPOConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c["ppo"].items()})
     env = envs.Benchmark(num_envs=cfg.num_envs, physics=physics)
-    on_update = curve(c, result) if curve else None
     policy, curve = ppo.train(env, features(cfg.num_envs), cfg, seed=c["seed"], verbose=False, run_name=rid,
-                              on_update=on_update)
+                              on_update=curve(c, result) if curve else None)
     save_owned(out, result, policy, ".policy.npz")
     result["times"]["ppo"] = time.perf_counter() - t1
     result["curve"] = {k: curve[k] for k in ("env_steps", "mean_return", "entropy", "approx_kl")}
     fx = features(c["eval_episodes"])                # one world per held-out episode, all at once
-    n_worlds = getattr(fx, "num_envs", c["eval_episodes"])
     ev = ppo.evaluate(policy, functools.partial(envs.Benchmark, physics=physics), fx,
                       n_episodes=c["eval_episodes"], seed=eval_seed)
-    result["eval"] = eval_result(ev["returns"], n_worlds, eval_seed, physics)
+    result["eval"] = eval_result(ev["returns"], getattr(fx, "num_envs", c["eval_episodes"]), eval_seed, physics)
     return finish_run(out, result, t0)
 
 
@@ -322,6 +295,12 @@ def read_json(path):
         return None
 
 
+def sweep_world(out):
+    """The physics of the sweep a folder holds (its sweep.json), or None."""
+    held = read_json(os.path.join(out, "sweep.json"))
+    return held.get("physics") if isinstance(held, dict) else None
+
+
 def load_result(path, config=None):
     """The result at path if it is a result file of this version (and of `config`, if given); else None."""
     r = read_json(path)
@@ -355,8 +334,8 @@ class SweepMismatch(ValueError):
 
 
 def claim_folder(out, sweep):
-    """Write OUT/sweep.json ({"kind", "budget", "physics", seeds, settings}); refuse another kind,
-    budget or world. Seeds and settings are the latest plan, which `aggregate` re-plans from."""
+    """Write OUT/sweep.json ({"kind", "budget", "physics", seeds, settings}); refuse another kind, budget or
+    world. Seeds and settings are the latest plan, which `aggregate` re-plans from."""
     path = os.path.join(out, "sweep.json")
     held = read_json(path)
     name = lambda s: f"{s.get('budget')} {s.get('kind')} in the {s.get('physics')} world"
@@ -373,26 +352,21 @@ def save_owned(out, result, model, suffix):
     result.setdefault("files", []).append(name)
 
 
-def unreadable_file(out, result):
-    """The first file a result owns that does not read back (missing, truncated, corrupted), or None."""
-    for name in result.get("files", []):
-        try:
-            smawm.read_params(os.path.join(out, name))
-        except ValueError as e:
-            return f"{name} ({str(e).split(': ', 1)[-1][:80]})"
-    return None
-
-
 def split_done(runs, out):
     """(finished results by id, runs to do): a result is reused only if it holds exactly the run's config
     and every file it owns reads back; a run whose model file is broken is redone, and says so."""
     done, todo = {}, []
     for run in runs:
         r = load_result(os.path.join(out, "runs", run["id"] + ".json"), run["config"])
-        broken = None if r is None else unreadable_file(out, r)
-        if broken:
-            print(f"[runs] {run['id']}: its file {broken} does not read back; the run is redone", flush=True)
-        if r is None or broken:
+        for name in [] if r is None else r.get("files", []):
+            try:
+                smawm.read_params(os.path.join(out, name))
+            except ValueError as e:
+                print(f"[runs] {run['id']}: its file {name} does not read back "
+                      f"({str(e).split(': ', 1)[-1][:80]}); the run is redone", flush=True)
+                r = None
+                break
+        if r is None:
             todo.append(run)
         else:
             done[run["id"]] = r
@@ -425,29 +399,20 @@ def _worker(run, out, execute):
         return run["id"], None, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=6)}"
 
 
-def run_summary(result):
-    """One number to print as a run finishes: its return, else its 1-step error."""
-    if result["eval"] is not None:
-        return f"return {result['eval']['mean']:.1f}"
-    return f"1-step error {result['pred_error'][0]:.3f}" if "pred_error" in result else "measured"
-
-
 def run_cost(run):
     """Rough relative cost of a run, for the ETA: training a world model dominates."""
     model = run["config"]["model"]
-    if model.startswith("scripted_"):
-        return 0.02
-    return 0.35 if model == "ppo_raw" else 1.0 if "ppo" in run["config"] else 0.5
+    return 0.02 if model.startswith("scripted_") else 0.35 if model == "ppo_raw" else \
+        1.0 if "ppo" in run["config"] else 0.5
 
 
 def report_failures(failures):
     """Print the failed runs with their errors; the exit code of the command."""
-    if not failures:
-        return 0
-    print(f"\n{len(failures)} run(s) FAILED (the others' results are kept; rerun to retry):", file=sys.stderr)
-    for rid, err in failures.items():
-        print(f"--- {rid}\n{err}", file=sys.stderr)
-    return 1
+    if failures:
+        print(f"\n{len(failures)} run(s) FAILED (the others' results are kept; rerun to retry):", file=sys.stderr)
+        for rid, err in failures.items():
+            print(f"--- {rid}\n{err}", file=sys.stderr)
+    return int(bool(failures))
 
 
 def fmt_time(s):
@@ -455,10 +420,10 @@ def fmt_time(s):
 
 
 def run_sweep(runs, out, workers, execute=None, cost=None):
-    """Run the unfinished specs with execute(run, out) (default execute_run), `workers` processes
-    at a time, one BLAS thread each; cost(run): its relative cost for the ETA (default run_cost).
+    """Run the unfinished runs with execute(run, out) (default execute_run), `workers` processes at a time,
+    one BLAS thread each; cost(run): its relative cost for the ETA (default run_cost).
     -> (results by id, failures {id: message})"""
-    execute, cost_of = execute or execute_run, cost or run_cost
+    execute, cost = execute or execute_run, cost or run_cost
     done, todo = split_done(runs, out)
     remove_stale_temps(out, todo)
     print(f"[runs] {len(runs)} in the sweep: {len(done)} already finished, {len(todo)} to run "
@@ -468,20 +433,20 @@ def run_sweep(runs, out, workers, execute=None, cost=None):
         return done, failures
     for var in _BLAS_VARS:
         os.environ[var] = "1"     # inherited by the spawned workers before they import numpy
-    cost = {r["id"]: cost_of(r) for r in todo}
-    total = left = sum(cost.values())
+    costs = {r["id"]: cost(r) for r in todo}
+    total = left = sum(costs.values())
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [pool.submit(_worker, run, out, execute) for run in todo]
         for n, fut in enumerate(as_completed(futures), 1):
             rid, result, err = fut.result()
-            el = time.perf_counter() - t0
-            left -= cost[rid]
+            el, left = time.perf_counter() - t0, left - costs[rid]
             if err is None:
                 done[rid] = result
-                what = f"{run_summary(result)} in {fmt_time(result['times']['total'])}"
+                ret = result["eval"]["mean"] if result["eval"] is not None else None
+                what = (f"return {ret:.1f}" if ret is not None else "measured") + \
+                    f" in {fmt_time(result['times']['total'])}"
             else:
-                failures[rid] = err
-                what = "FAILED: " + err.splitlines()[0]
+                failures[rid], what = err, "FAILED: " + err.splitlines()[0]
             print(f"[runs] {n}/{len(todo)} {rid}: {what} | elapsed {fmt_time(el)}, "
                   f"ETA {fmt_time(el / (total - left) * left)}", flush=True)
     return done, failures
@@ -551,15 +516,15 @@ def paired_permutation_test(d, rng, n_perm=N_MONTE_CARLO):
     return float((1 + np.sum(np.abs(signs @ d / d.size) >= observed)) / (n_perm + 1))
 
 
+
 # --- Summaries: one row per (model, setting), the prediction errors ---
 
 def by_model(results):
     """{(model, setting): [results sorted by seed]}"""
     groups = {}
-    for r in results:
-        c = r["config"]
-        groups.setdefault((c["model"], c["setting"]), []).append(r)
-    return {k: sorted(v, key=lambda r: r["config"]["seed"]) for k, v in sorted(groups.items())}
+    for r in sorted(results, key=lambda r: r["config"]["seed"]):
+        groups.setdefault((r["config"]["model"], r["config"]["setting"]), []).append(r)
+    return dict(sorted(groups.items()))
 
 
 def seed_means(group):
@@ -573,10 +538,8 @@ def check_same_episodes(results):
         if r.get("eval") and "episodes" in r["eval"]:
             seen.setdefault(r["config"]["seed"], {}).setdefault(r["eval"]["episodes"], []).append(r["id"])
     for seed, prints in seen.items():
-        if len(prints) > 1:
-            groups = "; ".join(", ".join(ids[:3]) + (" ..." if len(ids) > 3 else "")
-                               for ids in prints.values())
-            raise ValueError(f"seed {seed}: the runs played different held-out episodes ({groups})")
+        _check(len(prints) == 1, f"seed {seed}", "the runs played different held-out episodes ("
+               + "; ".join(", ".join(ids[:3]) for ids in prints.values()) + ")")
 
 
 def compare(a, b, rng):
@@ -629,35 +592,11 @@ def prediction_summary(results, out):
     return pred
 
 
-def machine_info():
-    """What the numbers were measured on: Python, NumPy and its BLAS, the CPU, the cores."""
-    try:
-        blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
-        blas = f"{blas.get('name', '?')} {blas.get('version', '')}".strip()
-    except Exception:            # older NumPy: no dict form
-        blas = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
-    except (OSError, StopIteration):
-        cpu = platform.processor() or platform.machine()
-    return {"python": platform.python_version(), "numpy": np.__version__, "blas": blas, "cpu": cpu,
-            "cores": os.cpu_count()}
 
-
-def machine_line(info):
-    return (f"Measured with Python {info['python']}, NumPy {info['numpy']} ({info['blas']}) on "
-            f"{info['cpu']}, {info['cores']} cores.")
-
-
-# --- Table 1: table.md and table.csv ---
+# --- Table 1: table.md (tables only) and table.csv ---
 
 def fmt_p(p):
     return "nan" if math.isnan(p) else "< 0.001" if p < 0.001 else f"{p:.3f}"
-
-
-def steps_text(steps):
-    return ", ".join(map(str, steps)) if steps else "none"
 
 
 def fmt(x, nd=2):
@@ -681,78 +620,9 @@ def md_table(header, rows):
         [f"| {' | '.join(map(str, cells))} |" for cells in rows]
 
 
-def write_tables(rows, pred, out, physics, info=None):
-    """table.csv and table.md of one world's sweep; returns the markdown."""
-    lines = [",".join(TABLE_COLS)] + [",".join(fmt(r[c], 4) if isinstance(r[c], float) else str(r[c])
-                                               for c in TABLE_COLS) for r in rows]
-    write_text(os.path.join(out, "table.csv"), "\n".join(lines) + "\n")
-    get = {(r["model"], r["setting"]): r for r in rows}
-    n = max((r["n_seeds"] for r in rows if r["model"] == "smawm"), default=0)
-    how = "exact: every split enumerated" if permutation_is_exact(n, n) else \
-        f"Monte Carlo, {N_MONTE_CARLO:,} permutations"
-    md = [*smoke_line(out), f"# Results in the {physics} world", "",
-          f"Physics \"{physics}\": {PHYSICS_SOURCES[physics]}.", "",
-          "Mean benchmark return over seeds, with the 95% t-interval over seed means in brackets.",
-          f"p: two-sided permutation test over seeds ({how}). p paired: sign-flip test over",
-          "seeds (every policy of a seed plays the same held-out episodes). The paper's Table 1 is",
-          "beside (its first improvement is printed as 16.525; 48.504 - 31.529 = 16.975).", "",
-          "## Table 1", ""]
-    table1 = []
-    for s in [s for s in SETTINGS if ("wm", s) in get and ("smawm", s) in get]:
-        w, m, (pw, pm) = get[("wm", s)], get[("smawm", s)], PAPER_TABLE1[s]
-        table1.append([SETTING_TITLES[s], _ci(w), _ci(m), _vs(w), m["n_seeds"], f"{pw:.3f}", f"{pm:.3f}",
-                       f"{pm - pw:+.3f}"])
-    md += md_table(["setting", "WM", "SMAWM", "SMAWM - WM", "p", "p paired", "seeds", "paper WM",
-                    "paper SMAWM", "paper improvement"], table1)
-    md += ["", "## Controls: structure or size?", "",
-           "AE: SMAWM's encoder and decoder trained on reconstruction alone (no transition, no prediction",
-           "term), features s_t. WM-z15: the WM baseline with 15 latents, as many values as SMAWM's state.",
-           ""]
-    compared = lambda m, s: (m, s) in get and get[(m, s)]["improvement"] != ""
-    controls = [[SETTING_TITLES[s], _ci(get[("ae", s)]), _ci(get[("wm_z15", s)]), _vs(get[("ae", s)]),
-                 _vs(get[("wm_z15", s)])] for s in SETTINGS if compared("ae", s) and compared("wm_z15", s)]
-    md += md_table(["setting", "AE", "WM-z15", "SMAWM - AE", "p", "p paired", "SMAWM - WM-z15", "p",
-                    "p paired"], controls)
-    refs = [get[(m, "-")] for m in ["scripted_" + name for name in SCRIPTED] + ["ppo_raw"] if (m, "-") in get]
-    md += ["", "## Reference learners (same evaluation)", ""]
-    md += md_table(["learner", "return", "seeds"],
-                   [[MODEL_TITLES[r["model"]], _ci(r), r["n_seeds"]] for r in refs])
-    study = [get[(m, "random")] for m in ("smawm", "smawm_1850", "smawm_2110", "ae", "wm", "wm_z15")
-             if (m, "random") in get]
-    if study:
-        md += ["", "## Parameter count (Random Actions)", ""]
-        md += md_table(["model", "parameters", "return", "seeds"],
-                       [[MODEL_TITLES[r["model"]], r["n_params"], _ci(r), r["n_seeds"]] for r in study])
-    md += prediction_table(pred) + (["", machine_line(info)] if info else [])
-    text = "\n".join(md)
-    write_text(os.path.join(out, "table.md"), text + "\n")
-    return text
-
-
-def prediction_table(pred):
-    """The open-loop prediction errors, persistence's among them, and where each model beats it."""
-    if not pred:
-        return []
-    horizon = next(iter(pred.values())).shape[1]
-    persistence = pred[("persistence", "-")].mean(0) if ("persistence", "-") in pred else None
-    rows = []
-    for (model, setting), errs in pred.items():
-        mean = errs.mean(0)
-        beats = "" if persistence is None or model == "persistence" else \
-            steps_text([k + 1 for k in range(len(mean)) if mean[k] < persistence[k]])
-        rows.append([MODEL_TITLES[model], SETTING_TITLES.get(setting, "-"), *(f"{v:.4f}" for v in mean),
-                     beats])
-    header = ["model", "trained on", *(f"step {k + 1}" for k in range(horizon)), "beats persistence at steps"]
-    return ["", "## Open-loop prediction error on held-out expert episodes (MSE per step)", ""] + \
-        md_table(header, rows)
-
-
-# --- Figures 3-5, the PPO curves, one episode as a GIF ---
-
-def sweep_world(out):
-    """The physics of the sweep a folder holds (its sweep.json), or None."""
-    held = read_json(os.path.join(out, "sweep.json"))
-    return held.get("physics") if isinstance(held, dict) else None
+def md_section(title, header, rows):
+    """A '## title' and its table; nothing if there are no rows."""
+    return ["", f"## {title}", ""] + md_table(header, rows) if rows else []
 
 
 SMOKE = "**Smoke test** (`--quick`: tiny data and budgets): its numbers test the pipeline, not the models."
@@ -762,6 +632,64 @@ def smoke_line(out):
     """A quick folder's tables open with SMOKE: ([SMOKE, ""] or [])."""
     held = read_json(os.path.join(out, "sweep.json"))
     return [SMOKE, ""] if isinstance(held, dict) and held.get("budget") == "quick" else []
+
+
+def write_tables(rows, pred, out, physics):
+    """table.csv and table.md of one world's sweep: mean return over seeds [95% t-interval over seed means];
+    p: two-sided permutation test over seeds, p paired: sign-flip test over seeds. -> the markdown"""
+    lines = [",".join(TABLE_COLS)] + [",".join(fmt(r[c], 4) if isinstance(r[c], float) else str(r[c])
+                                               for c in TABLE_COLS) for r in rows]
+    write_text(os.path.join(out, "table.csv"), "\n".join(lines) + "\n")
+    get = {(r["model"], r["setting"]): r for r in rows}
+    n = max((r["n_seeds"] for r in rows if r["model"] == "smawm"), default=0)
+    p = "p exact" if permutation_is_exact(n, n) else f"p, {N_MONTE_CARLO:,} permutations"
+    table1 = []
+    for s in [s for s in SETTINGS if ("wm", s) in get and ("smawm", s) in get]:
+        w, m, (pw, pm) = get[("wm", s)], get[("smawm", s)], PAPER_TABLE1[s]
+        table1.append([SETTING_TITLES[s], _ci(w), _ci(m), _vs(w), m["n_seeds"], f"{pw:.3f}", f"{pm:.3f}",
+                       f"{pm - pw:+.3f}"])
+    compared = lambda m, s: (m, s) in get and get[(m, s)]["improvement"] != ""
+    controls = [[SETTING_TITLES[s], _ci(get[("ae", s)]), _ci(get[("wm_z15", s)]), _vs(get[("ae", s)]),
+                 _vs(get[("wm_z15", s)])] for s in SETTINGS if compared("ae", s) and compared("wm_z15", s)]
+    refs = [get[(m, "-")] for m in ["scripted_" + name for name in SCRIPTED] + ["ppo_raw"] if (m, "-") in get]
+    sizes = [get[(m, "random")] for m in ("smawm", "smawm_1850", "smawm_2110", "ae", "wm", "wm_z15")
+             if (m, "random") in get]
+    md = [*smoke_line(out), f"# Results in the {physics} world: {PHYSICS_SOURCES[physics]}"]
+    md += md_section("Table 1", ["setting", "WM", "SMAWM", "SMAWM - WM", p, "p paired", "seeds", "paper WM",
+                                 "paper SMAWM", "paper SMAWM - WM"], table1)
+    md += md_section("Controls: structure or size?", ["setting", "AE", "WM-z15", "SMAWM - AE", p, "p paired",
+                                                      "SMAWM - WM-z15", p, "p paired"], controls)
+    md += md_section("Reference learners (same evaluation)", ["learner", "return", "seeds"],
+                     [[MODEL_TITLES[r["model"]], _ci(r), r["n_seeds"]] for r in refs])
+    md += md_section("Parameter count (Random Actions)", ["model", "parameters", "return", "seeds"],
+                     [[MODEL_TITLES[r["model"]], r["n_params"], _ci(r), r["n_seeds"]] for r in sizes])
+    text = "\n".join(md + prediction_table(pred))
+    write_text(os.path.join(out, "table.md"), text + "\n")
+    return text
+
+
+def prediction_table(pred):
+    """The open-loop errors, persistence's among them, and the steps at which each model beats it."""
+    if not pred:
+        return []
+    persistence = pred[("persistence", "-")].mean(0) if ("persistence", "-") in pred else None
+    rows = []
+    for (model, setting), errs in pred.items():
+        mean = errs.mean(0)
+        beats = [k + 1 for k in range(len(mean)) if persistence is not None and mean[k] < persistence[k]]
+        rows.append([MODEL_TITLES[model], SETTING_TITLES.get(setting, "-"), *(f"{v:.4f}" for v in mean),
+                     "" if persistence is None or model == "persistence" else ", ".join(map(str, beats)) or "none"])
+    header = ["model", "trained on", *(f"step {k + 1}" for k in range(len(mean))), "beats persistence at steps"]
+    return md_section("Open-loop prediction error on held-out expert episodes (MSE per step)", header, rows)
+
+
+# --- Figures 3-5, the PPO curves, one episode as a GIF ---
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
 
 
 def save_figure(fig, path, world=None):
@@ -774,17 +702,17 @@ def save_figure(fig, path, world=None):
     _plt().close(fig)
 
 
-def _plt():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
 def _panels(n, height=3.6):
     """A row of max(1, n) panels sharing y -> (fig, axes)"""
     fig, axes = _plt().subplots(1, max(1, n), figsize=(4.2 * max(1, n), height), sharey=True, squeeze=False)
     return fig, axes[0]
+
+
+def _follow_goal_line(ax, groups):
+    """This world's scripted follow(goal), for scale."""
+    if ("scripted_follow_goal", "-") in groups:
+        ax.axhline(seed_means(groups[("scripted_follow_goal", "-")]).mean(), color="green", lw=1, ls=":",
+                   label="scripted follow(goal)")
 
 
 def fig3_returns(results, path, world=None):
@@ -792,21 +720,17 @@ def fig3_returns(results, path, world=None):
     groups = by_model(results)
     settings = [s for s in SETTINGS if ("smawm", s) in groups or ("wm", s) in groups]
     fig, axes = _panels(len(settings))
-    follow = groups.get(("scripted_follow_goal", "-"))
     for ax, s in zip(axes, settings):
         for k, model in enumerate(("wm", "smawm")):
             g = groups.get((model, s), [])
             seeds, means = np.array([r["config"]["seed"] for r in g]), seed_means(g)
-            cis = np.array([r["eval"]["ci95"] for r in g])
-            ax.errorbar(seeds + (k - 0.5) * 0.3, means, yerr=cis, fmt="o", ms=4, capsize=2,
-                        color=COLORS[model], label=MODEL_TITLES[model])
+            ax.errorbar(seeds + (k - 0.5) * 0.3, means, yerr=np.array([r["eval"]["ci95"] for r in g]), fmt="o",
+                        ms=4, capsize=2, color=COLORS[model], label=MODEL_TITLES[model])
             if len(means):
                 ax.axhline(means.mean(), color=COLORS[model], lw=1, ls="--")
-        if follow:
-            ax.axhline(seed_means(follow).mean(), color="green", lw=1, ls=":", label="scripted follow(goal)")
-        ax.set_title(SETTING_TITLES[s])
-        ax.set_xlabel("seed")
-        ax.set_xticks(sorted({r["config"]["seed"] for m in ("wm", "smawm") for r in groups.get((m, s), [])}))
+        _follow_goal_line(ax, groups)
+        ax.set(title=SETTING_TITLES[s], xlabel="seed",
+               xticks=sorted({r["config"]["seed"] for m in ("wm", "smawm") for r in groups.get((m, s), [])}))
     axes[0].set_ylabel("mean benchmark return (95% CI)")
     axes[0].legend(fontsize=7, loc="best", framealpha=0.6)
     save_figure(fig, path, world)
@@ -817,22 +741,18 @@ def fig4_params(results, path, world=None):
     groups = by_model(results)
     fig, ax = _plt().subplots(figsize=(4.8, 3.6))
     pts = []
-    for model in ("smawm", "smawm_1850", "smawm_2110", "ae", "wm", "wm_z15"):
-        g = groups.get((model, "random"))
-        if not g:
-            continue
+    for model in [m for m in ("smawm", "smawm_1850", "smawm_2110", "ae", "wm", "wm_z15") if (m, "random") in groups]:
+        g = groups[(model, "random")]
         x, m = g[0]["n_params"], seed_means(g)
         lo, hi = t_interval(m)
         ax.errorbar([x], [m.mean()], yerr=[[m.mean() - lo], [hi - m.mean()]] if len(m) > 1 else None,
                     fmt="o", capsize=3, color=COLORS[model], label=MODEL_TITLES[model])
         ax.scatter(np.full(len(m), x), m, s=8, alpha=0.35, color=COLORS[model])
-        if model.startswith("smawm"):
-            pts.append((x, m.mean()))
+        pts += [(x, m.mean())] if model.startswith("smawm") else []
     if pts:
         ax.plot(*zip(*sorted(pts)), color=COLORS["smawm"], lw=1, alpha=0.6)
-    ax.set_xlabel("world-model parameters")
-    ax.set_ylabel("mean return (95% t-interval over seeds)")
-    ax.set_title("Parameter count (Random Actions)")
+    ax.set(xlabel="world-model parameters", ylabel="mean return (95% t-interval over seeds)",
+           title="Parameter count (Random Actions)")
     ax.legend(fontsize=7)
     save_figure(fig, path, world)
 
@@ -844,9 +764,7 @@ def plot_kstep(ax, errors, color, label, style="o-"):
     ax.plot(k, errors.mean(0), style, ms=4, color=color, label=label)
     if len(errors) > 1:
         ax.fill_between(k, errors.min(0), errors.max(0), color=color, alpha=0.2)
-    ax.set_yscale("log")
-    ax.set_xticks(k)
-    ax.set_xlabel("prediction step")
+    ax.set(yscale="log", xticks=k, xlabel="prediction step")
 
 
 def fig5_prediction_error(pred, path, world=None):
@@ -854,9 +772,8 @@ def fig5_prediction_error(pred, path, world=None):
     settings = [s for s in SETTINGS if any(k[1] == s for k in pred)]
     fig, axes = _panels(len(settings))
     for ax, s in zip(axes, settings):
-        for model in ("wm", "wm_z15", "smawm"):
-            if (model, s) in pred:
-                plot_kstep(ax, pred[(model, s)], COLORS[model], MODEL_TITLES[model])
+        for model in [m for m in ("wm", "wm_z15", "smawm") if (m, s) in pred]:
+            plot_kstep(ax, pred[(model, s)], COLORS[model], MODEL_TITLES[model])
         if ("persistence", "-") in pred:
             plot_kstep(ax, pred[("persistence", "-")], "k", "persistence (o_t+k = o_t)", style="--")
         ax.set_title(f"trained on {SETTING_TITLES[s]}")
@@ -868,25 +785,18 @@ def fig5_prediction_error(pred, path, world=None):
 
 def fig_curves(results, path, world=None):
     """PPO learning curves: mean over seeds of the mean return of finished episodes."""
-    groups = by_model(results)
-    panels = [("-", "reference")] + [(s, SETTING_TITLES[s]) for s in SETTINGS]
-    panels = [(s, t) for s, t in panels if any(k[1] == s and "curve" in g[0] for k, g in groups.items())]
+    groups = {k: g for k, g in by_model(results).items() if "curve" in g[0]}
+    panels = [(s, t) for s, t in [("-", "reference")] + list(SETTING_TITLES.items()) if any(k[1] == s for k in groups)]
     fig, axes = _panels(len(panels), height=3.4)
     for ax, (s, title) in zip(axes, panels):
-        for (model, setting), g in groups.items():
-            if setting != s or "curve" not in g[0]:
-                continue
+        for (model, _), g in [(k, g) for k, g in groups.items() if k[1] == s]:
             x = np.array(g[0]["curve"]["env_steps"])
             ys = np.array([r["curve"]["mean_return"] for r in g], dtype=float)     # (seeds, updates)
             ok = np.isfinite(ys).all(0)     # updates in which episodes ended (all worlds end together)
-            x, ys = x[ok], ys[:, ok]
-            ax.plot(x, ys.mean(0), color=COLORS.get(model), label=MODEL_TITLES[model])
-            ax.fill_between(x, ys.min(0), ys.max(0), color=COLORS.get(model), alpha=0.15)
-        if ("scripted_follow_goal", "-") in groups:       # this world's scripted follow(goal), for scale
-            ax.axhline(seed_means(groups[("scripted_follow_goal", "-")]).mean(), color="green", ls=":", lw=1,
-                       label="scripted follow(goal)")
-        ax.set_title(title)
-        ax.set_xlabel("environment steps")
+            ax.plot(x[ok], ys[:, ok].mean(0), color=COLORS.get(model), label=MODEL_TITLES[model])
+            ax.fill_between(x[ok], ys[:, ok].min(0), ys[:, ok].max(0), color=COLORS.get(model), alpha=0.15)
+        _follow_goal_line(ax, by_model(results))
+        ax.set(title=title, xlabel="environment steps")
         ax.legend(fontsize=7)
     axes[0].set_ylabel("episode return\n(mean; band: min-max over seeds)")
     save_figure(fig, path, world)
@@ -898,19 +808,15 @@ def best_smawm_gif(results, out, path):
                default=None)
     if best is None:
         return None
-    c = best["config"]
-    model = smawm.SMAWM.load(os.path.join(out, "models", best["id"] + ".model.npz"),
-                             smawm.SMAWMConfig(**c["smawm"]))
-    fx = model.feature_extractor()
-    policy = ppo.ActorCritic.load(os.path.join(out, "models", best["id"] + ".policy.npz"), fx.dim,
-                                  tuple(c["ppo"]["hidden"]))
+    c, model_file = best["config"], os.path.join(out, "models", best["id"])
+    fx = smawm.SMAWM.load(model_file + ".model.npz", smawm.SMAWMConfig(**c["smawm"])).feature_extractor()
+    policy = ppo.ActorCritic.load(model_file + ".policy.npz", fx.dim, tuple(c["ppo"]["hidden"]))
     # one step more than an episode, so the benchmark does not auto-reset at its end
     bench = envs.Benchmark(num_envs=1, max_steps=envs.BENCH_STEPS + 1, physics=c["physics"])
     obs = bench.reset(seed=ppo.eval_seed(c["seed"]))
     positions, total = [bench.env.p_pos[0].copy()], 0.0
     for t in range(envs.BENCH_STEPS):
-        a, _, _ = policy.act(fx(obs), None, True)
-        obs, r, done, info = bench.step(a)
+        obs, r, done, info = bench.step(policy.act(fx(obs), None, True)[0])
         total += float(r[0])
         positions.append(bench.env.p_pos[0].copy())
     envs.save_episode_gif(path, np.array(positions), goal=int(bench.env.goal[0]), physics=c["physics"])
@@ -918,27 +824,23 @@ def best_smawm_gif(results, out, path):
 
 
 def aggregate(out, runs=None, gif=True):
-    """Table and figures from the result files of `runs` (default: the sweep OUT holds); files in
-    OUT/runs it did not plan are named and left out. Returns the markdown table."""
+    """Table and figures from the result files of `runs` (default: the sweep OUT holds); files in OUT/runs
+    it did not plan are named and left out. Returns the markdown table."""
     runs = sweep_plan(out) if runs is None else runs
     results, strays = planned_results(out, runs)
     if strays:
-        more = " ..." if len(strays) > 6 else ""
-        print(f"[aggregate] left out {len(strays)} file(s) in {os.path.join(out, 'runs')} that this sweep "
-              f"did not plan or that do not match its config: {', '.join(strays[:6])}{more}", flush=True)
+        print(f"[aggregate] left out {len(strays)} file(s) in {os.path.join(out, 'runs')} that this sweep did "
+              f"not plan or that do not match its config: {', '.join(strays[:6])}{' ...' * (len(strays) > 6)}")
     if not results:
         raise SweepMismatch(f"no result files of this sweep in {os.path.join(out, 'runs')}")
-    t0 = time.perf_counter()
-    physics = results[0]["config"]["physics"]
-    rows = summarize(results)
+    t0, physics = time.perf_counter(), results[0]["config"]["physics"]
     pred = prediction_summary(results, out)
-    md = write_tables(rows, pred, out, physics, read_json(os.path.join(out, "environment.json")))
+    md = write_tables(summarize(results), pred, out, physics)
     steps = [("fig3_returns.png", lambda p: fig3_returns(results, p, physics)),
              ("fig4_params.png", lambda p: fig4_params(results, p, physics)),
              ("fig5_prediction_error.png", lambda p: fig5_prediction_error(pred, p, physics)),
              ("ppo_curves.png", lambda p: fig_curves(results, p, physics))]
-    if gif:
-        steps.append(("best_smawm_episode.gif", lambda p: best_smawm_gif(results, out, p)))
+    steps += [("best_smawm_episode.gif", lambda p: best_smawm_gif(results, out, p))] if gif else []
     for n, (name, draw) in enumerate(steps, 1):
         draw(os.path.join(out, name))
         print(f"[aggregate] {n}/{len(steps)} {name} ({fmt_time(time.perf_counter() - t0)})", flush=True)
@@ -971,68 +873,47 @@ def clear_sweep(out):
             shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
 
 
-def _need(ok, msg):
-    """A bad flag: argparse prints one line and exits with 2."""
+def flag(convert, expected):
+    """An argparse type: convert(text), or one line naming what was expected (argparse exits with 2)."""
+    def parse(text):
+        try:
+            return convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+    return parse
+
+
+def _valid(value, ok):
     if not ok:
-        raise argparse.ArgumentTypeError(msg)
+        raise ValueError(value)
+    return value
 
 
-def parse_shard(text):
-    try:
-        i, n = (int(v) for v in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected i/n such as 0/4, got {text!r}") from None
-    _need(n >= 1 and 0 <= i < n, f"need 0 <= i < n, got {text!r}")
-    return i, n
+def _shard(text):
+    i, n = (int(v) for v in text.split("/"))
+    return _valid((i, n), 0 <= i < n)
 
 
-def parse_settings(text):
-    names = [s for s in text.split(",") if s]
-    _need(names and all(s in SETTINGS for s in names),
-          f"expected a comma-separated subset of {','.join(SETTINGS)}, got {text!r}")
-    return tuple(s for s in SETTINGS if s in names)
-
-
-def parse_seeds(text):
-    """'10' -> seeds 0..9; '3,5,8' -> those seeds."""
-    try:
-        seeds = [int(v) for v in text.split(",")] if "," in text else list(range(int(text)))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a count (10) or a list (0,3,7), got {text!r}") from None
-    _need(seeds and 0 <= min(seeds) and max(seeds) < ppo.VALIDATION_SEED,
-          f"need at least one seed, all in 0 .. {ppo.VALIDATION_SEED - 1} (test runs), got {text!r}")
-    twice = sorted({s for s in seeds if seeds.count(s) > 1})
-    _need(not twice, f"seeds {twice} given more than once in {text!r}")
-    return seeds
-
-
-def positive_int(text):
-    try:
-        v = int(text)
-    except ValueError:
-        v = 0
-    _need(v >= 1, f"expected a positive integer, got {text!r}")
-    return v
+parse_shard = flag(_shard, "i/n with 0 <= i < n, such as 0/4")
+parse_seeds = flag(lambda t: _valid(list(range(int(t))), 1 <= int(t) <= ppo.VALIDATION_SEED),
+                   f"a number of seeds, 1 to {ppo.VALIDATION_SEED} (seeds 0 .. n - 1: test runs)")
+positive_int = flag(lambda t: _valid(int(t), int(t) >= 1), "a positive integer")
 
 
 def cmd_params(args):
     """Every model's parameter breakdown."""
-    print("SMAWM (paper: 1590; the parameter-count study: 1850, 2110)")
-    for cfg in SMAWM_VARIANTS.values():
-        print("  " + smawm.SMAWM(cfg).describe())
-    print()
-    print(baselines.param_table() + "  (the paper's 2434: tools/param_readings.py tries its readings)")
-    print()
-    net = ppo.ActorCritic(15, ppo.PPOConfig().hidden)
-    print(f"PPO actor-critic on 15 features, hidden {ppo.PPOConfig().hidden}: {net.P.flat.size} parameters "
+    net, hidden = ppo.ActorCritic(15, ppo.PPOConfig().hidden), ppo.PPOConfig().hidden
+    print("SMAWM (paper: 1590; the parameter-count study: 1850, 2110)\n" +
+          "\n".join("  " + smawm.SMAWM(cfg).describe() for cfg in SMAWM_VARIANTS.values()) + "\n\n" +
+          baselines.param_table() + "  (the paper's 2434: tools/param_readings.py tries its readings)\n\n" +
+          f"PPO actor-critic on 15 features, hidden {hidden}: {net.P.flat.size} parameters "
           f"(actor {net.P.size('actor')}, critic {net.P.size('critic')})")
     return 0
 
 
 def cmd_aggregate(args):
-    out = args.out or default_out(args.physics, args.quick)
     try:
-        print(aggregate(out))
+        print(aggregate(args.out or default_out(args.physics, args.quick)))
     except (SweepMismatch, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -1044,76 +925,63 @@ def run_experiment(args):
     out = args.out or default_out(args.physics, args.quick)
     budget = in_world(QUICK if args.quick else FULL, args.physics)
     seeds = args.seeds if args.seeds is not None else ([0, 1] if args.quick else list(range(10)))
-    sweep = dict(kind="sweep", budget=budget["name"], physics=args.physics, seeds=seeds,
-                 settings=list(args.settings))
+    sweep = dict(kind="sweep", budget=budget["name"], physics=args.physics, seeds=seeds, settings=list(SETTINGS))
     code = prepare_folder(out, sweep, args.fresh, lambda: clear_sweep(out))
     if code:
         return code
     t_start = time.perf_counter()
     print(f"[sweep] {budget['name']} budget, {args.physics} physics ({PHYSICS_SOURCES[args.physics]}); "
           f"results in {out}/", flush=True)
-    write_json_atomic(os.path.join(out, "environment.json"), machine_info())
-    needed = [(s, budget["n_episodes"], DATA_SEEDS[s]) for s in args.settings]
-    needed.append(("expert", budget["heldout_episodes"], HELDOUT_SEED))
-    for n, (setting, n_ep, seed) in enumerate(needed, 1):        # generated once, verified on every load
-        t0 = time.perf_counter()
+    needed = [(s, budget["n_episodes"], DATA_SEEDS[s]) for s in SETTINGS]
+    for n, (setting, n_ep, seed) in enumerate(needed + [("expert", budget["heldout_episodes"], HELDOUT_SEED)], 1):
+        t0 = time.perf_counter()           # generated once, verified on every load
         get_dataset(out, setting, n_ep, seed, args.physics)
-        print(f"[datasets] {n}/{len(needed)} {setting} {n_ep}x{envs.BENCH_STEPS} (seed {seed}) "
+        print(f"[datasets] {n}/{len(needed) + 1} {setting} {n_ep}x{envs.BENCH_STEPS} (seed {seed}) "
               f"ready in {fmt_time(time.perf_counter() - t0)}", flush=True)
-    runs = plan_runs(args.settings, seeds, budget)
+    runs = plan_runs(SETTINGS, seeds, budget)
     i, n = args.shard
     done, failures = run_sweep(runs[i::n], out, args.workers)
-    t_runs = time.perf_counter() - t_start
-    code = 0
+    t_runs, code = time.perf_counter() - t_start, 0
     try:
         print(aggregate(out, runs))
     except Exception as e:                  # reported, and the failed runs below are not hidden by it
         print(f"error: aggregate failed: {type(e).__name__}: {e}", file=sys.stderr)
         code = 1
-    peak_mb = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-                  resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
+    peak_mb = max(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
     print(f"\nwall time {fmt_time(time.perf_counter() - t_start)} (runs {fmt_time(t_runs)}); "
-          f"peak memory of one process {peak_mb:.0f} MB; results in {out}/")
+          f"peak memory of one process {peak_mb / 1024:.0f} MB; results in {out}/")
     return max(code, report_failures(failures))
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add = parser.add_argument
-    add("--quick", action="store_true",
-        help="a small end-to-end smoke run of every stage (2 seeds, small data and budgets)")
+    add("--quick", action="store_true", help="a small end-to-end smoke run of every stage (2 seeds, small budgets)")
     add("--seeds", type=parse_seeds, default=None,
-        help="how many seeds (10 -> 0..9) or which (0,3,7); default 10, or 2 with --quick")
-    add("--settings", type=parse_settings, default=SETTINGS,
-        help="comma-separated dataset settings to run (default: random,spurious,expert)")
+        help="how many seeds (10 -> 0..9); default 10, or 2 with --quick")
     add("--workers", type=positive_int, default=os.cpu_count() or 1,
         help="worker processes, each with one BLAS thread (default: all cores)")
     add("--physics", choices=envs.PHYSICS, default=envs.DEFAULT_PHYSICS,
-        help="the integration order: 'paper' (PettingZoo <= 1.22, the paper's world; default) "
-             "or 'mpe2' (PettingZoo >= 1.23 and MPE2)")
-    add("--out", default=None,
-        help="results folder (default: results/PHYSICS, or results/quick/PHYSICS with --quick)")
+        help="'paper' (PettingZoo <= 1.22, the paper's world; default) or 'mpe2' (PettingZoo >= 1.23, MPE2)")
+    add("--out", default=None, help="results folder (default: results/PHYSICS, or results/quick/PHYSICS)")
     add("--fresh", action="store_true", help="delete the sweep's results first (OUT/studies is kept)")
     add("--shard", type=parse_shard, default=(0, 1),
         help="i/n: run only every n-th run of the sweep, starting at i (SLURM arrays)")
     sub = parser.add_subparsers(dest="command")
     sub.add_parser("params", help="every model's parameter breakdown").set_defaults(func=cmd_params)
     agg = sub.add_parser("aggregate", help="build the table and figures from the result files in --out")
-    agg.add_argument("--out", default=argparse.SUPPRESS,
-                     help="the folder holding runs/*.json (default: results/PHYSICS)")
-    agg.add_argument("--physics", choices=envs.PHYSICS, default=argparse.SUPPRESS,
-                     help="which world's default folder")
+    agg.add_argument("--out", default=argparse.SUPPRESS, help="the folder of runs/*.json (default: results/PHYSICS)")
+    agg.add_argument("--physics", choices=envs.PHYSICS, default=argparse.SUPPRESS, help="which world's folder")
     agg.set_defaults(func=cmd_aggregate)
     args = parser.parse_args(argv)
-    if args.command is not None:          # a sweep's options before a command it does not use: refused
-        uses = {"params": (), "aggregate": ("quick", "out", "physics")}[args.command]
-        ignored = [f"--{k}" for k in ("quick", "seeds", "settings", "fresh", "shard", "out", "physics")
-                   if k not in uses and getattr(args, k) != parser.get_default(k)]
-        if ignored:
-            parser.error(f"{' '.join(ignored)} has no effect on '{args.command}'; leave it out")
-        return args.func(args)
-    return run_experiment(args)
+    if args.command is None:
+        return run_experiment(args)
+    uses = {"params": (), "aggregate": ("quick", "out", "physics")}[args.command]
+    ignored = [f"--{k}" for k in ("quick", "seeds", "fresh", "shard", "out", "physics")
+               if k not in uses and getattr(args, k) != parser.get_default(k)]
+    if ignored:          # a sweep's options before a command that does not use them: refused, not dropped
+        parser.error(f"{' '.join(ignored)} has no effect on '{args.command}'; leave it out")
+    return args.func(args)
 
 
 if __name__ == "__main__":

@@ -288,18 +288,10 @@ def test_a_failing_aggregate_does_not_hide_the_failed_runs(tmp_path, monkeypatch
     def broken(*a, **k):
         raise RuntimeError("no table")
     monkeypatch.setattr(run_all, "aggregate", broken)
-    code = run_all.main(["--quick", "--out", str(tmp_path), "--settings", "random", "--seeds", "1"])
+    code = run_all.main(["--quick", "--out", str(tmp_path), "--seeds", "1"])
     err = capsys.readouterr().err
     assert code == 1
     assert "aggregate failed: RuntimeError: no table" in err and "1 run(s) FAILED" in err and "boom" in err
-
-
-def test_environment_is_recorded_and_named_under_the_table(tmp_path):
-    info = run_all.machine_info()
-    assert set(info) == {"python", "numpy", "blas", "cpu", "cores"} and info["numpy"] == np.__version__
-    md = run_all.write_tables(run_all.summarize([fake_result("wm", "random", 0, 1.0)]), {}, str(tmp_path),
-                              "mpe2", info)
-    assert md.splitlines()[-1] == run_all.machine_line(info) and f"NumPy {np.__version__}" in md
 
 
 def test_fresh_clears_the_sweep_but_keeps_the_studies(tmp_path):
@@ -314,7 +306,7 @@ def test_fresh_clears_the_sweep_but_keeps_the_studies(tmp_path):
 
 # ---------------------------------------------------------------- CLI
 
-@pytest.mark.parametrize("flags", [["--seeds", "x"], ["--seeds", "0,0"], ["--settings", "nope"], ["--workers", "0"],
+@pytest.mark.parametrize("flags", [["--seeds", "x"], ["--seeds", "0"], ["--seeds", "101"], ["--workers", "0"],
                                    ["--shard", "3/2"], ["--shard", "a"], ["--physics", "mpe1"]])
 def test_bad_flags_are_argparse_errors(flags):
     p = subprocess.run([sys.executable, "run_all.py", *flags], cwd=HERE, capture_output=True, text=True)
@@ -383,7 +375,6 @@ def test_quick_writes_every_output(quick_run):
     for stage in ("[datasets]", "[runs]", "[aggregate]", "ETA"):
         assert stage in log
     assert {r["physics"] for r in rows} == {"paper"} and "paper physics" in log
-    assert json.loads((out / "environment.json").read_text())["numpy"] == np.__version__
 
 
 def test_quick_policies_play_the_same_unseen_episodes(quick_run):
@@ -395,7 +386,8 @@ def test_quick_policies_play_the_same_unseen_episodes(quick_run):
         assert len({r["eval"]["episodes"] for r in mine}) == 1          # WM's included
         # the held-out episodes are none of the ones PPO trained on (seeded with the run's seed)
         ev = mine[0]["eval"]
-        assert ev["episodes"] == run_all.episodes_fingerprint(run_all.QUICK["eval_episodes"], ev["seed"], "paper")
+        fresh = run_all.eval_result(ev["returns"], run_all.QUICK["eval_episodes"], ev["seed"], "paper")
+        assert ev["episodes"] == fresh["episodes"]
         train = envs.Benchmark(num_envs=run_all.QUICK["ppo"]["num_envs"], physics="paper")
         train.reset(seed)
         held = envs.Benchmark(num_envs=run_all.QUICK["eval_episodes"], physics="paper")
@@ -452,13 +444,15 @@ def test_a_truncated_model_file_redoes_the_run_that_owns_it(quick_run, tmp_path)
         assert oct(f.stat().st_mode & 0o777) == "0o644", f            # readable by the group and others
 
 
-def test_a_failing_run_is_reported_and_the_others_kept(tmp_path):
+def test_a_failing_run_is_reported_and_the_others_kept(tmp_path, monkeypatch, capsys):
     out = tmp_path / "failing"
     victim = "smawm-random-s0"
     (out / "models" / (victim + ".model.npz")).mkdir(parents=True)   # saving the model will fail
-    p = quick(out, "--seeds", "1", "--settings", "random")          # seed 0 only
-    log, _ = p.communicate(timeout=600)
-    assert p.returncode == 1, log
+    plan = run_all.plan_runs                                          # seed 0 on Random Actions only
+    monkeypatch.setattr(run_all, "plan_runs", lambda settings, seeds, budget: plan(("random",), seeds, budget))
+    code = run_all.main(["--quick", "--out", str(out), "--seeds", "1"])
+    log = "".join(capsys.readouterr())
+    assert code == 1, log
     assert f"{victim}: FAILED" in log and "run(s) FAILED" in log
     assert "IsADirectoryError" in log or "Errno" in log                # and why
     runs = run_all.plan_runs(("random",), [0], QUICK_PAPER)
