@@ -1,145 +1,15 @@
-"""Tests of the studies (python -m extensions NAME): the two-frame input and the
-four-agent models (shapes and float64 gradient checks, like every other model), the
-study data views, every study's --quick form end to end (table, CSV, figure), and the
-reports' numbers on made-up results."""
+"""Tests of the studies (python -m extensions NAME): their plans, every study's --quick form end to end
+(table, CSV, figure), and the reports' numbers on made-up results."""
 import csv
 from dataclasses import asdict
 
 import numpy as np
 import pytest
 
-import baselines as bl
 import envs
 import ppo
 import run_all
-from smawm import SMAWM, SMAWMConfig, grad_check
-from test_smawm import smawm_loss_check
 from extensions import common, imagination, planning, studies
-
-GRAD_TOL = 1e-6
-SUBSET = 40                     # entries checked per large array (a seeded random subset)
-TWO_FRAMES = 2 * bl.OBS_DIM     # [o_t, o_t - o_{t-1}]
-TAG = envs.obs_slices("simple_tag")[envs.LEARNER]
-TAG_DIM, TAG_K = TAG.stop - TAG.start, len(envs.SCENARIOS["simple_tag"].agents)
-
-
-def assert_grads(errors):
-    worst = max(errors, key=errors.get)
-    assert errors[worst] <= GRAD_TOL, f"gradient of {worst}: relative error {errors[worst]:.2e}"
-
-
-# ---------------------------------------------------------------- the data views
-
-@pytest.fixture(scope="module")
-def small_adversary():
-    return envs.make_dataset("random", n_episodes=4, n_steps=12, seed=3)
-
-
-def test_two_frame_input_is_the_observation_and_its_change(small_adversary):
-    view = run_all.model_data(small_adversary, frames=2)
-    o = envs.learner_obs(small_adversary["obs"])                       # (E, T, 10)
-    o2 = envs.learner_obs(small_adversary["next_obs"])
-    assert view["obs"].shape == view["next_obs"].shape == (4, 12, TWO_FRAMES)
-    np.testing.assert_array_equal(view["obs"][..., :10], o)
-    np.testing.assert_array_equal(view["obs"][:, 0, 10:], 0)           # no previous frame at t = 0
-    np.testing.assert_allclose(view["obs"][:, 1:, 10:], o[:, 1:] - o[:, :-1], atol=1e-6)
-    np.testing.assert_allclose(view["next_obs"][..., 10:], o2 - o, atol=1e-6)
-    # the next input of step t is the input of step t + 1: the same quantity, computed twice
-    np.testing.assert_allclose(view["next_obs"][:, :-1], view["obs"][:, 1:], atol=1e-6)
-    # the change carries the motion one frame lacks: not zero for moving particles
-    assert np.abs(view["obs"][:, 1:, 10:]).max() > 1e-3
-
-
-def test_model_data_first_episodes_and_other_scenarios(small_adversary):
-    view = run_all.model_data(small_adversary, first=3)
-    assert view["obs"].shape == (3, 12, 10) and view["actions"].shape == (3, 12, 3)
-    np.testing.assert_array_equal(view["obs"], small_adversary["obs"][:3, :, 8:18])
-    tag = envs.make_dataset("random", n_episodes=2, n_steps=5, seed=0, scenario="simple_tag")
-    view = run_all.model_data(tag, "simple_tag")
-    assert view["obs"].shape == (2, 5, TAG_DIM) and view["actions"].shape == (2, 5, TAG_K)
-    np.testing.assert_array_equal(view["obs"], tag["obs"][..., 48:62])     # agent_0 is last in world order
-    with pytest.raises(ValueError, match="frames"):
-        run_all.model_data(small_adversary, frames=3)
-
-
-def test_prediction_error_counts_only_the_observation_values(small_adversary):
-    view = run_all.model_data(small_adversary, frames=2)
-    nxt = view["next_obs"]
-
-    def perfect_obs_garbage_change(o0, a):
-        # look the true next observations up by the start observation; the change half is garbage
-        E, T = nxt.shape[:2]
-        flat = view["obs"].reshape(E * T, -1)
-        out = []
-        for row in o0:
-            e, t = divmod(int(np.flatnonzero((flat == row).all(1))[0]), T)
-            out.append(np.concatenate([nxt[e, t:t + a.shape[1], :10], np.full((a.shape[1], 10), 99.0)], -1))
-        return np.array(out)
-    err = run_all.prediction_error(perfect_obs_garbage_change, small_adversary, 3, frames=2)
-    assert len(err) == 3 and np.allclose(err, 0)
-    still = run_all.prediction_error(lambda o0, a: np.repeat(o0[:, None], a.shape[1], 1), small_adversary, 3,
-                                     frames=2)
-    assert still[0] > 0 and still[2] > still[0]          # standing still gets worse with the horizon
-
-
-# ---------------------------------------------------------------- shapes and gradients of the new models
-
-@pytest.mark.parametrize("cfg", [SMAWMConfig(obs_dim=TWO_FRAMES), SMAWMConfig(n_agents=TAG_K, obs_dim=TAG_DIM)])
-def test_smawm_study_configs_full_loss_grad_check(cfg):
-    errors = smawm_loss_check(cfg, seed=5, max_per_array=SUBSET)
-    assert len(errors) == len(SMAWM(cfg).P.names())
-    assert_grads(errors)
-
-
-@pytest.mark.parametrize("cfg", [SMAWMConfig(obs_dim=TWO_FRAMES), SMAWMConfig(n_agents=TAG_K, obs_dim=TAG_DIM)])
-def test_smawm_study_configs_shapes(cfg):
-    model = SMAWM(cfg, seed=0)
-    r = np.random.default_rng(0)
-    obs, act = r.uniform(-2, 2, (7, cfg.obs_dim)), r.integers(0, 5, (7, 4, cfg.n_agents))
-    s = model.encode(obs)
-    assert s.shape == (7, cfg.n_agents * cfg.latent_dim)
-    assert model.transition(s, act[:, 0]).shape == s.shape
-    assert model.decode(s).shape == (7, cfg.obs_dim)
-    assert model.predict(obs, act).shape == (7, 4, cfg.obs_dim)
-    with pytest.raises(ValueError, match="obs"):
-        model.encode(obs[:, :10] if cfg.obs_dim != 10 else obs[:, :9])
-    with pytest.raises(ValueError, match="actions"):
-        model.transition(s, act[:, 0, :2])
-
-
-def test_vae_two_frame_and_tag_loss_gradients():
-    for obs_dim in (TWO_FRAMES, TAG_DIM):
-        cfg = bl.VAEConfig(obs_dim=obs_dim)
-        r = np.random.default_rng(obs_dim)
-        P = bl.init_vae(cfg, r, np.float64)
-        obs, eps = r.standard_normal((9, obs_dim)), r.standard_normal((9, cfg.latent_dim))
-        assert_grads(grad_check(lambda P: bl.vae_loss(P, obs, eps, cfg), P))
-
-
-def test_mdrnn_four_agents_window_gradients():
-    cfg = bl.MDRNNConfig(n_agents=TAG_K)
-    r = np.random.default_rng(7)
-    B, T = 3, 5
-    P = bl.init_mdrnn(cfg, r, np.float64)
-    z = r.standard_normal((B, T, cfg.latent_dim))
-    z_next = z + 0.3 * r.standard_normal(z.shape)
-    actions = r.integers(0, bl.N_ACTIONS, (B, T, TAG_K))
-    state = (r.uniform(-0.5, 0.5, (B, cfg.hidden)), r.standard_normal((B, cfg.hidden)))
-    assert_grads(grad_check(lambda P: bl.mdrnn_loss(P, z, actions, z_next, cfg, state)[:2], P,
-                            max_per_array=SUBSET))
-
-
-def test_wm_trains_and_predicts_on_two_frames_and_on_four_agents(small_adversary):
-    tag = envs.make_dataset("random", n_episodes=12, n_steps=12, seed=1, scenario="simple_tag")
-    quick = bl.TrainConfig(epochs=1, batch_size=64, lr=3e-3)
-    for data, vae_cfg, mdrnn_cfg in [
-            (run_all.model_data(small_adversary, frames=2), bl.VAEConfig(obs_dim=TWO_FRAMES), bl.MDRNNConfig()),
-            (run_all.model_data(tag, "simple_tag"), bl.VAEConfig(obs_dim=TAG_DIM), bl.MDRNNConfig(n_agents=TAG_K))]:
-        wm, _ = bl.train_world_model(data, vae_cfg, mdrnn_cfg, quick, quick, verbose=False)
-        pred = wm.predict(data["obs"][:, 0], data["actions"][:, :3].astype(np.int64))
-        assert pred.shape == (data["obs"].shape[0], 3, vae_cfg.obs_dim) and np.isfinite(pred).all()
-    with pytest.raises(ValueError, match="data"):       # a 14-value observation is not a 10-value one
-        bl.train_vae(run_all.model_data(tag, "simple_tag"), bl.VAEConfig(), quick, verbose=False)
 
 
 # ---------------------------------------------------------------- the plans

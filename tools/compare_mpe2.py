@@ -10,7 +10,6 @@ is not installed: the project never needs it.
 import importlib
 import os
 import sys
-import time
 
 import numpy as np
 
