@@ -350,6 +350,9 @@ def check_planner_runs(configs, seeds, names):
     assert base["planner"]["opponent_data"]["setting"] == "explore" and base["planner"]["reward"] == "obs"
     assert base["eval_episodes"] == 200 and mpc.MPCConfig(**base["mpc"]) == mpc.MPCConfig()
     assert base["train"]["epochs"] == base["planner"]["epochs"] == 12 and base["planner"]["head_epochs"] == 20
+    odd = run_all.in_world(dict(studies.STUDY_FULL, planner_epochs=3, head_epochs=5), "paper")   # each its own cap
+    c = common.specs(planning.planner_runs(odd, ["mpc_plan"], [0]))[0]["config"]
+    assert c["train"]["epochs"] == 3 and c["planner"]["head_epochs"] == 5
     for name, grp in by_model.items():
         c = grp[0]
         changed = {k for k in c["planner"] if c["planner"][k] != base["planner"][k]} - {"compare_history"}
