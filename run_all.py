@@ -902,11 +902,13 @@ positive_int = flag(lambda t: _valid(int(t), int(t) >= 1), "a positive integer")
 
 def cmd_params(args):
     """Every model's parameter breakdown."""
-    net, hidden = ppo.ActorCritic(15, ppo.PPOConfig().hidden), ppo.PPOConfig().hidden
-    print("SMAWM (paper: 1590; the parameter-count study: 1850, 2110)\n" +
-          "\n".join("  " + smawm.SMAWM(cfg).describe() for cfg in SMAWM_VARIANTS.values()) + "\n\n" +
-          baselines.param_table() + "  (the paper's 2434: tools/param_readings.py tries its readings)\n\n" +
-          f"PPO actor-critic on 15 features, hidden {hidden}: {net.P.flat.size} parameters "
+    print("SMAWM (paper: 1590; the parameter-count study: 1850, 2110)")
+    for cfg in SMAWM_VARIANTS.values():
+        print("  " + smawm.SMAWM(cfg).describe())
+    print(f"\n{baselines.param_table()}  (the paper's 2434: tools/param_readings.py tries its readings)\n")
+    hidden = ppo.PPOConfig().hidden
+    net = ppo.ActorCritic(15, hidden)
+    print(f"PPO actor-critic on 15 features, hidden {hidden}: {net.P.flat.size} parameters "
           f"(actor {net.P.size('actor')}, critic {net.P.size('critic')})")
     return 0
 
