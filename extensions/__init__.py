@@ -4,5 +4,5 @@
     dream.py     learning in imagination: the benchmark inside a world model, and the Dyna loop
     planner.py   the SMAWM that plans: the Markov input, one-hot actions and the k-step loss on top
     studies.py   the studies' budgets, registry and runner (common.py: what they share; planning.py, imagination.py)
-    bench.py     every speed figure, one section per module (`python -m extensions NAME | bench`: __main__.py)
+    bench.py     timings: the environment, SMAWM's training step, MPC (`python -m extensions NAME | bench`: __main__.py)
 """

@@ -2,8 +2,8 @@
 import argparse
 import sys
 
+import run_all        # first: it pins one BLAS thread before NumPy is imported, as every study and bench assume
 import envs
-import run_all
 from extensions import bench, studies
 
 
