@@ -672,6 +672,7 @@ def prediction_table(pred):
     """The open-loop errors, persistence's among them, and the steps at which each model beats it."""
     if not pred:
         return []
+    horizon = next(iter(pred.values())).shape[1]
     persistence = pred[("persistence", "-")].mean(0) if ("persistence", "-") in pred else None
     rows = []
     for (model, setting), errs in pred.items():
@@ -679,7 +680,7 @@ def prediction_table(pred):
         beats = [k + 1 for k in range(len(mean)) if persistence is not None and mean[k] < persistence[k]]
         rows.append([MODEL_TITLES[model], SETTING_TITLES.get(setting, "-"), *(f"{v:.4f}" for v in mean),
                      "" if persistence is None or model == "persistence" else ", ".join(map(str, beats)) or "none"])
-    header = ["model", "trained on", *(f"step {k + 1}" for k in range(len(mean))), "beats persistence at steps"]
+    header = ["model", "trained on", *(f"step {k + 1}" for k in range(horizon)), "beats persistence at steps"]
     return md_section("Open-loop prediction error on held-out expert episodes (MSE per step)", header, rows)
 
 
