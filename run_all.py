@@ -352,21 +352,26 @@ def save_owned(out, result, model, suffix):
     result.setdefault("files", []).append(name)
 
 
+def unreadable_file(out, result):
+    """The first file a result owns that does not read back (missing, truncated, corrupted), with why; or None."""
+    for name in result.get("files", []):
+        try:
+            smawm.read_params(os.path.join(out, name))
+        except ValueError as e:
+            return f"{name} ({str(e).split(': ', 1)[-1][:80]})"
+    return None
+
+
 def split_done(runs, out):
     """(finished results by id, runs to do): a result is reused only if it holds exactly the run's config
     and every file it owns reads back; a run whose model file is broken is redone, and says so."""
     done, todo = {}, []
     for run in runs:
         r = load_result(os.path.join(out, "runs", run["id"] + ".json"), run["config"])
-        for name in [] if r is None else r.get("files", []):
-            try:
-                smawm.read_params(os.path.join(out, name))
-            except ValueError as e:
-                print(f"[runs] {run['id']}: its file {name} does not read back "
-                      f"({str(e).split(': ', 1)[-1][:80]}); the run is redone", flush=True)
-                r = None
-                break
-        if r is None:
+        broken = None if r is None else unreadable_file(out, r)
+        if broken:
+            print(f"[runs] {run['id']}: its file {broken} does not read back; the run is redone", flush=True)
+        if r is None or broken:
             todo.append(run)
         else:
             done[run["id"]] = r
@@ -749,7 +754,8 @@ def fig4_params(results, path, world=None):
         ax.errorbar([x], [m.mean()], yerr=[[m.mean() - lo], [hi - m.mean()]] if len(m) > 1 else None,
                     fmt="o", capsize=3, color=COLORS[model], label=MODEL_TITLES[model])
         ax.scatter(np.full(len(m), x), m, s=8, alpha=0.35, color=COLORS[model])
-        pts += [(x, m.mean())] if model.startswith("smawm") else []
+        if model.startswith("smawm"):
+            pts.append((x, m.mean()))
     if pts:
         ax.plot(*zip(*sorted(pts)), color=COLORS["smawm"], lw=1, alpha=0.6)
     ax.set(xlabel="world-model parameters", ylabel="mean return (95% t-interval over seeds)",
@@ -841,7 +847,8 @@ def aggregate(out, runs=None, gif=True):
              ("fig4_params.png", lambda p: fig4_params(results, p, physics)),
              ("fig5_prediction_error.png", lambda p: fig5_prediction_error(pred, p, physics)),
              ("ppo_curves.png", lambda p: fig_curves(results, p, physics))]
-    steps += [("best_smawm_episode.gif", lambda p: best_smawm_gif(results, out, p))] if gif else []
+    if gif:
+        steps.append(("best_smawm_episode.gif", lambda p: best_smawm_gif(results, out, p)))
     for n, (name, draw) in enumerate(steps, 1):
         draw(os.path.join(out, name))
         print(f"[aggregate] {n}/{len(steps)} {name} ({fmt_time(time.perf_counter() - t0)})", flush=True)
