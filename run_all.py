@@ -7,9 +7,8 @@
     python run_all.py aggregate --out DIR   # the table and figures from the result files in DIR
 
 A run is one (model, setting, seed): dataset -> world model -> PPO on its frozen features -> evaluation on
-held-out benchmark episodes (and the world model's open-loop error on held-out expert episodes) -> one result
-JSON, written atomically, so a rerun skips what is done. `--shard i/n` splits the sweep between machines
-(then `run_all.py aggregate`). A folder holds one sweep: OUT/sweep.json names its budget and world.
+held-out episodes -> one result JSON, written atomically, so a rerun skips what is done. `--shard i/n` splits
+the sweep between machines (then `aggregate`). A folder holds one sweep, named in OUT/sweep.json.
 """
 import os
 
@@ -40,11 +39,9 @@ import envs
 import ppo
 import smawm
 
-RESULT_VERSION = 2
-RESULTS = "results"
+RESULT_VERSION, RESULTS = 2, "results"
 SETTINGS = ("random", "spurious", "expert")
-SETTING_TITLES = {"random": "Random Actions", "spurious": "Spurious Correlations",
-                  "expert": "Expert Demonstrations"}
+SETTING_TITLES = {"random": "Random Actions", "spurious": "Spurious Correlations", "expert": "Expert Demonstrations"}
 # The paper's Table 1, (WM, SMAWM). Its first improvement is printed as 16.525, but 48.504 - 31.529 = 16.975.
 PAPER_TABLE1 = {"random": (31.529, 48.504), "spurious": (30.963, 45.128), "expert": (18.717, 20.699)}
 DATA_SEEDS = {"random": 0, "spurious": 1, "expert": 2}   # one fixed dataset per setting
@@ -98,42 +95,34 @@ def jsonable(x):
 def plan_runs(settings, seeds, budget):
     """Every run of the sweep as {"id", "config"}: the config is all a run needs, and what a result file
     must match to be reused. budget: from in_world()."""
-    ppo_cfg = asdict(replace(ppo.PPOConfig(), **budget["ppo"]))
-    common = dict(eval_episodes=budget["eval_episodes"], ppo=ppo_cfg)
-    data = lambda s: dict(setting=s, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[s])
+    where = dict(budget=budget["name"], physics=budget["physics"])
+    common = dict(eval_episodes=budget["eval_episodes"], ppo=asdict(replace(ppo.PPOConfig(), **budget["ppo"])))
     heldout = dict(n_episodes=budget["heldout_episodes"], seed=HELDOUT_SEED, horizon=budget["horizon"])
     runs = []
     for seed in seeds:
-        for name, eps in SCRIPTED.items():
-            runs.append(dict(model="scripted_" + name, setting="-", seed=seed, eps=eps,
-                             eval_episodes=budget["eval_episodes"], budget=budget["name"],
-                             physics=budget["physics"]))
-        runs.append(dict(model="ppo_raw", setting="-", seed=seed, **common, budget=budget["name"],
-                         physics=budget["physics"]))
-        for setting in settings:
-            variants = list(SMAWM_VARIANTS) if setting == "random" else ["smawm"]
-            for name in variants + ["ae"]:
-                cfg = SMAWM_VARIANTS.get(name, smawm.SMAWMConfig())
-                runs.append(world_model_run(name, setting, seed, data(setting), heldout, budget, cfg, **common))
-            for name, z in WM_LATENTS.items():
-                vae_cfg, mdrnn_cfg = baselines.wm_configs(z)
-                runs.append(world_model_run(name, setting, seed, data(setting), heldout, budget,
-                                            vae_cfg=vae_cfg, mdrnn_cfg=mdrnn_cfg, **common))
+        runs += [dict(model="scripted_" + name, setting="-", seed=seed, eps=eps,
+                      eval_episodes=budget["eval_episodes"], **where) for name, eps in SCRIPTED.items()]
+        runs.append(dict(model="ppo_raw", setting="-", seed=seed, **common, **where))
+        for s in settings:
+            data = dict(setting=s, n_episodes=budget["n_episodes"], seed=DATA_SEEDS[s])
+            for name in (list(SMAWM_VARIANTS) if s == "random" else ["smawm"]) + ["ae", *WM_LATENTS]:
+                runs.append(world_model_run(name, s, seed, data, heldout, budget, **common))
     return [{"id": run_id(c), "config": jsonable(c)} for c in runs]
 
 
-def world_model_run(model, setting, seed, data, heldout, budget, smawm_cfg=smawm.SMAWMConfig(),
-                    vae_cfg=baselines.VAEConfig(), mdrnn_cfg=baselines.MDRNNConfig(), **common):
-    """The config of one WM, SMAWM or "ae" run; with `common` (eval_episodes, ppo) also a PPO agent on its
-    features, else prediction only."""
+def world_model_run(model, setting, seed, data, heldout, budget, smawm_cfg=None, **common):
+    """The config of one WM, SMAWM or "ae" run, its model's config by name (SMAWM_VARIANTS, WM_LATENTS) unless
+    smawm_cfg is given; with `common` (eval_episodes, ppo) also a PPO agent on its features."""
     c = dict(model=model, setting=setting, seed=seed, data=data, heldout=heldout, **common,
              budget=budget["name"], physics=budget["physics"])
     train = lambda tc, key: asdict(replace(tc, seed=seed, **budget[key]))
     if model in WM_LATENTS:
-        c.update(vae=asdict(vae_cfg), mdrnn=asdict(mdrnn_cfg), vae_train=train(baselines.VAE_TRAIN, "vae_train"),
+        vae, mdrnn = baselines.wm_configs(WM_LATENTS[model])
+        c.update(vae=asdict(vae), mdrnn=asdict(mdrnn), vae_train=train(baselines.VAE_TRAIN, "vae_train"),
                  mdrnn_train=train(baselines.MDRNN_TRAIN, "mdrnn_train"))
     else:
-        c.update(smawm=asdict(smawm_cfg), train=train(smawm.TrainConfig(), "smawm_train"))
+        c.update(smawm=asdict(smawm_cfg or SMAWM_VARIANTS.get(model, smawm.SMAWMConfig())),
+                 train=train(smawm.TrainConfig(), "smawm_train"))
     return c
 
 
@@ -163,14 +152,6 @@ def get_dataset(out, setting, n_episodes, seed, physics):
                                      seed, physics=physics)
 
 
-def previous_step(obs, actions):
-    """Episode-major o_t (E, T, d) and joint a_t (E, T, K) -> o_{t-1} and a_{t-1} at every step; an episode's
-    first step has o_{-1} = o_0 and a_{-1} = 0 ("none") for every agent. The one builder of the history."""
-    prev_obs = np.concatenate([obs[:, :1], obs[:, :-1]], axis=1)
-    prev_actions = np.concatenate([np.zeros_like(actions[:, :1]), actions[:, :-1]], axis=1)
-    return prev_obs, prev_actions
-
-
 def model_data(data):
     """What a world model trains on: the learner's columns (envs.obs_slices) -> {"obs", "actions",
     "next_obs"}, episode-major (E, T, .)"""
@@ -178,19 +159,19 @@ def model_data(data):
             "next_obs": envs.learner_obs(data["next_obs"])}
 
 
-def prediction_error(predict, heldout, horizon, history=False):
+def prediction_error(predict, heldout, horizon, history=None):
     """Open-loop MSE per step (h,): from o_t and a_t..a_{t+h-1}, predict o_{t+1}..o_{t+h}, windows every
-    `horizon` steps. predict(obs0 (N, d), actions (N, h, K)) -> (N, h, d); with history, a Markov model's
-    predict(obs0, actions, o_{t-1}, a_{t-1}) (at t = 0: o_0 and "none")."""
+    `horizon` steps. predict(obs0 (N, d), actions (N, h, K), *extra) -> (N, h, d); extra: the arrays
+    history(obs, actions) gives at every step (E, T, .), at each window's start (a Markov model's input)."""
     view = model_data(heldout)
     obs, nxt, a = view["obs"], view["next_obs"], heldout["actions"].astype(np.int64)   # (E, T, .)
     starts = np.arange(0, obs.shape[1] - horizon + 1, horizon)
     steps = starts[:, None] + np.arange(horizon)               # (S, h)
-    args = (obs[:, starts].reshape(-1, obs.shape[-1]), a[:, steps].reshape(-1, horizon, a.shape[-1]))
-    if history:
-        args += tuple(x[:, starts].reshape(-1, x.shape[-1]) for x in previous_step(obs, a))
+    at_start = lambda x: x[:, starts].reshape(-1, x.shape[-1])
+    extra = [at_start(x) for x in history(obs, a)] if history else []
     target = nxt[:, steps].reshape(-1, horizon, nxt.shape[-1])  # (E*S, h, d)
-    return ((predict(*args) - target) ** 2).mean(axis=(0, 2)).tolist()
+    predicted = predict(at_start(obs), a[:, steps].reshape(-1, horizon, a.shape[-1]), *extra)
+    return ((predicted - target) ** 2).mean(axis=(0, 2)).tolist()
 
 
 def eval_result(returns, n_worlds, eval_seed, physics):
@@ -216,8 +197,8 @@ def execute_run(run, out, train=None, curve=None):
     t0, result = time.perf_counter(), new_result(run)
     eval_seed, physics = ppo.eval_seed(c["seed"]), c["physics"]
     if c["model"].startswith("scripted_"):
-        rng = np.random.default_rng([eval_seed, 7])
-        policy = envs.scripted_policy(c["model"][len("scripted_"):].replace("_eps0.5", ""), rng, c["eps"])
+        policy = envs.scripted_policy(c["model"][len("scripted_"):].replace("_eps0.5", ""),
+                                      np.random.default_rng([eval_seed, 7]), c["eps"])
         returns = envs.evaluate(policy, c["eval_episodes"], seed=eval_seed, physics=physics)
         result["eval"] = eval_result(returns, c["eval_episodes"], eval_seed, physics)
         return finish_run(out, result, t0)
@@ -225,11 +206,9 @@ def execute_run(run, out, train=None, curve=None):
     if "data" in c:                      # a world model on its dataset; else PPO on raw observations
         d, h = c["data"], c["heldout"]
         data = model_data(get_dataset(out, d["setting"], d["n_episodes"], d["seed"], physics))
-        train = train or (train_wm if c["model"] in WM_LATENTS else train_smawm_run)
-        model, hist = train(c, data, rid)
+        model, hist = (train or (train_wm if c["model"] in WM_LATENTS else train_smawm_run))(c, data, rid)
         # the WM's features carry an LSTM state per world: one extractor per number of worlds
-        features = (lambda n_worlds: model.feature_extractor(n_worlds)) if c["model"] in WM_LATENTS else \
-            (lambda n_worlds: model.feature_extractor())
+        features = model.feature_extractor if c["model"] in WM_LATENTS else lambda n: model.feature_extractor()
         save_owned(out, result, model, ".model.npz")
         result["wm_history"] = jsonable(hist)
         result["times"]["world_model"] = time.perf_counter() - t0
@@ -263,15 +242,14 @@ def train_wm(c, data, rid):
 
 def train_smawm_run(c, data, rid):
     """The SMAWM of a run config, or the "ae" control -> (model, history)"""
-    cfg, tcfg = smawm.SMAWMConfig(**c["smawm"]), smawm.TrainConfig(**c["train"])
     train = smawm.train_autoencoder if c["model"] == "ae" else smawm.train_smawm
-    return train(data, cfg, tcfg, verbose=False, run_name=rid)
+    return train(data, smawm.SMAWMConfig(**c["smawm"]), smawm.TrainConfig(**c["train"]), verbose=False, run_name=rid)
 
 
 def finish_run(out, result, t0):
     """Stamp the total time and write the result file: the end of every run."""
     result["times"]["total"] = time.perf_counter() - t0
-    write_json_atomic(os.path.join(out, "runs", result["id"] + ".json"), result)
+    write_text(os.path.join(out, "runs", result["id"] + ".json"), json.dumps(result))
     return result
 
 
@@ -280,10 +258,6 @@ def finish_run(out, result, t0):
 def write_text(path, text):
     """A text file, written atomically (envs.write_atomic)."""
     envs.write_atomic(path, lambda f: f.write(text))
-
-
-def write_json_atomic(path, obj):
-    write_text(path, json.dumps(obj, allow_nan=True))
 
 
 def read_json(path):
@@ -295,10 +269,15 @@ def read_json(path):
         return None
 
 
-def sweep_world(out):
-    """The physics of the sweep a folder holds (its sweep.json), or None."""
+def read_sweep(out):
+    """OUT/sweep.json ({"kind", "budget", "physics", seeds, settings}), or {} if there is none."""
     held = read_json(os.path.join(out, "sweep.json"))
-    return held.get("physics") if isinstance(held, dict) else None
+    return held if isinstance(held, dict) else {}
+
+
+def sweep_world(out):
+    """The physics of the sweep a folder holds, or None."""
+    return read_sweep(out).get("physics")
 
 
 def load_result(path, config=None):
@@ -309,24 +288,15 @@ def load_result(path, config=None):
     return r if ok and (config is None or r["config"] == config) else None
 
 
-def _result_names(out):
+def result_names(out):
+    """The names of the .json files in OUT/runs."""
     folder = os.path.join(out, "runs")
     return sorted(f for f in os.listdir(folder) if f.endswith(".json")) if os.path.isdir(folder) else []
 
 
 def load_results(out):
     """Every result file in OUT/runs that loads."""
-    results = [load_result(os.path.join(out, "runs", f)) for f in _result_names(out)]
-    return [r for r in results if r is not None]
-
-
-def remove_stale_temps(out, runs):
-    """Delete the temp files killed runs of these runs left; only theirs: another shard may share OUT."""
-    prefixes = tuple(run["id"] + "." for run in runs)
-    for folder in (os.path.join(out, "runs"), os.path.join(out, "models")):
-        for name in os.listdir(folder) if os.path.isdir(folder) else []:
-            if name.endswith(".tmp") and name.startswith(prefixes):
-                os.remove(os.path.join(folder, name))
+    return [r for r in (load_result(os.path.join(out, "runs", f)) for f in result_names(out)) if r is not None]
 
 
 class SweepMismatch(ValueError):
@@ -334,15 +304,13 @@ class SweepMismatch(ValueError):
 
 
 def claim_folder(out, sweep):
-    """Write OUT/sweep.json ({"kind", "budget", "physics", seeds, settings}); refuse another kind, budget or
-    world. Seeds and settings are the latest plan, which `aggregate` re-plans from."""
-    path = os.path.join(out, "sweep.json")
-    held = read_json(path)
-    name = lambda s: f"{s.get('budget')} {s.get('kind')} in the {s.get('physics')} world"
-    if isinstance(held, dict) and any(held.get(k) != sweep[k] for k in ("kind", "budget", "physics")):
+    """Write OUT/sweep.json; refuse another kind, budget or world. Seeds and settings are the latest plan,
+    which `aggregate` re-plans from."""
+    held, name = read_sweep(out), lambda s: f"{s.get('budget')} {s.get('kind')} in the {s.get('physics')} world"
+    if held and any(held.get(k) != sweep[k] for k in ("kind", "budget", "physics")):
         raise SweepMismatch(f"{out} holds the {name(held)}, not the {name(sweep)}: "
                             f"give another --out, or --fresh to replace it")
-    write_json_atomic(path, sweep)
+    write_text(os.path.join(out, "sweep.json"), json.dumps(sweep))
 
 
 def save_owned(out, result, model, suffix):
@@ -378,17 +346,19 @@ def split_done(runs, out):
     return done, todo
 
 
-def planned_results(out, runs):
-    """(the results of exactly these runs, in plan order; the names of the other files in OUT/runs)"""
-    done, _ = split_done(runs, out)
-    strays = [f for f in _result_names(out) if f[:-len(".json")] not in done]
-    return [done[r["id"]] for r in runs if r["id"] in done], strays
+def remove_stale_temps(out, runs):
+    """Delete the temp files killed runs of these runs left; only theirs: another shard may share OUT."""
+    prefixes = tuple(run["id"] + "." for run in runs)
+    for folder in (os.path.join(out, "runs"), os.path.join(out, "models")):
+        for name in os.listdir(folder) if os.path.isdir(folder) else []:
+            if name.endswith(".tmp") and name.startswith(prefixes):
+                os.remove(os.path.join(folder, name))
 
 
 def sweep_plan(out):
     """The runs of the sweep OUT holds, re-planned from OUT/sweep.json (every shard writes it)."""
-    m = read_json(os.path.join(out, "sweep.json"))
-    if not (isinstance(m, dict) and m.get("kind") == "sweep" and m.get("budget") in BUDGETS):
+    m = read_sweep(out)
+    if not (m.get("kind") == "sweep" and m.get("budget") in BUDGETS):
         raise SweepMismatch(f"{out} has no sweep.json of a sweep: copy it in beside the runs/ gathered from "
                             "the shards")
     return plan_runs(m["settings"], m["seeds"], in_world(BUDGETS[m["budget"]], m["physics"]))
@@ -434,8 +404,6 @@ def run_sweep(runs, out, workers, execute=None, cost=None):
     print(f"[runs] {len(runs)} in the sweep: {len(done)} already finished, {len(todo)} to run "
           f"on {workers} worker(s)", flush=True)
     failures, t0 = {}, time.perf_counter()
-    if not todo:
-        return done, failures
     for var in _BLAS_VARS:
         os.environ[var] = "1"     # inherited by the spawned workers before they import numpy
     costs = {r["id"]: cost(r) for r in todo}
@@ -446,10 +414,8 @@ def run_sweep(runs, out, workers, execute=None, cost=None):
             rid, result, err = fut.result()
             el, left = time.perf_counter() - t0, left - costs[rid]
             if err is None:
-                done[rid] = result
-                ret = result["eval"]["mean"] if result["eval"] is not None else None
-                what = (f"return {ret:.1f}" if ret is not None else "measured") + \
-                    f" in {fmt_time(result['times']['total'])}"
+                done[rid], ret = result, (result["eval"] or {}).get("mean")
+                what = f"{'measured' if ret is None else f'return {ret:.1f}'} in {fmt_time(result['times']['total'])}"
             else:
                 failures[rid], what = err, "FAILED: " + err.splitlines()[0]
             print(f"[runs] {n}/{len(todo)} {rid}: {what} | elapsed {fmt_time(el)}, "
@@ -521,7 +487,6 @@ def paired_permutation_test(d, rng, n_perm=N_MONTE_CARLO):
     return float((1 + np.sum(np.abs(signs @ d / d.size) >= observed)) / (n_perm + 1))
 
 
-
 # --- Summaries: one row per (model, setting), the prediction errors ---
 
 def by_model(results):
@@ -547,32 +512,25 @@ def check_same_episodes(results):
                + "; ".join(", ".join(ids[:3]) for ids in prints.values()) + ")")
 
 
-def compare(a, b, rng):
-    """mean(a) - mean(b) over seeds, its permutation p-value, and the paired p over the seeds both have."""
-    xa, xb = seed_means(a), seed_means(b)
-    pa = {r["config"]["seed"]: r["eval"]["mean"] for r in a}
-    d = [pa[r["config"]["seed"]] - r["eval"]["mean"] for r in b if r["config"]["seed"] in pa]
-    return dict(improvement=float(xa.mean() - xb.mean()), p_value=permutation_test(xa, xb, rng),
-                p_paired=paired_permutation_test(d, rng))
-
-
 def summarize(results):
-    """Table rows, one per (model, setting); on WM's and the controls', SMAWM's improvement and p-values."""
+    """Table rows, one per (model, setting); on WM's and the controls', SMAWM's improvement (mean over seeds),
+    its permutation p, and the paired p over the seeds both have."""
     rng = np.random.default_rng(0)
     check_same_episodes(results)
-    groups = by_model(results)
-    rows = []
+    groups, rows = by_model(results), []
     for (model, setting), group in groups.items():
         x = seed_means(group)
         lo, hi = t_interval(x)
-        first = group[0]
-        row = dict(physics=first["config"].get("physics", ""), model=model, setting=setting, n_seeds=len(x),
-                   mean=float(x.mean()), ci_lo=lo, ci_hi=hi, n_params=int(first.get("n_params", 0)),
+        row = dict(physics=group[0]["config"].get("physics", ""), model=model, setting=setting, n_seeds=len(x),
+                   mean=float(x.mean()), ci_lo=lo, ci_hi=hi, n_params=int(group[0].get("n_params", 0)),
                    improvement="", p_value="", p_paired="", paper="")
         if setting in PAPER_TABLE1 and model in ("wm", "smawm"):
             row["paper"] = PAPER_TABLE1[setting][model == "smawm"]
         if model in TABLE1_MODELS and model != "smawm" and ("smawm", setting) in groups:
-            row.update(compare(groups[("smawm", setting)], group, rng))
+            ours = {r["config"]["seed"]: r["eval"]["mean"] for r in groups[("smawm", setting)]}
+            d = [ours[r["config"]["seed"]] - r["eval"]["mean"] for r in group if r["config"]["seed"] in ours]
+            row.update(improvement=float(np.mean(list(ours.values())) - x.mean()),
+                       p_value=permutation_test(list(ours.values()), x, rng), p_paired=paired_permutation_test(d, rng))
         rows.append(row)
     return rows
 
@@ -597,26 +555,12 @@ def prediction_summary(results, out):
     return pred
 
 
-
 # --- Table 1: table.md (tables only) and table.csv ---
-
-def fmt_p(p):
-    return "nan" if math.isnan(p) else "< 0.001" if p < 0.001 else f"{p:.3f}"
-
 
 def fmt(x, nd=2):
     if x == "" or x is None:
         return ""
     return "nan" if isinstance(x, float) and math.isnan(x) else f"{x:.{nd}f}"
-
-
-def _ci(r):
-    return f"{r['mean']:.1f} [{fmt(r['ci_lo'], 1)}, {fmt(r['ci_hi'], 1)}]"
-
-
-def _vs(r):
-    """SMAWM's improvement over row r, and its two p-values, as three table cells."""
-    return f"{r['improvement']:+.1f} | {fmt_p(r['p_value'])} | {fmt_p(r['p_paired'])}"
 
 
 def md_table(header, rows):
@@ -635,8 +579,7 @@ SMOKE = "**Smoke test** (`--quick`: tiny data and budgets): its numbers test the
 
 def smoke_line(out):
     """A quick folder's tables open with SMOKE: ([SMOKE, ""] or [])."""
-    held = read_json(os.path.join(out, "sweep.json"))
-    return [SMOKE, ""] if isinstance(held, dict) and held.get("budget") == "quick" else []
+    return [SMOKE, ""] if read_sweep(out).get("budget") == "quick" else []
 
 
 def write_tables(rows, pred, out, physics):
@@ -645,17 +588,19 @@ def write_tables(rows, pred, out, physics):
     lines = [",".join(TABLE_COLS)] + [",".join(fmt(r[c], 4) if isinstance(r[c], float) else str(r[c])
                                                for c in TABLE_COLS) for r in rows]
     write_text(os.path.join(out, "table.csv"), "\n".join(lines) + "\n")
+    fmt_p = lambda p: "nan" if math.isnan(p) else "< 0.001" if p < 0.001 else f"{p:.3f}"
+    ci = lambda r: f"{r['mean']:.1f} [{fmt(r['ci_lo'], 1)}, {fmt(r['ci_hi'], 1)}]"
+    vs = lambda r: [f"{r['improvement']:+.1f}", fmt_p(r["p_value"]), fmt_p(r["p_paired"])]   # SMAWM - r, p, p paired
     get = {(r["model"], r["setting"]): r for r in rows}
+    has = lambda *models: [s for s in SETTINGS if all((m, s) in get and get[(m, s)]["improvement"] != ""
+                                                      for m in models)]
     n = max((r["n_seeds"] for r in rows if r["model"] == "smawm"), default=0)
     p = "p exact" if permutation_is_exact(n, n) else f"p, {N_MONTE_CARLO:,} permutations"
-    table1 = []
-    for s in [s for s in SETTINGS if ("wm", s) in get and ("smawm", s) in get]:
-        w, m, (pw, pm) = get[("wm", s)], get[("smawm", s)], PAPER_TABLE1[s]
-        table1.append([SETTING_TITLES[s], _ci(w), _ci(m), _vs(w), m["n_seeds"], f"{pw:.3f}", f"{pm:.3f}",
-                       f"{pm - pw:+.3f}"])
-    compared = lambda m, s: (m, s) in get and get[(m, s)]["improvement"] != ""
-    controls = [[SETTING_TITLES[s], _ci(get[("ae", s)]), _ci(get[("wm_z15", s)]), _vs(get[("ae", s)]),
-                 _vs(get[("wm_z15", s)])] for s in SETTINGS if compared("ae", s) and compared("wm_z15", s)]
+    table1 = [[SETTING_TITLES[s], ci(get[("wm", s)]), ci(get[("smawm", s)]), *vs(get[("wm", s)]),
+               get[("smawm", s)]["n_seeds"], f"{PAPER_TABLE1[s][0]:.3f}", f"{PAPER_TABLE1[s][1]:.3f}",
+               f"{PAPER_TABLE1[s][1] - PAPER_TABLE1[s][0]:+.3f}"] for s in has("wm")]
+    controls = [[SETTING_TITLES[s], ci(get[("ae", s)]), ci(get[("wm_z15", s)]), *vs(get[("ae", s)]),
+                 *vs(get[("wm_z15", s)])] for s in has("ae", "wm_z15")]
     refs = [get[(m, "-")] for m in ["scripted_" + name for name in SCRIPTED] + ["ppo_raw"] if (m, "-") in get]
     sizes = [get[(m, "random")] for m in ("smawm", "smawm_1850", "smawm_2110", "ae", "wm", "wm_z15")
              if (m, "random") in get]
@@ -665,9 +610,9 @@ def write_tables(rows, pred, out, physics):
     md += md_section("Controls: structure or size?", ["setting", "AE", "WM-z15", "SMAWM - AE", p, "p paired",
                                                       "SMAWM - WM-z15", p, "p paired"], controls)
     md += md_section("Reference learners (same evaluation)", ["learner", "return", "seeds"],
-                     [[MODEL_TITLES[r["model"]], _ci(r), r["n_seeds"]] for r in refs])
+                     [[MODEL_TITLES[r["model"]], ci(r), r["n_seeds"]] for r in refs])
     md += md_section("Parameter count (Random Actions)", ["model", "parameters", "return", "seeds"],
-                     [[MODEL_TITLES[r["model"]], r["n_params"], _ci(r), r["n_seeds"]] for r in sizes])
+                     [[MODEL_TITLES[r["model"]], r["n_params"], ci(r), r["n_seeds"]] for r in sizes])
     text = "\n".join(md + prediction_table(pred))
     write_text(os.path.join(out, "table.md"), text + "\n")
     return text
@@ -820,26 +765,25 @@ def best_smawm_gif(results, out, path):
     policy = ppo.ActorCritic.load(model_file + ".policy.npz", fx.dim, tuple(c["ppo"]["hidden"]))
     # one step more than an episode, so the benchmark does not auto-reset at its end
     bench = envs.Benchmark(num_envs=1, max_steps=envs.BENCH_STEPS + 1, physics=c["physics"])
-    obs = bench.reset(seed=ppo.eval_seed(c["seed"]))
-    positions, total = [bench.env.p_pos[0].copy()], 0.0
+    obs, positions = bench.reset(seed=ppo.eval_seed(c["seed"])), [bench.env.p_pos[0].copy()]
     for t in range(envs.BENCH_STEPS):
-        obs, r, done, info = bench.step(policy.act(fx(obs), None, True)[0])
-        total += float(r[0])
+        obs = bench.step(policy.act(fx(obs), None, True)[0])[0]
         positions.append(bench.env.p_pos[0].copy())
     envs.save_episode_gif(path, np.array(positions), goal=int(bench.env.goal[0]), physics=c["physics"])
-    return best["id"], total
+    return best["id"]
 
 
 def aggregate(out, runs=None, gif=True):
     """Table and figures from the result files of `runs` (default: the sweep OUT holds); files in OUT/runs
     it did not plan are named and left out. Returns the markdown table."""
     runs = sweep_plan(out) if runs is None else runs
-    results, strays = planned_results(out, runs)
+    done = split_done(runs, out)[0]
+    results = [done[r["id"]] for r in runs if r["id"] in done]
+    strays = [f for f in result_names(out) if f[:-len(".json")] not in done]
     if strays:
         print(f"[aggregate] left out {len(strays)} file(s) in {os.path.join(out, 'runs')} that this sweep did "
               f"not plan or that do not match its config: {', '.join(strays[:6])}{' ...' * (len(strays) > 6)}")
-    if not results:
-        raise SweepMismatch(f"no result files of this sweep in {os.path.join(out, 'runs')}")
+    _check(results, "out", f"no result files of this sweep in {os.path.join(out, 'runs')}")
     t0, physics = time.perf_counter(), results[0]["config"]["physics"]
     pred = prediction_summary(results, out)
     md = write_tables(summarize(results), pred, out, physics)
@@ -847,8 +791,7 @@ def aggregate(out, runs=None, gif=True):
              ("fig4_params.png", lambda p: fig4_params(results, p, physics)),
              ("fig5_prediction_error.png", lambda p: fig5_prediction_error(pred, p, physics)),
              ("ppo_curves.png", lambda p: fig_curves(results, p, physics))]
-    if gif:
-        steps.append(("best_smawm_episode.gif", lambda p: best_smawm_gif(results, out, p)))
+    steps += [("best_smawm_episode.gif", lambda p: best_smawm_gif(results, out, p))] if gif else []
     for n, (name, draw) in enumerate(steps, 1):
         draw(os.path.join(out, name))
         print(f"[aggregate] {n}/{len(steps)} {name} ({fmt_time(time.perf_counter() - t0)})", flush=True)
@@ -876,36 +819,29 @@ def prepare_folder(out, sweep, fresh, clear):
 def clear_sweep(out):
     """--fresh: delete the sweep's files in out, but keep out/studies (hours of other runs)."""
     for name in os.listdir(out) if os.path.isdir(out) else []:
+        path = os.path.join(out, name)
         if name != "studies":
-            path = os.path.join(out, name)
             shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
 
 
-def flag(convert, expected):
-    """An argparse type: convert(text), or one line naming what was expected (argparse exits with 2)."""
+def flag(convert, ok, expected):
+    """An argparse type: convert(text) if ok() accepts it, else one line naming what was expected (exit 2)."""
     def parse(text):
         try:
-            return convert(text)
+            value = convert(text)
+            if ok(value):
+                return value
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+            pass
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
     return parse
 
 
-def _valid(value, ok):
-    if not ok:
-        raise ValueError(value)
-    return value
-
-
-def _shard(text):
-    i, n = (int(v) for v in text.split("/"))
-    return _valid((i, n), 0 <= i < n)
-
-
-parse_shard = flag(_shard, "i/n with 0 <= i < n, such as 0/4")
-parse_seeds = flag(lambda t: _valid(list(range(int(t))), 1 <= int(t) <= ppo.VALIDATION_SEED),
+positive_int = flag(int, lambda n: n >= 1, "a positive integer")
+parse_seeds = flag(lambda t: list(range(int(t))), lambda s: 1 <= len(s) <= ppo.VALIDATION_SEED,
                    f"a number of seeds, 1 to {ppo.VALIDATION_SEED} (seeds 0 .. n - 1: test runs)")
-positive_int = flag(lambda t: _valid(int(t), int(t) >= 1), "a positive integer")
+parse_shard = flag(lambda t: tuple(int(v) for v in t.split("/")), lambda s: len(s) == 2 and 0 <= s[0] < s[1],
+                   "i/n with 0 <= i < n, such as 0/4")
 
 
 def cmd_params(args):
@@ -924,7 +860,7 @@ def cmd_params(args):
 def cmd_aggregate(args):
     try:
         print(aggregate(args.out or default_out(args.physics, args.quick)))
-    except (SweepMismatch, ValueError) as e:
+    except ValueError as e:                 # SweepMismatch among them
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0
@@ -934,7 +870,7 @@ def run_experiment(args):
     """The sweep: datasets, then this shard's runs, then the table and figures of the finished ones."""
     out = args.out or default_out(args.physics, args.quick)
     budget = in_world(QUICK if args.quick else FULL, args.physics)
-    seeds = args.seeds if args.seeds is not None else ([0, 1] if args.quick else list(range(10)))
+    seeds = args.seeds or ([0, 1] if args.quick else list(range(10)))
     sweep = dict(kind="sweep", budget=budget["name"], physics=args.physics, seeds=seeds, settings=list(SETTINGS))
     code = prepare_folder(out, sweep, args.fresh, lambda: clear_sweep(out))
     if code:
@@ -942,11 +878,12 @@ def run_experiment(args):
     t_start = time.perf_counter()
     print(f"[sweep] {budget['name']} budget, {args.physics} physics ({PHYSICS_SOURCES[args.physics]}); "
           f"results in {out}/", flush=True)
-    needed = [(s, budget["n_episodes"], DATA_SEEDS[s]) for s in SETTINGS]
-    for n, (setting, n_ep, seed) in enumerate(needed + [("expert", budget["heldout_episodes"], HELDOUT_SEED)], 1):
-        t0 = time.perf_counter()           # generated once, verified on every load
+    needed = [(s, budget["n_episodes"], DATA_SEEDS[s]) for s in SETTINGS] + \
+        [("expert", budget["heldout_episodes"], HELDOUT_SEED)]
+    for n, (setting, n_ep, seed) in enumerate(needed, 1):      # generated once, verified on every load
+        t0 = time.perf_counter()
         get_dataset(out, setting, n_ep, seed, args.physics)
-        print(f"[datasets] {n}/{len(needed) + 1} {setting} {n_ep}x{envs.BENCH_STEPS} (seed {seed}) "
+        print(f"[datasets] {n}/{len(needed)} {setting} {n_ep}x{envs.BENCH_STEPS} (seed {seed}) "
               f"ready in {fmt_time(time.perf_counter() - t0)}", flush=True)
     runs = plan_runs(SETTINGS, seeds, budget)
     i, n = args.shard
@@ -963,9 +900,15 @@ def run_experiment(args):
     return max(code, report_failures(failures))
 
 
+COMMANDS = {None: (run_experiment, ("quick", "seeds", "fresh", "shard", "out", "physics")),
+            "params": (cmd_params, ()), "aggregate": (cmd_aggregate, ("quick", "out", "physics"))}
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add = parser.add_argument
+    add("command", nargs="?", choices=[c for c in COMMANDS if c], help="params: every model's parameter "
+        "breakdown; aggregate: the table and figures from the result files in --out (default: run the sweep)")
     add("--quick", action="store_true", help="a small end-to-end smoke run of every stage (2 seeds, small budgets)")
     add("--seeds", type=parse_seeds, default=None,
         help="how many seeds (10 -> 0..9); default 10, or 2 with --quick")
@@ -977,21 +920,13 @@ def main(argv=None):
     add("--fresh", action="store_true", help="delete the sweep's results first (OUT/studies is kept)")
     add("--shard", type=parse_shard, default=(0, 1),
         help="i/n: run only every n-th run of the sweep, starting at i (SLURM arrays)")
-    sub = parser.add_subparsers(dest="command")
-    sub.add_parser("params", help="every model's parameter breakdown").set_defaults(func=cmd_params)
-    agg = sub.add_parser("aggregate", help="build the table and figures from the result files in --out")
-    agg.add_argument("--out", default=argparse.SUPPRESS, help="the folder of runs/*.json (default: results/PHYSICS)")
-    agg.add_argument("--physics", choices=envs.PHYSICS, default=argparse.SUPPRESS, help="which world's folder")
-    agg.set_defaults(func=cmd_aggregate)
     args = parser.parse_args(argv)
-    if args.command is None:
-        return run_experiment(args)
-    uses = {"params": (), "aggregate": ("quick", "out", "physics")}[args.command]
+    func, uses = COMMANDS[args.command]
     ignored = [f"--{k}" for k in ("quick", "seeds", "fresh", "shard", "out", "physics")
                if k not in uses and getattr(args, k) != parser.get_default(k)]
     if ignored:          # a sweep's options before a command that does not use them: refused, not dropped
         parser.error(f"{' '.join(ignored)} has no effect on '{args.command}'; leave it out")
-    return args.func(args)
+    return func(args)
 
 
 if __name__ == "__main__":

@@ -124,15 +124,6 @@ def test_prediction_error_of_a_perfect_and_a_still_predictor():
     still = run_all.prediction_error(lambda o0, a: np.repeat(o0[:, None], a.shape[1], 1), held, 5)
     assert np.all(np.diff(still) > 0)          # things move: the error of "nothing moves" grows
 
-    def markov(o0, acts, prev_obs, prev_actions):     # the history: o_{t-1}, a_{t-1}; o_0 and "none" at t = 0
-        prev = [(obs[e, t0 - 1], held["actions"][e, t0 - 1]) if t0 else (obs[e, 0], 0 * held["actions"][e, 0])
-                for e, t0 in windows]
-        assert np.array_equal(prev_obs, np.array([p for p, _ in prev]))
-        assert np.array_equal(prev_actions, np.array([a for _, a in prev]))
-        return perfect(o0, acts)
-
-    assert np.allclose(run_all.prediction_error(markov, held, 5, history=True), 0)
-
 
 def fake_result(model, setting, seed, mean, physics="paper", episodes="e"):
     rid = f"{model}-{setting}-s{seed}" if setting != "-" else f"{model}-s{seed}"
@@ -197,7 +188,7 @@ def test_persistence_error_is_copying_the_last_frame():
 
 def write_results(out, results):
     for r in results:
-        run_all.write_json_atomic(os.path.join(out, "runs", r["id"] + ".json"), r)
+        run_all.write_text(os.path.join(out, "runs", r["id"] + ".json"), json.dumps(r))
 
 
 def planned(runs, mean_of):
@@ -215,16 +206,15 @@ def test_the_table_holds_only_the_planned_runs(tmp_path, capsys):
     write_results(out, [stray])
     with open(os.path.join(out, "runs", "junk.json"), "w") as f:
         f.write("[1, 2, 3]")
-    results, strays = run_all.planned_results(out, runs)
-    assert sorted(r["id"] for r in results) == sorted(r["id"] for r in runs)
-    assert strays == ["junk.json", "scripted_still-s2.json"]
-    rows = {(r["model"], r["setting"]): r for r in run_all.summarize(results)}
+    done, todo = run_all.split_done(runs, out)
+    assert sorted(done) == sorted(r["id"] for r in runs) and not todo
+    rows = {(r["model"], r["setting"]): r for r in run_all.summarize(list(done.values()))}
     assert rows[("scripted_still", "-")]["n_seeds"] == 2 and rows[("scripted_still", "-")]["mean"] == 10.5
     # aggregate re-plans from sweep.json, names the strays in one line, and leaves them out
     run_all.claim_folder(out, dict(kind="sweep", budget="quick", physics="paper", seeds=[0, 1], settings=["random"]))
     md = run_all.aggregate(out, gif=False)
     said = capsys.readouterr().out
-    assert "left out 2 file(s)" in said and "scripted_still-s2.json" in said
+    assert "left out 2 file(s)" in said and "junk.json, scripted_still-s2.json" in said
     assert table_cells(md, "## Reference learners", "scripted: still")[1].startswith("10.5 [")
 
 

@@ -17,7 +17,6 @@ import envs
 import ppo
 import smawm
 from extensions import mpc, planner
-from run_all import previous_step
 from smawm import _check
 
 OBS_DIM = envs.Benchmark.obs_dim
@@ -66,7 +65,7 @@ def starts_from(data):
     """Episode-major real data (obs, actions (E, T, .)) -> Dream starts for a learned model: every o_t
     with its o_{t-1} and joint a_{t-1} (a first step: o_{-1} = o_0 and "none", as the encoder defines)."""
     obs, actions, _ = smawm.dataset_arrays(data)
-    prev_obs, prev_actions = previous_step(obs, actions)
+    prev_obs, prev_actions = planner.previous_step(obs, actions)
     flat = lambda x: x.reshape(-1, x.shape[-1])
     return {"obs": flat(obs).astype(np.float32), "prev_obs": flat(prev_obs).astype(np.float32),
             "prev_actions": flat(prev_actions).astype(np.int64)}

@@ -140,7 +140,8 @@ def execute_planner_run(run, out):
     result["times"]["planner_training"] = time.perf_counter() - t0          # SMAWM and its heads
     result["n_params_heads"] = sum(int(h.P.size()) for h in (others, reward) if isinstance(h, mpc.Head))
     h = c["heldout"]["horizon"]
-    result["kstep"] = prediction_error(model.predict, held, h, history=model.reads_history)
+    history = planner.previous_step if model.reads_history else None     # a Markov model reads o_{t-1}, a_{t-1}
+    result["kstep"] = prediction_error(model.predict, held, h, history)
     result["kstep_persistence"] = prediction_error(lambda o, a: np.repeat(o[:, None], h, 1), held, h)
     result["kstep_wm"] = prediction_error(train_wm(c, data, rid)[0].predict, held, h)
     plan = mpc.SMAWMModel(model, others, reward=reward)

@@ -6,6 +6,8 @@ import json
 import numpy as np
 import pytest
 
+import envs
+import run_all
 import smawm
 from extensions import planner
 from extensions.planner import PlannerConfig, PlannerSMAWM
@@ -253,3 +255,19 @@ def test_one_hot_one_step_prediction_beats_nothing_moves_when_actions_move_thing
     # the predicted change (which cancels the autoencoder's own reconstruction error)
     assert (((o_next - o_t) - true_change) ** 2).mean() < 0.75 * nothing_moves   # measured 0.50x
     assert ((o_next - nxt) ** 2).mean() < ((o_t - nxt) ** 2).mean()
+
+
+def test_prediction_error_feeds_a_markov_model_the_history_at_each_window():
+    held = envs.make_dataset("expert", 4, 20, seed=5)
+    obs, nxt = envs.learner_obs(held["obs"]), envs.learner_obs(held["next_obs"])
+    windows = [(e, t0) for e in range(4) for t0 in range(0, 16, 5)]       # built here the slow way
+
+    def markov(o0, acts, prev_obs, prev_actions):     # the history: o_{t-1}, a_{t-1}; o_0 and "none" at t = 0
+        prev = [(obs[e, t0 - 1], held["actions"][e, t0 - 1]) if t0 else (obs[e, 0], 0 * held["actions"][e, 0])
+                for e, t0 in windows]
+        assert np.array_equal(o0, np.array([obs[e, t0] for e, t0 in windows]))
+        assert np.array_equal(prev_obs, np.array([p for p, _ in prev]))
+        assert np.array_equal(prev_actions, np.array([a for _, a in prev]))
+        return np.array([nxt[e, t0:t0 + 5] for e, t0 in windows])
+
+    assert np.allclose(run_all.prediction_error(markov, held, 5, planner.previous_step), 0)
