@@ -4,6 +4,7 @@
     dyna_settings  the Dyna loop's settings, validation runs
     imagination    the Dyna loops (SMAWM, WM, SMAWM with a learned reward) and PPO, test runs; sample_efficiency.csv
                    pairs every agent with PPO tuned for its budget
+    budgets        the planner trained on each real-step budget alone, and PPO tuned for it, validation runs
 """
 import os
 import time
@@ -19,7 +20,7 @@ import ppo
 import smawm
 from extensions import dream, planner
 from extensions.common import groups, returns, specs, stat, validation_seeds, write_csv
-from extensions.planning import PLANNER, WM_KEYS, planner_config
+from extensions.planning import PLANNER, WM_KEYS, planner_config, planner_runs
 from run_all import (_plt, eval_result, finish_run, new_result, paired_permutation_test, save_figure, sweep_world,
                      world_model_run)
 
@@ -239,6 +240,40 @@ def report_imagination(results, out):
     return rows
 
 
+# --- The planner trained on each real-step budget alone, beside PPO tuned for it, validation runs ---
+def plan_budgets(budget):
+    """Per budget: the planner on half Random, half explore episodes (its opponent head on the explore half), its
+    epochs scaled to keep the full planner's gradient steps (capped at max_epochs); PPO_TUNED's config."""
+    b, seeds, runs = budget["budgets"], validation_seeds(budget["ablation_seeds"]), []
+    for steps in b["steps"]:
+        n = steps // (2 * envs.BENCH_STEPS)                                  # episodes per setting
+        scaled = lambda epochs: min(b["max_epochs"], round(epochs * budget["n_episodes"] / n))
+        for r in planner_runs(dict(budget, n_episodes=n, head_epochs=scaled(budget["head_epochs"])), ["mpc_plan"],
+                              seeds):
+            r["train"]["epochs"] = scaled(r["train"]["epochs"])
+            runs.append(dict(r, variant=f"{steps / 1000:g}k", real_steps=steps))
+        runs += [ppo_raw_run("ppo_tuned", steps, PPO_TUNED[budget["physics"]][steps], seed, budget) for seed in seeds]
+    return specs(runs)
+
+
+def report_budgets(results, out):
+    """Each agent's validation return per budget, p: the planner against PPO tuned for it (sign flips); the figure."""
+    rows = sample_efficiency_rows(groups(results, lambda c: (c["model"], c["variant"])), np.random.default_rng(0))
+    write_csv(os.path.join(out, "budgets_summary.csv"), SAMPLE_COLS,
+              [dict(r, physics=sweep_world(out) or "-") for r in rows])
+    fig, ax = _plt().subplots(figsize=(6.4, 4.0))
+    for agent in dict.fromkeys(r["agent"] for r in rows):
+        rs = [r for r in rows if r["agent"] == agent]
+        ax.errorbar([r["real_steps"] for r in rs], [r["mean"] for r in rs], capsize=2, label=agent,
+                    yerr=np.nan_to_num([[r["mean"] - r["ci_lo"] for r in rs], [r["ci_hi"] - r["mean"] for r in rs]]))
+    ax.set(xscale="log", xlabel="real environment steps learned from", ylabel="validation return",
+           title="the planner trained on a budget, and PPO tuned for it")
+    ax.legend(fontsize=7)
+    save_figure(fig, os.path.join(out, "study_budgets.png"))
+    return [dict(r, variant=f"{r['real_steps']:,} steps", p=r["p_vs_ppo_tuned"]) for r in rows]
+
+
 IMAGINATION = {"ppo_tuning": (plan_ppo_tuning, report_ppo_tuning, "PPO tuned per budget, validation runs"),
                "dyna_settings": (plan_dyna_settings, report_dyna_settings, "the loop's settings, validation"),
-               "imagination": (plan_imagination, report_imagination, "the Dyna loop against PPO tuned")}
+               "imagination": (plan_imagination, report_imagination, "the Dyna loop against PPO tuned"),
+               "budgets": (plan_budgets, report_budgets, "the planner trained on a budget, validation runs")}

@@ -1,7 +1,7 @@
 """studies.py -- the studies beyond the paper: their budgets, one registry and one runner.
 
     python -m extensions planning | planning_ablation | planning_paper             (planning.py)
-    python -m extensions ppo_tuning | dyna_settings | imagination                  (imagination.py)
+    python -m extensions ppo_tuning | dyna_settings | imagination | budgets        (imagination.py)
     add --quick (tiny), --physics mpe2, --out DIR, --workers N, --fresh, --aggregate
 
 Each study plans runs, run_all.run_sweep runs them (resumable: a JSON file per run), and its report's rows go to
@@ -23,6 +23,7 @@ STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, 
                   smawm_train={}, vae_train={}, mdrnn_train={}, planning_mpc={},
                   planning_sensitivity=dict(n_worlds=50, n_seqs=64), planner_seeds=10, ablation_seeds=3,
                   ablation_rows=tuple(planning.PLANNER_VARIANTS), planner_epochs=12, head_epochs=20,
+                  budgets=dict(steps=TUNED_STEPS[:-1], max_epochs=120),
                   imagination=dict(seeds=10, reward_head_seeds=3, dyna={}, ppo={}, ppo_steps=(50_000, 500_000),
                                    curve_every=8192, tuned_steps=TUNED_STEPS, settings_seeds=3,
                                    settings=tuple(imagination.DYNA_SETTINGS)),
@@ -32,6 +33,7 @@ STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, 
 STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20,
                    smawm_train=dict(epochs=1), vae_train=dict(epochs=1), mdrnn_train=dict(epochs=1),
                    planning_mpc=dict(horizon=3, candidates=8, iterations=2), planner_epochs=1, head_epochs=1,
+                   budgets=dict(steps=(2_500,), max_epochs=2),
                    planning_sensitivity=dict(n_worlds=8, n_seqs=16), planner_seeds=2, ablation_seeds=2,
                    ablation_rows=("mpc_plan", "mpc_plan_no_opponent", "mpc_plan_reward_head", "mpc_plan_random_data"),
                    imagination=dict(seeds=2, reward_head_seeds=2, ppo=dict(num_envs=32, rollout_len=128),

@@ -214,3 +214,34 @@ def test_ppo_tuned_holds_the_winners_of_each_worlds_grid():
         assert c["ppo"]["total_steps"] == c["real_steps"]
     for plan in (imagination.plan_ppo_tuning, imagination.plan_dyna_settings, planning.plan_planning_ablation):
         assert min(r["config"]["seed"] for r in plan(full)) >= ppo.VALIDATION_SEED     # choices: validation
+
+
+def test_budgets_trains_the_planner_on_its_real_steps_only_on_validation_seeds():
+    full = run_all.in_world(studies.STUDY_FULL, "paper")
+    runs = [r["config"] for r in imagination.plan_budgets(full)]
+    assert min(c["seed"] for c in runs) >= ppo.VALIDATION_SEED
+    for c in (c for c in runs if c["model"] == "mpc_plan"):
+        episodes = [d["n_episodes"] for d in c["planner"]["data"]]
+        assert sum(episodes) * envs.BENCH_STEPS <= c["real_steps"] < (sum(episodes) + 2) * envs.BENCH_STEPS
+        assert c["planner"]["opponent_data"] in c["planner"]["data"]          # its head: on the same episodes
+        gradient_steps = c["train"]["epochs"] * sum(episodes)          # the full planner's 12 x 2000, or capped
+        assert gradient_steps == 12 * 2000 or c["train"]["epochs"] == studies.STUDY_FULL["budgets"]["max_epochs"]
+    tuned = {(c["real_steps"], c["seed"]) for c in runs if c["model"] == "ppo_tuned"}
+    assert tuned == {(c["real_steps"], c["seed"]) for c in runs if c["model"] == "mpc_plan"}
+
+
+def test_budgets_pairs_the_planner_with_ppo_tuned_at_its_budget(tmp_path):
+    results = []
+    for s in range(100, 105):              # at 5k the planner is 2 above PPO on every seed, at 50k 1 below on four
+        results += [_fake("ppo_tuned", s, 40 + s - 100, variant="5k", real_steps=5000),
+                    _fake("mpc_plan", s, 42 + s - 100, variant="5k", real_steps=5000),
+                    _fake("ppo_tuned", s, 70.0, variant="50k", real_steps=50_000),
+                    _fake("mpc_plan", s, 69.0 if s < 104 else 75.0, variant="50k", real_steps=50_000)]
+    rows = imagination.report_budgets(results, str(tmp_path))
+    plan5, plan50 = (_row(rows, "return", model="mpc_plan", variant=v) for v in ("5,000 steps", "50,000 steps"))
+    assert plan5["mean"] == pytest.approx(44.0) and plan5["p"] == pytest.approx(2 / 32)    # all 5 signs positive
+    assert plan50["p"] == pytest.approx(1.0)                     # -1 x 4, +5: mean 0.2, as extreme as any pattern
+    assert _row(rows, "return", model="ppo_tuned", variant="5,000 steps")["p"] == ""
+    summary = {(r["agent"], r["real_steps"]): r for r in _csv(tmp_path / "budgets_summary.csv")}
+    assert float(summary[("mpc_plan", "5000")]["p_vs_ppo_tuned"]) == pytest.approx(2 / 32)
+    assert float(summary[("mpc_plan", "5000")]["ci_lo"]) < 44 < float(summary[("mpc_plan", "5000")]["ci_hi"])
