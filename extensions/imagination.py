@@ -20,7 +20,7 @@ import ppo
 import smawm
 from extensions import dream, planner
 from extensions.common import groups, returns, specs, stat, validation_seeds, write_csv
-from extensions.planning import PLANNER, WM_KEYS, planner_config, planner_runs
+from extensions.planning import PLANNER, WM_KEYS, planner_config, planner_rows, planner_runs
 from run_all import (_plt, eval_result, finish_run, new_result, paired_permutation_test, save_figure, sweep_world,
                      world_model_run)
 
@@ -257,8 +257,9 @@ def plan_budgets(budget):
 
 
 def report_budgets(results, out):
-    """Each agent's validation return per budget, p: the planner against PPO tuned for it (sign flips); the figure."""
-    rows = sample_efficiency_rows(groups(results, lambda c: (c["model"], c["variant"])), np.random.default_rng(0))
+    """Each agent's validation return per budget (p: the planner's against PPO tuned for it), the planner's rows."""
+    g = groups(results, lambda c: (c["model"], c["variant"]))
+    rows = sample_efficiency_rows(g, np.random.default_rng(0))
     write_csv(os.path.join(out, "budgets_summary.csv"), SAMPLE_COLS,
               [dict(r, physics=sweep_world(out) or "-") for r in rows])
     fig, ax = _plt().subplots(figsize=(6.4, 4.0))
@@ -270,7 +271,7 @@ def report_budgets(results, out):
            title="the planner trained on a budget, and PPO tuned for it")
     ax.legend(fontsize=7)
     save_figure(fig, os.path.join(out, "study_budgets.png"))
-    return [dict(r, variant=f"{r['real_steps']:,} steps", p=r["p_vs_ppo_tuned"]) for r in rows]
+    return [dict(r, variant=f"{r['real_steps']:,} steps", p=r["p_vs_ppo_tuned"]) for r in rows] + planner_rows(g)
 
 
 IMAGINATION = {"ppo_tuning": (plan_ppo_tuning, report_ppo_tuning, "PPO tuned per budget, validation runs"),

@@ -16,8 +16,7 @@ from smawm import _check, _check_actions, _check_obs, mse_loss
 
 
 def previous_step(obs, actions):
-    """Episode-major o_t (E, T, d) and joint a_t (E, T, K) -> o_{t-1} and a_{t-1} at every step; an episode's
-    first step has o_{-1} = o_0 and a_{-1} = 0 ("none") for every agent. The one builder of the history."""
+    """Episode-major o_t (E, T, d), joint a_t (E, T, K) -> o_{t-1}, a_{t-1} (at t = 0: o_0 and "none" for all)."""
     return (np.concatenate([obs[:, :1], obs[:, :-1]], axis=1),
             np.concatenate([np.zeros_like(actions[:, :1]), actions[:, :-1]], axis=1))
 

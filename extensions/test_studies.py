@@ -234,10 +234,18 @@ def test_budgets_pairs_the_planner_with_ppo_tuned_at_its_budget(tmp_path):
     results = []
     for s in range(100, 105):              # at 5k the planner is 2 above PPO on every seed, at 50k 1 below on four
         results += [_fake("ppo_tuned", s, 40 + s - 100, variant="5k", real_steps=5000),
-                    _fake("mpc_plan", s, 42 + s - 100, variant="5k", real_steps=5000),
+                    _fake("mpc_plan", s, 42 + s - 100, variant="5k", real_steps=5000, eval_episodes=200),
                     _fake("ppo_tuned", s, 70.0, variant="50k", real_steps=50_000),
-                    _fake("mpc_plan", s, 69.0 if s < 104 else 75.0, variant="50k", real_steps=50_000)]
+                    _fake("mpc_plan", s, 69.0 if s < 104 else 75.0, variant="50k", real_steps=50_000,
+                          eval_episodes=200)]
+    for r in results[1::2]:                                  # the planner's measurements, which its rows read
+        r.update(n_params=100, opponent_accuracy=[0.5, 0.25], kstep=[0.1], kstep_persistence=[0.2], kstep_wm=[0.3],
+                 sensitivity=dict(spread_model=1.0, spread_sim=2.0, corr=0.1 * (r["config"]["variant"] == "5k"),
+                                  first_agree=0.5))
+        r["times"]["planner_training"] = 1.0
     rows = imagination.report_budgets(results, str(tmp_path))
+    assert _row(rows, "correlation", model="mpc_plan", setting="5k", what="planner")["mean"] == pytest.approx(0.1)
+    assert _row(rows, "opponent accuracy", model="mpc_plan", setting="50k", what="agent_1")["mean"] == 0.25
     plan5, plan50 = (_row(rows, "return", model="mpc_plan", variant=v) for v in ("5,000 steps", "50,000 steps"))
     assert plan5["mean"] == pytest.approx(44.0) and plan5["p"] == pytest.approx(2 / 32)    # all 5 signs positive
     assert plan50["p"] == pytest.approx(1.0)                     # -1 x 4, +5: mean 0.2, as extreme as any pattern
