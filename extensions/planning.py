@@ -142,7 +142,7 @@ def execute_planner_run(run, out):
     h = c["heldout"]["horizon"]
     history = planner.previous_step if model.reads_history else None     # a Markov model reads o_{t-1}, a_{t-1}
     result["kstep"] = prediction_error(model.predict, held, h, history)
-    result["kstep_persistence"] = prediction_error(lambda o, a: np.repeat(o[:, None], h, 1), held, h)
+    result["kstep_persistence"] = run_all.persistence_error(held, h)
     result["kstep_wm"] = prediction_error(train_wm(c, data, rid)[0].predict, held, h)
     plan = mpc.SMAWMModel(model, others, reward=reward)
     sensitivity = lambda m: mpc.action_sensitivity(m, seed=seed, physics=c["physics"], **c["sensitivity"])
