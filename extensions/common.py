@@ -47,9 +47,11 @@ def stat(kind, x, minus=None, **keys):
 
 
 def write_csv(path, cols, rows):
-    """A CSV of the dicts `rows` in the columns `cols` (floats to 5 decimals), written atomically."""
-    text = io.StringIO()
+    """A CSV of the dicts `rows` in the columns `cols` (floats to 5 decimals), written atomically; "physics" is the
+    world of the study in path's folder."""
+    text, world = io.StringIO(), sweep_world(os.path.dirname(path)) or "-"
     cell = lambda v: run_all.fmt(v, 5) if isinstance(v, float) else str(v)
+    rows = [dict(r, physics=world) for r in rows]
     csv.writer(text, lineterminator="\n").writerows([cols] + [[cell(r[c]) for c in cols] for r in rows])
     write_text(path, text.getvalue())
 
@@ -57,7 +59,6 @@ def write_csv(path, cols, rows):
 def write_report(out, name, title, rows):
     """study_NAME.csv (every row, with the world) and .md (a table per kind of row, in the columns it fills)."""
     world = sweep_world(out) or "-"
-    rows = [dict(r, physics=world) for r in rows]
     write_csv(os.path.join(out, f"study_{name}.csv"), ("physics", *ROW_COLS), rows)
     md = run_all.smoke_line(out) + [f"# Study {name}: {title}", "", f"physics: {world}"]
     for kind in dict.fromkeys(r["kind"] for r in rows):

@@ -20,9 +20,8 @@ import ppo
 import smawm
 from extensions import dream, planner
 from extensions.common import groups, returns, specs, stat, validation_seeds, write_csv
-from extensions.planning import PLANNER, WM_KEYS, planner_config, planner_rows, planner_runs
-from run_all import (_plt, eval_result, finish_run, new_result, paired_permutation_test, save_figure, sweep_world,
-                     world_model_run)
+from extensions.planning import PLANNER, WM_KEYS, planner_config, planner_rows, planner_runs, return_rows
+from run_all import _plt, eval_result, finish_run, new_result, paired_permutation_test, save_figure, world_model_run
 
 
 def held_out_curve(c, result):
@@ -82,8 +81,7 @@ def report_ppo_tuning(results, out):
     rows.sort(key=lambda r: (r["real_steps"], -r["mean"]))
     winners = [r for i, r in enumerate(rows) if i == 0 or rows[i - 1]["real_steps"] != r["real_steps"]]
     cols = ("physics", "real_steps", *GRID_KEYS, "updates", "n_seeds", "mean", "ci_lo", "ci_hi")
-    write_csv(os.path.join(out, "ppo_tuning_winners.csv"), cols, [dict(w, physics=sweep_world(out) or "-")
-                                                                   for w in winners])
+    write_csv(os.path.join(out, "ppo_tuning_winners.csv"), cols, winners)
     fig, ax = _plt().subplots(figsize=(6.4, 4.0))
     ax.plot([r["real_steps"] for r in rows], [r["mean"] for r in rows], ".", color="0.6", ms=3, label="a config")
     ax.plot([w["real_steps"] for w in winners], [w["mean"] for w in winners], "D-", color="k", ms=4, label="the winner")
@@ -197,8 +195,7 @@ def report_imagination(results, out):
     iteration (its right), its last policy against PPO's own curve, and where the time goes."""
     g = groups(results, lambda c: (c["model"], c.get("variant", "")))
     summary = sample_efficiency_rows(g, np.random.default_rng(0))
-    write_csv(os.path.join(out, "sample_efficiency.csv"), SAMPLE_COLS,
-              [dict(r, physics=sweep_world(out) or "-") for r in summary])
+    write_csv(os.path.join(out, "sample_efficiency.csv"), SAMPLE_COLS, summary)
     rows = [dict(r, variant=f"{r['real_steps']:,} steps") for r in summary]
     has_curve = lambda grp: all(r.get("curve_held_out", {}).get("env_steps") for r in grp)
     curve = max((grp for (m, _), grp in g.items() if m == "ppo_raw"), key=lambda grp: nominal_steps(grp[0]),
@@ -249,7 +246,7 @@ def plan_budgets(budget):
         n = steps // (2 * envs.BENCH_STEPS)                                  # episodes per setting
         scaled = lambda epochs: min(b["max_epochs"], round(epochs * budget["n_episodes"] / n))
         for r in planner_runs(dict(budget, n_episodes=n, head_epochs=scaled(budget["head_epochs"])), ["mpc_plan"],
-                              seeds):
+                              seeds, compare_history=True):                  # also with the others' true a_{t-1}
             r["train"]["epochs"] = scaled(r["train"]["epochs"])
             runs.append(dict(r, variant=f"{steps / 1000:g}k", real_steps=steps))
         runs += [ppo_raw_run("ppo_tuned", steps, PPO_TUNED[budget["physics"]][steps], seed, budget) for seed in seeds]
@@ -257,11 +254,11 @@ def plan_budgets(budget):
 
 
 def report_budgets(results, out):
-    """Each agent's validation return per budget (p: the planner's against PPO tuned for it), the planner's rows."""
+    """Each agent's validation return per budget (p: the planner's against PPO tuned for it), the planner's rows and
+    its return with the others' true a_{t-1}."""
     g = groups(results, lambda c: (c["model"], c["variant"]))
     rows = sample_efficiency_rows(g, np.random.default_rng(0))
-    write_csv(os.path.join(out, "budgets_summary.csv"), SAMPLE_COLS,
-              [dict(r, physics=sweep_world(out) or "-") for r in rows])
+    write_csv(os.path.join(out, "budgets_summary.csv"), SAMPLE_COLS, rows)
     fig, ax = _plt().subplots(figsize=(6.4, 4.0))
     for agent in dict.fromkeys(r["agent"] for r in rows):
         rs = [r for r in rows if r["agent"] == agent]
@@ -271,7 +268,8 @@ def report_budgets(results, out):
            title="the planner trained on a budget, and PPO tuned for it")
     ax.legend(fontsize=7)
     save_figure(fig, os.path.join(out, "study_budgets.png"))
-    return [dict(r, variant=f"{r['real_steps']:,} steps", p=r["p_vs_ppo_tuned"]) for r in rows] + planner_rows(g)
+    peek = [r for r in return_rows(g) if r["kind"] != "return"]          # true a_{t-1} - the learner's view
+    return [dict(r, variant=f"{r['real_steps']:,} steps", p=r["p_vs_ppo_tuned"]) for r in rows] + peek + planner_rows(g)
 
 
 IMAGINATION = {"ppo_tuning": (plan_ppo_tuning, report_ppo_tuning, "PPO tuned per budget, validation runs"),

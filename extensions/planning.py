@@ -20,7 +20,7 @@ import smawm
 from extensions import mpc, planner
 from extensions.common import groups, returns, specs, stat, validation_seeds, write_csv
 from run_all import (DATA_SEEDS, HELDOUT_SEED, SETTINGS, _plt, eval_result, finish_run, get_dataset, jsonable,
-                     model_data, new_result, prediction_error, sweep_world, train_smawm_run, train_wm, world_model_run)
+                     model_data, new_result, prediction_error, train_smawm_run, train_wm, world_model_run)
 
 PLANNING_HORIZON = 10        # steps of the k-step prediction error
 WM_KEYS = ("vae", "mdrnn", "vae_train", "mdrnn_train")
@@ -281,7 +281,7 @@ def report(name, results, out):
     g = groups(results, lambda c: (c["model"], c["setting"]))
     rows = return_rows(g) + (paper_rows(g) if name == "planning_paper" else planner_rows(g))
     write_csv(os.path.join(out, f"{name}_summary.csv"), SUMMARY_COLS,
-              [dict(r, controller=r["model"], physics=sweep_world(out) or "-") for r in rows if r["kind"] == "return"])
+              [dict(r, controller=r["model"]) for r in rows if r["kind"] == "return"])
     fig, (ax1, ax2) = _plt().subplots(1, 2, figsize=(10.4, 4.2))
     shown = sorted((r for r in rows if r["kind"] == "return"), key=lambda r: (r["model"], r["setting"]))
     means = np.array([r["mean"] for r in shown])

@@ -221,6 +221,7 @@ def test_budgets_trains_the_planner_on_its_real_steps_only_on_validation_seeds()
     runs = [r["config"] for r in imagination.plan_budgets(full)]
     assert min(c["seed"] for c in runs) >= ppo.VALIDATION_SEED
     for c in (c for c in runs if c["model"] == "mpc_plan"):
+        assert c["planner"]["compare_history"]                       # also plans with the others' true a_{t-1}
         episodes = [d["n_episodes"] for d in c["planner"]["data"]]
         assert sum(episodes) * envs.BENCH_STEPS <= c["real_steps"] < (sum(episodes) + 2) * envs.BENCH_STEPS
         assert c["planner"]["opponent_data"] in c["planner"]["data"]          # its head: on the same episodes
@@ -240,12 +241,15 @@ def test_budgets_pairs_the_planner_with_ppo_tuned_at_its_budget(tmp_path):
                           eval_episodes=200)]
     for r in results[1::2]:                                  # the planner's measurements, which its rows read
         r.update(n_params=100, opponent_accuracy=[0.5, 0.25], kstep=[0.1], kstep_persistence=[0.2], kstep_wm=[0.3],
+                 eval_true_history={"mean": r["eval"]["mean"] + 3.0},
                  sensitivity=dict(spread_model=1.0, spread_sim=2.0, corr=0.1 * (r["config"]["variant"] == "5k"),
                                   first_agree=0.5))
         r["times"]["planner_training"] = 1.0
     rows = imagination.report_budgets(results, str(tmp_path))
     assert _row(rows, "correlation", model="mpc_plan", setting="5k", what="planner")["mean"] == pytest.approx(0.1)
     assert _row(rows, "opponent accuracy", model="mpc_plan", setting="50k", what="agent_1")["mean"] == 0.25
+    peek = _row(rows, "true a_{t-1} - the learner's view", model="mpc_plan", setting="5k")
+    assert peek["mean"] == pytest.approx(3.0) and peek["p"] == pytest.approx(2 / 32)
     plan5, plan50 = (_row(rows, "return", model="mpc_plan", variant=v) for v in ("5,000 steps", "50,000 steps"))
     assert plan5["mean"] == pytest.approx(44.0) and plan5["p"] == pytest.approx(2 / 32)    # all 5 signs positive
     assert plan50["p"] == pytest.approx(1.0)                     # -1 x 4, +5: mean 0.2, as extreme as any pattern
