@@ -415,7 +415,8 @@ def run_sweep(runs, out, workers, execute=None, cost=None):
             el, left = time.perf_counter() - t0, left - costs[rid]
             if err is None:
                 done[rid], ret = result, (result["eval"] or {}).get("mean")
-                what = f"{'measured' if ret is None else f'return {ret:.1f}'} in {fmt_time(result['times']['total'])}"
+                what = "measured" if ret is None else f"return {ret:.1f}"
+                what += f" in {fmt_time(result['times']['total'])}"
             else:
                 failures[rid], what = err, "FAILED: " + err.splitlines()[0]
             print(f"[runs] {n}/{len(todo)} {rid}: {what} | elapsed {fmt_time(el)}, "
