@@ -281,11 +281,10 @@ class Rollout:
                 "value": flat(self.value), "adv": flat(adv), "ret": flat(ret)}
 
 
-def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo", curve_path=None, policy=None,
-          on_update=None):
+def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo", curve_path=None, policy=None):
     """Train a fresh actor-critic (or go on training `policy`, as the Dyna loop does) on the features
     `extractor` makes of env (cfg.num_envs worlds); `seed` resets env and drives init, sampling, shuffling.
-    on_update(net, row) after every update. -> (policy, history: per-update columns, run, seed, config)"""
+    -> (policy, history: per-update columns, run, seed, config)"""
     _check(isinstance(cfg, PPOConfig), "cfg", f"expected a PPOConfig, got {type(cfg).__name__}")
     _check(policy is None or (isinstance(policy, ActorCritic) and policy.obs_dim == extractor.dim), "policy",
            f"expected None or an ActorCritic on {extractor.dim} features, got {policy!r}")
@@ -321,8 +320,6 @@ def train(env, extractor, cfg=PPOConfig(), seed=0, verbose=True, run_name="ppo",
                **{key: val / (cfg.epochs * cfg.minibatches) for key, val in sums.items()}}
         for k in cols:
             history[k].append(row[k])
-        if on_update is not None:
-            on_update(net, row)
         if verbose and (u % max(1, n_up // 20) == 0 or u == n_up - 1):
             eta = row["time"] / (u + 1) * (n_up - u - 1)
             print(f"[{run_name}] update {u + 1}/{n_up} steps {row['env_steps']:,} "

@@ -189,10 +189,8 @@ def new_result(run):
     return {"version": RESULT_VERSION, "id": run["id"], "config": run["config"], "times": {}}
 
 
-def execute_run(run, out, train=None, curve=None):
-    """Run one planned run top-down and write its result file, in a worker process. train(c, data, rid) ->
-    (model, history) trains its world model (default: the WM's or SMAWM's, by c["model"]); curve(c, result)
-    -> ppo.train's on_update, for a study's held-out learning curve."""
+def execute_run(run, out):
+    """Run one planned run top-down and write its result file, in a worker process."""
     c, rid = run["config"], run["id"]
     t0, result = time.perf_counter(), new_result(run)
     eval_seed, physics = ppo.eval_seed(c["seed"]), c["physics"]
@@ -206,7 +204,7 @@ def execute_run(run, out, train=None, curve=None):
     if "data" in c:                      # a world model on its dataset; else PPO on raw observations
         d, h = c["data"], c["heldout"]
         data = model_data(get_dataset(out, d["setting"], d["n_episodes"], d["seed"], physics))
-        model, hist = (train or (train_wm if c["model"] in WM_LATENTS else train_smawm_run))(c, data, rid)
+        model, hist = (train_wm if c["model"] in WM_LATENTS else train_smawm_run)(c, data, rid)
         # the WM's features carry an LSTM state per world: one extractor per number of worlds
         features = model.feature_extractor if c["model"] in WM_LATENTS else lambda n: model.feature_extractor()
         save_owned(out, result, model, ".model.npz")
@@ -221,8 +219,7 @@ def execute_run(run, out, train=None, curve=None):
     t1 = time.perf_counter()
     cfg = ppo.PPOConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c["ppo"].items()})
     env = envs.Benchmark(num_envs=cfg.num_envs, physics=physics)
-    policy, curve = ppo.train(env, features(cfg.num_envs), cfg, seed=c["seed"], verbose=False, run_name=rid,
-                              on_update=curve(c, result) if curve else None)
+    policy, curve = ppo.train(env, features(cfg.num_envs), cfg, seed=c["seed"], verbose=False, run_name=rid)
     save_owned(out, result, policy, ".policy.npz")
     result["times"]["ppo"] = time.perf_counter() - t1
     result["curve"] = {k: curve[k] for k in ("env_steps", "mean_return", "entropy", "approx_kl")}

@@ -102,7 +102,7 @@ class DynaConfig:
     """The Dyna loop: real_steps counts every real step, the first episodes included; each iteration collects
     `episodes` (the first `first_episodes`), updates the model on all real data so far (SMAWM warm-started,
     `epochs`; the first fit `first_epochs`; the WM retrained from scratch), fits the opponent head (and a reward
-    head if reward == "head"), trains the policy for dream_steps imagined steps of horizon-step episodes, and
+    head if reward == "learned"), trains the policy for dream_steps imagined steps of horizon-step episodes, and
     measures it on gap_episodes real and imagined episodes."""
     model: str = "smawm"                # "smawm" or "wm"
     real_steps: int = 50_000
@@ -111,7 +111,7 @@ class DynaConfig:
     explore_eps: float = 0.1            # uniform actions mixed into the collecting policy
     horizon: int = 15
     dream_steps: int = 50_000
-    reward: str = "obs"                 # "obs": obs_reward of the decoded step; "head": a learned reward
+    reward: str = "obs"                 # "obs": obs_reward of the decoded step; "learned": fit_reward's
     first_epochs: int = 15
     epochs: int = 3
     head_epochs: int = 10
@@ -122,8 +122,8 @@ class DynaConfig:
         if isinstance(self.ppo_cfg, dict):                                 # as it comes back from JSON
             object.__setattr__(self, "ppo_cfg", ppo.PPOConfig(**self.ppo_cfg))
         _check(self.model in ("smawm", "wm"), "DynaConfig.model", f"'smawm' or 'wm', got {self.model!r}")
-        _check(self.reward in ("obs", "head") and (self.reward == "obs" or self.model == "smawm"),
-               "DynaConfig.reward", f"'obs', or 'head' with SMAWM; got {self.reward!r} with {self.model!r}")
+        _check(self.reward in ("obs", "learned") and (self.reward == "obs" or self.model == "smawm"),
+               "DynaConfig.reward", f"'obs', or 'learned' with SMAWM; got {self.reward!r} with {self.model!r}")
         for name in ("real_steps", "first_episodes", "episodes", "horizon", "dream_steps", "first_epochs",
                      "epochs", "head_epochs", "gap_episodes"):
             v = getattr(self, name)
@@ -167,7 +167,7 @@ def dream_model(model, data, cfg, seed):
     others = mpc.fit_opponent(data, head_train, seed=seed)
     if cfg.model == "wm":
         return mpc.WMModel(model, others)
-    reward = mpc.fit_reward(model, data, head_train, seed=seed) if cfg.reward == "head" else None
+    reward = mpc.fit_reward(data, head_train, seed=seed) if cfg.reward == "learned" else None
     return mpc.SMAWMModel(model, others, reward=reward)
 
 

@@ -24,18 +24,6 @@ from extensions.planning import PLANNER, WM_KEYS, planner_config, planner_rows, 
 from run_all import _plt, eval_result, finish_run, new_result, paired_permutation_test, save_figure, world_model_run
 
 
-def held_out_curve(c, result):
-    """ppo.train's on_update: every c["curve_every"] steps, the held-out return into result["curve_held_out"]."""
-    curve = result["curve_held_out"] = {"env_steps": [], "return": []}
-    seed = ppo.CURVE_SEED_BASE + c["seed"]
-
-    def on_update(net, row):
-        if row["env_steps"] // c["curve_every"] > len(curve["env_steps"]):
-            curve["env_steps"].append(row["env_steps"])
-            curve["return"].append(ppo.held_out_return(net, c["curve_episodes"], seed, c["physics"]))
-    return on_update
-
-
 # --- PPO tuned per real-step budget: every config of the grid (worlds x rollout length, making `updates` updates;
 # epochs; learning rate, annealed to 0 or constant) trains on validation seeds, and the best mean return is the
 # budget's winner. PPO_TUNED: each world's (a test checks them against docs/data/ppo_tuning_winners_WORLD.csv).
@@ -94,7 +82,7 @@ def report_ppo_tuning(results, out):
 
 # --- The Dyna loop's agents, and its settings: each row changes DynaConfig's defaults (the first) ---
 DYNA_AGENTS = {"dyna_smawm": dict(model="smawm"), "dyna_wm": dict(model="wm"),
-               "dyna_smawm_reward_head": dict(model="smawm", reward="head")}
+               "dyna_smawm_learned_reward": dict(model="smawm", reward="learned")}
 DYNA_SETTINGS = {"defaults": {}, "9 x 50 episodes, 100k imagined, 6 epochs":
                  dict(episodes=50, dream_steps=100_000, epochs=6),
                  "100k imagined steps": dict(dream_steps=100_000), "horizon 30": dict(horizon=30),
@@ -103,7 +91,8 @@ DYNA_SETTINGS = {"defaults": {}, "9 x 50 episodes, 100k imagined, 6 epochs":
 
 def dyna_run(name, dyna, seed, budget, variant=None):
     """A Dyna loop's run config: DynaConfig `dyna` (a dict) with the planner's SMAWM or the WM baseline."""
-    c = dict(model=name, seed=seed, dyna=asdict(dream.DynaConfig(**dyna)), setting="-",
+    cfg = asdict(dream.DynaConfig(**dyna))
+    c = dict(model=name, seed=seed, dyna=cfg, real_steps=cfg["real_steps"], setting="-",
              eval_episodes=budget["eval_episodes"], budget=budget["name"], physics=budget["physics"],
              **({"variant": variant} if variant else {}))
     if c["dyna"]["model"] == "smawm":                               # its epochs: the loop's
@@ -137,17 +126,28 @@ def report_dyna_settings(results, out):
 
 # --- The imagination study: the loops and PPO, test runs ---
 def plan_imagination(budget):
-    """Every test seed: the Dyna loops, PPO with the main table's settings at two budgets, and PPO_TUNED's."""
+    """Every test seed: the Dyna loops, PPO with the main table's settings at two budgets, and PPO_TUNED's; at
+    each smaller budget the SMAWM loops cut short and the planner trained on those real steps alone."""
     runs, b = [], budget["imagination"]
-    gap = dream.DynaConfig(**b["dyna"]).gap_episodes           # PPO's held-out curve: the loops' episodes
     for seed in range(b["seeds"]):
-        runs += [dyna_run(name, {**b["dyna"], **change}, seed, budget) for name, change in DYNA_AGENTS.items()
-                 if change.get("reward") != "head" or seed < b["reward_head_seeds"]]   # the head: a few seeds
-        runs += [ppo_raw_run("ppo_raw", steps, b["ppo"], seed, budget, curve_every=b["curve_every"],
-                             curve_episodes=gap) for steps in b["ppo_steps"]]
+        runs += [dyna_run(name, {**b["dyna"], **change}, seed, budget) for name, change in DYNA_AGENTS.items()]
+        runs += [dyna_run(name, cut_short({**b["dyna"], **change}, steps, budget["budgets"]["max_epochs"]), seed,
+                          budget, variant=f"{steps / 1000:g}k") for name, change in DYNA_AGENTS.items()
+                 if change["model"] == "smawm" for steps in b["dyna_budgets"]]
+        runs += [ppo_raw_run("ppo_raw", steps, b["ppo"], seed, budget) for steps in b["ppo_steps"]]
         runs += [ppo_raw_run("ppo_tuned", steps, PPO_TUNED[budget["physics"]][steps], seed, budget)
                  for steps in b["tuned_steps"]]
-    return specs(runs)
+    return specs(runs + planners_on_budgets(budget, range(b["seeds"])))
+
+
+def cut_short(dyna, steps, max_epochs):
+    """The loop's settings (a dict) at a budget of `steps`: its first collection at most that, the first fit's and
+    the heads' epochs scaled to keep their gradient steps (capped at max_epochs)."""
+    cfg = dream.DynaConfig(**dyna)
+    first = min(cfg.first_episodes, steps // envs.BENCH_STEPS)
+    scaled = lambda epochs: min(max_epochs, round(epochs * cfg.first_episodes / first))
+    return dict(dyna, real_steps=steps, first_episodes=first, first_epochs=scaled(cfg.first_epochs),
+                head_epochs=scaled(cfg.head_epochs))
 
 
 def execute_dyna_run(run, out):
@@ -171,19 +171,16 @@ def execute_dyna_run(run, out):
     return finish_run(out, result, t0)
 
 
-def nominal_steps(r):
-    """The real-step budget a run was given (PPO may use less of it: whole updates only)."""
-    return r["config"]["dyna"]["real_steps"] if "dyna" in r["config"] else r["config"]["real_steps"]
-
-
 SAMPLE_COLS = ("agent", "physics", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi", "p_vs_ppo_tuned")
 
 
 def sample_efficiency_rows(g, rng):
-    """Every agent's return per real-step budget; a loop's p: the sign-flip test against PPO tuned for it."""
-    tuned, rows = {nominal_steps(grp[0]): grp for (m, _), grp in g.items() if m == "ppo_tuned"}, []
-    for (m, _), grp in sorted(g.items(), key=lambda kv: (nominal_steps(kv[1][0]), kv[0])):
-        x, steps = returns(grp), nominal_steps(grp[0])
+    """Every agent's return per real-step budget it was given (PPO may use less: whole updates only); a model-based
+    agent's p: the sign-flip test against PPO tuned for that budget."""
+    steps_of = lambda grp: grp[0]["config"]["real_steps"]
+    tuned, rows = {steps_of(grp): grp for (m, _), grp in g.items() if m == "ppo_tuned"}, []
+    for (m, _), grp in sorted(g.items(), key=lambda kv: (steps_of(kv[1]), kv[0])):
+        x, steps = returns(grp), steps_of(grp)
         p = "" if m.startswith("ppo") or steps not in tuned else \
             paired_permutation_test(x - returns(tuned[steps], grp), rng)
         rows.append(dict(stat("return", x, model=m), agent=m, real_steps=steps, p_vs_ppo_tuned=p))
@@ -192,65 +189,63 @@ def sample_efficiency_rows(g, rng):
 
 def report_imagination(results, out):
     """Returns by budget (sample_efficiency.csv and the figure's left), each loop's real and imagined return per
-    iteration (its right), its last policy against PPO's own curve, and where the time goes."""
+    iteration at its full budget (its right), and where the time goes."""
     g = groups(results, lambda c: (c["model"], c.get("variant", "")))
     summary = sample_efficiency_rows(g, np.random.default_rng(0))
     write_csv(os.path.join(out, "sample_efficiency.csv"), SAMPLE_COLS, summary)
     rows = [dict(r, variant=f"{r['real_steps']:,} steps") for r in summary]
-    has_curve = lambda grp: all(r.get("curve_held_out", {}).get("env_steps") for r in grp)
-    curve = max((grp for (m, _), grp in g.items() if m == "ppo_raw"), key=lambda grp: nominal_steps(grp[0]),
-                default=None)                                   # PPO's own curve: its longest run's
-    fig, (ax1, ax2) = _plt().subplots(1, 2, figsize=(10.4, 4.2))
-    colors = {"dyna_smawm": "tab:blue", "dyna_wm": "tab:orange", "dyna_smawm_reward_head": "tab:cyan"}
+    fig, (ax1, ax2) = _plt().subplots(1, 2, figsize=(11.4, 4.4))
+    plot_by_budget(ax1, summary, "held-out return", "return against real steps")
+    colors = {"dyna_smawm": "tab:blue", "dyna_wm": "tab:orange", "dyna_smawm_learned_reward": "tab:cyan"}
     for (m, v), grp in g.items():
-        if m == "ppo_raw" and has_curve(grp):
-            ax1.plot(grp[0]["curve_held_out"]["env_steps"], np.mean([r["curve_held_out"]["return"] for r in grp], 0),
-                     ":" if v == "50k" else "-", color="k", lw=1, label=f"PPO, main table's settings, {v}: held out")
-        if m not in DYNA_AGENTS:
+        if m not in DYNA_AGENTS or v:                           # each loop at its full budget
             continue
         h = {k: np.array([r["dyna"][k] for r in grp]) for k in ("real_steps", "real_return", "imagined_return")}
         rows += [stat(f"{key.split('_')[0]} return", h[key][:, i], model=m, variant=f"{int(steps):,} steps")
                  for i, steps in enumerate(h["real_steps"][0]) for key in ("real_return", "imagined_return")]
-        for ax, key, style in ((ax1, "real_return", "o-"), (ax2, "real_return", "o-"), (ax2, "imagined_return", "s--")):
-            ax.plot(h["real_steps"].mean(0), h[key].mean(0), style, color=colors[m], ms=3,
-                    label=f"{m}, {key.split('_')[0]}")
-        if curve and has_curve(curve):
-            steps, at = nominal_steps(grp[0]), curve[0]["curve_held_out"]["env_steps"]
-            i = at.index(max([s for s in at if s <= steps] or at[:1]))     # the last point not past them
-            ppo_at = {r["config"]["seed"]: r["curve_held_out"]["return"][i] for r in curve}      # minus, by seed
-            rows.append(stat("- PPO's own curve", h["real_return"][:, -1], [ppo_at[r["config"]["seed"]] for r in grp],
-                             model=m, variant=f"PPO after {at[i]:,} steps"))
+        for key, style in (("real_return", "o-"), ("imagined_return", "s--")):
+            ax2.plot(h["real_steps"].mean(0), h[key].mean(0), style, color=colors[m], ms=3,
+                     label=f"{m}, {key.split('_')[0]}")
         rows += [stat("seconds", [r["times"][part] for r in grp], model=m, what=part)
                  for part in ("collect", "model", "dream", "total")]
-    tuned = [r for r in summary if r["agent"] == "ppo_tuned"]       # one run per budget: its returns as a line
-    if tuned:
-        x = [r["real_steps"] for r in tuned]
-        ax1.plot(x, [r["mean"] for r in tuned], "^-", color="tab:red", ms=4, label="PPO tuned per budget")
-        ax1.fill_between(x, [r["ci_lo"] for r in tuned], [r["ci_hi"] for r in tuned], color="tab:red", alpha=0.15)
-    ax1.set(xscale="log", xlabel="real environment steps learned from", ylabel="held-out return",
-            title="return against real steps")
     ax2.set(xlabel="real environment steps learned from", ylabel="return of the same policy",
             title="the model-exploitation gap: imagined (dashed) and real")
-    for ax in (ax1, ax2):
-        ax.legend(fontsize=6)
+    ax2.legend(fontsize=6)
     save_figure(fig, os.path.join(out, "study_imagination.png"))
     return rows
 
 
 # --- The planner trained on each real-step budget alone, beside PPO tuned for it, validation runs ---
-def plan_budgets(budget):
-    """Per budget: the planner on half Random, half explore episodes (its opponent head on the explore half), its
-    epochs scaled to keep the full planner's gradient steps (capped at max_epochs); PPO_TUNED's config."""
-    b, seeds, runs = budget["budgets"], validation_seeds(budget["ablation_seeds"]), []
+def planners_on_budgets(budget, seeds, peek=False):
+    """Per budget: the planner rows on half Random, half explore episodes (the opponent head on the explore half),
+    epochs scaled to keep the full planner's gradient steps (capped at max_epochs); peek: also with the others'
+    true a_{t-1}."""
+    b, runs = budget["budgets"], []
     for steps in b["steps"]:
         n = steps // (2 * envs.BENCH_STEPS)                                  # episodes per setting
         scaled = lambda epochs: min(b["max_epochs"], round(epochs * budget["n_episodes"] / n))
-        for r in planner_runs(dict(budget, n_episodes=n, head_epochs=scaled(budget["head_epochs"])), ["mpc_plan"],
-                              seeds, compare_history=True):                  # also with the others' true a_{t-1}
+        for r in planner_runs(dict(budget, n_episodes=n, head_epochs=scaled(budget["head_epochs"])), b["rows"],
+                              seeds, compare_history=peek):
             r["train"]["epochs"] = scaled(r["train"]["epochs"])
             runs.append(dict(r, variant=f"{steps / 1000:g}k", real_steps=steps))
-        runs += [ppo_raw_run("ppo_tuned", steps, PPO_TUNED[budget["physics"]][steps], seed, budget) for seed in seeds]
-    return specs(runs)
+    return runs
+
+
+def plan_budgets(budget):
+    """The planner rows on each budget with a peek, and PPO_TUNED's config, on validation seeds."""
+    seeds, world = validation_seeds(budget["ablation_seeds"]), PPO_TUNED[budget["physics"]]
+    return specs(planners_on_budgets(budget, seeds, peek=True) + [ppo_raw_run("ppo_tuned", steps, world[steps], seed,
+                 budget) for steps in budget["budgets"]["steps"] for seed in seeds])
+
+
+def plot_by_budget(ax, rows, ylabel, title):
+    """Each agent's mean return (95% t-interval over seeds) against its real-step budget (SAMPLE_COLS rows)."""
+    for agent in dict.fromkeys(r["agent"] for r in rows):
+        rs = [r for r in rows if r["agent"] == agent]
+        ax.errorbar([r["real_steps"] for r in rs], [r["mean"] for r in rs], capsize=2, marker="o", ms=3, label=agent,
+                    yerr=np.nan_to_num([[r["mean"] - r["ci_lo"] for r in rs], [r["ci_hi"] - r["mean"] for r in rs]]))
+    ax.set(xscale="log", xlabel="real environment steps learned from", ylabel=ylabel, title=title)
+    ax.legend(fontsize=6)
 
 
 def report_budgets(results, out):
@@ -260,13 +255,7 @@ def report_budgets(results, out):
     rows = sample_efficiency_rows(g, np.random.default_rng(0))
     write_csv(os.path.join(out, "budgets_summary.csv"), SAMPLE_COLS, rows)
     fig, ax = _plt().subplots(figsize=(6.4, 4.0))
-    for agent in dict.fromkeys(r["agent"] for r in rows):
-        rs = [r for r in rows if r["agent"] == agent]
-        ax.errorbar([r["real_steps"] for r in rs], [r["mean"] for r in rs], capsize=2, label=agent,
-                    yerr=np.nan_to_num([[r["mean"] - r["ci_lo"] for r in rs], [r["ci_hi"] - r["mean"] for r in rs]]))
-    ax.set(xscale="log", xlabel="real environment steps learned from", ylabel="validation return",
-           title="the planner trained on a budget, and PPO tuned for it")
-    ax.legend(fontsize=7)
+    plot_by_budget(ax, rows, "validation return", "the planner trained on a budget, and PPO tuned for it")
     save_figure(fig, os.path.join(out, "study_budgets.png"))
     peek = [r for r in return_rows(g) if r["kind"] != "return"]          # true a_{t-1} - the learner's view
     return [dict(r, variant=f"{r['real_steps']:,} steps", p=r["p_vs_ppo_tuned"]) for r in rows] + peek + planner_rows(g)

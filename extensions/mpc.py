@@ -181,17 +181,14 @@ def fit_opponent(data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False)
     return head
 
 
-def fit_reward(model, data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False):
-    """A learned reward head on SMAWM's state s_{t+1} = enc(o_{t+1}) -> the learner's r_t (data["rewards"]:
-    every agent's, or the learner's alone); a "markov" SMAWM reads o_t and a_t as x_{t+1}'s previous step."""
+def fit_reward(data, train=HEAD_TRAIN, hidden=(64, 64), seed=0, verbose=False):
+    """A learned reward, in place of obs_reward: the learner's observation after a step, o_{t+1} (10,) -> its
+    reward r_t (data["rewards"]: every agent's, or the learner's alone). A model reads it on each decoded step."""
     _check(isinstance(data, dict) and "rewards" in data, "data", "expected a dataset dict with 'rewards'")
-    obs, actions, next_obs = smawm.dataset_arrays(data)
-    flat = lambda x: x.reshape(-1, x.shape[-1])
-    history = (flat(obs), flat(actions)) if model.reads_history else ()
-    s = model.encode(flat(next_obs), *history).reshape(*next_obs.shape[:2], -1)     # (E, T, K*D)
-    head = Head(s.shape[-1], "mse", hidden=hidden, seed=seed)
+    next_obs = smawm.dataset_arrays(data)[2]                            # (E, T, 10)
+    head = Head(next_obs.shape[-1], "mse", hidden=hidden, seed=seed)
     r = np.asarray(data["rewards"], np.float32)                         # every agent's (E, T, K), or (E, T)
-    head.fit(s, r[..., LEARNER_INDEX] if r.ndim == 3 else r, train, verbose, "reward")
+    head.fit(next_obs, r[..., LEARNER_INDEX] if r.ndim == 3 else r, train, verbose, "reward")
     return head
 
 
@@ -315,7 +312,7 @@ class _Learned:
 class SMAWMModel(_Learned):
     """A trained SMAWM: s = enc(o_t), then latent steps; the others' actions from an opponent head (fit_opponent,
     or ExpertOpponent) on each decoded step, or "none" (others None); the reward obs_reward of each decoded step
-    (the known reward function), or a reward head on s. true_history: the others' true a_{t-1} (a peek)."""
+    (the known reward function), or a learned reward's (fit_reward). true_history: the others' true a_{t-1} (a peek)."""
 
     def __init__(self, model, others=None, reward=None, true_history=False):
         _check(isinstance(model, smawm.SMAWM), "model", f"expected an SMAWM, got {type(model).__name__}")
@@ -349,7 +346,7 @@ class SMAWMModel(_Learned):
         joint = _others_from(self.others, o, learner_action, m.cfg.n_agents)
         s = m.transition(s, joint)
         o = m.decode(s)
-        reward = obs_reward(o.astype(np.float64)) if self.reward is None else self.reward.forward(s)
+        reward = obs_reward(o.astype(np.float64)) if self.reward is None else self.reward.forward(o)
         return (s, o), o, joint, reward
 
 

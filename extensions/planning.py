@@ -33,13 +33,12 @@ PAPER_MODELS = ("mpc_smawm", "mpc_smawm_none", "mpc_wm")       # the paper's mod
 # the others act as in the benchmark); an opponent head fitted on the explore data; the known reward function
 # (obs_reward) of each decoded step. Each ablation row changes one ingredient.
 PLANNER_DATA_SEEDS = {**DATA_SEEDS, "explore": 3}     # the protocol's three settings, and the planner's own data
-PLANNER_DATA_SEED = PLANNER_DATA_SEEDS["explore"]
 PLANNER = dict(data=("random", "explore"), width=32, latent=12, rollout_steps=10, state_input="markov",
                actions="onehot", opponent=True, reward="obs", opponent_hidden=(64, 64), epochs=12)
 PLANNER_VARIANTS = {
     "mpc_plan": {}, "mpc_plan_frame": dict(state_input="frame"), "mpc_plan_index": dict(actions="index"),
     "mpc_plan_narrow": dict(width=10), "mpc_plan_latent5": dict(latent=5), "mpc_plan_k1": dict(rollout_steps=1),
-    "mpc_plan_no_opponent": dict(opponent=False), "mpc_plan_reward_head": dict(reward="head"),
+    "mpc_plan_no_opponent": dict(opponent=False), "mpc_plan_learned_reward": dict(reward="learned"),
     "mpc_plan_random_data": dict(data=("random",)), "mpc_plan_explore_data": dict(data=("explore",)),
     "mpc_plan_epochs8": dict(epochs=8), "mpc_plan_head128": dict(opponent_hidden=(128, 128))}
 
@@ -134,8 +133,8 @@ def execute_planner_run(run, out):
     if p["opponent"]:
         others = mpc.fit_opponent(get(p["opponent_data"]), head_train, p["opponent_hidden"], seed)
         result["opponent_accuracy"] = mpc.opponent_accuracy(others, held).tolist()
-    if p["reward"] == "head":
-        reward = mpc.fit_reward(model, {**data, "rewards": np.concatenate([r["rewards"] for r in raws])},
+    if p["reward"] == "learned":
+        reward = mpc.fit_reward({**data, "rewards": np.concatenate([r["rewards"] for r in raws])},
                                 head_train, seed=seed)
     result["times"]["planner_training"] = time.perf_counter() - t0          # SMAWM and its heads
     result["n_params_heads"] = sum(int(h.P.size()) for h in (others, reward) if isinstance(h, mpc.Head))

@@ -23,9 +23,9 @@ STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, 
                   smawm_train={}, vae_train={}, mdrnn_train={}, planning_mpc={},
                   planning_sensitivity=dict(n_worlds=50, n_seqs=64), planner_seeds=10, ablation_seeds=3,
                   ablation_rows=tuple(planning.PLANNER_VARIANTS), planner_epochs=12, head_epochs=20,
-                  budgets=dict(steps=TUNED_STEPS[:-1], max_epochs=120),
-                  imagination=dict(seeds=10, reward_head_seeds=3, dyna={}, ppo={}, ppo_steps=(50_000, 500_000),
-                                   curve_every=8192, tuned_steps=TUNED_STEPS, settings_seeds=3,
+                  budgets=dict(steps=TUNED_STEPS[:-1], max_epochs=120, rows=("mpc_plan", "mpc_plan_learned_reward")),
+                  imagination=dict(seeds=10, dyna={}, ppo={}, dyna_budgets=TUNED_STEPS[:-2], tuned_steps=TUNED_STEPS,
+                                   ppo_steps=(50_000, 500_000), settings_seeds=3,
                                    settings=tuple(imagination.DYNA_SETTINGS)),
                   ppo_tuning=dict(seeds=5, budgets=TUNED_STEPS, updates=(8, 80),
                                   grid=dict(num_envs=(4, 8, 16, 32, 64, 128, 256), rollout_len=(16, 32, 64),
@@ -33,11 +33,11 @@ STUDY_FULL = dict(name="full", seeds=10, n_episodes=1000, heldout_episodes=100, 
 STUDY_QUICK = dict(name="quick", seeds=2, n_episodes=40, heldout_episodes=10, eval_episodes=20,
                    smawm_train=dict(epochs=1), vae_train=dict(epochs=1), mdrnn_train=dict(epochs=1),
                    planning_mpc=dict(horizon=3, candidates=8, iterations=2), planner_epochs=1, head_epochs=1,
-                   budgets=dict(steps=(2_500,), max_epochs=2),
-                   planning_sensitivity=dict(n_worlds=8, n_seqs=16), planner_seeds=2, ablation_seeds=2,
-                   ablation_rows=("mpc_plan", "mpc_plan_no_opponent", "mpc_plan_reward_head", "mpc_plan_random_data"),
-                   imagination=dict(seeds=2, reward_head_seeds=2, ppo=dict(num_envs=32, rollout_len=128),
-                                    ppo_steps=(4096, 8192), curve_every=4096, tuned_steps=(2_500,),
+                   budgets=dict(steps=(2_500,), max_epochs=2, rows=("mpc_plan",)),
+                   planning_sensitivity=dict(n_worlds=8, n_seqs=16), planner_seeds=2, ablation_seeds=2, ablation_rows=(
+                       "mpc_plan", "mpc_plan_no_opponent", "mpc_plan_learned_reward", "mpc_plan_random_data"),
+                   imagination=dict(seeds=2, dyna_budgets=(500,), ppo=dict(num_envs=32, rollout_len=128),
+                                    ppo_steps=(4096, 8192), tuned_steps=(2_500,),
                                     settings_seeds=2, settings=("defaults", "horizon 30"),
                                     dyna=dict(real_steps=1000, first_episodes=4, episodes=3, dream_steps=512,
                                               first_epochs=1, epochs=1, head_epochs=1, gap_episodes=4,
@@ -59,7 +59,7 @@ def execute_study_run(run, out):
         return imagination.execute_dyna_run(run, out)
     if c["model"].startswith("mpc_") or c["model"] == "others_kstep":
         return planning.execute_mpc_run(run, out)
-    return run_all.execute_run(run, out, None, imagination.held_out_curve if "curve_every" in c else None)   # PPO
+    return run_all.execute_run(run, out)                 # PPO on raw observations
 
 
 def study_datasets(runs):

@@ -69,7 +69,7 @@ def test_ppo_trains_in_the_dream_and_bad_input_is_refused():
     with pytest.raises(ValueError, match="shuffle"):
         dream.Dream(_planner(), dream.starts_from(_random_data(2)), 16, shuffle=False)
     with pytest.raises(ValueError, match="DynaConfig.reward"):
-        dream.DynaConfig(model="wm", reward="head")
+        dream.DynaConfig(model="wm", reward="learned")
     with pytest.raises(ValueError, match="first_episodes"):
         dream.DynaConfig(real_steps=500, first_episodes=10)
     with pytest.raises(ValueError, match="policy"):
@@ -122,7 +122,7 @@ def test_test_and_validation_episodes_never_meet_each_other_or_training_data():
         return {"final": {ppo.eval_seed(s) for s in seeds},
                 "curve": {ppo.CURVE_SEED_BASE + s for s in seeds},
                 "collect": {dream.COLLECT_SEED_BASE + 1000 * s + i for s in seeds for i in iterations}}
-    datasets = {*run_all.DATA_SEEDS.values(), planning.PLANNER_DATA_SEED, run_all.HELDOUT_SEED}
+    datasets = {*run_all.DATA_SEEDS.values(), planning.PLANNER_DATA_SEEDS["explore"], run_all.HELDOUT_SEED}
     test, validation = uses(test_runs), uses(validation_runs)
     named = {"datasets": datasets, **{f"test {k}": v for k, v in test.items()},
              **{f"validation {k}": v for k, v in validation.items()}}

@@ -6,7 +6,6 @@ import pytest
 import baselines as bl
 import envs
 import smawm
-from extensions import planner
 from extensions.planner import PlannerConfig, PlannerSMAWM
 from smawm import SMAWM, SMAWMConfig, grad_check
 
@@ -390,38 +389,33 @@ def test_fit_opponent_imitates_the_experts_and_fit_reward_learns_the_reward():
     assert acc.shape == (2,) and acc[0] > 0.45 and acc[1] > 0.6, acc
     untrained = mpc.Head(10, "ce", n_groups=2, others=[0, 2])
     assert (mpc.opponent_accuracy(untrained, held) < 0.35).all()
-    model = SMAWM(seed=0)
-    reward = mpc.fit_reward(model, data, smawm.TrainConfig(epochs=10))
-    s = model.encode(bl._learner_obs(held, "next_obs").reshape(-1, 10))
+    reward = mpc.fit_reward(data, smawm.TrainConfig(epochs=10))            # o_{t+1} -> the learner's r_t
+    o = bl._learner_obs(held, "next_obs").reshape(-1, 10)
     r = held["rewards"][..., 1].reshape(-1)
-    assert np.mean((reward.forward(s) - r) ** 2) < 0.8 * r.var()           # measured 0.71 x
-    assert np.mean((mpc.Head(15, "mse").forward(s) - r) ** 2) > r.var()
+    assert np.mean((reward.forward(o) - r) ** 2) < 0.1 * r.var()           # measured 0.05 x
+    assert np.mean((mpc.Head(10, "mse").forward(o) - r) ** 2) > r.var()
+    with pytest.raises(ValueError, match="data"):
+        mpc.fit_reward({k: data[k] for k in ("obs", "actions", "next_obs")})
     with pytest.raises(ValueError, match="data"):
         mpc.fit_opponent({"obs": data["obs"]})
     with pytest.raises(ValueError, match="loss"):
         mpc.Head(3, "l1")
 
 
-def test_fit_reward_reads_a_markov_models_next_state(monkeypatch):
-    # s_{t+1} = enc(x_{t+1}), x_{t+1} = [o_{t+1}, o_{t+1} - o_t, a_t], the same x_t markov_inputs builds
+def test_fit_reward_reads_the_observation_after_the_step(monkeypatch):
+    # r_t follows the step: o_{t+1}, the learner's columns, not o_t (which fits almost as well: 0.054 x var)
     data = envs.make_dataset("explore", 6, 20, seed=3)
-    model = PlannerSMAWM(PlannerConfig(), seed=0)
     seen = {}
     monkeypatch.setattr(mpc.Head, "fit", lambda self, x, y, *args: seen.update(x=x, y=y))
-    mpc.fit_reward(model, data)
-    obs, actions, next_obs = smawm.dataset_arrays(data)
-    frames = np.concatenate([obs, next_obs[:, -1:]], axis=1)                      # o_0 .. o_T
-    x = planner.markov_inputs(frames, np.concatenate([actions, actions[:, -1:]], axis=1), model.cfg,
-                              np.float32)[:, 1:]                                   # x_1 .. x_T
-    s = model.enc.forward(model.P, x.reshape(-1, x.shape[-1]).T)[0].T
-    np.testing.assert_allclose(seen["x"].reshape(-1, s.shape[1]), s, rtol=1e-5, atol=1e-6)
+    mpc.fit_reward(data)
+    np.testing.assert_array_equal(seen["x"], smawm.dataset_arrays(data)[2])
     np.testing.assert_array_equal(seen["y"], data["rewards"][..., 1])
 
 
 def test_planners_use_the_opponent_head_and_the_reward_head():
     obs = envs.Benchmark(num_envs=3).reset(0)
     opp = mpc.Head(10, "ce", n_groups=2, others=[0, 2], seed=1)
-    reward = mpc.Head(15, "mse", seed=2)
+    reward = mpc.Head(10, "mse", seed=2)
     model = SMAWM(seed=0)
     planner = mpc.SMAWMModel(model, opp, reward=reward)
     s, o = planner.context(obs)
@@ -430,7 +424,7 @@ def test_planners_use_the_opponent_head_and_the_reward_head():
     s1 = model.transition(s, joint)
     np.testing.assert_allclose(planner.step((s, o), a)[0][0], s1, rtol=1e-6)
     seqs = a[:, None, None]                                              # (3, 1, 1): one step
-    np.testing.assert_allclose(planner.returns((s, o), seqs)[:, 0], reward.forward(s1), rtol=1e-5)
+    np.testing.assert_allclose(planner.returns((s, o), seqs)[:, 0], reward.forward(model.decode(s1)), rtol=1e-5)
     wm = bl.WorldModel(bl.VAE(bl.VAEConfig(), bl.init_vae(bl.VAEConfig(), np.random.default_rng(0))),
                        bl.MDRNN(bl.MDRNNConfig(), bl.init_mdrnn(bl.MDRNNConfig(), np.random.default_rng(1))))
     assert mpc.WMModel(wm, opp).returns(mpc.WMModel(wm).context(obs), seqs).shape == (3, 1)

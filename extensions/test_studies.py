@@ -59,11 +59,12 @@ def test_study_quick_end_to_end(name, tmp_path, capsys):
     if name == "imagination":       # every agent and budget, p only against PPO tuned for it
         sample = _csv(out / "sample_efficiency.csv")
         assert list(sample[0]) == list(imagination.SAMPLE_COLS)
+        cut_short = [a for a in imagination.DYNA_AGENTS if a != "dyna_wm"]       # the SMAWM loops at 500 steps
         assert sorted((r["agent"], int(r["real_steps"])) for r in sample) == sorted(
-            [(a, 1000) for a in imagination.DYNA_AGENTS] + [("ppo_raw", 4096), ("ppo_raw", 8192), ("ppo_tuned", 2500)])
-        assert all(r["p_vs_ppo_tuned"] == "" for r in sample)                  # no agent at 2,500 steps
-        assert {"real return", "imagined return", "- PPO's own curve", "seconds"} <= kinds
-        assert {r["model"] for r in rows if r["kind"] == "- PPO's own curve"} == set(imagination.DYNA_AGENTS)
+            [(a, 1000) for a in imagination.DYNA_AGENTS] + [(a, 500) for a in cut_short] + [
+                ("ppo_raw", 4096), ("ppo_raw", 8192), ("ppo_tuned", 2500), ("mpc_plan", 2500)])
+        assert [r["agent"] for r in sample if r["p_vs_ppo_tuned"] != ""] == ["mpc_plan"]   # the one at 2,500
+        assert {"real return", "imagined return", "seconds"} <= kinds
     if name == "ppo_tuning":
         assert len(_csv(out / "ppo_tuning_winners.csv")) == 2                  # one per budget
     if name == "dyna_settings":     # resumable: a rerun finds every run finished
@@ -127,7 +128,7 @@ def test_sample_efficiency_pairs_each_agent_with_ppo_tuned_at_its_budget(tmp_pat
         results += [_fake("ppo_tuned", s, 40 + s, variant="5k", **ppo_cfg(5000)),
                     _fake("ppo_tuned", s, 60 + 2 * s, variant="50k", **ppo_cfg(50_000)),
                     _fake("ppo_raw", s, 50, variant="50k", **ppo_cfg(50_000)),
-                    _fake("dyna_smawm", s, 60 + 2 * s + (3 if s < 5 else -1), dyna=dict(real_steps=50_000))]
+                    _fake("dyna_smawm", s, 60 + 2 * s + (3 if s < 5 else -1), dyna={}, real_steps=50_000)]
     g = common.groups(results, lambda c: (c["model"], c.get("variant", "")))
     rows = {(r["agent"], r["real_steps"]): r for r in imagination.sample_efficiency_rows(g, np.random.default_rng(0))}
     assert set(rows) == {("ppo_tuned", 5000), ("ppo_tuned", 50_000), ("ppo_raw", 50_000), ("dyna_smawm", 50_000)}
