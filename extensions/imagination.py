@@ -2,8 +2,8 @@
 
     ppo_tuning     PPO on raw observations: a grid per real-step budget, validation runs (PPO_TUNED: the winners)
     dyna_settings  the Dyna loop's settings, validation runs
-    imagination    the Dyna loops (SMAWM, WM, SMAWM with a learned reward) and PPO, test runs; sample_efficiency.csv
-                   pairs every agent with PPO tuned for its budget
+    imagination    the Dyna loops and the planner (known or learned reward) at each budget, the WM loop and PPO, test
+                   runs; sample_efficiency.csv pairs every agent with PPO tuned for its budget
     budgets        the planner trained on each real-step budget alone, and PPO tuned for it, validation runs
 """
 import os
@@ -187,13 +187,24 @@ def sample_efficiency_rows(g, rng):
     return rows
 
 
+def learned_reward_rows(g):
+    """Each learned-reward agent against the same agent with the known reward at its budget, paired on seeds."""
+    rows = []
+    for (m, v), grp in g.items():
+        known, steps = g.get((m.replace("_learned_reward", ""), v)), grp[0]["config"]["real_steps"]
+        if m.endswith("_learned_reward") and known:
+            x, y, keys = returns(grp), returns(known, grp), dict(model=m, variant=f"{steps:,} steps")
+            rows += [stat("- known reward", x, minus=y, **keys), stat("/ known reward", x / y, **keys)]
+    return rows
+
+
 def report_imagination(results, out):
     """Returns by budget (sample_efficiency.csv and the figure's left), each loop's real and imagined return per
     iteration at its full budget (its right), and where the time goes."""
     g = groups(results, lambda c: (c["model"], c.get("variant", "")))
     summary = sample_efficiency_rows(g, np.random.default_rng(0))
     write_csv(os.path.join(out, "sample_efficiency.csv"), SAMPLE_COLS, summary)
-    rows = [dict(r, variant=f"{r['real_steps']:,} steps") for r in summary]
+    rows = [dict(r, variant=f"{r['real_steps']:,} steps") for r in summary] + learned_reward_rows(g)
     fig, (ax1, ax2) = _plt().subplots(1, 2, figsize=(11.4, 4.4))
     plot_by_budget(ax1, summary, "held-out return", "return against real steps")
     colors = {"dyna_smawm": "tab:blue", "dyna_wm": "tab:orange", "dyna_smawm_learned_reward": "tab:cyan"}
@@ -258,10 +269,11 @@ def report_budgets(results, out):
     plot_by_budget(ax, rows, "validation return", "the planner trained on a budget, and PPO tuned for it")
     save_figure(fig, os.path.join(out, "study_budgets.png"))
     peek = [r for r in return_rows(g) if r["kind"] != "return"]          # true a_{t-1} - the learner's view
-    return [dict(r, variant=f"{r['real_steps']:,} steps", p=r["p_vs_ppo_tuned"]) for r in rows] + peek + planner_rows(g)
+    return [dict(r, variant=f"{r['real_steps']:,} steps", p=r["p_vs_ppo_tuned"]) for r in rows] + peek + \
+        learned_reward_rows(g) + planner_rows(g)
 
 
 IMAGINATION = {"ppo_tuning": (plan_ppo_tuning, report_ppo_tuning, "PPO tuned per budget, validation runs"),
                "dyna_settings": (plan_dyna_settings, report_dyna_settings, "the loop's settings, validation"),
-               "imagination": (plan_imagination, report_imagination, "the Dyna loop against PPO tuned"),
+               "imagination": (plan_imagination, report_imagination, "every agent against PPO tuned per budget"),
                "budgets": (plan_budgets, report_budgets, "the planner trained on a budget, validation runs")}

@@ -240,7 +240,10 @@ def test_budgets_pairs_the_planner_with_ppo_tuned_at_its_budget(tmp_path):
                     _fake("ppo_tuned", s, 70.0, variant="50k", real_steps=50_000),
                     _fake("mpc_plan", s, 69.0 if s < 104 else 75.0, variant="50k", real_steps=50_000,
                           eval_episodes=200)]
-    for r in results[1::2]:                                  # the planner's measurements, which its rows read
+    learned = [_fake("mpc_plan_learned_reward", s, (42 + s - 100) / 2, variant="5k", real_steps=5000,
+                     eval_episodes=200) for s in range(100, 105)]        # half the known reward's return
+    results += learned
+    for r in results[1:-5:2] + learned:                      # the planner's measurements, which its rows read
         r.update(n_params=100, opponent_accuracy=[0.5, 0.25], kstep=[0.1], kstep_persistence=[0.2], kstep_wm=[0.3],
                  eval_true_history={"mean": r["eval"]["mean"] + 3.0},
                  sensitivity=dict(spread_model=1.0, spread_sim=2.0, corr=0.1 * (r["config"]["variant"] == "5k"),
@@ -255,6 +258,11 @@ def test_budgets_pairs_the_planner_with_ppo_tuned_at_its_budget(tmp_path):
     assert plan5["mean"] == pytest.approx(44.0) and plan5["p"] == pytest.approx(2 / 32)    # all 5 signs positive
     assert plan50["p"] == pytest.approx(1.0)                     # -1 x 4, +5: mean 0.2, as extreme as any pattern
     assert _row(rows, "return", model="ppo_tuned", variant="5,000 steps")["p"] == ""
+    ratio = _row(rows, "/ known reward", model="mpc_plan_learned_reward", variant="5,000 steps")
+    minus = _row(rows, "- known reward", model="mpc_plan_learned_reward", variant="5,000 steps")
+    assert ratio["mean"] == pytest.approx(0.5) and minus["mean"] == pytest.approx(-22.0)      # learned - known
+    assert minus["p"] == pytest.approx(2 / 32) and not [r for r in rows if r["kind"] == "/ known reward"
+                                                        and r["variant"] == "50,000 steps"]   # no pair at 50k
     summary = {(r["agent"], r["real_steps"]): r for r in _csv(tmp_path / "budgets_summary.csv")}
     assert float(summary[("mpc_plan", "5000")]["p_vs_ppo_tuned"]) == pytest.approx(2 / 32)
     assert float(summary[("mpc_plan", "5000")]["ci_lo"]) < 44 < float(summary[("mpc_plan", "5000")]["ci_hi"])
