@@ -256,6 +256,9 @@ def plot_by_budget(ax, rows, ylabel, title):
         ax.errorbar([r["real_steps"] for r in rs], [r["mean"] for r in rs], capsize=2, marker="o", ms=3, label=agent,
                     yerr=np.nan_to_num([[r["mean"] - r["ci_lo"] for r in rs], [r["ci_hi"] - r["mean"] for r in rs]]))
     ax.set(xscale="log", xlabel="real environment steps learned from", ylabel=ylabel, title=title)
+    steps = sorted({r["real_steps"] for r in rows})
+    ax.set_xticks(steps, [f"{s / 1000:g}k" for s in steps], minor=False)
+    ax.minorticks_off()
     ax.legend(fontsize=6)
 
 
