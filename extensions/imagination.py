@@ -188,13 +188,14 @@ def sample_efficiency_rows(g, rng):
 
 
 def learned_reward_rows(g):
-    """Each learned-reward agent against the same agent with the known reward at its budget, paired on seeds."""
+    """Each learned-reward agent against itself with the known reward: the paired difference, the ratio of means."""
     rows = []
     for (m, v), grp in g.items():
         known, steps = g.get((m.replace("_learned_reward", ""), v)), grp[0]["config"]["real_steps"]
         if m.endswith("_learned_reward") and known:
             x, y, keys = returns(grp), returns(known, grp), dict(model=m, variant=f"{steps:,} steps")
-            rows += [stat("- known reward", x, minus=y, **keys), stat("/ known reward", x / y, **keys)]
+            ratio = dict(stat("/ known reward", [x.mean() / y.mean()], **keys), n_seeds=len(x), ci_lo="", ci_hi="")
+            rows += [stat("- known reward", x, minus=y, **keys), ratio]
     return rows
 
 

@@ -240,8 +240,8 @@ def test_budgets_pairs_the_planner_with_ppo_tuned_at_its_budget(tmp_path):
                     _fake("ppo_tuned", s, 70.0, variant="50k", real_steps=50_000),
                     _fake("mpc_plan", s, 69.0 if s < 104 else 75.0, variant="50k", real_steps=50_000,
                           eval_episodes=200)]
-    learned = [_fake("mpc_plan_learned_reward", s, (42 + s - 100) / 2, variant="5k", real_steps=5000,
-                     eval_episodes=200) for s in range(100, 105)]        # half the known reward's return
+    learned = [_fake("mpc_plan_learned_reward", s, m, variant="5k", real_steps=5000, eval_episodes=200)
+               for s, m in zip(range(100, 105), (22, 21, 22, 23, 22))]   # 22 against 44: half, in the mean
     results += learned
     for r in results[1:-5:2] + learned:                      # the planner's measurements, which its rows read
         r.update(n_params=100, opponent_accuracy=[0.5, 0.25], kstep=[0.1], kstep_persistence=[0.2], kstep_wm=[0.3],
@@ -261,6 +261,7 @@ def test_budgets_pairs_the_planner_with_ppo_tuned_at_its_budget(tmp_path):
     ratio = _row(rows, "/ known reward", model="mpc_plan_learned_reward", variant="5,000 steps")
     minus = _row(rows, "- known reward", model="mpc_plan_learned_reward", variant="5,000 steps")
     assert ratio["mean"] == pytest.approx(0.5) and minus["mean"] == pytest.approx(-22.0)      # learned - known
+    assert ratio["n_seeds"] == 5 and ratio["ci_lo"] == ""            # of the means, not a mean of ratios (0.5003)
     assert minus["p"] == pytest.approx(2 / 32) and not [r for r in rows if r["kind"] == "/ known reward"
                                                         and r["variant"] == "50,000 steps"]   # no pair at 50k
     summary = {(r["agent"], r["real_steps"]): r for r in _csv(tmp_path / "budgets_summary.csv")}
