@@ -232,6 +232,25 @@ def test_budgets_trains_the_planner_on_its_real_steps_only_on_validation_seeds()
     assert tuned == {(c["real_steps"], c["seed"]) for c in runs if c["model"] == "mpc_plan"}
 
 
+def test_imagination_plans_every_agent_at_every_budget_on_the_test_seeds():
+    full = run_all.in_world(studies.STUDY_FULL, "paper")
+    runs = [r["config"] for r in imagination.plan_imagination(full)]
+    assert {c["seed"] for c in runs} == set(range(10))                        # final numbers: test runs
+    dyna = {(c["model"], c["real_steps"]): c["dyna"] for c in runs if "dyna" in c and c["seed"] == 0}
+    assert set(dyna) == {(m, s) for m in ("dyna_smawm", "dyna_smawm_learned_reward") for s in
+                         (2_500, 5_000, 10_000, 20_000, 50_000)} | {("dyna_wm", 50_000)}
+    for (model, steps), d in dyna.items():
+        assert d["real_steps"] == steps and (d["reward"] == "learned") == model.endswith("_learned_reward")
+        assert d["first_episodes"] * envs.BENCH_STEPS <= steps
+        # the first fit's and the heads' gradient steps kept: 15 and 10 epochs of 100 episodes (cap 120)
+        assert d["first_epochs"] * d["first_episodes"] == 1500 and d["head_epochs"] * d["first_episodes"] == 1000
+    plans = {(c["model"], c["real_steps"]) for c in runs if "planner" in c}
+    assert plans == {(m, s) for m in ("mpc_plan", "mpc_plan_learned_reward") for s in studies.TUNED_STEPS[:-1]}
+    assert not any(c["planner"]["compare_history"] for c in runs if "planner" in c)       # no peek on test runs
+    tuned = {c["real_steps"] for c in runs if c["model"] == "ppo_tuned"}
+    assert {s for _, s in plans} | {s for _, s in dyna} <= tuned                   # every budget has its PPO
+
+
 def test_budgets_pairs_the_planner_with_ppo_tuned_at_its_budget(tmp_path):
     results = []
     for s in range(100, 105):              # at 5k the planner is 2 above PPO on every seed, at 50k 1 below on four
