@@ -124,7 +124,7 @@ def report_dyna_settings(results, out):
     return rows
 
 
-# --- The imagination study: the loops and PPO, test runs ---
+# --- The imagination study: every agent at every budget, test runs ---
 def plan_imagination(budget):
     """Every test seed: the Dyna loops, PPO with the main table's settings at two budgets, and PPO_TUNED's; at
     each smaller budget the SMAWM loops cut short and the planner trained on those real steps alone."""
