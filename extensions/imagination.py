@@ -190,7 +190,7 @@ def sample_efficiency_rows(g, rng):
 def learned_reward_rows(g):
     """Each learned-reward agent against itself with the known reward: the paired difference, the ratio of means."""
     rows = []
-    for (m, v), grp in g.items():
+    for (m, v), grp in sorted(g.items(), key=lambda kv: (kv[0][0], kv[1][0]["config"]["real_steps"])):
         known, steps = g.get((m.replace("_learned_reward", ""), v)), grp[0]["config"]["real_steps"]
         if m.endswith("_learned_reward") and known:
             x, y, keys = returns(grp), returns(known, grp), dict(model=m, variant=f"{steps:,} steps")
