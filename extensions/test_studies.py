@@ -286,3 +286,21 @@ def test_budgets_pairs_the_planner_with_ppo_tuned_at_its_budget(tmp_path):
     summary = {(r["agent"], r["real_steps"]): r for r in _csv(tmp_path / "budgets_summary.csv")}
     assert float(summary[("mpc_plan", "5000")]["p_vs_ppo_tuned"]) == pytest.approx(2 / 32)
     assert float(summary[("mpc_plan", "5000")]["ci_lo"]) < 44 < float(summary[("mpc_plan", "5000")]["ci_hi"])
+
+
+def test_study_times_adds_up_each_models_runs(tmp_path):
+    """tools/study_times.py: runs and seconds by model, and the sum over every run, from made-up result files."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+    (tmp_path / "runs").mkdir()
+    for i, (model, total) in enumerate((("mpc_plan", 120.0), ("mpc_plan", 60.0), ("ppo_tuned", 6.0))):
+        (tmp_path / "runs" / f"r{i}.json").write_text(json.dumps(
+            {"config": {"model": model}, "times": {"total": total, "planning": total / 2}}))
+    tool = Path(__file__).parent.parent / "tools" / "study_times.py"
+    done = subprocess.run([sys.executable, str(tool), str(tmp_path)], capture_output=True, text=True, timeout=60)
+    lines = {line.split()[0]: line.split() for line in done.stdout.splitlines()[1:]}
+    assert done.returncode == 0, done.stderr
+    assert lines["mpc_plan"][1:4] == ["2", "90.0", "3.0"] and lines["ppo_tuned"][1:4] == ["1", "6.0", "0.1"]
+    assert lines["all"][2:4] == ["3", "3.1"] and "planning 45.0" in " ".join(lines["mpc_plan"])
