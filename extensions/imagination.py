@@ -165,13 +165,14 @@ def execute_dyna_run(run, out):
     bench = partial(envs.Benchmark, physics=c["physics"])
     ev = ppo.evaluate(policy, bench, ppo.RawFeatures(envs.Benchmark.obs_dim), c["eval_episodes"], eval_seed)
     result["eval"] = eval_result(ev["returns"], c["eval_episodes"], eval_seed, c["physics"])
-    counts = planner.PlannerSMAWM(models.smawm_cfg).param_breakdown() if cfg.model == "smawm" else \
-        baselines.param_breakdown(models.vae_cfg, models.mdrnn_cfg)
-    result["n_params"] = int(counts["total"])
+    result["n_params"] = int((planner.PlannerSMAWM(models.smawm_cfg).param_breakdown() if cfg.model == "smawm" else
+                              baselines.param_breakdown(models.vae_cfg, models.mdrnn_cfg))["total"])
     return finish_run(out, result, t0)
 
 
 SAMPLE_COLS = ("agent", "physics", "real_steps", "n_seeds", "mean", "ci_lo", "ci_hi", "p_vs_ppo_tuned")
+COLORS = {"ppo_tuned": "k", "ppo_raw": "0.6", "mpc_plan": "tab:green", "mpc_plan_learned_reward": "tab:olive",
+          "dyna_smawm": "tab:blue", "dyna_smawm_learned_reward": "tab:cyan", "dyna_wm": "tab:orange"}   # one per agent
 
 
 def sample_efficiency_rows(g, rng):
@@ -208,7 +209,6 @@ def report_imagination(results, out):
     rows = [dict(r, variant=f"{r['real_steps']:,} steps") for r in summary] + learned_reward_rows(g)
     fig, (ax1, ax2) = _plt().subplots(1, 2, figsize=(11.4, 4.4))
     plot_by_budget(ax1, summary, "held-out return", "return against real steps")
-    colors = {"dyna_smawm": "tab:blue", "dyna_wm": "tab:orange", "dyna_smawm_learned_reward": "tab:cyan"}
     for (m, v), grp in g.items():
         if m not in DYNA_AGENTS or v:                           # each loop at its full budget
             continue
@@ -216,7 +216,7 @@ def report_imagination(results, out):
         rows += [stat(f"{key.split('_')[0]} return", h[key][:, i], model=m, variant=f"{int(steps):,} steps")
                  for i, steps in enumerate(h["real_steps"][0]) for key in ("real_return", "imagined_return")]
         for key, style in (("real_return", "o-"), ("imagined_return", "s--")):
-            ax2.plot(h["real_steps"].mean(0), h[key].mean(0), style, color=colors[m], ms=3,
+            ax2.plot(h["real_steps"].mean(0), h[key].mean(0), style, color=COLORS[m], ms=3,
                      label=f"{m}, {key.split('_')[0]}")
         rows += [stat("seconds", [r["times"][part] for r in grp], model=m, what=part)
                  for part in ("collect", "model", "dream", "total")]
@@ -254,8 +254,8 @@ def plot_by_budget(ax, rows, ylabel, title):
     """Each agent's mean return (95% t-interval over seeds) against its real-step budget (SAMPLE_COLS rows)."""
     for agent in dict.fromkeys(r["agent"] for r in rows):
         rs = [r for r in rows if r["agent"] == agent]
-        ax.errorbar([r["real_steps"] for r in rs], [r["mean"] for r in rs], capsize=2, marker="o", ms=3, label=agent,
-                    yerr=np.nan_to_num([[r["mean"] - r["ci_lo"] for r in rs], [r["ci_hi"] - r["mean"] for r in rs]]))
+        x, y, lo, hi = (np.array([r[k] for r in rs], float) for k in ("real_steps", "mean", "ci_lo", "ci_hi"))
+        ax.errorbar(x, y, np.nan_to_num([y - lo, hi - y]), capsize=2, fmt="o-", ms=3, label=agent, color=COLORS[agent])
     ax.set(xscale="log", xlabel="real environment steps learned from", ylabel=ylabel, title=title)
     steps = sorted({r["real_steps"] for r in rows})
     ax.set_xticks(steps, [f"{s / 1000:g}k" for s in steps], minor=False)
