@@ -1,7 +1,11 @@
 """Tests of the studies (python -m extensions NAME): their plans, every study's --quick form end to end
 (table, CSV, figure), and the reports' numbers on made-up results."""
 import csv
+import json
+import subprocess
+import sys
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -290,10 +294,6 @@ def test_budgets_pairs_the_planner_with_ppo_tuned_at_its_budget(tmp_path):
 
 def test_study_times_adds_up_each_models_runs(tmp_path):
     """tools/study_times.py: runs and seconds by model, and the sum over every run, from made-up result files."""
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
     (tmp_path / "runs").mkdir()
     for i, (model, total) in enumerate((("mpc_plan", 120.0), ("mpc_plan", 60.0), ("ppo_tuned", 6.0))):
         (tmp_path / "runs" / f"r{i}.json").write_text(json.dumps(

@@ -88,8 +88,7 @@ def main():
     per_column = macs(head.net) + P * macs(m.edge) + K * macs(m.node) + macs(m.dec)
     floor = 1000 * B * per_column / rate
     print(f"  matmul rate {rate / 1e9:.1f} G multiply-adds/s: the planner's {per_column:,} per column take "
-          f"{floor:.2f} ms alone "
-          f"= {floor / sim_ms:.2f} x mpc_sim_greedy's model step")
+          f"{floor:.2f} ms alone = {floor / sim_ms:.2f} x mpc_sim_greedy's model step")
     return 0
 
 
