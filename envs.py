@@ -507,34 +507,43 @@ LANDMARK_COLOR, GOAL_COLOR = (0.15, 0.15, 0.15), (0.15, 0.65, 0.15)
 
 
 def render_world(ax, p_pos, goal=None, scenario="simple_adversary", lim=1.5, title=None):
-    """Draw one world: p_pos (E, 2) in world order, goal landmark index or None; a ring marks agent_0."""
+    """Draw one world: p_pos (E, 2) in world order, goal landmark index or None; a ring marks agent_0.
+    -> its circles (the entities in world order, then the ring), for an animation to move."""
     from matplotlib.patches import Circle
     cls, p_pos = SCENARIOS[scenario], np.asarray(p_pos)
-    N = len(cls.agents)
+    N, learner = len(cls.agents), cls.agents.index(LEARNER)
     colors = [ADVERSARY_COLOR] * cls.n_adversaries + [GOOD_COLOR] * (N - cls.n_adversaries)
     colors += [GOAL_COLOR if l == goal else LANDMARK_COLOR for l in range(cls.n_landmarks)]
-    for e, (x, y) in enumerate(p_pos):
-        ax.add_patch(Circle((x, y), cls.size[e], color=colors[e], alpha=0.9, zorder=2 if e < N else 1))
-    learner = cls.agents.index(LEARNER)
-    ax.add_patch(Circle(tuple(p_pos[learner]), cls.size[learner], fill=False, edgecolor="k", linewidth=1.5, zorder=3))
+    circles = [Circle((x, y), cls.size[e], color=colors[e], alpha=0.9, zorder=2 if e < N else 1)
+               for e, (x, y) in enumerate(p_pos)]
+    circles.append(Circle(tuple(p_pos[learner]), cls.size[learner], fill=False, edgecolor="k", linewidth=1.5,
+                          zorder=3))
+    for circle in circles:
+        ax.add_patch(circle)
     ax.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xticks=[], yticks=[])
     if title:
         ax.set_title(title, fontsize=8)
+    return circles
 
 
 def save_episode_gif(path, positions, goal=None, scenario="simple_adversary", fps=10, lim=1.5, size=3.0, physics=None):
     """Write an episode, positions (T, E, 2), as an animated GIF (matplotlib + Pillow, no display)."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from PIL import Image                # matplotlib's own dependency
     world = scenario if physics is None else f"{scenario}, {check_physics(physics)} physics"
     fig = Figure(figsize=(size, size * 1.15))
     FigureCanvasAgg(fig)                 # off-screen canvas: no pyplot, no display needed
     ax = fig.add_axes((0.05, 0.14, 0.9, 0.76))
     fig.text(0.5, 0.02, "red: adversary, blue: good agents,\ngreen: goal, ring: the learner (agent_0)",
              ha="center", va="bottom", fontsize=6)
-
-    def draw(t):
-        ax.clear()
-        render_world(ax, positions[t], goal, scenario, lim, title=f"{world}, t = {t}")
-    FuncAnimation(fig, draw, frames=len(positions)).save(os.fspath(path), writer=PillowWriter(fps=fps))
+    circles, learner = render_world(ax, positions[0], goal, scenario, lim), SCENARIOS[scenario].agents.index(LEARNER)
+    frames = []
+    for t, p_pos in enumerate(positions):    # move the circles: clearing and redrawing the axes is slower
+        for circle, xy in zip(circles, [*p_pos, p_pos[learner]]):
+            circle.center = tuple(xy)
+        ax.set_title(f"{world}, t = {t}", fontsize=8)
+        fig.canvas.draw()
+        rgb = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])
+        frames.append(rgb.quantize(method=Image.FASTOCTREE))       # far faster than the default median cut
+    frames[0].save(os.fspath(path), save_all=True, append_images=frames[1:], duration=1000 // fps, loop=0)

@@ -729,6 +729,14 @@ def test_render_world_and_gif(tmp_path):
     path = tmp_path / "episode.gif"
     envs.save_episode_gif(path, data["positions"][0], goal=int(data["goal"][0]), fps=5, size=1.5)
     assert path.read_bytes()[:4] == b"GIF8" and path.stat().st_size > 100
+    from PIL import Image
+    gif = Image.open(path)
+    assert gif.n_frames == 4 and gif.info["duration"] == 200
+    pixels = []
+    for t in (0, 3):
+        gif.seek(t)
+        pixels.append(np.asarray(gif.convert("RGB"), dtype=int))
+    assert (pixels[0] != pixels[1]).any(axis=-1).mean() > 0.01            # the circles moved between frames
 
 
 def test_the_gif_title_and_key_fit_in_the_frame(tmp_path, monkeypatch):
@@ -754,14 +762,18 @@ def test_the_gif_title_and_key_fit_in_the_frame(tmp_path, monkeypatch):
 def test_gif_titles_name_the_physics_world(tmp_path, monkeypatch):
     import matplotlib
     matplotlib.use("Agg")
-    titles = []
-    draw = envs.render_world
-    monkeypatch.setattr(envs, "render_world", lambda *a, title=None, **k: (titles.append(title), draw(*a, title=title, **k)))
+    from matplotlib.figure import Figure
+    titles, draw = [], Figure.draw
+
+    def draw_and_note_the_title(fig, renderer):           # every frame's title, as it is drawn
+        titles.append(fig.axes[0].get_title())
+        draw(fig, renderer)
+    monkeypatch.setattr(Figure, "draw", draw_and_note_the_title)
     positions = envs.make_dataset("random", n_episodes=1, n_steps=3, seed=0)["positions"][0]
     envs.save_episode_gif(tmp_path / "a.gif", positions, goal=0, size=1.0, physics="paper")
-    assert "simple_adversary, paper physics, t = 3" in titles
+    assert titles == [f"simple_adversary, paper physics, t = {t}" for t in range(4)]
     titles.clear()
     envs.save_episode_gif(tmp_path / "b.gif", positions, goal=0, size=1.0)       # no physics: not named
-    assert "simple_adversary, t = 3" in titles and not any("physics" in t for t in titles)
+    assert titles == [f"simple_adversary, t = {t}" for t in range(4)]
     with pytest.raises(ValueError, match="physics: expected one of"):
         envs.save_episode_gif(tmp_path / "c.gif", positions, physics="newton")

@@ -2,6 +2,7 @@
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -385,52 +386,53 @@ def test_quick_policies_play_the_same_unseen_episodes(quick_run):
         assert not np.isin(held.env.p_pos[:, 0, 0], train.env.p_pos[:, 0, 0]).any()
 
 
+def copy_of_sweep(quick_run, tmp_path, name):
+    """A copy of the finished quick sweep without its table, so a rerun must write the table anew."""
+    out = tmp_path / name
+    shutil.copytree(quick_run[0], out)
+    for f in ("table.csv", "table.md"):
+        (out / f).unlink()
+    return out
+
+
 def test_interrupted_run_resumes_to_the_same_table(quick_run, tmp_path):
-    out_full, _ = quick_run
-    out = tmp_path / "resumed"
+    """Killed mid-sweep (the parent and its workers), the sweep resumes where it stopped and ends in the
+    uninterrupted table. It starts from the finished sweep less seed 1's Random Actions world models."""
+    out = copy_of_sweep(quick_run, tmp_path, "resumed")
+    todo = [r["id"] for r in run_all.plan_runs(run_all.SETTINGS, [0, 1], QUICK_PAPER)
+            if r["config"]["seed"] == 1 and r["config"]["setting"] == "random"]
+    for rid in todo:
+        for f in [out / "runs" / (rid + ".json"), *(out / "models").glob(rid + ".*")]:
+            f.unlink()
+    n_kept = len(list((out / "runs").glob("*.json")))
     p = quick(out, start_new_session=True)
     deadline = time.time() + 300
-    while time.time() < deadline and not list((out / "runs").glob("*.json")):
+    while time.time() < deadline and len(list((out / "runs").glob("*.json"))) == n_kept:
         time.sleep(0.05)
-    os.killpg(p.pid, signal.SIGKILL)              # the parent and its workers, mid-sweep
+    os.killpg(p.pid, signal.SIGKILL)
     p.communicate()
     n_before = len(list((out / "runs").glob("*.json")))
-    assert 1 <= n_before < len(run_all.plan_runs(run_all.SETTINGS, [0, 1], QUICK_PAPER))
+    assert n_kept < n_before < n_kept + len(todo)
     p = quick(out)
     log, _ = p.communicate(timeout=600)
     assert p.returncode == 0, log
     assert f"{n_before} already finished" in log
-    assert (out / "table.csv").read_text() == (out_full / "table.csv").read_text()
+    assert (out / "table.csv").read_text() == (quick_run[0] / "table.csv").read_text()
 
 
-def test_a_corrupted_result_is_recomputed(quick_run, tmp_path):
-    import shutil
-    out_full, _ = quick_run
-    out = tmp_path / "copy"
-    shutil.copytree(out_full, out)
-    victim = sorted((out / "runs").glob("scripted_*.json"))[0]
-    victim.write_text(victim.read_text()[:50])          # truncated: does not parse
-    p = quick(out)
-    log, _ = p.communicate(timeout=600)
-    assert p.returncode == 0, log
-    assert "1 to run" in log
-    assert (out / "table.csv").read_text() == (out_full / "table.csv").read_text()
-
-
-def test_a_truncated_model_file_redoes_the_run_that_owns_it(quick_run, tmp_path):
-    import shutil
-    out_full, _ = quick_run
-    out = tmp_path / "copy"
-    shutil.copytree(out_full, out)
-    victim = out / "models" / "smawm-random-s0.model.npz"                # the GIF's SMAWM may be any seed's
-    victim.write_bytes(victim.read_bytes()[:200])
+def test_a_corrupted_result_and_a_truncated_model_file_redo_the_runs_that_own_them(quick_run, tmp_path):
+    out = copy_of_sweep(quick_run, tmp_path, "copy")
+    result = sorted((out / "runs").glob("scripted_*.json"))[0]
+    result.write_text(result.read_text()[:50])                            # truncated: does not parse
+    model = out / "models" / "smawm-random-s0.model.npz"                 # the GIF's SMAWM may be any seed's
+    model.write_bytes(model.read_bytes()[:200])
     p = quick(out)
     log, _ = p.communicate(timeout=600)
     assert p.returncode == 0, log
     assert "smawm-random-s0: its file models/smawm-random-s0.model.npz" in log and "the run is redone" in log
-    assert "1 to run" in log and "aggregate failed" not in log
-    assert (out / "table.csv").read_text() == (out_full / "table.csv").read_text()
-    for f in (out / "runs" / "smawm-random-s0.json", victim, out / "table.md"):
+    assert "2 to run" in log and "aggregate failed" not in log
+    assert (out / "table.csv").read_text() == (quick_run[0] / "table.csv").read_text()
+    for f in (out / "runs" / "smawm-random-s0.json", model, out / "table.md"):
         assert oct(f.stat().st_mode & 0o777) == "0o644", f            # readable by the group and others
 
 
