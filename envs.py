@@ -537,7 +537,8 @@ def save_episode_gif(path, positions, goal=None, scenario="simple_adversary", fp
     ax = fig.add_axes((0.05, 0.14, 0.9, 0.76))
     fig.text(0.5, 0.02, "red: adversary, blue: good agents,\ngreen: goal, ring: the learner (agent_0)",
              ha="center", va="bottom", fontsize=6)
-    circles, learner = render_world(ax, positions[0], goal, scenario, lim), SCENARIOS[scenario].agents.index(LEARNER)
+    circles = render_world(ax, positions[0], goal, scenario, lim)       # the entities, then the learner's ring
+    learner = SCENARIOS[scenario].agents.index(LEARNER)
     frames = []
     for t, p_pos in enumerate(positions):    # move the circles: clearing and redrawing the axes is slower
         for circle, xy in zip(circles, [*p_pos, p_pos[learner]]):
