@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from envs import learner_obs
+from envs import _check, learner_obs     # _check: a ValueError "arg: msg" unless ok
 from smawm import (MLP, N_ACTIONS, Params, TrainConfig, action_code, fit_loop, linear_backward,
                    linear_forward, load_params, log_softmax, merge_shapes, mse_loss, save_params,
                    split_episodes, tanh_backward, tanh_forward, torch_uniform)
@@ -25,11 +25,6 @@ ENCODER, DECODER, LSTM, HEAD = "vae.enc", "vae.dec", "mdrnn.lstm", "mdrnn.head"
 STREAM_VAE, STREAM_MDRNN, STREAM_VAL = 1, 2, 3   # independent random streams per seed
 VAE_TRAIN = TrainConfig(epochs=6, batch_size=512, lr=3e-3, lr_final=9e-4, keep_best=False)
 MDRNN_TRAIN = TrainConfig(epochs=9, batch_size=64, lr=2e-2, lr_final=2e-3, max_grad_norm=1.0, keep_best=False)
-
-
-def _check(ok, arg, msg, *args):
-    if not ok:                              # msg.format(*args) only on failure: the checks run every step
-        raise ValueError(f"{arg}: {msg.format(*args) if args else msg}")
 
 
 @dataclass(frozen=True)
@@ -84,15 +79,14 @@ def _array(x, arg, ndim, last=None, first=None, ints=False):
     """x as an array of ndim axes (first and last of the sizes given): finite reals, or (ints) action ids."""
     x = np.asarray(x)
     ok = x.ndim == ndim and (last is None or x.shape[-1] == last) and (first is None or x.shape[0] == first)
-    _check(ok, arg, "expected a {}-d array ({} rows, last axis {}), got shape {}", ndim, first or "any",
-           last or "any", x.shape)
+    _check(ok, arg, lambda: f"expected a {ndim}-d array ({first or 'any'} rows, last axis {last or 'any'}), "
+           f"got shape {x.shape}")
     if ints:
-        _check(np.issubdtype(x.dtype, np.integer), arg, "expected integer action ids, got dtype {}", x.dtype)
-        _check(x.min(initial=0) >= 0 and x.max(initial=0) < N_ACTIONS, arg, "action ids must be in 0..{}",
-               N_ACTIONS - 1)
+        _check(np.issubdtype(x.dtype, np.integer), arg, lambda: f"expected integer action ids, got dtype {x.dtype}")
+        _check(x.min(initial=0) >= 0 and x.max(initial=0) < N_ACTIONS, arg, f"action ids must be in 0..{N_ACTIONS - 1}")
         return x
     _check(np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating), arg,
-           "expected real numbers, got dtype {}", x.dtype)
+           lambda: f"expected real numbers, got dtype {x.dtype}")
     _check(np.isfinite(x).all(), arg, "contains NaN or inf")
     return x
 
@@ -433,7 +427,7 @@ class WMFeatures:
         """mask (B,) bool: zero h and c of the worlds whose episode ended."""
         mask = np.asarray(mask)
         _check(mask.shape == (self.num_envs,) and mask.dtype == bool, "mask",
-               "expected a ({},) bool array, got {} {}", self.num_envs, mask.shape, mask.dtype)
+               lambda: f"expected a ({self.num_envs},) bool array, got {mask.shape} {mask.dtype}")
         self.h[mask] = 0
         self.c[mask] = 0
         self.z = None if mask.all() else self.z

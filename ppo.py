@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from envs import mean_ci
+from envs import _check, mean_ci     # _check: a ValueError "arg: msg" unless ok
 from smawm import (MLP, Adam, Params, StatelessFeatures, check_finite, clip_grad_norm, linear_schedule,
                    load_params, log_softmax, merge_shapes, save_params)
 
@@ -37,11 +37,6 @@ def eval_seed(seed):
     _check(_is_int(seed) and 0 <= seed <= MAX_RUN_SEED, "seed",
            f"expected a run seed 0 .. {MAX_RUN_SEED}, got {seed!r}")
     return (VALIDATION_SEED_BASE if seed >= VALIDATION_SEED else TEST_SEED_BASE) + int(seed)
-
-
-def _check(ok, arg, msg):
-    if not ok:
-        raise ValueError(f"{arg}: {msg}")
 
 
 def _is_int(v):

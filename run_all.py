@@ -38,6 +38,7 @@ import baselines
 import envs
 import ppo
 import smawm
+from envs import _check     # a ValueError "arg: msg" unless ok
 
 RESULT_VERSION, RESULTS = 2, "results"
 SETTINGS = ("random", "spurious", "expert")
@@ -134,11 +135,6 @@ def run_id(c):
 
 
 # --- One run: dataset -> world model -> PPO agent -> evaluation -> result file ---
-
-def _check(ok, arg, msg):
-    if not ok:
-        raise ValueError(f"{arg}: {msg}")
-
 
 def default_out(physics, quick=False):
     """results/PHYSICS, or results/quick/PHYSICS: a quick run never shares a folder with a full one."""

@@ -344,8 +344,10 @@ def test_bad_inputs_raise_value_error():
     fx = wm.feature_extractor(4)
     with pytest.raises(ValueError, match="observe"):
         fx.observe(np.zeros((4, 3), int))                   # before any observation
-    with pytest.raises(ValueError, match="obs"):
-        fx(np.zeros((4, 9), np.float32))
+    with pytest.raises(ValueError, match=r"obs: expected a 2-d array \(4 rows, last axis 10\), got shape \(4, 9\)"):
+        fx(np.zeros((4, 9), np.float32))             # the messages are built only on failure: check their text
+    with pytest.raises(ValueError, match="obs: expected real numbers, got dtype complex64"):
+        fx(np.zeros((4, 10), np.complex64))
     with pytest.raises(ValueError, match="obs"):
         fx(np.zeros((3, 10), np.float32))
     with pytest.raises(ValueError, match="NaN"):
@@ -355,9 +357,9 @@ def test_bad_inputs_raise_value_error():
         fx.observe(np.zeros((4, 2), int))
     with pytest.raises(ValueError, match="joint_action"):
         fx.observe(np.full((4, 3), 5))
-    with pytest.raises(ValueError, match="joint_action"):
+    with pytest.raises(ValueError, match="joint_action: expected integer action ids, got dtype float32"):
         fx.observe(np.zeros((4, 3), np.float32))
-    with pytest.raises(ValueError, match="mask"):
+    with pytest.raises(ValueError, match=r"mask: expected a \(4,\) bool array, got \(3,\) bool"):
         fx.reset(np.ones(3, bool))
     with pytest.raises(ValueError, match="mask"):
         fx.reset(np.ones(4, int))

@@ -11,11 +11,11 @@ import os
 import shutil
 import time
 
-import envs
 import run_all
+from envs import DEFAULT_PHYSICS, _check
 from extensions import imagination, planning
 from extensions.common import write_report
-from run_all import _check, default_out, fmt_time, get_dataset, in_world, prepare_folder, report_failures
+from run_all import default_out, fmt_time, get_dataset, in_world, prepare_folder, report_failures
 
 TUNED_STEPS = (2_500, 5_000, 10_000, 20_000, 50_000, 500_000)
 # Every study's budget, full and quick (a smoke test: its ablation only the rows whose runs take their own paths).
@@ -72,7 +72,7 @@ def study_datasets(runs):
     return list(need)
 
 
-def run_study(name, quick=False, physics=envs.DEFAULT_PHYSICS, out=None, workers=None, fresh=False, aggregate=False):
+def run_study(name, quick=False, physics=DEFAULT_PHYSICS, out=None, workers=None, fresh=False, aggregate=False):
     """Plan a study's runs, run what is not finished, write its report; aggregate: only the report, from OUT/runs."""
     plan, report, title = STUDIES[name]
     out = out or os.path.join(default_out(physics, quick), "studies", name)      # beside the main sweep's
