@@ -1,6 +1,6 @@
 """Speed figures, one section per module: python -m extensions bench [envs|smawm|mpc]. Each section returns rows
 {"what", "value", "unit", "note"}; timings take the best of a few repeats, the least noisy estimate on a shared
-machine. The MPE2 and PyTorch anchors were recorded on a 2-core machine."""
+machine. Ratios to MPE2, PyTorch and SB3 come from tools/compare_*.py, each anchor timed in the same run."""
 import sys
 import time
 
@@ -36,10 +36,6 @@ def _row(what, value, unit, note=""):
 
 
 # --- envs: the raw environments, the Benchmark, the datasets ---
-MPE2_STEPS_PER_S = {"simple_adversary": 5_000, "simple_tag": 2_500}   # MPE2's parallel_env, one world
-TARGET_SPEEDUP = {1: 2, 1024: 500}                                      # ours / MPE2's, by number of worlds
-
-
 def env_steps_per_second(scenario, num_envs, interface="joint", repeats=5, episode=None):
     """Worlds x steps per second of the raw environment with uniform random actions: a short burst without
     resets, or (episode=T) two episodes of T steps, each begun by a reset."""
@@ -62,13 +58,10 @@ def env_steps_per_second(scenario, num_envs, interface="joint", repeats=5, episo
 def bench_envs():
     rows = []
     for scenario in ("simple_adversary", "simple_tag"):
-        for num_envs, speedup in TARGET_SPEEDUP.items():
+        for num_envs in (1, 1024):
             for interface in ("joint", "dict"):
-                sps = env_steps_per_second(scenario, num_envs, interface)
-                ratio = sps / MPE2_STEPS_PER_S[scenario]
-                verdict = "ok" if ratio >= speedup else "BELOW TARGET"
-                rows.append(_row(f"{scenario} B={num_envs} {interface}", sps, "env-steps/s",
-                                 f"{ratio:,.1f}x MPE2 (target {speedup}x): {verdict}"))
+                rows.append(_row(f"{scenario} B={num_envs} {interface}", env_steps_per_second(scenario, num_envs,
+                                 interface), "env-steps/s", "a short burst without resets"))
     for num_envs in (1, 1024):                                          # experts included, auto-reset
         bench = envs.Benchmark(num_envs=num_envs)
         bench.reset(seed=0)
@@ -85,7 +78,6 @@ def bench_envs():
 
 # --- smawm: training throughput (BLAS threads as this process has them) ---
 BENCH_BATCH = 1024
-TORCH_EAGER_SAMPLES_PER_S = 140_000    # the same model in PyTorch 2.13 eager, CPU, 2 threads
 
 
 def train_step_rate(batch=BENCH_BATCH, steps=50, repeats=7, seed=0):
@@ -111,10 +103,8 @@ def train_step_rate(batch=BENCH_BATCH, steps=50, repeats=7, seed=0):
 
 def bench_smawm():
     best, median = train_step_rate()
-    target = 2 * TORCH_EAGER_SAMPLES_PER_S
     return [_row(f"SMAWM training samples/s, batch {BENCH_BATCH}", best, "samples/s",
-                 f"float32, forward+backward+Adam, best of 7 (median {median:,.0f}); target >= "
-                 f"{target:,} = 2x PyTorch eager CPU ({TORCH_EAGER_SAMPLES_PER_S:,}/s, 2 threads)")]
+                 f"float32, forward+backward+Adam, best of 7 (median {median:,.0f})")]
 
 
 # --- mpc: planning time per benchmark step ---

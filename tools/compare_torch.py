@@ -4,9 +4,8 @@ timed beside smawm.py's NumPy one (batch 1024, float32, forward + backward + Ada
     python tools/compare_torch.py [threads]      # default 2, the machine's cores
 
 Prints a note and exits 0 when torch is not installed: the project never needs it
-and nothing imports this file. Measured on the 2-core dev machine (torch 2.13.0 CPU
-in a separate venv, `pip install torch==2.13.0`): torch 183,000-186,000 samples/s at 1
-thread and 151,000 at 2; smawm.py 409,000-419,000 in the same runs, i.e. 2.2-2.3x and 2.7x.
+and nothing imports this file. Run it in a scratch venv (`pip install torch`); the README
+quotes its ratio.
 """
 import os
 import sys
